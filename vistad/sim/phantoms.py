@@ -1,0 +1,217 @@
+"""Vessel phantoms with analytic centerlines: the simulated bench's ground truth.
+
+Each phantom is a smooth 3-D curve (twin/world frame, millimetres) with a lumen radius. The
+controller never sees these curves: it sees a twin built from the phantom's *mesh* (as a lab
+would from a segmentation). Tests compare the twin against the analytic curve.
+
+Names: ``straight``, ``arc``, ``helix`` (the paper's helical phantom: about 183 x 40 x 40 mm,
+243 mm of path), ``s_bend`` (tight 6 mm radius), ``sinusoid`` (the paper's sinusoidal test
+trajectory), ``flow`` (the 162 mm flow-phantom path) and ``loop`` (a curve whose projection
+along z crosses itself, with a 12 mm depth separation at the crossing).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Callable
+
+import numpy as np
+
+LUMEN_RADIUS_MM = 1.05  # 2.1 mm inner diameter
+
+
+@dataclass(frozen=True)
+class Phantom:
+    name: str
+    curve: Callable[[np.ndarray], np.ndarray]  # u in [0, 1] (array) -> (K, 3) mm
+    lumen_radius_mm: float = LUMEN_RADIUS_MM
+    description: str = ""
+    flow_mm_s: float = 0.0  # mean lumen velocity, + toward increasing s
+    _dense_n: int = field(default=20001, repr=False)
+
+    # -- arc-length parameterization -------------------------------------------------------
+    @cached_property
+    def _table(self) -> tuple[np.ndarray, np.ndarray]:
+        u = np.linspace(0.0, 1.0, self._dense_n)
+        p = self.curve(u)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        return u, s
+
+    @property
+    def length_mm(self) -> float:
+        return float(self._table[1][-1])
+
+    def u_of_s(self, s_mm: np.ndarray | float) -> np.ndarray:
+        u, s = self._table
+        return np.interp(np.clip(s_mm, 0.0, s[-1]), s, u)
+
+    def point_at(self, s_mm: np.ndarray | float) -> np.ndarray:
+        """c(s) in mm; (3,) for a scalar s, (K, 3) for an array."""
+        scalar = np.ndim(s_mm) == 0
+        p = self.curve(np.atleast_1d(self.u_of_s(s_mm)))
+        return p[0] if scalar else p
+
+    def tangent_at(self, s_mm: np.ndarray | float) -> np.ndarray:
+        """Unit dc/ds (analytic up to a 1e-4 mm central difference)."""
+        scalar = np.ndim(s_mm) == 0
+        s = np.atleast_1d(np.asarray(s_mm, dtype=float))
+        h = 1e-3
+        a = self.point_at(np.clip(s - h, 0, self.length_mm))
+        b = self.point_at(np.clip(s + h, 0, self.length_mm))
+        d = b - a
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return d[0] if scalar else d
+
+    def sample(self, step_mm: float = 0.25) -> np.ndarray:
+        """Points every ``step_mm`` of arc length (first and last included): (K, 3)."""
+        n = max(2, int(math.ceil(self.length_mm / step_mm)) + 1)
+        return self.point_at(np.linspace(0.0, self.length_mm, n))
+
+    # -- surface ---------------------------------------------------------------------------
+    def mesh(self, step_mm: float = 0.5, sides: int = 24):
+        """A watertight tube (trimesh.Trimesh) of the lumen, capped at both ends."""
+        return tube_mesh(self.sample(step_mm), self.lumen_radius_mm, sides=sides)
+
+
+def tube_mesh(points_mm: np.ndarray, radius_mm: float, sides: int = 24):
+    """A closed tube of ``radius_mm`` around a polyline, with flat caps (watertight)."""
+    import trimesh
+
+    p = np.asarray(points_mm, dtype=float)
+    n = len(p)
+    t = np.gradient(p, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    # rotation-minimizing frames (double reflection, Wang et al. 2008)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(t[0, 2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    r = np.cross(t[0], ref)
+    r /= np.linalg.norm(r)
+    frames = [r]
+    for i in range(n - 1):
+        v1 = p[i + 1] - p[i]
+        c1 = v1 @ v1
+        rl = frames[-1] - (2.0 / c1) * (v1 @ frames[-1]) * v1
+        tl = t[i] - (2.0 / c1) * (v1 @ t[i]) * v1
+        v2 = t[i + 1] - tl
+        c2 = v2 @ v2
+        ri = rl - (2.0 / c2) * (v2 @ rl) * v2 if c2 > 1e-18 else rl
+        ri -= (ri @ t[i + 1]) * t[i + 1]
+        frames.append(ri / np.linalg.norm(ri))
+    R = np.array(frames)
+    B = np.cross(t, R)
+    ang = np.linspace(0.0, 2 * math.pi, sides, endpoint=False)
+    ring = (np.cos(ang)[None, :, None] * R[:, None, :] + np.sin(ang)[None, :, None] * B[:, None, :]) * radius_mm
+    verts = (p[:, None, :] + ring).reshape(-1, 3)
+    faces = []
+    for i in range(n - 1):
+        a0 = i * sides
+        b0 = (i + 1) * sides
+        for k in range(sides):
+            k1 = (k + 1) % sides
+            faces.append([a0 + k, b0 + k, b0 + k1])
+            faces.append([a0 + k, b0 + k1, a0 + k1])
+    c0 = len(verts)
+    c1 = c0 + 1
+    verts = np.vstack([verts, p[0], p[-1]])
+    last = (n - 1) * sides
+    for k in range(sides):
+        k1 = (k + 1) % sides
+        faces.append([c0, k1, k])
+        faces.append([c1, last + k, last + k1])
+    mesh = trimesh.Trimesh(vertices=verts, faces=np.array(faces), process=True)
+    trimesh.repair.fix_normals(mesh)
+    return mesh
+
+
+# -- the phantoms ----------------------------------------------------------------------------
+
+def _straight(u: np.ndarray) -> np.ndarray:
+    return np.stack([100.0 * u, np.zeros_like(u), np.zeros_like(u)], axis=1)
+
+
+def _arc(u: np.ndarray) -> np.ndarray:
+    r, sweep = 40.0, math.radians(120.0)
+    a = u * sweep
+    return np.stack([r * np.sin(a), r * (1 - np.cos(a)), np.zeros_like(u)], axis=1)
+
+
+# Helix along +x: x = c*theta, y = r*cos(theta), z = r*sin(theta). r = 19 mm and 181 mm of axial
+# travel give a 40 x 40 mm cross-section and 183 mm overall with the lumen; 243 mm of path.
+_HELIX_R = 19.0
+_HELIX_X = 181.0
+_HELIX_L = 243.0
+_HELIX_THETA = math.sqrt(_HELIX_L**2 - _HELIX_X**2) / _HELIX_R
+
+
+def _helix(u: np.ndarray) -> np.ndarray:
+    th = u * _HELIX_THETA
+    return np.stack([_HELIX_X * u, _HELIX_R * np.cos(th), _HELIX_R * np.sin(th)], axis=1)
+
+
+def _s_bend(u: np.ndarray) -> np.ndarray:
+    # straight 20 mm, 90 deg left bend of radius 6, 90 deg right bend of radius 6, straight 20 mm
+    r = 6.0
+    seg = np.array([20.0, r * math.pi / 2, r * math.pi / 2, 20.0])
+    total = seg.sum()
+    s = u * total
+    out = np.zeros((len(u), 3))
+    e = np.cumsum(seg)
+    for i, si in enumerate(s):
+        if si <= e[0]:
+            out[i] = [si, 0, 0]
+        elif si <= e[1]:
+            a = (si - e[0]) / r
+            out[i] = [20 + r * math.sin(a), r * (1 - math.cos(a)), 0]
+        elif si <= e[2]:
+            a = (si - e[1]) / r
+            # centre of the second bend at (20 + r + r, r); start point (20 + r, r)
+            cx, cy = 20 + 2 * r, r
+            out[i] = [cx - r * math.cos(a), cy + r * math.sin(a), 0]
+        else:
+            out[i] = [20 + 2 * r, 2 * r + (si - e[2]), 0]
+    return out
+
+
+def _sinusoid(u: np.ndarray) -> np.ndarray:
+    # one and a half periods of a 12 mm-amplitude sine over 120 mm
+    x = 120.0 * u
+    return np.stack([x, 12.0 * np.sin(2 * math.pi * x / 80.0), np.zeros_like(u)], axis=1)
+
+
+def _flow(u: np.ndarray) -> np.ndarray:
+    # the flow phantom's 162 mm path: a gentle S in the x-y plane
+    x = 150.0 * u
+    return np.stack([x, 14.0 * np.sin(2 * math.pi * u), np.zeros_like(u)], axis=1)
+
+
+def _loop(u: np.ndarray) -> np.ndarray:
+    # an in-plane loop (projection along z crosses itself) lifted 12 mm in z where it crosses
+    a = 2 * math.pi * u
+    x = 60.0 * u + 18.0 * np.sin(a)
+    y = 18.0 * (1 - np.cos(a))
+    z = 24.0 * u
+    return np.stack([x, y, z], axis=1)
+
+
+PHANTOMS: dict[str, Phantom] = {
+    p.name: p
+    for p in (
+        Phantom("straight", _straight, description="100 mm straight tube"),
+        Phantom("arc", _arc, description="120 deg arc of radius 40 mm"),
+        Phantom("helix", _helix, description="helical phantom, ~183 x 40 x 40 mm, 243 mm path (paper's Fig. 4)"),
+        Phantom("s_bend", _s_bend, description="S-bend with two 6 mm-radius 90 deg turns"),
+        Phantom("sinusoid", _sinusoid, description="sinusoidal test trajectory, 12 mm amplitude"),
+        Phantom("flow", _flow, flow_mm_s=11.8, description="flow phantom path, 162 mm; blood at 11.8 mm/s"),
+        Phantom("loop", _loop, description="loop whose projection along z crosses itself"),
+    )
+}
+
+
+def get_phantom(name: str) -> Phantom:
+    try:
+        return PHANTOMS[name]
+    except KeyError:
+        from vistad.errors import InputError
+
+        raise InputError(f"unknown phantom {name!r}; choices: {', '.join(sorted(PHANTOMS))}") from None

@@ -1,0 +1,529 @@
+"""The simulated C-arm: the simulator's TRUE camera and a fast fluoroscopy renderer.
+
+Geometry (PHYSICS.md 3.2): a single-plane cone-beam C-arm with the source-image distance
+``sid_mm`` ~ 1000 mm, a 1024 x 1024 display matrix of ``pixel_pitch_mm`` = 0.28 mm (2x2
+binned flat panel) and a magnification SID/SOD = 1.4, so one pixel is 0.2 mm at the object
+(the 1.8 mm robot is ~9 px wide). :func:`default_carm_for` points it top-down at a phantom: the
+beam runs along twin -z, image +u along twin +x and image +v along twin -y.
+
+Image formation (PHYSICS.md 3.4), per pixel, in detector "exposure" units (1 = unattenuated):
+
+* transmission ``T = exp(-sum mu_i * chord_i)`` through smooth anatomy-like background, the faint
+  contrast-free lumen, fiducial spheres, the optional wire, and the robot capsule whose line
+  integral is its exact ray chord times ``mu = -ln(1 - C) / d`` (contrast C = 0.6 through the
+  full d = 1.8 mm chord, less off the centreline);
+* quanta per pixel ``N = q0 * K_det * A_px * DQE`` with the detector air kerma ``K_det`` =
+  ``detector_fraction`` (0.0385, i.e. 30 nGy per 0.78 uGy reference dose [E]) times the
+  reference dose per frame;
+* counts ~ Poisson(N E T) plus electronic noise, then a Gaussian PSF (sigma 0.7 px);
+* display: ``uint8 = white_level * g * E * T + noise``, radiopaque = dark, where E is a static
+  heel-effect gradient (and optionally a slowly varying one) and g the per-frame exposure flicker.
+
+Speed approximations (the renderer feeds a 15-30 fps loop; goal <= 10 ms per 1024 x 1024 frame):
+
+* everything static (background, lumen, fiducials, wire, PSF) is rendered and blurred once;
+* Poisson noise is replaced by its Gaussian approximation ``sqrt(N E T + sigma_e^2) * n`` where
+  ``n`` is white N(0, 1) noise already blurred by the PSF, taken from a small bank of
+  precomputed fields at a random offset (a view, no copy) and a random sign. Shifts of >= 3 px
+  are uncorrelated after the PSF, so consecutive frames get independent-looking noise.
+  Blurring the noise and not the signal's sqrt scaling is exact where T is smooth on the PSF
+  scale, i.e. everywhere but the sharp edges of the robot and markers;
+* the robot (and the blob distractor) is ray-traced only inside a small window around its
+  projection (2 x 2 supersampled, PSF-blurred locally) and pasted over the static frame.
+
+The renderer is stateless per frame: ``render(s_mm, t, rng)`` depends only on its arguments and
+the scene seed, so frames are deterministic by seed and it may be called from any one thread.
+The recursive temporal filter of real units (PHYSICS 3.2) is not modelled.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from vistad.sim.phantoms import Phantom
+from vistad.twin.projection import PerspectiveProjection, c_arm_intrinsics
+
+# -- dose (PHYSICS 3.1 / 3.3) ------------------------------------------------------------------
+
+D15_UGY_PER_FRAME = 0.78  # reference air kerma per frame at 15 pps [B/D]
+
+
+def dose_per_frame_ugy(fps: float) -> float:
+    """Reference air kerma per fired frame (uGy): D15 * (15 / fps)^0.25 (PHYSICS 3.1)."""
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive number, got {fps!r}")
+    return D15_UGY_PER_FRAME * (15.0 / fps) ** 0.25
+
+
+# -- geometry ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CArm:
+    """The true C-arm geometry (mm, px). ``pixel_pitch_mm`` is the detector-plane pixel size."""
+
+    sid_mm: float = 1000.0
+    pixel_pitch_mm: float = 0.28
+    image_size: tuple[int, int] = (1024, 1024)  # (width, height) px
+    magnification: float = 1.4
+
+    @property
+    def sod_mm(self) -> float:
+        """Source to isocentre (object) distance."""
+        return self.sid_mm / self.magnification
+
+    @property
+    def mm_per_px_at_isocentre(self) -> float:
+        return self.pixel_pitch_mm / self.magnification
+
+    def intrinsics(self) -> np.ndarray:
+        return c_arm_intrinsics(self.sid_mm, self.pixel_pitch_mm, self.image_size)
+
+    def top_down(self, isocentre_mm: Sequence[float]) -> PerspectiveProjection:
+        """Source on twin +z above ``isocentre_mm``, beam along -z; u = +x, v = -y."""
+        R = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+        source = np.asarray(isocentre_mm, dtype=float) + np.array([0.0, 0.0, self.sod_mm])
+        return PerspectiveProjection(K=self.intrinsics(), R=R, t=-R @ source, image_size=tuple(self.image_size))
+
+
+def phantom_isocentre_mm(phantom: Phantom) -> np.ndarray:
+    """The centre of the phantom centreline's bounding box (twin mm)."""
+    p = phantom.sample(1.0)
+    return 0.5 * (p.min(axis=0) + p.max(axis=0))
+
+
+def default_carm_for(phantom: Phantom, image_size: tuple[int, int] = (1024, 1024), carm: CArm | None = None) -> PerspectiveProjection:
+    """The true camera for a phantom: top-down (along twin -z) at its bounding-box centre.
+
+    A non-default ``image_size`` keeps the field of view (the pixel pitch scales, as binning
+    would), so a phantom framed at 1024 px is framed the same at 512 px.
+    """
+    carm = carm or CArm()
+    w, h = int(image_size[0]), int(image_size[1])
+    if (w, h) != tuple(carm.image_size):
+        carm = CArm(carm.sid_mm, carm.pixel_pitch_mm * carm.image_size[0] / w, (w, h), carm.magnification)
+    return carm.top_down(phantom_isocentre_mm(phantom))
+
+
+def default_fiducials_mm(phantom: Phantom) -> np.ndarray:
+    """Eight marker positions around a phantom (twin mm), off the vessel and not coplanar.
+
+    Two rows of four beside the phantom's y extent, alternating 5 mm below / above its z extent
+    (a marker plate with risers), so both the perspective and the affine fit are well posed.
+    """
+    p = phantom.sample(1.0)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    xs = np.linspace(lo[0], hi[0], 4)
+    zl, zh = lo[2] - 5.0, hi[2] + 5.0
+    pts = []
+    for row, y in enumerate((lo[1] - 10.0, hi[1] + 10.0)):
+        for k, x in enumerate(xs):
+            pts.append([x, y, zl if (k + row) % 2 == 0 else zh])
+    return np.array(pts)
+
+
+# -- renderer ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Scene and detector parameters. Lengths in mm unless ``_px``; contrasts are 1 - T."""
+
+    seed: int = 0                        # the static scene (background, wire, distractor track)
+    sid_mm: float = 1000.0               # source-image distance of the projection's K (for the pitch)
+    dose_ugy_per_frame: float = D15_UGY_PER_FRAME   # reference air kerma per frame
+    detector_fraction: float = 30.0 / 780.0         # detector kerma / reference kerma [E]
+    q0_per_mm2_ugy: float = 30174.0      # quanta per mm^2 per uGy, RQA5 [E]
+    dqe: float = 0.6
+    electronic_noise_quanta: float = 2.0
+    noise: bool = True
+    psf_sigma_px: float = 0.7
+    white_level: float = 235.0           # display value of an unattenuated, unflickered pixel
+    robot_diameter_mm: float = 1.8
+    robot_length_mm: float = 5.0
+    robot_contrast: float = 0.6          # through the full diameter chord
+    lumen_contrast: float = 0.03         # contrast-free lumen: nearly invisible
+    background_strength: float = 0.6     # peak-to-peak line integral of the anatomy field
+    background_offset: float = 0.25
+    gradient: float = 0.12               # static heel-effect ramp (relative, across the image)
+    slow_gradient: float = 0.0           # amplitude of a slowly drifting ramp (0 = off)
+    slow_gradient_period_s: float = 20.0
+    flicker: float = 0.0                 # relative s.d. of the per-frame exposure (0 = off)
+    fiducials_mm: tuple[tuple[float, float, float], ...] = ()
+    fiducial_radius_mm: float = 1.0
+    fiducial_mu_per_mm: float = 1.5      # steel ball, ~0.95 contrast through the centre
+    wire: bool = False                   # a long thin guidewire across the field
+    wire_diameter_mm: float = 0.46       # 0.018" guidewire
+    wire_mu_per_mm: float = 3.0          # steel/platinum-tipped: dark where it is thick enough
+    blob_distractor: bool = False        # a robot-sized dark object present for some frames
+    blob_on_s: float = 2.0
+    blob_period_s: float = 7.0
+    noise_bank: int = 4
+    noise_pad_px: int = 48
+
+
+class CArmRenderer:
+    """Renders fluoroscopy frames of a phantom with the robot at arc length s.
+
+    ``projection`` is the TRUE camera (twin mm -> px); ``phantom`` gives the true centreline.
+    Construction precomputes the static scene (~0.1-0.3 s); :meth:`render` is the fast path.
+    """
+
+    def __init__(self, projection: PerspectiveProjection, phantom: Phantom, options: RenderOptions | None = None) -> None:
+        self.projection = projection
+        self.phantom = phantom
+        self.options = opt = options or RenderOptions()
+        self.width, self.height = int(projection.image_size[0]), int(projection.image_size[1])
+        self._Kinv = np.linalg.inv(projection.K)
+        self._source = projection.source_position_mm
+        self._rng_scene = np.random.default_rng(np.random.SeedSequence([int(opt.seed), 0x5CA7]))
+        # detector pixel pitch from K (f = SID / pitch): quanta scale with the detector pixel area
+        self.pixel_pitch_mm = opt.sid_mm / (0.5 * (projection.K[0, 0] + projection.K[1, 1]))
+        k_det = opt.dose_ugy_per_frame * opt.detector_fraction
+        self.quanta_per_px = opt.q0_per_mm2_ugy * k_det * self.pixel_pitch_mm**2 * opt.dqe
+        self.robot_mu_per_mm = -math.log(max(1e-6, 1.0 - opt.robot_contrast)) / opt.robot_diameter_mm
+        self._build_static()
+        self._build_noise_bank()
+        self._build_distractors()
+        self._tls = threading.local()
+
+    # -- static scene ------------------------------------------------------------------------
+    def _build_static(self) -> None:
+        opt, w, h = self.options, self.width, self.height
+        rng = self._rng_scene
+        # anatomy: a multi-scale smooth random field at quarter resolution, upsampled
+        sw, sh = max(8, w // 4), max(8, h // 4)
+        field_lo = np.zeros((sh, sw), np.float32)
+        for sigma, weight in ((2.0, 0.25), (8.0, 0.45), (24.0, 0.9)):
+            n = rng.standard_normal((sh, sw)).astype(np.float32)
+            n = cv2.GaussianBlur(n, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+            n /= max(1e-6, float(n.std()))
+            field_lo += weight * n
+        field_lo -= field_lo.min()
+        field_lo /= max(1e-6, float(field_lo.max()))
+        anatomy = cv2.resize(field_lo, (w, h), interpolation=cv2.INTER_CUBIC)
+        line_integral = opt.background_offset + opt.background_strength * anatomy
+
+        # the faint lumen: chord of the tube from the projected centreline's distance map
+        if opt.lumen_contrast > 0:
+            pts = self.projection.project(self.phantom.sample(0.5))
+            r_px = self.phantom.lumen_radius_mm / self.projection.mm_per_px(phantom_centre(self.phantom))
+            d = _distance_to_polyline_px(pts, w, h)
+            chord_mm = 2.0 * np.sqrt(np.maximum(0.0, r_px**2 - d**2)) * (self.phantom.lumen_radius_mm / r_px)
+            mu = -math.log(1.0 - opt.lumen_contrast) / (2.0 * self.phantom.lumen_radius_mm)
+            line_integral += (mu * chord_mm).astype(np.float32)
+
+        # the guidewire: a smooth random curve crossing part of the field
+        self.wire_px = np.zeros((0, 2))
+        if opt.wire:
+            self.wire_px = self._wire_polyline(rng)
+            mmpp = self.projection.mm_per_px(phantom_centre(self.phantom))
+            r_px = 0.5 * opt.wire_diameter_mm / mmpp
+            d = _distance_to_polyline_px(self.wire_px, w, h)
+            chord_mm = 2.0 * np.sqrt(np.maximum(0.0, r_px**2 - d**2)) * mmpp
+            line_integral += (opt.wire_mu_per_mm * chord_mm).astype(np.float32)
+
+        T = np.exp(-line_integral).astype(np.float32)
+        # fiducial spheres: exact ray chords, 4x4 supersampled in a small window each
+        self.fiducials_mm = np.asarray(opt.fiducials_mm, dtype=float).reshape(-1, 3)
+        self.fiducials_px = self.projection.project(self.fiducials_mm) if len(self.fiducials_mm) else np.zeros((0, 2))
+        for c in self.fiducials_mm:
+            self._paste_sphere(T, c, opt.fiducial_radius_mm, opt.fiducial_mu_per_mm)
+        if opt.psf_sigma_px > 0:
+            T = cv2.GaussianBlur(T, (0, 0), opt.psf_sigma_px, borderType=cv2.BORDER_REFLECT)
+
+        # exposure: a static heel-effect ramp along u and a faint vignette
+        uu = (np.arange(w, dtype=np.float32) - (w - 1) / 2) / w
+        vv = (np.arange(h, dtype=np.float32) - (h - 1) / 2) / h
+        E = (1.0 + opt.gradient * uu[None, :]) * (1.0 - 0.5 * opt.gradient * (vv[:, None] ** 2 * 4 + uu[None, :] ** 2 * 4))
+        self._ramp_u = np.ascontiguousarray(np.broadcast_to(uu[None, :], (h, w)), dtype=np.float32)
+        self._ramp_v = np.ascontiguousarray(np.broadcast_to(vv[:, None], (h, w)), dtype=np.float32)
+        self.exposure = (E * T).astype(np.float32)  # E * T, in units of the unattenuated exposure
+        N = self.quanta_per_px
+        self._base = (opt.white_level * self.exposure).astype(np.float32)
+        self._sd = (opt.white_level * np.sqrt(self.exposure * N + opt.electronic_noise_quanta**2) / N).astype(np.float32)
+
+    def _wire_polyline(self, rng: np.random.Generator) -> np.ndarray:
+        w, h = self.width, self.height
+        # enters from a random edge, meanders through the middle third
+        a = rng.uniform(0, 2 * math.pi)
+        c = np.array([w / 2, h / 2]) + rng.uniform(-0.2, 0.2, 2) * np.array([w, h])
+        d = np.array([math.cos(a), math.sin(a)])
+        n = np.array([-d[1], d[0]])
+        tt = np.linspace(-0.45, 0.25, 200) * max(w, h)
+        bend = rng.uniform(-0.15, 0.15) * max(w, h)
+        pts = c + tt[:, None] * d + (bend * (tt / max(w, h)) ** 2 * 4)[:, None] * n
+        return pts
+
+    def _paste_sphere(self, T: np.ndarray, centre_mm: np.ndarray, radius_mm: float, mu: float) -> None:
+        uv = self.projection.project(centre_mm)
+        r_px = radius_mm / self.projection.mm_per_px(centre_mm)
+        u0, u1 = int(math.floor(uv[0] - r_px - 2)), int(math.ceil(uv[0] + r_px + 2))
+        v0, v1 = int(math.floor(uv[1] - r_px - 2)), int(math.ceil(uv[1] + r_px + 2))
+        u0, v0 = max(0, u0), max(0, v0)
+        u1, v1 = min(self.width - 1, u1), min(self.height - 1, v1)
+        if u1 < u0 or v1 < v0:
+            return
+        ss = 4
+        o, d = self._rays(u0, v0, u1, v1, ss)
+        w_ = o - centre_mm  # the rays share the source as origin
+        b = d @ w_
+        cc = float(w_ @ w_) - radius_mm**2
+        disc = np.maximum(0.0, b * b - cc)
+        chord = 2.0 * np.sqrt(disc)
+        t = np.exp(-mu * chord)
+        t = t.reshape(v1 - v0 + 1, ss, u1 - u0 + 1, ss).mean(axis=(1, 3))
+        T[v0 : v1 + 1, u0 : u1 + 1] *= t.astype(np.float32)
+
+    def _rays(self, u0: int, v0: int, u1: int, v1: int, ss: int) -> tuple[np.ndarray, np.ndarray]:
+        """Unit ray directions (twin frame) through ss x ss sub-pixel centres of a pixel window."""
+        off = (np.arange(ss) + 0.5) / ss - 0.5
+        us = (np.arange(u0, u1 + 1)[:, None] + off[None, :]).ravel()
+        vs = (np.arange(v0, v1 + 1)[:, None] + off[None, :]).ravel()
+        U, V = np.meshgrid(us, vs)
+        pix = np.stack([U, V, np.ones_like(U)], axis=-1)
+        dc = pix @ self._Kinv.T
+        d = dc @ self.projection.R  # (R^T dc) row-wise
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        return self._source, d
+
+    def _build_noise_bank(self) -> None:
+        opt = self.options
+        rng = np.random.default_rng(np.random.SeedSequence([int(opt.seed), 0xB0A7]))
+        p = opt.noise_pad_px
+        self._bank = []
+        if not opt.noise:
+            return
+        for _ in range(max(1, opt.noise_bank)):
+            n = rng.standard_normal((self.height + p, self.width + p), dtype=np.float32)
+            if opt.psf_sigma_px > 0:
+                n = cv2.GaussianBlur(n, (0, 0), opt.psf_sigma_px, borderType=cv2.BORDER_REFLECT)
+            self._bank.append(n)
+
+    def _build_distractors(self) -> None:
+        """A robot-sized capsule parked 8-20 mm beside a random point of the vessel."""
+        rng = np.random.default_rng(np.random.SeedSequence([int(self.options.seed), 0xD15]))
+        s = rng.uniform(0.2, 0.8) * self.phantom.length_mm
+        c = self.phantom.point_at(s)
+        ang = rng.uniform(0, 2 * math.pi)
+        off = rng.uniform(8.0, 20.0)
+        self.blob_centre_mm = c + off * np.array([math.cos(ang), math.sin(ang), 0.0])
+        a = rng.uniform(0, math.pi)
+        self.blob_axis = np.array([math.cos(a), math.sin(a), 0.0])
+        self.blob_phase_s = rng.uniform(0, self.options.blob_period_s)
+
+    # -- per frame ---------------------------------------------------------------------------
+    def blob_visible(self, t: float) -> bool:
+        opt = self.options
+        return bool(opt.blob_distractor and ((t + self.blob_phase_s) % opt.blob_period_s) < opt.blob_on_s)
+
+    def render(self, s_mm: float | None, t: float, rng: np.random.Generator) -> tuple[np.ndarray, dict[str, Any]]:
+        """One frame with the robot centred at c(s) along the tangent (None: no robot).
+
+        Returns ``(image, truth)``: ``image`` uint8 (H, W), radiopaque dark; ``truth`` =
+        ``s_mm``, ``position_mm`` (twin), ``pixel`` [u, v] of the robot centre, ``visible``
+        (the centre projects inside the image), ``bbox_px`` [u0, v0, u1, v1] of the capsule's
+        half-contrast outline (None if not visible), ``angle_deg`` (projected axis, from +u
+        toward +v), ``length_px``, ``distractors`` (a list of {"kind", "pixel" or
+        "polyline_px"}). Deterministic in (s_mm, t, rng state) for a given scene seed.
+        """
+        opt = self.options
+        gain = 1.0
+        if opt.flicker > 0:
+            gain = float(max(0.2, 1.0 + opt.flicker * rng.standard_normal()))
+        out = self._buffer()
+        noise = None
+        k = 0.0
+        if self._bank:
+            # a random shifted, sign-flipped view of a precomputed PSF-blurred white field
+            field_ = self._bank[int(rng.integers(len(self._bank)))]
+            oy, ox = (int(x) for x in rng.integers(0, opt.noise_pad_px + 1, size=2))
+            noise = field_[oy : oy + self.height, ox : ox + self.width]
+            k = (1.0 if rng.random() < 0.5 else -1.0) / math.sqrt(gain)
+            cv2.multiply(self._sd, noise, dst=out, scale=k)
+            cv2.add(out, self._base, dst=out)
+        else:
+            np.copyto(out, self._base)
+
+        truth: dict[str, Any] = {"s_mm": None, "position_mm": None, "pixel": None, "visible": False,
+                                 "bbox_px": None, "angle_deg": None, "length_px": None, "distractors": []}
+        capsules: list[tuple[np.ndarray, np.ndarray]] = []
+        if s_mm is not None:
+            if not math.isfinite(float(s_mm)):
+                raise ValueError(f"s_mm must be finite, got {s_mm!r}")
+            s = float(np.clip(s_mm, 0.0, self.phantom.length_mm))
+            c = self.phantom.point_at(s)
+            tau = self.phantom.tangent_at(s)
+            capsules.append((c, tau))
+            uv = self.projection.project(c)
+            a, b = self.projection.project(np.vstack([c - 0.5 * opt.robot_length_mm * tau, c + 0.5 * opt.robot_length_mm * tau]))
+            inside = bool(0.0 <= uv[0] <= self.width - 1 and 0.0 <= uv[1] <= self.height - 1)
+            truth.update(
+                s_mm=round(s, 4),
+                position_mm=[round(float(x), 4) for x in c],
+                pixel=[round(float(uv[0]), 3), round(float(uv[1]), 3)],
+                visible=inside,
+                angle_deg=round(math.degrees(math.atan2(b[1] - a[1], b[0] - a[0])), 2),
+                length_px=round(float(np.hypot(*(b - a))), 2),
+            )
+        if len(self.wire_px):
+            truth["distractors"].append({"kind": "wire", "polyline_px": [[round(float(u), 1), round(float(v), 1)] for u, v in self.wire_px[::25]]})
+        if self.blob_visible(t):
+            capsules.append((self.blob_centre_mm, self.blob_axis))
+            buv = self.projection.project(self.blob_centre_mm)
+            truth["distractors"].append({"kind": "blob", "pixel": [round(float(buv[0]), 3), round(float(buv[1]), 3)]})
+        boxes = self._paste_capsules(out, noise, k, capsules)
+        if s_mm is not None and truth["visible"]:
+            truth["bbox_px"] = boxes[0]
+
+        if opt.slow_gradient > 0:
+            ph = 2 * math.pi * t / opt.slow_gradient_period_s
+            g = cv2.addWeighted(self._ramp_u, opt.slow_gradient * math.sin(ph), self._ramp_v, opt.slow_gradient * math.cos(0.7 * ph), 1.0)
+            cv2.multiply(out, g, dst=out)
+        cv2.max(out, 0.0, dst=out)  # convertScaleAbs would fold negative values up
+        image = cv2.convertScaleAbs(out, alpha=gain)
+        return image, truth
+
+    def _buffer(self) -> np.ndarray:
+        # one float32 frame buffer per thread: no 4 MB allocation (and page faults) per frame
+        buf = getattr(self._tls, "buf", None)
+        if buf is None:
+            buf = self._tls.buf = np.empty((self.height, self.width), np.float32)
+        return buf
+
+    def _capsule_window(self, A: np.ndarray, B: np.ndarray, radius_mm: float) -> tuple[int, int, int, int] | None:
+        ends = self.projection.project(np.vstack([A, B]))
+        r_px = radius_mm / self.projection.mm_per_px(0.5 * (A + B))
+        margin = r_px + 3.0 * max(self.options.psf_sigma_px, 0.3) + 2.0
+        u0 = max(0, int(math.floor(ends[:, 0].min() - margin)))
+        u1 = min(self.width - 1, int(math.ceil(ends[:, 0].max() + margin)))
+        v0 = max(0, int(math.floor(ends[:, 1].min() - margin)))
+        v1 = min(self.height - 1, int(math.ceil(ends[:, 1].max() + margin)))
+        if u1 < u0 or v1 < v0:
+            return None
+        return u0, v0, u1, v1
+
+    def _paste_capsules(self, out: np.ndarray, noise: np.ndarray | None, k: float,
+                        capsules: list[tuple[np.ndarray, np.ndarray]]) -> list[list[float] | None]:
+        """Ray-trace robot-sized capsules (centre, unit axis) into ``out`` inside small windows.
+
+        Overlapping windows are merged so that two objects multiply their transmissions. Returns
+        each capsule's half-contrast bbox (px) or None when it is outside the image.
+        """
+        opt = self.options
+        r = 0.5 * opt.robot_diameter_mm
+        mu = self.robot_mu_per_mm
+        segs = [(c - 0.5 * opt.robot_length_mm * a, c + 0.5 * opt.robot_length_mm * a) for c, a in capsules]
+        wins = [self._capsule_window(A, B, r) for A, B in segs]
+        groups: list[tuple[list[int], tuple[int, int, int, int]]] = []
+        for i, w in enumerate(wins):
+            if w is None:
+                continue
+            for g in groups:
+                gw = g[1]
+                if not (w[2] < gw[0] or gw[2] < w[0] or w[3] < gw[1] or gw[3] < w[1]):
+                    g[0].append(i)
+                    groups[groups.index(g)] = (g[0], (min(w[0], gw[0]), min(w[1], gw[1]), max(w[2], gw[2]), max(w[3], gw[3])))
+                    break
+            else:
+                groups.append(([i], w))
+        boxes: list[list[float] | None] = [None] * len(capsules)
+        full = 1.0 - math.exp(-mu * 2 * r)
+        ss = 2
+        for members, (u0, v0, u1, v1) in groups:
+            o, d = self._rays(u0, v0, u1, v1, ss)
+            shape = (v1 - v0 + 1, ss, u1 - u0 + 1, ss)
+            tr = np.ones((v1 - v0 + 1, u1 - u0 + 1), np.float32)
+            for i in members:
+                ti = np.exp(-mu * _capsule_chord(o, d, *segs[i], r)).reshape(shape).mean(axis=(1, 3)).astype(np.float32)
+                if opt.psf_sigma_px > 0:
+                    ti = cv2.GaussianBlur(ti, (0, 0), opt.psf_sigma_px, borderType=cv2.BORDER_REPLICATE)
+                ys, xs = np.nonzero(ti < 1.0 - 0.5 * full)
+                if len(xs):
+                    boxes[i] = [float(u0 + xs.min()), float(v0 + ys.min()), float(u0 + xs.max()), float(v0 + ys.max())]
+                tr *= ti
+            win = (slice(v0, v1 + 1), slice(u0, u1 + 1))
+            out[win] = self._base[win] * tr
+            if noise is not None:
+                # the frame's own noise realisation, rescaled to the darker (fewer quanta) signal
+                e = self.exposure[win] * tr
+                N = self.quanta_per_px
+                sd = opt.white_level * np.sqrt(e * N + opt.electronic_noise_quanta**2) / N
+                out[win] += (k * sd) * noise[win]
+        return boxes
+
+
+def phantom_centre(phantom: Phantom) -> np.ndarray:
+    return phantom_isocentre_mm(phantom)
+
+
+def _distance_to_polyline_px(pts_px: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Euclidean distance (px) of every pixel to a polyline, sub-pixel accurate near the line."""
+    mask = np.full((h, w), 255, np.uint8)
+    shift = 4  # draw with 1/16 px precision
+    p = np.round(np.asarray(pts_px) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(mask, [p], False, 0, thickness=1, lineType=cv2.LINE_8, shift=shift)
+    d = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return d.astype(np.float32)
+
+
+def _capsule_chord(o: np.ndarray, d: np.ndarray, A: np.ndarray, B: np.ndarray, r: float) -> np.ndarray:
+    """Chord length (mm) of rays o + lam*d (|d| = 1) through the capsule of segment AB, radius r.
+
+    The capsule is convex and equals the union of its finite cylinder and two end spheres, so
+    the ray's interval is [min entries, max exits] over the parts it hits.
+    """
+    L = float(np.linalg.norm(B - A))
+    a = (B - A) / L
+    w = o - A  # (3,) for a common origin
+    da = d @ a
+    wa = float(w @ a)
+    dperp = d - da[..., None] * a
+    wperp = w - wa * a
+    qa = np.einsum("...k,...k->...", dperp, dperp)
+    qb = 2.0 * (dperp @ wperp)
+    qc = float(wperp @ wperp) - r * r
+    disc = qb * qb - 4.0 * qa * qc
+    enter = np.full(d.shape[:-1], np.inf)
+    exit_ = np.full(d.shape[:-1], -np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = (disc > 0) & (qa > 1e-12)
+        sq = np.sqrt(np.where(ok, disc, 0.0))
+        l1 = (-qb - sq) / (2.0 * qa)
+        l2 = (-qb + sq) / (2.0 * qa)
+        # the slab 0 <= (w + lam d).a <= L
+        s1 = (0.0 - wa) / da
+        s2 = (L - wa) / da
+        lo = np.where(np.abs(da) > 1e-12, np.minimum(s1, s2), -np.inf)
+        hi = np.where(np.abs(da) > 1e-12, np.maximum(s1, s2), np.inf)
+        c_lo = np.maximum(l1, lo)
+        c_hi = np.minimum(l2, hi)
+        hit = ok & (c_hi > c_lo)
+        enter = np.where(hit, c_lo, enter)
+        exit_ = np.where(hit, c_hi, exit_)
+    for c in (A, B):
+        wc = o - c
+        b = d @ wc
+        cc = float(wc @ wc) - r * r
+        disc_s = b * b - cc
+        hit = disc_s > 0
+        sq = np.sqrt(np.where(hit, disc_s, 0.0))
+        enter = np.where(hit, np.minimum(enter, -b - sq), enter)
+        exit_ = np.where(hit, np.maximum(exit_, -b + sq), exit_)
+    return np.maximum(0.0, np.where(np.isfinite(enter), exit_ - enter, 0.0))
+
+
+__all__ = [
+    "CArm",
+    "CArmRenderer",
+    "RenderOptions",
+    "D15_UGY_PER_FRAME",
+    "default_carm_for",
+    "default_fiducials_mm",
+    "dose_per_frame_ugy",
+    "phantom_isocentre_mm",
+]

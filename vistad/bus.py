@@ -54,3 +54,4 @@ STATE = "state"        # NavState
 FRAME = "frame"        # Frame (latest acquired)
 RECORD = "record"      # FrameRecord
 SUPERVISOR = "supervisor"  # supervisor state name
+WIRE = "wire"          # (command seq, t_sent): the first datagram carrying a command's target left

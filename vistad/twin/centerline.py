@@ -1,0 +1,442 @@
+"""Lumen mesh (or ordered points) -> one smooth, arc-length-resampled centerline.
+
+The mesh pipeline (all in the twin frame, millimetres)::
+
+    mesh --voxelize + fill (pitch)--> solid --skeletonize (3-D, Lee)--> skeleton voxels
+         --26-neighbour graph, minimum spanning tree--> tree --prune spurs < 2 radii--> tree
+         --longest path (or from the end nearest ``inlet_mm``)--> ordered voxel centres
+         --extend both ends along the end tangent to the mesh (ray test)--> polyline
+         --smoothing spline (smoothing tied to the pitch)--> c(u) --resample by arc length--> points
+
+The default pitch is a quarter of the lumen radius, estimated from the closed mesh as
+r = 2 V / A (exact for a long tube); it keeps the skeleton's quantization (~pitch/2) well under the
+accuracy target while the voxel grid stays small (the 243 mm helix is ~705 x 155 x 155).
+
+Branches: after pruning, a tree node with three or more long arms is a real branch. This twin
+navigates one path, so a branched lumen gives a warning (``centerline_branches`` with the branch
+points in mm) and the longest path is followed (from the inlet's end when ``inlet_mm`` is given).
+
+Ordered points (CSV, Slicer curve) skip voxelization: they are fitted with the spline directly.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import networkx as nx
+import numpy as np
+import structlog
+from scipy import interpolate, ndimage
+
+from vistad.errors import InputError
+
+log = structlog.get_logger(__name__)
+
+RESAMPLE_STEP_MM = 0.25     # output point spacing (DESIGN.md asks for <= 0.5 mm)
+PITCH_PER_RADIUS = 0.25     # default voxel pitch = lumen radius / 4
+SPUR_RADII = 2.0            # side arms shorter than this many radii are skeleton noise
+COARSE_SMOOTHING_PITCH = 0.35  # first spline through the voxel skeleton (tangents only), in pitches
+SMOOTHING_PITCH = 0.1  # final spline RMS residual per centroid, in pitches
+MAX_VOXELS = 60_000_000     # refuse grids that would not fit comfortably in memory
+
+
+@dataclass(frozen=True)
+class Centerline:
+    """An ordered centerline (twin frame, mm), resampled every <= ``RESAMPLE_STEP_MM``."""
+
+    points_mm: np.ndarray                 # (N, 3), first point = inlet end
+    length_mm: float
+    lumen_radius_mm: float | None = None
+    pitch_mm: float | None = None         # voxel pitch (None for point input)
+    branch_points_mm: tuple[tuple[float, float, float], ...] = ()
+    warnings: tuple[str, ...] = ()
+    details: dict[str, Any] = field(default_factory=dict)
+
+
+# -- public entry points -------------------------------------------------------------------------
+
+def estimate_lumen_radius_mm(mesh) -> float:
+    """Lumen radius of a closed tube-like mesh from its volume and area: r = 2 V / A (mm)."""
+    area = float(mesh.area)
+    vol = abs(float(mesh.volume))
+    if not (area > 0 and vol > 0):
+        raise InputError("mesh: zero area or volume; expected a closed lumen surface")
+    return 2.0 * vol / area
+
+
+def centerline_from_mesh(
+    mesh,
+    *,
+    pitch_mm: float | None = None,
+    inlet_mm: tuple[float, float, float] | np.ndarray | None = None,
+    step_mm: float = RESAMPLE_STEP_MM,
+    source: str = "mesh",
+) -> Centerline:
+    """The centerline of a watertight lumen mesh (mm). ``source`` names the input in messages."""
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    warnings: list[str] = []
+    radius = estimate_lumen_radius_mm(mesh)
+    pitch = float(pitch_mm) if pitch_mm is not None else PITCH_PER_RADIUS * radius
+    if not (math.isfinite(pitch) and pitch > 0):
+        raise InputError(f"{source}: pitch {pitch_mm!r} mm, expected a positive number of millimetres")
+    n_vox = float(np.prod(np.ceil(mesh.extents / pitch) + 3))
+    if n_vox > MAX_VOXELS:
+        raise InputError(
+            f"{source}: pitch {pitch:.4g} mm gives {n_vox:.3g} voxels for extents {np.round(mesh.extents, 1).tolist()} mm "
+            f"(limit {MAX_VOXELS:.0e}); expected a coarser --pitch"
+        )
+    if pitch > radius:
+        warnings.append(f"pitch {pitch:.3g} mm exceeds the lumen radius {radius:.3g} mm; the centerline will be coarse")
+        log.warning("centerline_coarse_pitch", source=source, pitch_mm=round(pitch, 4), lumen_radius_mm=round(radius, 4))
+
+    solid, origin = _voxelize(mesh, pitch, source, warnings)
+    timings["voxelize_s"] = time.perf_counter() - t0
+
+    t1 = time.perf_counter()
+    from skimage.morphology import skeletonize
+
+    skel = skeletonize(solid)
+    idx = np.argwhere(skel)
+    timings["skeleton_s"] = time.perf_counter() - t1
+    if len(idx) < 2:
+        raise InputError(f"{source}: the lumen is too small for pitch {pitch:.4g} mm (skeleton has {len(idx)} voxels); expected a finer --pitch")
+
+    t2 = time.perf_counter()
+    pts = origin + idx * pitch
+    tree = _skeleton_tree(idx, pts)
+    _prune_spurs(tree, SPUR_RADII * radius)
+    branches = _branch_points(tree, pts, SPUR_RADII * radius)
+    inlet = None if inlet_mm is None else _as_point(inlet_mm, "inlet")
+    path_nodes = _main_path(tree, pts, inlet)
+    path = pts[path_nodes]
+    if branches:
+        msg = (
+            f"{source}: the lumen branches at {len(branches)} point(s) "
+            f"{[list(np.round(b, 2)) for b in branches]} mm; following the longest path"
+            + (" from the inlet" if inlet is not None else "")
+        )
+        warnings.append(msg)
+        log.warning("centerline_branches", source=source, branch_points_mm=[list(np.round(b, 2)) for b in branches],
+                    followed="longest path")
+    timings["graph_s"] = time.perf_counter() - t2
+
+    t3 = time.perf_counter()
+    path = _refine_to_centroids(solid, origin, pitch, path, radius, source)
+    timings["centroids_s"] = time.perf_counter() - t3
+
+    t3 = time.perf_counter()
+    path = _extend_ends(mesh, path, radius, pitch, warnings, source)
+    timings["extend_s"] = time.perf_counter() - t3
+
+    t4 = time.perf_counter()
+    smoothing = SMOOTHING_PITCH * pitch
+    points, length = fit_and_resample(path, smoothing_mm=smoothing, step_mm=step_mm, source=source)
+    timings["spline_s"] = time.perf_counter() - t4
+    timings["total_s"] = time.perf_counter() - t0
+    details = {
+        "method": "voxel skeleton",
+        "voxels": int(solid.sum()),
+        "grid_shape": [int(x) for x in solid.shape],
+        "skeleton_voxels": int(len(idx)),
+        "path_voxels": int(len(path_nodes)),
+        "spur_prune_mm": round(SPUR_RADII * radius, 4),
+        "smoothing_mm": round(smoothing, 4),
+        "step_mm": step_mm,
+        "timings_s": {k: round(v, 4) for k, v in timings.items()},
+    }
+    log.info("centerline_built", source=source, length_mm=round(length, 3), pitch_mm=round(pitch, 4),
+             lumen_radius_mm=round(radius, 4), branches=len(branches), total_s=round(timings["total_s"], 3))
+    return Centerline(
+        points_mm=points,
+        length_mm=length,
+        lumen_radius_mm=radius,
+        pitch_mm=pitch,
+        branch_points_mm=tuple(tuple(float(x) for x in b) for b in branches),
+        warnings=tuple(warnings),
+        details=details,
+    )
+
+
+def centerline_from_points(
+    points_mm: np.ndarray,
+    *,
+    smoothing_mm: float = 0.0,
+    inlet_mm: tuple[float, float, float] | np.ndarray | None = None,
+    step_mm: float = RESAMPLE_STEP_MM,
+    source: str = "points",
+) -> Centerline:
+    """An ordered point list (mm) as a centerline: spline through it, resampled by arc length.
+
+    ``smoothing_mm`` is the RMS distance the spline may keep from the points (0 = interpolate).
+    With ``inlet_mm`` the list is reversed when its last point is nearer the inlet than its first.
+    """
+    p = np.asarray(points_mm, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"{source}: points have shape {list(p.shape)}, expected rows of x, y, z")
+    if not np.all(np.isfinite(p)):
+        raise InputError(f"{source}: points hold NaN or infinite values")
+    if inlet_mm is not None:
+        q = _as_point(inlet_mm, "inlet")
+        if np.linalg.norm(p[-1] - q) < np.linalg.norm(p[0] - q):
+            p = p[::-1]
+    points, length = fit_and_resample(p, smoothing_mm=smoothing_mm, step_mm=step_mm, source=source)
+    return Centerline(points_mm=points, length_mm=length, details={"method": "points", "input_points": int(len(p)),
+                                                                     "smoothing_mm": smoothing_mm, "step_mm": step_mm})
+
+
+def fit_and_resample(points_mm: np.ndarray, *, smoothing_mm: float, step_mm: float = RESAMPLE_STEP_MM,
+                     source: str = "points") -> tuple[np.ndarray, float]:
+    """Fit a parametric smoothing spline to ordered points and resample it every <= ``step_mm``.
+
+    The smoothing factor is scipy's ``s = n * smoothing_mm**2`` (the allowed sum of squared
+    residuals). Returns (points (N, 3), arc length mm).
+    """
+    p = np.asarray(points_mm, dtype=float)
+    # consecutive duplicates make the chord parameterization singular
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(p, axis=0), axis=1) > 1e-9])
+    p = p[keep]
+    if len(p) < 2:
+        raise InputError(f"{source}: fewer than 2 distinct points; expected an ordered centerline")
+    chord = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    if chord <= 0:
+        raise InputError(f"{source}: the points do not span any length")
+    k = min(3, len(p) - 1)
+    try:
+        spline, u = interpolate.make_splprep(p.T, s=len(p) * smoothing_mm**2, k=k)
+    except ValueError as e:
+        raise InputError(f"{source}: cannot fit a spline through the points ({e})") from None
+    # dense evaluation, then invert s(u) by interpolation
+    n_dense = max(2000, int(20 * chord / step_mm))
+    ud = np.linspace(u[0], u[-1], n_dense)
+    dense = np.asarray(spline(ud)).T
+    sd = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    length = float(sd[-1])
+    n = max(2, int(math.ceil(length / step_mm)) + 1)
+    s = np.linspace(0.0, length, n)
+    out = np.asarray(spline(np.interp(s, sd, ud))).T
+    if not np.all(np.isfinite(out)):
+        raise InputError(f"{source}: spline fit produced non-finite points")
+    return out, length
+
+
+# -- voxels -------------------------------------------------------------------------------------
+
+def _voxelize(mesh, pitch: float, source: str, warnings: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Filled boolean grid (padded by one empty voxel) and the mm position of voxel (0, 0, 0)."""
+    vox = mesh.voxelized(pitch)
+    vox = vox.fill()
+    mat = np.asarray(vox.matrix, dtype=bool)
+    origin = np.asarray(vox.translation, dtype=float)
+    if not mat.any():
+        raise InputError(f"{source}: voxelization at pitch {pitch:.4g} mm is empty; expected a closed lumen mesh")
+    labels, n = ndimage.label(mat, structure=np.ones((3, 3, 3), dtype=bool))
+    if n > 1:
+        sizes = np.bincount(labels.ravel())[1:]
+        big = int(np.argmax(sizes)) + 1
+        others = sorted((int(x) for i, x in enumerate(sizes, start=1) if i != big), reverse=True)
+        vol = pitch**3
+        msg = (f"{source}: the voxelized lumen has {n} separate pieces; kept the largest "
+               f"({sizes[big - 1] * vol:.1f} mm^3), dropped {[round(o * vol, 2) for o in others]} mm^3")
+        warnings.append(msg)
+        log.warning("centerline_pieces_dropped", source=source, kept_mm3=round(sizes[big - 1] * vol, 2),
+                    dropped_mm3=[round(o * vol, 2) for o in others])
+        mat = labels == big
+    mat = np.pad(mat, 1)
+    return mat, origin - pitch
+
+
+# -- skeleton graph -----------------------------------------------------------------------------
+
+_HALF_NEIGHBOURS = np.array(
+    [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)]
+)
+
+
+def _skeleton_tree(idx: np.ndarray, pts: np.ndarray) -> nx.Graph:
+    """26-neighbour graph of skeleton voxels reduced to its minimum spanning tree (forest).
+
+    Diagonal steps make small triangles in the 26-neighbour graph; the spanning tree removes them
+    so that degree >= 3 means a real fork.
+    """
+    dims = idx.max(axis=0) + 2
+    code = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    order = np.argsort(code)
+    sorted_code = code[order]
+    g = nx.Graph()
+    g.add_nodes_from(range(len(idx)))
+    for off in _HALF_NEIGHBOURS:
+        nb = idx + off
+        nb_code = (nb[:, 0] * dims[1] + nb[:, 1]) * dims[2] + nb[:, 2]
+        pos = np.searchsorted(sorted_code, nb_code)
+        pos = np.clip(pos, 0, len(sorted_code) - 1)
+        hit = sorted_code[pos] == nb_code
+        a = np.nonzero(hit)[0]
+        b = order[pos[hit]]
+        w = np.linalg.norm(pts[a] - pts[b], axis=1)
+        g.add_weighted_edges_from(zip(a.tolist(), b.tolist(), w.tolist()))
+    tree = nx.minimum_spanning_tree(g)
+    # keep the largest connected skeleton piece (a thin neck can split the skeleton)
+    comps = sorted(nx.connected_components(tree), key=len, reverse=True)
+    return tree.subgraph(comps[0]).copy()
+
+
+def _arm_from_leaf(tree: nx.Graph, leaf: int) -> tuple[list[int], float]:
+    """Walk from a leaf to the first node of degree != 2; returns (nodes, length mm)."""
+    nodes = [leaf]
+    length = 0.0
+    prev, cur = None, leaf
+    while True:
+        nbrs = [n for n in tree.neighbors(cur) if n != prev]
+        if len(nbrs) != 1:
+            break
+        nxt = nbrs[0]
+        length += tree[cur][nxt]["weight"]
+        prev, cur = cur, nxt
+        nodes.append(cur)
+        if tree.degree(cur) != 2:
+            break
+    return nodes, length
+
+
+def _prune_spurs(tree: nx.Graph, min_len_mm: float) -> None:
+    """Remove leaf arms shorter than ``min_len_mm`` that end at a fork, until none is left."""
+    changed = True
+    while changed:
+        changed = False
+        for leaf in [n for n in tree.nodes if tree.degree(n) == 1]:
+            if leaf not in tree or tree.degree(leaf) != 1:
+                continue
+            nodes, length = _arm_from_leaf(tree, leaf)
+            end = nodes[-1]
+            if tree.degree(end) >= 3 and length < min_len_mm:
+                tree.remove_nodes_from(nodes[:-1])
+                changed = True
+
+
+def _branch_points(tree: nx.Graph, pts: np.ndarray, merge_mm: float) -> list[np.ndarray]:
+    """Fork positions (mm): tree nodes of degree >= 3, merged when closer than ``merge_mm``."""
+    forks = [pts[n] for n in tree.nodes if tree.degree(n) >= 3]
+    merged: list[list[np.ndarray]] = []
+    for f in forks:
+        for grp in merged:
+            if np.linalg.norm(np.mean(grp, axis=0) - f) < merge_mm:
+                grp.append(f)
+                break
+        else:
+            merged.append([f])
+    return [np.mean(g, axis=0) for g in merged]
+
+
+def _main_path(tree: nx.Graph, pts: np.ndarray, inlet: np.ndarray | None) -> list[int]:
+    """The ordered node list of the path to follow.
+
+    Without an inlet: the tree's longest path, started at the end whose (x, y, z) sorts first
+    (a deterministic choice; pass ``inlet_mm`` to pick the start). With an inlet: the leaf nearest
+    it is the start and the path runs to the leaf farthest from it along the tree.
+    """
+    leaves = [n for n in tree.nodes if tree.degree(n) <= 1]
+    if inlet is not None:
+        start = min(leaves, key=lambda n: float(np.linalg.norm(pts[n] - inlet)))
+        dist = nx.single_source_dijkstra_path_length(tree, start)
+        end = max(leaves, key=lambda n: dist.get(n, -1.0))
+        return nx.shortest_path(tree, start, end, weight="weight")
+    a0 = leaves[0]
+    da = nx.single_source_dijkstra_path_length(tree, a0)
+    a = max(da, key=da.get)
+    db = nx.single_source_dijkstra_path_length(tree, a)
+    b = max(db, key=db.get)
+    if tuple(pts[b]) < tuple(pts[a]):
+        a, b = b, a
+    return nx.shortest_path(tree, a, b, weight="weight")
+
+
+# -- cross-section centroids -----------------------------------------------------------------
+
+def _refine_to_centroids(solid: np.ndarray, origin: np.ndarray, pitch: float, path: np.ndarray,
+                         radius: float, source: str) -> np.ndarray:
+    """Replace the voxel-quantized skeleton by lumen cross-section centroids.
+
+    A first smoothing spline (generous smoothing: it only has to give tangents) is sampled every
+    pitch; at each sample the centroid of the lumen voxels in the slab |(x - p) . t| <= pitch and
+    within 2 radii of p is taken. A centroid averages ~100 voxels, so its quantization error is a
+    small fraction of the pitch, and a normal slab through a bend of radius >> pitch is centred on
+    the true centerline (the skeleton's voxel staircase is not).
+    """
+    from scipy.spatial import cKDTree
+
+    coarse, length = fit_and_resample(path, smoothing_mm=COARSE_SMOOTHING_PITCH * pitch, step_mm=pitch, source=source)
+    tang = np.gradient(coarse, axis=0)
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    vox = origin + np.argwhere(solid) * pitch
+    kd = cKDTree(vox)
+    reach = 2.0 * radius + pitch
+    out = np.empty_like(coarse)
+    for k, nbrs in enumerate(kd.query_ball_point(coarse, reach, workers=1)):
+        q = vox[nbrs] - coarse[k]
+        along = q @ tang[k]
+        sel = np.abs(along) <= pitch
+        if sel.sum() < 4:
+            out[k] = coarse[k]
+            continue
+        lateral = q[sel] - np.outer(along[sel], tang[k])
+        out[k] = coarse[k] + lateral.mean(axis=0)
+    return out
+
+
+# -- ends ---------------------------------------------------------------------------------------
+
+def _extend_ends(mesh, path: np.ndarray, radius: float, pitch: float, warnings: list[str], source: str) -> np.ndarray:
+    """Extend the skeleton path at both ends to where its end tangent meets the mesh.
+
+    The skeleton of a capped tube stops about one radius short of each cap (and spur pruning may
+    shorten it further). The end tangent comes from a line fit over the last ~3 radii of path;
+    the ray from the end point along it hits the cap (trimesh ray test), and straight points every
+    pitch fill the gap. Over 1-3 mm the vessel's curvature adds well under 0.1 mm of error.
+    """
+    out = [path]
+    for end in (0, 1):
+        seg = path if end == 1 else path[::-1]
+        d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(seg[::-1], axis=0), axis=1))])
+        tail = seg[::-1][d <= 3.0 * radius][::-1]  # last ~3 radii, ordered toward the end
+        if len(tail) < 3:
+            tail = seg[-3:]
+        c = tail.mean(axis=0)
+        _, _, vt = np.linalg.svd(tail - c)
+        t = vt[0]
+        if np.dot(t, tail[-1] - tail[0]) < 0:
+            t = -t
+        # start the ray from the fitted line (not the quantized voxel) at the end's projection
+        origin = c + np.dot(seg[-1] - c, t) * t
+        locs, _, _ = mesh.ray.intersects_location(origin[None, :], t[None, :], multiple_hits=False)
+        if len(locs) == 0:
+            warnings.append(f"{source}: the end tangent at the {'outlet' if end else 'inlet'} end does not meet the mesh; end not extended")
+            log.warning("centerline_end_not_extended", source=source, end="outlet" if end else "inlet")
+            continue
+        dist = float(np.dot(locs[0] - origin, t))
+        if dist <= 0 or dist > 4.0 * radius + 2 * pitch:
+            # a hit far away means the ray left through the wall of a bend, not through the cap
+            warnings.append(f"{source}: {'outlet' if end else 'inlet'} end extension {dist:.2f} mm is implausible; end not extended")
+            log.warning("centerline_end_not_extended", source=source, end="outlet" if end else "inlet", dist_mm=round(dist, 3))
+            continue
+        n = max(1, int(math.ceil(dist / pitch)))
+        ext = origin + np.outer(np.linspace(0.0, dist, n + 1)[1:], t)
+        ext = np.vstack([origin, ext])
+        if end == 1:
+            out = out + [ext]
+        else:
+            out = [ext[::-1]] + out
+    return np.vstack(out)
+
+
+def _as_point(v: Any, name: str) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} {v!r}: expected three numbers x, y, z in mm") from None
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise InputError(f"{name} {v!r}: expected three finite numbers x, y, z in mm")
+    return a

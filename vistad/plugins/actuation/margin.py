@@ -1,0 +1,180 @@
+"""Rotation plus the paper's translational stall margin (VISTA step 8).
+
+Drives exactly like ``rotation``. In addition, while driving (rotating, not paused, goal not yet
+reached) it watches the arc-length progress toward the goal over a sliding window of
+``stall_window_s`` (on the states' acquisition times). Progress below ``stall_progress_mm`` over
+a full window is a **stall**: the magnet is shifted ``shift_mm`` (25 mm: magnet centre to edge)
+along the intended direction of travel, t_i * sense, so its gradient pulls the robot forward.
+The spin axis is recomputed for the shifted magnet, Omega = spin_axis_for(robot - magnet, t_i),
+so the field at the robot still rotates about t_i (reason ``stall_margin``, ``margin_mm`` =
+``shift_mm``).
+
+The shift is undone (back to the actuator milestone pose, reason ``margin_released``) once
+progress resumes: the milestone index changes, or the robot advanced at least
+``stall_progress_mm`` over the window that followed the shift. A shift that did not restore
+progress within its window is a failed attempt: the magnet returns to the milestone pose
+(reason ``margin_retry``) and a new stall may shift it again. After ``max_attempts`` failed
+attempts in one stall episode (an episode ends when the robot gets past the milestone where it
+stalled, or progresses over a full window) the strategy reports a HOLD fault, issues a
+command that stops rotation (the arm stays where it is, reason ``stalled``) and pauses;
+``resume`` starts afresh from the milestone pose.
+
+Progress is measured on ``NavState.s_mm``: a localizer that reports a piecewise-constant s
+(only the milestone's s) makes any milestone cell that takes longer than the window look like
+a stall, which then costs a shift but no harm.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import structlog
+
+from vistad.hookspecs import hookimpl
+from vistad.plugins.actuation.base import Phase, Target, aimed_target
+from vistad.plugins.actuation.rotation import RotationActuation
+from vistad.types import Fault, FaultLevel, MagnetCommand, NavState
+
+log = structlog.get_logger(__name__)
+
+
+class MarginActuation(RotationActuation):
+    """Event-driven rotation with the 25 mm translational margin on stalls."""
+
+    name = "margin"
+    kind = "actuation"
+
+    @dataclass(frozen=True)
+    class Options(RotationActuation.Options):
+        """The ``[actuation.margin]`` table: the shared actuation options plus stall handling."""
+
+        shift_mm: float = field(default=25.0, metadata={"min": 0.0, "max": 60.0, "help": "magnet shift along the direction of travel on a stall (mm)"})
+        stall_progress_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "progress toward the goal below this over the window is a stall (mm)"})
+        stall_window_s: float = field(default=2.0, metadata={"min": 0.05, "help": "window over which progress is measured (s)"})
+        max_attempts: int = field(default=3, metadata={"min": 1, "help": "failed margin attempts in one stall before a HOLD fault"})
+
+    def __init__(self, options: "MarginActuation.Options", ctx) -> None:
+        super().__init__(options, ctx)
+        self.options: MarginActuation.Options = options
+        self.stalls = 0             # stall episodes begun
+        self.margin_shifts = 0      # shift commands issued
+        self.failed_attempts = 0    # shifts that did not restore progress
+        self._history: deque[tuple[float, float]] = deque()   # (t, s_mm) of fresh states
+        self._shift: Target | None = None
+        self._shift_t = 0.0
+        self._shift_s_mm = 0.0
+        self._attempts = 0          # failed attempts in the current episode
+        self._episode_at: int | None = None   # milestone where the current stall episode began
+
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), "margin_shifts": self.margin_shifts, "stalls": self.stalls,
+                "failed_attempts": self.failed_attempts}
+
+    # -- hooks ------------------------------------------------------------------------------
+    def _reset_progress(self, state: NavState) -> None:
+        self._shift = None
+        self._attempts = 0
+        self._episode_at = None
+        self._history.clear()
+        self._history.append((state.t, state.s_mm))
+
+    def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
+        if self._milestone is None:
+            return self._begin(state, now, "start")
+        sense = int(self._leg_sense)
+        if state.milestone != self._milestone:
+            shifted = self._shift is not None
+            self._shift = None   # the new milestone's pose replaces any shift
+            if self._episode_at is not None and (state.milestone - self._episode_at) * sense > 0:
+                self._end_episode(state, "milestone advanced")
+            if shifted:
+                self._history.clear()   # the window restarts at the released pose
+            self._record(state)
+            return self._milestone_event(state, now, "margin_released" if shifted else "milestone")
+        self._record(state)
+        if self._shift is None:
+            progress = self._window_progress(state)
+            if progress is None:
+                return None
+            if progress < self.options.stall_progress_mm:
+                return self._shift_magnet(state, now, progress)
+            if self._episode_at is not None:
+                self._end_episode(state, "progress over the window")
+            return None
+        if state.t - self._shift_t < self.options.stall_window_s:
+            return None
+        progress = (state.s_mm - self._shift_s_mm) * sense
+        if progress >= self.options.stall_progress_mm:
+            self._end_episode(state, "progress after shift")
+            return self._release(state, now, "margin_released")
+        self.failed_attempts += 1
+        self._attempts += 1
+        log.warning("margin_attempt_failed", milestone=self._milestone, attempt=self._attempts,
+                    progress_mm=round(progress, 3), frame_seq=state.seq)
+        if self._attempts >= self.options.max_attempts:
+            return self._give_up(state, now)
+        return self._release(state, now, "margin_retry")
+
+    # -- stall handling ---------------------------------------------------------------------
+    def _record(self, state: NavState) -> None:
+        """Append a sample; keep the newest sample at or before (t - window) as the reference."""
+        h = self._history
+        h.append((state.t, state.s_mm))
+        t_ref = state.t - self.options.stall_window_s
+        while len(h) >= 2 and h[1][0] <= t_ref:
+            h.popleft()
+
+    def _window_progress(self, state: NavState) -> float | None:
+        """Progress toward the goal (mm) over the last window; None before a full window."""
+        t0, s0 = self._history[0]
+        if t0 > state.t - self.options.stall_window_s:
+            return None
+        return (state.s_mm - s0) * int(self._leg_sense)
+
+    def _shift_magnet(self, state: NavState, now: float, progress_mm: float) -> MagnetCommand:
+        i = self._milestone
+        assert i is not None and self._leg_sense is not None
+        base = self._targets[i]
+        if self._episode_at is None:
+            self._episode_at = i
+            self.stalls += 1
+        magnet = base.position_mm + self.options.shift_mm * int(self._leg_sense) * base.field_axis
+        self._shift = aimed_target(np.asarray(state.position_mm), magnet, base.field_axis,
+                                   like_spin_axis=base.spin_axis, margin_mm=self.options.shift_mm)
+        self._shift_t = state.t
+        self._shift_s_mm = state.s_mm
+        self.margin_shifts += 1
+        log.info("stall_detected", milestone=i, attempt=self._attempts + 1, progress_mm=round(progress_mm, 3),
+                 window_s=self.options.stall_window_s, shift_mm=self.options.shift_mm, frame_seq=state.seq)
+        return self._issue(self._shift, state, now, self._leg_sense, True, "stall_margin")
+
+    def _release(self, state: NavState, now: float, reason: str) -> MagnetCommand:
+        self._shift = None
+        self._history.clear()
+        self._history.append((state.t, state.s_mm))
+        assert self._milestone is not None and self._leg_sense is not None
+        return self._issue(self._pose(self._milestone, state, self._leg_sense), state, now, self._leg_sense, True, reason)
+
+    def _end_episode(self, state: NavState, why: str) -> None:
+        log.info("stall_cleared", milestone=self._milestone, stalled_at=self._episode_at,
+                 failed_attempts=self._attempts, why=why, frame_seq=state.seq)
+        self._episode_at = None
+        self._attempts = 0
+
+    def _give_up(self, state: NavState, now: float) -> MagnetCommand | None:
+        i = self._milestone
+        reason = f"stalled: no progress after {self._attempts} margin attempts at milestone {i}"
+        log.error("stall_hold", milestone=i, attempts=self._attempts, frame_seq=state.seq)
+        self.ctx.report_fault(Fault(source="actuation.margin", reason=reason, level=FaultLevel.HOLD, t=float(now),
+                                    detail={"milestone": i, "attempts": self._attempts, "s_mm": state.s_mm}))
+        # Held, not finished: the operator may resume once the cause is cleared.
+        self.phase = Phase.PAUSED
+        return self._halt(state, now, "stalled")
+
+
+@hookimpl
+def vistad_register_actuations():
+    return [MarginActuation]

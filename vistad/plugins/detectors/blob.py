@@ -1,0 +1,311 @@
+"""``blob``: a classical (no learning) robot detector for fluoroscopy frames.
+
+The robot is a radiopaque cylinder (1.8 mm x ~5 mm; ~9 x 25 px at 0.2 mm/px) that shows as a dark,
+elongated blob with ~0.6 contrast (PHYSICS.md section 3). Per frame, inside the ROI only:
+
+1. **Smooth** with a small Gaussian (``smooth_px``): a matched-filter-like gain for a 9 px wide
+   object against per-pixel quantum noise.
+2. **Flatten the background**: ``flat = boxblur(img, background_mm) - img`` (dark objects become
+   positive). A box mean reproduces any linear intensity ramp exactly, so slow gradients,
+   vignetting and additive exposure offsets vanish; multiplicative exposure flicker scales ``flat``
+   and the noise together, and the threshold below scales with them.
+3. **Threshold** (``method``): ``adaptive`` = ``max(k_sigma * sigma, min_contrast * background)``
+   with ``sigma`` the robust (MAD) noise of ``flat`` in this frame; ``otsu`` = Otsu's threshold on
+   ``flat``, never below that same floor (Otsu alone always splits pure noise).
+4. **Connected components** (``cv2.connectedComponentsWithStats``), then per component the
+   intensity-weighted moments of ``flat`` over the component grown by one pixel: sub-pixel
+   centroid, principal axes and angle.
+5. **Reject in millimetres** (scale from the registration at the twin's centre, or
+   ``mm_per_px``): length, width, elongation and area limits remove noise specks, round fiducials
+   (spheres of 1-2 mm: elongation ~1) and long instruments (a wire: width < 1 mm, length > 10 mm).
+6. **Confidence** in [0, 1], the product of three factors::
+
+       c_signal = min(1, C / contrast_ref) * (1 - exp(-(snr - k_sigma) / k_sigma))   (0 if snr <= k_sigma)
+       c_size   = exp(-((L - L0) / (tol * L0))**2 / 2 - ((W - W0) / (tol * W0))**2 / 2)
+       c_elong  = exp(-(ln((L / W) / (L0 / W0)) / elongation_tolerance)**2 / 2)
+
+   with ``C`` = mean(flat) / background over the component (relative contrast, exposure
+   invariant), ``snr`` = mean(flat) / sigma, ``L``/``W`` the measured length/width in mm and
+   ``L0``/``W0`` the expected robot (``robot_length_mm`` x ``robot_diameter_mm``). Candidates
+   below ``min_confidence`` are dropped; the rest come most confident first.
+
+Lengths come from second moments with the blur (``smooth_px``, ``psf_sigma_px``) removed:
+along the axis a side-on cylinder projects to a uniform bar (``L = sqrt(12 lambda1)``), across it
+to a chord profile (``W = 4 sqrt(lambda2)``). An end-on robot (tilted > ~75 deg out of the image
+plane) looks round and is rejected with the fiducials unless ``min_elongation`` is lowered.
+
+With a fresh :class:`~vistad.types.SearchHint` the search runs in a window around it first (for
+speed) and falls back to the whole ROI when the window yields nothing.
+
+Frames of reference: image pixels (u right, v down, (0, 0) at the centre of the top-left
+pixel); ``bbox_px`` holds the inclusive pixel-centre extent of the component.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import structlog
+
+from vistad.errors import InputError
+from vistad.hookspecs import hookimpl
+from vistad.protocols import PluginContext
+from vistad.types import Detection, SearchHint
+
+log = structlog.get_logger(__name__)
+
+_GROW = np.ones((3, 3), np.uint8)
+_MAX_COMPONENTS = 64  # components measured per search (largest first); bounds the time on junk frames
+
+
+class BlobDetector:
+    """Dark elongated blob detector: background flattening, threshold, components, mm filters."""
+
+    name = "blob"
+    kind = "detector"
+
+    @dataclass(frozen=True)
+    class Options:
+        method: str = field(default="adaptive", metadata={"choices": ("adaptive", "otsu"), "help": "threshold: noise-adaptive k*sigma, or Otsu floored by it"})
+        k_sigma: float = field(default=4.0, metadata={"min": 1.0, "help": "threshold in units of the frame's robust noise sigma"})
+        min_contrast: float = field(default=0.08, metadata={"min": 0.0, "max": 1.0, "help": "threshold floor as a fraction of the local background"})
+        smooth_px: float = field(default=1.0, metadata={"min": 0.0, "help": "Gaussian pre-smoothing sigma (px); 0 = none"})
+        psf_sigma_px: float = field(default=0.7, metadata={"min": 0.0, "help": "imaging blur sigma removed from the measured size (px)"})
+        background_mm: float = field(default=16.0, metadata={"min": 1.0, "help": "box size of the background estimate (mm); >> robot length"})
+        mm_per_px: float | None = field(default=None, metadata={"min": 0.0, "help": "image scale; default: the registration's at the twin centre"})
+        dark_robot: bool = field(default=True, metadata={"help": "robot darker than the background (radiopaque, the X-ray convention)"})
+        robot_length_mm: float = field(default=5.0, metadata={"min": 0.1, "help": "expected robot length"})
+        robot_diameter_mm: float = field(default=1.8, metadata={"min": 0.1, "help": "expected robot diameter"})
+        min_length_mm: float = field(default=2.4, metadata={"min": 0.0})
+        max_length_mm: float = field(default=10.0, metadata={"min": 0.0})
+        min_width_mm: float = field(default=0.9, metadata={"min": 0.0})
+        max_width_mm: float = field(default=3.5, metadata={"min": 0.0})
+        min_elongation: float = field(default=1.5, metadata={"min": 1.0, "help": "length/width; fiducial spheres are ~1"})
+        max_elongation: float = field(default=6.0, metadata={"min": 1.0, "help": "length/width; wire fragments are longer"})
+        min_area_mm2: float = field(default=0.8, metadata={"min": 0.0, "help": "smaller thresholded specks are noise"})
+        size_tolerance: float = field(default=0.35, metadata={"min": 0.01, "help": "relative sigma of the size match in the confidence"})
+        elongation_tolerance: float = field(default=0.35, metadata={"min": 0.01, "help": "sigma of ln(elongation ratio) in the confidence"})
+        contrast_ref: float = field(default=0.3, metadata={"min": 0.01, "max": 1.0, "help": "mean relative contrast that earns full signal confidence"})
+        min_confidence: float = field(default=0.3, metadata={"min": 0.0, "max": 1.0})
+        max_candidates: int = field(default=8, metadata={"min": 1})
+        use_hint: bool = field(default=True, metadata={"help": "search a window around a fresh hint first"})
+        hint_margin_mm: float = field(default=4.0, metadata={"min": 0.0, "help": "added to the hint radius for the search window"})
+
+        def __post_init__(self) -> None:
+            if self.min_length_mm >= self.max_length_mm:
+                raise ValueError(f"min_length_mm ({self.min_length_mm}) must be below max_length_mm ({self.max_length_mm})")
+            if self.min_width_mm >= self.max_width_mm:
+                raise ValueError(f"min_width_mm ({self.min_width_mm}) must be below max_width_mm ({self.max_width_mm})")
+            if self.min_elongation >= self.max_elongation:
+                raise ValueError(f"min_elongation ({self.min_elongation}) must be below max_elongation ({self.max_elongation})")
+            if self.mm_per_px is not None and not (math.isfinite(self.mm_per_px) and self.mm_per_px > 0):
+                raise ValueError(f"mm_per_px = {self.mm_per_px!r}, expected a positive number")
+
+    def __init__(self, options: "BlobDetector.Options", ctx: PluginContext) -> None:
+        self.options = o = options
+        self.ctx = ctx
+        self.mm_per_px = self._scale(o, ctx)
+        px = 1.0 / self.mm_per_px
+        k = int(round(o.background_mm * px)) | 1
+        self._bg_kernel_px = max(k, 3)
+        self._min_area_px = o.min_area_mm2 * px * px
+        self._max_area_px = o.max_length_mm * o.max_width_mm * px * px
+        self._blur_var_px2 = o.smooth_px**2 + o.psf_sigma_px**2
+        self._min_side_px = max(3, int(o.min_width_mm * px))
+        self._margin_px = o.hint_margin_mm * px + 0.5 * o.robot_length_mm * px
+        self._elong0 = o.robot_length_mm / o.robot_diameter_mm
+        self._roi = self._check_roi(ctx.roi_px)
+        self.stats: dict[str, int] = {"frames": 0, "window_searches": 0, "fallbacks": 0, "detections": 0}
+
+    # -- construction helpers ------------------------------------------------------------------
+    @staticmethod
+    def _scale(o: "BlobDetector.Options", ctx: PluginContext) -> float:
+        if o.mm_per_px is not None:
+            return float(o.mm_per_px)
+        if ctx.projection is None:
+            raise InputError(
+                "[detector.blob] mm_per_px is not set and no registration is configured; "
+                "expected a registration or mm_per_px (e.g. 0.2) to size candidates in millimetres"
+            )
+        centre = None if ctx.twin is None else np.asarray(ctx.twin.centerline_mm, float).mean(axis=0)
+        s = float(ctx.projection.mm_per_px(centre))
+        if not (math.isfinite(s) and s > 0):
+            raise InputError(f"registration gives mm_per_px = {s!r} at the twin centre; expected a positive number")
+        return s
+
+    @staticmethod
+    def _check_roi(roi: Any) -> tuple[float, float, float, float] | None:
+        if roi is None:
+            return None
+        try:
+            u0, v0, u1, v1 = (float(x) for x in roi)
+        except (TypeError, ValueError):
+            raise InputError(f"roi_px = {roi!r}, expected four numbers u0, v0, u1, v1") from None
+        if not all(math.isfinite(x) for x in (u0, v0, u1, v1)) or u1 <= u0 or v1 <= v0:
+            raise InputError(f"roi_px = {roi!r}, expected finite u0 < u1 and v0 < v1 (pixels)")
+        return (u0, v0, u1, v1)
+
+    # -- the hot path (runs on the detector executor) --------------------------------------------
+    def detect(self, image: np.ndarray, hint: SearchHint | None) -> list[Detection]:
+        """Robot candidates inside the ROI, most confident first (possibly empty).
+
+        Raises ValueError for an image that is not a non-empty 2-D uint8 array.
+        """
+        img = _check_image(image)
+        self.stats["frames"] += 1
+        h, w = img.shape
+        roi = self._roi_box(w, h)
+        if roi is None:
+            raise ValueError(f"blob: ROI {self._roi} does not overlap the {w}x{h} image")
+        if hint is not None and hint.fresh and self.options.use_hint and _finite(hint.u_px, hint.v_px, hint.radius_px):
+            r = hint.radius_px + self._margin_px
+            win = (
+                max(roi[0], int(math.floor(hint.u_px - r))),
+                max(roi[1], int(math.floor(hint.v_px - r))),
+                min(roi[2], int(math.ceil(hint.u_px + r)) + 1),
+                min(roi[3], int(math.ceil(hint.v_px + r)) + 1),
+            )
+            if win[2] > win[0] and win[3] > win[1] and win != roi:
+                self.stats["window_searches"] += 1
+                found = self._search(img, win)
+                if found:
+                    self.stats["detections"] += len(found)
+                    return found
+                self.stats["fallbacks"] += 1
+        found = self._search(img, roi)
+        self.stats["detections"] += len(found)
+        return found
+
+    def _roi_box(self, w: int, h: int) -> tuple[int, int, int, int] | None:
+        """The ROI as integer pixel bounds [u0, u1) x [v0, v1) clipped to the image."""
+        if self._roi is None:
+            return (0, 0, w, h)
+        u0, v0, u1, v1 = self._roi
+        box = (max(0, int(math.ceil(u0))), max(0, int(math.ceil(v0))), min(w, int(math.floor(u1)) + 1), min(h, int(math.floor(v1)) + 1))
+        return box if box[2] > box[0] and box[3] > box[1] else None
+
+    def _search(self, img: np.ndarray, box: tuple[int, int, int, int]) -> list[Detection]:
+        o = self.options
+        u0, v0, u1, v1 = box
+        if (u1 - u0) < self._min_side_px or (v1 - v0) < self._min_side_px:
+            return []
+        h, w = img.shape
+        # the background estimate may use pixels outside the search box (never detections there),
+        # so a small window sees the same background as the full frame
+        m = self._bg_kernel_px // 2 + 2
+        eu0, ev0, eu1, ev1 = max(0, u0 - m), max(0, v0 - m), min(w, u1 + m), min(h, v1 + m)
+        crop = img[ev0:ev1, eu0:eu1]
+        if not o.dark_robot:
+            crop = cv2.bitwise_not(crop)
+        sm = cv2.GaussianBlur(crop, (0, 0), o.smooth_px, borderType=cv2.BORDER_REFLECT) if o.smooth_px > 0 else crop
+        side = min(sm.shape)
+        k = max(1, min(self._bg_kernel_px, side if side % 2 else side - 1))
+        bg = cv2.blur(sm, (k, k), borderType=cv2.BORDER_REFLECT)
+        flat_full = cv2.subtract(bg, sm)  # dark object -> positive, saturating at 0
+        iu0, iv0 = u0 - eu0, v0 - ev0
+        sl = (slice(iv0, iv0 + (v1 - v0)), slice(iu0, iu0 + (u1 - u0)))
+        flat = flat_full[sl]
+        bg_in = bg[sl]
+
+        # robust noise and background level from a subsample (~16k pixels)
+        step = max(1, int(math.sqrt(flat.size / 16384.0)))
+        d = sm[sl][::step, ::step].astype(np.int16) - bg_in[::step, ::step]
+        sigma = max(0.5, 1.4826 * float(np.median(np.abs(d))))
+        bg_level = float(np.median(bg_in[::step, ::step]))
+        thr = max(o.k_sigma * sigma, o.min_contrast * bg_level, 1.0)
+        if o.method == "otsu":
+            t_otsu, _ = cv2.threshold(flat, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+            thr = max(thr, float(t_otsu))
+        _, mask = cv2.threshold(flat, thr, 255, cv2.THRESH_BINARY)
+        n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
+        if n <= 1:
+            return []
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        idx = np.nonzero((areas >= self._min_area_px) & (areas <= self._max_area_px))[0] + 1
+        if len(idx) > _MAX_COMPONENTS:
+            idx = idx[np.argsort(areas[idx - 1])[::-1][:_MAX_COMPONENTS]]
+        out = []
+        for i in idx:
+            det = self._measure(int(i), labels, stats[i], flat, bg_in, sigma, u0, v0)
+            if det is not None and det.confidence >= o.min_confidence:
+                out.append(det)
+        out.sort(key=lambda d: -d.confidence)
+        return out[: o.max_candidates]
+
+    def _measure(
+        self, i: int, labels: np.ndarray, st: np.ndarray, flat: np.ndarray, bg: np.ndarray, sigma: float, u_off: int, v_off: int
+    ) -> Detection | None:
+        """Moments, mm filters and confidence of component ``i`` (None when rejected)."""
+        o = self.options
+        x, y, bw, bh, area = (int(a) for a in st[:5])
+        hh, ww = labels.shape
+        x0, y0, x1, y1 = max(0, x - 1), max(0, y - 1), min(ww, x + bw + 1), min(hh, y + bh + 1)
+        own = (labels[y0:y1, x0:x1] == i).astype(np.uint8)
+        f = flat[y0:y1, x0:x1].astype(np.float32)
+        mean_flat = float((f * own).sum()) / max(area, 1)
+        # grow by one pixel so the blurred edge enters the centroid symmetrically
+        wgt = f * cv2.dilate(own, _GROW)
+        mo = cv2.moments(wgt, binaryImage=False)
+        m00 = mo["m00"]
+        if m00 <= 0:
+            return None
+        cx, cy = mo["m10"] / m00, mo["m01"] / m00
+        a, b, c = mo["mu20"] / m00, mo["mu11"] / m00, mo["mu02"] / m00
+        half_tr, det = 0.5 * (a + c), a * c - b * b
+        disc = math.sqrt(max(half_tr * half_tr - det, 0.0))
+        lam1 = max(half_tr + disc - self._blur_var_px2, 0.25)
+        lam2 = max(half_tr - disc - self._blur_var_px2, 0.25)
+        length_px = math.sqrt(12.0 * lam1)
+        width_px = 4.0 * math.sqrt(lam2)
+        mmpp = self.mm_per_px
+        length_mm, width_mm = length_px * mmpp, width_px * mmpp
+        elong = length_px / width_px
+        if not (o.min_length_mm <= length_mm <= o.max_length_mm and o.min_width_mm <= width_mm <= o.max_width_mm):
+            return None
+        if not (o.min_elongation <= elong <= o.max_elongation):
+            return None
+        bg_here = float(bg[min(hh - 1, max(0, int(round(y0 + cy)))), min(ww - 1, max(0, int(round(x0 + cx))))])
+        rel_contrast = mean_flat / max(bg_here, 1.0)
+        snr = mean_flat / sigma
+        c_signal = min(1.0, rel_contrast / o.contrast_ref) * (1.0 - math.exp(-(snr - o.k_sigma) / o.k_sigma)) if snr > o.k_sigma else 0.0
+        L0, W0, tol = o.robot_length_mm, o.robot_diameter_mm, o.size_tolerance
+        c_size = math.exp(-0.5 * (((length_mm - L0) / (tol * L0)) ** 2 + ((width_mm - W0) / (tol * W0)) ** 2))
+        c_elong = math.exp(-0.5 * (math.log(elong / self._elong0) / o.elongation_tolerance) ** 2)
+        conf = max(0.0, min(1.0, c_signal * c_size * c_elong))
+        angle = math.degrees(0.5 * math.atan2(2.0 * b, a - c))
+        return Detection(
+            u_px=u_off + x0 + cx,
+            v_px=v_off + y0 + cy,
+            confidence=conf,
+            bbox_px=(float(u_off + x), float(v_off + y), float(u_off + x + bw - 1), float(v_off + y + bh - 1)),
+            length_px=length_px,
+            width_px=width_px,
+            angle_deg=angle,
+        )
+
+
+def _check_image(image: Any) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"blob: image must be a numpy array, got {type(image).__name__}")
+    if image.ndim != 2:
+        raise ValueError(f"blob: image must be 2-D (rows, columns), got shape {tuple(image.shape)}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"blob: image dtype is {image.dtype}, expected uint8")
+    if image.size == 0:
+        raise ValueError(f"blob: image is empty (shape {tuple(image.shape)})")
+    if image.strides[1] != 1:
+        image = np.ascontiguousarray(image)
+    return image
+
+
+def _finite(*xs: float) -> bool:
+    return all(isinstance(x, (int, float)) and math.isfinite(x) for x in xs)
+
+
+@hookimpl
+def vistad_register_detectors() -> list[type]:
+    return [BlobDetector]

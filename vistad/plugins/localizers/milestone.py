@@ -1,0 +1,329 @@
+"""``milestone``: VISTA's twin-constrained localizer (steps 4-5), with a topology constraint.
+
+State: the milestone index i (into ``twin.milestones_mm``), the arc length s (mm, twin
+centerline, 0 at the inlet) and the held direction t_i = ``twin.tangents[i]``.
+
+**How s and i are found.** The twin's centerline is resampled every ``dense_step_mm`` and
+projected once through the registration (a 2-D polyline in image pixels, each vertex tagged
+with its s). A detection's s is the s of the nearest point on that polyline, searched only over
+the part the robot can have reached (below). The milestone follows the paper's midpoint rule
+applied to s with hysteresis: the index moves from i to i+1 only once s passes the midpoint
+(s_i + s_{i+1})/2 by ``hysteresis_mm`` (and back symmetrically), so jitter at a midpoint gives
+exactly one change per crossing (:func:`milestone_with_hysteresis`).
+
+Why s on the dense centerline rather than the paper's nearest projected milestone
+(argmin_i |u - Pi(m_i)|): both give the same index where the vessel lies in the image plane,
+but the nearest-milestone rule breaks down where the projection is foreshortened (milestones
+bunch up, pixel noise hops between them) and where the vessel crosses or overlaps itself (two
+far-apart milestones project to the same pixels). Locating s first and restricting the search
+along s makes the midpoint well defined in millimetres and keeps the state on its own pass.
+
+**Topology constraint.** With dt the time since the last accepted detection, the robot can have
+moved at most ``max_speed_mm_s * dt`` along the vessel. The search covers
+s_last +- (max_speed_mm_s * dt + ``reach_margin_mm``) (the margin absorbs detection and
+registration noise), and the index may move by at most k = floor(max_speed_mm_s * dt / spacing) + 1
+milestones per frame; a larger move is clamped (counted), and s is then held at the edge of the
+clamped milestone's band so that s and the index stay consistent. Among the frame's candidates the most confident one whose distance to that part of
+the projected centerline is within ``max_offset_mm`` (converted to pixels with the local
+scale) wins; candidates outside are counted as rejected (distractors, instruments).
+
+**Initialization** uses the first candidate with confidence >= ``init_min_confidence`` near
+the projected centerline anywhere (a global search). The parts of the centerline within
+``ambiguity_tol_px`` of the best distance are grouped into passes (runs separated by more than
+``ambiguity_gap_mm`` of s). One pass: initialize there. Several (a crossing of the projection):
+with ``start_near_inlet`` (default) take the pass with the lowest s, since navigation starts at
+the inlet, and flag the state ``ambiguous`` (logged) until a detection is unambiguous; a
+detection that later fits only another pass (and not the tracked one) moves the state there.
+Without ``start_near_inlet`` the localizer stays uninitialized until a detection is unambiguous.
+
+**No detection** keeps the state; ``stale_age_s`` tells its age, ``confidence`` is 0 and
+``uncertain`` is set once the age exceeds ``fresh_age_s``. Speeds come from
+:mod:`vistad.plugins.localizers.speed` over the accepted (t, s) samples.
+
+Frames: s, position and tangent in the twin frame (mm); detections and hints in image pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import structlog
+
+from vistad.errors import InputError
+from vistad.hookspecs import hookimpl
+from vistad.plugins.localizers.speed import SpeedTracker
+from vistad.protocols import PluginContext
+from vistad.types import Detection, NavState, SearchHint, as_vec3
+
+log = structlog.get_logger(__name__)
+
+
+def milestone_with_hysteresis(milestone_s_mm: np.ndarray, current: int | None, s_mm: float, hysteresis_mm: float) -> int:
+    """The paper's midpoint rule with a hysteresis band, as a pure function of the previous index.
+
+    From ``current`` the index rises to j while s > (s_{j-1} + s_j)/2 + h and falls to j while
+    s < (s_j + s_{j+1})/2 - h. With ``current`` None (no previous state) it is the plain midpoint
+    rule (the milestone whose Voronoi cell along s holds s). Used by the localizer on measured s
+    and by tests on the true s, so both follow one definition.
+    """
+    ms = np.asarray(milestone_s_mm, dtype=float)
+    mids = 0.5 * (ms[:-1] + ms[1:])
+    if current is None:
+        return int(np.searchsorted(mids, s_mm, side="left"))
+    up = int(np.searchsorted(mids + hysteresis_mm, s_mm, side="left"))      # highest index reachable upward
+    down = int(np.searchsorted(mids - hysteresis_mm, s_mm, side="right"))   # lowest index reachable downward
+    if up > current:
+        return up
+    if down < current:
+        return down
+    return int(current)
+
+
+@dataclass(frozen=True, slots=True)
+class _Match:
+    s_mm: float
+    dist_px: float
+
+
+class MilestoneLocalizer:
+    """Nearest milestone by the midpoint rule on s, constrained to the reachable part of the twin."""
+
+    name = "milestone"
+    kind = "localizer"
+
+    @dataclass(frozen=True)
+    class Options:
+        max_speed_mm_s: float = field(default=20.0, metadata={"min": 0.0, "help": "largest believable robot speed along the vessel"})
+        hysteresis_mm: float = field(default=0.25, metadata={"min": 0.0, "help": "how far past a midpoint s must go to change milestone"})
+        reach_margin_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "added to max_speed * dt for the searched part of s"})
+        max_offset_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "largest detection distance from the projected centerline"})
+        min_confidence: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0, "help": "candidates below are ignored"})
+        init_min_confidence: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "confidence needed to initialize"})
+        ambiguity_tol_px: float = field(default=3.0, metadata={"min": 0.0, "help": "passes this close to the best are equally near"})
+        ambiguity_gap_mm: float = field(default=3.0, metadata={"min": 0.0, "help": "s gap that separates two passes"})
+        start_near_inlet: bool = field(default=True, metadata={"help": "on an ambiguous start take the pass nearest s = 0 (else wait)"})
+        dense_step_mm: float = field(default=0.25, metadata={"min": 0.01, "help": "resampling step of the projected centerline"})
+        fresh_age_s: float = field(default=0.5, metadata={"min": 0.0, "help": "a state older than this is stale for hints and 'uncertain'"})
+        hint_margin_mm: float = field(default=3.0, metadata={"min": 0.0, "help": "added to max_speed * age for the hint radius"})
+        speed_window_s: float = field(default=0.25, metadata={"min": 0.01, "help": "fit window of the instantaneous speed"})
+
+    def __init__(self, options: "MilestoneLocalizer.Options", ctx: PluginContext) -> None:
+        if ctx.twin is None or ctx.projection is None:
+            raise InputError("[localizer.milestone] needs a twin and a registration; expected [twin] file and [registration] file in the config")
+        self.options = o = options
+        self.ctx = ctx
+        twin, proj = ctx.twin, ctx.projection
+        self.twin = twin
+        self._ms = np.asarray(twin.milestone_s_mm, dtype=float)
+        if len(self._ms) < 2:
+            raise InputError(f"twin has {len(self._ms)} milestone(s); the milestone localizer needs at least 2")
+        self._spacing_mm = float(np.median(np.diff(self._ms)))
+        self.milestones_px = np.asarray(proj.project(twin.milestones_mm), dtype=float)
+        L = twin.length_mm
+        n = max(2, int(math.ceil(L / o.dense_step_mm)) + 1)
+        self._s = np.linspace(0.0, L, n)
+        self.centerline_px = np.asarray(proj.project(twin.point_at(self._s)), dtype=float)
+        if not (np.all(np.isfinite(self.centerline_px)) and np.all(np.isfinite(self.milestones_px))):
+            raise InputError("registration projects part of the twin to non-finite pixels (behind the source?); check the registration file")
+        self._a = self.centerline_px[:-1]
+        self._d = np.diff(self.centerline_px, axis=0)
+        self._dd = np.maximum((self._d**2).sum(axis=1), 1e-12)
+        self._mmpp = np.array([float(proj.mm_per_px(m)) for m in twin.milestones_mm])
+        self.stats: dict[str, int] = {
+            "frames": 0, "accepted": 0, "no_candidates": 0, "rejected": 0, "clamped": 0, "ambiguous_inits": 0, "milestone_changes": 0,
+        }
+        self._speed = SpeedTracker(instant_window_s=o.speed_window_s)
+        self.reset()
+
+    # -- Localizer protocol --------------------------------------------------------------------
+    def reset(self) -> None:
+        self._milestone: int | None = None
+        self._s_mm = 0.0
+        self._t_last = 0.0
+        self._ambiguous = False
+        self._speed.reset()
+
+    @property
+    def milestone(self) -> int | None:
+        return self._milestone
+
+    def update(self, frame_seq: int, t: float, candidates: list[Detection]) -> NavState | None:
+        o = self.options
+        self.stats["frames"] += 1
+        cands = sorted(
+            (c for c in candidates if _finite(c.u_px, c.v_px, c.confidence) and c.confidence >= o.min_confidence),
+            key=lambda c: -c.confidence,
+        )
+        if not cands:
+            self.stats["no_candidates"] += 1
+        if self._milestone is None:
+            return self._initialize(frame_seq, t, cands)
+
+        dt = max(0.0, t - self._t_last)
+        travel = o.max_speed_mm_s * dt
+        reach = travel + o.reach_margin_mm
+        lo, hi = self._s_mm - reach, self._s_mm + reach
+        gate_px = o.max_offset_mm / self._mmpp[self._milestone]
+        chosen: Detection | None = None
+        match: _Match | None = None
+        for c in cands:
+            m = self._nearest(c.u_px, c.v_px, lo, hi)
+            if m.dist_px <= gate_px:
+                chosen, match = c, m
+                break
+            self.stats["rejected"] += 1
+        jumped = False
+        if self._ambiguous and cands:
+            # the start was a guess between passes; the first detection that fits one pass only
+            # settles it: keep the track if that pass is the tracked one, move there otherwise
+            c0 = chosen if chosen is not None else cands[0]
+            hits = self._global(c0)
+            if hits is not None and len(hits) == 1:
+                self._ambiguous = False
+                if match is None or abs(hits[0].s_mm - match.s_mm) > o.ambiguity_gap_mm:
+                    chosen, match, jumped = c0, hits[0], True
+                log.info("localizer_ambiguity_resolved", seq=frame_seq, s_mm=round(hits[0].s_mm, 3), moved=jumped)
+        if match is None or chosen is None:
+            return self._state(frame_seq, t, None)
+
+        prev = self._milestone
+        s_new = match.s_mm
+        if jumped:
+            new = milestone_with_hysteresis(self._ms, None, s_new, o.hysteresis_mm)
+            self._speed.reset()
+        else:
+            k = int(math.floor(travel / self._spacing_mm)) + 1
+            new = milestone_with_hysteresis(self._ms, prev, s_new, o.hysteresis_mm)
+            if abs(new - prev) > k:
+                self.stats["clamped"] += 1
+                if new > prev:
+                    new = prev + k
+                    s_new = min(s_new, 0.5 * (self._ms[new] + self._ms[new + 1]) + o.hysteresis_mm)
+                else:
+                    new = prev - k
+                    s_new = max(s_new, 0.5 * (self._ms[new - 1] + self._ms[new]) - o.hysteresis_mm)
+        if new != prev:
+            self.stats["milestone_changes"] += 1
+            log.info("milestone_changed", seq=frame_seq, t=round(t, 4), milestone=new, previous=prev, s_mm=round(s_new, 3))
+        self._milestone = new
+        self._s_mm = s_new
+        self._t_last = t
+        self._speed.add(t, s_new)
+        self.stats["accepted"] += 1
+        return self._state(frame_seq, t, chosen)
+
+    def hint(self, t: float) -> SearchHint | None:
+        """Where to look at time t: the projected current position, radius max_speed * age + margin."""
+        if self._milestone is None:
+            return None
+        o = self.options
+        age = max(0.0, t - self._t_last)
+        radius_mm = o.max_speed_mm_s * age + o.hint_margin_mm
+        u, v = self._uv_at(self._s_mm)
+        return SearchHint(u_px=u, v_px=v, radius_px=radius_mm / self._mmpp[self._milestone], fresh=age <= o.fresh_age_s)
+
+    # -- internals -------------------------------------------------------------------------------
+    def _state(self, seq: int, t: float, det: Detection | None) -> NavState:
+        i = self._milestone
+        assert i is not None
+        age = max(0.0, t - self._t_last)
+        sp = self._speed.speeds()
+        return NavState(
+            seq=seq,
+            t=t,
+            milestone=i,
+            s_mm=self._s_mm,
+            position_mm=as_vec3(self.twin.point_at(self._s_mm)),
+            tangent=as_vec3(self.twin.tangents[i]),
+            confidence=0.0 if det is None else float(det.confidence),
+            stale_age_s=0.0 if det is not None else age,
+            detection=det,
+            speed_mm_s=sp.instant_mm_s,
+            speed_1s_mm_s=sp.avg_1s_mm_s,
+            speed_10s_mm_s=sp.avg_10s_mm_s,
+            uncertain=det is None and age > self.options.fresh_age_s,
+            ambiguous=self._ambiguous,
+        )
+
+    def _initialize(self, seq: int, t: float, cands: list[Detection]) -> NavState | None:
+        o = self.options
+        for c in cands:
+            if c.confidence < o.init_min_confidence:
+                break
+            hits = self._global(c)
+            if hits is None:
+                self.stats["rejected"] += 1
+                continue
+            ambiguous = len(hits) > 1
+            if ambiguous and not o.start_near_inlet:
+                log.info("localizer_init_deferred", seq=seq, passes=[round(h.s_mm, 2) for h in hits])
+                return None
+            best = min(hits, key=lambda h: h.s_mm)
+            if ambiguous:
+                self.stats["ambiguous_inits"] += 1
+                log.warning("localizer_ambiguous_init", seq=seq, passes=[round(h.s_mm, 2) for h in hits], chosen_s_mm=round(best.s_mm, 3))
+            self._ambiguous = ambiguous
+            self._milestone = milestone_with_hysteresis(self._ms, None, best.s_mm, o.hysteresis_mm)
+            self._s_mm = best.s_mm
+            self._t_last = t
+            self._speed.add(t, best.s_mm)
+            self.stats["accepted"] += 1
+            log.info("localizer_initialized", seq=seq, milestone=self._milestone, s_mm=round(best.s_mm, 3), ambiguous=ambiguous)
+            return self._state(seq, t, c)
+        return None
+
+    def _global(self, c: Detection) -> list[_Match] | None:
+        """Every pass of the projected centerline that is (about equally) nearest to c, or None
+        when no part of it lies within the offset gate."""
+        o = self.options
+        d2, t = self._seg_dist2(c.u_px, c.v_px, 0, len(self._a))
+        d = np.sqrt(d2)
+        j = int(np.argmin(d))
+        s_best = self._s[j] + t[j] * (self._s[j + 1] - self._s[j])
+        gate_px = o.max_offset_mm / self._mmpp[min(len(self._ms) - 1, int(np.searchsorted(self._ms, s_best)))]
+        if d[j] > gate_px:
+            return None
+        near = np.nonzero(d <= d[j] + o.ambiguity_tol_px)[0]
+        gap = max(1, int(math.ceil(o.ambiguity_gap_mm / (self._s[1] - self._s[0]))))
+        breaks = np.nonzero(np.diff(near) > gap)[0]
+        out = []
+        for run in np.split(near, breaks + 1):
+            k = int(run[np.argmin(d[run])])
+            out.append(_Match(float(self._s[k] + t[k] * (self._s[k + 1] - self._s[k])), float(d[k])))
+        return out
+
+    def _nearest(self, u: float, v: float, s_lo: float, s_hi: float) -> _Match:
+        """Nearest point of the projected centerline restricted to s in [s_lo, s_hi]."""
+        n = len(self._a)
+        j0 = max(0, int(np.searchsorted(self._s, s_lo, side="right")) - 1)
+        j1 = min(n, int(np.searchsorted(self._s, s_hi, side="left")) + 1)
+        if j1 <= j0:
+            j1 = min(n, j0 + 1)
+        d2, t = self._seg_dist2(u, v, j0, j1)
+        k = int(np.argmin(d2))
+        j = j0 + k
+        s = self._s[j] + t[k] * (self._s[j + 1] - self._s[j])
+        s = min(max(s, s_lo, 0.0), s_hi, self.twin.length_mm)
+        return _Match(float(s), float(math.sqrt(d2[k])))
+
+    def _seg_dist2(self, u: float, v: float, j0: int, j1: int) -> tuple[np.ndarray, np.ndarray]:
+        a = self._a[j0:j1]
+        d = self._d[j0:j1]
+        pu, pv = u - a[:, 0], v - a[:, 1]
+        t = np.clip((pu * d[:, 0] + pv * d[:, 1]) / self._dd[j0:j1], 0.0, 1.0)
+        du, dv = pu - t * d[:, 0], pv - t * d[:, 1]
+        return du * du + dv * dv, t
+
+    def _uv_at(self, s_mm: float) -> tuple[float, float]:
+        return (float(np.interp(s_mm, self._s, self.centerline_px[:, 0])), float(np.interp(s_mm, self._s, self.centerline_px[:, 1])))
+
+
+def _finite(*xs: float) -> bool:
+    return all(isinstance(x, (int, float)) and math.isfinite(x) for x in xs)
+
+
+@hookimpl
+def vistad_register_localizers() -> list[type]:
+    return [MilestoneLocalizer]

@@ -117,7 +117,9 @@ def test_pause_resume(helix):
     np.testing.assert_allclose(r.position_mm, helix.actuator_milestones[5].position_mm)
     assert act.on_state(feed.at(feed.s_of(5) + 0.3), feed.t) is None
     assert act.on_state(feed.at(feed.s_of(6)), feed.t).milestone == 6
-    assert act.request("resume", None, feed.t) is None  # not paused
+    # resume while active (the daemon after a HOLD held the outputs) re-asserts the drive
+    again = act.request("resume", None, feed.t)
+    assert again.rotating and again.milestone == 6 and not again.arm_move and again.reason == "resume"
 
 
 def test_reverse_flips_direction_and_goal(helix):

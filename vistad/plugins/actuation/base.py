@@ -12,7 +12,8 @@ targets. This module owns what every strategy has in common:
   sense. When the last leg is reached the strategy is ``done`` and issues one last command that
   stops rotation (same pose, no arm movement).
 * **Requests** (operator or supervisor): ``start``, ``pause`` (rotation off, same pose),
-  ``resume``, ``reverse`` (head for the far end in the other direction; remaining legs are
+  ``resume`` (from paused; while active it re-issues the drive command, e.g. after a HOLD
+  that held the outputs), ``reverse`` (head for the far end in the other direction; remaining legs are
   dropped), ``goal`` (a single leg to a given milestone index; refused with a warning when the
   index is invalid), ``stop`` (rotation off, then nothing more until a new start). While paused,
   ``reverse`` and ``goal`` change the plan and return no command: the change takes effect on
@@ -201,12 +202,12 @@ class EventActuation:
     def request(self, what: str, state: NavState | None, now: float, goal: int | None = None) -> MagnetCommand | None:
         if state is not None and self._fresh(state):
             self._state = state
+        if what == "goal":
+            return self._goal(goal, now)
         handler = {
             "start": self._start, "pause": self._pause, "resume": self._resume,
             "reverse": self._reverse, "stop": self._stop,
         }.get(what)
-        if what == "goal":
-            return self._goal(goal, now)
         if handler is None:
             log.warning("request_refused", plugin=self.name, request=what, why="unknown request", choices=list(REQUESTS))
             return None
@@ -372,8 +373,10 @@ class EventActuation:
         return self._halt(self._state, now, "pause")
 
     def _resume(self, now: float) -> MagnetCommand | None:
-        if self.phase is not Phase.PAUSED:
-            return self._refuse("resume", "not paused")
+        # While active, resume re-asserts the drive: after a HOLD the outputs were held (rotor
+        # stopped) although this strategy never paused, and the daemon resumes through here.
+        if self.phase not in (Phase.PAUSED, Phase.ACTIVE):
+            return self._refuse("resume", "not navigating")
         self.phase = Phase.ACTIVE
         if self._milestone is None or self._state is None:
             return None   # never driven yet: the first fresh state starts

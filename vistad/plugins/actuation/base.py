@@ -50,12 +50,12 @@ import structlog
 from vistad.errors import ConfigError
 from vistad.safety import angle_deg
 from vistad.twin.magnet import spin_axis_for
+from vistad.twin.actuator import ActuatorOptions, actuator_milestones
 from vistad.twin.model import ActuatorMilestone
 from vistad.types import MagnetCommand, NavState, Sense, as_vec3, is_finite
 
 if TYPE_CHECKING:
     from vistad.protocols import PluginContext
-    from vistad.twin.model import Twin
 
 log = structlog.get_logger(__name__)
 
@@ -108,19 +108,6 @@ def aimed_target(robot_mm: np.ndarray, magnet_mm: np.ndarray, field_axis: np.nda
     return Target(np.asarray(magnet_mm, dtype=float), spin, np.asarray(field_axis, dtype=float), sign, margin_mm)
 
 
-def standoff_actuator_milestones(twin: "Twin", standoff_mm: float, direction: tuple[float, ...]) -> tuple[ActuatorMilestone, ...]:
-    """Actuator milestones for a twin that has none: the magnet ``standoff_mm`` from each
-    milestone along ``direction`` (twin frame), spinning so that the field at the milestone
-    rotates about its tangent t_i."""
-    d = np.asarray(direction, dtype=float)
-    d = d / np.linalg.norm(d)
-    out = []
-    for m, t in zip(twin.milestones_mm, twin.tangents):
-        pos = np.asarray(m, dtype=float) + standoff_mm * d
-        out.append(ActuatorMilestone(pos, spin_axis_for(m - pos, t), np.asarray(t, dtype=float), 1))
-    return tuple(out)
-
-
 @dataclass(frozen=True)
 class ActuationOptions:
     """Options every actuation strategy takes (its ``[actuation.<name>]`` table)."""
@@ -157,7 +144,9 @@ class EventActuation:
         if not acts:
             # Documented choice: a twin without magnet poses still navigates, with the magnet
             # at a fixed standoff (90 mm along +z by default), as the paper's bench did.
-            acts = standoff_actuator_milestones(ctx.twin, options.standoff_mm, options.standoff_direction)
+            acts, _ = actuator_milestones(ctx.twin.milestones_mm, ctx.twin.tangents, ctx.twin.milestone_s_mm,
+                                          ActuatorOptions(distance_mm=options.standoff_mm,
+                                                          approach=tuple(options.standoff_direction)))
             log.warning("actuator_milestones_built", plugin=self.name, standoff_mm=options.standoff_mm,
                         direction=list(options.standoff_direction), n=len(acts))
         self.actuator_milestones: tuple[ActuatorMilestone, ...] = tuple(acts)

@@ -135,7 +135,7 @@ class EventActuation:
 
     def __init__(self, options: ActuationOptions, ctx: "PluginContext") -> None:
         if ctx.twin is None:
-            raise ConfigError(f"actuation '{self.name}' needs a twin: set [navigation] twin = "TWIN.json" in the config")
+            raise ConfigError(f"actuation '{self.name}' needs a twin: set [navigation] twin = 'TWIN.json' in the config")
         self.options = options
         self.ctx = ctx
         self.twin = ctx.twin

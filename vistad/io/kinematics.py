@@ -159,3 +159,315 @@ def fk_urdf(q: Any, all_links: bool = False) -> np.ndarray:
     T = T @ ee
     out.append(T)
     return np.stack(out) if all_links else T
+
+
+# -- inverse kinematics ---------------------------------------------------------------------------
+#: How many millimetres of flange travel weigh as much as one radian of orientation error in the
+#: least-squares problem (roughly the flange's distance from the wrist centre and beyond).
+ROT_WEIGHT_MM = 200.0
+#: Largest damping (weighted units, mm/rad) and the smallest singular value below which it rises.
+DAMPING_MAX = 20.0
+SINGULAR_THRESHOLD = 40.0
+#: Joints nearer a limit than this are pushed back in the nullspace (rad).
+LIMIT_MARGIN_RAD = math.radians(10.0)
+# Per-iteration caps on the task error fed to the linearisation, so a far seed takes safe steps.
+_MAX_STEP_MM = 100.0
+_MAX_STEP_RAD = 0.5
+# Weighted error (mm) below which the singularity damping fades out linearly.
+_DAMPING_FADE_MM = 1.0
+
+
+@dataclass(frozen=True)
+class IKResult:
+    """Outcome of :func:`ik`.
+
+    ``q``: the solution when ``ok``, otherwise a copy of the seed (the previous q is kept; never
+    zeros). ``q_best``: the iterate nearest the target, also when not ok. ``pos_err_mm`` /
+    ``rot_err_deg``: the residual of ``q_best``. ``reason``: "converged", "max_iter", "stalled"
+    or "bad_target".
+    """
+
+    q: np.ndarray
+    ok: bool
+    pos_err_mm: float
+    rot_err_deg: float
+    iterations: int
+    q_best: np.ndarray
+    reason: str = "converged"
+
+
+class IKStep(tuple):
+    """``(q_next, residual_mm, residual_deg, ok)`` from :func:`ik_step` (a plain 4-tuple)."""
+
+    __slots__ = ()
+
+    def __new__(cls, q_next: np.ndarray, residual_mm: float, residual_deg: float, ok: bool) -> IKStep:
+        return tuple.__new__(cls, (q_next, residual_mm, residual_deg, ok))
+
+    q_next = property(lambda self: self[0])
+    residual_mm = property(lambda self: self[1])
+    residual_deg = property(lambda self: self[2])
+    ok = property(lambda self: self[3])
+
+
+def _log_so3(E: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad) of the 3x3 rotation ``E``."""
+    w = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+    s = 0.5 * math.sqrt(w @ w)  # sin(theta)
+    c = 0.5 * (E[0, 0] + E[1, 1] + E[2, 2] - 1.0)  # cos(theta)
+    theta = math.atan2(s, c)
+    if theta < 1e-9:
+        return 0.5 * w
+    if theta < math.pi - 1e-3:
+        return w * (theta / (2.0 * s))
+    # Near a half turn the skew part vanishes; take the axis from the symmetric part instead.
+    B = 0.5 * (E + E.T) - c * np.eye(3)  # = (1 - c) * axis axis^T
+    i = int(np.argmax(np.diag(B)))
+    axis = B[i] / math.sqrt(max(B[i, i], 1e-300))
+    if axis @ w < 0.0:
+        axis = -axis
+    return axis * theta
+
+
+def _pose_error(T_target: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position error mm, rotation-vector error rad), both in the base frame, target minus T."""
+    return T_target[:3, 3] - T[:3, 3], _log_so3(T_target[:3, :3] @ T[:3, :3].T)
+
+
+def _dls(J: np.ndarray, e: np.ndarray, lam_max: float, dq0: np.ndarray | None) -> np.ndarray:
+    """Damped least squares ``J^T (J J^T + lam^2 I)^-1 e`` plus ``dq0`` projected on the nullspace.
+
+    The damping is zero away from singularities and rises smoothly to ``lam_max`` as the
+    smallest singular value falls below :data:`SINGULAR_THRESHOLD` (Nakamura-Hanafusa style),
+    scaled down by (error / 1 mm)^2 below 1 mm, so steps stay Gauss-Newton fast near a solution
+    and a straight arm never divides by ~0: along a direction of singular value s the step is
+    at most e/(2 lam), i.e. about 1 mm / (2 lam_max) = 0.025 rad at the defaults.
+    """
+    U, S, Vt = np.linalg.svd(J)
+    V6 = Vt[:6]
+    smin = S[-1]
+    lam2 = 0.0
+    if smin < SINGULAR_THRESHOLD:
+        lam2 = lam_max * lam_max * (1.0 - (smin / SINGULAR_THRESHOLD) ** 2)
+        # Fade the damping out as the error vanishes (Levenberg-Marquardt style): near a
+        # solution the step is small anyway, and undamped steps keep convergence quadratic.
+        lam2 *= min(1.0, (e @ e) / (_DAMPING_FADE_MM * _DAMPING_FADE_MM))
+    S2 = S * S
+    dq = V6.T @ ((S / (S2 + lam2)) * (U.T @ e))
+    if dq0 is not None:
+        # I - J^+ J with the same damping: exact nullspace when lam = 0.
+        dq += dq0 - V6.T @ ((S2 / (S2 + lam2)) * (V6 @ dq0))
+    return dq
+
+
+def _limit_push(q: np.ndarray, margin: float) -> np.ndarray:
+    """How far each joint has gone into the margin zone next to its limit, signed away from it."""
+    return np.maximum(_LO + margin - q, 0.0) - np.maximum(q - (_HI - margin), 0.0)
+
+
+def _box_step(
+    J: np.ndarray, e: np.ndarray, q: np.ndarray, dq0: np.ndarray | None, lo: np.ndarray, hi: np.ndarray, lam: float
+) -> np.ndarray:
+    """One DLS step that keeps ``q + dq`` inside [lo, hi]: joints that would leave are pinned at
+    the bound and the task is re-solved with the others (a small active-set loop)."""
+    active = np.zeros(N_JOINTS, dtype=bool)
+    fixed = np.zeros(N_JOINTS)
+    for _ in range(4):
+        if active.any():
+            free = ~active
+            Ja = J * free
+            ea = e - J[:, active] @ fixed[active]
+            d0 = None if dq0 is None else dq0 * free
+        else:
+            Ja, ea, d0 = J, e, dq0
+        dq = _dls(Ja, ea, lam, d0)
+        dq[active] = fixed[active]
+        qn = q + dq
+        over = ((qn < lo) | (qn > hi)) & ~active
+        if not over.any():
+            break
+        fixed[over] = np.clip(qn[over], lo[over], hi[over]) - q[over]
+        active |= over
+    return np.clip(q + dq, lo, hi) - q
+
+
+def _weighted(J: np.ndarray, ep: np.ndarray, er: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = math.sqrt(ep @ ep)
+    if n > _MAX_STEP_MM:
+        ep = ep * (_MAX_STEP_MM / n)
+    n = math.sqrt(er @ er)
+    if n > _MAX_STEP_RAD:
+        er = er * (_MAX_STEP_RAD / n)
+    Jw = J.copy()
+    Jw[3:] *= ROT_WEIGHT_MM
+    return Jw, np.concatenate([ep, ROT_WEIGHT_MM * er])
+
+
+def _target_matrix(T_target: Any) -> np.ndarray | None:
+    """The target as a finite 4x4 array, or None when it is not one."""
+    M = getattr(T_target, "matrix", T_target)
+    try:
+        M = np.asarray(M, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        return None
+    return M
+
+
+def _finite_q(q: Any, what: str) -> np.ndarray:
+    a = _as_q(q)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} is not finite: {a!r}")
+    return a
+
+
+def ik(
+    T_target: Any,
+    q_seed: Any,
+    q_rest: Any = None,
+    *,
+    max_iter: int = 100,
+    tol_mm: float = 1e-4,
+    tol_rad: float = 1e-6,
+    damping: float = DAMPING_MAX,
+    nullspace_gain: float = 0.5,
+    limit_gain: float = 0.5,
+) -> IKResult:
+    """Joint angles that put the flange at ``T_target`` (4x4 in mm, or a Pose), base frame.
+
+    Damped least squares from ``q_seed`` with adaptive damping near singularities, joint limits
+    enforced on every iterate (pinned joints, re-solved), a nullspace pull of
+    ``nullspace_gain`` per iteration toward ``q_rest`` (when given) and a push away from joints
+    within :data:`LIMIT_MARGIN_RAD` of a limit. These posture terms run until the nullspace
+    motion settles near the solution (or for half of ``max_iter``), so the redundancy (the elbow
+    angle) ends near ``q_rest``; then undamped steps polish the pose to ``tol_mm``/``tol_rad``.
+    Unreachable or bad targets give ``ok=False`` and
+    ``q`` = the seed; it never returns NaN or zeros.
+    """
+    q0 = _finite_q(q_seed, "q_seed")
+    rest = None if q_rest is None else _finite_q(q_rest, "q_rest")
+    T = _target_matrix(T_target)
+    if T is None:
+        return IKResult(q0.copy(), False, math.inf, math.inf, 0, q0.copy(), "bad_target")
+    q = np.clip(q0, _LO, _HI)
+    best = (math.inf, q.copy(), math.inf, math.inf)
+    last_improved = 0
+    reason = "max_iter"
+    converged = False
+    # Posture terms (rest pull, limit push) run until the nullspace motion settles near the
+    # solution, or for half the budget; then undamped Gauss-Newton polishes to the tolerance.
+    posture = True
+    it = 0
+    for it in range(max_iter + 1):
+        frames = fk_all(q)
+        ep, er = _pose_error(T, frames[-1])
+        pe, re = math.sqrt(ep @ ep), math.sqrt(er @ er)
+        cost = pe + ROT_WEIGHT_MM * re
+        if cost < best[0] - 1e-12:
+            best = (cost, q.copy(), pe, re)
+            last_improved = it
+        converged = pe <= tol_mm and re <= tol_rad
+        if it == max_iter:
+            break
+        if posture and it >= max_iter // 2:
+            posture = False
+        if posture:
+            last_improved = it  # stall counting starts when the posture phase ends
+        dq0 = None
+        if posture:
+            push = _limit_push(q, LIMIT_MARGIN_RAD)
+            if push.any():
+                dq0 = limit_gain * push
+            if rest is not None:
+                dq0 = nullspace_gain * (rest - q) if dq0 is None else dq0 + nullspace_gain * (rest - q)
+        if converged and dq0 is None:
+            reason = "converged"
+            break
+        if dq0 is None and it - last_improved >= 10:
+            reason = "stalled"
+            break
+        Jw, e = _weighted(_jacobian_from_frames(frames), ep, er)
+        dq = _box_step(Jw, e, q, dq0, _LO, _HI, damping)
+        if posture and pe <= 100.0 * tol_mm and re <= 100.0 * tol_rad and math.sqrt(dq @ dq) < 1e-3:
+            posture = False
+        q = q + dq
+    if converged:
+        return IKResult(q.copy(), True, pe, math.degrees(re), it, q.copy(), "converged")
+    _, qb, pe_b, re_b = best
+    return IKResult(q0.copy(), False, pe_b, math.degrees(re_b), it, qb, reason)
+
+
+def ik_step(
+    T_target: Any,
+    q_current: Any,
+    q_rest: Any,
+    dt_s: float,
+    vmax_scale: float = 0.8,
+    *,
+    iterations: int = 3,
+    tol_mm: float = 1e-3,
+    tol_deg: float = 1e-3,
+    track_tol_mm: float = 1.0,
+    track_tol_deg: float = 1.0,
+    damping: float = DAMPING_MAX,
+    nullspace_gain_per_s: float = 0.5,
+    limit_gain_per_s: float = 2.0,
+    keep_on_fail: bool = True,
+) -> IKStep:
+    """One FRI cycle's joint command toward the flange pose ``T_target`` (4x4 mm or Pose, base).
+
+    Warm-started at ``q_current`` (the last command), it runs up to ``iterations`` DLS steps
+    (stopping at ``tol_mm``/``tol_deg``) inside the box ``|q_next - q_current| <=
+    JOINT_VMAX_RAD_S * dt_s * vmax_scale`` intersected with the joint limits; a joint already
+    outside a limit is moved back toward it at most one step. The nullspace pulls toward
+    ``q_rest`` (None: no pull) at ``nullspace_gain_per_s`` and pushes joints out of the
+    limit margin at ``limit_gain_per_s``.
+
+    Returns ``IKStep(q_next, residual_mm, residual_deg, ok)``: the residual is the pose error
+    at the returned q; ``ok`` is True when the step reaches the target within ``track_tol_mm``
+    and ``track_tol_deg`` (feed it targets that move a little per cycle, e.g. from
+    :class:`vistad.io.motion.PoseInterpolator`). When not ok (target unreachable, blocked by a
+    limit, too far for one cycle, or not a finite 4x4) and ``keep_on_fail``, ``q_next`` is
+    ``q_current`` unchanged; with ``keep_on_fail=False`` it is the limited best-effort step.
+    Never NaN, never zeros. ``q_current`` itself must be finite (ValueError otherwise).
+    """
+    q0 = _finite_q(q_current, "q_current")
+    rest = None if q_rest is None else _finite_q(q_rest, "q_rest")
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    T = _target_matrix(T_target)
+    if T is None:
+        return IKStep(q0.copy(), math.inf, math.inf, False)
+    dt = float(dt_s) if math.isfinite(dt_s) and dt_s > 0.0 else 0.0
+    vstep = JOINT_VMAX_RAD_S * (dt * max(float(vmax_scale), 0.0))
+    lo = np.maximum(_LO, q0 - vstep)
+    hi = np.minimum(_HI, q0 + vstep)
+    # A joint already past a limit (measurement noise): one velocity step back toward it.
+    past_hi, past_lo = q0 > _HI, q0 < _LO
+    lo[past_hi] = hi[past_hi] = np.maximum(q0 - vstep, _HI)[past_hi]
+    lo[past_lo] = hi[past_lo] = np.minimum(q0 + vstep, _LO)[past_lo]
+    tol_rad = math.radians(tol_deg)
+    q = np.clip(q0, lo, hi)
+    for k in range(iterations):
+        frames = fk_all(q)
+        ep, er = _pose_error(T, frames[-1])
+        pe, re = math.sqrt(ep @ ep), math.sqrt(er @ er)
+        if pe <= tol_mm and re <= tol_rad:
+            break
+        dq0 = None
+        if k == 0:
+            # The posture terms once per cycle, so their rate does not depend on `iterations`.
+            dq0 = (limit_gain_per_s * dt) * _limit_push(q, LIMIT_MARGIN_RAD)
+            if rest is not None:
+                dq0 = dq0 + min(1.0, nullspace_gain_per_s * dt) * (rest - q)
+        Jw, e = _weighted(_jacobian_from_frames(frames), ep, er)
+        q = q + _box_step(Jw, e, q, dq0, lo, hi, damping)
+    else:
+        ep, er = _pose_error(T, fk(q))
+        pe, re = math.sqrt(ep @ ep), math.sqrt(er @ er)
+    ok = pe <= track_tol_mm and math.degrees(re) <= track_tol_deg
+    if not ok and keep_on_fail:
+        ep, er = _pose_error(T, fk(q0))
+        return IKStep(q0.copy(), math.sqrt(ep @ ep), math.degrees(math.sqrt(er @ er)), False)
+    return IKStep(q, pe, math.degrees(re), ok)

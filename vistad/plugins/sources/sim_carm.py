@@ -1,0 +1,184 @@
+"""The simulated C-arm frame source (``[source] use = "sim"``).
+
+Renders fluoroscopy of a phantom (vistad.sim.phantoms) through the TRUE C-arm
+(:func:`vistad.sim.carm.default_carm_for`: top-down, 0.2 mm/px), with the robot at arc length s
+from either a scripted trajectory (``trajectory = "forward-back"``) or the closed-loop bench
+physics (``trajectory = "bench"``: ``vistad.sim.world.get_world(ctx).advance_to(t)``, whose
+``phantom`` then replaces the ``phantom`` option).
+
+Pulses are scheduled every 1/fps s on the injected clock from the first frame. ``pace =
+"realtime"`` sleeps on ``ctx.clock`` until each pulse (``t_acquired = ctx.clock.now()``);
+``pace = "fast"`` does not wait and stamps each frame with its scheduled pulse time (for
+offline runs; with a virtual clock the two agree). When the consumer falls more than one pulse
+behind in real time, the missed slots are skipped (not fired, no dose).
+
+Every fired pulse counts toward the dose (``dose_mgy``, PHYSICS 3.3) and beam-on time
+(``xray_on_time_s`` = pulses / fps); a pulse lost to ``drop_rate`` (and, with ``burst``,
+Gilbert-Elliott bursts) is fired but not delivered. ``Frame.seq`` numbers the fired pulses
+from 0, so lost pulses leave gaps. Rendering runs on a single-thread executor owned by this
+source, never on the event loop. ``Frame.truth`` carries the renderer's truth dict (s_mm,
+position_mm, pixel, visible, bbox_px, distractors) plus ``frame`` and ``t``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, AsyncIterator
+
+import numpy as np
+import structlog
+
+from vistad.errors import InputError
+from vistad.hookspecs import hookimpl
+from vistad.protocols import PluginContext
+from vistad.sim.carm import CArmRenderer, RenderOptions, default_carm_for, default_fiducials_mm, dose_per_frame_ugy
+from vistad.sim.phantoms import PHANTOMS, Phantom, get_phantom
+from vistad.sim.trajectory import FrameDropper, Trajectory, make_trajectory
+from vistad.types import Frame
+
+log = structlog.get_logger(__name__)
+
+WORLD_KEY = "sim.world"
+
+
+class SimCArmSource:
+    """Simulated single-plane fluoroscopy of a phantom with the robot inside (image: uint8,
+    radiopaque dark, twin frame = phantom frame, times on the injected clock)."""
+
+    name = "sim"
+    kind = "source"
+
+    @dataclass(frozen=True)
+    class Options:
+        phantom: str = field(default="helix", metadata={"choices": tuple(sorted(PHANTOMS)), "help": "phantom to image (bench mode: the world's)"})
+        fps: float = field(default=15.0, metadata={"min": 0.5, "max": 60.0, "help": "pulse rate (frames per second)"})
+        image_size: tuple[int, ...] = field(default=(1024, 1024), metadata={"help": "[width, height] px"})
+        seed: int = field(default=0, metadata={"help": "scene, noise and drop seed"})
+        dose_ugy_per_frame: float | None = field(default=None, metadata={"min": 0.0, "help": "reference air kerma per pulse; default D15 (15/fps)^0.25"})
+        drop_rate: float = field(default=0.0, metadata={"min": 0.0, "max": 0.9, "help": "fraction of fired frames not delivered"})
+        burst: bool = field(default=False, metadata={"help": "add Gilbert-Elliott burst losses"})
+        distractor: bool = field(default=False, metadata={"help": "a guidewire and a robot-sized dark object present for some frames"})
+        fiducials: bool = field(default=False, metadata={"help": "show eight radiopaque fiducial spheres"})
+        trajectory: str = field(default="forward-back", metadata={"choices": ("forward-back", "bench"), "help": "scripted motion or the closed-loop bench"})
+        pace: str = field(default="realtime", metadata={"choices": ("realtime", "fast"), "help": "sleep until each pulse, or as fast as consumed"})
+        speed_mm_s: float = field(default=8.0, metadata={"min": 0.1, "help": "scripted trajectory speed"})
+        flicker: float = field(default=0.0, metadata={"min": 0.0, "max": 0.5, "help": "relative s.d. of the exposure per frame"})
+        max_frames: int = field(default=0, metadata={"min": 0, "help": "stop after this many pulses (0: at the trajectory's end)"})
+
+    def __init__(self, options: "SimCArmSource.Options", ctx: PluginContext) -> None:
+        self.options = opt = options
+        self.ctx = ctx
+        size = tuple(opt.image_size)
+        if len(size) != 2 or not all(isinstance(x, int) and x >= 16 for x in size):
+            raise InputError(f"[source.sim] image_size = {list(size)!r}, expected [width, height] of two integers >= 16")
+        if not (math.isfinite(opt.fps) and opt.fps > 0):
+            raise InputError(f"[source.sim] fps = {opt.fps!r}, expected a positive number")
+        proj = ctx.projection
+        if proj is not None and tuple(proj.image_size) != size:
+            raise InputError(
+                f"[source.sim] image_size = {list(size)} differs from the registration's image_size {list(proj.image_size)}; "
+                "expected the same image size"
+            )
+        self.image_size = (int(size[0]), int(size[1]))
+        self.dose_per_frame_ugy = float(opt.dose_ugy_per_frame) if opt.dose_ugy_per_frame is not None else dose_per_frame_ugy(opt.fps)
+        self.frames_fired = 0
+        self.frames_dropped = 0
+        self.xray_on_time_s = 0.0
+        self.dose_mgy = 0.0
+        self.renderer: CArmRenderer | None = None
+        self._dropper = FrameDropper(opt.drop_rate, opt.burst, seed=opt.seed)
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-carm")
+        self._closed = False
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _world(self) -> Any:
+        world = self.ctx.shared.get(WORLD_KEY)
+        if world is None:
+            from vistad.sim.world import get_world  # the bench physics; only needed in bench mode
+
+            world = get_world(self.ctx)
+        return world
+
+    def _make_renderer(self, phantom: Phantom) -> CArmRenderer:
+        opt = self.options
+        projection = default_carm_for(phantom, self.image_size)
+        fid = tuple(map(tuple, default_fiducials_mm(phantom))) if opt.fiducials else ()
+        return CArmRenderer(projection, phantom, RenderOptions(
+            seed=opt.seed,
+            dose_ugy_per_frame=self.dose_per_frame_ugy,
+            fiducials_mm=fid,
+            wire=opt.distractor,
+            blob_distractor=opt.distractor,
+            flicker=opt.flicker,
+        ))
+
+    def _fire(self) -> None:
+        self.frames_fired += 1
+        self.xray_on_time_s = self.frames_fired / self.options.fps
+        self.dose_mgy += self.dose_per_frame_ugy / 1000.0
+
+    # -- FrameSource -----------------------------------------------------------------------
+    async def frames(self) -> AsyncIterator[Frame]:
+        opt = self.options
+        clock = self.ctx.clock
+        loop = asyncio.get_running_loop()
+        world = None
+        trajectory: Trajectory | None = None
+        if opt.trajectory == "bench":
+            world = self._world()
+            phantom = world.phantom
+        else:
+            phantom = get_phantom(opt.phantom)
+            trajectory = make_trajectory(opt.trajectory, phantom.length_mm, seed=opt.seed, speed_mm_s=opt.speed_mm_s)
+        # building the static scene takes ~0.2 s: never on the loop
+        self.renderer = renderer = await loop.run_in_executor(self._executor, self._make_renderer, phantom)
+        period = 1.0 / opt.fps
+        t0 = clock.now()
+        slot = 0
+        seq = 0
+        log.info("sim_source_started", phantom=phantom.name, fps=opt.fps, trajectory=opt.trajectory, pace=opt.pace)
+        while not self._closed:
+            if opt.max_frames and seq >= opt.max_frames:
+                break
+            t_pulse = t0 + slot * period
+            if trajectory is not None and t_pulse - t0 > trajectory.duration_s:
+                break
+            if world is not None and getattr(world, "done", False):
+                break
+            if opt.pace == "realtime":
+                await clock.sleep_until(t_pulse)
+                t_acq = clock.now()
+                behind = int((t_acq - t_pulse) / period)
+                if behind >= 1:  # the consumer was slow: those pulses never fired
+                    log.debug("sim_source_behind", skipped=behind)
+                    slot += behind
+            else:
+                t_acq = t_pulse
+            slot += 1
+            if self._closed:
+                break
+            s_mm = float(world.advance_to(t_acq)) if world is not None else float(trajectory.s_at(t_acq - t0))
+            self._fire()
+            this_seq = seq
+            seq += 1
+            if self._dropper.dropped():
+                self.frames_dropped += 1
+                continue
+            rng = np.random.default_rng(np.random.SeedSequence([int(opt.seed), this_seq]))
+            image, truth = await loop.run_in_executor(self._executor, renderer.render, s_mm, t_acq - t0, rng)
+            truth["frame"] = this_seq
+            truth["t"] = round(t_acq, 6)
+            yield Frame(seq=this_seq, t_acquired=t_acq, image=image, source="sim", truth=truth)
+        log.info("sim_source_ended", fired=self.frames_fired, dropped=self.frames_dropped, dose_mgy=round(self.dose_mgy, 5))
+
+    async def close(self) -> None:
+        self._closed = True
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+
+@hookimpl
+def vistad_register_sources():
+    return [SimCArmSource]

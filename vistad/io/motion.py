@@ -1,0 +1,227 @@
+"""Cartesian motion for the magnet carrier: straight lines with slerped orientation, speed- and
+acceleration-limited, re-planned smoothly when the target moves.
+
+:class:`PoseInterpolator` turns a stream of target poses (whatever frame the caller works in,
+usually the flange or TCP in the robot base, mm) into one pose per control cycle. Position
+and orientation share one progress variable, so from rest the position moves on the straight
+segment to the target while the orientation turns about the fixed axis of ``R_target R^-1``
+(slerp), and both arrive together (VISTA step 9). The velocity profile is trapezoidal
+(accelerate at the limit, cruise, brake at the limit), computed each cycle from the remaining
+distance: the commanded velocity is the fastest one that can still stop at the target in
+whole cycles, and the change of the velocity vector per cycle is capped at ``a_max * dt``.
+A new target mid-motion therefore bends the path without any velocity jump; the old velocity
+decays while the new one builds up.
+
+Limits are on the norms: |v| <= v_max (mm/s), |a| <= a_max (mm/s^2), |omega| <= w_max (deg/s),
+|d omega/dt| <= alpha_max (deg/s^2), with omega the angular velocity in the parent frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from vistad.errors import InputError
+from vistad.io.transforms import Pose
+
+# Below these the interpolator counts as at rest on its target (floating-point noise only).
+_REST_MM = 1e-9
+_REST_DEG = 1e-9
+
+
+def _positive(name: str, value: float, allow_zero: bool = False) -> float:
+    v = float(value)
+    if not math.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
+        expected = ">= 0" if allow_zero else "> 0"
+        raise InputError(f"PoseInterpolator: {name} = {value!r}: expected a finite number {expected}")
+    return v
+
+
+class PoseInterpolator:
+    """Speed/acceleration-limited lerp + slerp toward a moving target pose.
+
+    ``reset(pose)`` puts it at rest at ``pose`` (call it with the measured pose before the first
+    ``step``); ``set_target(pose)`` aims it (ignored, returning False, when within
+    ``deadband_mm`` AND ``deadband_deg`` of the current target: the arm cannot realise moves
+    below its 0.1 mm repeatability); ``step(dt_s)`` advances one cycle and returns the pose to
+    command. ``hold()`` brakes to a stop at the acceleration limits along the current path and
+    then stays; ``hold(immediate=True)`` stops dead (a velocity jump: for emergencies).
+    """
+
+    def __init__(
+        self,
+        v_max_mm_s: float = 50.0,
+        a_max_mm_s2: float = 250.0,
+        w_max_deg_s: float = 30.0,
+        alpha_max_deg_s2: float = 150.0,
+        deadband_mm: float = 0.1,
+        deadband_deg: float = 0.1,
+    ) -> None:
+        self.v_max_mm_s = _positive("v_max_mm_s", v_max_mm_s)
+        self.a_max_mm_s2 = _positive("a_max_mm_s2", a_max_mm_s2)
+        self.w_max_deg_s = _positive("w_max_deg_s", w_max_deg_s)
+        self.alpha_max_deg_s2 = _positive("alpha_max_deg_s2", alpha_max_deg_s2)
+        self.deadband_mm = _positive("deadband_mm", deadband_mm, allow_zero=True)
+        self.deadband_deg = _positive("deadband_deg", deadband_deg, allow_zero=True)
+        self._p: np.ndarray | None = None
+        self._R = Rotation.identity()
+        self._tp = np.zeros(3)
+        self._tR = Rotation.identity()
+        self._v = np.zeros(3)  # mm/s
+        self._w = np.zeros(3)  # deg/s, parent frame
+        self._holding = False
+
+    # -- commands -----------------------------------------------------------------------------
+    def reset(self, pose: Pose) -> None:
+        """At rest at ``pose``, which is also the target."""
+        self._p = np.array(pose.position_mm, dtype=float)
+        self._R = pose.rotation
+        self._tp = self._p.copy()
+        self._tR = pose.rotation
+        self._v = np.zeros(3)
+        self._w = np.zeros(3)
+        self._holding = False
+
+    def set_target(self, pose: Pose) -> bool:
+        """Aim at ``pose``. Returns False (and changes nothing) inside the deadband of the current
+        target, unless holding: any target given while holding is taken and resumes motion."""
+        self._require_reset()
+        if not isinstance(pose, Pose):
+            raise TypeError(f"set_target needs a Pose, got {type(pose).__name__}")
+        if not self._holding:
+            d_mm = float(np.linalg.norm(pose.position_mm - self._tp))
+            d_deg = math.degrees((pose.rotation * self._tR.inv()).magnitude())
+            if d_mm < self.deadband_mm and d_deg < self.deadband_deg:
+                return False
+        self._tp = np.array(pose.position_mm, dtype=float)
+        self._tR = pose.rotation
+        self._holding = False
+        return True
+
+    def hold(self, immediate: bool = False) -> None:
+        """Stop: brake at ``a_max``/``alpha_max`` along the current path (default), or at once."""
+        self._require_reset()
+        if immediate:
+            self._v = np.zeros(3)
+            self._w = np.zeros(3)
+            self._settle_here()
+        else:
+            self._holding = True
+
+    def step(self, dt_s: float) -> Pose:
+        """Advance by ``dt_s`` seconds and return the pose to command now (a non-positive or
+        non-finite ``dt_s`` returns the current pose unchanged)."""
+        self._require_reset()
+        assert self._p is not None
+        dt = float(dt_s)
+        if not math.isfinite(dt) or dt <= 0.0:
+            return self.pose
+        dp = self._tp - self._p
+        dth = (self._tR * self._R.inv()).as_rotvec(degrees=True)
+        lp = math.sqrt(dp @ dp)
+        lr = math.sqrt(dth @ dth)
+        one_step = False
+        if self._holding or (lp == 0.0 and lr == 0.0):
+            v_des = np.zeros(3)
+            w_des = np.zeros(3)
+        else:
+            # The remaining path as a fraction s in [0, 1]; its rate and acceleration limits
+            # are the tighter of the linear and angular ones.
+            s_rate = math.inf
+            s_acc = math.inf
+            if lp > 0.0:
+                s_rate = min(s_rate, self.v_max_mm_s / lp)
+                s_acc = min(s_acc, self.a_max_mm_s2 / lp)
+            if lr > 0.0:
+                s_rate = min(s_rate, self.w_max_deg_s / lr)
+                s_acc = min(s_acc, self.alpha_max_deg_s2 / lr)
+            # Fastest rate from which braking by s_acc*dt per cycle still stops within s = 1:
+            # n cycles of braking from n*s_acc*dt cover s_acc*dt^2*n(n+1)/2.
+            u = s_acc * dt
+            s_brake = u * (math.sqrt(0.25 + 2.0 / (u * dt)) - 0.5)
+            s_dot = min(s_rate, s_brake)
+            if 1.0 / dt <= s_dot:
+                # The rest fits in this cycle (and is then <= a_max*dt^2, so the stop after it
+                # is within the limits too): land exactly.
+                s_dot = 1.0 / dt
+                one_step = True
+            v_des = dp * s_dot
+            w_des = dth * s_dot
+        dv = v_des - self._v
+        dw = w_des - self._w
+        c = 1.0
+        n = math.sqrt(dv @ dv)
+        if n > self.a_max_mm_s2 * dt:
+            c = self.a_max_mm_s2 * dt / n
+        n = math.sqrt(dw @ dw)
+        if n > self.alpha_max_deg_s2 * dt:
+            c = min(c, self.alpha_max_deg_s2 * dt / n)
+        self._v = self._v + c * dv
+        self._w = self._w + c * dw
+        if one_step and c == 1.0:
+            self._p = self._tp.copy()
+            self._R = self._tR
+        else:
+            self._p = self._p + self._v * dt
+            self._R = Rotation.from_rotvec(self._w * dt, degrees=True) * self._R
+        if self._holding and not self._v.any() and not self._w.any():
+            self._settle_here()
+        return self.pose
+
+    # -- state --------------------------------------------------------------------------------
+    @property
+    def pose(self) -> Pose:
+        """The pose of the last step (the one to command)."""
+        self._require_reset()
+        return Pose(self._p, self._R)
+
+    @property
+    def target(self) -> Pose:
+        self._require_reset()
+        return Pose(self._tp, self._tR)
+
+    @property
+    def velocity_mm_s(self) -> np.ndarray:
+        return self._v.copy()
+
+    @property
+    def angular_velocity_deg_s(self) -> np.ndarray:
+        """Angular velocity (deg/s) about the parent frame's axes."""
+        return self._w.copy()
+
+    @property
+    def holding(self) -> bool:
+        return self._holding
+
+    @property
+    def remaining_mm(self) -> float:
+        self._require_reset()
+        return float(np.linalg.norm(self._tp - self._p))
+
+    @property
+    def remaining_deg(self) -> float:
+        self._require_reset()
+        return math.degrees((self._tR * self._R.inv()).magnitude())
+
+    @property
+    def at_target(self) -> bool:
+        """On the target and at rest."""
+        return (
+            self.remaining_mm <= _REST_MM
+            and self.remaining_deg <= _REST_DEG
+            and not self._v.any()
+            and not self._w.any()
+        )
+
+    # -- internals ----------------------------------------------------------------------------
+    def _settle_here(self) -> None:
+        assert self._p is not None
+        self._tp = self._p.copy()
+        self._tR = self._R
+        self._holding = False
+
+    def _require_reset(self) -> None:
+        if self._p is None:
+            raise RuntimeError("PoseInterpolator: call reset(pose) with the current pose first")

@@ -151,8 +151,13 @@ def worst_mismatch_deg(centerline_mm: np.ndarray, spacing_mm: float, *, _cache: 
     # the state at s is the nearest milestone along s (midpoint rule, as Twin.milestone_of_s)
     mids = 0.5 * (ms[1:] + ms[:-1])
     state = np.searchsorted(mids, s, side="left")
-    cosang = np.clip(np.einsum("ij,ij->i", tang, held[state]), -1.0, 1.0)
-    return float(np.degrees(np.arccos(cosang.min())))
+    cos_min = float(np.clip(np.einsum("ij,ij->i", tang, held[state]), -1.0, 1.0).min())
+    # the worst case sits at the interval ends (the midpoints), which fall between samples:
+    # evaluate the interpolated true tangent there against both neighbouring held axes
+    tm = np.stack([np.interp(mids, s, tang[:, k]) for k in range(3)], axis=1)
+    tm /= np.linalg.norm(tm, axis=1, keepdims=True)
+    cos_min = min(cos_min, float(np.einsum("ij,ij->i", tm, held[:-1]).min()), float(np.einsum("ij,ij->i", tm, held[1:]).min()))
+    return float(np.degrees(np.arccos(np.clip(cos_min, -1.0, 1.0))))
 
 
 def choose_spacing(

@@ -1,0 +1,573 @@
+"""The FRI client: an asyncio UDP endpoint that answers the robot controller every cycle.
+
+It follows the KUKA SDK's ``ClientApplication::step()`` (FRI.md section 5) for each monitoring
+datagram, synchronously inside ``datagram_received`` (no await on that path, so the reply
+leaves within the same loop iteration):
+
+1. accept the datagram only from the configured controller address (others: ignored, counted);
+2. decode it (length+CRC frame for 2.7; a damaged datagram is dropped and counted, never raised);
+3. check ``messageIdentifier`` (0x245142) and that every JointValues has exactly 7 values;
+4. call :meth:`FRIApplication.on_state_change` when ``connectionInfo.sessionState`` changed
+   (the initial "old" state is IDLE);
+5. fill the command for the state:
+
+   ============================  ==========================================================
+   state                         command content
+   ============================  ==========================================================
+   IDLE                          no reply at all
+   MONITORING_WAIT / _READY      1.x: jointPosition = monitorData.commandedJointPosition;
+                                 2.x: header only
+   COMMANDING_WAIT               jointPosition = ipoData.jointPosition (mirror the IPO);
+                                 CARTESIAN_POSE mode (2.x): cartesianPose = ipoData.cartesianPose
+                                 + redundancy (strategy measured, value IPO)
+   COMMANDING_ACTIVE             the application's command (:meth:`FRIApplication.command`);
+                                 None = hold: repeat the last command sent in this commanding
+                                 session (the IPO mirror until the application commanded)
+   ============================  ==========================================================
+
+   In TORQUE or WRENCH client command mode a zero torque / zero wrench is added to the joint
+   mirror, because the controller's consistency checks want them in every commanding step;
+6. apply the receive-multiplier gate, set ``sequenceCounter`` (our own, from 0, per sent
+   command) and ``reflectedSequenceCounter`` (the robot's), encode and send to the source.
+
+Why "hold" repeats the last command rather than mirroring the IPO after the application has
+commanded: on a real controller ``ipoData.jointPosition`` is the programmed (position-hold)
+motion, so mirroring it after an overlay moved the arm would command a jump back. Until the
+application sends anything, the last command IS the IPO mirror, as in the SDK.
+
+Health (reported through ``on_fault(reason, detail)``, the caller turns it into a HOLD):
+``fri_left_commanding`` when the session leaves COMMANDING_ACTIVE, ``fri_quality_low`` when
+the quality drops below GOOD while commanding, ``fri_timeout`` when no datagram arrived for
+``timeout_s`` during a session (a small watchdog task on the injected clock),
+``fri_command_invalid`` when the application's command is unusable (wrong shape, NaN, wrong
+mode; the last good command is sent instead).
+
+Joint positions are rad; Cartesian poses (2.x) are (tx, ty, tz mm, qw, qx, qy, qz) of the
+robot's configured TCP in its base frame. All times come from the injected clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+import structlog
+
+from vistad.clock import Clock
+from vistad.io.fri.codec import DecodeError, EncodeError, FriVersion, decode_monitoring, encode_command, get_version
+from vistad.io.fri.messages import (
+    COMMAND_MESSAGE_ID,
+    MONITOR_MESSAGE_ID,
+    NUM_JOINTS,
+    ClientCommandMode,
+    CommandData,
+    CommandMessage,
+    ConnectionQuality,
+    DriveState,
+    Header,
+    MonitoringMessage,
+    QuaternionTransformation,
+    RedundancyInformation,
+    RedundancyStrategy,
+    SessionState,
+)
+
+log = structlog.get_logger(__name__)
+
+DEFAULT_PORT = 30200
+_U32 = 0xFFFFFFFF
+_ZERO7 = (0.0,) * NUM_JOINTS
+_ZERO6 = (0.0,) * 6
+COMMANDING = (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    """Where the client listens and whom it answers.
+
+    ``controller_port`` None accepts any source port from ``controller_host`` (replies always go
+    to the datagram's source, as the SDK does). ``timeout_s``: no datagram for this long during
+    a session is a fault. ``close_grace_s``: how long :meth:`FRIClient.close` keeps holding while
+    the robot is still commanding. ``latency_samples``: size of the reply-latency ring buffer.
+    """
+
+    version: str = "2.7"
+    local_host: str = "0.0.0.0"
+    local_port: int = DEFAULT_PORT
+    controller_host: str = "172.31.1.147"
+    controller_port: int | None = DEFAULT_PORT
+    timeout_s: float = 0.1
+    close_grace_s: float = 2.0
+    latency_samples: int = 20000
+
+
+@dataclass(frozen=True, slots=True)
+class CartesianCommand:
+    """A 2.x CARTESIAN_POSE command: ``pose`` = (tx, ty, tz mm, qw, qx, qy, qz) of the TCP in the
+    robot base; ``redundancy_rad`` = the E1 (A3) value, None = keep the IPO value."""
+
+    pose: tuple[float, ...]
+    redundancy_rad: float | None = None
+
+
+class LBRState:
+    """Read-only view of one monitoring message with the SDK's getters (units: rad, s, mm)."""
+
+    __slots__ = ("msg", "t_received")
+
+    def __init__(self, msg: MonitoringMessage, t_received: float) -> None:
+        self.msg = msg
+        self.t_received = t_received
+
+    @property
+    def session_state(self) -> SessionState:
+        return self.msg.session_state
+
+    @property
+    def quality(self) -> ConnectionQuality:
+        ci = self.msg.connection_info
+        return ConnectionQuality.POOR if ci is None else ci.quality
+
+    @property
+    def send_period_ms(self) -> int | None:
+        ci = self.msg.connection_info
+        return None if ci is None else ci.send_period_ms
+
+    @property
+    def sample_time_s(self) -> float | None:
+        p = self.send_period_ms
+        return None if p is None else p * 0.001
+
+    @property
+    def receive_multiplier(self) -> int:
+        ci = self.msg.connection_info
+        return 0 if ci is None or ci.receive_multiplier is None else ci.receive_multiplier
+
+    @property
+    def measured_joint_position(self) -> tuple[float, ...] | None:
+        md = self.msg.monitor_data
+        return None if md is None else md.measured_joint_position
+
+    @property
+    def commanded_joint_position(self) -> tuple[float, ...] | None:
+        md = self.msg.monitor_data
+        return None if md is None else md.commanded_joint_position
+
+    @property
+    def ipo_joint_position(self) -> tuple[float, ...] | None:
+        ipo = self.msg.ipo_data
+        return None if ipo is None else ipo.joint_position
+
+    @property
+    def client_command_mode(self) -> ClientCommandMode | None:
+        ipo = self.msg.ipo_data
+        return None if ipo is None else ipo.client_command_mode
+
+    @property
+    def ipo_cartesian_pose(self) -> tuple[float, ...] | None:
+        ipo = self.msg.ipo_data
+        return None if ipo is None or ipo.cartesian_pose is None else ipo.cartesian_pose.element
+
+    @property
+    def measured_cartesian_pose(self) -> tuple[float, ...] | None:
+        md = self.msg.monitor_data
+        return None if md is None or md.measured_cartesian_pose is None else md.measured_cartesian_pose.element
+
+    @property
+    def safety_state(self):
+        ri = self.msg.robot_info
+        return None if ri is None else ri.safety_state
+
+    @property
+    def drive_state(self) -> DriveState | None:
+        """Accumulated: OFF if all OFF, ACTIVE if all ACTIVE, else TRANSITIONING (friLBRState.h)."""
+        ri = self.msg.robot_info
+        if ri is None or not ri.drive_state:
+            return None
+        if all(d == DriveState.OFF for d in ri.drive_state):
+            return DriveState.OFF
+        if all(d == DriveState.ACTIVE for d in ri.drive_state):
+            return DriveState.ACTIVE
+        return DriveState.TRANSITIONING
+
+
+class FRIApplication:
+    """What the client asks each cycle; subclass and override (all called on the loop, fast).
+
+    ``command`` is called only in COMMANDING_ACTIVE and returns 7 joint positions (rad), a
+    :class:`CartesianCommand` (2.x CARTESIAN_POSE mode), or None to hold.
+    ``on_cycle`` runs after every accepted datagram (reply sent or not), for telemetry.
+    """
+
+    def on_state_change(self, old: SessionState, new: SessionState, state: LBRState) -> None:
+        return None
+
+    def command(self, state: LBRState) -> Any:
+        return None
+
+    def on_cycle(self, state: LBRState, reply: CommandMessage | None) -> None:
+        return None
+
+
+@dataclass
+class ClientStats:
+    datagrams: int = 0          # accepted from the controller address
+    ignored: int = 0            # from any other address
+    dropped: int = 0            # undecodable (truncated, corrupted, bad CRC) or bad id/shape
+    bad_id: int = 0             # of dropped: wrong messageIdentifier
+    replies: int = 0
+    gated: int = 0              # not answered because of the receive multiplier
+    missed: int = 0             # gaps in the robot's sequence counter
+    late: int = 0               # replies whose compute time exceeded half a send period
+    held: int = 0               # COMMANDING_ACTIVE cycles answered with a hold
+    invalid_commands: int = 0
+    encode_errors: int = 0
+    timeouts: int = 0
+    state_changes: int = 0
+
+
+class FRIClient:
+    """UDP FRI client (see module docstring). ``start()`` binds; ``close()`` ends politely."""
+
+    def __init__(
+        self,
+        config: ClientConfig,
+        clock: Clock,
+        app: FRIApplication | None = None,
+        on_fault: Callable[[str, dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.version: FriVersion = get_version(config.version)
+        self.clock = clock
+        self.app = app or FRIApplication()
+        self.on_fault = on_fault or (lambda reason, detail: None)
+        self.stats = ClientStats()
+        self.latencies_s: deque[float] = deque(maxlen=config.latency_samples)
+        self.session_state = SessionState.IDLE
+        self.quality = ConnectionQuality.POOR
+        self.last_state: LBRState | None = None
+        self.last_command_joints: tuple[float, ...] | None = None   # last jointPosition sent
+        self._hold_joints: tuple[float, ...] | None = None          # what "hold" repeats now
+        self._hold_cartesian: CartesianCommand | None = None
+        self._seq = 0
+        self._send_counter = 0
+        self._last_robot_seq: int | None = None
+        self._t_last_rx: float | None = None
+        self._timed_out = False
+        self._quality_fault = False
+        self._closing = False
+        self._transport: asyncio.DatagramTransport | None = None
+        self._watchdog: asyncio.Task | None = None
+        self._controller_ip: str | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        if self._transport is None:
+            return None
+        return self._transport.get_extra_info("sockname")[:2]
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._controller_ip = await _resolve(self.config.controller_host)
+        self._transport, _ = await loop.create_datagram_endpoint(
+            lambda: _Protocol(self), local_addr=(self.config.local_host, self.config.local_port))
+        self._watchdog = loop.create_task(self._watch(), name="fri-watchdog")
+        log.info("fri_client_listening", version=self.version.name, local=self.local_address,
+                 controller=(self.config.controller_host, self.config.controller_port))
+
+    async def close(self) -> None:
+        """Stop commanding politely: while the robot is still commanding, keep answering with a
+        hold (no motion) until it leaves commanding or ``close_grace_s`` passes; then close."""
+        self._closing = True
+        deadline = self.clock.now() + self.config.close_grace_s
+        while (self._transport is not None and self.session_state in COMMANDING
+               and not self._timed_out and self.clock.now() < deadline):
+            await self.clock.sleep(0.001)
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+            try:
+                await self._watchdog
+            except asyncio.CancelledError:
+                pass
+            self._watchdog = None
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        log.info("fri_client_closed", state=self.session_state.name, replies=self.stats.replies)
+
+    @property
+    def closing(self) -> bool:
+        return self._closing
+
+    # -- the cycle ---------------------------------------------------------------------------
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        t_rx = self.clock.now()
+        cfg = self.config
+        if addr[0] != self._controller_ip or (cfg.controller_port is not None and addr[1] != cfg.controller_port):
+            self.stats.ignored += 1
+            return
+        self.stats.datagrams += 1
+        try:
+            msg = decode_monitoring(data, self.version)
+        except DecodeError as e:
+            self.stats.dropped += 1
+            log.debug("fri_datagram_dropped", reason=str(e), size=len(data))
+            return
+        if msg.header.message_identifier != MONITOR_MESSAGE_ID or not _joint_counts_ok(msg):
+            self.stats.dropped += 1
+            if msg.header.message_identifier != MONITOR_MESSAGE_ID:
+                self.stats.bad_id += 1
+            return
+        self._t_last_rx = t_rx
+        if self._timed_out:
+            self._timed_out = False
+            log.info("fri_link_back")
+        seq = msg.header.sequence_counter
+        if self._last_robot_seq is not None:
+            gap = (seq - self._last_robot_seq - 1) & _U32
+            if 0 < gap < 10000:
+                self.stats.missed += gap
+        self._last_robot_seq = seq
+
+        state = LBRState(msg, t_rx)
+        self.last_state = state
+        new = msg.session_state
+        old = self.session_state
+        self.quality = state.quality
+        if new != old:
+            self.session_state = new
+            self.stats.state_changes += 1
+            self._on_state_change(old, new, state)
+        self._check_quality(new, state)
+
+        reply: CommandMessage | None = None
+        if new != SessionState.IDLE:
+            cd = self._command_data(new, state)
+            self._send_counter += 1
+            if self._send_counter >= state.receive_multiplier:
+                self._send_counter = 0
+                reply = CommandMessage(Header(COMMAND_MESSAGE_ID, self._seq, seq), cd)
+                try:
+                    out = encode_command(reply, self.version)
+                except EncodeError as e:
+                    self.stats.encode_errors += 1
+                    log.error("fri_encode_failed", reason=str(e))
+                    reply = None
+                else:
+                    if self._transport is not None:
+                        self._transport.sendto(out, addr)
+                    self._seq = (self._seq + 1) & _U32
+                    self.stats.replies += 1
+                    if cd is not None and cd.joint_position is not None:
+                        self.last_command_joints = cd.joint_position
+                    lat = self.clock.now() - t_rx
+                    self.latencies_s.append(lat)
+                    period = state.sample_time_s
+                    if period is not None and lat > 0.5 * period:
+                        self.stats.late += 1
+            else:
+                self.stats.gated += 1
+        try:
+            self.app.on_cycle(state, reply)
+        except Exception:  # telemetry must never break the link
+            log.exception("fri_on_cycle_failed")
+
+    def _on_state_change(self, old: SessionState, new: SessionState, state: LBRState) -> None:
+        log.info("fri_state", old=old.name, new=new.name, quality=state.quality.name)
+        if new in COMMANDING and old not in COMMANDING:
+            # a new commanding session: hold means "mirror the IPO" until the app commands
+            self._hold_joints = None
+            self._hold_cartesian = None
+        if old == SessionState.COMMANDING_ACTIVE:
+            self._fault("fri_left_commanding", {"new_state": new.name, "quality": state.quality.name})
+        try:
+            self.app.on_state_change(old, new, state)
+        except Exception:
+            log.exception("fri_on_state_change_failed")
+
+    def _check_quality(self, new: SessionState, state: LBRState) -> None:
+        low = state.quality < ConnectionQuality.GOOD
+        if new == SessionState.COMMANDING_ACTIVE and low:
+            if not self._quality_fault:
+                self._quality_fault = True
+                self._fault("fri_quality_low", {"quality": state.quality.name})
+        elif not low:
+            self._quality_fault = False
+
+    def _fault(self, reason: str, detail: dict[str, Any]) -> None:
+        log.warning("fri_fault", reason=reason, **detail)
+        try:
+            self.on_fault(reason, detail)
+        except Exception:
+            log.exception("fri_on_fault_failed")
+
+    def _command_data(self, st: SessionState, state: LBRState) -> CommandData | None:
+        msg = state.msg
+        if st in (SessionState.MONITORING_WAIT, SessionState.MONITORING_READY):
+            if self.version.schema == 1:
+                cmd = state.commanded_joint_position
+                return None if cmd is None else CommandData(joint_position=cmd)
+            return None
+        mode = state.client_command_mode
+        if mode == ClientCommandMode.CARTESIAN_POSE and self.version.schema == 2:
+            return self._cartesian_data(st, state)
+        ipo = state.ipo_joint_position
+        if st == SessionState.COMMANDING_WAIT or self._closing:
+            joints = self._hold_joints if (self._closing and self._hold_joints is not None) else ipo
+        else:
+            joints = self._active_joints(state, ipo)
+        if joints is None:
+            return None   # no IPO in a commanding state: the SDK would throw; send header only
+        self._hold_joints = joints if st == SessionState.COMMANDING_ACTIVE else self._hold_joints
+        return _with_mode_extras(CommandData(joint_position=joints), mode)
+
+    def _active_joints(self, state: LBRState, ipo: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        fallback = self._hold_joints if self._hold_joints is not None else ipo
+        try:
+            cmd = self.app.command(state)
+        except Exception:
+            log.exception("fri_app_command_failed")
+            cmd = None
+            self._invalid("application raised")
+        if cmd is None:
+            self.stats.held += 1
+            return fallback
+        if isinstance(cmd, CartesianCommand):
+            self._invalid("Cartesian command while the robot is in joint mode")
+            return fallback
+        try:
+            joints = tuple(float(x) for x in cmd)
+        except (TypeError, ValueError):
+            self._invalid("joint command is not a sequence of numbers")
+            return fallback
+        if len(joints) != NUM_JOINTS or not all(math.isfinite(x) for x in joints):
+            self._invalid(f"joint command must be {NUM_JOINTS} finite values")
+            return fallback
+        return joints
+
+    def _cartesian_data(self, st: SessionState, state: LBRState) -> CommandData | None:
+        ipo = state.msg.ipo_data
+        if ipo is None or ipo.cartesian_pose is None:
+            return None
+        md = state.msg.monitor_data
+        strategy = (md.measured_redundancy_information.strategy
+                    if md is not None and md.measured_redundancy_information is not None else RedundancyStrategy.E1)
+        ipo_red = ipo.redundancy_information.value if ipo.redundancy_information is not None else 0.0
+        mirror = CartesianCommand(tuple(ipo.cartesian_pose.element), ipo_red)
+        cmd: CartesianCommand | None
+        if st == SessionState.COMMANDING_WAIT:
+            cmd = mirror
+        elif self._closing:
+            cmd = self._hold_cartesian or mirror
+        else:
+            fallback = self._hold_cartesian or mirror
+            try:
+                got = self.app.command(state)
+            except Exception:
+                log.exception("fri_app_command_failed")
+                got = fallback
+                self._invalid("application raised")
+            if got is None:
+                self.stats.held += 1
+                cmd = fallback
+            elif not isinstance(got, CartesianCommand) or len(got.pose) != 7 or not all(
+                    math.isfinite(float(x)) for x in got.pose) or (
+                    got.redundancy_rad is not None and not math.isfinite(got.redundancy_rad)):
+                self._invalid("Cartesian command must be 7 finite values (robot is in CARTESIAN_POSE mode)")
+                cmd = fallback
+            else:
+                cmd = got
+            self._hold_cartesian = cmd
+        red = cmd.redundancy_rad if cmd.redundancy_rad is not None else ipo_red
+        return CommandData(
+            cartesian_pose=QuaternionTransformation("", tuple(float(x) for x in cmd.pose)),
+            redundancy_information=RedundancyInformation(strategy, float(red)),
+        )
+
+    def _invalid(self, why: str) -> None:
+        self.stats.invalid_commands += 1
+        self._fault("fri_command_invalid", {"why": why})
+
+    # -- watchdog ----------------------------------------------------------------------------
+    async def _watch(self) -> None:
+        tick = max(0.001, self.config.timeout_s / 4.0)
+        while True:
+            await self.clock.sleep(tick)
+            t = self._t_last_rx
+            if t is None or self._timed_out or self.session_state == SessionState.IDLE:
+                continue
+            silence = self.clock.now() - t
+            if silence > self.config.timeout_s:
+                self._timed_out = True
+                self.stats.timeouts += 1
+                self._fault("fri_timeout", {"silence_s": round(silence, 4), "state": self.session_state.name})
+
+    # -- numbers -----------------------------------------------------------------------------
+    def latency_summary_ms(self) -> dict[str, float]:
+        """Receive -> send latency of the replies (ms): p50, p99, max over the ring buffer."""
+        if not self.latencies_s:
+            return {"p50": 0.0, "p99": 0.0, "max": 0.0, "n": 0}
+        a = np.fromiter(self.latencies_s, dtype=float) * 1000.0
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                "max": float(a.max()), "n": int(a.size)}
+
+    def stats_dict(self) -> dict[str, Any]:
+        s = self.stats
+        return {
+            "datagrams": s.datagrams, "replies": s.replies, "ignored": s.ignored, "dropped": s.dropped,
+            "bad_id": s.bad_id, "gated": s.gated, "missed": s.missed, "late": s.late, "held": s.held,
+            "invalid_commands": s.invalid_commands, "encode_errors": s.encode_errors,
+            "timeouts": s.timeouts, "state_changes": s.state_changes,
+            "session_state": self.session_state.name, "quality": self.quality.name,
+            "reply_latency_ms": self.latency_summary_ms(),
+        }
+
+
+def _with_mode_extras(cd: CommandData, mode: ClientCommandMode | None) -> CommandData:
+    if mode == ClientCommandMode.TORQUE:
+        return CommandData(joint_position=cd.joint_position, joint_torque=_ZERO7)
+    if mode == ClientCommandMode.WRENCH:
+        return CommandData(joint_position=cd.joint_position, cartesian_wrench_feed_forward=_ZERO6)
+    return cd
+
+
+def _joint_counts_ok(msg: MonitoringMessage) -> bool:
+    md = msg.monitor_data
+    if md is not None:
+        for jv in (md.measured_joint_position, md.measured_torque, md.commanded_joint_position,
+                   md.commanded_torque, md.external_torque):
+            if jv is not None and len(jv) != NUM_JOINTS:
+                return False
+    ipo = msg.ipo_data
+    if ipo is not None and ipo.joint_position is not None and len(ipo.joint_position) != NUM_JOINTS:
+        return False
+    return True
+
+
+async def _resolve(host: str) -> str:
+    """The IPv4 address datagrams from ``host`` will carry (a name is resolved once)."""
+    import socket
+
+    try:
+        socket.inet_aton(host)
+        return host
+    except OSError:
+        pass
+    infos = await asyncio.get_running_loop().getaddrinfo(host, None, family=socket.AF_INET, type=socket.SOCK_DGRAM)
+    return infos[0][4][0]
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, client: FRIClient) -> None:
+        self.client = client
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.client.datagram_received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable on loopback
+        log.debug("fri_socket_error", error=repr(exc))

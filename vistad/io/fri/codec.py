@@ -1,0 +1,872 @@
+"""Hand-written proto2 wire codec for the FRI messages of SDK 1.15 and 2.7 (FRI.md sections 1-3).
+
+Why by hand and not the protobuf package: wire compatibility with KUKA's nanopb-generated SDK
+hinges on details a generic library hides:
+
+* ``JointValues.value`` and ``RobotInfo.driveState`` go out **unpacked** (one tag per element,
+  the SDK's ``encode_repeatedDouble``/``encode_repeatedInt`` callbacks); every JointValues
+  carries exactly 7 values because the SDK's decoder keeps a running index modulo 7;
+* ``CartesianVector.element``, ``Transformation.matrix`` and ``QuaternionTransformation.element``
+  go out **packed** (nanopb 0.2.8 packs static arrays);
+* fields are written in ascending field number; required fields are always written (nanopb
+  rejects a message without them);
+* decoders accept the packed and the unpacked form of every repeated scalar, skip unknown
+  fields, and enforce the SDK's static bounds and 1500-byte buffers.
+
+Versions: ``"1.15"`` is the bare 1.x schema (``commandedJointPosition``, ``Transformation``,
+``MessageEndOf`` exist); ``"2.7"`` is the 2.x schema (``cartesianPose``, redundancy,
+``externalForce``, ``QuaternionTransformation``; no ``endOfMessageData``) framed with
+length + CRC32 (:mod:`vistad.io.fri.framing`). A field that the chosen schema lacks is an
+:class:`EncodeError` when encoding and an unknown (skipped) field when decoding.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from typing import Iterator
+
+from vistad.io.fri.framing import FramingError, frame, unframe
+from vistad.io.fri.messages import (
+    MAX_DATAGRAM_BYTES,
+    NUM_JOINTS,
+    ClientCommandMode,
+    CommandData,
+    CommandMessage,
+    ConnectionInfo,
+    ConnectionQuality,
+    ControlMode,
+    DriveState,
+    EndOfMessage,
+    Header,
+    IODirection,
+    IOType,
+    IOValue,
+    IpoData,
+    MonitorData,
+    MonitoringMessage,
+    OperationMode,
+    OverlayType,
+    QuaternionTransformation,
+    RedundancyInformation,
+    RedundancyStrategy,
+    RobotInfo,
+    SafetyState,
+    SessionState,
+    TimeStamp,
+    Transformation,
+)
+
+# nanopb static bounds from FRIMessages.pb.h (FRI.md section 3)
+MAX_STRING_BYTES = 63          # char[64] incl. NUL
+MAX_CARTESIAN_ELEMENTS = 6
+MAX_MATRIX_ELEMENTS = 12
+MAX_QUATERNION_ELEMENTS = 7
+MAX_IO_VALUES = 10
+MAX_TRANSFORMATIONS = 5
+
+_VARINT, _I64, _LEN, _I32 = 0, 1, 2, 5
+_DOUBLE = struct.Struct("<d")
+_UNPACKED7 = struct.Struct("<" + "Bd" * NUM_JOINTS)   # tag 0x09 + 8 bytes, seven times
+_KEY_JOINT_VALUE = 0x09                                 # field 1, wire type 1
+
+
+class CodecError(ValueError):
+    """Base of the codec's errors."""
+
+
+class EncodeError(CodecError):
+    """A message that cannot be encoded for the chosen version (missing required field, a field
+    the schema lacks, a bound exceeded, more than 1500 bytes)."""
+
+
+class DecodeError(CodecError):
+    """A datagram that is not a valid FRI message of the chosen version (truncated, corrupted,
+    a required field missing, a bound exceeded, bad framing)."""
+
+
+@dataclass(frozen=True, slots=True)
+class FriVersion:
+    """One supported FRI client SDK version: schema generation (1 or 2) and framing."""
+
+    name: str
+    schema: int
+    framed: bool
+
+    @property
+    def has_end_of_message(self) -> bool:
+        return self.schema == 1
+
+
+VERSIONS: dict[str, FriVersion] = {
+    "1.15": FriVersion("1.15", 1, False),
+    "2.7": FriVersion("2.7", 2, True),
+}
+
+
+def get_version(name: str | FriVersion) -> FriVersion:
+    """The :class:`FriVersion` for ``"1.15"`` or ``"2.7"``; ValueError names the choices."""
+    if isinstance(name, FriVersion):
+        return name
+    try:
+        return VERSIONS[str(name)]
+    except KeyError:
+        raise ValueError(f"unsupported FRI version {name!r}: expected one of {sorted(VERSIONS)}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# encoding
+
+
+def _put_varint(out: bytearray, n: int) -> None:
+    if n < 0:  # int32/enum negatives are sign-extended to 10 bytes, as nanopb does
+        n += 1 << 64
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+
+
+def _put_key(out: bytearray, field_no: int, wire_type: int) -> None:
+    _put_varint(out, (field_no << 3) | wire_type)
+
+
+def _put_uint(out: bytearray, field_no: int, value: int, what: str) -> None:
+    v = int(value)
+    if v < 0 or v > 0xFFFFFFFF:
+        raise EncodeError(f"{what} = {value} is not a uint32")
+    _put_key(out, field_no, _VARINT)
+    _put_varint(out, v)
+
+
+def _put_int32(out: bytearray, field_no: int, value: int, what: str) -> None:
+    v = int(value)
+    if v < -(1 << 31) or v >= (1 << 31):
+        raise EncodeError(f"{what} = {value} is not an int32")
+    _put_key(out, field_no, _VARINT)
+    _put_varint(out, v)
+
+
+def _put_double(out: bytearray, field_no: int, value: float) -> None:
+    _put_key(out, field_no, _I64)
+    out += _DOUBLE.pack(float(value))
+
+
+def _put_bytes(out: bytearray, field_no: int, payload: bytes | bytearray) -> None:
+    _put_key(out, field_no, _LEN)
+    _put_varint(out, len(payload))
+    out += payload
+
+
+def _put_string(out: bytearray, field_no: int, text: str, what: str) -> None:
+    if text is None:
+        raise EncodeError(f"{what} is required")
+    raw = str(text).encode("utf-8")
+    if len(raw) > MAX_STRING_BYTES:
+        raise EncodeError(f"{what} is {len(raw)} bytes long (at most {MAX_STRING_BYTES})")
+    _put_bytes(out, field_no, raw)
+
+
+def _packed_doubles(out: bytearray, field_no: int, values, bound: int, what: str) -> None:
+    vals = tuple(float(v) for v in values)
+    if len(vals) > bound:
+        raise EncodeError(f"{what} has {len(vals)} elements (at most {bound})")
+    if vals:
+        _put_bytes(out, field_no, struct.pack(f"<{len(vals)}d", *vals))
+
+
+def _joint_values(values, what: str) -> bytes:
+    vals = tuple(values)
+    if len(vals) != NUM_JOINTS:
+        raise EncodeError(f"{what} has {len(vals)} values (exactly {NUM_JOINTS})")
+    args = []
+    for v in vals:
+        args.append(_KEY_JOINT_VALUE)
+        args.append(float(v))
+    return _UNPACKED7.pack(*args)
+
+
+def _enc_timestamp(ts: TimeStamp) -> bytes:
+    out = bytearray()
+    _put_uint(out, 1, ts.sec, "TimeStamp.sec")
+    _put_uint(out, 2, ts.nanosec, "TimeStamp.nanosec")
+    return bytes(out)
+
+
+def _enc_cartesian_vector(elements, what: str) -> bytes:
+    out = bytearray()
+    _packed_doubles(out, 1, elements, MAX_CARTESIAN_ELEMENTS, what)
+    return bytes(out)
+
+
+def _enc_transformation(t, v: FriVersion, what: str) -> bytes:
+    out = bytearray()
+    if v.schema == 1:
+        if not isinstance(t, Transformation):
+            raise EncodeError(f"{what}: version {v.name} carries Transformation, got {type(t).__name__}")
+        _put_string(out, 1, t.name, f"{what}.name")
+        _packed_doubles(out, 2, t.matrix, MAX_MATRIX_ELEMENTS, f"{what}.matrix")
+    else:
+        if not isinstance(t, QuaternionTransformation):
+            raise EncodeError(
+                f"{what}: version {v.name} carries QuaternionTransformation, got {type(t).__name__}")
+        _put_string(out, 1, t.name, f"{what}.name")
+        _packed_doubles(out, 2, t.element, MAX_QUATERNION_ELEMENTS, f"{what}.element")
+    if t.timestamp is not None:
+        _put_bytes(out, 3, _enc_timestamp(t.timestamp))
+    return bytes(out)
+
+
+def _enc_io(io: IOValue, what: str) -> bytes:
+    out = bytearray()
+    _put_string(out, 1, io.name, f"{what}.name")
+    if io.type is None or io.direction is None:
+        raise EncodeError(f"{what}: type and direction are required")
+    _put_int32(out, 2, int(io.type), f"{what}.type")
+    _put_int32(out, 3, int(io.direction), f"{what}.direction")
+    if io.digital_value is not None:
+        d = int(io.digital_value)
+        if d < 0 or d >= (1 << 64):
+            raise EncodeError(f"{what}.digitalValue = {d} is not a uint64")
+        _put_key(out, 4, _VARINT)
+        _put_varint(out, d)
+    if io.analog_value is not None:
+        _put_double(out, 5, io.analog_value)
+    return bytes(out)
+
+
+def _enc_redundancy(r: RedundancyInformation, what: str) -> bytes:
+    if r.strategy is None or r.value is None:
+        raise EncodeError(f"{what}: strategy and value are required")
+    out = bytearray()
+    _put_int32(out, 1, int(r.strategy), f"{what}.strategy")
+    _put_double(out, 2, r.value)
+    return bytes(out)
+
+
+def _enc_header(h: Header) -> bytes:
+    if h is None:
+        raise EncodeError("header is required")
+    out = bytearray()
+    _put_uint(out, 1, h.message_identifier, "header.messageIdentifier")
+    _put_uint(out, 2, h.sequence_counter, "header.sequenceCounter")
+    _put_uint(out, 3, h.reflected_sequence_counter, "header.reflectedSequenceCounter")
+    return bytes(out)
+
+
+def _enc_end_of(e: EndOfMessage, v: FriVersion, what: str) -> bytes:
+    if not v.has_end_of_message:
+        raise EncodeError(f"{what}: version {v.name} has no endOfMessageData")
+    out = bytearray()
+    if e.message_length is not None:
+        _put_int32(out, 1, e.message_length, f"{what}.messageLength")
+    if e.message_checksum is not None:
+        inner = bytearray()
+        _put_int32(inner, 1, e.message_checksum, f"{what}.messageChecksum.crc32")
+        _put_bytes(out, 2, inner)
+    return bytes(out)
+
+
+def _enc_io_list(out: bytearray, field_no: int, ios, what: str) -> None:
+    if len(ios) > MAX_IO_VALUES:
+        raise EncodeError(f"{what} has {len(ios)} entries (at most {MAX_IO_VALUES})")
+    for i, io in enumerate(ios):
+        _put_bytes(out, field_no, _enc_io(io, f"{what}[{i}]"))
+
+
+def _enc_transformation_list(out: bytearray, field_no: int, items, v: FriVersion, what: str) -> None:
+    if len(items) > MAX_TRANSFORMATIONS:
+        raise EncodeError(f"{what} has {len(items)} entries (at most {MAX_TRANSFORMATIONS})")
+    for i, t in enumerate(items):
+        _put_bytes(out, field_no, _enc_transformation(t, v, f"{what}[{i}]"))
+
+
+def _only_v2(value, v: FriVersion, what: str) -> None:
+    if value is not None and v.schema != 2:
+        raise EncodeError(f"{what} does not exist in FRI {v.name}")
+
+
+def _enc_monitor_data(md: MonitorData, v: FriVersion) -> bytes:
+    out = bytearray()
+    if md.measured_joint_position is not None:
+        _put_bytes(out, 1, _joint_values(md.measured_joint_position, "measuredJointPosition"))
+    if md.measured_torque is not None:
+        _put_bytes(out, 2, _joint_values(md.measured_torque, "measuredTorque"))
+    if md.commanded_joint_position is not None:
+        if v.schema != 1:
+            raise EncodeError(f"monitorData.commandedJointPosition does not exist in FRI {v.name}")
+        _put_bytes(out, 3, _joint_values(md.commanded_joint_position, "commandedJointPosition"))
+    if md.commanded_torque is not None:
+        _put_bytes(out, 4, _joint_values(md.commanded_torque, "commandedTorque"))
+    if md.external_torque is not None:
+        _put_bytes(out, 5, _joint_values(md.external_torque, "externalTorque"))
+    if md.external_force is not None:
+        _only_v2(md.external_force, v, "monitorData.externalForce")
+        _put_bytes(out, 6, _enc_cartesian_vector(md.external_force, "externalForce.element"))
+    _enc_io_list(out, 8, md.read_io_request, "monitorData.readIORequest")
+    if md.measured_cartesian_pose is not None:
+        _only_v2(md.measured_cartesian_pose, v, "monitorData.measuredCartesianPose")
+        _put_bytes(out, 9, _enc_transformation(md.measured_cartesian_pose, v, "measuredCartesianPose"))
+    if md.measured_redundancy_information is not None:
+        _only_v2(md.measured_redundancy_information, v, "monitorData.measuredRedundancyInformation")
+        _put_bytes(out, 10, _enc_redundancy(md.measured_redundancy_information, "measuredRedundancyInformation"))
+    if md.timestamp is not None:
+        _put_bytes(out, 15, _enc_timestamp(md.timestamp))
+    return bytes(out)
+
+
+def _enc_ipo_data(ipo: IpoData, v: FriVersion) -> bytes:
+    out = bytearray()
+    if ipo.joint_position is not None:
+        _put_bytes(out, 1, _joint_values(ipo.joint_position, "ipoData.jointPosition"))
+    if ipo.cartesian_pose is not None:
+        _only_v2(ipo.cartesian_pose, v, "ipoData.cartesianPose")
+        _put_bytes(out, 2, _enc_transformation(ipo.cartesian_pose, v, "ipoData.cartesianPose"))
+    if ipo.redundancy_information is not None:
+        _only_v2(ipo.redundancy_information, v, "ipoData.redundancyInformation")
+        _put_bytes(out, 3, _enc_redundancy(ipo.redundancy_information, "ipoData.redundancyInformation"))
+    if ipo.client_command_mode is not None:
+        if ipo.client_command_mode == ClientCommandMode.CARTESIAN_POSE and v.schema != 2:
+            raise EncodeError(f"clientCommandMode CARTESIAN_POSE does not exist in FRI {v.name}")
+        _put_int32(out, 10, int(ipo.client_command_mode), "ipoData.clientCommandMode")
+    if ipo.overlay_type is not None:
+        _put_int32(out, 11, int(ipo.overlay_type), "ipoData.overlayType")
+    if ipo.tracking_performance is not None:
+        _put_double(out, 12, ipo.tracking_performance)
+    return bytes(out)
+
+
+def _enc_robot_info(ri: RobotInfo) -> bytes:
+    out = bytearray()
+    if ri.number_of_joints is not None:
+        _put_int32(out, 1, ri.number_of_joints, "robotInfo.numberOfJoints")
+    if ri.safety_state is not None:
+        _put_int32(out, 2, int(ri.safety_state), "robotInfo.safetyState")
+    for d in ri.drive_state:  # unpacked, like the SDK's encode_repeatedInt
+        _put_int32(out, 5, int(d), "robotInfo.driveState")
+    if ri.operation_mode is not None:
+        _put_int32(out, 6, int(ri.operation_mode), "robotInfo.operationMode")
+    if ri.control_mode is not None:
+        _put_int32(out, 7, int(ri.control_mode), "robotInfo.controlMode")
+    return bytes(out)
+
+
+def _enc_connection_info(ci: ConnectionInfo) -> bytes:
+    if ci.session_state is None or ci.quality is None:
+        raise EncodeError("connectionInfo: sessionState and quality are required")
+    out = bytearray()
+    _put_int32(out, 1, int(ci.session_state), "connectionInfo.sessionState")
+    _put_int32(out, 2, int(ci.quality), "connectionInfo.quality")
+    if ci.send_period_ms is not None:
+        _put_uint(out, 3, ci.send_period_ms, "connectionInfo.sendPeriod")
+    if ci.receive_multiplier is not None:
+        _put_uint(out, 4, ci.receive_multiplier, "connectionInfo.receiveMultiplier")
+    return bytes(out)
+
+
+def _enc_command_data(cd: CommandData, v: FriVersion) -> bytes:
+    out = bytearray()
+    if cd.joint_position is not None:
+        _put_bytes(out, 1, _joint_values(cd.joint_position, "commandData.jointPosition"))
+    if cd.cartesian_wrench_feed_forward is not None:
+        _put_bytes(out, 2, _enc_cartesian_vector(cd.cartesian_wrench_feed_forward,
+                                                 "cartesianWrenchFeedForward.element"))
+    if cd.joint_torque is not None:
+        _put_bytes(out, 3, _joint_values(cd.joint_torque, "commandData.jointTorque"))
+    _enc_transformation_list(out, 4, cd.commanded_transformations, v, "commandData.commandedTransformations")
+    _enc_io_list(out, 5, cd.write_io_request, "commandData.writeIORequest")
+    if cd.cartesian_pose is not None:
+        _only_v2(cd.cartesian_pose, v, "commandData.cartesianPose")
+        _put_bytes(out, 6, _enc_transformation(cd.cartesian_pose, v, "commandData.cartesianPose"))
+    if cd.redundancy_information is not None:
+        _only_v2(cd.redundancy_information, v, "commandData.redundancyInformation")
+        _put_bytes(out, 7, _enc_redundancy(cd.redundancy_information, "commandData.redundancyInformation"))
+    return bytes(out)
+
+
+def encode_monitoring_payload(msg: MonitoringMessage, version: str | FriVersion) -> bytes:
+    """The bare protobuf bytes of a monitoring message (no 2.7 frame)."""
+    v = get_version(version)
+    out = bytearray()
+    _put_bytes(out, 1, _enc_header(msg.header))
+    if msg.robot_info is not None:
+        _put_bytes(out, 2, _enc_robot_info(msg.robot_info))
+    if msg.monitor_data is not None:
+        _put_bytes(out, 3, _enc_monitor_data(msg.monitor_data, v))
+    if msg.connection_info is not None:
+        _put_bytes(out, 4, _enc_connection_info(msg.connection_info))
+    if msg.ipo_data is not None:
+        _put_bytes(out, 5, _enc_ipo_data(msg.ipo_data, v))
+    _enc_transformation_list(out, 6, msg.requested_transformations, v, "requestedTransformations")
+    if msg.end_of_message_data is not None:
+        _put_bytes(out, 15, _enc_end_of(msg.end_of_message_data, v, "endOfMessageData"))
+    return bytes(out)
+
+
+def encode_command_payload(msg: CommandMessage, version: str | FriVersion) -> bytes:
+    """The bare protobuf bytes of a command message (no 2.7 frame)."""
+    v = get_version(version)
+    out = bytearray()
+    _put_bytes(out, 1, _enc_header(msg.header))
+    if msg.command_data is not None:
+        _put_bytes(out, 2, _enc_command_data(msg.command_data, v))
+    if msg.end_of_message_data is not None:
+        _put_bytes(out, 15, _enc_end_of(msg.end_of_message_data, v, "endOfMessageData"))
+    return bytes(out)
+
+
+def _to_datagram(payload: bytes, v: FriVersion) -> bytes:
+    data = frame(payload) if v.framed else payload
+    if len(data) > MAX_DATAGRAM_BYTES:
+        raise EncodeError(f"encoded message is {len(data)} bytes (at most {MAX_DATAGRAM_BYTES})")
+    return data
+
+
+def encode_monitoring(msg: MonitoringMessage, version: str | FriVersion) -> bytes:
+    """One monitoring datagram for the wire (framed for 2.7)."""
+    v = get_version(version)
+    return _to_datagram(encode_monitoring_payload(msg, v), v)
+
+
+def encode_command(msg: CommandMessage, version: str | FriVersion) -> bytes:
+    """One command datagram for the wire (framed for 2.7)."""
+    v = get_version(version)
+    return _to_datagram(encode_command_payload(msg, v), v)
+
+
+# --------------------------------------------------------------------------------------------
+# decoding
+
+
+def _read_varint(buf: bytes, pos: int, end: int) -> tuple[int, int]:
+    result = 0
+    shift = 0
+    while True:
+        if pos >= end:
+            raise DecodeError("truncated varint")
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, pos
+        shift += 7
+        if shift >= 70:
+            raise DecodeError("varint longer than 10 bytes")
+
+
+def _fields(buf: bytes, pos: int, end: int) -> Iterator[tuple[int, int, object]]:
+    """(field number, wire type, value): int for varint and fixed32, float for fixed64 (every
+    fixed64 in the FRI schema is a double), (start, end) for length-delimited."""
+    while pos < end:
+        key, pos = _read_varint(buf, pos, end)
+        field_no = key >> 3
+        wt = key & 7
+        if field_no == 0:
+            raise DecodeError("field number 0")
+        if wt == _VARINT:
+            val, pos = _read_varint(buf, pos, end)
+            yield field_no, wt, val
+        elif wt == _I64:
+            if pos + 8 > end:
+                raise DecodeError("truncated fixed64")
+            yield field_no, wt, _DOUBLE.unpack_from(buf, pos)[0]
+            pos += 8
+        elif wt == _LEN:
+            n, pos = _read_varint(buf, pos, end)
+            if pos + n > end:
+                raise DecodeError("truncated length-delimited field")
+            yield field_no, wt, (pos, pos + n)
+            pos += n
+        elif wt == _I32:
+            if pos + 4 > end:
+                raise DecodeError("truncated fixed32")
+            yield field_no, wt, int.from_bytes(buf[pos:pos + 4], "little")
+            pos += 4
+        else:
+            raise DecodeError(f"unsupported wire type {wt} (field {field_no})")
+
+
+def _expect(wt: int, allowed: tuple[int, ...], what: str) -> None:
+    if wt not in allowed:
+        raise DecodeError(f"{what}: wrong wire type {wt}")
+
+
+def _uint32(val: int) -> int:
+    return val & 0xFFFFFFFF   # nanopb stores the low 32 bits
+
+
+def _int32(val: int) -> int:
+    val &= 0xFFFFFFFF
+    return val - (1 << 32) if val & 0x80000000 else val
+
+
+def _enum(enum_type, val: int, what: str):
+    try:
+        return enum_type(_int32(val))
+    except ValueError:
+        raise DecodeError(f"{what}: unknown value {_int32(val)}") from None
+
+
+def _doubles_into(acc: list[float], buf: bytes, wt: int, val, what: str) -> None:
+    """Append one occurrence of a repeated double: unpacked (fixed64) or packed."""
+    if wt == _I64:
+        acc.append(val)  # type: ignore[arg-type]
+    elif wt == _LEN:
+        a, b = val  # type: ignore[misc]
+        if (b - a) % 8:
+            raise DecodeError(f"{what}: packed length {b - a} is not a multiple of 8")
+        acc.extend(struct.unpack_from(f"<{(b - a) // 8}d", buf, a))
+    else:
+        raise DecodeError(f"{what}: wrong wire type {wt}")
+
+
+def _varints_into(acc: list[int], buf: bytes, wt: int, val, what: str) -> None:
+    if wt == _VARINT:
+        acc.append(val)  # type: ignore[arg-type]
+    elif wt == _LEN:
+        pos, end = val  # type: ignore[misc]
+        while pos < end:
+            x, pos = _read_varint(buf, pos, end)
+            acc.append(x)
+    else:
+        raise DecodeError(f"{what}: wrong wire type {wt}")
+
+
+def _dec_joint_values(buf: bytes, a: int, b: int, what: str) -> tuple[float, ...]:
+    # fast path: the SDK's own layout (7 x tag 0x09 + double)
+    if b - a == _UNPACKED7.size:
+        vals = _UNPACKED7.unpack_from(buf, a)
+        if all(vals[i] == _KEY_JOINT_VALUE for i in range(0, 2 * NUM_JOINTS, 2)):
+            return vals[1::2]
+    acc: list[float] = []
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _doubles_into(acc, buf, wt, val, what)
+    return tuple(acc)
+
+
+def _dec_timestamp(buf: bytes, a: int, b: int, what: str) -> TimeStamp:
+    sec = nsec = None
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _expect(wt, (_VARINT,), what)
+            sec = _uint32(val)  # type: ignore[arg-type]
+        elif fn == 2:
+            _expect(wt, (_VARINT,), what)
+            nsec = _uint32(val)  # type: ignore[arg-type]
+    if sec is None or nsec is None:
+        raise DecodeError(f"{what}: missing required sec/nanosec")
+    return TimeStamp(sec, nsec)
+
+
+def _dec_string(buf: bytes, val, what: str) -> str:
+    a, b = val
+    if b - a > MAX_STRING_BYTES:
+        raise DecodeError(f"{what}: string of {b - a} bytes (at most {MAX_STRING_BYTES})")
+    try:
+        return bytes(buf[a:b]).decode("utf-8")
+    except UnicodeDecodeError:
+        raise DecodeError(f"{what}: not UTF-8") from None
+
+
+def _bounded(acc: list, bound: int, what: str) -> tuple:
+    if len(acc) > bound:
+        raise DecodeError(f"{what}: {len(acc)} elements (at most {bound})")
+    return tuple(acc)
+
+
+def _dec_cartesian_vector(buf: bytes, a: int, b: int, what: str) -> tuple[float, ...]:
+    acc: list[float] = []
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _doubles_into(acc, buf, wt, val, what)
+    return _bounded(acc, MAX_CARTESIAN_ELEMENTS, what)
+
+
+def _dec_transformation(buf: bytes, a: int, b: int, v: FriVersion, what: str):
+    name = None
+    acc: list[float] = []
+    ts = None
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _expect(wt, (_LEN,), what)
+            name = _dec_string(buf, val, f"{what}.name")
+        elif fn == 2:
+            _doubles_into(acc, buf, wt, val, what)
+        elif fn == 3:
+            _expect(wt, (_LEN,), what)
+            ts = _dec_timestamp(buf, *val, f"{what}.timestamp")  # type: ignore[misc]
+    if name is None:
+        raise DecodeError(f"{what}: missing required name")
+    if v.schema == 1:
+        return Transformation(name, _bounded(acc, MAX_MATRIX_ELEMENTS, what), ts)
+    return QuaternionTransformation(name, _bounded(acc, MAX_QUATERNION_ELEMENTS, what), ts)
+
+
+def _dec_io(buf: bytes, a: int, b: int, what: str) -> IOValue:
+    name = typ = direction = None
+    digital = analog = None
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _expect(wt, (_LEN,), what)
+            name = _dec_string(buf, val, f"{what}.name")
+        elif fn == 2:
+            _expect(wt, (_VARINT,), what)
+            typ = _enum(IOType, val, f"{what}.type")  # type: ignore[arg-type]
+        elif fn == 3:
+            _expect(wt, (_VARINT,), what)
+            direction = _enum(IODirection, val, f"{what}.direction")  # type: ignore[arg-type]
+        elif fn == 4:
+            _expect(wt, (_VARINT,), what)
+            digital = val & 0xFFFFFFFFFFFFFFFF  # type: ignore[operator]
+        elif fn == 5:
+            _expect(wt, (_I64,), what)
+            analog = val
+    if name is None or typ is None or direction is None:
+        raise DecodeError(f"{what}: missing required name/type/direction")
+    return IOValue(name, typ, direction, digital, analog)  # type: ignore[arg-type]
+
+
+def _dec_redundancy(buf: bytes, a: int, b: int, what: str) -> RedundancyInformation:
+    strategy = value = None
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _expect(wt, (_VARINT,), what)
+            strategy = _enum(RedundancyStrategy, val, f"{what}.strategy")  # type: ignore[arg-type]
+        elif fn == 2:
+            _expect(wt, (_I64,), what)
+            value = val
+    if strategy is None or value is None:
+        raise DecodeError(f"{what}: missing required strategy/value")
+    return RedundancyInformation(strategy, value)  # type: ignore[arg-type]
+
+
+def _dec_header(buf: bytes, a: int, b: int) -> Header:
+    mid = seq = refl = None
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _expect(wt, (_VARINT,), "header.messageIdentifier")
+            mid = _uint32(val)  # type: ignore[arg-type]
+        elif fn == 2:
+            _expect(wt, (_VARINT,), "header.sequenceCounter")
+            seq = _uint32(val)  # type: ignore[arg-type]
+        elif fn == 3:
+            _expect(wt, (_VARINT,), "header.reflectedSequenceCounter")
+            refl = _uint32(val)  # type: ignore[arg-type]
+    if mid is None or seq is None or refl is None:
+        raise DecodeError("header: missing a required field")
+    return Header(mid, seq, refl)
+
+
+def _dec_end_of(buf: bytes, a: int, b: int) -> EndOfMessage:
+    length = crc = None
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _expect(wt, (_VARINT,), "endOfMessageData.messageLength")
+            length = _int32(val)  # type: ignore[arg-type]
+        elif fn == 2:
+            _expect(wt, (_LEN,), "endOfMessageData.messageChecksum")
+            crc = 0
+            for fn2, wt2, val2 in _fields(buf, *val):  # type: ignore[misc]
+                if fn2 == 1:
+                    _expect(wt2, (_VARINT,), "Checksum.crc32")
+                    crc = _int32(val2)  # type: ignore[arg-type]
+    return EndOfMessage(length, crc)
+
+
+def _len_field(wt: int, val, what: str) -> tuple[int, int]:
+    if wt != _LEN:
+        raise DecodeError(f"{what}: wrong wire type {wt}")
+    return val
+
+
+def _dec_monitor_data(buf: bytes, a: int, b: int, v: FriVersion) -> MonitorData:
+    kw: dict = {}
+    ios: list[IOValue] = []
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            kw["measured_joint_position"] = _dec_joint_values(buf, *_len_field(wt, val, "measuredJointPosition"), "measuredJointPosition")
+        elif fn == 2:
+            kw["measured_torque"] = _dec_joint_values(buf, *_len_field(wt, val, "measuredTorque"), "measuredTorque")
+        elif fn == 3 and v.schema == 1:
+            kw["commanded_joint_position"] = _dec_joint_values(buf, *_len_field(wt, val, "commandedJointPosition"), "commandedJointPosition")
+        elif fn == 4:
+            kw["commanded_torque"] = _dec_joint_values(buf, *_len_field(wt, val, "commandedTorque"), "commandedTorque")
+        elif fn == 5:
+            kw["external_torque"] = _dec_joint_values(buf, *_len_field(wt, val, "externalTorque"), "externalTorque")
+        elif fn == 6 and v.schema == 2:
+            kw["external_force"] = _dec_cartesian_vector(buf, *_len_field(wt, val, "externalForce"), "externalForce")
+        elif fn == 8:
+            ios.append(_dec_io(buf, *_len_field(wt, val, "readIORequest"), "readIORequest"))
+        elif fn == 9 and v.schema == 2:
+            kw["measured_cartesian_pose"] = _dec_transformation(buf, *_len_field(wt, val, "measuredCartesianPose"), v, "measuredCartesianPose")
+        elif fn == 10 and v.schema == 2:
+            kw["measured_redundancy_information"] = _dec_redundancy(buf, *_len_field(wt, val, "measuredRedundancyInformation"), "measuredRedundancyInformation")
+        elif fn == 15:
+            kw["timestamp"] = _dec_timestamp(buf, *_len_field(wt, val, "monitorData.timestamp"), "monitorData.timestamp")
+    kw["read_io_request"] = _bounded(ios, MAX_IO_VALUES, "readIORequest")
+    return MonitorData(**kw)
+
+
+def _dec_ipo_data(buf: bytes, a: int, b: int, v: FriVersion) -> IpoData:
+    kw: dict = {}
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            kw["joint_position"] = _dec_joint_values(buf, *_len_field(wt, val, "ipoData.jointPosition"), "ipoData.jointPosition")
+        elif fn == 2 and v.schema == 2:
+            kw["cartesian_pose"] = _dec_transformation(buf, *_len_field(wt, val, "ipoData.cartesianPose"), v, "ipoData.cartesianPose")
+        elif fn == 3 and v.schema == 2:
+            kw["redundancy_information"] = _dec_redundancy(buf, *_len_field(wt, val, "ipoData.redundancyInformation"), "ipoData.redundancyInformation")
+        elif fn == 10:
+            _expect(wt, (_VARINT,), "ipoData.clientCommandMode")
+            kw["client_command_mode"] = _enum(ClientCommandMode, val, "ipoData.clientCommandMode")
+        elif fn == 11:
+            _expect(wt, (_VARINT,), "ipoData.overlayType")
+            kw["overlay_type"] = _enum(OverlayType, val, "ipoData.overlayType")
+        elif fn == 12:
+            _expect(wt, (_I64,), "ipoData.trackingPerformance")
+            kw["tracking_performance"] = val
+    return IpoData(**kw)
+
+
+def _dec_robot_info(buf: bytes, a: int, b: int) -> RobotInfo:
+    kw: dict = {}
+    drives: list[int] = []
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _expect(wt, (_VARINT,), "robotInfo.numberOfJoints")
+            kw["number_of_joints"] = _int32(val)  # type: ignore[arg-type]
+        elif fn == 2:
+            _expect(wt, (_VARINT,), "robotInfo.safetyState")
+            kw["safety_state"] = _enum(SafetyState, val, "robotInfo.safetyState")
+        elif fn == 5:
+            _varints_into(drives, buf, wt, val, "robotInfo.driveState")
+        elif fn == 6:
+            _expect(wt, (_VARINT,), "robotInfo.operationMode")
+            kw["operation_mode"] = _enum(OperationMode, val, "robotInfo.operationMode")
+        elif fn == 7:
+            _expect(wt, (_VARINT,), "robotInfo.controlMode")
+            kw["control_mode"] = _enum(ControlMode, val, "robotInfo.controlMode")
+    kw["drive_state"] = tuple(_enum(DriveState, d, "robotInfo.driveState") for d in drives)
+    return RobotInfo(**kw)
+
+
+def _dec_connection_info(buf: bytes, a: int, b: int) -> ConnectionInfo:
+    state = quality = period = mult = None
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            _expect(wt, (_VARINT,), "connectionInfo.sessionState")
+            state = _enum(SessionState, val, "connectionInfo.sessionState")  # type: ignore[arg-type]
+        elif fn == 2:
+            _expect(wt, (_VARINT,), "connectionInfo.quality")
+            quality = _enum(ConnectionQuality, val, "connectionInfo.quality")  # type: ignore[arg-type]
+        elif fn == 3:
+            _expect(wt, (_VARINT,), "connectionInfo.sendPeriod")
+            period = _uint32(val)  # type: ignore[arg-type]
+        elif fn == 4:
+            _expect(wt, (_VARINT,), "connectionInfo.receiveMultiplier")
+            mult = _uint32(val)  # type: ignore[arg-type]
+    if state is None or quality is None:
+        raise DecodeError("connectionInfo: missing required sessionState/quality")
+    return ConnectionInfo(state, quality, period, mult)
+
+
+def _dec_command_data(buf: bytes, a: int, b: int, v: FriVersion) -> CommandData:
+    kw: dict = {}
+    trafos: list = []
+    ios: list[IOValue] = []
+    for fn, wt, val in _fields(buf, a, b):
+        if fn == 1:
+            kw["joint_position"] = _dec_joint_values(buf, *_len_field(wt, val, "commandData.jointPosition"), "commandData.jointPosition")
+        elif fn == 2:
+            kw["cartesian_wrench_feed_forward"] = _dec_cartesian_vector(buf, *_len_field(wt, val, "cartesianWrenchFeedForward"), "cartesianWrenchFeedForward")
+        elif fn == 3:
+            kw["joint_torque"] = _dec_joint_values(buf, *_len_field(wt, val, "commandData.jointTorque"), "commandData.jointTorque")
+        elif fn == 4:
+            trafos.append(_dec_transformation(buf, *_len_field(wt, val, "commandedTransformations"), v, "commandedTransformations"))
+        elif fn == 5:
+            ios.append(_dec_io(buf, *_len_field(wt, val, "writeIORequest"), "writeIORequest"))
+        elif fn == 6 and v.schema == 2:
+            kw["cartesian_pose"] = _dec_transformation(buf, *_len_field(wt, val, "commandData.cartesianPose"), v, "commandData.cartesianPose")
+        elif fn == 7 and v.schema == 2:
+            kw["redundancy_information"] = _dec_redundancy(buf, *_len_field(wt, val, "commandData.redundancyInformation"), "commandData.redundancyInformation")
+    kw["commanded_transformations"] = _bounded(trafos, MAX_TRANSFORMATIONS, "commandedTransformations")
+    kw["write_io_request"] = _bounded(ios, MAX_IO_VALUES, "writeIORequest")
+    return CommandData(**kw)
+
+
+def _payload_of(data: bytes | bytearray | memoryview, v: FriVersion) -> bytes:
+    if len(data) > MAX_DATAGRAM_BYTES:
+        raise DecodeError(f"datagram of {len(data)} bytes (at most {MAX_DATAGRAM_BYTES})")
+    if v.framed:
+        try:
+            return unframe(data)
+        except FramingError as e:
+            raise DecodeError(str(e)) from None
+    return bytes(data)
+
+
+def decode_monitoring_payload(buf: bytes, version: str | FriVersion) -> MonitoringMessage:
+    """A monitoring message from bare protobuf bytes (no 2.7 frame)."""
+    v = get_version(version)
+    kw: dict = {}
+    trafos: list = []
+    for fn, wt, val in _fields(buf, 0, len(buf)):
+        if fn == 1:
+            kw["header"] = _dec_header(buf, *_len_field(wt, val, "header"))
+        elif fn == 2:
+            kw["robot_info"] = _dec_robot_info(buf, *_len_field(wt, val, "robotInfo"))
+        elif fn == 3:
+            kw["monitor_data"] = _dec_monitor_data(buf, *_len_field(wt, val, "monitorData"), v)
+        elif fn == 4:
+            kw["connection_info"] = _dec_connection_info(buf, *_len_field(wt, val, "connectionInfo"))
+        elif fn == 5:
+            kw["ipo_data"] = _dec_ipo_data(buf, *_len_field(wt, val, "ipoData"), v)
+        elif fn == 6:
+            trafos.append(_dec_transformation(buf, *_len_field(wt, val, "requestedTransformations"), v, "requestedTransformations"))
+        elif fn == 15 and v.has_end_of_message:
+            kw["end_of_message_data"] = _dec_end_of(buf, *_len_field(wt, val, "endOfMessageData"))
+    if "header" not in kw:
+        raise DecodeError("monitoring message: missing required header")
+    kw["requested_transformations"] = _bounded(trafos, MAX_TRANSFORMATIONS, "requestedTransformations")
+    return MonitoringMessage(**kw)
+
+
+def decode_command_payload(buf: bytes, version: str | FriVersion) -> CommandMessage:
+    """A command message from bare protobuf bytes (no 2.7 frame)."""
+    v = get_version(version)
+    kw: dict = {}
+    for fn, wt, val in _fields(buf, 0, len(buf)):
+        if fn == 1:
+            kw["header"] = _dec_header(buf, *_len_field(wt, val, "header"))
+        elif fn == 2:
+            kw["command_data"] = _dec_command_data(buf, *_len_field(wt, val, "commandData"), v)
+        elif fn == 15 and v.has_end_of_message:
+            kw["end_of_message_data"] = _dec_end_of(buf, *_len_field(wt, val, "endOfMessageData"))
+    if "header" not in kw:
+        raise DecodeError("command message: missing required header")
+    return CommandMessage(**kw)
+
+
+def decode_monitoring(data: bytes | bytearray | memoryview, version: str | FriVersion) -> MonitoringMessage:
+    """One monitoring datagram (framed for 2.7) -> message; :class:`DecodeError` when damaged."""
+    v = get_version(version)
+    try:
+        return decode_monitoring_payload(_payload_of(data, v), v)
+    except (struct.error, IndexError) as e:  # defensive: every malformed input is a DecodeError
+        raise DecodeError(f"malformed monitoring message: {e}") from None
+
+
+def decode_command(data: bytes | bytearray | memoryview, version: str | FriVersion) -> CommandMessage:
+    """One command datagram (framed for 2.7) -> message; :class:`DecodeError` when damaged."""
+    v = get_version(version)
+    try:
+        return decode_command_payload(_payload_of(data, v), v)
+    except (struct.error, IndexError) as e:
+        raise DecodeError(f"malformed command message: {e}") from None
+
+
+def all_finite(values) -> bool:
+    """True when every value is a finite float (for checks before a command leaves)."""
+    return all(math.isfinite(x) for x in values)

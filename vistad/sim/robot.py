@@ -1,0 +1,582 @@
+"""A KUKA robot-controller emulator: the controller side of FRI, on a UDP socket.
+
+:class:`RobotEmulator` sends one monitoring message every send period (1, 2, 5 or 10 ms) to the
+client address and reads the client's replies. It runs in the same process as vistad (the
+simulated bench, tests) or standalone (``vistad sim robot``). Time comes only from the injected
+clock, so it runs in virtual time under ``looptime`` as well as in real time.
+
+Session progression (driven by the timeliness of the replies)::
+
+    MONITORING_WAIT --quality>=GOOD--> MONITORING_READY --overlay requested--> COMMANDING_WAIT
+        --N consistent replies (jointPosition == ipo)--> COMMANDING_ACTIVE
+    any commanding state --quality<GOOD--> MONITORING_WAIT (overlay aborted)
+    COMMANDING_ACTIVE --commanded step too fast / outside the joint limits / NaN--> safety stop:
+        MONITORING_READY (or _WAIT), robotInfo.safetyState = SAFETY_STOP_LEVEL_0, latched until
+        :meth:`RobotEmulator.acknowledge`.
+    stop() / end_session() -> IDLE (a few IDLE messages, then silence)
+
+"Overlay requested" is ``auto_command`` (the robot application retries its FRI motion whenever
+the session is ready, like LBRServer's loop) or an explicit :meth:`start_commanding`.
+
+Connection quality (KUKA's thresholds are not public, FRI.md section 4; these are ours): a
+sliding window of the last ``quality_window`` expected replies. A reply is *on time* when it
+reflects a message and arrives before the next message is sent; a late or missing reply is a
+*miss*. With m = miss fraction and L = mean latency of the on-time replies, P = send period:
+
+    EXCELLENT  m == 0     and L <= 0.25 P
+    GOOD       m <= 2 %   and L <= 0.5 P
+    FAIR       m <= 10 %
+    POOR       otherwise, and until the window has filled once after start
+
+With a receive multiplier k, one reply is expected per k messages.
+
+Arm model: joint space, first-order lag toward the setpoint (``lag_tau_s``) plus Gaussian
+measurement noise (``noise_std_rad``) on ``measuredJointPosition``. The setpoint is the last
+accepted command (joint mode) or the IK of the commanded pose (2.7 CARTESIAN_POSE mode, seeded
+with the setpoint). ``ipoData.jointPosition`` is that setpoint: before any command it is the
+position-hold pose, so a client that mirrors the IPO holds the arm still. Velocity check (as
+the real controller does, FRI.md section 8 limits): a commanded step larger than
+``velocity_tolerance * v_max * k * P`` on any joint is a safety stop.
+
+Default start pose: q0 = (0, 30, 0, -90, 0, 60, 0) deg. A2, A4 (axis -y) and A6 add up to a
+half turn, so the flange points straight down at about 360 mm above the base, 546 mm in front;
+A4 = -90 and A6 = 60 keep it away from the stretched-arm and wrist singularities.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import structlog
+from scipy.spatial.transform import Rotation
+
+from vistad.clock import Clock
+from vistad.io import kinematics
+from vistad.io.fri.codec import DecodeError, EncodeError, decode_command, encode_monitoring, get_version
+from vistad.io.fri.messages import (
+    MONITOR_MESSAGE_ID,
+    COMMAND_MESSAGE_ID,
+    NUM_JOINTS,
+    ClientCommandMode,
+    CommandMessage,
+    ConnectionInfo,
+    ConnectionQuality,
+    ControlMode,
+    DriveState,
+    Header,
+    IpoData,
+    MonitorData,
+    MonitoringMessage,
+    OperationMode,
+    OverlayType,
+    QuaternionTransformation,
+    RedundancyInformation,
+    RedundancyStrategy,
+    RobotInfo,
+    SafetyState,
+    SessionState,
+    TimeStamp,
+)
+
+log = structlog.get_logger(__name__)
+
+DEFAULT_Q0_DEG = (0.0, 30.0, 0.0, -90.0, 0.0, 60.0, 0.0)
+SEND_PERIODS_MS = (1, 2, 5, 10)
+_COMMANDING = (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
+_ZERO7 = (0.0,) * NUM_JOINTS
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """Everything the emulator needs. ``bind_port`` 0 picks an ephemeral port (tests)."""
+
+    version: str = "2.7"
+    period_ms: int = 5
+    receive_multiplier: int = 1
+    bind_host: str = "127.0.0.1"
+    bind_port: int = 0
+    client_host: str = "127.0.0.1"
+    client_port: int = 30200
+    q0_deg: tuple[float, ...] = DEFAULT_Q0_DEG
+    lag_tau_s: float = 0.01
+    noise_std_rad: float = 2e-5
+    seed: int = 0
+    auto_command: bool = True
+    command_mode: str = "joint"               # "joint" | "cartesian" (2.7 CARTESIAN_POSE)
+    commanding_wait_cycles: int = 10
+    quality_window: int = 50
+    velocity_tolerance: float = 1.0
+    ipo_in_monitoring: bool = False
+    cartesian_pose_in_monitoring: bool = True  # 2.7: measuredCartesianPose (flange) from FK
+    idle_messages_on_stop: int = 3
+    record_replies: int = 0                   # keep the last N (state, CommandMessage) for tests
+    excellent_latency_frac: float = 0.25
+    good_latency_frac: float = 0.5
+    good_miss_frac: float = 0.02
+    fair_miss_frac: float = 0.10
+
+    def __post_init__(self) -> None:
+        get_version(self.version)
+        if self.period_ms not in SEND_PERIODS_MS:
+            raise ValueError(f"period_ms = {self.period_ms}: expected one of {SEND_PERIODS_MS}")
+        if len(self.q0_deg) != NUM_JOINTS:
+            raise ValueError(f"q0_deg must have {NUM_JOINTS} values, got {len(self.q0_deg)}")
+        if self.command_mode not in ("joint", "cartesian"):
+            raise ValueError(f"command_mode = {self.command_mode!r}: expected 'joint' or 'cartesian'")
+        if self.command_mode == "cartesian" and get_version(self.version).schema != 2:
+            raise ValueError("command_mode 'cartesian' needs FRI 2.x (version '2.7')")
+        if self.receive_multiplier < 0:
+            raise ValueError("receive_multiplier must be >= 0")
+
+
+@dataclass
+class EmulatorStats:
+    sent: int = 0
+    replies: int = 0
+    on_time: int = 0
+    late: int = 0               # replies that arrived after the next message went out
+    missing: int = 0            # expected replies that never arrived in time
+    unmatched: int = 0          # replies reflecting a counter we never sent / already expired
+    decode_errors: int = 0
+    bad_id: int = 0
+    ignored: int = 0            # datagrams from other addresses
+    commands_applied: int = 0
+    commands_missing: int = 0   # COMMANDING_ACTIVE replies without a usable command
+    safety_stops: int = 0
+    tick_overruns: int = 0
+    state_changes: int = 0
+    latencies_s: deque = field(default_factory=lambda: deque(maxlen=100000))
+
+
+class RobotEmulator:
+    """The controller side of FRI (see the module docstring).
+
+    Attributes the simulated world and tests read (numpy arrays are copies-on-read):
+    ``session_state``, ``quality``, ``safety_state``, ``measured_joints`` (last sent, with
+    noise, rad), ``true_joints`` (noise-free), ``setpoint_joints`` (= ipo), ``stats``,
+    ``max_step_ratio`` (per joint, max |commanded step| / (v_max * dt) seen),
+    ``last_safety_reason``, ``client_address``, ``local_address``.
+    """
+
+    def __init__(self, config: EmulatorConfig, clock: Clock) -> None:
+        self.config = config
+        self.clock = clock
+        self.version = get_version(config.version)
+        self.period_s = config.period_ms / 1000.0
+        self.stats = EmulatorStats()
+        self._rng = np.random.default_rng(config.seed)
+        q0 = np.radians(np.asarray(config.q0_deg, dtype=float))
+        self._q_true = q0.copy()
+        self._q_meas = q0.copy()
+        self._setpoint = q0.copy()
+        self.session_state = SessionState.IDLE
+        self.quality = ConnectionQuality.POOR
+        self.safety_state = SafetyState.NORMAL_OPERATION
+        self.last_safety_reason: str | None = None
+        self.max_step_ratio = np.zeros(NUM_JOINTS)
+        self._window: deque[tuple[bool, float]] = deque(maxlen=config.quality_window)
+        self._window_filled = False
+        self._seq = 0
+        self._sent_t: dict[int, float] = {}
+        self._last_seq_replied: int | None = None
+        self._unanswered_run = 0
+        self._sync_count = 0
+        self._want_commanding = False
+        self._last_applied_reflected = -1
+        self._last_client_seq = 0
+        self._transport: asyncio.DatagramTransport | None = None
+        self._task: asyncio.Task | None = None
+        self._client_ip: str | None = None
+        self._cmd_mode = (ClientCommandMode.CARTESIAN_POSE if config.command_mode == "cartesian"
+                          else ClientCommandMode.JOINT_POSITION)
+        self._overlay = OverlayType.CARTESIAN if config.command_mode == "cartesian" else OverlayType.JOINT
+        #: False = the cable is pulled: nothing is sent, replies are lost (the arm keeps holding)
+        self.link_up = True
+        #: (session state when received, decoded reply) for the last ``record_replies`` replies
+        self.replies: deque[tuple[SessionState, CommandMessage]] = deque(maxlen=max(0, config.record_replies))
+
+    # -- views -------------------------------------------------------------------------------
+    @property
+    def measured_joints(self) -> np.ndarray:
+        return self._q_meas.copy()
+
+    @property
+    def true_joints(self) -> np.ndarray:
+        return self._q_true.copy()
+
+    @property
+    def setpoint_joints(self) -> np.ndarray:
+        return self._setpoint.copy()
+
+    @property
+    def client_address(self) -> tuple[str, int]:
+        return (self.config.client_host, self.config.client_port)
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        if self._transport is None:
+            return None
+        return self._transport.get_extra_info("sockname")[:2]
+
+    def latency_summary_ms(self) -> dict[str, float]:
+        """Request-send -> reply-receive latency (ms) of all replies received."""
+        lat = self.stats.latencies_s
+        if not lat:
+            return {"p50": 0.0, "p99": 0.0, "p99.9": 0.0, "max": 0.0, "n": 0}
+        a = np.fromiter(lat, dtype=float) * 1000.0
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                "p99.9": float(np.percentile(a, 99.9)), "max": float(a.max()), "n": int(a.size)}
+
+    # -- control -----------------------------------------------------------------------------
+    async def start(self) -> None:
+        """Bind, open the session (MONITORING_WAIT) and start sending."""
+        loop = asyncio.get_running_loop()
+        self._client_ip = self.config.client_host
+        self._transport, _ = await loop.create_datagram_endpoint(
+            lambda: _Protocol(self), local_addr=(self.config.bind_host, self.config.bind_port))
+        self._want_commanding = self.config.auto_command
+        self._set_state(SessionState.MONITORING_WAIT, "session opened")
+        self._task = loop.create_task(self._run(), name="fri-emulator")
+        log.info("fri_emulator_started", local=self.local_address, client=self.client_address,
+                 version=self.version.name, period_ms=self.config.period_ms)
+
+    async def stop(self) -> None:
+        """End the session (a few IDLE messages) and close the socket."""
+        if self._task is None:
+            return
+        self._want_commanding = False
+        self._task.cancel()
+        try:
+            await self._task
+        except asyncio.CancelledError:
+            pass
+        self._task = None
+        if self.session_state != SessionState.IDLE:
+            self._set_state(SessionState.IDLE, "stopped")
+            for _ in range(self.config.idle_messages_on_stop):
+                self._send()
+                await self.clock.sleep(self.period_s)
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        log.info("fri_emulator_stopped", sent=self.stats.sent, replies=self.stats.replies)
+
+    def start_commanding(self) -> None:
+        """The robot application starts a motion with an FRI overlay (when the session is ready)."""
+        self._want_commanding = True
+
+    def stop_commanding(self) -> None:
+        """The robot application ends the overlay: back to MONITORING_READY."""
+        self._want_commanding = False
+        if self.session_state in _COMMANDING:
+            self._set_state(SessionState.MONITORING_READY, "overlay ended")
+
+    def inject(self, data: bytes) -> None:
+        """Send raw bytes to the client from the controller's socket (tests: damaged datagrams)."""
+        if self._transport is not None:
+            self._transport.sendto(data, (self._client_ip, self.config.client_port))
+
+    def acknowledge(self) -> None:
+        """Clear a latched safety stop (the operator acknowledges on the pendant)."""
+        self.safety_state = SafetyState.NORMAL_OPERATION
+        self.last_safety_reason = None
+
+    # -- the send tick -----------------------------------------------------------------------
+    async def _run(self) -> None:
+        next_t = self.clock.now()
+        while True:
+            self._tick()
+            next_t += self.period_s
+            now = self.clock.now()
+            if now > next_t + self.period_s:  # fell behind by more than a period: resync
+                self.stats.tick_overruns += 1
+                next_t = now
+            await self.clock.sleep_until(next_t)
+
+    def _tick(self) -> None:
+        self._account_previous()
+        self._update_quality()
+        self._advance_state()
+        self._integrate(self.period_s)
+        self._send()
+
+    def _account_previous(self) -> None:
+        """Did the message sent last tick get its reply before now?"""
+        if self._seq == 0 or self.session_state == SessionState.IDLE:
+            return
+        k = max(1, self.config.receive_multiplier)
+        answered = self._last_seq_replied is not None and self._last_seq_replied >= self._seq - k + 1
+        if answered:
+            self._unanswered_run = 0
+            return
+        self._unanswered_run += 1
+        if self._unanswered_run >= k:
+            self._unanswered_run = 0
+            self._window.append((False, math.nan))
+            self.stats.missing += 1
+        # forget send times older than a few periods: a reply to them is late anyway
+        for s in [s for s in self._sent_t if s < self._seq - 50]:
+            del self._sent_t[s]
+
+    def _update_quality(self) -> None:
+        cfg = self.config
+        w = self._window
+        if len(w) >= cfg.quality_window:
+            self._window_filled = True
+        if not self._window_filled:
+            self.quality = ConnectionQuality.POOR
+            return
+        misses = sum(1 for ok, _ in w if not ok)
+        lats = [lat for ok, lat in w if ok]
+        mean_lat = (sum(lats) / len(lats)) if lats else math.inf
+        frac = misses / len(w)
+        P = self.period_s
+        if misses == 0 and mean_lat <= cfg.excellent_latency_frac * P:
+            q = ConnectionQuality.EXCELLENT
+        elif frac <= cfg.good_miss_frac and mean_lat <= cfg.good_latency_frac * P:
+            q = ConnectionQuality.GOOD
+        elif frac <= cfg.fair_miss_frac:
+            q = ConnectionQuality.FAIR
+        else:
+            q = ConnectionQuality.POOR
+        if q != self.quality:
+            log.info("fri_emulator_quality", old=self.quality.name, new=q.name, misses=misses, mean_latency_ms=round(mean_lat * 1e3, 3))
+        self.quality = q
+
+    def _advance_state(self) -> None:
+        st = self.session_state
+        good = self.quality >= ConnectionQuality.GOOD
+        if st == SessionState.IDLE:
+            return
+        if st == SessionState.MONITORING_WAIT:
+            if good:
+                self._set_state(SessionState.MONITORING_READY, "quality sufficient")
+        elif st == SessionState.MONITORING_READY:
+            if not good:
+                self._set_state(SessionState.MONITORING_WAIT, "quality insufficient")
+            elif self._want_commanding and self.safety_state == SafetyState.NORMAL_OPERATION:
+                self._sync_count = 0
+                self._setpoint = self._q_true.copy()   # position hold where the arm is
+                self._set_state(SessionState.COMMANDING_WAIT, "overlay started")
+        elif st in _COMMANDING:
+            if not good:
+                self._set_state(SessionState.MONITORING_WAIT, f"quality {self.quality.name} while commanding")
+            elif st == SessionState.COMMANDING_WAIT and self._sync_count >= self.config.commanding_wait_cycles:
+                self._set_state(SessionState.COMMANDING_ACTIVE, "client synchronized")
+
+    def _set_state(self, new: SessionState, why: str) -> None:
+        if new == self.session_state:
+            return
+        log.info("fri_emulator_state", old=self.session_state.name, new=new.name, why=why)
+        self.session_state = new
+        self.stats.state_changes += 1
+
+    def _integrate(self, dt: float) -> None:
+        tau = self.config.lag_tau_s
+        alpha = 1.0 if tau <= 0 else 1.0 - math.exp(-dt / tau)
+        self._q_true += alpha * (self._setpoint - self._q_true)
+        noise = self.config.noise_std_rad
+        if noise > 0:
+            self._q_meas = self._q_true + self._rng.normal(0.0, noise, NUM_JOINTS)
+        else:
+            self._q_meas = self._q_true.copy()
+
+    def _send(self) -> None:
+        if self._transport is None:
+            return
+        self._seq += 1
+        msg = self._monitoring_message()
+        try:
+            data = encode_monitoring(msg, self.version)
+        except EncodeError:
+            log.exception("fri_emulator_encode_failed")
+            return
+        self._sent_t[self._seq] = self.clock.now()
+        if self.link_up:  # with the cable pulled the message is still "sent", and lost
+            self._transport.sendto(data, (self._client_ip, self.config.client_port))
+        self.stats.sent += 1
+
+    def _monitoring_message(self) -> MonitoringMessage:
+        st = self.session_state
+        v2 = self.version.schema == 2
+        t = self.clock.now()
+        sec = int(t)
+        ts = TimeStamp(sec & 0xFFFFFFFF, int((t - sec) * 1e9) & 0xFFFFFFFF)
+        q_meas = tuple(float(x) for x in self._q_meas)
+        setpoint = tuple(float(x) for x in self._setpoint)
+        cart = None
+        red = None
+        if v2 and self.config.cartesian_pose_in_monitoring:
+            cart = QuaternionTransformation("", _pose_elements(self._q_meas), ts)
+            red = RedundancyInformation(RedundancyStrategy.E1, q_meas[2])
+        md = MonitorData(
+            measured_joint_position=q_meas,
+            measured_torque=_ZERO7,
+            commanded_joint_position=None if v2 else setpoint,
+            commanded_torque=_ZERO7,
+            external_torque=_ZERO7,
+            external_force=(0.0,) * 6 if v2 else None,
+            measured_cartesian_pose=cart,
+            measured_redundancy_information=red,
+            timestamp=ts,
+        )
+        commanding = st in _COMMANDING
+        ipo_q = setpoint if (commanding or self.config.ipo_in_monitoring) else None
+        ipo_cart = ipo_red = None
+        if v2 and commanding and self._cmd_mode == ClientCommandMode.CARTESIAN_POSE:
+            ipo_cart = QuaternionTransformation("", _pose_elements(self._setpoint))
+            ipo_red = RedundancyInformation(RedundancyStrategy.E1, setpoint[2])
+        ipo = IpoData(
+            joint_position=ipo_q,
+            cartesian_pose=ipo_cart,
+            redundancy_information=ipo_red,
+            client_command_mode=self._cmd_mode,
+            overlay_type=self._overlay,
+            tracking_performance=1.0 if st == SessionState.COMMANDING_ACTIVE else 0.0,
+        )
+        ri = RobotInfo(
+            number_of_joints=NUM_JOINTS,
+            safety_state=self.safety_state,
+            drive_state=(DriveState.ACTIVE,) * NUM_JOINTS,
+            operation_mode=OperationMode.AUTOMATIC_MODE,
+            control_mode=ControlMode.POSITION_CONTROLMODE,
+        )
+        ci = ConnectionInfo(st, self.quality, self.config.period_ms, self.config.receive_multiplier)
+        return MonitoringMessage(
+            header=Header(MONITOR_MESSAGE_ID, self._seq & 0xFFFFFFFF, self._last_client_seq & 0xFFFFFFFF),
+            robot_info=ri, monitor_data=md, connection_info=ci, ipo_data=ipo)
+
+    # -- replies -----------------------------------------------------------------------------
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        t_rx = self.clock.now()
+        if not self.link_up:
+            return
+        if addr[0] != self._client_ip or addr[1] != self.config.client_port:
+            self.stats.ignored += 1
+            return
+        try:
+            msg = decode_command(data, self.version)
+        except DecodeError as e:
+            self.stats.decode_errors += 1
+            log.debug("fri_emulator_bad_reply", reason=str(e))
+            return
+        if msg.header.message_identifier != COMMAND_MESSAGE_ID:
+            self.stats.bad_id += 1
+            return
+        self.stats.replies += 1
+        if self.replies.maxlen:
+            self.replies.append((self.session_state, msg))
+        self._last_client_seq = msg.header.sequence_counter
+        refl = msg.header.reflected_sequence_counter
+        t_sent = self._sent_t.pop(refl, None)
+        if t_sent is None:
+            self.stats.unmatched += 1
+            return
+        latency = t_rx - t_sent
+        self.stats.latencies_s.append(latency)
+        on_time = refl == self._seq   # the next message has not gone out yet
+        if on_time:
+            self.stats.on_time += 1
+            self._window.append((True, latency))
+            self._last_seq_replied = refl
+        else:
+            self.stats.late += 1
+        if refl <= self._last_applied_reflected:
+            return   # an older reply overtaken by a newer one
+        self._last_applied_reflected = refl
+        self._apply(msg)
+
+    def _apply(self, msg: CommandMessage) -> None:
+        st = self.session_state
+        cd = msg.command_data
+        if st == SessionState.COMMANDING_WAIT:
+            q = None if cd is None else cd.joint_position
+            if self._cmd_mode == ClientCommandMode.CARTESIAN_POSE:
+                ok = cd is not None and cd.cartesian_pose is not None and np.allclose(
+                    cd.cartesian_pose.element, _pose_elements(self._setpoint), atol=1e-6)
+            else:
+                ok = q is not None and len(q) == NUM_JOINTS and np.allclose(q, self._setpoint, atol=1e-9, rtol=0)
+            self._sync_count = self._sync_count + 1 if ok else 0
+            return
+        if st != SessionState.COMMANDING_ACTIVE:
+            return
+        target = self._target_joints(cd)
+        if target is None:
+            self.stats.commands_missing += 1
+            return
+        if not np.all(np.isfinite(target)):
+            self._safety_stop("non-finite command")
+            return
+        if not kinematics.within_limits(target):
+            self._safety_stop("commanded position outside the joint limits")
+            return
+        dt = self.period_s * max(1, self.config.receive_multiplier)
+        allowed = kinematics.JOINT_VMAX_RAD_S * dt
+        ratio = np.abs(target - self._setpoint) / allowed
+        np.maximum(self.max_step_ratio, ratio, out=self.max_step_ratio)
+        if np.any(ratio > self.config.velocity_tolerance):
+            j = int(np.argmax(ratio))
+            self._safety_stop(f"A{j + 1} commanded step {math.degrees(abs(target[j] - self._setpoint[j])):.3f} deg "
+                              f"exceeds {math.degrees(allowed[j] * self.config.velocity_tolerance):.3f} deg per cycle")
+            return
+        self._setpoint = target
+        self.stats.commands_applied += 1
+
+    def _target_joints(self, cd) -> np.ndarray | None:
+        if cd is None:
+            return None
+        if self._cmd_mode == ClientCommandMode.CARTESIAN_POSE:
+            if cd.cartesian_pose is None or len(cd.cartesian_pose.element) != 7:
+                return None
+            e = np.asarray(cd.cartesian_pose.element, dtype=float)
+            if not np.all(np.isfinite(e)):
+                return np.full(NUM_JOINTS, np.nan)
+            return _ik_joints(e, self._setpoint)
+        if cd.joint_position is None or len(cd.joint_position) != NUM_JOINTS:
+            return None
+        return np.asarray(cd.joint_position, dtype=float)
+
+    def _safety_stop(self, reason: str) -> None:
+        self.stats.safety_stops += 1
+        self.safety_state = SafetyState.SAFETY_STOP_LEVEL_0
+        self.last_safety_reason = reason
+        self._setpoint = self._q_true.copy()   # the drives brake where the arm is
+        good = self.quality >= ConnectionQuality.GOOD
+        self._set_state(SessionState.MONITORING_READY if good else SessionState.MONITORING_WAIT, f"safety stop: {reason}")
+        log.warning("fri_emulator_safety_stop", reason=reason)
+
+
+def _pose_elements(q: np.ndarray) -> tuple[float, ...]:
+    """(tx, ty, tz mm, qw, qx, qy, qz) of the flange in the base."""
+    T = kinematics.fk(q)
+    w_x_y_z = Rotation.from_matrix(T[:3, :3]).as_quat(canonical=True, scalar_first=True)
+    return (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), *(float(x) for x in w_x_y_z))
+
+
+def _ik_joints(elements: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """The controller's own IK for a commanded flange pose (2.7 CARTESIAN_POSE mode)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(elements[3:], scalar_first=True).as_matrix()
+    T[:3, 3] = elements[:3]
+    res = kinematics.ik(T, seed)
+    if not res.ok:
+        return np.full(NUM_JOINTS, np.nan)
+    return np.asarray(res.q, dtype=float)
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, emu: RobotEmulator) -> None:
+        self.emu = emu
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.emu.datagram_received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable while no client runs
+        log.debug("fri_emulator_socket_error", error=repr(exc))
+
+
+__all__ = ["RobotEmulator", "EmulatorConfig", "EmulatorStats", "DEFAULT_Q0_DEG", "SEND_PERIODS_MS"]

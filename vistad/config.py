@@ -169,6 +169,13 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     daemon = build_options(DaemonOptions, _table(sections.pop("daemon", {}), "daemon", file), where="daemon", file=file)
     pm = make_plugin_manager(autoload=daemon.autoload_plugins, block=daemon.block_plugins, extra=extra_plugins)
     catalogue = Catalogue(pm)
+    everywhere: set[str] = set()
+    for info in catalogue.all():
+        everywhere |= set(getattr(info.cls, "settings_sections", None) or {})
+    valid_tables = set(CORE_SECTIONS) | {"safety", "output", *SINGLE_SLOTS} | everywhere
+    for name in sections:
+        if name not in valid_tables:
+            raise ConfigError(f"{file}: table [{name}] is unknown; valid tables: {', '.join(sorted(valid_tables))}")
     navigation = build_options(NavigationOptions, _table(sections.pop("navigation", {}), "navigation", file), where="navigation", file=file)
     deadline = build_options(DeadlineOptions, _table(sections.pop("deadline", {}), "deadline", file), where="deadline", file=file)
     safety_raw = _table(sections.pop("safety", {}), "safety", file)
@@ -177,13 +184,13 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     safety = build_options(SafetyOptions, safety_raw, where="safety", file=file)
 
     slots: dict[str, Selection] = {}
+    # what the file names is checked first, so a typo there is reported before a missing slot
+    missing = []
     for slot in SINGLE_SLOTS:
         table = _table(sections.pop(slot, None), slot, file)
         if table is None or "use" not in table:
-            default = _default_use(slot, catalogue)
-            if default is None:
-                raise ConfigError(f"{file}: [{slot}] use is required; choices: {', '.join(catalogue.names(slot)) or '(none installed)'}")
-            table = {"use": default, **(table or {})}
+            missing.append((slot, table))
+            continue
         slots[slot] = _select(slot, slot, table, catalogue, file)
     out_table = _table(sections.pop("output", None), "output", file) or {"use": ["null"]}
     use = out_table.get("use", ["null"])
@@ -197,6 +204,11 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     if extra_keys:
         raise ConfigError(f"{file}: [output] key '{sorted(extra_keys)[0]}' is unknown; expected 'use' and one table per used output ({', '.join(use)})")
     outputs = [_select("output", "output", {"use": name, **({name: out_table[name]} if name in out_table else {})}, catalogue, file) for name in use]
+    for slot, table in missing:
+        default = _default_use(slot, catalogue)
+        if default is None:
+            raise ConfigError(f"{file}: [{slot}] use is required; choices: {', '.join(catalogue.names(slot)) or '(none installed)'}")
+        slots[slot] = _select(slot, slot, {"use": default, **(table or {})}, catalogue, file)
 
     # tables that the selected plugins declare (e.g. the simulated bench's [sim])
     declared: dict[str, type] = {}
@@ -206,10 +218,8 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     settings: dict[str, Any] = {}
     for name, cls in declared.items():
         settings[name] = build_options(cls, _table(sections.pop(name, {}), name, file), where=name, file=file)
-    if sections:
-        name = sorted(sections)[0]
-        valid = sorted(set(CORE_SECTIONS) | {"safety", "output", *SINGLE_SLOTS, *declared})
-        raise ConfigError(f"{file}: table [{name}] is unknown (with the plugins selected); valid tables: {', '.join(valid)}")
+    # what is left belongs to plugins that are installed but not selected: kept, not validated
+    slots = {k: slots[k] for k in SINGLE_SLOTS}
     return Config(p, daemon, navigation, deadline, safety, slots, outputs, settings, catalogue)
 
 

@@ -29,6 +29,11 @@ AUTOLOAD_ENV = "VISTAD_DISABLE_PLUGIN_AUTOLOAD"
 DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.sources.video",
     "vistad.plugins.sources.capture",
+    "vistad.plugins.detectors.blob",
+    "vistad.plugins.localizers.milestone",
+    "vistad.plugins.actuation.rotation",
+    "vistad.plugins.actuation.margin",
+    "vistad.plugins.actuation.continuous",
     "vistad.plugins.outputs.null",
     "vistad.plugins.outputs.recording",
 )

@@ -57,8 +57,18 @@ class RunCounters:
 
 
 class Daemon:
-    def __init__(self, config: Config, *, clock: Clock | None = None, shared: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        config: Config,
+        *,
+        clock: Clock | None = None,
+        shared: dict[str, Any] | None = None,
+        executor: concurrent.futures.Executor | None = None,
+    ) -> None:
+        """``executor`` replaces the daemon's detector thread pool (tests pass an
+        :class:`InlineExecutor` for fully deterministic virtual-time runs)."""
         self.config = config
+        self._executor_override = executor
         self.clock: Clock = clock or LoopClock()
         self.bus = Bus()
         self.session_id = vlog.new_session_id()
@@ -188,7 +198,9 @@ class Daemon:
 
         self.safety = CommandValidator(cfg.safety)
         self.mailbox: LatestMailbox[Frame] = LatestMailbox()
-        self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=cfg.daemon.detector_threads, thread_name_prefix="vistad-detect")
+        self.executor = self._executor_override or concurrent.futures.ThreadPoolExecutor(
+            max_workers=cfg.daemon.detector_threads, thread_name_prefix="vistad-detect"
+        )
         self.bus.subscribe(topics.WIRE, self._on_wire)
         tasks: list[asyncio.Task] = []
         try:
@@ -533,6 +545,19 @@ class Daemon:
         }
 
 
+class InlineExecutor(concurrent.futures.Executor):
+    """Runs submitted work synchronously (deterministic tests in virtual time; never in production:
+    it would block the loop)."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        try:
+            fut.set_result(fn(*args, **kwargs))
+        except BaseException as e:
+            fut.set_exception(e)
+        return fut
+
+
 def _round(x: Any, nd: int = 3) -> Any:
     return round(float(x), nd) if isinstance(x, (int, float)) and math.isfinite(x) else None
 
@@ -579,7 +604,8 @@ def run(config: Config, summary_path: Path | None = None) -> int:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
 
-    summary = asyncio.run(main(), loop_factory=loop_factory(config.daemon.loop))
+    with asyncio.Runner(loop_factory=loop_factory(config.daemon.loop)) as runner:
+        summary = runner.run(main())
     path = summary_path or (config.resolve(config.daemon.summary) if config.daemon.summary else None)
     if path is not None:
         write_json_atomic(path, summary)

@@ -1,4 +1,5 @@
-"""``recording`` output: one JSON line per frame (state, detection, command, latencies, truth).
+"""``recording`` output: one JSON line per frame (state, detection, command, latencies, truth),
+plus one ``{"event": "command", ...}`` line per command handed to the outputs.
 
 Lines are buffered in memory and written by a background thread, so the loop never waits for
 the disk. The file is opened at start; an existing file is not overwritten unless
@@ -76,7 +77,11 @@ class RecordingOutput:
         self._file.flush()
 
     def submit(self, command: MagnetCommand) -> None:
-        return None  # commands are recorded with their frame
+        """Every command also gets an event line (operator requests produce commands that no
+        frame record carries); ``seq`` identifies it in both."""
+        if self._thread is None:
+            return
+        self._q.put(json.dumps({"event": "command", "t": round(command.t_issued, 6), "command": command.to_json()}) + "\n")
 
     def record(self, record: FrameRecord) -> None:
         if self._thread is None:

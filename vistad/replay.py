@@ -1,0 +1,278 @@
+"""``vistad replay``: a recorded fluoroscopy sequence through the daemon's own perception plugins.
+
+One JSON line per frame (DESIGN.md): ``frame``, ``t``, ``detection`` ({u, v, confidence} or
+null), ``milestone``, ``s_mm``, ``position_mm``, ``tangent`` (plus ``s_std_mm``, ``stale_age_s``,
+``uncertain`` when known). Frame times are the video's (index / fps) and drive the plugins'
+clock, so a replay is deterministic and independent of the machine's speed. With ``--truth``
+(a ``truth.jsonl`` from ``vistad sim render``) the summary adds the 2-D error, the false
+detections, the 3-D error and milestone agreement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vistad.bus import Bus
+from vistad.clock import ManualClock
+from vistad.errors import InputError
+from vistad.loop.pipeline import FrameValidator, Perception
+from vistad.protocols import PluginContext
+from vistad.types import Fault, Frame
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("replay", help="replay a recorded sequence through the perception plugins")
+    p.add_argument("video", type=Path, help="video file or folder of images")
+    p.add_argument("--twin", type=Path, required=True)
+    p.add_argument("--registration", type=Path, required=True)
+    p.add_argument("--roi", type=str, default=None, help="u0,v0,u1,v1 in pixels")
+    p.add_argument("--detector", default="blob")
+    p.add_argument("--localizer", default="milestone")
+    p.add_argument("-c", "--config", type=Path, default=None, help="take plugin options from this config's [detector.NAME]/[localizer.NAME] tables")
+    p.add_argument("--fps", type=float, default=None, help="frame rate (default: the video's, else 15)")
+    p.add_argument("--truth", type=Path, default=None, help="truth.jsonl from `vistad sim render`")
+    p.add_argument("--summary", action="store_true", help="print the summary as JSON")
+    p.add_argument("-o", "--output", type=Path, required=True, help="STATES.jsonl")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_replay)
+
+
+@dataclass
+class ReplayResult:
+    lines: list[dict[str, Any]] = field(default_factory=list)
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def parse_roi(text: str | None) -> tuple[float, float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 4 or not (vals[0] < vals[2] and vals[1] < vals[3]) or not all(math.isfinite(v) for v in vals):
+        raise InputError(f"--roi {text!r}: expected u0,v0,u1,v1 with u0 < u1 and v0 < v1 (pixels)")
+    return tuple(vals)  # type: ignore[return-value]
+
+
+def load_truth(path: Path) -> list[dict[str, Any]]:
+    """Truth lines of the frames that reached the video (dropped frames are not in the video)."""
+    out = []
+    try:
+        with open(path) as f:
+            for n, line in enumerate(f, 1):
+                if not line.strip():
+                    continue
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError as e:
+                    raise InputError(f"{path}: line {n} is not JSON ({e.msg})") from None
+                if not rec.get("dropped", False):
+                    out.append(rec)
+    except FileNotFoundError:
+        raise InputError(f"{path}: truth file not found") from None
+    return out
+
+
+def make_perception(detector: str, localizer: str, ctx: PluginContext, config_path: Path | None = None) -> Perception:
+    from vistad.config import read_toml
+    from vistad.options import build_options
+    from vistad.registry import Catalogue, make_plugin_manager
+
+    cat = Catalogue(make_plugin_manager())
+    raw = read_toml(config_path) if config_path else {}
+    made = []
+    for kind, name in (("detector", detector), ("localizer", localizer)):
+        info = cat.get(kind, name)
+        if info is None:
+            raise InputError(f"--{kind} {name!r}: unknown {kind} plugin; choices: {', '.join(cat.names(kind))}")
+        table = (raw.get(kind) or {}).get(name, {}) if isinstance(raw.get(kind), dict) else {}
+        opts = build_options(info.cls.Options, table, where=f"{kind}.{name}", file=str(config_path or "<defaults>"))
+        made.append(info.cls(opts, ctx))
+    return Perception(made[0], made[1])
+
+
+def replay(video: Path, twin_path: Path, registration: Path, *, detector: str = "blob", localizer: str = "milestone",
+           roi: tuple[float, float, float, float] | None = None, fps: float | None = None, truth: Path | None = None,
+           config_path: Path | None = None, progress: bool = False) -> ReplayResult:
+    from vistad.plugins.sources.video import FrameReader
+    from vistad.twin.model import Twin
+    from vistad.twin.projection import load_registration
+
+    twin = Twin.load(twin_path)
+    projection = load_registration(registration)
+    reader = FrameReader(Path(video))
+    fps = fps or reader.fps_hint or 15.0
+    clock = ManualClock(0.0)
+    faults: list[Fault] = []
+    ctx = PluginContext(clock=clock, bus=Bus(), report_fault=faults.append, twin=twin, projection=projection, roi_px=roi, config_path=config_path)
+    perception = make_perception(detector, localizer, ctx, config_path)
+    validator = FrameValidator(projection.image_size)
+    truth_lines = load_truth(truth) if truth else None
+    total = len(reader._files) if reader._files is not None else None  # noqa: SLF001 - progress only
+    result = ReplayResult()
+    lat_detect: list[float] = []
+    lat_loc: list[float] = []
+    import time as _time  # latency of the plugins themselves (offline tool, not the loop)
+
+    try:
+        while True:
+            item = reader.read()
+            if item is None:
+                break
+            idx, img = item
+            t = idx / fps
+            clock.advance(max(0.0, t - clock.now()))
+            frame = Frame(seq=idx, t_acquired=t, image=img, source=str(video))
+            line: dict[str, Any] = {"frame": idx, "t": round(t, 6), "detection": None, "milestone": None, "s_mm": None, "position_mm": None, "tangent": None}
+            if validator.check(frame) is None:
+                a = _time.perf_counter()
+                cands = perception.detect(frame)
+                b = _time.perf_counter()
+                _ok, state = perception.localize(frame, cands or [])
+                c = _time.perf_counter()
+                lat_detect.append((b - a) * 1e3)
+                lat_loc.append((c - b) * 1e3)
+                if cands:
+                    line["detection"] = cands[0].to_json()
+                if state is not None:
+                    if state.detection is not None:
+                        line["detection"] = state.detection.to_json()
+                    elif state.stale_age_s > 0:
+                        line["detection"] = None
+                    line.update(state.to_json())
+                    line["milestone"] = state.milestone
+                    line.pop("confidence", None)
+            else:
+                line["rejected"] = True
+            result.lines.append(line)
+            if progress:
+                _progress(len(result.lines), total)
+    finally:
+        reader.close()
+        if progress:
+            sys.stderr.write("\n")
+    result.summary = summarize(result.lines, truth_lines, twin, projection)
+    result.summary["latency_ms"] = {"detect": _pcts(lat_detect), "localize": _pcts(lat_loc)}
+    result.summary["detector"], result.summary["localizer"] = detector, localizer
+    result.summary["frames_rejected"] = validator.total_rejected
+    return result
+
+
+def summarize(lines: list[dict[str, Any]], truth: list[dict[str, Any]] | None, twin, projection) -> dict[str, Any]:
+    n = len(lines)
+    det = [l for l in lines if l.get("detection")]
+    out: dict[str, Any] = {"frames": n, "detections": len(det), "detection_rate": round(len(det) / n, 5) if n else 0.0}
+    if truth is None:
+        return out
+    if len(truth) != n:
+        raise InputError(f"truth has {len(truth)} delivered frames but the video has {n}; use the truth.jsonl written with this video")
+    errs_px, errs_mm, agree, offby = [], [], 0, []
+    visible = false = detected_visible = 0
+    scale = projection.mm_per_px(np.mean(twin.milestones_mm, axis=0))
+    for l, tr in zip(lines, truth):
+        vis = bool(tr.get("visible", True))
+        d = l.get("detection")
+        if vis:
+            visible += 1
+        if d is not None:
+            px = tr.get("pixel")
+            if vis and px is not None:
+                e = math.hypot(d["u"] - px[0], d["v"] - px[1])
+                if e * scale <= 2.0:
+                    detected_visible += 1
+                    errs_px.append(e)
+                else:
+                    false += 1
+            else:
+                false += 1
+        if l.get("milestone") is not None and tr.get("s_mm") is not None:
+            truth_idx = twin.milestone_of_s(float(tr["s_mm"]))
+            diff = abs(int(l["milestone"]) - truth_idx)
+            agree += diff == 0
+            offby.append(diff)
+        if l.get("position_mm") is not None and tr.get("position_mm") is not None:
+            errs_mm.append(float(np.linalg.norm(np.subtract(l["position_mm"], tr["position_mm"]))))
+    out.update(
+        {
+            "visible_frames": visible,
+            "detection_rate_visible": round(detected_visible / visible, 5) if visible else None,
+            "false_detections": false,
+            "false_detection_rate": round(false / n, 5) if n else 0.0,
+            "error_px": _stats(errs_px),
+            "error_3d_mm": _stats(errs_mm),
+            "milestone_agreement": round(agree / len(offby), 5) if offby else None,
+            "milestone_max_off": int(max(offby)) if offby else None,
+        }
+    )
+    return out
+
+
+def _stats(a: list[float]) -> dict[str, float] | None:
+    if not a:
+        return None
+    x = np.asarray(a)
+    return {"mean": round(float(x.mean()), 4), "p95": round(float(np.percentile(x, 95)), 4), "max": round(float(x.max()), 4)}
+
+
+def _pcts(a: list[float]) -> dict[str, float] | None:
+    if not a:
+        return None
+    x = np.asarray(a)
+    return {"p50": round(float(np.percentile(x, 50)), 4), "p99": round(float(np.percentile(x, 99)), 4), "max": round(float(x.max()), 4)}
+
+
+def _progress(i: int, total: int | None) -> None:
+    if total:
+        w = 30
+        k = int(w * i / total)
+        sys.stderr.write(f"\rreplay [{'#' * k}{'.' * (w - k)}] {i}/{total}")
+    elif i % 10 == 0:
+        sys.stderr.write(f"\rreplay {i} frames")
+    sys.stderr.flush()
+
+
+def write_jsonl_atomic(path: Path, lines: list[dict[str, Any]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            for l in lines:
+                f.write(json.dumps(l) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    res = replay(
+        args.video, args.twin, args.registration, detector=args.detector, localizer=args.localizer,
+        roi=parse_roi(args.roi), fps=args.fps, truth=args.truth, config_path=args.config,
+        progress=not args.quiet and sys.stderr.isatty(),
+    )
+    write_jsonl_atomic(args.output, res.lines)
+    s = res.summary
+    if args.summary:
+        print(json.dumps(s, indent=1))
+    else:
+        msg = f"{s['frames']} frames, detection rate {s['detection_rate']:.3f}"
+        if s.get("error_px"):
+            msg += f", 2-D error mean {s['error_px']['mean']:.2f} px (p95 {s['error_px']['p95']:.2f})"
+        if s.get("milestone_agreement") is not None:
+            msg += f", milestone agreement {s['milestone_agreement']:.3f} (max off {s['milestone_max_off']})"
+        print(msg)
+    return 0

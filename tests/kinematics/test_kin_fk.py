@@ -61,7 +61,8 @@ def test_jacobian_matches_finite_differences():
 def test_limits_and_speeds_are_the_documented_values():
     np.testing.assert_allclose(np.degrees(kin.JOINT_LIMITS_RAD[:, 1]), [169, 119, 169, 119, 169, 119, 174])
     np.testing.assert_allclose(-kin.JOINT_LIMITS_RAD[:, 0], kin.JOINT_LIMITS_RAD[:, 1])
-    np.testing.assert_allclose(kin.JOINT_VMAX_RAD_S, [1.7104, 1.7104, 1.7453, 2.2689, 2.4435, 3.1416, 3.1416], atol=1e-4)
+    vmax = [1.7104, 1.7104, 1.7453, 2.2689, 2.4435, 3.1416, 3.1416]  # FRI.md section 8
+    np.testing.assert_allclose(kin.JOINT_VMAX_RAD_S, vmax, atol=1e-4)
     assert kin.within_limits(np.zeros(7))
     assert not kin.within_limits(np.full(7, 2.1))
     assert not kin.within_limits(np.array([np.nan] + [0.0] * 6))

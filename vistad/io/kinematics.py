@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -60,6 +60,25 @@ JOINT_VMAX_RAD_S = np.radians(np.array([98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 
 for _a in (JOINT_LIMITS_RAD, JOINT_VMAX_RAD_S, DH_D_MM, DH_ALPHA_RAD):
     _a.setflags(write=False)
 
+
+def _dh_parts() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    C = np.zeros((N_JOINTS, 4, 4))
+    S = np.zeros((N_JOINTS, 4, 4))
+    K = np.zeros((N_JOINTS, 4, 4))
+    C[:, 0, 0] = 1.0
+    C[:, 1, 1] = _CA
+    C[:, 1, 2] = -_SA
+    S[:, 0, 1] = -_CA
+    S[:, 0, 2] = _SA
+    S[:, 1, 0] = 1.0
+    K[:, 2, 1] = _SA
+    K[:, 2, 2] = _CA
+    K[:, 2, 3] = DH_D_MM
+    K[:, 3, 3] = 1.0
+    return C, S, K
+
+
+_DH_C, _DH_S, _DH_K = _dh_parts()
 _LO = JOINT_LIMITS_RAD[:, 0]
 _HI = JOINT_LIMITS_RAD[:, 1]
 
@@ -87,19 +106,8 @@ def fk_all(q: Any) -> np.ndarray:
     :func:`fk_urdf` with ``all_links=True``); their origins lie on the joint axes.
     """
     a = _as_q(q)
-    c = np.cos(a)
-    s = np.sin(a)
-    A = np.zeros((N_JOINTS, 4, 4))
-    A[:, 0, 0] = c
-    A[:, 0, 1] = -s * _CA
-    A[:, 0, 2] = s * _SA
-    A[:, 1, 0] = s
-    A[:, 1, 1] = c * _CA
-    A[:, 1, 2] = -c * _SA
-    A[:, 2, 1] = _SA
-    A[:, 2, 2] = _CA
-    A[:, 2, 3] = DH_D_MM
-    A[:, 3, 3] = 1.0
+    # A_i = Rz(q_i) Tz(d_i) Rx(alpha_i) = cos(q_i) * C_i + sin(q_i) * S_i + K_i.
+    A = np.cos(a)[:, None, None] * _DH_C + np.sin(a)[:, None, None] * _DH_S + _DH_K
     frames = np.empty((N_JOINTS + 1, 4, 4))
     frames[0] = np.eye(4)
     for i in range(N_JOINTS):
@@ -173,7 +181,7 @@ LIMIT_MARGIN_RAD = math.radians(10.0)
 # Per-iteration caps on the task error fed to the linearisation, so a far seed takes safe steps.
 _MAX_STEP_MM = 100.0
 _MAX_STEP_RAD = 0.5
-# Weighted error (mm) below which the singularity damping fades out linearly.
+# Weighted error (mm) below which the singularity damping fades out (quadratically).
 _DAMPING_FADE_MM = 1.0
 
 
@@ -196,18 +204,13 @@ class IKResult:
     reason: str = "converged"
 
 
-class IKStep(tuple):
-    """``(q_next, residual_mm, residual_deg, ok)`` from :func:`ik_step` (a plain 4-tuple)."""
+class IKStep(NamedTuple):
+    """What :func:`ik_step` returns; unpacks as ``q_next, residual_mm, residual_deg, ok``."""
 
-    __slots__ = ()
-
-    def __new__(cls, q_next: np.ndarray, residual_mm: float, residual_deg: float, ok: bool) -> IKStep:
-        return tuple.__new__(cls, (q_next, residual_mm, residual_deg, ok))
-
-    q_next = property(lambda self: self[0])
-    residual_mm = property(lambda self: self[1])
-    residual_deg = property(lambda self: self[2])
-    ok = property(lambda self: self[3])
+    q_next: np.ndarray
+    residual_mm: float
+    residual_deg: float
+    ok: bool
 
 
 def _log_so3(E: np.ndarray) -> np.ndarray:

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import cv2
@@ -181,6 +181,7 @@ class CArmRenderer:
         self._Kinv = np.linalg.inv(projection.K)
         self._source = projection.source_position_mm
         self._rng_scene = np.random.default_rng(np.random.SeedSequence([int(opt.seed), 0x5CA7]))
+        self._iso = phantom_isocentre_mm(phantom)
         # detector pixel pitch from K (f = SID / pitch): quanta scale with the detector pixel area
         self.pixel_pitch_mm = opt.sid_mm / (0.5 * (projection.K[0, 0] + projection.K[1, 1]))
         k_det = opt.dose_ugy_per_frame * opt.detector_fraction
@@ -211,7 +212,7 @@ class CArmRenderer:
         # the faint lumen: chord of the tube from the projected centreline's distance map
         if opt.lumen_contrast > 0:
             pts = self.projection.project(self.phantom.sample(0.5))
-            r_px = self.phantom.lumen_radius_mm / self.projection.mm_per_px(phantom_centre(self.phantom))
+            r_px = self.phantom.lumen_radius_mm / self.projection.mm_per_px(self._iso)
             d = _distance_to_polyline_px(pts, w, h)
             chord_mm = 2.0 * np.sqrt(np.maximum(0.0, r_px**2 - d**2)) * (self.phantom.lumen_radius_mm / r_px)
             mu = -math.log(1.0 - opt.lumen_contrast) / (2.0 * self.phantom.lumen_radius_mm)
@@ -221,7 +222,7 @@ class CArmRenderer:
         self.wire_px = np.zeros((0, 2))
         if opt.wire:
             self.wire_px = self._wire_polyline(rng)
-            mmpp = self.projection.mm_per_px(phantom_centre(self.phantom))
+            mmpp = self.projection.mm_per_px(self._iso)
             r_px = 0.5 * opt.wire_diameter_mm / mmpp
             d = _distance_to_polyline_px(self.wire_px, w, h)
             chord_mm = 2.0 * np.sqrt(np.maximum(0.0, r_px**2 - d**2)) * mmpp
@@ -240,8 +241,9 @@ class CArmRenderer:
         uu = (np.arange(w, dtype=np.float32) - (w - 1) / 2) / w
         vv = (np.arange(h, dtype=np.float32) - (h - 1) / 2) / h
         E = (1.0 + opt.gradient * uu[None, :]) * (1.0 - 0.5 * opt.gradient * (vv[:, None] ** 2 * 4 + uu[None, :] ** 2 * 4))
-        self._ramp_u = np.ascontiguousarray(np.broadcast_to(uu[None, :], (h, w)), dtype=np.float32)
-        self._ramp_v = np.ascontiguousarray(np.broadcast_to(vv[:, None], (h, w)), dtype=np.float32)
+        if opt.slow_gradient > 0:
+            self._ramp_u = np.ascontiguousarray(np.broadcast_to(uu[None, :], (h, w)), dtype=np.float32)
+            self._ramp_v = np.ascontiguousarray(np.broadcast_to(vv[:, None], (h, w)), dtype=np.float32)
         self.exposure = (E * T).astype(np.float32)  # E * T, in units of the unattenuated exposure
         N = self.quanta_per_px
         self._base = (opt.white_level * self.exposure).astype(np.float32)
@@ -455,10 +457,6 @@ class CArmRenderer:
                 sd = opt.white_level * np.sqrt(e * N + opt.electronic_noise_quanta**2) / N
                 out[win] += (k * sd) * noise[win]
         return boxes
-
-
-def phantom_centre(phantom: Phantom) -> np.ndarray:
-    return phantom_isocentre_mm(phantom)
 
 
 def _distance_to_polyline_px(pts_px: np.ndarray, w: int, h: int) -> np.ndarray:

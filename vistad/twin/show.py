@@ -121,8 +121,8 @@ def _ortho_panel(twin: Twin, view: tuple, size: int) -> np.ndarray:
     def px(p: np.ndarray) -> np.ndarray:
         return (p - centre) * scale + pc
 
-    radius_px = 1 if twin.lumen_radius_mm is None else max(1, int(round(twin.lumen_radius_mm * scale)))
-    _polyline(img, px(c2), LINE, max(1, min(radius_px, 6)))
+    radius_px = 2 if twin.lumen_radius_mm is None else int(round(twin.lumen_radius_mm * scale))
+    _polyline(img, px(c2), LINE, max(2, min(radius_px, 6)))
     _milestones(img, px(m2))
     _ends(img, px(c2))
     axes = "xyz"

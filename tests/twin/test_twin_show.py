@@ -33,7 +33,7 @@ def test_three_views_and_summary(twin):
     # top and front views of the planar arc: x-y shows the curve, x-z a straight line
     assert _has_colour(panels[0], LINE) > 300
     line_rows = np.nonzero((np.abs(panels[1].astype(int) - np.array(LINE)).max(axis=2) < 30).any(axis=1))[0]
-    assert 0 < line_rows.ptp() <= 8
+    assert 0 < np.ptp(line_rows) <= 8
     assert _has_colour(panels[3], LINE) == 0  # no registration: text only
 
 

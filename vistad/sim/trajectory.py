@@ -110,9 +110,10 @@ def forward_back(
                 # reach the stop exactly, then wait there
                 frac = abs(pending[0][0] - s) / (v * dt_s)
                 s = pending[0][0]
-                t += frac * dt_s
-                t_list.append(t)
-                s_list.append(s)
+                if frac > 1e-9:  # already standing on the stop: no zero-length step
+                    t += frac * dt_s
+                    t_list.append(t)
+                    s_list.append(s)
                 hold(pending.pop(0)[1])
                 continue
             if (target - s_next) * sense < 0:

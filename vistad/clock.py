@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import heapq
 import itertools
+import time
 from typing import Protocol, runtime_checkable
 
 
@@ -36,6 +37,22 @@ class LoopClock:
     async def sleep_until(self, deadline_s: float) -> None:
         loop = asyncio.get_running_loop()
         delay = deadline_s - loop.time()
+        await asyncio.sleep(max(0.0, delay))
+
+
+class MonotonicClock:
+    """The production clock: ``time.monotonic()`` at full resolution (uvloop's own ``loop.time()``
+    is cached per iteration and has 1 ms resolution, too coarse for per-stage latencies).
+    Sleeping still goes through the loop's timers, on the same CLOCK_MONOTONIC base."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    async def sleep(self, delay_s: float) -> None:
+        await asyncio.sleep(max(0.0, delay_s))
+
+    async def sleep_until(self, deadline_s: float) -> None:
+        delay = deadline_s - time.monotonic()
         await asyncio.sleep(max(0.0, delay))
 
 

@@ -36,6 +36,7 @@ DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.actuation.continuous",
     "vistad.plugins.outputs.null",
     "vistad.plugins.outputs.recording",
+    "vistad.plugins.outputs.null_rotor",
 )
 
 

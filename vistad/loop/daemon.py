@@ -29,7 +29,7 @@ import structlog
 from vistad import __version__, bus as topics
 from vistad import logging as vlog
 from vistad.bus import Bus
-from vistad.clock import Clock, LoopClock
+from vistad.clock import Clock, LoopClock, MonotonicClock
 from vistad.config import Config
 from vistad.errors import ConfigError, InputError, SafetyError
 from vistad.loop.deadline import DeadlineMonitor, DeadlinePolicy, LoopLagMonitor
@@ -527,6 +527,7 @@ class Daemon:
             "detections": self.counters.detections,
             "latency_ms": {k: {"p50": v["p50"], "p99": v["p99"], "max": v["max"]} for k, v in lat.items()},
             "loop_lag_ms": self.lag.stats.run_summary() if self.lag else None,
+            "timer_lag_ms": self.lag.timer_stats.run_summary() if self.lag else None,
             "deadline_misses": self.deadline.misses,
             "stale_results": self.counters.stale_results,
             "commands": self.counters.commands,
@@ -582,7 +583,7 @@ def run(config: Config, summary_path: Path | None = None) -> int:
 
     async def main() -> dict[str, Any]:
         loop = asyncio.get_running_loop()
-        d = Daemon(config)
+        d = Daemon(config, clock=MonotonicClock())
         daemon_box["d"] = d
 
         def on_signal(signum: int) -> None:

@@ -137,23 +137,35 @@ class DeadlineMonitor:
 
 
 class LoopLagMonitor:
-    """Measures how late the event loop wakes a periodic timer (lag = actual - scheduled)."""
+    """Two views of event-loop responsiveness, sampled every ``interval_s``:
+
+    * ``stats`` (ready lag): how long a callback that is ready *now* waits before the loop runs
+      it (``call_soon`` round trip) — what an arriving FRI datagram experiences;
+    * ``timer_stats`` (timer lag): how late a periodic timer fires (includes the timer
+      granularity of the loop: 1 ms on uvloop).
+    """
 
     def __init__(self, clock: Clock, interval_s: float = 0.005, window: int = 2000) -> None:
         self.clock = clock
         self.interval_s = interval_s
         self.stats = LatencyStats(window)
+        self.timer_stats = LatencyStats(window)
         self._task: asyncio.Task | None = None
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run(), name="loop-lag")
 
+    def _ready(self, t_posted: float) -> None:
+        self.stats.add(max(0.0, (self.clock.now() - t_posted) * 1000.0))
+
     async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
         nxt = self.clock.now() + self.interval_s
         while True:
             await self.clock.sleep_until(nxt)
             now = self.clock.now()
-            self.stats.add(max(0.0, (now - nxt) * 1000.0))
+            self.timer_stats.add(max(0.0, (now - nxt) * 1000.0))
+            loop.call_soon(self._ready, now)
             nxt = max(nxt + self.interval_s, now)
 
     async def stop(self) -> None:

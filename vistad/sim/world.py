@@ -50,6 +50,9 @@ log = structlog.get_logger(__name__)
 SHARED_KEY = "sim.world"
 _TABLE_STEP_MM = 0.05  # centerline lookup resolution (chord sagitta < 1e-4 mm at 6 mm radius)
 _MIN_DISTANCE_MM = 25.0  # magnet centre to robot: the 50 mm cube's half size
+# Tangent refresh step: the tangent turns by 0.05 mm / R (0.5 deg in the 6 mm s-bend, 0.1 deg
+# on the helix) between refreshes, far below what cos(theta) notices.
+_GEOMETRY_STEP_MM = 0.05
 
 
 @dataclass(frozen=True)
@@ -103,7 +106,7 @@ class WorldOptions:
     )
     field_phases: int = field(default=12, metadata={"min": 8, "max": 16, "help": "magnet phases per field sample"})
     field_tolerance_mm: float = field(
-        default=0.1, metadata={"min": 0.0, "help": "re-sample the field after this much robot or magnet motion"}
+        default=0.25, metadata={"min": 0.0, "help": "re-sample the field after this much robot or magnet motion"}
     )
 
     def __post_init__(self) -> None:
@@ -289,7 +292,9 @@ class World:
         self._tan = (1.0, 0.0, 0.0)
         self._field: FieldAtRobot | None = None
         self._field_key: tuple[float, ...] | None = None
-        self._v_target = 0.0
+        self._v_target = self._v_base = self._noise_gain = 0.0
+        self._s_geometry = self._s_grid
+        self._stalled_at_target = False
         self._refresh_geometry()
         self._retarget()
 
@@ -488,8 +493,11 @@ class World:
                     bot.stall_countdown_s = self._next_stall_countdown()
         bot.noise_mm_s = self._ou_a * bot.noise_mm_s + self._ou_c * self._normal()
         self._s_grid = s
-        self._refresh_geometry()
-        self._retarget()
+        if abs(s - self._s_geometry) > _GEOMETRY_STEP_MM or bot.stalled != self._stalled_at_target:
+            self._refresh_geometry()
+            self._retarget()
+        else:
+            self._v_target = self._v_base + self._noise_gain * bot.noise_mm_s
 
     def _begin_stall(self, s: float, cause: str) -> None:
         bot = self.bot
@@ -527,6 +535,7 @@ class World:
         return pos, (a / n, b / n, c / n)
 
     def _refresh_geometry(self) -> None:
+        self._s_geometry = self._s_grid
         self._pos, self._tan = self._geometry(self._s_grid)
         self._refresh_field()
 
@@ -567,12 +576,14 @@ class World:
         self._field_key = key
 
     def _retarget(self) -> None:
-        """The speed the robot relaxes toward under the current inputs (mm/s)."""
+        """The speed the robot relaxes toward under the current inputs (mm/s): a part fixed
+        until the geometry, the inputs or the stall change, plus the gain on the OU noise."""
         o = self.options
         fa = self._field
         b = o.gradient_mobility_mm_s_per_mN
         f_par_mN = 0.0 if fa is None else fa.F_parallel_N * 1e3
         flow = o.flow_coupling * self.flow_mm_s
+        self._stalled_at_target = self.bot.stalled
         if abs(self._f_hz) >= o.rotating_above_hz:
             prop = 0.0
             if fa is not None:
@@ -583,11 +594,14 @@ class World:
                     step_out_ref_T=o.step_out_ref_mT * 1e-3,
                 )
             eff = o.stall_efficiency if self.bot.stalled else 1.0
-            self._v_target = eff * (prop + flow + self.bot.noise_mm_s) + b * f_par_mN
+            self._v_base = eff * (prop + flow) + b * f_par_mN
+            self._noise_gain = eff
         else:
             f_perp_mN = 0.0 if fa is None else fa.F_perp_N * 1e3
             normal_mN = math.hypot(f_perp_mN, o.weight_mN)  # directions unknown in 1-D: taken perpendicular
-            self._v_target = endobot.held_speed_mm_s(b * f_par_mN + flow, b * o.static_friction * normal_mN)
+            self._v_base = endobot.held_speed_mm_s(b * f_par_mN + flow, b * o.static_friction * normal_mN)
+            self._noise_gain = 0.0
+        self._v_target = self._v_base + self._noise_gain * self.bot.noise_mm_s
 
 
 def get_world(ctx: Any) -> World:

@@ -212,6 +212,9 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
             f.write("\n")
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a twin/registration is an ordinary file
         os.replace(tmp, path)
     except BaseException:
         try:

@@ -194,7 +194,8 @@ def _matrix(raw: dict, key: str, source: str, shape: tuple[int, ...]) -> np.ndar
 def look_at_rotation(source_mm: np.ndarray, target_mm: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:
     """R (twin -> source frame) for a source at ``source_mm`` looking at ``target_mm``.
 
-    Source frame: +z toward the target (the detector), +y along the image's v (down) ≈ -up.
+    Source frame: +z toward the target (the detector), +x = z × (-up), +y = z × x (so +y, the
+    image's v, points along the component of ``up`` perpendicular to the beam).
     """
     z = np.asarray(target_mm, float) - np.asarray(source_mm, float)
     z /= np.linalg.norm(z)

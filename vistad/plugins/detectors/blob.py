@@ -6,7 +6,8 @@ elongated blob with ~0.6 contrast (PHYSICS.md section 3). Per frame, inside the 
 1. **Smooth** with a small Gaussian (``smooth_px``): a matched-filter-like gain for a 9 px wide
    object against per-pixel quantum noise.
 2. **Flatten the background**: ``flat = boxblur(img, background_mm) - img`` (dark objects become
-   positive). A box mean reproduces any linear intensity ramp exactly, so slow gradients,
+   positive), then a grey opening with a disc of ``open_mm`` removes structures thinner than
+   the robot (a wire touching or crossing it would otherwise merge with it). A box mean reproduces any linear intensity ramp exactly, so slow gradients,
    vignetting and additive exposure offsets vanish; multiplicative exposure flicker scales ``flat``
    and the noise together, and the threshold below scales with them.
 3. **Threshold** (``method``): ``adaptive`` = ``max(k_sigma * sigma, min_contrast * background)``
@@ -20,12 +21,14 @@ elongated blob with ~0.6 contrast (PHYSICS.md section 3). Per frame, inside the 
    (spheres of 1-2 mm: elongation ~1) and long instruments (a wire: width < 1 mm, length > 10 mm).
 6. **Confidence** in [0, 1], the product of three factors::
 
-       c_signal = min(1, C / contrast_ref) * (1 - exp(-(snr - k_sigma) / k_sigma))   (0 if snr <= k_sigma)
+       c_signal = min(1, C / contrast_ref) * (1 - exp(-(R - R0) / R0))      (0 if R <= R0)
        c_size   = exp(-((L - L0) / (tol * L0))**2 / 2 - ((W - W0) / (tol * W0))**2 / 2)
        c_elong  = exp(-(ln((L / W) / (L0 / W0)) / elongation_tolerance)**2 / 2)
 
    with ``C`` = mean(flat) / background over the component (relative contrast, exposure
-   invariant), ``snr`` = mean(flat) / sigma, ``L``/``W`` the measured length/width in mm and
+   invariant), ``R`` the Rose SNR = mean(flat) / sigma * sqrt(area / A_corr) with A_corr =
+   4 pi (smooth_px^2 + psf_sigma_px^2) the noise correlation area, ``R0`` = ``rose_snr_min``
+   (Rose's visibility limit, 5), ``L``/``W`` the measured length/width in mm and
    ``L0``/``W0`` the expected robot (``robot_length_mm`` x ``robot_diameter_mm``). Candidates
    below ``min_confidence`` are dropped; the rest come most confident first.
 
@@ -88,9 +91,11 @@ class BlobDetector:
         max_elongation: float = field(default=6.0, metadata={"min": 1.0, "help": "length/width; wire fragments are longer"})
         min_area_mm2: float = field(default=0.8, metadata={"min": 0.0, "help": "smaller thresholded specks are noise"})
         size_tolerance: float = field(default=0.35, metadata={"min": 0.01, "help": "relative sigma of the size match in the confidence"})
-        elongation_tolerance: float = field(default=0.35, metadata={"min": 0.01, "help": "sigma of ln(elongation ratio) in the confidence"})
+        elongation_tolerance: float = field(default=0.5, metadata={"min": 0.01, "help": "sigma of ln(elongation ratio) in the confidence"})
+        rose_snr_min: float = field(default=5.0, metadata={"min": 0.1, "help": "Rose SNR of a barely visible object (signal confidence 0 below)"})
+        open_mm: float = field(default=1.4, metadata={"min": 0.0, "help": "grey opening disc (mm): removes thinner structures (wires); 0 = off"})
         contrast_ref: float = field(default=0.3, metadata={"min": 0.01, "max": 1.0, "help": "mean relative contrast that earns full signal confidence"})
-        min_confidence: float = field(default=0.3, metadata={"min": 0.0, "max": 1.0})
+        min_confidence: float = field(default=0.25, metadata={"min": 0.0, "max": 1.0})
         max_candidates: int = field(default=8, metadata={"min": 1})
         use_hint: bool = field(default=True, metadata={"help": "search a window around a fresh hint first"})
         hint_margin_mm: float = field(default=4.0, metadata={"min": 0.0, "help": "added to the hint radius for the search window"})
@@ -115,9 +120,14 @@ class BlobDetector:
         self._min_area_px = o.min_area_mm2 * px * px
         self._max_area_px = o.max_length_mm * o.max_width_mm * px * px
         self._blur_var_px2 = o.smooth_px**2 + o.psf_sigma_px**2
+        # area over which the blurred noise is correlated: the number of independent noise
+        # samples in a component is its area over this
+        self._corr_area_px2 = max(1.0, 4.0 * math.pi * self._blur_var_px2)
         self._min_side_px = max(3, int(o.min_width_mm * px))
         self._margin_px = o.hint_margin_mm * px + 0.5 * o.robot_length_mm * px
         self._elong0 = o.robot_length_mm / o.robot_diameter_mm
+        n_open = int(round(o.open_mm * px))
+        self._open = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (n_open | 1, n_open | 1)) if n_open >= 2 else None
         self._roi = self._check_roi(ctx.roi_px)
         self.stats: dict[str, int] = {"frames": 0, "window_searches": 0, "fallbacks": 0, "detections": 0}
 
@@ -206,6 +216,10 @@ class BlobDetector:
         k = max(1, min(self._bg_kernel_px, side if side % 2 else side - 1))
         bg = cv2.blur(sm, (k, k), borderType=cv2.BORDER_REFLECT)
         flat_full = cv2.subtract(bg, sm)  # dark object -> positive, saturating at 0
+        if self._open is not None:
+            # grey opening: structures narrower than the disc (wires) vanish, so a wire crossing
+            # the robot neither merges with it nor pulls its centroid
+            flat_full = cv2.morphologyEx(flat_full, cv2.MORPH_OPEN, self._open)
         iu0, iv0 = u0 - eu0, v0 - ev0
         sl = (slice(iv0, iv0 + (v1 - v0)), slice(iu0, iu0 + (u1 - u0)))
         flat = flat_full[sl]
@@ -270,8 +284,9 @@ class BlobDetector:
             return None
         bg_here = float(bg[min(hh - 1, max(0, int(round(y0 + cy)))), min(ww - 1, max(0, int(round(x0 + cx))))])
         rel_contrast = mean_flat / max(bg_here, 1.0)
-        snr = mean_flat / sigma
-        c_signal = min(1.0, rel_contrast / o.contrast_ref) * (1.0 - math.exp(-(snr - o.k_sigma) / o.k_sigma)) if snr > o.k_sigma else 0.0
+        rose = mean_flat / sigma * math.sqrt(area / self._corr_area_px2)
+        r0 = o.rose_snr_min
+        c_signal = min(1.0, rel_contrast / o.contrast_ref) * (1.0 - math.exp(-(rose - r0) / r0)) if rose > r0 else 0.0
         L0, W0, tol = o.robot_length_mm, o.robot_diameter_mm, o.size_tolerance
         c_size = math.exp(-0.5 * (((length_mm - L0) / (tol * L0)) ** 2 + ((width_mm - W0) / (tol * W0)) ** 2))
         c_elong = math.exp(-0.5 * (math.log(elong / self._elong0) / o.elongation_tolerance) ** 2)

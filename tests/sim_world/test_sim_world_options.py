@@ -23,13 +23,13 @@ def test_defaults_and_typed_values():
     assert (o.phantom, o.seed, o.start_s_mm, o.sticky_spots_mm) == ("flow", 3, 5.0, (10.0, 20.5))
     assert isinstance(o.start_s_mm, float)
     assert WorldOptions.from_settings({}) == WorldOptions()
-    assert WorldOptions.from_settings({"flow_mm_s": None}).flow_mm_s is None
 
 
 @pytest.mark.parametrize(
     "settings, words",
     [
-        ({"phantm": "helix"}, ["phantm", "unknown", "phantom"]),
+        ({"phantm": "helix"}, ["'phantm'", "unknown", "phantom"]),
+        ({"carm": {"fps": 15}}, ["'carm'", "unknown"]),
         ({"phantom": "torus"}, ["phantom", "'torus'", "'helix'"]),
         ({"seed": "one"}, ["seed", "integer"]),
         ({"seed": 1.5}, ["seed", "integer"]),
@@ -38,6 +38,7 @@ def test_defaults_and_typed_values():
         ({"stall_efficiency": -0.1}, ["stall_efficiency", ">= 0.0"]),
         ({"chirality": 2}, ["chirality", "one of"]),
         ({"sticky_spots_mm": "10"}, ["sticky_spots_mm", "list"]),
+        ({"flow_mm_s": "fast"}, ["flow_mm_s", "number"]),
         ({"noise_mm_s": float("nan")}, ["noise_mm_s", "finite"]),
     ],
 )
@@ -46,14 +47,23 @@ def test_bad_settings_name_file_key_value(settings, words):
         WorldOptions.from_settings(settings, source="/etc/vistad/bench.toml")
     msg = str(e.value)
     assert msg.startswith("/etc/vistad/bench.toml: [sim] ")
+    assert isinstance(e.value, InputError)
     assert "\n" not in msg
     for w in words:
         assert w in msg
 
 
-def test_sub_tables_belong_to_other_components():
-    o = WorldOptions.from_settings({"phantom": "arc", "carm": {"fps": 15}})
-    assert o.phantom == "arc"
+def test_ready_options_from_the_config_are_used_as_is():
+    o = WorldOptions(phantom="arc", seed=4)
+    assert WorldOptions.from_settings(o) is o
+    ctx = ctx_with({"sim": o})
+    assert get_world(ctx).options is o
+
+
+def test_direct_construction_rejects_values_that_break_the_integrator():
+    for bad in ({"step_s": 0.0}, {"velocity_lag_s": 0.0}, {"field_phases": 4}, {"chirality": 0}):
+        with pytest.raises(ValueError):
+            WorldOptions(**bad)
 
 
 def test_start_beyond_the_phantom_is_an_input_error():

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -39,6 +38,7 @@ import structlog
 from vistad import bus as topics
 from vistad.bus import Bus
 from vistad.errors import InputError
+from vistad.options import build_options
 from vistad.sim import endobot
 from vistad.sim.endobot import EndoBotState
 from vistad.sim.field import MAGNET_MOMENT_AM2, ROBOT_MOMENT_AM2, FieldAtRobot, relate_to_tangent, sample_field
@@ -110,94 +110,30 @@ class WorldOptions:
     )
 
     def __post_init__(self) -> None:
-        hints = typing.get_type_hints(type(self))
-        for f in dataclasses.fields(self):
-            _check_value(f, hints[f.name], getattr(self, f.name), "settings")
+        # What config validation (vistad.options, from the metadata) already covers, checked
+        # again for direct construction where a bad value would hang or break the integrator.
+        if not (1e-4 <= self.step_s <= 0.05 and self.velocity_lag_s > 0.0 and self.noise_corr_s > 0.0):
+            raise ValueError("step_s must be in [1e-4, 0.05] s and velocity_lag_s, noise_corr_s > 0")
+        if not 8 <= self.field_phases <= 16:
+            raise ValueError(f"field_phases = {self.field_phases}: expected 8..16")
+        if self.chirality not in (1, -1):
+            raise ValueError(f"chirality = {self.chirality}: expected 1 or -1")
+        if not 0.0 <= self.stall_efficiency <= 1.0 or self.start_s_mm < 0.0:
+            raise ValueError("stall_efficiency must be in [0, 1] and start_s_mm >= 0")
 
     @classmethod
-    def from_settings(cls, settings: Mapping[str, Any] | None, source: str | Path | None = None) -> "WorldOptions":
-        """Options from the ``[sim]`` table. Keys holding a table (``[sim.carm]``, ...) belong to
-        other simulated components and are skipped; any other unknown key is an error."""
-        where = str(source) if source else "settings"
+    def from_settings(cls, settings: Any, source: str | Path | None = None) -> "WorldOptions":
+        """Options from the ``[sim]`` table: a dict (validated here, errors name ``source``), a
+        ready ``WorldOptions`` (what vistad.config builds for plugins that declare
+        ``settings_sections = {"sim": WorldOptions}``), or None for the defaults."""
+        if isinstance(settings, cls):
+            return settings
+        file = str(source) if source else "settings"
         if settings is None:
             settings = {}
         if not isinstance(settings, Mapping):
-            raise InputError(f"{where}: [sim] must be a table, got {type(settings).__name__}")
-        hints = typing.get_type_hints(cls)
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        values: dict[str, Any] = {}
-        for key, value in settings.items():
-            if key not in fields:
-                if isinstance(value, Mapping):
-                    continue
-                raise InputError(
-                    f"{where}: [sim] unknown key {key!r} (= {value!r}); expected one of: {', '.join(fields)}"
-                )
-            values[key] = _coerce(fields[key], hints[key], value, where)
-        return cls(**values)
-
-
-def _coerce(f: dataclasses.Field, hint: Any, value: Any, where: str) -> Any:
-    """``value`` as the field's type, or one clear InputError."""
-    args = typing.get_args(hint)
-    optional = type(None) in args
-    base = next((a for a in args if a is not type(None)), hint) if optional else hint
-    if value is None and optional:
-        return None
-
-    def bad(expected: str) -> InputError:
-        return InputError(f"{where}: [sim] {f.name} = {value!r}: expected {expected}")
-
-    if base is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise bad("a number" + (" or nothing" if optional else ""))
-        out: Any = float(value)
-    elif base is int:
-        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
-            raise bad("an integer")
-        out = int(value)
-    elif base is str:
-        if not isinstance(value, str):
-            raise bad("a string")
-        out = value
-    elif typing.get_origin(base) is tuple:
-        if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
-            raise bad("a list of numbers")
-        try:
-            out = tuple(_coerce_number(v) for v in value)
-        except TypeError:
-            raise bad("a list of numbers") from None
-    else:  # pragma: no cover - a field type this validator does not know is a programming error
-        raise TypeError(f"unsupported option type {hint!r}")
-    _check_value(f, hint, out, where)
-    return out
-
-
-def _coerce_number(v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise TypeError(v)
-    return float(v)
-
-
-def _check_value(f: dataclasses.Field, hint: Any, value: Any, where: str) -> None:
-    """Range and choice checks from the field metadata (also run on direct construction)."""
-    if value is None:
-        if type(None) not in typing.get_args(hint):
-            raise InputError(f"{where}: [sim] {f.name} = None: expected a value")
-        return
-    meta = f.metadata
-    numbers = value if isinstance(value, tuple) else (value,)
-    for v in numbers:
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            if not math.isfinite(v):
-                raise InputError(f"{where}: [sim] {f.name} = {value!r}: expected a finite number")
-            if "min" in meta and v < meta["min"]:
-                raise InputError(f"{where}: [sim] {f.name} = {value!r}: expected >= {meta['min']}")
-            if "max" in meta and v > meta["max"]:
-                raise InputError(f"{where}: [sim] {f.name} = {value!r}: expected <= {meta['max']}")
-    if "choices" in meta and value not in meta["choices"]:
-        choices = ", ".join(repr(c) for c in meta["choices"])
-        raise InputError(f"{where}: [sim] {f.name} = {value!r}: expected one of {choices}")
+            raise InputError(f"{file}: [sim] must be a table, got {type(settings).__name__}")
+        return build_options(cls, dict(settings), where="sim", file=file)
 
 
 @dataclass(frozen=True, slots=True)
@@ -241,17 +177,18 @@ class World:
     """The EndoBot on the phantom's analytic centerline, driven by arm and rotor telemetry.
 
     ``bus``: when given, the world subscribes to ARM and ROTOR (and starts from their latest
-    values); without one, feed it with :meth:`set_magnet` / :meth:`set_rotor`.
+    values); without one, feed it with :meth:`set_magnet` / :meth:`set_rotor`. ``source``: the
+    config file, named in errors.
     """
 
-    def __init__(self, options: WorldOptions | None = None, bus: Bus | None = None) -> None:
+    def __init__(self, options: WorldOptions | None = None, bus: Bus | None = None, source: str | Path | None = None) -> None:
         o = options or WorldOptions()
         self.options = o
         self.phantom = get_phantom(o.phantom)
         self.length_mm = self.phantom.length_mm
         if o.start_s_mm > self.length_mm:
             raise InputError(
-                f"settings: [sim] start_s_mm = {o.start_s_mm}: expected <= {self.length_mm:.3f} "
+                f"{source or 'settings'}: [sim] start_s_mm = {o.start_s_mm}: expected <= {self.length_mm:.3f} "
                 f"(length of phantom {o.phantom!r})"
             )
         self.flow_mm_s = self.phantom.flow_mm_s if o.flow_mm_s is None else o.flow_mm_s
@@ -609,8 +546,8 @@ def get_world(ctx: Any) -> World:
     ``ctx.settings["sim"]`` and subscribed to ``ctx.bus``."""
     world = ctx.shared.get(SHARED_KEY)
     if world is None:
-        options = WorldOptions.from_settings(ctx.settings.get("sim", {}), source=ctx.config_path)
-        world = World(options, bus=ctx.bus)
+        options = WorldOptions.from_settings(ctx.settings.get("sim"), source=ctx.config_path)
+        world = World(options, bus=ctx.bus, source=ctx.config_path)
         ctx.shared[SHARED_KEY] = world
     elif not isinstance(world, World):
         raise TypeError(f"ctx.shared[{SHARED_KEY!r}] holds a {type(world).__name__}, not a World")

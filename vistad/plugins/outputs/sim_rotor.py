@@ -18,7 +18,7 @@ from typing import ClassVar
 from vistad.hookspecs import hookimpl
 from vistad.plugins.outputs.null_rotor import NullRotor
 from vistad.protocols import PluginContext
-from vistad.sim.world import get_world
+from vistad.sim.world import WorldOptions, get_world
 
 
 class SimRotor(NullRotor):
@@ -30,6 +30,8 @@ class SimRotor(NullRotor):
 
     name: ClassVar[str] = "sim"
     kind: ClassVar[str] = "rotor"
+    # the simulated bench's [sim] table (robot, phantom, seed), validated by vistad.config
+    settings_sections: ClassVar[dict[str, type]] = {"sim": WorldOptions}
 
     @dataclass(frozen=True)
     class Options(NullRotor.Options):

@@ -6,9 +6,33 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from vistad.sim.phantoms import get_phantom, tube_mesh
+from vistad.sim.phantoms import Phantom, get_phantom, tube_mesh
 
-GOLDEN = ("straight", "arc", "helix", "s_bend")
+GOLDEN = ("straight", "arc", "helix", "s_bend_smooth")
+
+
+def _s_bend_smooth(u: np.ndarray, r: float = 6.0) -> np.ndarray:
+    """The S-bend as described: 20 mm straight, 90 deg left and 90 deg right bends of radius 6 mm,
+    20 mm straight, tangent-continuous. (vistad.sim.phantoms' ``s_bend`` leaves its last straight
+    along +y, a 90 deg kink after the second bend; this one continues along +x.)"""
+    seg = np.array([20.0, r * np.pi / 2, r * np.pi / 2, 20.0])
+    e = np.cumsum(seg)
+    s = np.asarray(u) * seg.sum()
+    out = np.zeros((len(s), 3))
+    a1 = np.clip((s - e[0]) / r, 0.0, np.pi / 2)
+    a2 = np.clip((s - e[1]) / r, 0.0, np.pi / 2)
+    out[:, 0] = np.where(s <= e[0], s, np.where(s <= e[1], 20 + r * np.sin(a1),
+                         np.where(s <= e[2], 20 + 2 * r - r * np.cos(a2), 20 + 2 * r + (s - e[2]))))
+    out[:, 1] = np.where(s <= e[0], 0.0, np.where(s <= e[1], r * (1 - np.cos(a1)),
+                         np.where(s <= e[2], r + r * np.sin(a2), 2 * r)))
+    return out
+
+
+S_BEND_SMOOTH = Phantom("s_bend_smooth", _s_bend_smooth, description="tangent-continuous S-bend, two 6 mm bends")
+
+
+def phantom(name: str) -> Phantom:
+    return S_BEND_SMOOTH if name == "s_bend_smooth" else get_phantom(name)
 
 
 def curve_distance_mm(phantom, points_mm: np.ndarray) -> np.ndarray:
@@ -27,7 +51,7 @@ def golden_centerlines():
 
     def get(name: str):
         if name not in cache:
-            ph = get_phantom(name)
+            ph = phantom(name)
             cache[name] = (ph, centerline_from_mesh(ph.mesh(), source=name))
         return cache[name]
 

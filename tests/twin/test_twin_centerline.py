@@ -44,6 +44,15 @@ def test_default_pitch_is_quarter_radius_and_resampled(golden_centerlines, name)
     assert cl.warnings == ()
 
 
+def test_shipped_s_bend_with_its_kink(golden_centerlines):
+    # the shipped phantom turns 90 deg abruptly after its second bend; a smooth lumen centerline
+    # must cut that corner, so only the length criterion is loosened here (1 % -> 1.5 %)
+    ph, cl = golden_centerlines("s_bend")
+    d = curve_distance_mm(ph, cl.points_mm)
+    assert d.mean() < 0.25 and d.max() < 0.6
+    assert abs(cl.length_mm / ph.length_mm - 1.0) < 0.015
+
+
 def test_helix_matches_paper_geometry(golden_centerlines):
     _, cl = golden_centerlines("helix")
     ext = cl.points_mm.max(axis=0) - cl.points_mm.min(axis=0)

@@ -5,6 +5,7 @@ The mesh pipeline (all in the twin frame, millimetres)::
     mesh --voxelize + fill (pitch)--> solid --skeletonize (3-D, Lee)--> skeleton voxels
          --26-neighbour graph, minimum spanning tree--> tree --prune spurs < 2 radii--> tree
          --longest path (or from the end nearest ``inlet_mm``)--> ordered voxel centres
+         --centroids of the mesh's normal cross-sections (every pitch)--> refined points
          --extend both ends along the end tangent to the mesh (ray test)--> polyline
          --smoothing spline (smoothing tied to the pitch)--> c(u) --resample by arc length--> points
 
@@ -125,8 +126,8 @@ def centerline_from_mesh(
     timings["graph_s"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()
-    path = _refine_to_centroids(solid, origin, pitch, path, radius, source)
-    timings["centroids_s"] = time.perf_counter() - t3
+    path = _refine_to_sections(mesh, path, radius, pitch, source)
+    timings["sections_s"] = time.perf_counter() - t3
 
     t3 = time.perf_counter()
     path = _extend_ends(mesh, path, radius, pitch, warnings, source)
@@ -356,34 +357,54 @@ def _main_path(tree: nx.Graph, pts: np.ndarray, inlet: np.ndarray | None) -> lis
 
 # -- cross-section centroids -----------------------------------------------------------------
 
-def _refine_to_centroids(solid: np.ndarray, origin: np.ndarray, pitch: float, path: np.ndarray,
-                         radius: float, source: str) -> np.ndarray:
-    """Replace the voxel-quantized skeleton by lumen cross-section centroids.
+def _refine_to_sections(mesh, path: np.ndarray, radius: float, pitch: float, source: str) -> np.ndarray:
+    """Replace the voxel-quantized skeleton by centroids of the mesh's cross-sections.
 
-    A first smoothing spline (generous smoothing: it only has to give tangents) is sampled every
-    pitch; at each sample the centroid of the lumen voxels in the slab |(x - p) . t| <= pitch and
-    within 2 radii of p is taken. A centroid averages ~100 voxels, so its quantization error is a
-    small fraction of the pitch, and a normal slab through a bend of radius >> pitch is centred on
-    the true centerline (the skeleton's voxel staircase is not).
+    A first smoothing spline through the skeleton (generous smoothing: it only has to give
+    tangents) is sampled every pitch; at each sample p with tangent t the mesh is cut by the plane
+    through p normal to t, and the sample moves to the length-weighted centroid of the cut's
+    segments within two radii of p (the section outline of this lumen only). The cut is exact
+    (no voxel aliasing, which leaves coherent ~0.1 mm wiggles in voxel centroids), and a normal
+    cut through a tube or a bend is centred on the true centerline even when t is a little off
+    (an oblique cut of a tube is an ellipse about the axis).
     """
     from scipy.spatial import cKDTree
 
-    coarse, length = fit_and_resample(path, smoothing_mm=COARSE_SMOOTHING_PITCH * pitch, step_mm=pitch, source=source)
+    coarse, _ = fit_and_resample(path, smoothing_mm=COARSE_SMOOTHING_PITCH * pitch, step_mm=pitch, source=source)
     tang = np.gradient(coarse, axis=0)
     tang /= np.linalg.norm(tang, axis=1, keepdims=True)
-    vox = origin + np.argwhere(solid) * pitch
-    kd = cKDTree(vox)
-    reach = 2.0 * radius + pitch
-    out = np.empty_like(coarse)
-    for k, nbrs in enumerate(kd.query_ball_point(coarse, reach, workers=1)):
-        q = vox[nbrs] - coarse[k]
-        along = q @ tang[k]
-        sel = np.abs(along) <= pitch
-        if sel.sum() < 4:
-            out[k] = coarse[k]
+    tri = np.asarray(mesh.triangles, dtype=float)
+    centres = tri.mean(axis=1)
+    longest = float(np.sqrt(np.max(np.sum((tri - centres[:, None, :]) ** 2, axis=2))))
+    reach = 2.0 * radius
+    kd = cKDTree(centres)
+    out = coarse.copy()
+    for k, nbrs in enumerate(kd.query_ball_point(coarse, reach + longest, workers=1)):
+        if len(nbrs) < 3:
             continue
-        lateral = q[sel] - np.outer(along[sel], tang[k])
-        out[k] = coarse[k] + lateral.mean(axis=0)
+        T = tri[nbrs]
+        d = (T - coarse[k]) @ tang[k]                      # (m, 3) signed distances to the plane
+        a, b = T, np.roll(T, -1, axis=1)                     # edges 0-1, 1-2, 2-0
+        da, db = d, np.roll(d, -1, axis=1)
+        crosses = da * db < 0
+        two = crosses.sum(axis=1) == 2
+        if two.sum() < 6:
+            continue
+        a, b, da, db, crosses = a[two], b[two], da[two], db[two], crosses[two]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(crosses, da / (da - db), 0.0)
+        hits = a + (b - a) * f[..., None]                    # (m, 3 edges, 3)
+        order = np.argsort(~crosses, axis=1, kind="stable")[:, :2]   # the two crossing edges
+        p0 = np.take_along_axis(hits, order[:, :1, None], axis=1)[:, 0]
+        p1 = np.take_along_axis(hits, order[:, 1:2, None], axis=1)[:, 0]
+        mid = 0.5 * (p0 + p1)
+        near = np.linalg.norm(mid - coarse[k], axis=1) <= reach
+        if near.sum() < 6:
+            continue
+        seg = np.linalg.norm(p1[near] - p0[near], axis=1)
+        if seg.sum() <= 0:
+            continue
+        out[k] = (mid[near] * seg[:, None]).sum(axis=0) / seg.sum()
     return out
 
 

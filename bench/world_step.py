@@ -6,7 +6,8 @@
 Cost: ``World.advance_to`` over one 66 ms frame interval (15 pps) with the robot driven at 5 Hz,
 in three cases: the magnet still (no input between frames), the arm publishing a moving magnet
 pose every 4 ms FRI cycle (each input integrates up to its own time; its cost is counted in a
-separate column), and the magnet re-placed on the robot once per frame.
+separate column), and the magnet re-placed on the robot once per frame. Times are the calling
+thread's CPU time (``time.thread_time``): on a shared box, wall time mostly measures neighbours.
 
 Prediction (docs/sim-calibration.md): the helical phantom, 243 mm forward and back at 5 Hz,
 with milestones 7.77 mm apart (the paper's 95 % rule), the field axis held on each milestone's
@@ -66,12 +67,12 @@ def bench_cost(frames: int) -> list[tuple[str, list[float], list[float]]]:
                 while t_in + 0.004 < t_frame:
                     t_in += 0.004
                     drift = np.array([8.0 * t_in, 0.0, 0.0])  # 8 mm/s, so the pose changes each cycle
-                    c0 = time.perf_counter()
+                    c0 = time.thread_time()
                     w.set_magnet(t_in, m + drift, spin)
-                    per_input.append(time.perf_counter() - c0)
-            c0 = time.perf_counter()
+                    per_input.append(time.thread_time() - c0)
+            c0 = time.thread_time()
             w.advance_to(t_frame)
-            per_frame.append(time.perf_counter() - c0)
+            per_frame.append(time.thread_time() - c0)
             if case == "magnet follows per frame":
                 st = w.robot_state(t_frame)
                 m2, spin2 = radial_pose(np.array(st.position_mm), np.array(st.tangent))
@@ -151,7 +152,8 @@ def main() -> int:
     args = ap.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(30))
 
-    print(f"World.advance_to per 66 ms frame, {args.frames} frames, helix phantom, 5 Hz drive (microseconds)")
+    print(f"World.advance_to per 66 ms frame, {args.frames} frames, helix phantom, 5 Hz drive")
+    print("(thread CPU microseconds: the build box is shared, so wall time mostly measures the neighbours)")
     print(f"{'case':28s} {'mean':>8s} {'p50':>8s} {'p99':>8s} {'max':>8s} | {'input mean':>10s} {'input p99':>9s}")
     for case, pf, pi in bench_cost(args.frames):
         us = [x * 1e6 for x in pf]

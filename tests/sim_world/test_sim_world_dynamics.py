@@ -314,3 +314,22 @@ def test_ends_are_walls():
     assert follow(w, 3.0, 20.0) == 0.0
     w.set_rotor(20.0, 5.0, 1)
     assert follow(w, 20.0, 20.5) > 0.0  # and it leaves the wall again
+
+
+def test_long_idle_gaps_are_skipped_without_changing_the_path():
+    def run(query_dt: float | None) -> float:
+        w = World(WorldOptions(phantom="straight", start_s_mm=30.0, seed=2))
+        w.set_magnet(0.0, (30.0, 0.0, 90.0), (-1.0, 0.0, 0.0))
+        w.set_rotor(0.0, 5.0, 1)
+        w.advance_to(1.0)
+        w.set_rotor(1.0, 0.0, 1, on=False)
+        if query_dt is not None:
+            t = 1.0
+            while t < 300.0:
+                t += query_dt
+                w.advance_to(t)
+        w.set_rotor(300.0, 5.0, 1)
+        return w.advance_to(301.0)
+
+    assert run(None) == pytest.approx(run(0.05), abs=1e-9)
+    assert run(None) > 30.0 + 10.0

@@ -277,9 +277,10 @@ class World:
                 return
             pos = (float(p[0]), float(p[1]), float(p[2]))
             axis = (float(a[0] / na), float(a[1] / na), float(a[2] / na))
+        # integrate up to every report, changed or not: spreads the work over the FRI cycles
+        self._apply_at(t)
         if pos == self._magnet_mm and axis == self._spin_axis:
             return
-        self._apply_at(t)
         self._magnet_mm, self._spin_axis = pos, axis
         self._refresh_field()
         self._retarget()
@@ -290,9 +291,9 @@ class World:
             log.warning("sim_world_input_rejected", input="rotor", frequency_hz=frequency_hz, sign=sign)
             return
         f = float(frequency_hz) * sign if on else 0.0
+        self._apply_at(t)
         if f == self._f_hz:
             return
-        self._apply_at(t)
         self._f_hz = f
         self._retarget()
 
@@ -362,6 +363,13 @@ class World:
         dt_grid = self.options.step_s
         eps = 1e-9 * dt_grid
         while t > self._tc + eps:
+            if self._idle():
+                # held still, nothing due: jump whole grid steps (each would change nothing)
+                n = int(math.floor((t - self._grid_time(self._k)) / dt_grid + 1e-9))
+                if n > 0:
+                    self._k += n
+                    self._tc = self._grid_time(self._k)
+                    continue
             t_next = self._grid_time(self._k + 1)
             if t >= t_next - eps:
                 self._substep(t_next - self._tc)
@@ -371,6 +379,17 @@ class World:
             else:
                 self._substep(t - self._tc)
                 self._tc = t
+
+    def _idle(self) -> bool:
+        """Held by friction with nothing left to decay: stepping would change nothing (the OU
+        noise is frozen while the field is still, stalls need rotation). Snaps the lag's tail."""
+        bot = self.bot
+        if self._v_target != 0.0 or bot.stalled or abs(self._f_hz) >= self.options.rotating_above_hz:
+            return False
+        if abs(bot.v_mm_s) >= 1e-9:
+            return False
+        bot.v_mm_s = 0.0
+        return True
 
     def _state_at(self, t: float) -> tuple[float, float, float]:
         """(s, v, t) at ``t`` >= latest: commit whole grid steps, then the closed form."""
@@ -428,7 +447,8 @@ class World:
                 if bot.stall_countdown_s <= 0.0:
                     self._begin_stall(s, "random")
                     bot.stall_countdown_s = self._next_stall_countdown()
-        bot.noise_mm_s = self._ou_a * bot.noise_mm_s + self._ou_c * self._normal()
+        if rotating:  # the noise is the screw's: frozen while the field is still
+            bot.noise_mm_s = self._ou_a * bot.noise_mm_s + self._ou_c * self._normal()
         self._s_grid = s
         if abs(s - self._s_geometry) > _GEOMETRY_STEP_MM or bot.stalled != self._stalled_at_target:
             self._refresh_geometry()

@@ -55,3 +55,4 @@ FRAME = "frame"        # Frame (latest acquired)
 RECORD = "record"      # FrameRecord
 SUPERVISOR = "supervisor"  # supervisor state name
 WIRE = "wire"          # (command seq, t_sent): the first datagram carrying a command's target left
+LIFECYCLE = "lifecycle"  # "ready", "reloading", "reloaded", "stopping"

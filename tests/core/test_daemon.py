@@ -197,3 +197,44 @@ def test_realtime_smoke_on_uvloop(tmp_path):
     assert 17 <= s["arm_movements"] <= 21
     assert time.perf_counter() - w0 < 20
     assert s["loop_lag_ms"]["n"] > 10
+
+
+@pytest.mark.looptime
+async def test_reload_swaps_plugins_between_navigations_only(tmp_path):
+    path = fakes.write_bench(tmp_path, navigation={"start": "on-request"})
+    cfg = load_config(path, extra_plugins=(fakes,))
+    d = Daemon(cfg, executor=InlineExecutor(), extra_plugins=(fakes,))
+    outcomes = {}
+
+    async def operator():
+        while d.state is None:
+            await asyncio.sleep(0.1)
+        # valid new config while IDLE: plugins swapped
+        text = path.read_text().replace("frequency_hz = 5.0", "frequency_hz = 7.0")
+        if "frequency_hz" not in text:
+            text += "\n[actuation.stepper]\nfrequency_hz = 7.0\n"
+        path.write_text(text)
+        old_source = d.source
+        outcomes["valid"] = await d.reload()
+        outcomes["swapped"] = d.source is not old_source and d.actuation.o.frequency_hz == 7.0
+        # invalid config: rejected, old one keeps running
+        good = path.read_text()
+        path.write_text(good + "\n[detector.argmin]\nbogus = 1\n")
+        outcomes["invalid"] = await d.reload()
+        kept = d.source
+        path.write_text(good)
+        while d.state is None:
+            await asyncio.sleep(0.1)
+        d.request("arm")
+        d.request("start")
+        await asyncio.sleep(0.5)
+        outcomes["navigating"] = await d.reload()
+        outcomes["kept_while_navigating"] = d.source is kept
+
+    task = asyncio.ensure_future(operator())
+    s = await d.serve()
+    await task
+    assert outcomes["valid"] == "reloaded" and outcomes["swapped"]
+    assert outcomes["invalid"].startswith("reload rejected:") and "bogus" in outcomes["invalid"]
+    assert outcomes["navigating"].startswith("reload refused") and outcomes["kept_while_navigating"]
+    assert s["result"] == "done"

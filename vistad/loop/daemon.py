@@ -64,11 +64,16 @@ class Daemon:
         clock: Clock | None = None,
         shared: dict[str, Any] | None = None,
         executor: concurrent.futures.Executor | None = None,
+        services: list[Any] | None = None,
+        extra_plugins: tuple[Any, ...] = (),
     ) -> None:
         """``executor`` replaces the daemon's detector thread pool (tests pass an
         :class:`InlineExecutor` for fully deterministic virtual-time runs)."""
         self.config = config
         self._executor_override = executor
+        self.services = list(services or [])  # objects with async start(daemon) / stop()
+        self._extra_plugins = extra_plugins  # plugin objects a reload must register again
+        self._tasks: list[asyncio.Task] = []
         self.clock: Clock = clock or LoopClock()
         self.bus = Bus()
         self.session_id = vlog.new_session_id()
@@ -182,6 +187,46 @@ class Daemon:
         if cfg.daemon.switch_interval_ms:
             sys.setswitchinterval(cfg.daemon.switch_interval_ms / 1000.0)
         self.t_started = self.clock.now()
+        self.bus.subscribe(topics.WIRE, self._on_wire)
+        self._tasks: list[asyncio.Task] = []
+        self._swapped = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        try:
+            self._build()
+            await self._start_plugins()
+            self.lag = LoopLagMonitor(self.clock, cfg.deadline.loop_lag_interval_ms / 1000.0)
+            self.lag.start()
+            self._start_tasks()
+            for svc in self.services:
+                await svc.start(self)
+            log.info("daemon_ready", state=self.supervisor.state.value, start=cfg.navigation.start)
+            self.bus.publish(topics.LIFECYCLE, "ready")
+            stop_wait = loop.create_task(self._stop.wait(), name="stop-wait")
+            while not self._stop.is_set():
+                self._swapped.clear()
+                swap_wait = loop.create_task(self._swapped.wait(), name="swap-wait")
+                done, _ = await asyncio.wait([stop_wait, swap_wait, *self._tasks], return_when=asyncio.FIRST_COMPLETED)
+                swap_wait.cancel()
+                for t in done:
+                    if t in self._tasks and not t.cancelled() and t.exception() is not None:
+                        self.result = "error"
+                        log.error("task_failed", task=t.get_name(), error=repr(t.exception()), exc_info=t.exception())
+                        self._stop.set()
+            stop_wait.cancel()
+        finally:
+            self.bus.publish(topics.LIFECYCLE, "stopping")
+            await self._shutdown(self._tasks)
+            for svc in reversed(self.services):
+                try:
+                    await svc.stop()
+                except Exception as e:
+                    log.error("service_stop_failed", service=getattr(svc, "name", svc), error=repr(e))
+        self.summary = self._summary()
+        return self.summary
+
+    def _build(self) -> None:
+        """Create the context and every plugin from ``self.config`` (start-up and reload)."""
+        cfg = self.config
         self.ctx = ctx = self._make_context()
         log.info("daemon_starting", version=__version__, config=str(cfg.path), plugins=cfg.plugin_versions())
         self.source = cfg.selection("source").create(ctx)
@@ -201,35 +246,124 @@ class Daemon:
         self.executor = self._executor_override or concurrent.futures.ThreadPoolExecutor(
             max_workers=cfg.daemon.detector_threads, thread_name_prefix="vistad-detect"
         )
-        self.bus.subscribe(topics.WIRE, self._on_wire)
-        tasks: list[asyncio.Task] = []
+
+    async def _start_plugins(self) -> None:
+        warm = getattr(self.detector, "warm_up", None)
+        if callable(warm):
+            await asyncio.get_running_loop().run_in_executor(self.executor, warm)
+        for out in self.all_outputs:
+            await out.start()
+
+    def _start_tasks(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._source_ended = False
+        self._tasks = [
+            loop.create_task(self._acquire(), name="acquisition"),
+            loop.create_task(self._perceive(), name="perception"),
+            loop.create_task(self._watchdog(), name="watchdog"),
+            loop.create_task(self._status(), name="status"),
+        ]
+
+    async def reload(self, path: str | Path | None = None) -> str:
+        """Re-read and validate the config; swap plugins if allowed. Returns what happened.
+
+        Never mid-navigation: refused (and the running config kept) while NAVIGATING, PAUSED or
+        HOLD. An invalid config is rejected with its one-line error; the old one keeps running.
+        """
+        from vistad.config import load_config
+
+        path = Path(path) if path is not None else self.config.path
+        if self.supervisor.state in (State.NAVIGATING, State.PAUSED, State.HOLD):
+            msg = f"reload refused: navigation in progress ({self.supervisor.state.value}); stop or finish first"
+            log.warning("reload_refused", reason=msg)
+            return msg
+        self.bus.publish(topics.LIFECYCLE, "reloading")
         try:
-            warm = getattr(self.detector, "warm_up", None)
-            if callable(warm):
-                await asyncio.get_running_loop().run_in_executor(self.executor, warm)
-            for out in self.all_outputs:
-                await out.start()
-            self.lag = LoopLagMonitor(self.clock, cfg.deadline.loop_lag_interval_ms / 1000.0)
-            self.lag.start()
-            loop = asyncio.get_running_loop()
-            tasks = [
-                loop.create_task(self._acquire(), name="acquisition"),
-                loop.create_task(self._perceive(), name="perception"),
-                loop.create_task(self._watchdog(), name="watchdog"),
-                loop.create_task(self._status(), name="status"),
-            ]
-            log.info("daemon_ready", state=self.supervisor.state.value, start=cfg.navigation.start)
-            stop_wait = loop.create_task(self._stop.wait(), name="stop-wait")
-            done, _ = await asyncio.wait([stop_wait, *tasks], return_when=asyncio.FIRST_COMPLETED)
-            for t in done:
-                if t is not stop_wait and not t.cancelled() and t.exception() is not None:
-                    self.result = "error"
-                    log.error("task_failed", task=t.get_name(), error=repr(t.exception()), exc_info=t.exception())
-            stop_wait.cancel()
-        finally:
-            await self._shutdown(tasks)
-        self.summary = self._summary()
-        return self.summary
+            new = load_config(path, extra_plugins=self._extra_plugins)
+        except InputError as e:
+            log.error("reload_rejected", error=str(e))
+            self.bus.publish(topics.LIFECYCLE, "reloaded")
+            return f"reload rejected: {e}"
+        old = self.config
+        await self._teardown_plugins()
+        self.config = new
+        try:
+            self._build()
+            await self._start_plugins()
+        except InputError as e:
+            log.error("reload_failed_restoring", error=str(e))
+            await self._teardown_plugins()
+            self.config = old
+            self._build()
+            await self._start_plugins()
+            self._start_tasks()
+            self._swapped.set()
+            self.bus.publish(topics.LIFECYCLE, "reloaded")
+            return f"reload rejected: {e}"
+        self.state = None
+        self._start_tasks()
+        self._swapped.set()
+        log.info("reloaded", config=str(path), plugins=new.plugin_versions())
+        self.bus.publish(topics.LIFECYCLE, "reloaded")
+        return "reloaded"
+
+    async def _teardown_plugins(self) -> None:
+        """Stop the tasks, hold and close the outputs, close the source (for a reload)."""
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks = []
+        self.mailbox.close()
+        self._hold_outputs("reload")
+        for out in self.all_outputs:
+            try:
+                await asyncio.wait_for(out.close(), timeout=self.config.daemon.shutdown_grace_s)
+            except Exception as e:
+                log.error("output_close_failed", output=out.name, error=repr(e))
+        try:
+            await asyncio.wait_for(self.source.close(), timeout=self.config.daemon.shutdown_grace_s)
+        except Exception as e:
+            log.error("source_close_failed", error=repr(e))
+        if self._executor_override is None:
+            self.executor.shutdown(wait=False, cancel_futures=True)
+
+    def healthy(self) -> bool:
+        """For the service watchdog: the loop is responsive and every task is alive."""
+        if any(t.done() for t in getattr(self, "_tasks", ())):
+            return False
+        if self.lag is not None:
+            w = self.lag.stats.window_summary()
+            if w["n"] and w["max"] > 1000.0:
+                return False
+        return True
+
+    def status(self) -> dict[str, Any]:
+        """A snapshot for the status API and dashboard (cheap; no percentiles over the run)."""
+        st = self.state
+        now = self.clock.now()
+        nav_t = None
+        if self.t_nav_start is not None:
+            nav_t = (self.t_done if self.t_done is not None else now) - self.t_nav_start
+        e2e = self.deadline.stats["end_to_end"].window_summary()
+        src = getattr(self, "source", None)
+        cmd = self.last_command
+        return {
+            "session": self.session_id,
+            "state": self.supervisor.state.value,
+            "reason": self.supervisor.reason,
+            "hold_causes": dict(self.supervisor.hold_causes),
+            "navigation": None if st is None else {**st.to_json(), "seq": st.seq, "t": st.t},
+            "elapsed_s": None if nav_t is None else round(nav_t, 3),
+            "arm_movements": int(getattr(getattr(self, "actuation", None), "arm_movements", 0)),
+            "xray_on_time_s": _round(getattr(src, "xray_on_time_s", None)),
+            "dose_mgy": _round(getattr(src, "dose_mgy", None), 5),
+            "frames": self.counters.frames,
+            "frames_dropped": getattr(getattr(self, "mailbox", None), "dropped", 0),
+            "deadline_misses": self.deadline.misses,
+            "latency_ms": e2e,
+            "last_command": None if cmd is None else cmd.to_json(),
+            "plugins": {k: v.name for k, v in self.config.slots.items()} | {"output": [o.name for o in self.config.outputs]},
+        }
 
     def _make_context(self) -> PluginContext:
         cfg = self.config

@@ -29,10 +29,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import structlog  # noqa: E402
+import structlog
 
-from vistad.sim.world import World, WorldOptions  # noqa: E402
-from vistad.twin.magnet import spin_axis_for  # noqa: E402
+from vistad.sim.world import World, WorldOptions
+from vistad.twin.magnet import spin_axis_for
 
 FRAME_S = 1.0 / 15.0
 UP = np.array([0.0, 0.0, 1.0])
@@ -95,7 +95,7 @@ def predict_helix(seed: int, stalls: bool, noise: bool) -> dict[str, float]:
     ph = w.phantom
     L = w.length_mm
     spacing = 7.77
-    n_ms = int(math.ceil(L / spacing)) + 1
+    n_ms = math.ceil(L / spacing) + 1
     s_ms = np.linspace(0.0, L, n_ms)
     pts = ph.point_at(s_ms)
     tans = np.vstack([pts[1] - pts[0], np.diff(pts, axis=0)])

@@ -40,7 +40,7 @@ def magnet_pose(
 
 def follow(world: World, t0: float, t1: float, dt: float = 0.01, **pose) -> float:
     """Keep the magnet on the robot (every ``dt``) from ``t0`` to ``t1``; returns s(t1)."""
-    n = int(round((t1 - t0) / dt))
+    n = round((t1 - t0) / dt)
     for i in range(n):
         t = t0 + i * dt
         m, spin = magnet_pose(world, t, **pose)

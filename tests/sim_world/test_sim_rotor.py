@@ -10,9 +10,9 @@ import pytest
 from vistad import bus as topics
 from vistad.bus import Bus
 from vistad.clock import ManualClock
-from vistad.protocols import Output, PluginContext
 from vistad.plugins.outputs.null_rotor import NullRotor
 from vistad.plugins.outputs.sim_rotor import SimRotor
+from vistad.protocols import Output, PluginContext
 from vistad.sim.world import World
 from vistad.types import FaultLevel, MagnetCommand, RotorTelemetry, Sense
 
@@ -37,7 +37,7 @@ class Harness:
         self.rotor = cls(cls.Options(**opts), self.ctx)
 
     async def run_for(self, seconds: float, dt: float = 0.005) -> None:
-        for _ in range(int(round(seconds / dt))):
+        for _ in range(round(seconds / dt)):
             self.clock.advance(dt)
             for _ in range(3):
                 await asyncio.sleep(0)

@@ -28,9 +28,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import structlog
@@ -41,7 +42,13 @@ from vistad.errors import InputError
 from vistad.options import build_options
 from vistad.sim import endobot
 from vistad.sim.endobot import EndoBotState
-from vistad.sim.field import MAGNET_MOMENT_AM2, ROBOT_MOMENT_AM2, FieldAtRobot, relate_to_tangent, sample_field
+from vistad.sim.field import (
+    MAGNET_MOMENT_AM2,
+    ROBOT_MOMENT_AM2,
+    FieldAtRobot,
+    relate_to_tangent,
+    sample_field,
+)
 from vistad.sim.phantoms import PHANTOMS, get_phantom
 from vistad.types import ArmTelemetry, RotorTelemetry, is_finite
 
@@ -122,7 +129,7 @@ class WorldOptions:
             raise ValueError("stall_efficiency must be in [0, 1] and start_s_mm >= 0")
 
     @classmethod
-    def from_settings(cls, settings: Any, source: str | Path | None = None) -> "WorldOptions":
+    def from_settings(cls, settings: Any, source: str | Path | None = None) -> WorldOptions:
         """Options from the ``[sim]`` table: a dict (validated here, errors name ``source``), a
         ready ``WorldOptions`` (what vistad.config builds for plugins that declare
         ``settings_sections = {"sim": WorldOptions}``), or None for the defaults."""
@@ -193,7 +200,7 @@ class World:
             )
         self.flow_mm_s = self.phantom.flow_mm_s if o.flow_mm_s is None else o.flow_mm_s
 
-        n = max(2, int(math.ceil(self.length_mm / _TABLE_STEP_MM)) + 1)
+        n = max(2, math.ceil(self.length_mm / _TABLE_STEP_MM) + 1)
         grid = np.linspace(0.0, self.length_mm, n)
         self._ds = self.length_mm / (n - 1)
         pts = self.phantom.point_at(grid)
@@ -365,7 +372,7 @@ class World:
         while t > self._tc + eps:
             if self._idle():
                 # held still, nothing due: jump whole grid steps (each would change nothing)
-                n = int(math.floor((t - self._grid_time(self._k)) / dt_grid + 1e-9))
+                n = math.floor((t - self._grid_time(self._k)) / dt_grid + 1e-9)
                 if n > 0:
                     self._k += n
                     self._tc = self._grid_time(self._k)
@@ -401,7 +408,7 @@ class World:
         self._t_latest = t
         dt_grid = self.options.step_s
         assert self._t0 is not None
-        k_floor = int(math.floor((t - self._t0) / dt_grid + 1e-9))
+        k_floor = math.floor((t - self._t0) / dt_grid + 1e-9)
         t_floor = self._grid_time(k_floor)
         if t_floor > self._tc:
             self._commit_to(t_floor)

@@ -80,7 +80,7 @@ class NullRotor:
             default=20.0, metadata={"min": 0.0, "help": "commands above this are clamped to it"}
         )
 
-    def __init__(self, options: "NullRotor.Options", ctx: PluginContext) -> None:
+    def __init__(self, options: NullRotor.Options, ctx: PluginContext) -> None:
         self.options = options
         self.ctx = ctx
         self._profile = SpinProfile()

@@ -42,7 +42,7 @@ class SimRotor(NullRotor):
             default=100.0, metadata={"min": 0.1, "help": "run-down rate on hold, Hz per second"}
         )
 
-    def __init__(self, options: "SimRotor.Options", ctx: PluginContext) -> None:
+    def __init__(self, options: SimRotor.Options, ctx: PluginContext) -> None:
         super().__init__(options, ctx)
         self.options: SimRotor.Options = options
 

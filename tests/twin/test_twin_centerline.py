@@ -101,7 +101,7 @@ def test_branch_with_inlet_starts_there():
 
 def test_too_fine_pitch_is_refused():
     with pytest.raises(InputError, match="voxels"):
-        centerline_from_mesh(get_phantom("helix").mesh(), pitch_mm=0.02, source="h.stl")
+        centerline_from_mesh(get_phantom("straight").mesh(), pitch_mm=0.005, source="h.stl")
 
 
 def test_coarse_pitch_warns():

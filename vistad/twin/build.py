@@ -50,7 +50,7 @@ def build_twin(
     """Build a twin from a geometry file (mm). ``spacing_mm`` and ``retention`` exclude each other;
     with neither, the spacing rule runs at 95 % retention. ``smoothing_mm`` applies to point input."""
     t0 = time.perf_counter()
-    _check_choice(spacing_mm, retention)
+    _check_choice(spacing_mm, retention, spacing_model)
     geo = load_geometry(path)
     if geo.kind == "mesh":
         cl = centerline_from_mesh(geo.mesh, pitch_mm=pitch_mm, inlet_mm=inlet_mm, source=str(geo.path))
@@ -83,7 +83,7 @@ def twin_from_points(
 ) -> Twin:
     """A twin from ordered centerline points (mm), e.g. ``Phantom.sample(0.5)``."""
     t0 = time.perf_counter()
-    _check_choice(spacing_mm, retention)
+    _check_choice(spacing_mm, retention, spacing_model)
     cl = centerline_from_points(points_mm, smoothing_mm=smoothing_mm, inlet_mm=inlet_mm, source=source)
     return _assemble(
         cl, source={"file": source, "kind": "points", "points": int(len(points_mm))}, input_warnings=[], t0=t0,
@@ -109,7 +109,7 @@ def twin_from_mesh(
 ) -> Twin:
     """A twin from an in-memory watertight trimesh (mm), e.g. ``Phantom.mesh()``."""
     t0 = time.perf_counter()
-    _check_choice(spacing_mm, retention)
+    _check_choice(spacing_mm, retention, spacing_model)
     cl = centerline_from_mesh(mesh, pitch_mm=pitch_mm, inlet_mm=inlet_mm, source=source)
     return _assemble(
         cl, source={"file": source, "kind": "mesh", "faces": int(len(mesh.faces))}, input_warnings=[], t0=t0,
@@ -139,13 +139,6 @@ def _assemble(
     length = cl.length_mm
     if spacing_mm is not None:
         spacing = float(spacing_mm)
-        if not (math.isfinite(spacing) and spacing > 0):
-            raise InputError(f"spacing {spacing_mm!r} mm: expected a positive number of millimetres")
-        if spacing < spacing_rule.RESOLUTION_FLOOR_MM:
-            raise InputError(
-                f"spacing {spacing} mm is below the {spacing_rule.RESOLUTION_FLOOR_MM} mm resolution floor "
-                "(fluoroscopy cannot resolve smaller robot motion); expected a larger --spacing"
-            )
         if spacing >= length:
             raise InputError(f"spacing {spacing} mm is not shorter than the path ({length:.2f} mm); expected a smaller --spacing")
         worst = spacing_rule.worst_mismatch_deg(cl.points_mm, spacing)
@@ -200,9 +193,20 @@ def _assemble(
     return twin
 
 
-def _check_choice(spacing_mm: float | None, retention: float | None) -> None:
+def _check_choice(spacing_mm: float | None, retention: float | None, model: str) -> None:
+    """Fail fast, before any geometry work, on choices that cannot be right."""
     if spacing_mm is not None and retention is not None:
         raise InputError(f"spacing {spacing_mm} mm and retention {retention} both given; expected one of them")
+    if spacing_mm is not None:
+        if not (isinstance(spacing_mm, (int, float)) and math.isfinite(spacing_mm) and spacing_mm > 0):
+            raise InputError(f"spacing {spacing_mm!r} mm: expected a positive number of millimetres")
+        if spacing_mm < spacing_rule.RESOLUTION_FLOOR_MM:
+            raise InputError(
+                f"spacing {spacing_mm} mm is below the {spacing_rule.RESOLUTION_FLOOR_MM} mm resolution floor "
+                "(fluoroscopy cannot resolve smaller robot motion); expected a larger --spacing"
+            )
+    if retention is not None:
+        spacing_rule.tolerance_for_retention(float(retention), model)  # raises for unsupported values
 
 
 def _actuator_options(distance: float, approach: Sequence[float], lead: float, mode: str) -> ActuatorOptions:

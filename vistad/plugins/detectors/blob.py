@@ -22,14 +22,17 @@ elongated blob with ~0.6 contrast (PHYSICS.md section 3). Per frame, inside the 
 6. **Confidence** in [0, 1], the product of three factors::
 
        c_signal = min(1, C / contrast_ref) * (1 - exp(-(R - R0) / R0))      (0 if R <= R0)
-       c_size   = exp(-((L - L0) / (tol * L0))**2 / 2 - ((W - W0) / (tol * W0))**2 / 2)
-       c_elong  = exp(-(ln((L / W) / (L0 / W0)) / elongation_tolerance)**2 / 2)
+       c_size   = exp(-(max(0, L - L0) / (tol * L0))**2 / 2 - ((W - W0) / (tol * W0))**2 / 2)
+       c_elong  = exp(-(ln(e / e0) / tol_e)**2 / 2),   e = L / W, e0 = L0 / W0,
+                  tol_e = elongation_tolerance (e > e0) or twice it (e <= e0)
 
    with ``C`` = mean(flat) / background over the component (relative contrast, exposure
    invariant), ``R`` the Rose SNR = mean(flat) / sigma * sqrt(area / A_corr) with A_corr =
    4 pi (smooth_px^2 + psf_sigma_px^2) the noise correlation area, ``R0`` = ``rose_snr_min``
    (Rose's visibility limit, 5), ``L``/``W`` the measured length/width in mm and
-   ``L0``/``W0`` the expected robot (``robot_length_mm`` x ``robot_diameter_mm``). Candidates
+   ``L0``/``W0`` the expected robot (``robot_length_mm`` x ``robot_diameter_mm``). A robot tilted
+   out of the image plane projects shorter (length ~ W0 + (L0 - W0) cos tilt), so only a too
+   long blob costs size confidence and a too short one costs half as much elongation. Candidates
    below ``min_confidence`` are dropped; the rest come most confident first.
 
 Lengths come from second moments with the blur (``smooth_px``, ``psf_sigma_px``) removed:
@@ -120,6 +123,7 @@ class BlobDetector:
         self._min_area_px = o.min_area_mm2 * px * px
         self._max_area_px = o.max_length_mm * o.max_width_mm * px * px
         self._blur_var_px2 = o.smooth_px**2 + o.psf_sigma_px**2
+        self._smooth_k = 2 * int(math.ceil(2.0 * o.smooth_px)) + 1  # +-2 sigma: OpenCV's default +-4 sigma costs twice
         # area over which the blurred noise is correlated: the number of independent noise
         # samples in a component is its area over this
         self._corr_area_px2 = max(1.0, 4.0 * math.pi * self._blur_var_px2)
@@ -211,7 +215,7 @@ class BlobDetector:
         crop = img[ev0:ev1, eu0:eu1]
         if not o.dark_robot:
             crop = cv2.bitwise_not(crop)
-        sm = cv2.GaussianBlur(crop, (0, 0), o.smooth_px, borderType=cv2.BORDER_REFLECT) if o.smooth_px > 0 else crop
+        sm = cv2.GaussianBlur(crop, (self._smooth_k, self._smooth_k), o.smooth_px, borderType=cv2.BORDER_REFLECT) if o.smooth_px > 0 else crop
         side = min(sm.shape)
         k = max(1, min(self._bg_kernel_px, side if side % 2 else side - 1))
         bg = cv2.blur(sm, (k, k), borderType=cv2.BORDER_REFLECT)
@@ -235,18 +239,29 @@ class BlobDetector:
             t_otsu, _ = cv2.threshold(flat, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
             thr = max(thr, float(t_otsu))
         _, mask = cv2.threshold(flat, thr, 255, cv2.THRESH_BINARY)
-        n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
-        if n <= 1:
-            return []
-        areas = stats[1:, cv2.CC_STAT_AREA]
-        idx = np.nonzero((areas >= self._min_area_px) & (areas <= self._max_area_px))[0] + 1
-        if len(idx) > _MAX_COMPONENTS:
-            idx = idx[np.argsort(areas[idx - 1])[::-1][:_MAX_COMPONENTS]]
         out = []
-        for i in idx:
-            det = self._measure(int(i), labels, stats[i], flat, bg_in, sigma, u0, v0)
-            if det is not None and det.confidence >= o.min_confidence:
-                out.append(det)
+        measured = 0
+        # components never span an empty row, so labelling each band of non-empty rows (cropped
+        # to its columns) separately is exact and far cheaper than labelling the whole frame
+        for r0, r1 in _bands(mask.max(axis=1)):
+            band = mask[r0:r1]
+            cols = np.flatnonzero(band.max(axis=0))
+            c0, c1 = int(cols[0]), int(cols[-1]) + 1
+            n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
+                np.ascontiguousarray(band[:, c0:c1]), 8, cv2.CV_32S, cv2.CCL_GRANA
+            )
+            if n <= 1:
+                continue
+            areas = stats[1:, cv2.CC_STAT_AREA]
+            idx = np.nonzero((areas >= self._min_area_px) & (areas <= self._max_area_px))[0] + 1
+            if len(idx) > _MAX_COMPONENTS - measured:
+                idx = idx[np.argsort(areas[idx - 1])[::-1][: max(0, _MAX_COMPONENTS - measured)]]
+            measured += len(idx)
+            view = (slice(r0, r1), slice(c0, c1))
+            for i in idx:
+                det = self._measure(int(i), labels, stats[i], flat[view], bg_in[view], sigma, u0 + c0, v0 + r0)
+                if det is not None and det.confidence >= o.min_confidence:
+                    out.append(det)
         out.sort(key=lambda d: -d.confidence)
         return out[: o.max_candidates]
 
@@ -288,8 +303,9 @@ class BlobDetector:
         r0 = o.rose_snr_min
         c_signal = min(1.0, rel_contrast / o.contrast_ref) * (1.0 - math.exp(-(rose - r0) / r0)) if rose > r0 else 0.0
         L0, W0, tol = o.robot_length_mm, o.robot_diameter_mm, o.size_tolerance
-        c_size = math.exp(-0.5 * (((length_mm - L0) / (tol * L0)) ** 2 + ((width_mm - W0) / (tol * W0)) ** 2))
-        c_elong = math.exp(-0.5 * (math.log(elong / self._elong0) / o.elongation_tolerance) ** 2)
+        c_size = math.exp(-0.5 * ((max(0.0, length_mm - L0) / (tol * L0)) ** 2 + ((width_mm - W0) / (tol * W0)) ** 2))
+        tol_e = o.elongation_tolerance * (1.0 if elong > self._elong0 else 2.0)  # shorter: foreshortened
+        c_elong = math.exp(-0.5 * (math.log(elong / self._elong0) / tol_e) ** 2)
         conf = max(0.0, min(1.0, c_signal * c_size * c_elong))
         angle = math.degrees(0.5 * math.atan2(2.0 * b, a - c))
         return Detection(
@@ -315,6 +331,17 @@ def _check_image(image: Any) -> np.ndarray:
     if image.strides[1] != 1:
         image = np.ascontiguousarray(image)
     return image
+
+
+def _bands(rows: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) runs of non-zero entries."""
+    nz = np.flatnonzero(rows)
+    if nz.size == 0:
+        return []
+    cut = np.flatnonzero(np.diff(nz) > 1)
+    starts = np.concatenate([nz[:1], nz[cut + 1]])
+    ends = np.concatenate([nz[cut], nz[-1:]]) + 1
+    return list(zip(starts.tolist(), ends.tolist()))
 
 
 def _finite(*xs: float) -> bool:

@@ -75,7 +75,7 @@ def test_radial_placement_is_perpendicular_and_turn_limited(helix_milestones):
     assert np.abs(np.einsum("ij,ij->i", d, t)).max() < 1e-6  # radial: perpendicular to t_i
     # radial placement: spin axis antiparallel to t (the dipole's radial relation)
     assert max(np.linalg.norm(a.spin_axis + t[i]) for i, a in enumerate(acts)) < 1e-9
-    limited, s2 = actuator_milestones(m, t, ms, ActuatorOptions(approach_mode="radial", smoothing_mm=0.0, max_turn_deg=3.0))
+    _, s2 = actuator_milestones(m, t, ms, ActuatorOptions(approach_mode="radial", smoothing_mm=0.0, max_turn_deg=3.0))
     assert s2["max_approach_turn_deg"] <= 3.0 + 1e-6
     assert summary["max_approach_turn_deg"] > 3.0
 

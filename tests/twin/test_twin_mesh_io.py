@@ -11,7 +11,12 @@ from structlog.testing import capture_logs
 
 from vistad.errors import InputError
 from vistad.sim.phantoms import get_phantom, tube_mesh
-from vistad.twin.mesh_io import load_geometry, load_markups_curve, load_mesh, load_points_csv
+from vistad.twin.mesh_io import (
+    load_geometry,
+    load_markups_curve,
+    load_mesh,
+    load_points_csv,
+)
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import structlog
@@ -26,7 +27,11 @@ import vistad
 from vistad.errors import InputError
 from vistad.twin import spacing as spacing_rule
 from vistad.twin.actuator import ActuatorOptions, actuator_milestones
-from vistad.twin.centerline import Centerline, centerline_from_mesh, centerline_from_points
+from vistad.twin.centerline import (
+    Centerline,
+    centerline_from_mesh,
+    centerline_from_points,
+)
 from vistad.twin.mesh_io import load_geometry
 from vistad.twin.model import Twin, milestone_tangents
 
@@ -86,7 +91,7 @@ def twin_from_points(
     _check_choice(spacing_mm, retention, spacing_model)
     cl = centerline_from_points(points_mm, smoothing_mm=smoothing_mm, inlet_mm=inlet_mm, source=source)
     return _assemble(
-        cl, source={"file": source, "kind": "points", "points": int(len(points_mm))}, input_warnings=[], t0=t0,
+        cl, source={"file": source, "kind": "points", "points": len(points_mm)}, input_warnings=[], t0=t0,
         spacing_mm=spacing_mm, retention=retention, pitch_mm=None, inlet_mm=inlet_mm,
         actuator=_actuator_options(magnet_distance_mm, approach, lead_mm, approach_mode),
         spacing_model=spacing_model, smoothing_mm=smoothing_mm,
@@ -112,7 +117,7 @@ def twin_from_mesh(
     _check_choice(spacing_mm, retention, spacing_model)
     cl = centerline_from_mesh(mesh, pitch_mm=pitch_mm, inlet_mm=inlet_mm, source=source)
     return _assemble(
-        cl, source={"file": source, "kind": "mesh", "faces": int(len(mesh.faces))}, input_warnings=[], t0=t0,
+        cl, source={"file": source, "kind": "mesh", "faces": len(mesh.faces)}, input_warnings=[], t0=t0,
         spacing_mm=spacing_mm, retention=retention, pitch_mm=pitch_mm, inlet_mm=inlet_mm,
         actuator=_actuator_options(magnet_distance_mm, approach, lead_mm, approach_mode),
         spacing_model=spacing_model, smoothing_mm=None,

@@ -142,8 +142,8 @@ def centerline_from_mesh(
         "method": "voxel skeleton",
         "voxels": int(solid.sum()),
         "grid_shape": [int(x) for x in solid.shape],
-        "skeleton_voxels": int(len(idx)),
-        "path_voxels": int(len(path_nodes)),
+        "skeleton_voxels": len(idx),
+        "path_voxels": len(path_nodes),
         "spur_prune_mm": round(SPUR_RADII * radius, 4),
         "smoothing_mm": round(smoothing, 4),
         "step_mm": step_mm,
@@ -185,7 +185,7 @@ def centerline_from_points(
         if np.linalg.norm(p[-1] - q) < np.linalg.norm(p[0] - q):
             p = p[::-1]
     points, length = fit_and_resample(p, smoothing_mm=smoothing_mm, step_mm=step_mm, source=source)
-    return Centerline(points_mm=points, length_mm=length, details={"method": "points", "input_points": int(len(p)),
+    return Centerline(points_mm=points, length_mm=length, details={"method": "points", "input_points": len(p),
                                                                      "smoothing_mm": smoothing_mm, "step_mm": step_mm})
 
 

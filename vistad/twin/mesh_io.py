@@ -95,10 +95,10 @@ def load_mesh(path: str | Path) -> GeometryInput:
     if n_pieces > 1:
         mesh, dropped = _keep_main_pieces(pieces)
         if dropped:
-            sizes = [{"faces": int(len(p.faces)), "area_mm2": round(float(p.area), 2),
+            sizes = [{"faces": len(p.faces), "area_mm2": round(float(p.area), 2),
                       "extent_mm": [round(float(x), 2) for x in p.extents]} for p in dropped]
             warnings.append(f"{path}: {len(dropped)} of {n_pieces} mesh pieces are apart from the main lumen and were dropped: {sizes}")
-            log.warning("mesh_pieces_dropped", file=str(path), kept_faces=int(len(mesh.faces)), dropped=sizes)
+            log.warning("mesh_pieces_dropped", file=str(path), kept_faces=len(mesh.faces), dropped=sizes)
     repaired = _make_watertight(path, mesh)
     if repaired:
         warnings.append(f"{path}: mesh repaired ({repaired})")
@@ -110,7 +110,7 @@ def load_mesh(path: str | Path) -> GeometryInput:
         sha256=hashlib.sha256(data).hexdigest(),
         mesh=mesh,
         warnings=tuple(warnings),
-        details={"faces": int(len(mesh.faces)), "pieces": n_pieces, "repaired": repaired or None,
+        details={"faces": len(mesh.faces), "pieces": n_pieces, "repaired": repaired or None,
                  "extent_mm": [round(float(x), 3) for x in mesh.extents], "frame": "as in file"},
     )
 
@@ -161,7 +161,7 @@ def _make_watertight(path: Path, mesh) -> str:
 def _open_edges(mesh) -> int:
     import trimesh
 
-    return int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))
+    return len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
 
 
 # -- points -------------------------------------------------------------------------------------
@@ -257,7 +257,7 @@ def _points_input(path: Path, data: bytes, p: np.ndarray, details: dict, warning
     if not np.all(np.isfinite(p)):
         raise InputError(f"{path}: points hold NaN or infinite values")
     _check_units(path, p.max(axis=0) - p.min(axis=0))
-    details = {**details, "points": int(len(p))}
+    details = {**details, "points": len(p)}
     return GeometryInput(path=path, kind="points", sha256=hashlib.sha256(data).hexdigest(), points_mm=p,
                          warnings=tuple(warnings), details=details)
 

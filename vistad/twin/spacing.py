@@ -24,8 +24,9 @@ Tolerances (VISTA.md, COMSOL averages of field and torque retention): 95 % -> 18
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -22,27 +22,27 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import logging  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import logging
+import math
+import sys
+import time
+from pathlib import Path
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import structlog  # noqa: E402
+import cv2
+import numpy as np
+import structlog
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vistad.bus import Bus  # noqa: E402
-from vistad.clock import ManualClock  # noqa: E402
-from vistad.plugins.detectors.blob import BlobDetector  # noqa: E402
-from vistad.plugins.localizers.milestone import MilestoneLocalizer  # noqa: E402
-from vistad.protocols import PluginContext  # noqa: E402
-from vistad.sim.phantoms import get_phantom  # noqa: E402
-from vistad.twin.model import Twin, milestone_tangents  # noqa: E402
+from vistad.bus import Bus
+from vistad.clock import ManualClock
+from vistad.plugins.detectors.blob import BlobDetector
+from vistad.plugins.localizers.milestone import MilestoneLocalizer
+from vistad.protocols import PluginContext
+from vistad.sim.phantoms import get_phantom
+from vistad.twin.model import Twin, milestone_tangents
 
 FPS = 15.0
 
@@ -56,7 +56,12 @@ def make_twin(points: np.ndarray, spacing_mm: float) -> Twin:
 
 
 def frames_from_renderer(phantom_name: str, size: int, n: int):
-    from vistad.sim.carm import CArmRenderer, RenderOptions, default_carm_for, default_fiducials_mm
+    from vistad.sim.carm import (
+        CArmRenderer,
+        RenderOptions,
+        default_carm_for,
+        default_fiducials_mm,
+    )
 
     phantom = get_phantom(phantom_name)
     proj = default_carm_for(phantom, image_size=(size, size))

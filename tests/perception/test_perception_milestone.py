@@ -9,7 +9,10 @@ import pytest
 from structlog.testing import capture_logs
 
 from vistad.errors import InputError
-from vistad.plugins.localizers.milestone import MilestoneLocalizer, milestone_with_hysteresis
+from vistad.plugins.localizers.milestone import (
+    MilestoneLocalizer,
+    milestone_with_hysteresis,
+)
 from vistad.sim.phantoms import get_phantom
 from vistad.types import Detection
 
@@ -206,7 +209,7 @@ def test_state_fields_and_speeds():
 
 def test_ambiguous_start_prefers_the_inlet_pass():
     twin, proj = loop_twin(), drop_z_projection()
-    s_a, s_b = 34.47, 89.45  # the two passes over the crossing pixel
+    s_a = 34.47  # the inlet pass over the crossing pixel (the other is at s ~ 89.45)
     at_crossing = det_at(proj, twin.point_at(s_a))
     loc = localizer(twin, proj, start_near_inlet=True)
     with capture_logs() as logs:

@@ -25,8 +25,17 @@ import numpy as np
 import pytest
 
 from vistad.plugins.detectors.blob import BlobDetector
-from vistad.plugins.localizers.milestone import MilestoneLocalizer, milestone_with_hysteresis
-from vistad.sim.carm import CArm, CArmRenderer, RenderOptions, default_carm_for, default_fiducials_mm
+from vistad.plugins.localizers.milestone import (
+    MilestoneLocalizer,
+    milestone_with_hysteresis,
+)
+from vistad.sim.carm import (
+    CArm,
+    CArmRenderer,
+    RenderOptions,
+    default_carm_for,
+    default_fiducials_mm,
+)
 from vistad.sim.phantoms import get_phantom
 
 from .twins import make_ctx, twin_from_points

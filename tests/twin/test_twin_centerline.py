@@ -130,3 +130,18 @@ def test_points_inlet_and_bad_points():
         centerline_from_points(np.zeros((5, 3)))
     with pytest.raises(InputError, match="x, y, z"):
         centerline_from_points(np.zeros((5, 2)))
+
+
+@pytest.mark.parametrize("name", GOLDEN)
+def test_golden_spacing_and_milestone_count(golden_centerlines, name):
+    from vistad.twin.spacing import choose_spacing, milestones_at
+
+    ph, cl = golden_centerlines(name)
+    twin_rule = choose_spacing(cl.points_mm)
+    true_rule = choose_spacing(ph.sample(0.25))
+    # the mesh-derived centerline is smooth enough that the rule lands near the analytic answer
+    assert twin_rule.spacing_mm >= 0.75 * true_rule.spacing_mm
+    assert twin_rule.spacing_mm <= true_rule.spacing_mm + 0.5
+    ms, _ = milestones_at(cl.points_mm, twin_rule.spacing_mm)
+    assert abs(len(ms) - (math.floor(cl.length_mm / twin_rule.spacing_mm) + 1)) <= 1
+    assert ms[0] == 0.0

@@ -6,14 +6,16 @@ elongated blob with ~0.6 contrast (PHYSICS.md section 3). Per frame, inside the 
 1. **Smooth** with a small Gaussian (``smooth_px``): a matched-filter-like gain for a 9 px wide
    object against per-pixel quantum noise.
 2. **Flatten the background**: ``flat = boxblur(img, background_mm) - img`` (dark objects become
-   positive), then a grey opening with a disc of ``open_mm`` removes structures thinner than
-   the robot (a wire touching or crossing it would otherwise merge with it). A box mean reproduces any linear intensity ramp exactly, so slow gradients,
-   vignetting and additive exposure offsets vanish; multiplicative exposure flicker scales ``flat``
-   and the noise together, and the threshold below scales with them.
+   positive). A box mean reproduces any linear intensity ramp exactly, so slow gradients,
+   vignetting and additive exposure offsets vanish; multiplicative exposure flicker scales
+   ``flat`` and the noise together, and the threshold below scales with them. A grey opening with
+   a disc of ``open_mm`` then removes structures thinner than the robot (a wire touching or
+   crossing it would otherwise merge with it and pull its centroid).
 3. **Threshold** (``method``): ``adaptive`` = ``max(k_sigma * sigma, min_contrast * background)``
    with ``sigma`` the robust (MAD) noise of ``flat`` in this frame; ``otsu`` = Otsu's threshold on
    ``flat``, never below that same floor (Otsu alone always splits pure noise).
-4. **Connected components** (``cv2.connectedComponentsWithStats``), then per component the
+4. **Connected components** (``cv2.connectedComponentsWithStats``, run per band of non-empty
+   rows, which is exact and much cheaper on a sparse mask), then per component the
    intensity-weighted moments of ``flat`` over the component grown by one pixel: sub-pixel
    centroid, principal axes and angle.
 5. **Reject in millimetres** (scale from the registration at the twin's centre, or

@@ -440,6 +440,10 @@ def encode_command(msg: CommandMessage, version: str | FriVersion) -> bytes:
 
 
 def _read_varint(buf: bytes, pos: int, end: int) -> tuple[int, int]:
+    if pos < end:
+        b = buf[pos]
+        if b < 0x80:  # the common case: one byte
+            return b, pos + 1
     result = 0
     shift = 0
     while True:
@@ -501,11 +505,17 @@ def _int32(val: int) -> int:
     return val - (1 << 32) if val & 0x80000000 else val
 
 
+_ENUM_TABLES: dict[type, dict[int, object]] = {}
+
+
 def _enum(enum_type, val: int, what: str):
-    try:
-        return enum_type(_int32(val))
-    except ValueError:
-        raise DecodeError(f"{what}: unknown value {_int32(val)}") from None
+    table = _ENUM_TABLES.get(enum_type)
+    if table is None:
+        table = _ENUM_TABLES[enum_type] = {int(m): m for m in enum_type}
+    member = table.get(val if val < 0x80000000 else _int32(val))
+    if member is None:
+        raise DecodeError(f"{what}: unknown value {_int32(val)}")
+    return member
 
 
 def _doubles_into(acc: list[float], buf: bytes, wt: int, val, what: str) -> None:

@@ -401,6 +401,12 @@ def ik(
     return IKResult(q0.copy(), False, pe_b, math.degrees(re_b), it, qb, reason)
 
 
+def _perp(a: np.ndarray) -> np.ndarray:
+    ref = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    v = np.cross(a, ref)
+    return v / np.linalg.norm(v)
+
+
 def ik_step(
     T_target: Any,
     q_current: Any,
@@ -417,8 +423,14 @@ def ik_step(
     nullspace_gain_per_s: float = 0.5,
     limit_gain_per_s: float = 2.0,
     keep_on_fail: bool = True,
+    free_axis: Any = None,
 ) -> IKStep:
     """One FRI cycle's joint command toward the flange pose ``T_target`` (4x4 mm or Pose, base).
+
+    ``free_axis`` (a unit vector in the FLANGE frame, e.g. (0, 0, 1)) makes rotation about that
+    axis free: a 5-D task (position + the direction of that axis). The spinning magnet is
+    axisymmetric about its spin axis, so its twist is irrelevant; leaving it to the redundancy
+    keeps the wrist away from its limits on paths where the axis turns a lot.
 
     Warm-started at ``q_current`` (the last command), it runs up to ``iterations`` DLS steps
     (stopping at ``tol_mm``/``tol_deg``) inside the box ``|q_next - q_current| <=
@@ -451,10 +463,27 @@ def ik_step(
     lo[past_hi] = hi[past_hi] = np.maximum(q0 - vstep, _HI)[past_hi]
     lo[past_lo] = hi[past_lo] = np.minimum(q0 + vstep, _LO)[past_lo]
     tol_rad = math.radians(tol_deg)
+    axis_f = None
+    if free_axis is not None:
+        axis_f = np.asarray(free_axis, dtype=float).reshape(3)
+        axis_f = axis_f / np.linalg.norm(axis_f)
+
+    def errors(T_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ep_, er_ = _pose_error(T, T_cur)
+        if axis_f is not None:
+            # the direction error only: (current axis) x (target axis), in base
+            a_cur = T_cur[:3, :3] @ axis_f
+            a_tgt = T[:3, :3] @ axis_f
+            c = np.cross(a_cur, a_tgt)
+            n = float(np.linalg.norm(c))
+            ang = math.atan2(n, float(a_cur @ a_tgt))
+            er_ = c * (ang / n) if n > 1e-12 else (np.zeros(3) if ang < 1.0 else _perp(a_cur) * ang)
+        return ep_, er_
+
     q = np.clip(q0, lo, hi)
     for k in range(iterations):
         frames = fk_all(q)
-        ep, er = _pose_error(T, frames[-1])
+        ep, er = errors(frames[-1])
         pe, re = math.sqrt(ep @ ep), math.sqrt(er @ er)
         if pe <= tol_mm and re <= tol_rad:
             break
@@ -464,13 +493,18 @@ def ik_step(
             dq0 = (limit_gain_per_s * dt) * _limit_push(q, LIMIT_MARGIN_RAD)
             if rest is not None:
                 dq0 = dq0 + min(1.0, nullspace_gain_per_s * dt) * (rest - q)
-        Jw, e = _weighted(_jacobian_from_frames(frames), ep, er)
+        J = _jacobian_from_frames(frames)
+        if axis_f is not None:
+            a_cur = frames[-1][:3, :3] @ axis_f
+            J = J.copy()
+            J[3:] = J[3:] - np.outer(a_cur, a_cur @ J[3:])  # rotation about the free axis costs nothing
+        Jw, e = _weighted(J, ep, er)
         q = q + _box_step(Jw, e, q, dq0, lo, hi, damping)
     else:
-        ep, er = _pose_error(T, fk(q))
+        ep, er = errors(fk(q))
         pe, re = math.sqrt(ep @ ep), math.sqrt(er @ er)
     ok = pe <= track_tol_mm and math.degrees(re) <= track_tol_deg
     if not ok and keep_on_fail:
-        ep, er = _pose_error(T, fk(q0))
+        ep, er = errors(fk(q0))
         return IKStep(q0.copy(), math.sqrt(ep @ ep), math.degrees(math.sqrt(er @ er)), False)
     return IKStep(q, pe, math.degrees(re), ok)

@@ -169,7 +169,7 @@ def _s_bend(u: np.ndarray) -> np.ndarray:
             cx, cy = 20 + 2 * r, r
             out[i] = [cx - r * math.cos(a), cy + r * math.sin(a), 0]
         else:
-            out[i] = [20 + 2 * r, 2 * r + (si - e[2]), 0]
+            out[i] = [20 + 2 * r + (si - e[2]), 2 * r, 0]
     return out
 
 

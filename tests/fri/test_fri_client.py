@@ -223,6 +223,7 @@ async def test_close_while_commanding_holds_until_the_robot_leaves_commanding():
         np.testing.assert_allclose(p.emu.setpoint_joints, setpoint, atol=0)   # no motion
         last = [m for st, m in p.emu.replies][-1]
         assert last.command_data.joint_position == held
+        assert held == pytest.approx(tuple(p.client.last_state.ipo_joint_position), abs=0)   # = the IPO mirror
         p.emu.stop_commanding()
         t_leave = p.clock.now()
         await asyncio.wait_for(close_task, 0.05)

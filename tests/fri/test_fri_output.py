@@ -174,6 +174,21 @@ async def test_a_100_deg_axis_change_turns_80_deg_with_flip_or_100_without(allow
         await b.close()
 
 
+async def test_free_twist_tracks_position_and_axis_only():
+    b = await make_bench(period_ms=10, free_twist=True)
+    try:
+        a = Rotation.from_euler("x", 100.0, degrees=True).apply([0.0, 0.0, 1.0])
+        b.out.submit(cmd((10.0, 0.0, 0.0), a))
+        assert await wait_for(lambda: b.out.counts["movements_completed"] == 1, 8.0)
+        await asyncio.sleep(0.2)
+        assert float(np.dot(np.array(b.tel.magnet_spin_axis), a)) == pytest.approx(-1.0, abs=1e-3)
+        assert b.tel.magnet_position_mm == pytest.approx((10.0, 0.0, 0.0), abs=0.05)
+        assert not b.faults and b.emu.stats.safety_stops == 0
+        assert float(b.emu.max_step_ratio.max()) <= 0.8 + 1e-9
+    finally:
+        await b.close()
+
+
 async def test_a_trajectory_keeps_every_joint_step_within_limits():
     b = await make_bench(period_ms=2)
     try:

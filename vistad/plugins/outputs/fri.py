@@ -27,7 +27,10 @@ interpolator (lerp + slerp under v/a/omega/alpha limits) steps by the command pe
 
 * ``command_mode = "joint"``: damped-least-squares IK (:func:`vistad.io.kinematics.ik_step`,
   seeded with the last command, nullspace toward q0) inside the box of the joint limits and
-  ``|dq| <= v_max * dt * joint_velocity_margin``; both are checked again before sending;
+  ``|dq| <= v_max * dt * joint_velocity_margin``; both are checked again before sending.
+  With ``free_twist`` the IK tracks only the position and the spin-axis direction (the magnet
+  is axisymmetric about it) and may turn the magnet about its axis to stay clear of limits;
+  by default it tracks the full minimal-rotation orientation;
 * ``command_mode = "cartesian"`` (2.7 only): the flange pose goes out as ``cartesianPose`` and
   the controller does the IK (its Sunrise application must use the flange as TCP).
 
@@ -105,6 +108,7 @@ class FriOutput(FRIApplication):
         track_tol_mm: float = field(default=1.0, metadata={"min": 0.001, "help": "IK residual above this = IK failure"})
         track_tol_deg: float = field(default=1.0, metadata={"min": 0.001, "help": "IK residual above this = IK failure"})
         nullspace_gain_per_s: float = field(default=0.5, metadata={"min": 0.0, "help": "pull of the redundancy toward the start configuration"})
+        free_twist: bool = field(default=False, metadata={"help": "let the joint IK turn the magnet about its own spin axis (5-D task) to stay clear of joint limits"})
 
     def __init__(self, options: "FriOutput.Options", ctx) -> None:
         self.options = o = options
@@ -128,6 +132,8 @@ class FriOutput(FRIApplication):
         self._interp = PoseInterpolator(o.v_max_mm_s, o.a_max_mm_s2, o.w_max_deg_s, o.alpha_max_deg_s2,
                                         o.deadband_mm, o.deadband_deg)
         self._vstep = kinematics.JOINT_VMAX_RAD_S * o.joint_velocity_margin   # rad/s, times dt per cycle
+        # the spin axis in the flange frame: the one rotation the IK may leave free
+        self._free_axis = self._M_flange_magnet[:3, :3] @ _Z if o.free_twist else None
         self._session = False          # an interpolator session is running (COMMANDING_ACTIVE)
         self._q_cmd: np.ndarray | None = None
         self._q_rest: np.ndarray | None = None
@@ -234,7 +240,8 @@ class FriOutput(FRIApplication):
             step = kinematics.ik_step(M_flange, self._q_cmd, self._q_rest, dt, self.options.joint_velocity_margin,
                                       iterations=self.options.ik_iterations, track_tol_mm=self.options.track_tol_mm,
                                       track_tol_deg=self.options.track_tol_deg,
-                                      nullspace_gain_per_s=self.options.nullspace_gain_per_s)
+                                      nullspace_gain_per_s=self.options.nullspace_gain_per_s,
+                                      free_axis=self._free_axis)
             if not step.ok:
                 self.counts["ik_failures"] += 1
                 self._stop_here("ik_failed", {"residual_mm": round(float(step.residual_mm), 4),

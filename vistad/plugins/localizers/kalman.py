@@ -13,10 +13,10 @@ F = [[1, dt], [0, 1]], Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]. Predictions compo
 predicts to whatever time is asked.
 
 **Measurement**: a detection's pixel z = (u, v) = h(s) + n, h(s) = Pi(c(s)) the registration's
-projection of the centerline point, n ~ N(0, r I) with r = ``meas_std_px``^2 / confidence (R
-inflated by 1/confidence, PHYSICS.md 5). The centerline is resampled every ``dense_step_mm``
-and projected once at construction, together with its derivative along s,
-dh/ds = J_Pi(c(s)) c'(s) (px/mm). An update:
+projection of the centerline point, n ~ N(0, r I) with r = noise_px^2 / confidence (R inflated
+by 1/confidence, PHYSICS.md 5). The centerline is resampled every ``dense_step_mm`` and
+projected once at construction, together with its derivative along s, dh/ds = J_Pi(c(s)) c'(s)
+(px/mm), so an update costs O(window), never O(L). An update:
 
 1. predicts x and P to the frame's acquisition time t;
 2. for each candidate finds s* minimising the MAP cost
@@ -26,36 +26,54 @@ dh/ds = J_Pi(c(s)) c'(s) (px/mm). An update:
    is the converged iterated EKF (IEKF) and J(s*) is the nonlinear form of the innovation's
    squared Mahalanobis distance nu^T S^-1 nu (they are equal for a linear h): chi^2 with 2 dof;
 3. gates: a candidate with J(s*) > ``gate_chi2`` (9.21 = 99 % for 2 dof) is rejected (counted,
-   logged at debug); among those that pass the smallest J wins;
+   logged at debug); among those that pass the smallest J wins (not the most confident);
 4. updates with the model linearised at s*: the pixel measurement is then a scalar measurement
    of s with variance r / |dh/ds(s*)|^2, so K, P+ are closed-form scalars (fast, exact).
 
 Where the vessel's projection crosses itself, the window around the prediction decides which
 pass a detection belongs to: the other pass is far away along s and never searched.
 
+**Maneuvers**: the robot starts, stops and reverses within a frame when its field does; with
+precise detections the constant-velocity gate calls that a many-sigma event and would reject
+the robot for frames. When every candidate fails, they are tried once more against a prior
+whose speed jumped at the last fix by N(0, ``maneuver_speed_std_mm_s``^2) (counted
+``maneuvers``); the window is still centred on the prediction.
+
+**Detection noise** (``adaptive_noise``): across the projected centerline the residual z - h(s*)
+is pure detection and registration noise, whatever the error along s, so its running mean
+square (times the confidence; a window of ``noise_window`` detections) estimates noise_px^2;
+``meas_std_px`` is the floor. The frame's nearest candidate counts whether or not it passed the
+gate (only gated ones would truncate the residuals at the gate and keep an underestimate low),
+unless it is more than ``max_offset_mm`` from h(s*) (distractors). :attr:`noise_px` is the value
+in use. With adaptive_noise off, noise_px = ``meas_std_px`` (the model-matched filter of the NEES
+test).
+
 **Re-initialization**: ``reinit_after`` consecutive frames whose candidates were all rejected
 start a global, topology-aware search: the whole projected centerline, nearest passes within
 ``ambiguity_tol_px`` of the best (runs separated by ``ambiguity_gap_mm`` of s), a detection more
 than ``max_offset_mm`` from the centerline never counts; of several passes the one nearest to
-the prediction (in sigma_s) wins. s restarts there with v = 0 and sigma_v = ``init_speed_std_mm_s``.
-The first initialization works the same (the milestone localizer's rule): several passes with
-``start_near_inlet`` take the lowest s and flag ``ambiguous`` until a detection fits one pass
-only (which moves the state there if it is another pass).
+the prediction wins. s restarts there with v = 0 and sigma_v = ``init_speed_std_mm_s``. The
+first initialization works the same (the milestone localizer's rule, confidence >=
+``init_min_confidence``): several passes with ``start_near_inlet`` take the lowest s and flag
+``ambiguous`` until a detection fits one pass only (which moves the state there if it is
+another pass).
 
 **Time stamps, late frames**: each update is applied at the frame's acquisition time. A frame
 older than the latest accepted one (out of order, video latency) is applied at its own time:
 the filter rolls back to the posterior before it (a history of ``history_s`` seconds) and
 re-applies the later measurements; older frames are dropped (counted ``too_late``).
 
-**Dropouts**: with no (accepted) detection the state is the prediction, and sigma_s grows
+**Dropouts**: with no (accepted) detection the state is the prediction and sigma_s grows
 (~ sqrt(q t^3 / 3) for long gaps). Above ``max_std_mm`` the state is ``uncertain`` (the
-supervisor holds, as for a stale detection stream); good detections bring sigma_s down and clear
-it. Default choice (documented test: tests/kalman/test_kalman_dropouts.py): with q = 25 mm^2/s^3
-and 15 frames/s, sigma_s is ~0.1 mm while tracking, ~0.6 mm after a 0.27 s gap (4 lost frames,
-rare at 20 % i.i.d. loss), 1.0 mm after 3 Hz gaps (0.33 s) with 2 px noise, and ~1.5 mm after
-0.6 s; max_std_mm = 1.5 therefore flags a 1 s burst about halfway through and never plain
-random loss; a robot at 8 mm/s that stops unseen drifts 8 mm from the prediction in 1 s while
-3 sigma_s is ~9 mm, so the first detection after the burst still passes the gate.
+supervisor holds, as for a stale detection stream); the next good detection brings sigma_s back
+to ~0.1-0.3 mm and clears it. Why 1.5 mm (q = 25 mm^2/s^3, confidence 0.5-0.8, 0.2-0.4 mm/px):
+sigma_s is 0.1-0.2 mm while tracking at 15 frames/s and reaches 0.6-0.8 mm after a 0.27 s gap
+(3 lost frames), 0.8-1.0 mm after a 0.33 s gap (3 frames/s feedback), 1.5 mm after ~0.5 s and
+3.2-3.6 mm after 1 s. So a 1 s burst is flagged about halfway through, while 20 % i.i.d. loss
+needs 6 losses in a row (p = 6e-5 per frame) and 3 frames/s feedback needs a missed frame. A
+robot at 8 mm/s that stops unseen for 1 s is 8 mm off the prediction, ~2.4 sigma_s: the first
+detection after the burst still passes the gate (and the maneuver retry covers the rest).
+(tests/kalman/test_kalman_rendered.py and test_kalman_filter.py check both sides.)
 
 **Output**: the milestone localizer's NavState: ``milestone`` by the midpoint rule with hysteresis
 on the filtered s, ``tangent`` = ``twin.tangents[milestone]``, ``position_mm`` = c(s), plus
@@ -150,7 +168,7 @@ class KalmanLocalizer:
         hint_sigma: float = field(default=3.0, metadata={"min": 0.0, "help": "hint radius in sigmas of the predicted pixel position"})
         hint_min_radius_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "smallest hint radius"})
         adaptive_noise: bool = field(default=True, metadata={"help": "learn the detection noise from the cross-track residuals (meas_std_px is the floor)"})
-        noise_window: int = field(default=30, metadata={"min": 2, "help": "accepted detections averaged by the noise estimate (exponential window)"})
+        noise_window: int = field(default=30, metadata={"min": 2, "help": "detections averaged by the noise estimate (exponential window)"})
 
     def __init__(self, options: KalmanLocalizer.Options, ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:

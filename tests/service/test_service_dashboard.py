@@ -1,0 +1,143 @@
+"""The dashboard in headless Chromium (Debian's chromium + chromium-driver, through Selenium):
+a live frame and changing numbers while a simulated run goes, Pause stops progress, Resume
+continues; a screenshot is saved as a test artifact.
+
+The run uses the test plugins in real time: the robot of the 'driven' source moves only while
+the rotor spins, so a pause really stops it, as on the bench."""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+import tempfile
+import time
+
+import pytest
+
+from tests.service.helpers import api_daemon, serve_with, wait_for
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+try:
+    import selenium  # noqa: F401
+
+    HAVE_SELENIUM = True
+except ImportError:
+    HAVE_SELENIUM = False
+
+pytestmark = [
+    pytest.mark.realtime,
+    pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER), reason="chromium/chromedriver not installed (apt-get install -y chromium chromium-driver)"),
+    pytest.mark.skipif(not HAVE_SELENIUM, reason="selenium not installed (pip install selenium)"),
+]
+
+FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--window-size=1400,1200")
+
+
+def _browser(profile: str):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for f in FLAGS:
+        opts.add_argument(f)
+    opts.add_argument(f"--user-data-dir={profile}")
+    opts.set_capability("goog:loggingPrefs", {"browser": "SEVERE"})
+    return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
+
+
+def _drive_page(url: str, token: str, artifacts, result: dict) -> None:
+    """Blocking Selenium session (runs in a thread while the daemon serves on the loop)."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    with tempfile.TemporaryDirectory(prefix="vistad-chromium-") as profile:
+        drv = _browser(profile)
+        try:
+            drv.get(url)
+            wait = WebDriverWait(drv, 20, poll_frequency=0.1)
+            text = lambda i: drv.find_element(By.ID, i).text  # noqa: E731
+            wait.until(lambda _: text("conn") == "live")
+            wait.until(lambda _: text("state") == "IDLE")
+            drv.find_element(By.ID, "token").send_keys(token)
+            # the token survives a reload of the page (sessionStorage), and only there
+            drv.refresh()
+            wait.until(lambda _: drv.find_element(By.ID, "token").get_attribute("value") == token)
+            wait.until(lambda _: text("conn") == "live")
+            wait.until(lambda _: text("s_mm") not in ("—", ""))
+            for button, state in (("btn-arm", "ARMED"), ("btn-start", "NAVIGATING")):
+                wait.until(lambda _: drv.find_element(By.ID, button).is_enabled())
+                drv.find_element(By.ID, button).click()
+                wait.until(lambda _: text("state") == state)
+            # a live frame: decoded, the size of the source image
+            wait.until(lambda _: drv.execute_script("const i = document.getElementById('frame'); return i.complete && i.naturalWidth") == 256)
+            seq0 = int(wait.until(lambda _: text("frame-seq") if text("frame-seq").isdigit() else None))
+            # changing numbers while navigating
+            s0, m0, e0 = float(text("s_mm")), int(text("milestone")), float(text("elapsed"))
+            wait.until(lambda _: float(text("s_mm")) >= s0 + 3.0 and int(text("milestone")) > m0)
+            wait.until(lambda _: int(text("frame-seq")) > seq0)
+            result["moving"] = (s0, float(text("s_mm")), m0, int(text("milestone")), e0, float(text("elapsed")))
+            result["speed_text"] = text("speed1")
+            result["arm_moves"] = int(text("arm-moves"))
+            # the 3-D view drew the twin, the robot and the magnet
+            result["drawn_px"] = drv.execute_script(
+                "const c = document.getElementById('view3d'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;"
+                "let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i]) n++; return n;")
+            result["robot_px"] = drv.execute_script(
+                "const c = document.getElementById('view3d'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;"
+                "let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i] > 240 && d[i+1] < 80 && d[i+2] < 80) n++; return n;")
+            # Pause: progress stops
+            drv.find_element(By.ID, "btn-pause").click()
+            wait.until(lambda _: text("state") == "PAUSED")
+            wait.until(lambda _: text("msg") == "pause: PAUSED")
+            time.sleep(0.5)  # let the last in-flight frame land
+            p0 = float(text("s_mm"))
+            f0 = int(text("frames"))
+            wait.until(lambda _: int(text("frames")) >= f0 + 20)  # >1 s of frames while paused
+            result["paused"] = (p0, float(text("s_mm")), text("state"))
+            # Resume: it moves on
+            drv.find_element(By.ID, "btn-resume").click()
+            wait.until(lambda _: text("state") == "NAVIGATING")
+            wait.until(lambda _: float(text("s_mm")) >= p0 + 2.0)
+            result["resumed"] = (p0, float(text("s_mm")))
+            result["console"] = [e for e in drv.get_log("browser") if e.get("level") == "SEVERE"]  # no script errors
+            # a wrong token: refused, nothing changes
+            tok = drv.find_element(By.ID, "token")
+            tok.clear()
+            tok.send_keys("wrong-token-wrong-token")
+            drv.find_element(By.ID, "btn-pause").click()
+            wait.until(lambda _: text("msg").startswith("401"))
+            result["after_wrong_token"] = text("state")
+            drv.save_screenshot(str(artifacts / "dashboard.png"))
+            result["screenshot"] = artifacts / "dashboard.png"
+        finally:
+            drv.quit()
+
+
+async def test_dashboard_live_pause_resume_in_chromium(tmp_path, artifacts_dir):
+    d, _, svc = api_daemon(
+        tmp_path, api={"stream_hz": 10.0, "frame_jpeg_max_hz": 5.0},
+        navigation={"start": "on-request"}, daemon={"max_run_s": 120.0},
+        source={"use": "driven", "driven": {"speed_mm_s": 4.0, "start_mm": 2.0}}, rotor={"use": "drivenrotor"},
+    )
+    result: dict = {}
+
+    async def client():
+        await wait_for(lambda: svc.server is not None and svc.server.port)
+        await asyncio.to_thread(_drive_page, svc.url, svc.token, artifacts_dir, result)
+
+    summary = await serve_with(d, client)
+    s0, s1, m0, m1, e0, e1 = result["moving"]
+    assert s1 >= s0 + 3.0 and m1 > m0 and e1 > e0
+    assert result["arm_moves"] >= 1 and result["speed_text"] not in ("", "—")
+    assert result["drawn_px"] > 1000 and result["robot_px"] > 20
+    p0, p1, state = result["paused"]
+    assert state == "PAUSED" and p1 == p0  # no progress at all while paused
+    r0, r1 = result["resumed"]
+    assert r1 >= r0 + 2.0
+    assert result["after_wrong_token"] == "NAVIGATING"
+    assert result["screenshot"].stat().st_size > 10_000
+    assert result["console"] == []
+    assert [t["to"] for t in summary["transitions"]][:4] == ["ARMED", "NAVIGATING", "PAUSED", "NAVIGATING"]

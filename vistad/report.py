@@ -178,7 +178,7 @@ def analyse(rec: Recording, budget_ms: float | None = None) -> dict[str, Any]:
 
 # -- SVG -----------------------------------------------------------------------------------------
 def nice_ticks(lo: float, hi: float, n: int = 6) -> list[float]:
-    """Round tick values covering [lo, hi] (1-2-5 steps)."""
+    """Round tick values inside [lo, hi] (steps of 1, 2, 2.5 or 5 times a power of ten)."""
     if not (math.isfinite(lo) and math.isfinite(hi)):
         return []
     if hi <= lo:

@@ -16,6 +16,13 @@ Two processes:
 
 Each configuration (send period x ``sys.setswitchinterval``) runs ``--duration`` seconds.
 
+How perception is kept from delaying replies: the reply is computed and sent synchronously
+inside ``datagram_received`` (no await, ~0.3 ms of decode + interpolator + IK + encode); the
+detector runs on a worker thread, and OpenCV releases the GIL inside GaussianBlur/threshold/
+connectedComponents, so the loop thread only waits for the GIL while the worker runs Python
+bytecode (at most one switch interval); ``cv2.setNumThreads(1)`` keeps OpenCV from occupying
+every core. ``sys.setswitchinterval`` (the daemon's ``switch_interval_ms``) bounds that wait.
+
     nice -n 10 .venv/bin/python bench/fri_latency.py [--duration 60] [--periods 1,5]
         [--switch-ms default,0.5] [--version 2.7] [--no-perception] [--json OUT.json]
 """

@@ -29,6 +29,7 @@ AUTOLOAD_ENV = "VISTAD_DISABLE_PLUGIN_AUTOLOAD"
 DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.sources.video",
     "vistad.plugins.sources.capture",
+    "vistad.plugins.sources.sim_carm",
     "vistad.plugins.detectors.blob",
     "vistad.plugins.localizers.milestone",
     "vistad.plugins.actuation.rotation",
@@ -36,7 +37,10 @@ DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.actuation.continuous",
     "vistad.plugins.outputs.null",
     "vistad.plugins.outputs.recording",
+    "vistad.plugins.outputs.fri",
     "vistad.plugins.outputs.null_rotor",
+    "vistad.plugins.outputs.sim_rotor",
+    "vistad.plugins.outputs.sim_robot",
 )
 
 

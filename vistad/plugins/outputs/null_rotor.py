@@ -11,6 +11,12 @@ command's ``spin_axis`` turns the field at the robot positively about ``field_ax
 ``field_axis * sense``, and ``motor_sign`` is -1 where the actuation chose the opposite motor
 axis (a radial placement reverses the field's sense), so the motor turns about ``spin_axis``
 with sign ``sense * motor_sign`` at ``frequency_hz`` while ``rotating``.
+
+The motor itself turns about the magnet's PHYSICAL axis, the tool +z that the arm output reports
+in :class:`~vistad.types.ArmTelemetry` (``magnet_spin_axis``). The arm may hold the magnet with
+that axis along ``-spin_axis`` (a shorter turn; the magnet is symmetric), so the published
+``sign`` is about the physical axis: ``sense * motor_sign * flip`` with ``flip`` = the sign of
+(physical axis · commanded spin_axis), followed live as the arm turns.
 """
 
 from __future__ import annotations
@@ -87,7 +93,15 @@ class NullRotor:
         self._last_sign = 1
         self._on = False
         self._task: asyncio.Task[None] | None = None
-        self._counts = {"commands": 0, "rejected": 0, "clamped": 0, "holds": 0, "published": 0}
+        self._counts = {"commands": 0, "rejected": 0, "clamped": 0, "holds": 0, "published": 0, "axis_flips": 0}
+        # The motor turns about the magnet's PHYSICAL axis (the tool +z the arm reports). The arm
+        # output may align that axis with -spin_axis when the turn is shorter; then the motor
+        # must turn the other way for the field at the robot to keep its sense.
+        self._cmd_axis: tuple[float, float, float] | None = None
+        self._cmd_hz = 0.0
+        self._cmd_sign = 1
+        self._flip = 1
+        self._unsubscribe = None
 
     # -- ramp rates (the sim rotor overrides these) ---------------------------------------------
     def _rate_hz_s(self) -> float:
@@ -103,7 +117,24 @@ class NullRotor:
             self._profile = SpinProfile(now)
             self._publish()
             self._task = asyncio.get_running_loop().create_task(self._run(now), name=f"rotor-{self.name}")
+            self._unsubscribe = self.ctx.bus.subscribe(topics.ARM, self._on_arm)
             log.info("rotor_started", rotor=self.name, publish_hz=self.options.publish_hz)
+
+    def _on_arm(self, arm) -> None:
+        """Follow which way the physical magnet axis points relative to the commanded one."""
+        axis = getattr(arm, "magnet_spin_axis", None)
+        if axis is None or self._cmd_axis is None:
+            return
+        d = axis[0] * self._cmd_axis[0] + axis[1] * self._cmd_axis[1] + axis[2] * self._cmd_axis[2]
+        flip = -1 if d < 0.0 else 1
+        if flip != self._flip:
+            self._flip = flip
+            self._counts["axis_flips"] += 1
+            if self._cmd_hz > 0.0:
+                sign = self._cmd_sign * flip
+                self._last_sign = sign
+                self._profile.set(self.ctx.clock.now(), sign * self._cmd_hz, self._rate_hz_s())
+                self._publish()
 
     def submit(self, command: MagnetCommand) -> None:
         self._counts["commands"] += 1
@@ -126,8 +157,14 @@ class NullRotor:
             self._counts["clamped"] += 1
             log.warning("rotor_frequency_clamped", rotor=self.name, frequency_hz=f, max_hz=self.options.max_frequency_hz)
             f = self.options.max_frequency_hz
-        sign = sense * command.motor_sign
+        self._cmd_axis = tuple(float(x) for x in command.spin_axis)  # type: ignore[assignment]
+        arm = self.ctx.bus.latest(topics.ARM)
+        if arm is not None:
+            self._on_arm(arm)
+        self._cmd_sign = sense * command.motor_sign
+        sign = self._cmd_sign * self._flip
         now = self.ctx.clock.now()
+        self._cmd_hz = float(f) if command.rotating else 0.0
         if command.rotating and f > 0.0:
             self._last_sign = sign
             self._on = True
@@ -161,6 +198,9 @@ class NullRotor:
         }
 
     async def close(self) -> None:
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+            self._unsubscribe = None
         task, self._task = self._task, None
         if task is not None:
             task.cancel()

@@ -37,6 +37,9 @@ class SimRobotOutput:
         q0_deg: tuple[float, ...] = field(default=DEFAULT_Q0_DEG, metadata={"help": "start joint configuration (deg)"})
         command_mode: str = field(default="joint", metadata={"choices": ("joint", "cartesian")})
         seed: int = 0
+        quality_window: int = field(default=200, metadata={"min": 10, "help": "replies in the emulator's quality window"})
+        good_miss_frac: float = field(default=0.05, metadata={"min": 0.0, "max": 1.0, "help": "late/missing replies tolerated for GOOD (KUKA's own thresholds are not public)"})
+        fair_miss_frac: float = field(default=0.15, metadata={"min": 0.0, "max": 1.0})
 
     def __init__(self, options: "SimRobotOutput.Options", ctx) -> None:
         o = options
@@ -45,7 +48,8 @@ class SimRobotOutput:
             EmulatorConfig(
                 version=o.version, period_ms=o.period_ms, bind_host=o.bind_host, bind_port=o.bind_port,
                 client_host=o.client_host, client_port=o.client_port, q0_deg=tuple(o.q0_deg),
-                command_mode=o.command_mode, seed=o.seed,
+                command_mode=o.command_mode, seed=o.seed, quality_window=o.quality_window,
+                good_miss_frac=o.good_miss_frac, fair_miss_frac=max(o.fair_miss_frac, o.good_miss_frac),
             ),
             ctx.clock,
         )

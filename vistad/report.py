@@ -27,9 +27,10 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -294,8 +295,8 @@ class Plot:
 
     def svg(self, legend: Sequence[tuple[str, str]] = ()) -> str:
         W, H, L, R, T, B = self.W, self.H, self.L, self.R, self.T, self.B
-        g = [f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {W} {H}" width="{W}" height="{H}" role="img" '
-             f'aria-label="{html.escape(self.title)}" font-family="sans-serif" font-size="11">',
+        g = [(f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {W} {H}" width="{W}" height="{H}" role="img" '
+              f'aria-label="{html.escape(self.title)}" font-family="sans-serif" font-size="11">'),
              f'<text x="{L}" y="17" font-size="13" font-weight="bold">{html.escape(self.title)}</text>']
         for v in self.yt:
             Y = self.py(v)

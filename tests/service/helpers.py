@@ -16,7 +16,6 @@ from vistad.io.api import ApiOptions
 from vistad.loop.daemon import Daemon, InlineExecutor
 from vistad.service import ApiService, SdNotifyService
 
-
 PLUGINS = (fakes, driven)
 
 

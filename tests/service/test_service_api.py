@@ -250,7 +250,7 @@ async def test_twin_stream_and_dashboard_files(tmp_path):
 async def test_flood_of_state_requests_all_answered_while_the_loop_runs(tmp_path):
     """1,000 GET /api/state on loopback: every one answered and frames keep flowing (the
     latency numbers under load are measured by bench/api_flood.py, not asserted here)."""
-    d, _, svc = api_daemon(tmp_path, navigation={"start": "auto"}, **DRIVEN)
+    d, _, svc = api_daemon(tmp_path, api={"max_requests_hz": 500.0}, navigation={"start": "auto"}, **DRIVEN)
     got: dict[str, object] = {}
 
     async def client():
@@ -259,9 +259,8 @@ async def test_flood_of_state_requests_all_answered_while_the_loop_runs(tmp_path
         sem = asyncio.Semaphore(16)
         async with aiohttp.ClientSession() as http:
             async def one():
-                async with sem:
-                    async with http.get(svc.url + "api/state") as r:
-                        return r.status
+                async with sem, http.get(svc.url + "api/state") as r:
+                    return r.status
             got["codes"] = await asyncio.gather(*[one() for _ in range(1000)])
         got["frames"] = d.counters.frames_processed - frames0
 
@@ -269,6 +268,48 @@ async def test_flood_of_state_requests_all_answered_while_the_loop_runs(tmp_path
     assert got["codes"].count(200) == 1000
     assert got["frames"] > 0
     assert svc.server.counts["requests"] >= 1000
+    assert svc.server.throttle.delayed > 0  # paced: the flood waited its turns instead of crowding the loop
+
+
+async def test_polls_are_paced_and_turned_away_but_an_operator_post_skips_the_queue(tmp_path):
+    d, _, svc = api_daemon(tmp_path, api={"max_requests_hz": 2.0, "max_waiting_requests": 3}, navigation={"start": "on-request"}, **DRIVEN)
+    got: dict[str, object] = {}
+
+    async def client():
+        await wait_for(lambda: svc.server is not None and svc.server.port and d.state is not None)
+        async with aiohttp.ClientSession() as http:
+            async def poll():
+                async with http.get(svc.url + "api/state") as r:
+                    return r.status, r.headers.get("Retry-After")
+
+            polls = [asyncio.ensure_future(poll()) for _ in range(10)]
+            await wait_for(lambda: svc.server.throttle.waiting == 3)
+            async with http.post(svc.url + "api/arm", headers={"Authorization": f"Bearer {svc.token}"}) as r:
+                got["arm"] = (r.status, svc.server.throttle.waiting)  # answered while polls still wait
+            got["polls"] = await asyncio.gather(*polls)
+
+    await serve_with(d, client)
+    assert got["arm"] == (200, 3)
+    codes = sorted(c for c, _ in got["polls"])
+    assert codes == [200] * 7 + [429] * 3  # a burst of 4, 3 waiting their turn, 3 turned away
+    assert all(ra == "1" for c, ra in got["polls"] if c == 429)
+    assert svc.server.throttle.rejected == 3 and svc.server.counts["throttled"] == 3
+
+
+def test_request_throttle_on_a_manual_clock():
+    from vistad.io.api import RequestThrottle
+
+    clock = ManualClock(100.0)
+    th = RequestThrottle(clock, rate_hz=10.0, burst=3, max_waiting=2)
+    assert [th.reserve() for _ in range(3)] == [0.0, 0.0, 0.0]  # the burst passes at once
+    assert th.reserve() == pytest.approx(0.1)  # then one turn every 0.1 s
+    assert th.reserve() == pytest.approx(0.2)
+    th.waiting = 2  # two requests already waiting
+    assert th.reserve() is None and th.rejected == 1
+    th.waiting = 0
+    clock.advance(1.0)  # idle time refills the burst, but never more than the burst
+    assert [th.reserve() for _ in range(3)] == [0.0, 0.0, 0.0]
+    assert th.reserve() == pytest.approx(0.1)
 
 
 # -- the JPEG cache in isolation (deterministic, manual clock) ----------------------------------------

@@ -58,7 +58,7 @@ def _drive_page(url: str, token: str, artifacts, result: dict) -> None:
         try:
             drv.get(url)
             wait = WebDriverWait(drv, 20, poll_frequency=0.1)
-            text = lambda i: drv.find_element(By.ID, i).text  # noqa: E731
+            text = lambda i: drv.find_element(By.ID, i).text
             wait.until(lambda _: text("conn") == "live")
             wait.until(lambda _: text("state") == "IDLE")
             drv.find_element(By.ID, "token").send_keys(token)
@@ -68,9 +68,9 @@ def _drive_page(url: str, token: str, artifacts, result: dict) -> None:
             wait.until(lambda _: text("conn") == "live")
             wait.until(lambda _: text("s_mm") not in ("—", ""))
             for button, state in (("btn-arm", "ARMED"), ("btn-start", "NAVIGATING")):
-                wait.until(lambda _: drv.find_element(By.ID, button).is_enabled())
+                wait.until(lambda _, b=button: drv.find_element(By.ID, b).is_enabled())
                 drv.find_element(By.ID, button).click()
-                wait.until(lambda _: text("state") == state)
+                wait.until(lambda _, s=state: text("state") == s)
             # a live frame: decoded, the size of the source image
             wait.until(lambda _: drv.execute_script("const i = document.getElementById('frame'); return i.complete && i.naturalWidth") == 256)
             seq0 = int(wait.until(lambda _: text("frame-seq") if text("frame-seq").isdigit() else None))

@@ -12,7 +12,14 @@ import signal
 import aiohttp
 import pytest
 
-from tests.service.helpers import NotifySocket, api_daemon, make_daemon, serve_with, set_stepper_frequency, wait_for
+from tests.service.helpers import (
+    NotifySocket,
+    api_daemon,
+    make_daemon,
+    serve_with,
+    set_stepper_frequency,
+    wait_for,
+)
 from vistad.loop.supervisor import State
 from vistad.service import SdNotifyService, reload_signal_handler
 

@@ -11,7 +11,14 @@ import pytest
 
 from tests.service.helpers import make_daemon
 from vistad.errors import InputError
-from vistad.report import analyse, build_report, cmd_report, load_recording, nice_ticks, register
+from vistad.report import (
+    analyse,
+    build_report,
+    cmd_report,
+    load_recording,
+    nice_ticks,
+    register,
+)
 
 
 def _args(recording, output=None, budget_ms=None, title=None):
@@ -30,7 +37,7 @@ async def test_report_from_a_real_recording(tmp_path):
     assert [p.name for p in out.parent.iterdir()] == ["report.html"]  # atomic: no temp file left
     # self-contained: no scripts, no external references
     assert "<script" not in text and not re.search(r'(src|href)="(https?:)?//', text)
-    svgs = re.findall(r"<svg .*?</svg>", text, flags=re.S)
+    svgs = re.findall(r"<svg .*?</svg>", text, flags=re.DOTALL)
     for svg in svgs:
         ET.fromstring(svg)  # every chart is well-formed SVG
     titles = [re.search(r'aria-label="([^"]*)"', s).group(1) for s in svgs]

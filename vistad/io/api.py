@@ -24,7 +24,9 @@ The API never blocks the event loop (which also answers the robot controller eve
 cycle): JPEG drawing and encoding and the twin's JSON run on a single-thread executor owned
 here, results are cached, and encodes are rate-limited to ``frame_jpeg_max_hz`` (requests in
 between get the cached JPEG). Everything on the loop is a dictionary snapshot and a small
-``json.dumps``.
+``json.dumps`` (the /api/state JSON is reused for 50 ms). Requests take turns at
+``max_requests_hz`` (:class:`RequestThrottle`): a flood of polls is slowed down, not served at
+the loop's expense; authorized POSTs (Pause, Stop) skip the queue.
 """
 
 from __future__ import annotations
@@ -39,9 +41,10 @@ import secrets
 import stat
 import tempfile
 from collections import deque
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Awaitable, Callable
+from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -73,6 +76,8 @@ class ApiOptions:
     frame_jpeg_max_hz: float = field(default=5.0, metadata={"min": 0.1, "max": 60.0, "help": "at most this many JPEG encodes per second for /api/frame.jpg"})
     frame_jpeg_quality: int = field(default=80, metadata={"min": 10, "max": 100, "help": "JPEG quality of /api/frame.jpg"})
     max_stream_clients: int = field(default=16, metadata={"min": 1, "max": 256, "help": "concurrent /api/stream clients"})
+    max_requests_hz: float = field(default=200.0, metadata={"min": 1.0, "help": "requests answered per second (more wait their turn; authorized POSTs never wait)"})
+    max_waiting_requests: int = field(default=64, metadata={"min": 0, "help": "requests waiting for their turn; beyond that 429"})
 
 
 # -- the token ---------------------------------------------------------------------------------
@@ -395,6 +400,42 @@ def twin_json(ctx: Any) -> dict[str, Any] | None:
 
 
 # -- the server ------------------------------------------------------------------------------------
+class RequestThrottle:
+    """Paces requests to ``rate_hz`` (a burst of ``burst`` passes at once) so that a flood of
+    requests cannot crowd the loop: each request gets a turn; one that would wait while
+    ``max_waiting`` others already wait is turned away (429). Times from the injected clock."""
+
+    def __init__(self, clock: Any, rate_hz: float, burst: int, max_waiting: int) -> None:
+        self.clock = clock
+        self.interval_s = 1.0 / rate_hz
+        self.burst = burst
+        self.max_waiting = max_waiting
+        self.waiting = 0
+        self.delayed = 0
+        self.rejected = 0
+        self._t_free: float | None = None  # when the next turn is free
+
+    def reserve(self) -> float | None:
+        """Seconds to wait for a turn (0: now), or None when the queue is full."""
+        now = self.clock.now()
+        earliest = now - (self.burst - 1) * self.interval_s  # idle time banks at most `burst` turns
+        t = earliest if self._t_free is None else max(self._t_free, earliest)
+        delay = t - now
+        if delay > 0 and self.waiting >= self.max_waiting:
+            self.rejected += 1
+            return None
+        self._t_free = t + self.interval_s
+        return max(0.0, delay)
+
+    async def wait(self, delay: float) -> None:
+        self.delayed += 1
+        self.waiting += 1
+        try:
+            await self.clock.sleep(delay)
+        finally:
+            self.waiting -= 1
+
+
 class _StreamClient:
     """One WebSocket client: a one-slot mailbox, so a slow reader skips snapshots."""
 
@@ -443,7 +484,9 @@ class ApiServer:
         self._broadcaster: asyncio.Task | None = None
         self._unsubscribe: list[Callable[[], None]] = []
         self.port: int | None = None
-        self.counts = {"requests": 0, "unauthorized": 0, "refused": 0, "controls": 0, "snapshots": 0}
+        self.throttle = RequestThrottle(daemon.clock, options.max_requests_hz, max(4, int(options.max_requests_hz / 10)), options.max_waiting_requests)
+        self._state_cache: tuple[float, str] | None = None
+        self.counts = {"requests": 0, "unauthorized": 0, "refused": 0, "controls": 0, "snapshots": 0, "throttled": 0}
 
     # -- life cycle --------------------------------------------------------------------------
     def make_app(self) -> web.Application:
@@ -461,7 +504,8 @@ class ApiServer:
 
     async def start(self) -> None:
         o = self.options
-        self._unsubscribe = [self.daemon.bus.subscribe(topics.RECORD, self._on_record)]
+        bus = self.daemon.bus
+        self._unsubscribe = [bus.subscribe(topics.RECORD, self._on_record), bus.subscribe(topics.SUPERVISOR, self._invalidate)]
         self.jpeg.attach()
         self._runner = web.AppRunner(self.make_app(), access_log=None, handle_signals=False, shutdown_timeout=1.0)
         await self._runner.setup()
@@ -506,6 +550,18 @@ class ApiServer:
         e2e = record.latency_ms.get("end_to_end")
         if e2e is not None:
             self._latency.append(float(e2e))
+
+    def _invalidate(self, _: Any = None) -> None:
+        self._state_cache = None
+
+    def state_json(self) -> str:
+        """daemon.status() as JSON, reused for up to 50 ms (a flood of polls costs one snapshot
+        per 50 ms); a supervisor transition or a control request makes it fresh at once."""
+        now = self.daemon.clock.now()
+        c = self._state_cache
+        if c is None or now - c[0] >= 0.05:
+            c = self._state_cache = (now, dumps(self.daemon.status()))
+        return c[1]
 
     def snapshot(self) -> dict[str, Any]:
         """What the dashboard shows: the status plus latency history, magnet and rotor."""
@@ -553,6 +609,16 @@ class ApiServer:
             if origin and origin != "null" and urlsplit(origin).netloc != request.host:
                 log.warning("api_cross_origin_refused", origin=origin, path=request.path)
                 return _json_response({"error": f"cross-origin request from {origin} refused"}, 403)
+        # an operator's Pause or Stop never waits behind a flood of polls; everything else takes turns
+        if not (request.method == "POST" and self._authorized(request)):
+            delay = self.throttle.reserve()
+            if delay is None:
+                self.counts["throttled"] += 1
+                resp = _json_response({"error": f"too many requests (more than {self.options.max_requests_hz:g} per second)"}, 429)
+                resp.headers["Retry-After"] = "1"
+                return resp
+            if delay > 0:
+                await self.throttle.wait(delay)
         return await handler(request)
 
     def _authorized(self, request: web.Request) -> bool:
@@ -578,7 +644,7 @@ class ApiServer:
         return resp
 
     async def _state(self, request: web.Request) -> web.Response:
-        return _json_response(self.daemon.status())
+        return web.Response(text=self.state_json(), content_type="application/json", headers={"Cache-Control": "no-store"})
 
     async def _stream(self, request: web.Request) -> web.StreamResponse:
         if len(self._clients) >= self.options.max_stream_clients:
@@ -646,6 +712,7 @@ class ApiServer:
             log.info("api_request_invalid", request=what, reason=str(e), peer=request.remote)
             return _json_response({"error": str(e), "request": what}, 400)
         self.counts["controls"] += 1
+        self._invalidate()
         log.info("api_request", request=what, goal=goal, state=new, peer=request.remote)
         return _json_response({"request": what, "state": new, **({"goal": goal} if goal is not None else {})})
 

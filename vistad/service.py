@@ -17,6 +17,7 @@ badly protected token stops the start before anything moves.
 from __future__ import annotations
 
 import asyncio
+import contextvars
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,7 @@ class SdNotifyService:
         self._pending: set[asyncio.Task] = set()
         self._unsubscribe: list[Callable[[], None]] = []
         self._lock = asyncio.Lock()
+        self._context: contextvars.Context | None = None
         self._stopping_sent = False
         self._last_status: str | None = None
         self._frames0: int | None = None
@@ -76,6 +78,9 @@ class SdNotifyService:
 
     async def start(self, daemon: Any) -> None:
         self.daemon = daemon
+        # the daemon's context (its session id for the logs): a reload started by a signal runs
+        # in it too, and so do the tasks that reload starts
+        self._context = contextvars.copy_context()
         bus = daemon.bus
         self._unsubscribe = [bus.subscribe(topics.LIFECYCLE, self._on_lifecycle), bus.subscribe(topics.SUPERVISOR, self._on_supervisor)]
         loop = asyncio.get_running_loop()
@@ -125,7 +130,8 @@ class SdNotifyService:
     def handle_sighup(self) -> None:
         """The SIGHUP handler (``loop.add_signal_handler(signal.SIGHUP, svc.handle_sighup)``)."""
         log.info("sighup_received")
-        task = asyncio.get_running_loop().create_task(self.request_reload(), name="sighup-reload")
+        ctx = self._context.copy() if self._context is not None else None
+        task = asyncio.get_running_loop().create_task(self.request_reload(), name="sighup-reload", context=ctx)
         self._pending.add(task)
         task.add_done_callback(self._pending.discard)
 

@@ -117,12 +117,17 @@ async def test_api_reload_valid_invalid_refused_and_unauthorized(tmp_path):
         url = svc.url + "api/reload"
         auth = {"Authorization": f"Bearer {svc.token}"}
         async with aiohttp.ClientSession() as http:
+            async with http.get(svc.url + "api/twin") as r:
+                out["roi_before"] = (await r.json())["roi_px"]
             set_stepper_frequency(path, 7.0)
+            path.write_text(path.read_text().replace("[navigation]\n", "[navigation]\nroi_px = [10.0, 20.0, 240.0, 110.0]\n"))
             async with http.post(url) as r:
                 out["noauth"] = (r.status, len(notify.reloads), d.actuation.o.frequency_hz)
             old = d.source
             async with http.post(url, headers=auth) as r:
                 out["valid"] = (r.status, (await r.json())["result"], d.source is not old, d.actuation.o.frequency_hz)
+            async with http.get(svc.url + "api/twin") as r:
+                out["roi_after"] = (await r.json())["roi_px"]  # the API serves the new context
             good = path.read_text()
             path.write_text(good.replace('use = "stepper"', 'use = "no-such-plugin"'))
             kept = d.source
@@ -140,6 +145,7 @@ async def test_api_reload_valid_invalid_refused_and_unauthorized(tmp_path):
     await serve_with(d, client)
     assert out["noauth"] == (401, 0, 5.0)  # nothing reloaded
     assert out["valid"] == (200, "reloaded", True, 7.0)
+    assert out["roi_before"] is None and out["roi_after"] == [10.0, 20.0, 240.0, 110.0]
     status, result, kept = out["invalid"]
     assert status == 422 and kept
     assert result.startswith("reload rejected:") and "no-such-plugin" in result and "choices" in result

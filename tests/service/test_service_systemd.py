@@ -59,7 +59,7 @@ def test_systemd_analyze_verify_accepts_the_unit(tmp_path):
     exe = Path(sys.executable).parent / "vistad"
     exe = exe if exe.exists() else Path(sys.executable)
     unit = tmp_path / "vistad.service"
-    unit.write_text(UNIT.read_text().replace("ExecStart=/usr/bin/vistad", f"ExecStart={exe}"))
+    unit.write_text(UNIT.read_text().replace("ExecStart=/opt/vistad/bin/vistad", f"ExecStart={exe}"))
     p = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
     complaints = [line for line in (p.stdout + p.stderr).splitlines() if "vistad.service" in line]
     assert p.returncode == 0 and complaints == [], p.stdout + p.stderr

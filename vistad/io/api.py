@@ -271,6 +271,21 @@ def render_frame_jpeg(
     return buf.tobytes()
 
 
+class ContextGeneration:
+    """A number that changes whenever the daemon's plugin context is a new object (a reload
+    rebuilds it): cache keys compare it, never ``id()``, which a later object may reuse."""
+
+    def __init__(self) -> None:
+        self._ctx: Any = None
+        self.value = 0
+
+    def of(self, ctx: Any) -> int:
+        if ctx is not self._ctx:
+            self._ctx = ctx
+            self.value += 1
+        return self.value
+
+
 class FrameJpegCache:
     """The latest frame as JPEG, encoded off the loop, at most ``max_hz`` encodes a second.
 
@@ -294,6 +309,7 @@ class FrameJpegCache:
         self._t_encode: float | None = None
         self._inflight: asyncio.Future | None = None
         self._geometry: tuple[int, OverlayGeometry | None] | None = None
+        self._generation = ContextGeneration()
         self._unsubscribe: list[Callable[[], None]] = []
 
     def attach(self) -> None:
@@ -330,15 +346,16 @@ class FrameJpegCache:
         det = rec.detection if rec is not None else None
         milestone = state.milestone if state is not None else None
         ctx = self.daemon.ctx
-        key = (frame.seq, id(ctx), milestone, None if det is None else (det.u_px, det.v_px))
+        gen = self._generation.of(ctx)
+        key = (frame.seq, gen, milestone, None if det is None else (det.u_px, det.v_px))
         now = self.daemon.clock.now()
         if self._cached is not None and (key == self._cached_key or (self._t_encode is not None and now - self._t_encode < self.min_interval_s)):
             return self._cached
         self._t_encode = now
         self.encodes += 1
         loop = asyncio.get_running_loop()
-        geometry = self._geometry[1] if self._geometry is not None and self._geometry[0] == id(ctx) else None
-        need_geometry = self._geometry is None or self._geometry[0] != id(ctx)
+        need_geometry = self._geometry is None or self._geometry[0] != gen
+        geometry = None if need_geometry else self._geometry[1]
         roi = getattr(ctx, "roi_px", None)
         image, seq, quality = frame.image, frame.seq, self.quality
 
@@ -357,7 +374,7 @@ class FrameJpegCache:
                 result.exception()  # retrieved: waiters see it, nobody else is warned
             raise
         if need_geometry:
-            self._geometry = (id(ctx), g)
+            self._geometry = (gen, g)
         self._cached, self._cached_key = (jpeg, seq), key
         self._inflight = None
         result.set_result(self._cached)
@@ -480,6 +497,7 @@ class ApiServer:
         self._clients: set[_StreamClient] = set()
         self._clients_changed = asyncio.Event()
         self._twin_cache: tuple[int, bytes | None] | None = None
+        self._generation = ContextGeneration()
         self._runner: web.AppRunner | None = None
         self._broadcaster: asyncio.Task | None = None
         self._unsubscribe: list[Callable[[], None]] = []
@@ -584,7 +602,7 @@ class ApiServer:
             "latency_ms_recent": [round(x, 3) for x in list(self._latency)[-150:]],
             "magnet": magnet,
             "rotor": None if rotor is None else {"frequency_hz": rotor.frequency_hz, "sign": rotor.sign, "on": rotor.on},
-            "twin_version": id(d.ctx),
+            "twin_version": self._generation.of(d.ctx),
         }
 
     async def _broadcast(self) -> None:
@@ -679,14 +697,15 @@ class ApiServer:
 
     async def _twin(self, request: web.Request) -> web.Response:
         ctx = self.daemon.ctx
-        if self._twin_cache is None or self._twin_cache[0] != id(ctx):
+        gen = self._generation.of(ctx)
+        if self._twin_cache is None or self._twin_cache[0] != gen:
             loop = asyncio.get_running_loop()
 
             def work() -> bytes | None:
                 data = twin_json(ctx)
                 return None if data is None else dumps(data).encode()
 
-            self._twin_cache = (id(ctx), await loop.run_in_executor(self.executor, work))
+            self._twin_cache = (gen, await loop.run_in_executor(self.executor, work))
         body = self._twin_cache[1]
         if body is None:
             return _json_response({"error": "no twin configured ([navigation] twin)"}, 404)

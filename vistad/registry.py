@@ -32,6 +32,7 @@ DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.sources.sim_carm",
     "vistad.plugins.detectors.blob",
     "vistad.plugins.localizers.milestone",
+    "vistad.plugins.localizers.kalman",
     "vistad.plugins.actuation.rotation",
     "vistad.plugins.actuation.margin",
     "vistad.plugins.actuation.continuous",

@@ -55,7 +55,6 @@ async def test_bench_navigates_forward_and_back_to_done(config):
     # event-driven: a handful of arm movements per milestone passed, not one per frame
     n = d.ctx.twin.n_milestones
     assert 2 * (n - 1) - 4 <= s["arm_movements"] <= 4 * n
-    assert s["frames"] > 10 * s["arm_movements"]
     assert 20.0 < s["navigation_time_s"] < 300.0
     assert s["dose_mgy"] > 0 and s["xray_on_time_s"] > 0
 

@@ -55,19 +55,13 @@ def emulator_main(conn, port: int, period_ms: int) -> None:
         emu = RobotEmulator(cfg, LoopClock())
         await emu.start()
         loop = asyncio.get_running_loop()
-        done = asyncio.Event()
-
-        def on_message() -> None:
-            msg = conn.recv()
+        conn.send("ready")
+        while True:  # the pipe is read on a thread: a blocking recv never holds the emulator's loop
+            msg = await loop.run_in_executor(None, conn.recv)
             if msg == "mark":
                 conn.send(len(emu.stats.latencies_s))
             elif msg == "stop":
-                done.set()
-
-        loop.add_reader(conn.fileno(), on_message)
-        conn.send("ready")
-        await done.wait()
-        loop.remove_reader(conn.fileno())
+                break
         s = emu.stats
         lat = list(s.latencies_s)
         state = emu.session_state.name
@@ -162,17 +156,10 @@ async def measure(args, ctx) -> dict:
     loop = asyncio.get_running_loop()
 
     async def recv(conn, timeout_s: float = 60.0):
-        fut = loop.create_future()
-
-        def ready() -> None:
-            if not fut.done():
-                fut.set_result(conn.recv())
-
-        loop.add_reader(conn.fileno(), ready)
-        try:
-            return await asyncio.wait_for(fut, timeout_s)
-        finally:
-            loop.remove_reader(conn.fileno())
+        # on a thread: Connection.recv needs a blocking fd (add_reader would make it non-blocking)
+        if not await loop.run_in_executor(None, conn.poll, timeout_s):
+            raise SystemExit(f"no answer from a child process within {timeout_s} s")
+        return await loop.run_in_executor(None, conn.recv)
 
     serve = loop.create_task(d.serve())
     out: dict = {}
@@ -195,11 +182,20 @@ async def measure(args, ctx) -> dict:
         flood_conn = ctx["flood_conn"]
         flood_conn.send(("url", f"{api.url}api/state"))
         assert await recv(flood_conn) == "ready"
-        await asyncio.sleep(args.warmup_s)
+        # warm-up; a HOLD (e.g. the controller left commanding) is resumed as an operator would
+        resumes = 0
+        t_warm = loop.time() + args.warmup_s
+        while loop.time() < t_warm:
+            if d.supervisor.state is State.HOLD and d._outputs_ready() and resumes < 5:
+                d.request("resume")
+                resumes += 1
+            await asyncio.sleep(0.1)
+        out["resumes_in_warmup"] = resumes
         emu = ctx.get("emu_conn")
 
         async def mark() -> dict:
-            m = {"lag": d.lag.stats.count, "e2e": d.deadline.stats["end_to_end"].count, "t": d.clock.now()}
+            m = {"lag": d.lag.stats.count, "e2e": d.deadline.stats["end_to_end"].count, "t": d.clock.now(),
+                 "state": d.supervisor.state.value}
             if emu is not None:
                 emu.send("mark")
                 m["fri"] = await recv(emu)
@@ -306,7 +302,9 @@ def report(args, out: dict) -> None:
         t = out["fri_totals"]
         print(f"\nFRI emulator: sent {t['sent']}, replies {t['replies']}, late {t['late']}, missing {t['missing']}, "
               f"safety stops {t['safety_stops']}, final state {t['state']}")
-    print(f"daemon state at the end: {out['state']}; phases start at {out['phase_t']} s; transitions:")
+    a, b, c = out["marks"]
+    print(f"daemon state at the phase marks: {a['state']} / {b['state']} / {c['state']} (resumed {out['resumes_in_warmup']} x in warm-up); "
+          f"phases start at {out['phase_t']} s; transitions:")
     for t, state, reason in out["transitions"]:
         print(f"  {t:7.2f} s  {state:<11} {reason}")
 

@@ -11,6 +11,7 @@ import asyncio
 import shutil
 import tempfile
 import time
+from pathlib import Path
 
 import pytest
 
@@ -48,7 +49,8 @@ def _browser(profile: str):
     return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
 
 
-def _drive_page(url: str, token: str, artifacts, result: dict) -> None:
+def _drive_page(url: str, token: str, artifacts, result: dict, *, width: int = 256, advance_mm: float = 3.0,
+                name: str = "dashboard", settle_s: float = 0.5) -> None:
     """Blocking Selenium session (runs in a thread while the daemon serves on the loop)."""
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
@@ -57,10 +59,10 @@ def _drive_page(url: str, token: str, artifacts, result: dict) -> None:
         drv = _browser(profile)
         try:
             drv.get(url)
-            wait = WebDriverWait(drv, 20, poll_frequency=0.1)
+            wait = WebDriverWait(drv, 40, poll_frequency=0.1)
             text = lambda i: drv.find_element(By.ID, i).text
             wait.until(lambda _: text("conn") == "live")
-            wait.until(lambda _: text("state") == "IDLE")
+            wait.until(lambda _: text("state") in ("IDLE", "ARMED", "NAVIGATING"))
             drv.find_element(By.ID, "token").send_keys(token)
             # the token survives a reload of the page (sessionStorage), and only there
             drv.refresh()
@@ -68,15 +70,17 @@ def _drive_page(url: str, token: str, artifacts, result: dict) -> None:
             wait.until(lambda _: text("conn") == "live")
             wait.until(lambda _: text("s_mm") not in ("—", ""))
             for button, state in (("btn-arm", "ARMED"), ("btn-start", "NAVIGATING")):
-                wait.until(lambda _, b=button: drv.find_element(By.ID, b).is_enabled())
+                if text("state") == "NAVIGATING":
+                    break  # navigation.start = "auto" (the simulated bench) got there first
+                wait.until(lambda _, b=button: drv.find_element(By.ID, b).is_enabled() or text("state") == "NAVIGATING")
                 drv.find_element(By.ID, button).click()
-                wait.until(lambda _, s=state: text("state") == s)
+                wait.until(lambda _, s=state: text("state") in (s, "NAVIGATING"))
             # a live frame: decoded, the size of the source image
-            wait.until(lambda _: drv.execute_script("const i = document.getElementById('frame'); return i.complete && i.naturalWidth") == 256)
+            wait.until(lambda _: drv.execute_script("const i = document.getElementById('frame'); return i.complete && i.naturalWidth") == width)
             seq0 = int(wait.until(lambda _: text("frame-seq") if text("frame-seq").isdigit() else None))
             # changing numbers while navigating
             s0, m0, e0 = float(text("s_mm")), int(text("milestone")), float(text("elapsed"))
-            wait.until(lambda _: float(text("s_mm")) >= s0 + 3.0 and int(text("milestone")) > m0)
+            wait.until(lambda _: abs(float(text("s_mm")) - s0) >= advance_mm and int(text("milestone")) != m0)
             wait.until(lambda _: int(text("frame-seq")) > seq0)
             result["moving"] = (s0, float(text("s_mm")), m0, int(text("milestone")), e0, float(text("elapsed")))
             result["speed_text"] = text("speed1")
@@ -92,17 +96,21 @@ def _drive_page(url: str, token: str, artifacts, result: dict) -> None:
             drv.find_element(By.ID, "btn-pause").click()
             wait.until(lambda _: text("state") == "PAUSED")
             wait.until(lambda _: text("msg") == "pause: PAUSED")
-            time.sleep(0.5)  # let the last in-flight frame land
-            p0 = float(text("s_mm"))
+            time.sleep(settle_s)  # let the last in-flight frame land (and a real robot coast to rest)
+            p0, pm0, pe0, pa0 = float(text("s_mm")), int(text("milestone")), float(text("elapsed")), int(text("arm-moves"))
             f0 = int(text("frames"))
             wait.until(lambda _: int(text("frames")) >= f0 + 20)  # >1 s of frames while paused
-            result["paused"] = (p0, float(text("s_mm")), text("state"))
+            result["paused"] = (p0, float(text("s_mm")), text("state"), pm0, int(text("milestone")))
+            result["paused_rate"] = abs(float(text("s_mm")) - p0) / max(1e-3, float(text("elapsed")) - pe0)
+            result["paused_arm_moves"] = (pa0, int(text("arm-moves")))
+            result["paused_rotor"] = text("rotor")
             # Resume: it moves on
             drv.find_element(By.ID, "btn-resume").click()
             wait.until(lambda _: text("state") == "NAVIGATING")
-            wait.until(lambda _: float(text("s_mm")) >= p0 + 2.0)
+            wait.until(lambda _: abs(float(text("s_mm")) - p0) >= 2.0)
             result["resumed"] = (p0, float(text("s_mm")))
-            result["console"] = [e for e in drv.get_log("browser") if e.get("level") == "SEVERE"]  # no script errors
+            # no script errors (a refused request is logged by the browser as a network error: not ours)
+            result["console"] = [e for e in drv.get_log("browser") if e.get("level") == "SEVERE" and e.get("source") != "network"]
             # a wrong token: refused, nothing changes
             tok = drv.find_element(By.ID, "token")
             tok.clear()
@@ -110,8 +118,9 @@ def _drive_page(url: str, token: str, artifacts, result: dict) -> None:
             drv.find_element(By.ID, "btn-pause").click()
             wait.until(lambda _: text("msg").startswith("401"))
             result["after_wrong_token"] = text("state")
-            drv.save_screenshot(str(artifacts / "dashboard.png"))
-            result["screenshot"] = artifacts / "dashboard.png"
+            drv.execute_script("window.scrollTo(0, 0)")
+            drv.save_screenshot(str(artifacts / f"{name}.png"))
+            result["screenshot"] = artifacts / f"{name}.png"
         finally:
             drv.quit()
 
@@ -133,11 +142,53 @@ async def test_dashboard_live_pause_resume_in_chromium(tmp_path, artifacts_dir):
     assert s1 >= s0 + 3.0 and m1 > m0 and e1 > e0
     assert result["arm_moves"] >= 1 and result["speed_text"] not in ("", "—")
     assert result["drawn_px"] > 1000 and result["robot_px"] > 20
-    p0, p1, state = result["paused"]
-    assert state == "PAUSED" and p1 == p0  # no progress at all while paused
+    p0, p1, state, pm0, pm1 = result["paused"]
+    assert state == "PAUSED" and p1 == p0 and pm1 == pm0  # no progress at all while paused
+    assert result["paused_arm_moves"][0] == result["paused_arm_moves"][1]
     r0, r1 = result["resumed"]
     assert r1 >= r0 + 2.0
     assert result["after_wrong_token"] == "NAVIGATING"
     assert result["screenshot"].stat().st_size > 10_000
     assert result["console"] == []
     assert [t["to"] for t in summary["transitions"]][:4] == ["ARMED", "NAVIGATING", "PAUSED", "NAVIGATING"]
+
+
+BENCH = Path(__file__).resolve().parents[2] / "etc" / "vistad.toml"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not BENCH.exists(), reason="etc/vistad.toml (the simulated bench) not in this checkout")
+async def test_dashboard_on_the_simulated_bench(tmp_path, artifacts_dir):
+    """The same page on the embedded simulated bench (C-arm renderer, EndoBot physics, FRI to the
+    in-process controller emulator): 1024 px frames, real physics, pause and resume."""
+    from vistad.config import load_config
+    from vistad.io.api import ApiOptions
+    from vistad.loop.daemon import Daemon
+    from vistad.service import ApiService, SdNotifyService
+
+    cfg = load_config(BENCH)
+    notify = SdNotifyService()
+    svc = ApiService(ApiOptions(enabled=True, port=0, token_file=str(tmp_path / "api.token")), config_path=BENCH, reload=notify.request_reload)
+    d = Daemon(cfg, services=[notify, svc])
+    result: dict = {}
+
+    async def client():
+        await wait_for(lambda: svc.server is not None and svc.server.port, timeout_s=60.0)
+        await asyncio.to_thread(_drive_page, svc.url, svc.token, artifacts_dir, result, width=1024, advance_mm=2.0,
+                                name="dashboard-sim-bench", settle_s=0.5)
+
+    summary = await serve_with(d, client)
+    s0, s1, m0, m1, e0, e1 = result["moving"]
+    assert abs(s1 - s0) >= 2.0 and m1 != m0 and e1 > e0
+    p0, p1, state, pm0, pm1 = result["paused"]
+    # paused: the magnet stops spinning and the arm stays, so the navigation makes no progress:
+    # no milestone change, no arm movement. The robot itself may still creep (~1 mm/s, the
+    # magnet's gradient pull when paused just after a milestone change), far slower than driven.
+    assert state == "PAUSED" and pm1 == pm0
+    assert result["paused_arm_moves"][0] == result["paused_arm_moves"][1] and result["paused_rotor"] == "off"
+    moving_rate = abs(s1 - s0) / (e1 - e0)
+    assert result["paused_rate"] < 0.5 * moving_rate, (result["paused_rate"], moving_rate)
+    r0, r1 = result["resumed"]
+    assert abs(r1 - r0) >= 2.0
+    assert result["console"] == []
+    assert "PAUSED" in [t["to"] for t in summary["transitions"]]

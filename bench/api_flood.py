@@ -50,8 +50,10 @@ def emulator_main(conn, port: int, period_ms: int) -> None:
     from vistad.sim.robot import EmulatorConfig, RobotEmulator
 
     async def main() -> None:
+        # the connection-quality window of etc/vistad.toml's emulator: a shared PC stalls now and then
         cfg = EmulatorConfig(version="2.7", period_ms=period_ms, bind_host="127.0.0.2", bind_port=port,
-                             client_host="127.0.0.1", client_port=port)
+                             client_host="127.0.0.1", client_port=port, quality_window=500,
+                             good_miss_frac=0.1, fair_miss_frac=0.2)
         emu = RobotEmulator(cfg, LoopClock())
         await emu.start()
         loop = asyncio.get_running_loop()

@@ -180,7 +180,7 @@ async def test_dashboard_on_the_simulated_bench(tmp_path, artifacts_dir):
     summary = await serve_with(d, client)
     s0, s1, m0, m1, e0, e1 = result["moving"]
     assert abs(s1 - s0) >= 2.0 and m1 != m0 and e1 > e0
-    p0, p1, state, pm0, pm1 = result["paused"]
+    _, _, state, pm0, pm1 = result["paused"]
     # paused: the magnet stops spinning and the arm stays, so the navigation makes no progress:
     # no milestone change, no arm movement. The robot itself may still creep (~1 mm/s, the
     # magnet's gradient pull when paused just after a milestone change), far slower than driven.

@@ -129,8 +129,12 @@ def cmd_plugins(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from vistad import logging as vlog
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    # tools log warnings and errors to stderr; `vistad run` sets its own level from the config
+    vlog.configure("warning", "auto")
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -6,6 +6,7 @@ Layout::
     [navigation]  twin, registration, roi_px, start policy, staleness
     [deadline]    per-frame budget and miss policy
     [safety]      command limits (vistad.safety.SafetyOptions)
+    [api]         the control/status HTTP API and dashboard (vistad.io.api.ApiOptions)
     [source]      use = "NAME"      + [source.NAME] options
     [detector]    use = "NAME"      + [detector.NAME]
     [localizer]   use = "NAME"      + [localizer.NAME]
@@ -107,6 +108,7 @@ class Config:
     navigation: NavigationOptions
     deadline: DeadlineOptions
     safety: Any
+    api: Any
     slots: dict[str, Selection]
     outputs: list[Selection]
     settings: dict[str, Any]
@@ -130,6 +132,8 @@ class Config:
         }
         if self.safety is not None:
             out["safety"] = options_to_dict(self.safety)
+        if self.api is not None:
+            out["api"] = options_to_dict(self.api)
         for slot, sel in self.slots.items():
             out[slot] = {"use": sel.name, sel.name: options_to_dict(sel.options)}
         out["output"] = {"use": [s.name for s in self.outputs], **{s.name: options_to_dict(s.options) for s in self.outputs}}
@@ -172,7 +176,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     everywhere: set[str] = set()
     for info in catalogue.all():
         everywhere |= set(getattr(info.cls, "settings_sections", None) or {})
-    valid_tables = set(CORE_SECTIONS) | {"safety", "output", *SINGLE_SLOTS} | everywhere
+    valid_tables = set(CORE_SECTIONS) | {"safety", "api", "output", *SINGLE_SLOTS} | everywhere
     for name in sections:
         if name not in valid_tables:
             raise ConfigError(f"{file}: table [{name}] is unknown; valid tables: {', '.join(sorted(valid_tables))}")
@@ -182,6 +186,9 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     from vistad.safety import SafetyOptions
 
     safety = build_options(SafetyOptions, safety_raw, where="safety", file=file)
+    from vistad.io.api import ApiOptions
+
+    api = build_options(ApiOptions, _table(sections.pop("api", {}), "api", file), where="api", file=file)
 
     slots: dict[str, Selection] = {}
     # what the file names is checked first, so a typo there is reported before a missing slot
@@ -220,7 +227,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
         settings[name] = build_options(cls, _table(sections.pop(name, {}), name, file), where=name, file=file)
     # what is left belongs to plugins that are installed but not selected: kept, not validated
     slots = {k: slots[k] for k in SINGLE_SLOTS}
-    return Config(p, daemon, navigation, deadline, safety, slots, outputs, settings, catalogue)
+    return Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue)
 
 
 def _default_use(slot: str, catalogue: Catalogue) -> str | None:

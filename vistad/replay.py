@@ -131,7 +131,8 @@ def replay(video: Path, twin_path: Path, registration: Path, *, detector: str = 
             if item is None:
                 break
             idx, img = item
-            t = idx / fps
+            # the recording's own timestamps when known (dropped pulses leave gaps), else index / fps
+            t = float(truth_lines[idx]["t"]) if truth_lines and idx < len(truth_lines) and "t" in truth_lines[idx] else idx / fps
             clock.advance(max(0.0, t - clock.now()))
             frame = Frame(seq=idx, t_acquired=t, image=img, source=str(video))
             line: dict[str, Any] = {"frame": idx, "t": round(t, 6), "detection": None, "milestone": None, "s_mm": None, "position_mm": None, "tangent": None}
@@ -162,14 +163,20 @@ def replay(video: Path, twin_path: Path, registration: Path, *, detector: str = 
         reader.close()
         if progress:
             sys.stderr.write("\n")
-    result.summary = summarize(result.lines, truth_lines, twin, projection)
+    hyst = float(getattr(getattr(perception.localizer, "options", None), "hysteresis_mm", 0.25))
+    result.summary = summarize(result.lines, truth_lines, twin, projection, hysteresis_mm=hyst)
     result.summary["latency_ms"] = {"detect": _pcts(lat_detect), "localize": _pcts(lat_loc)}
     result.summary["detector"], result.summary["localizer"] = detector, localizer
     result.summary["frames_rejected"] = validator.total_rejected
     return result
 
 
-def summarize(lines: list[dict[str, Any]], truth: list[dict[str, Any]] | None, twin, projection) -> dict[str, Any]:
+def summarize(lines: list[dict[str, Any]], truth: list[dict[str, Any]] | None, twin, projection, hysteresis_mm: float = 0.25) -> dict[str, Any]:
+    """Detection, 2-D, 3-D and milestone figures. The truth's milestone index follows the paper's
+    midpoint rule on the TRUE arc length with the same hysteresis band the localizer uses, so a
+    frame right at a midpoint is not counted against it."""
+    from vistad.plugins.localizers.milestone import milestone_with_hysteresis
+
     n = len(lines)
     det = [l for l in lines if l.get("detection")]
     out: dict[str, Any] = {"frames": n, "detections": len(det), "detection_rate": round(len(det) / n, 5) if n else 0.0}
@@ -180,6 +187,7 @@ def summarize(lines: list[dict[str, Any]], truth: list[dict[str, Any]] | None, t
     errs_px, errs_mm, agree, offby = [], [], 0, []
     visible = false = detected_visible = 0
     scale = projection.mm_per_px(np.mean(twin.milestones_mm, axis=0))
+    truth_idx: int | None = None
     for l, tr in zip(lines, truth):
         vis = bool(tr.get("visible", True))
         d = l.get("detection")
@@ -196,8 +204,9 @@ def summarize(lines: list[dict[str, Any]], truth: list[dict[str, Any]] | None, t
                     false += 1
             else:
                 false += 1
-        if l.get("milestone") is not None and tr.get("s_mm") is not None:
-            truth_idx = twin.milestone_of_s(float(tr["s_mm"]))
+        if tr.get("s_mm") is not None:
+            truth_idx = milestone_with_hysteresis(twin.milestone_s_mm, truth_idx, float(tr["s_mm"]), hysteresis_mm)
+        if l.get("milestone") is not None and truth_idx is not None:
             diff = abs(int(l["milestone"]) - truth_idx)
             agree += diff == 0
             offby.append(diff)

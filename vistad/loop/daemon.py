@@ -715,9 +715,12 @@ def run(config: Config, summary_path: Path | None = None) -> int:
     daemon_box: dict[str, Daemon] = {}
     interrupts = {"n": 0}
 
+    from vistad.service import make_services, reload_signal_handler
+
     async def main() -> dict[str, Any]:
         loop = asyncio.get_running_loop()
-        d = Daemon(config, clock=MonotonicClock())
+        services = make_services(config)  # InputError (e.g. a token file others can read) stops here
+        d = Daemon(config, clock=MonotonicClock(), services=services)
         daemon_box["d"] = d
 
         def on_signal(signum: int) -> None:
@@ -733,10 +736,11 @@ def run(config: Config, summary_path: Path | None = None) -> int:
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, on_signal, sig)
+        loop.add_signal_handler(signal.SIGHUP, reload_signal_handler(services))
         try:
             return await d.serve()
         finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
                 loop.remove_signal_handler(sig)
 
     with asyncio.Runner(loop_factory=loop_factory(config.daemon.loop)) as runner:

@@ -41,7 +41,7 @@ class CaptureSource:
         self.paced = True
         self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vistad-capture")
         self._cap = None
-        self.status = "disconnected"
+        self.status = "connecting"
         self.reconnects = 0
         self.frames_dropped = 0
         self._closed = False

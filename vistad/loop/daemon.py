@@ -693,6 +693,23 @@ class InlineExecutor(concurrent.futures.Executor):
         return fut
 
 
+def summary_line(s: dict[str, Any]) -> str:
+    """One human line for the end of a run."""
+    parts = [f"vistad: {s['result']}"]
+    if s.get("navigation_time_s") is not None:
+        parts.append(f"navigation {s['navigation_time_s']:.1f} s")
+    parts.append(f"{s['arm_movements']} arm movements")
+    if s.get("xray_on_time_s") is not None:
+        parts.append(f"beam-on {s['xray_on_time_s']:.1f} s")
+    if s.get("dose_mgy") is not None:
+        parts.append(f"{s['dose_mgy']:.2f} mGy")
+    e2e = s.get("latency_ms", {}).get("end_to_end")
+    if e2e:
+        parts.append(f"latency p50/p99 {e2e['p50']:.1f}/{e2e['p99']:.1f} ms")
+    parts.append(f"{s['frames']} frames ({s['frames_dropped']} dropped), {s['deadline_misses']} deadline misses, {s['holds']} holds")
+    return ", ".join(parts)
+
+
 def _round(x: Any, nd: int = 3) -> Any:
     return round(float(x), nd) if isinstance(x, (int, float)) and math.isfinite(x) else None
 
@@ -748,6 +765,7 @@ def run(config: Config, summary_path: Path | None = None) -> int:
     path = summary_path or (config.resolve(config.daemon.summary) if config.daemon.summary else None)
     if path is not None:
         write_json_atomic(path, summary)
+    print(summary_line(summary), file=sys.stderr)
     ok = summary["result"] in ("done", "stopped", "source_ended", "time_limit")
     if config.daemon.exit_when_done and summary["result"] == "time_limit":
         ok = False

@@ -238,3 +238,14 @@ async def test_reload_swaps_plugins_between_navigations_only(tmp_path):
     assert outcomes["invalid"].startswith("reload rejected:") and "bogus" in outcomes["invalid"]
     assert outcomes["navigating"].startswith("reload refused") and outcomes["kept_while_navigating"]
     assert s["result"] == "done"
+
+
+@pytest.mark.looptime
+async def test_refuses_to_navigate_with_a_poor_registration(tmp_path):
+    from vistad.errors import InputError
+
+    path = fakes.write_bench(tmp_path, navigation={"max_registration_rms_px": 0.2})
+    cfg = load_config(path, extra_plugins=(fakes,))
+    d = Daemon(cfg, executor=InlineExecutor())
+    with pytest.raises(InputError, match=r"registration RMS 0.30 px is above navigation.max_registration_rms_px = 0.2"):
+        await d.serve()

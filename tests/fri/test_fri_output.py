@@ -240,13 +240,16 @@ async def test_hold_freezes_the_arm_mid_motion():
     try:
         b.out.submit(cmd((60.0, 0.0, 0.0)))
         await asyncio.sleep(0.4)
+        x_hold = b.tel.magnet_position_mm[0]
         b.out.hold("test")
-        await asyncio.sleep(0.01)
+        # the arm brakes within a_max (never jumped): 50 mm/s at 250 mm/s^2 stops in 0.2 s, 5 mm
+        await asyncio.sleep(0.35)
         frozen = b.emu.setpoint_joints
         await asyncio.sleep(0.3)
         np.testing.assert_array_equal(b.emu.setpoint_joints, frozen)
         x = b.tel.magnet_position_mm[0]
         assert 5.0 < x < 55.0   # stopped on the way
+        assert x - x_hold < 5.0 + 1.0  # the braking distance
         assert not b.tel.moving
     finally:
         await b.close()
@@ -380,3 +383,34 @@ def test_options_are_checked():
         FriOutput(FriOutput.Options(flange_to_magnet={"position_mm": [0, 0]}), ctx)
     with pytest.raises(InputError, match="base_from_twin"):
         FriOutput(FriOutput.Options(base_from_twin={"position_mm": [0, 0, 0], "quaternion_wxyz": [2, 0, 0, 0]}), ctx)
+
+
+async def test_resume_after_hold_reaims_the_arm_at_the_same_target():
+    """A HOLD stops the arm short of its target; the resume command (same pose, arm_move False)
+    must bring it there, not leave the magnet where the hold froze it."""
+    b = await make_bench()
+    try:
+        target = (60.0, 0.0, 0.0)
+        b.out.submit(cmd(target))
+        await asyncio.sleep(0.4)
+        b.out.hold("test")
+        await asyncio.sleep(0.5)
+        stopped = np.array(b.tel.magnet_position_mm)
+        assert np.linalg.norm(stopped - target) > 5.0
+        b.out.submit(cmd(target, arm_move=False))
+        assert await wait_for(lambda: np.linalg.norm(np.array(b.tel.magnet_position_mm) - target) < 0.5, 10.0)
+    finally:
+        await b.close()
+
+
+async def test_ready_is_false_while_the_link_is_silent():
+    b = await make_bench(timeout_s=0.05)
+    try:
+        assert b.out.ready()
+        b.emu.link_up = False
+        assert await wait_for(lambda: not b.out.ready(), 2.0)
+        b.out.submit(cmd((10.0, 0.0, 0.0)))
+        assert b.out.counts["rejected_not_ready"] >= 1
+    finally:
+        b.emu.link_up = True
+        await b.close()

@@ -122,13 +122,11 @@ class Daemon:
             if cmd is not None and self.supervisor.state is State.NAVIGATING:
                 self._dispatch(cmd)
             return self.supervisor.state.value
-        if what == "start" and (self.state is None or not self.state.initialized):
-            raise TransitionError("cannot start: the robot is not localized yet")
-        if what == "start" and not self._outputs_ready():
-            raise TransitionError("cannot start: outputs not ready (" + ", ".join(o.name for o in self._arm_outputs if not o.ready()) + ")")
+        if what in ("start", "resume"):
+            self._check_can_drive(what, now)
+        self.supervisor.request(what)
         if what == "acknowledge":
             self.deadline.acknowledge()
-        self.supervisor.request(what)
         if what in ("start", "resume"):
             if self.t_nav_start is None:
                 self.t_nav_start = now
@@ -143,6 +141,17 @@ class Daemon:
             cmd = self.actuation.request("stop", self.state, now)
             self._hold_outputs("stop requested")
         return self.supervisor.state.value
+
+    def _check_can_drive(self, what: str, now: float) -> None:
+        """Start and resume need a fresh, initialized state and ready outputs."""
+        st = self.state
+        if st is None or not st.initialized:
+            raise TransitionError(f"cannot {what}: the robot is not localized yet")
+        age = now - st.t + st.stale_age_s
+        if age > self.config.navigation.max_stale_s:
+            raise TransitionError(f"cannot {what}: the last accepted detection is {age:.2f} s old (navigation.max_stale_s = {self.config.navigation.max_stale_s})")
+        if not self._outputs_ready():
+            raise TransitionError(f"cannot {what}: outputs not ready (" + ", ".join(o.name for o in [*self._arm_outputs, self.rotor] if not o.ready()) + ")")
 
     # -- faults ------------------------------------------------------------------------------
     def report_fault(self, fault: Fault) -> None:
@@ -159,9 +168,9 @@ class Daemon:
         tr = self.supervisor.hold(fault.source, fault.reason)
         if tr is not None or self.supervisor.state is State.HOLD:
             self._hold_outputs(f"HOLD: {fault.source}: {fault.reason}")
-        if not fault.detail.get("auto_clear", fault.source in AUTO_CLEAR_SOURCES):
-            # needs an explicit resume: mark the cause as sticky
-            self.supervisor.hold_causes[fault.source] = fault.reason + " (resume to continue)"
+            if not fault.detail.get("auto_clear", fault.source in AUTO_CLEAR_SOURCES):
+                # needs an explicit resume: mark the cause as sticky
+                self.supervisor.hold_causes[fault.source] = fault.reason + " (resume to continue)"
 
     def _clear(self, source: str) -> None:
         if source not in self.supervisor.hold_causes:
@@ -170,6 +179,13 @@ class Daemon:
             return
         if "(resume to continue)" in self.supervisor.hold_causes[source]:
             return
+        if len(self.supervisor.hold_causes) == 1 and self.supervisor.state is State.HOLD:
+            # leaving HOLD re-drives the robot: only with a fresh state and ready outputs
+            try:
+                self._check_can_drive("resume", self.clock.now())
+            except TransitionError as e:
+                log.debug("hold_kept", cause=source, reason=str(e))
+                return
         tr = self.supervisor.clear(source)
         if tr is not None and tr.new is State.NAVIGATING:
             cmd = self.actuation.request("resume", self.state, self.clock.now())
@@ -279,7 +295,8 @@ class Daemon:
             return msg
         self.bus.publish(topics.LIFECYCLE, "reloading")
         try:
-            new = load_config(path, extra_plugins=self._extra_plugins)
+            # parsing and plugin imports take milliseconds: off the loop (FRI answers meanwhile)
+            new = await asyncio.get_running_loop().run_in_executor(None, lambda: load_config(path, extra_plugins=self._extra_plugins))
         except InputError as e:
             log.error("reload_rejected", error=str(e))
             self.bus.publish(topics.LIFECYCLE, "reloaded")

@@ -40,7 +40,7 @@ _REQUESTS: dict[str, tuple[frozenset[State], State]] = {
     "arm": (frozenset({State.IDLE, State.DONE}), State.ARMED),
     "start": (frozenset({State.ARMED}), State.NAVIGATING),
     "pause": (frozenset({State.NAVIGATING}), State.PAUSED),
-    "resume": (frozenset({State.PAUSED, State.HOLD}), State.NAVIGATING),
+    "resume": (frozenset({State.PAUSED, State.HOLD}), State.NAVIGATING),  # from HOLD: the state before it
     "stop": (frozenset({State.ARMED, State.NAVIGATING, State.PAUSED, State.HOLD}), State.IDLE),
     "acknowledge": (frozenset({State.SAFE_STOP}), State.IDLE),
 }
@@ -74,7 +74,8 @@ class Supervisor:
             raise TransitionError(f"cannot {what} while {self.state.value}")
         if what == "resume" and self.state is State.HOLD:
             self.hold_causes.clear()
-        if what == "acknowledge":
+            target = getattr(self, "_resume_to", State.NAVIGATING)  # back to where the HOLD came from
+        if what in ("acknowledge", "stop", "arm", "start"):
             self.hold_causes.clear()
         return self._go(target, reason or what)
 
@@ -91,7 +92,7 @@ class Supervisor:
         if self.state is State.HOLD:
             return None
         self.holds += 1
-        self._resume_to = State.PAUSED if self.state is State.PAUSED else State.NAVIGATING
+        self._resume_to = self.state  # ARMED stays ARMED: a HOLD never starts navigation
         return self._go(State.HOLD, f"{source}: {reason}")
 
     def clear(self, source: str) -> Transition | None:

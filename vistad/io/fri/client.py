@@ -304,6 +304,11 @@ class FRIClient:
     def closing(self) -> bool:
         return self._closing
 
+    @property
+    def timed_out(self) -> bool:
+        """True after ``timeout_s`` without a datagram during a session (until the next one)."""
+        return self._timed_out
+
     # -- the cycle ---------------------------------------------------------------------------
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         t_rx = self.clock.now()
@@ -347,10 +352,11 @@ class FRIClient:
 
         reply: CommandMessage | None = None
         if new != SessionState.IDLE:
-            cd = self._command_data(new, state)
             self._send_counter += 1
             if self._send_counter >= state.receive_multiplier:
                 self._send_counter = 0
+                # the application steps once per SENT command (k send periods apart)
+                cd = self._command_data(new, state)
                 reply = CommandMessage(Header(COMMAND_MESSAGE_ID, self._seq, seq), cd)
                 try:
                     out = encode_command(reply, self.version)
@@ -410,13 +416,17 @@ class FRIClient:
         msg = state.msg
         if st in (SessionState.MONITORING_WAIT, SessionState.MONITORING_READY):
             if self.version.schema == 1:
-                cmd = state.commanded_joint_position
+                cmd = _finite_or_none(state.commanded_joint_position)
+                if cmd is None and state.commanded_joint_position is not None:
+                    self._invalid("the controller's commanded position is not finite; not mirrored")
                 return None if cmd is None else CommandData(joint_position=cmd)
             return None
         mode = state.client_command_mode
         if mode == ClientCommandMode.CARTESIAN_POSE and self.version.schema == 2:
             return self._cartesian_data(st, state)
-        ipo = state.ipo_joint_position
+        ipo = _finite_or_none(state.ipo_joint_position)
+        if state.ipo_joint_position is not None and ipo is None:
+            self._invalid("the controller's IPO position is not finite; not mirrored")
         if st == SessionState.COMMANDING_WAIT or self._closing:
             joints = self._hold_joints if (self._closing and self._hold_joints is not None) else ipo
         else:
@@ -571,3 +581,14 @@ class _Protocol(asyncio.DatagramProtocol):
 
     def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable on loopback
         log.debug("fri_socket_error", error=repr(exc))
+
+
+def _finite_or_none(q):
+    """``q`` when it is 7 finite numbers, else None: a mirror source must never carry NaN."""
+    if q is None:
+        return None
+    try:
+        vals = tuple(float(x) for x in q)
+    except (TypeError, ValueError):
+        return None
+    return vals if len(vals) == NUM_JOINTS and all(math.isfinite(x) for x in vals) else None

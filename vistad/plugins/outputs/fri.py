@@ -138,6 +138,7 @@ class FriOutput(FRIApplication):
         self._q_cmd: np.ndarray | None = None
         self._q_rest: np.ndarray | None = None
         self._has_target = False
+        self._held = False  # a hold stopped the arm short of its target (a resume re-aims it)
         self._moving = False
         self._wire_pending: int | None = None
         self.spin_sign = 1
@@ -153,7 +154,10 @@ class FriOutput(FRIApplication):
     def submit(self, command: MagnetCommand) -> None:
         """Aim the magnet at ``command`` (twin frame). Ignored unless commanding (never queued)."""
         self.last_command = command
-        if not command.arm_move:
+        # ``arm_move`` False means "same pose as before": keep the current target. But after a HOLD
+        # the interpolator stopped short of it (holding), and a resume at the same milestone must
+        # re-aim the arm there. A non-move never starts a motion in a session without a target.
+        if not command.arm_move and not (self.ready() and self._held):
             return
         if not self.ready() or not self._session or self._M_base_twin is None:
             self.counts["rejected_not_ready"] += 1
@@ -177,6 +181,7 @@ class FriOutput(FRIApplication):
             return
         self.counts["commands"] += 1
         self._has_target = True
+        self._held = False
         self._moving = True
         self._wire_pending = command.seq
         log.info("fri_target", seq=command.seq, position_base_mm=[round(float(x), 2) for x in p_base],
@@ -189,14 +194,18 @@ class FriOutput(FRIApplication):
         """Freeze at the current commanded pose: no further motion until a new command."""
         self.counts["holds"] += 1
         if self._session:
-            self._interp.hold(immediate=True)
+            # brake within the acceleration limit (motion is never jumped); link loss and IK
+            # failures stop at once in _stop_here
+            self._interp.hold(immediate=False)
+        self._held = True
         self._moving = False
         self._wire_pending = None
         log.info("fri_hold", reason=reason)
 
     def ready(self) -> bool:
         return (self.client.session_state == SessionState.COMMANDING_ACTIVE
-                and self.client.quality >= ConnectionQuality.GOOD and not self.client.closing)
+                and self.client.quality >= ConnectionQuality.GOOD and not self.client.closing
+                and not self.client.timed_out)
 
     def stats(self) -> dict[str, Any]:
         c = self.client.stats_dict()
@@ -290,10 +299,21 @@ class FriOutput(FRIApplication):
         if q is None or not is_finite(q):
             return
         q0 = np.asarray(q, dtype=float)
+        # one anchor per controller for the process: a config reload must not move the twin frame
+        key = f"fri.anchor:{self.options.controller_host}:{self.options.controller_port}:{self.options.anchor}"
+        kept = self.ctx.shared.get(key)
+        if kept is not None:
+            q0, M = kept
+            self._q_rest = np.asarray(q0, dtype=float)
+            if self.options.anchor == "connection":
+                self._set_base_from_twin(np.asarray(M, dtype=float))
+            log.info("fri_anchor_kept", anchor=self.options.anchor)
+            return
         self._q_rest = q0
         if self.options.anchor == "connection":
             M_base_magnet0 = kinematics.fk(q0) @ self._M_flange_magnet
             self._set_base_from_twin(M_base_magnet0 @ np.array(self._T_cfg_twin.matrix))
+        self.ctx.shared[key] = (q0.copy(), None if self._M_base_twin is None else np.array(self._M_base_twin))
         log.info("fri_anchored", anchor=self.options.anchor, q0_deg=[round(math.degrees(x), 3) for x in q0])
 
     def _set_base_from_twin(self, M: np.ndarray) -> None:
@@ -327,6 +347,7 @@ class FriOutput(FRIApplication):
         assert self._q_cmd is not None
         self._interp.reset(Pose.from_matrix(kinematics.fk(self._q_cmd) @ self._M_flange_magnet))
         self._has_target = False
+        self._held = True
         self._moving = False
         self._wire_pending = None
         self._report(reason, detail)
@@ -335,6 +356,7 @@ class FriOutput(FRIApplication):
         if self._session and self._q_cmd is not None:
             self._interp.hold(immediate=True)
         self._has_target = False
+        self._held = True
         self._moving = False
         self._report(reason, detail)
 

@@ -130,7 +130,8 @@ class NullRotor:
         if flip != self._flip:
             self._flip = flip
             self._counts["axis_flips"] += 1
-            if self._cmd_hz > 0.0:
+            # re-sign only a spin that is running now: never re-energise a held or stopped motor
+            if self._cmd_hz > 0.0 and self._profile.target != 0.0:
                 sign = self._cmd_sign * flip
                 self._last_sign = sign
                 self._profile.set(self.ctx.clock.now(), sign * self._cmd_hz, self._rate_hz_s())
@@ -179,6 +180,7 @@ class NullRotor:
 
     def hold(self, reason: str) -> None:
         self._counts["holds"] += 1
+        self._cmd_hz = 0.0  # a hold forgets the commanded spin: only a new command restarts it
         self._profile.set(self.ctx.clock.now(), 0.0, self._hold_rate_hz_s())
         log.info("rotor_hold", rotor=self.name, reason=reason)
         self._publish()

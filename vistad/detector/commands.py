@@ -40,6 +40,9 @@ def register(subparsers) -> None:
     t.add_argument("--threads", type=int, default=2, help="torch threads")
     t.add_argument("--model", default=None, help="architecture .yaml (default: the packaged robot-yolov8.yaml) or a .pt to fine-tune")
     t.add_argument("--close-mosaic", type=int, default=10, help="last epochs trained without mosaic augmentation")
+    t.add_argument("--warmup-epochs", type=float, default=3.0, help="learning-rate warm-up epochs")
+    t.add_argument("--optimizer", default="auto", help="Ultralytics optimizer (auto, AdamW, SGD, ...)")
+    t.add_argument("--lr0", type=float, default=None, help="initial learning rate (with an explicit --optimizer)")
     t.add_argument("--time", type=float, default=None, dest="time_h", help="wall-time budget in hours (overrides --epochs)")
     t.add_argument("--workdir", type=Path, default=None, help="Ultralytics run folder (default: runs/ beside the model)")
     t.add_argument("--no-export", action="store_true", help="skip the ONNX export")
@@ -70,7 +73,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from vistad.detector.train import DEFAULT_ARCH, TrainSpec, train_detector
 
     spec = TrainSpec(epochs=args.epochs, imgsz=args.imgsz, batch=args.batch, seed=args.seed, threads=args.threads,
-                     model=str(args.model or DEFAULT_ARCH), close_mosaic=args.close_mosaic, time_h=args.time_h)
+                     model=str(args.model or DEFAULT_ARCH), close_mosaic=args.close_mosaic, time_h=args.time_h,
+                     warmup_epochs=args.warmup_epochs, optimizer=args.optimizer, lr0=args.lr0)
     rec = train_detector(args.data, args.output, spec, workdir=args.workdir, export_onnx=not args.no_export,
                          verbose=not args.quiet, command=_train_command(args))
     m = rec["metrics_val_best"]
@@ -83,9 +87,13 @@ def _train_command(args: argparse.Namespace) -> list[str]:
     """The canonical command line that reproduces this training run (for the record)."""
     cmd = ["vistad", "detector", "train", str(args.data), "--epochs", str(args.epochs), "--imgsz", str(args.imgsz),
            "-o", str(args.output), "--batch", str(args.batch), "--seed", str(args.seed), "--threads", str(args.threads),
-           "--close-mosaic", str(args.close_mosaic)]
+           "--close-mosaic", str(args.close_mosaic), "--warmup-epochs", str(args.warmup_epochs)]
     if args.model:
         cmd += ["--model", str(args.model)]
+    if args.optimizer != "auto":
+        cmd += ["--optimizer", args.optimizer]
+    if args.lr0 is not None:
+        cmd += ["--lr0", str(args.lr0)]
     if args.time_h:
         cmd += ["--time", str(args.time_h)]
     if args.workdir:

@@ -53,6 +53,13 @@ class TrainSpec:
     hsv_v: float = 0.4
     mosaic: float = 1.0
     scale: float = 0.5
+    warmup_epochs: float = 3.0
+    optimizer: str = "auto"               # Ultralytics' "auto" picks AdamW lr 0.002 for short runs
+    lr0: float | None = None              # with an explicit optimizer; fine-tune lower (~5e-4)
+    # Ultralytics warms the bias learning rate down from 0.1; from trained weights (a .pt) that
+    # first step wrecks the calibrated classification bias (cls loss jumps back to its untrained
+    # level), so fine-tuning ramps the bias rate up from 0 like every other parameter.
+    warmup_bias_lr: float | None = None   # None: 0.1 from an architecture, 0.0 from a .pt
 
 
 def _check_data(data: Path) -> Path:
@@ -120,10 +127,13 @@ def train_detector(data: str | Path, out_model: str | Path, spec: TrainSpec, *, 
     n_params = int(sum(p.numel() for p in model.model.parameters()))
     results = model.train(
         data=str(data_yaml), imgsz=spec.imgsz, epochs=spec.epochs, batch=spec.batch, device="cpu", workers=0,
-        seed=spec.seed, deterministic=True, pretrained=False, amp=False, plots=False, val=True,
+        # pretrained=False would make Ultralytics rebuild a .pt from its architecture (random weights)
+        seed=spec.seed, deterministic=True, pretrained=arch.suffix == ".pt", amp=False, plots=False, val=True,
         project=str(run_root), name="train", exist_ok=True, verbose=verbose, close_mosaic=spec.close_mosaic,
         patience=spec.patience, fliplr=spec.fliplr, flipud=spec.flipud, degrees=spec.degrees, hsv_h=0.0,
-        hsv_s=0.0, hsv_v=spec.hsv_v, mosaic=spec.mosaic, scale=spec.scale,
+        hsv_s=0.0, hsv_v=spec.hsv_v, mosaic=spec.mosaic, scale=spec.scale, warmup_epochs=spec.warmup_epochs,
+        optimizer=spec.optimizer, **({"lr0": spec.lr0} if spec.lr0 is not None else {}),
+        warmup_bias_lr=spec.warmup_bias_lr if spec.warmup_bias_lr is not None else (0.0 if arch.suffix == ".pt" else 0.1),
         **({"time": spec.time_h} if spec.time_h else {}),
     )
     train_s = time.perf_counter() - t0
@@ -157,6 +167,15 @@ def train_detector(data: str | Path, out_model: str | Path, spec: TrainSpec, *, 
         "versions": _versions(),
         "run_dir": str(trainer.save_dir),
     }
+    parent = arch.with_suffix(".json")
+    if arch.suffix == ".pt" and parent.is_file():
+        # fine-tuned from an earlier vistad model: keep that run's record (minus its history)
+        try:
+            prev = json.loads(parent.read_text())
+            prev.pop("history", None)
+            record["init_from"] = prev
+        except (OSError, ValueError):
+            record["init_from"] = {"model": arch.name, "record": "unreadable"}
     write_json_atomic(record_path, record)
     log.info("detector_trained", model=str(pt_path), onnx=str(onnx_path) if onnx_info else None,
              epochs=epochs_done, wall_s=round(train_s, 1), **{k.split("/")[-1]: v for k, v in metrics.items()})

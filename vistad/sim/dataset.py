@@ -246,11 +246,12 @@ def apply_postfx(img_u8: np.ndarray, fx: PostFx, rng: np.random.Generator) -> np
 
 
 def add_clutter(img_u8: np.ndarray, rng: np.random.Generator, robot_px: np.ndarray | None, mm_per_px: float,
-                occlude_p: float = 0.35) -> np.ndarray:
+                occlude_p: float = 0.35, near_p: float = 0.3) -> np.ndarray:
     """Instruments and anatomy composed onto a frame as extra attenuation (multiplicative).
 
     Catheters (two dark walls), thin wires and ECG leads, surgical clips, bone-like bands and
-    soft blobs; with probability ``occlude_p`` one band or blob lies across the robot (partial
+    soft blobs; with probability ``near_p`` a wire or catheter passes within 4 mm of the robot (or
+    over it) and with probability ``occlude_p`` a band or blob lies across it (partial
     occlusion). Sizes are in mm so they scale with the view.
     """
     h, w = img_u8.shape
@@ -324,6 +325,20 @@ def add_clutter(img_u8: np.ndarray, rng: np.random.Generator, robot_px: np.ndarr
 
     for _ in range(int(rng.poisson(0.7))):  # ribs / bone edges anywhere
         band(rng.uniform([0, 0], [w, h]), rng.uniform(0, math.pi), rng.uniform(5, 25) * px, rng.uniform(0.1, 0.5))
+    if robot_px is not None and rng.random() < near_p:  # a wire or catheter passing by or over the robot
+        a = rng.uniform(0, math.pi)
+        d = np.array([math.cos(a), math.sin(a)])
+        n = np.array([-d[1], d[0]])
+        tt = np.linspace(-1.0, 1.0, 80)[:, None] * rng.uniform(15.0, 60.0) * px
+        bend = rng.uniform(-0.3, 0.3) * (tt / px) ** 2 / 60.0 * px
+        path = robot_px + n * rng.uniform(-4.0, 4.0) * px + tt * d + bend * n
+        if rng.random() < 0.7:
+            draw_path(path, max(1.0, rng.uniform(0.2, 0.9) * px), rng.uniform(0.4, 2.5))
+        else:
+            width_mm = rng.uniform(1.5, 3.0)
+            wall = rng.uniform(0.15, 0.6)
+            for side in (-0.5, 0.5):
+                draw_path(path + side * width_mm * px * n, max(1.0, 0.25 * px), wall)
     if robot_px is not None and rng.random() < occlude_p:  # something across the robot
         off = rng.normal(scale=3.0 * px, size=2)
         if rng.random() < 0.5:

@@ -1,0 +1,113 @@
+"""Per-frame latency of the ``yolo`` detector on 1024 x 1024 frames (batch 1, after warm-up).
+
+Paths compared (all with 2 threads by default):
+
+* ``ort crop``  - onnxruntime on a ``crop_px`` crop around a fresh hint (the tracking path);
+* ``ort full``  - onnxruntime on the whole frame letterboxed to ``full_imgsz``;
+* ``ul full``   - Ultralytics ``model.predict`` on the whole frame (imgsz ``full_imgsz``, torch),
+                  the reference the crop path must beat by >= 2x;
+* ``ul crop``   - Ultralytics predict on the same crop (for completeness).
+
+Goal (issue 5): ort crop p99 <= 25 ms and >= 2x faster than Ultralytics full-frame predict.
+Each timing is the whole ``detect`` call (preprocess, network, decode, NMS). Frames are the
+held-out simulated sequences (so the robot is really there and NMS does real work).
+
+    .venv/bin/python bench/detector_latency.py [--frames 200] [--threads 2] [--no-ultralytics]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from vistad.bus import Bus  # noqa: E402
+from vistad.clock import ManualClock  # noqa: E402
+from vistad.plugins.detectors.yolo import PACKAGED_MODEL, YoloDetector  # noqa: E402
+from vistad.protocols import PluginContext  # noqa: E402
+from vistad.sim.dataset import render_sequence  # noqa: E402
+from vistad.types import SearchHint  # noqa: E402
+
+
+def _ctx() -> PluginContext:
+    return PluginContext(clock=ManualClock(), bus=Bus(), report_fault=lambda f: None)
+
+
+def _time(det: YoloDetector, frames, hinted: bool, warm: int = 10) -> np.ndarray:
+    for fr in frames[:warm]:
+        det.detect(fr.image, SearchHint(fr.pixel[0], fr.pixel[1], 30.0) if hinted else None)
+    ts = []
+    for fr in frames:
+        hint = SearchHint(fr.pixel[0] + 3.0, fr.pixel[1] - 2.0, 30.0) if hinted else None
+        t0 = time.perf_counter()
+        det.detect(fr.image, hint)
+        ts.append(1e3 * (time.perf_counter() - t0))
+    return np.asarray(ts)
+
+
+def _ultralytics_predict(model_pt: Path, frames, imgsz: int, threads: int, warm: int = 10) -> np.ndarray:
+    from vistad.detector.offline import load_ultralytics
+
+    load_ultralytics(threads=threads, verbose=False)
+    from ultralytics import YOLO
+
+    m = YOLO(str(model_pt), task="detect")
+    for fr in frames[:warm]:
+        m.predict(fr.image, imgsz=imgsz, conf=0.25, verbose=False, device="cpu")
+    ts = []
+    for fr in frames:
+        t0 = time.perf_counter()
+        r = m.predict(fr.image, imgsz=imgsz, conf=0.25, verbose=False, device="cpu")[0]
+        r.boxes.xywh.cpu().numpy()
+        ts.append(1e3 * (time.perf_counter() - t0))
+    return np.asarray(ts)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--model", type=Path, default=PACKAGED_MODEL)
+    ap.add_argument("--crop-px", type=int, default=320)
+    ap.add_argument("--full-imgsz", type=int, default=640)
+    ap.add_argument("--no-ultralytics", action="store_true")
+    a = ap.parse_args()
+    per = max(1, a.frames // 7)
+    frames = [f for tilt in (0, 15, 30, 45, 60, 75, 90) for f in render_sequence(float(tilt), per)]
+    opts = dict(model=str(a.model), threads=a.threads, crop_px=a.crop_px, full_imgsz=a.full_imgsz)
+    rows: list[tuple[str, np.ndarray]] = []
+    crop = YoloDetector(YoloDetector.Options(**opts), _ctx())
+    rows.append((f"ort crop {a.crop_px}", _time(crop, frames, hinted=True)))
+    rows.append((f"ort full ->{a.full_imgsz}", _time(crop, frames, hinted=False)))
+    pt = a.model.with_suffix(".pt")
+    if not a.no_ultralytics and pt.is_file():
+        try:
+            rows.append((f"ul predict full ->{a.full_imgsz}", _ultralytics_predict(pt, frames, a.full_imgsz, a.threads)))
+            ul = YoloDetector(YoloDetector.Options(backend="ultralytics", model=str(pt), threads=a.threads, crop_px=a.crop_px,
+                                                   full_imgsz=a.full_imgsz), _ctx())
+            rows.append((f"ul crop {a.crop_px}", _time(ul, frames, hinted=True)))
+        except ImportError as e:
+            print(f"(ultralytics not available: {e})")
+    print(f"yolo detector latency: {len(frames)} frames 1024x1024, batch 1, {a.threads} threads, model {a.model.name}")
+    print(f"{'path':<26}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'mean ms':>9}")
+    for name, t in rows:
+        print(f"{name:<26}{np.median(t):9.2f}{np.percentile(t, 90):9.2f}{np.percentile(t, 99):9.2f}{t.mean():9.2f}")
+    base = dict(rows)
+    ref = next((v for k, v in base.items() if k.startswith("ul predict full")), None)
+    c = rows[0][1]
+    ok_p99 = np.percentile(c, 99) <= 25.0
+    line = f"goal: crop p99 {np.percentile(c, 99):.1f} ms <= 25 ms: {'yes' if ok_p99 else 'NO'}"
+    if ref is not None:
+        sp = np.median(ref) / np.median(c)
+        line += f"; crop vs ultralytics full predict: {sp:.1f}x faster (p50){' (>= 2x: yes)' if sp >= 2 else ' (>= 2x: NO)'}"
+    print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

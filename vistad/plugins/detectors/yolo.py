@@ -1,0 +1,392 @@
+"""``yolo``: the learned robot detector (a YOLOv8-family network trained on simulated fluoroscopy).
+
+Backends:
+
+* ``onnxruntime`` (default): runs the exported ONNX model; imports only onnxruntime, OpenCV and
+  numpy (no torch in the daemon). ``SessionOptions`` get a fixed ``intra_op_num_threads``
+  (``threads``, default 2) and ``inter_op_num_threads`` = 1 so the detector never fights the
+  loop for more cores than it was given.
+* ``ultralytics``: loads a ``.pt`` (or ``.onnx``) through Ultralytics' ``predict`` (needs the
+  ``train`` extra; imported at construction, offline, see :mod:`vistad.detector.offline`).
+
+Per frame (a plain blocking method; the daemon runs it on its detector executor):
+
+* with a **fresh** :class:`~vistad.types.SearchHint`: a ``crop_px`` square (default 320, grown
+  to cover the hint radius) around the predicted position, clipped to the ROI, goes through the
+  network at native scale (1 network px = 1 image px: the most accurate and fastest path);
+  candidates farther than ``radius_px + hint_margin_px`` from the hint are dropped
+  (``gate_to_hint``). When nothing is left, the full ROI is searched (``fallback_full``);
+* otherwise: the ROI (the whole image without one) is letterboxed to ``full_imgsz`` (long side,
+  padded to a multiple of 32; the model has dynamic input size) and searched at once.
+
+Decoding: the model outputs (1, 5, N) rows cx, cy, w, h, score in network-input pixels (pixel-edge
+coordinates, as Ultralytics labels); rows above ``conf`` go through ``cv2.dnn.NMSBoxes``
+(``iou``), are mapped back to image pixels (pixel centres at integers, as vistad's image frame)
+and filtered to the ROI (centre inside). ``Detection.confidence`` is the network's score;
+``length_px``/``width_px`` are the box's long/short side and ``angle_deg`` 0 or 90 (a box has no
+finer angle). Candidates come most confident first, at most ``max_candidates``.
+
+Start-up does all heavy work once: the imports, the session (or model) creation and a warm-up
+inference at each input size the hot path uses, so the first frame is as fast as the rest.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import structlog
+
+from vistad.errors import InputError
+from vistad.hookspecs import hookimpl
+from vistad.protocols import PluginContext
+from vistad.types import Detection, SearchHint
+
+log = structlog.get_logger(__name__)
+
+#: The model that ships with the package (vistad/data/models/robot_yolo.onnx).
+PACKAGED_MODEL = Path(__file__).resolve().parents[2] / "data" / "models" / "robot_yolo.onnx"
+
+_PAD_VALUE = 114  # Ultralytics' letterbox grey
+_STRIDE = 32
+
+
+class YoloDetector:
+    """YOLO robot detector on an ONNX (onnxruntime) or .pt (Ultralytics) model; image pixels."""
+
+    name = "yolo"
+    kind = "detector"
+
+    @dataclass(frozen=True)
+    class Options:
+        model: str = field(default="", metadata={"help": "model file (.onnx for onnxruntime, .pt for ultralytics); empty = the packaged model"})
+        backend: str = field(default="onnxruntime", metadata={"choices": ("onnxruntime", "ultralytics"), "help": "inference engine"})
+        conf: float = field(default=0.25, metadata={"min": 0.0, "max": 1.0, "help": "minimum network score of a candidate"})
+        iou: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "NMS IoU threshold"})
+        crop_px: int = field(default=320, metadata={"min": 64, "help": "side of the crop searched around a fresh hint (px, multiple of 32)"})
+        full_imgsz: int = field(default=640, metadata={"min": 64, "help": "network size of a full-ROI search (long side, px, multiple of 32)"})
+        threads: int = field(default=2, metadata={"min": 1, "help": "onnxruntime intra-op threads (torch threads for ultralytics)"})
+        max_candidates: int = field(default=8, metadata={"min": 1, "help": "most candidates returned per frame"})
+        use_hint: bool = field(default=True, metadata={"help": "search a crop around a fresh hint"})
+        gate_to_hint: bool = field(default=True, metadata={"help": "with a fresh hint, drop candidates beyond its radius plus the margin"})
+        hint_margin_px: float = field(default=24.0, metadata={"min": 0.0, "help": "added to the hint radius for the gate (px)"})
+        fallback_full: bool = field(default=True, metadata={"help": "search the whole ROI when the hint crop finds nothing"})
+        refine: bool = field(default=True, metadata={"help": "refine each centre to the background-subtracted darkness centroid inside its box"})
+        warmup: bool = field(default=True, metadata={"help": "run warm-up inferences at start-up"})
+
+        def __post_init__(self) -> None:
+            for key in ("crop_px", "full_imgsz"):
+                v = getattr(self, key)
+                if v % _STRIDE:
+                    raise ValueError(f"{key} = {v}, expected a multiple of {_STRIDE}")
+
+    def __init__(self, options: "YoloDetector.Options", ctx: PluginContext) -> None:
+        self.options = o = options
+        self.ctx = ctx
+        self._roi = _check_roi(ctx.roi_px)
+        self._frame = np.zeros((1, 1), np.uint8)
+        self.model_path = self._model_path(o, ctx)
+        self.stats: dict[str, int] = {"frames": 0, "crop_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0}
+        if o.backend == "onnxruntime":
+            self._engine: _Engine = _OrtEngine(self.model_path, o.threads)
+        else:
+            self._engine = _UltralyticsEngine(self.model_path, o.threads)
+        if o.warmup:
+            self._warmup()
+        log.info("yolo_ready", model=str(self.model_path), backend=o.backend, threads=o.threads)
+
+    @staticmethod
+    def _model_path(o: "YoloDetector.Options", ctx: PluginContext) -> Path:
+        if not o.model:
+            if o.backend != "onnxruntime":
+                raise InputError("[detector.yolo] model is empty with backend 'ultralytics'; expected the path of a trained .pt")
+            path = PACKAGED_MODEL
+        else:
+            path = ctx.resolve_path(o.model)
+        if not path.is_file():
+            raise InputError(f"[detector.yolo] model = {str(path)!r} not found; expected a trained model file (.onnx or .pt)")
+        if o.backend == "onnxruntime" and path.suffix != ".onnx":
+            raise InputError(f"[detector.yolo] model = {str(path)!r} with backend 'onnxruntime'; expected an .onnx file (export it with `vistad detector train`)")
+        return path
+
+    def _warmup(self) -> None:
+        """Run each input shape the hot path uses once (allocations, kernel selection)."""
+        o = self.options
+        w, h = 1024, 1024
+        if self.ctx.projection is not None and getattr(self.ctx.projection, "image_size", None):
+            w, h = (int(x) for x in self.ctx.projection.image_size)
+        img = np.full((h, w), 128, np.uint8)
+        self._frame = img
+        roi = _roi_box(self._roi, w, h) or (0, 0, w, h)
+        self._search_full(img, roi)
+        if o.use_hint:
+            self._search_crop(img, roi, SearchHint(0.5 * (roi[0] + roi[2]), 0.5 * (roi[1] + roi[3]), 0.25 * o.crop_px))
+        self.stats.update(frames=0, crop_searches=0, full_searches=0, fallbacks=0, detections=0)
+
+    # -- the hot path (runs on the detector executor) -----------------------------------------
+    def detect(self, image: np.ndarray, hint: SearchHint | None) -> list[Detection]:
+        """Robot candidates inside the ROI, most confident first (possibly empty).
+
+        Raises ValueError for an image that is not a non-empty 2-D uint8 array.
+        """
+        img = _check_image(image)
+        self._frame = img  # the full frame, for the centre refinement of candidates
+        self.stats["frames"] += 1
+        h, w = img.shape
+        roi = _roi_box(self._roi, w, h)
+        if roi is None:
+            raise ValueError(f"yolo: ROI {self._roi} does not overlap the {w}x{h} image")
+        o = self.options
+        if hint is not None and hint.fresh and o.use_hint and _finite(hint.u_px, hint.v_px, hint.radius_px):
+            found = self._search_crop(img, roi, hint)
+            if found is not None:
+                if found or not o.fallback_full:
+                    self.stats["detections"] += len(found)
+                    return found
+                self.stats["fallbacks"] += 1
+        found = self._search_full(img, roi)
+        self.stats["detections"] += len(found)
+        return found
+
+    def _search_crop(self, img: np.ndarray, roi: tuple[int, int, int, int], hint: SearchHint) -> list[Detection] | None:
+        """Native-scale search in a window around the hint; None when the window is the ROI."""
+        o = self.options
+        r_gate = max(0.0, float(hint.radius_px)) + o.hint_margin_px
+        side = max(o.crop_px, _ceil_to(2.0 * r_gate, _STRIDE))
+        rw, rh = roi[2] - roi[0], roi[3] - roi[1]
+        if side >= max(rw, rh):
+            return None  # the window would hold the whole ROI: the full search is the same work
+        x0 = int(round(hint.u_px - side / 2))
+        y0 = int(round(hint.v_px - side / 2))
+        # keep the window inside the ROI (shift, don't shrink: one input shape, one fast path)
+        x0 = min(max(x0, roi[0]), max(roi[0], roi[2] - side))
+        y0 = min(max(y0, roi[1]), max(roi[1], roi[3] - side))
+        x1, y1 = min(x0 + side, roi[2]), min(y0 + side, roi[3])
+        crop = img[y0:y1, x0:x1]
+        self.stats["crop_searches"] += 1
+        dets = self._run(crop, 1.0, (x0, y0), (side, side), roi)
+        if o.gate_to_hint:
+            dets = [d for d in dets if math.hypot(d.u_px - hint.u_px, d.v_px - hint.v_px) <= r_gate]
+        return dets
+
+    def _search_full(self, img: np.ndarray, roi: tuple[int, int, int, int]) -> list[Detection]:
+        """The whole ROI, letterboxed so its long side is ``full_imgsz`` (never upscaled)."""
+        o = self.options
+        sub = img[roi[1] : roi[3], roi[0] : roi[2]]
+        h, w = sub.shape
+        r = min(1.0, o.full_imgsz / max(h, w))
+        if r < 1.0:
+            sub = cv2.resize(sub, (max(1, round(w * r)), max(1, round(h * r))), interpolation=cv2.INTER_LINEAR)
+        shape = (_ceil_to(sub.shape[1], _STRIDE), _ceil_to(sub.shape[0], _STRIDE))
+        self.stats["full_searches"] += 1
+        # exact per-axis scale (the rounded resize), so boxes map back without a bias
+        return self._run(sub, (sub.shape[1] / w, sub.shape[0] / h), (roi[0], roi[1]), shape, roi)
+
+    def _run(self, patch: np.ndarray, scale: float | tuple[float, float], origin: tuple[int, int], shape: tuple[int, int],
+             roi: tuple[int, int, int, int]) -> list[Detection]:
+        """Network on ``patch`` padded (right/bottom) to ``shape`` (w, h); boxes in image px."""
+        o = self.options
+        rows = self._engine.infer(patch, shape, o.conf)  # (K, 5): cx, cy, w, h, score (network px)
+        if len(rows) == 0:
+            return []
+        sx, sy = (scale, scale) if isinstance(scale, float) else scale
+        boxes = [[float(cx - bw / 2), float(cy - bh / 2), float(bw), float(bh)] for cx, cy, bw, bh, _ in rows]
+        scores = [float(s) for s in rows[:, 4]]
+        keep = cv2.dnn.NMSBoxes(boxes, scores, o.conf, o.iou)
+        keep = np.asarray(keep, dtype=int).reshape(-1)
+        out: list[Detection] = []
+        for i in sorted(keep.tolist(), key=lambda k: -scores[k]):
+            cx, cy, bw, bh, score = (float(x) for x in rows[i])
+            # network edge coordinates -> image pixel-centre coordinates
+            u = cx / sx + origin[0] - 0.5
+            v = cy / sy + origin[1] - 0.5
+            if not (roi[0] - 0.5 <= u < roi[2] - 0.5 and roi[1] - 0.5 <= v < roi[3] - 0.5):
+                continue
+            w_px, h_px = bw / sx, bh / sy
+            if o.refine:
+                u, v = _refine_centre(self._frame, u, v, w_px, h_px)
+            out.append(Detection(
+                u_px=u, v_px=v, confidence=min(1.0, max(0.0, score)),
+                bbox_px=(u - w_px / 2, v - h_px / 2, u + w_px / 2, v + h_px / 2),
+                length_px=max(w_px, h_px), width_px=min(w_px, h_px), angle_deg=0.0 if w_px >= h_px else 90.0,
+            ))
+            if len(out) >= o.max_candidates:
+                break
+        return out
+
+
+# -- engines ------------------------------------------------------------------------------------
+
+class _Engine:
+    def infer(self, patch: np.ndarray, shape: tuple[int, int], conf: float) -> np.ndarray:
+        """Rows (cx, cy, w, h, score) above ``conf``, network-input pixels of a (w, h) input."""
+        raise NotImplementedError
+
+
+class _OrtEngine(_Engine):
+    """onnxruntime session with fixed threads; one reusable input buffer per input shape."""
+
+    def __init__(self, path: Path, threads: int) -> None:
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise InputError("[detector.yolo] backend 'onnxruntime' needs the onnxruntime package; expected `pip install onnxruntime`") from None
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(threads)
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types for bad files
+            raise InputError(f"[detector.yolo] model = {str(path)!r} cannot be loaded by onnxruntime ({type(e).__name__}); expected an exported YOLO .onnx") from e
+        inp = self.session.get_inputs()[0]
+        self.input_name = inp.name
+        self.channels = int(inp.shape[1]) if isinstance(inp.shape[1], int) else 3
+        fixed = [d for d in inp.shape[2:] if isinstance(d, int)]
+        self.fixed_size = tuple(inp.shape[2:]) if len(fixed) == 2 else None
+        out = self.session.get_outputs()[0]
+        if len(out.shape) != 3 or (isinstance(out.shape[1], int) and out.shape[1] < 5):
+            raise InputError(f"[detector.yolo] model = {str(path)!r} has output shape {out.shape}; expected (1, 4 + classes, N) of a YOLO detector")
+        self._buffers: dict[tuple[int, int], np.ndarray] = {}
+
+    def infer(self, patch: np.ndarray, shape: tuple[int, int], conf: float) -> np.ndarray:
+        if self.fixed_size is not None:
+            shape = (int(self.fixed_size[1]), int(self.fixed_size[0]))
+        w, h = shape
+        buf = self._buffers.get(shape)
+        if buf is None:
+            buf = self._buffers[shape] = np.empty((1, self.channels, h, w), np.float32)
+        ph, pw = min(h, patch.shape[0]), min(w, patch.shape[1])
+        plane = buf[0, 0]
+        plane[:ph, :pw] = patch[:ph, :pw]
+        plane[ph:, :] = _PAD_VALUE
+        plane[:ph, pw:] = _PAD_VALUE
+        plane *= np.float32(1.0 / 255.0)
+        for c in range(1, self.channels):
+            buf[0, c] = plane  # grayscale: the 3 input channels are the same image
+        y = self.session.run(None, {self.input_name: buf})[0][0]  # (4 + nc, N)
+        score = y[4:].max(axis=0) if y.shape[0] > 5 else y[4]
+        idx = np.flatnonzero(score > conf)
+        if idx.size == 0:
+            return np.zeros((0, 5), np.float32)
+        return np.column_stack([y[:4, idx].T, score[idx]]).astype(np.float32)
+
+
+class _UltralyticsEngine(_Engine):
+    """Ultralytics ``YOLO(...).predict`` on the same letterboxed patch (for comparison/.pt use)."""
+
+    def __init__(self, path: Path, threads: int) -> None:
+        from vistad.detector.offline import load_ultralytics
+
+        load_ultralytics(threads=threads, verbose=False)
+        from ultralytics import YOLO
+
+        # load_ultralytics pinned the thread count every new predictor sets to ``threads``
+        self.model = YOLO(str(path), task="detect")
+
+    def infer(self, patch: np.ndarray, shape: tuple[int, int], conf: float) -> np.ndarray:
+        w, h = shape
+        canvas = np.full((h, w), _PAD_VALUE, np.uint8)
+        ph, pw = min(h, patch.shape[0]), min(w, patch.shape[1])
+        canvas[:ph, :pw] = patch[:ph, :pw]
+        r = self.model.predict(canvas, imgsz=(h, w), conf=conf, iou=1.0, verbose=False, device="cpu", max_det=300)[0]
+        b = r.boxes
+        if b is None or len(b) == 0:
+            return np.zeros((0, 5), np.float32)
+        xywh = b.xywh.cpu().numpy()
+        return np.column_stack([xywh, b.conf.cpu().numpy()]).astype(np.float32)
+
+
+# -- helpers ------------------------------------------------------------------------------------
+
+def _check_roi(roi: Any) -> tuple[float, float, float, float] | None:
+    if roi is None:
+        return None
+    try:
+        u0, v0, u1, v1 = (float(x) for x in roi)
+    except (TypeError, ValueError):
+        raise InputError(f"roi_px = {roi!r}, expected four numbers u0, v0, u1, v1") from None
+    if not all(math.isfinite(x) for x in (u0, v0, u1, v1)) or u1 <= u0 or v1 <= v0:
+        raise InputError(f"roi_px = {roi!r}, expected finite u0 < u1 and v0 < v1 (pixels)")
+    return (u0, v0, u1, v1)
+
+
+def _roi_box(roi: tuple[float, float, float, float] | None, w: int, h: int) -> tuple[int, int, int, int] | None:
+    """The ROI as integer pixel bounds [u0, u1) x [v0, v1) clipped to the image."""
+    if roi is None:
+        return (0, 0, w, h)
+    u0, v0, u1, v1 = roi
+    box = (max(0, int(math.ceil(u0))), max(0, int(math.ceil(v0))), min(w, int(math.floor(u1)) + 1), min(h, int(math.floor(v1)) + 1))
+    return box if box[2] > box[0] and box[3] > box[1] else None
+
+
+def _refine_centre(img: np.ndarray, u: float, v: float, w_px: float, h_px: float) -> tuple[float, float]:
+    """The darkness-weighted centroid of the object in a detected box (image px).
+
+    Why: the network's box centre carries a pixel or so of regression noise; the robot is a
+    compact dark object, so the centroid of its background-subtracted darkness (above a third of
+    its peak, to leave noise and faint clutter out) inside the box grown by 3 px is unbiased for
+    any orientation. The background is the median of a 3 px ring around that window. Falls back
+    to the network centre when the window holds no clear dark object or the centroid would move
+    by more than a quarter of the box.
+    """
+    H, W = img.shape
+    pad, ring = 3.0, 3
+    x0 = max(0, int(math.floor(u - w_px / 2 - pad)))
+    x1 = min(W, int(math.ceil(u + w_px / 2 + pad)) + 1)
+    y0 = max(0, int(math.floor(v - h_px / 2 - pad)))
+    y1 = min(H, int(math.ceil(v + h_px / 2 + pad)) + 1)
+    X0, X1, Y0, Y1 = max(0, x0 - ring), min(W, x1 + ring), max(0, y0 - ring), min(H, y1 + ring)
+    if x1 - x0 < 3 or y1 - y0 < 3:
+        return u, v
+    outer = img[Y0:Y1, X0:X1].astype(np.float32)
+    mask = np.ones(outer.shape, bool)
+    mask[y0 - Y0 : y1 - Y0, x0 - X0 : x1 - X0] = False
+    if not mask.any():
+        return u, v
+    bg = float(np.median(outer[mask]))
+    patch = cv2.GaussianBlur(outer[y0 - Y0 : y1 - Y0, x0 - X0 : x1 - X0], (0, 0), 1.0)
+    dark = bg - patch
+    peak = float(dark.max())
+    if peak <= 4.0:  # grey levels: no clear dark object here
+        return u, v
+    wgt = np.maximum(dark - peak / 3.0, 0.0)
+    tot = float(wgt.sum())
+    if tot <= 0.0:
+        return u, v
+    ys, xs = np.mgrid[y0:y1, x0:x1]
+    cu, cv = float((wgt * xs).sum() / tot), float((wgt * ys).sum() / tot)
+    if abs(cu - u) > 0.25 * w_px + 1.0 or abs(cv - v) > 0.25 * h_px + 1.0:
+        return u, v
+    return cu, cv
+
+
+def _ceil_to(x: float, k: int) -> int:
+    return int(math.ceil(x / k) * k)
+
+
+def _check_image(image: Any) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"yolo: image must be a numpy array, got {type(image).__name__}")
+    if image.ndim != 2:
+        raise ValueError(f"yolo: image must be 2-D (rows, columns), got shape {tuple(image.shape)}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"yolo: image dtype is {image.dtype}, expected uint8")
+    if image.size == 0:
+        raise ValueError(f"yolo: image is empty (shape {tuple(image.shape)})")
+    return image
+
+
+def _finite(*xs: float) -> bool:
+    return all(isinstance(x, (int, float)) and math.isfinite(x) for x in xs)
+
+
+@hookimpl
+def vistad_register_detectors() -> list[type]:
+    return [YoloDetector]

@@ -34,6 +34,8 @@ def bench_config(path: Path, **overrides):
     raw["output"]["fri"].update(local_port=client, controller_port=controller)
     raw["output"]["sim_robot"].update(bind_port=controller, client_port=client)
     raw["daemon"]["loop"] = "asyncio"
+    # everything on the loop: the virtual timeline then does not depend on this machine's load
+    raw["source"]["sim"]["render_thread"] = False
     for table, values in overrides.items():
         raw.setdefault(table, {}).update(values)
     return load_config(path, raw=raw)

@@ -30,6 +30,7 @@ from vistad import __version__, bus as topics
 from vistad import logging as vlog
 from vistad.bus import Bus
 from vistad.clock import Clock, LoopClock, MonotonicClock
+from vistad.executors import InlineExecutor  # noqa: F401  (re-exported for tests)
 from vistad.config import Config
 from vistad.errors import ConfigError, InputError, SafetyError
 from vistad.loop.deadline import DeadlineMonitor, DeadlinePolicy, LoopLagMonitor
@@ -695,19 +696,6 @@ class Daemon:
             "session": self.session_id,
             "vistad_version": __version__,
         }
-
-
-class InlineExecutor(concurrent.futures.Executor):
-    """Runs submitted work synchronously (deterministic tests in virtual time; never in production:
-    it would block the loop)."""
-
-    def submit(self, fn, /, *args, **kwargs):
-        fut: concurrent.futures.Future = concurrent.futures.Future()
-        try:
-            fut.set_result(fn(*args, **kwargs))
-        except BaseException as e:
-            fut.set_exception(e)
-        return fut
 
 
 def summary_line(s: dict[str, Any]) -> str:

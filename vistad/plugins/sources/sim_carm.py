@@ -67,6 +67,7 @@ class SimCArmSource:
         speed_mm_s: float = field(default=8.0, metadata={"min": 0.1, "help": "scripted trajectory speed"})
         flicker: float = field(default=0.0, metadata={"min": 0.0, "max": 0.5, "help": "relative s.d. of the exposure per frame"})
         max_frames: int = field(default=0, metadata={"min": 0, "help": "stop after this many pulses (0: at the trajectory's end)"})
+        render_thread: bool = field(default=True, metadata={"help": "render on the source's own thread (false: on the loop, only for deterministic virtual-time tests)"})
 
     def __init__(self, options: "SimCArmSource.Options", ctx: PluginContext) -> None:
         self.options = opt = options
@@ -90,7 +91,12 @@ class SimCArmSource:
         self.dose_mgy = 0.0
         self.renderer: CArmRenderer | None = None
         self._dropper = FrameDropper(opt.drop_rate, opt.burst, seed=opt.seed)
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-carm")
+        if opt.render_thread:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-carm")
+        else:
+            from vistad.executors import InlineExecutor
+
+            self._executor = InlineExecutor()
         self._closed = False
 
     # -- helpers ---------------------------------------------------------------------------

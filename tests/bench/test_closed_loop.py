@@ -28,14 +28,20 @@ def free_udp_ports(n: int) -> list[int]:
     return ports
 
 
-def bench_config(path: Path, **overrides):
+def bench_config(path: Path, inline: bool = True, **overrides):
+    """A bench config on free UDP ports, recording into a temp folder; ``inline`` renders on the
+    loop so that a virtual timeline does not depend on this machine's load."""
+    import tempfile
+
     raw = read_toml(path)
     client, controller = free_udp_ports(2)
     raw["output"]["fri"].update(local_port=client, controller_port=controller)
     raw["output"]["sim_robot"].update(bind_port=controller, client_port=client)
+    if "recording" in raw["output"]:
+        raw["output"]["recording"]["path"] = str(Path(tempfile.mkdtemp(prefix="vistad-rec-")) / "rec-{session}.jsonl")
     raw["daemon"]["loop"] = "asyncio"
-    # everything on the loop: the virtual timeline then does not depend on this machine's load
-    raw["source"]["sim"]["render_thread"] = False
+    if inline:
+        raw["source"]["sim"]["render_thread"] = False
     for table, values in overrides.items():
         raw.setdefault(table, {}).update(values)
     return load_config(path, raw=raw)

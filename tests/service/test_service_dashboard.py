@@ -161,12 +161,13 @@ BENCH = Path(__file__).resolve().parents[2] / "etc" / "vistad.toml"
 async def test_dashboard_on_the_simulated_bench(tmp_path, artifacts_dir):
     """The same page on the embedded simulated bench (C-arm renderer, EndoBot physics, FRI to the
     in-process controller emulator): 1024 px frames, real physics, pause and resume."""
-    from vistad.config import load_config
     from vistad.io.api import ApiOptions
     from vistad.loop.daemon import Daemon
     from vistad.service import ApiService, SdNotifyService
 
-    cfg = load_config(BENCH)
+    from tests.bench.test_closed_loop import bench_config
+
+    cfg = bench_config(BENCH, inline=False)  # free FRI ports, recording in a temp folder
     notify = SdNotifyService()
     svc = ApiService(ApiOptions(enabled=True, port=0, token_file=str(tmp_path / "api.token")), config_path=BENCH, reload=notify.request_reload)
     d = Daemon(cfg, services=[notify, svc])

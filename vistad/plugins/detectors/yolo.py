@@ -65,7 +65,7 @@ class YoloDetector:
     class Options:
         model: str = field(default="", metadata={"help": "model file (.onnx for onnxruntime, .pt for ultralytics); empty = the packaged model"})
         backend: str = field(default="onnxruntime", metadata={"choices": ("onnxruntime", "ultralytics"), "help": "inference engine"})
-        conf: float = field(default=0.25, metadata={"min": 0.0, "max": 1.0, "help": "minimum network score of a candidate"})
+        conf: float = field(default=0.02, metadata={"min": 0.0, "max": 1.0, "help": "minimum network score of a candidate (small-object scores run low: IoU-aware)"})
         iou: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "NMS IoU threshold"})
         crop_px: int = field(default=320, metadata={"min": 64, "help": "side of the crop searched around a fresh hint (px, multiple of 32)"})
         full_imgsz: int = field(default=640, metadata={"min": 64, "help": "network size of a full-ROI search (long side, px, multiple of 32)"})
@@ -75,7 +75,7 @@ class YoloDetector:
         gate_to_hint: bool = field(default=True, metadata={"help": "with a fresh hint, drop candidates beyond its radius plus the margin"})
         hint_margin_px: float = field(default=24.0, metadata={"min": 0.0, "help": "added to the hint radius for the gate (px)"})
         fallback_full: bool = field(default=True, metadata={"help": "search the whole ROI when the hint crop finds nothing"})
-        refine: bool = field(default=True, metadata={"help": "refine each centre to the background-subtracted darkness centroid inside its box"})
+        refine: bool = field(default=False, metadata={"help": "move each centre to the background-subtracted darkness centroid in its box (off: a wire beside the robot biases it)"})
         warmup: bool = field(default=True, metadata={"help": "run warm-up inferences at start-up"})
 
         def __post_init__(self) -> None:

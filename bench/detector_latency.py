@@ -42,12 +42,23 @@ def _time(det: YoloDetector, frames, hinted: bool, warm: int = 10) -> np.ndarray
     for fr in frames[:warm]:
         det.detect(fr.image, SearchHint(fr.pixel[0], fr.pixel[1], 30.0) if hinted else None)
     ts = []
+    fell_back = []
     for fr in frames:
         hint = SearchHint(fr.pixel[0] + 3.0, fr.pixel[1] - 2.0, 30.0) if hinted else None
+        n0 = det.stats.get("fallbacks", 0)
         t0 = time.perf_counter()
         det.detect(fr.image, hint)
         ts.append(1e3 * (time.perf_counter() - t0))
-    return np.asarray(ts)
+        fell_back.append(det.stats.get("fallbacks", 0) > n0)
+    t = np.asarray(ts)
+    if hinted:
+        fb = np.asarray(fell_back)
+        _FALLBACKS[id(det)] = (int(fb.sum()), t[~fb])
+    return t
+
+
+# detector id -> (frames whose crop found nothing and fell back to a full search, crop-only times)
+_FALLBACKS: dict[int, tuple[int, np.ndarray]] = {}
 
 
 def _ultralytics_predict(model_pt: Path, frames, imgsz: int, threads: int, warm: int = 10) -> np.ndarray:
@@ -97,6 +108,11 @@ def main() -> int:
     print(f"{'path':<26}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'mean ms':>9}")
     for name, t in rows:
         print(f"{name:<26}{np.median(t):9.2f}{np.percentile(t, 90):9.2f}{np.percentile(t, 99):9.2f}{t.mean():9.2f}")
+    if id(crop) in _FALLBACKS:
+        n_fb, only = _FALLBACKS[id(crop)]
+        if n_fb:
+            print(f"  ort crop: {n_fb} of {len(frames)} frames found nothing in the crop and fell back to the full search;"
+                  f" crop-only p50 {np.median(only):.2f} / p99 {np.percentile(only, 99):.2f} ms")
     base = dict(rows)
     ref = next((v for k, v in base.items() if k.startswith("ul predict full")), None)
     c = rows[0][1]

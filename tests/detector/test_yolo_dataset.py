@@ -158,3 +158,9 @@ def test_cli_dataset_and_errors(tmp_path, capsys):
     with pytest.raises(InputError, match="not a vistad dataset"):
         a.func(a)
     assert (tmp_path / "junk" / "x.txt").read_text() == "mine"
+
+
+def test_tiny_dataset_has_both_splits(tmp_path):
+    m = write_dataset(tmp_path / "t", DatasetSpec(images=4, seed=3, crop_min=96, crop_max=256))
+    assert m["counts"]["train"] >= 1 and m["counts"]["val"] >= 1
+    assert m["counts"]["train"] + m["counts"]["val"] == 4

@@ -419,6 +419,8 @@ def write_dataset(out_dir: str | Path, spec: DatasetSpec, progress: Callable[[in
     # the split is decided per scene (frames of one scene never straddle train and val): every
     # k-th scene, starting with the second, is a validation scene
     every = max(2, int(round(1.0 / spec.val_fraction)))
+    # at least two scenes, so that a tiny dataset still has a validation split
+    per_scene = max(1, min(spec.frames_per_scene, spec.images // 2))
     lib = sorted(PHANTOMS)
     scenes: list[dict[str, Any]] = []
     counts = {"train": 0, "val": 0, "train_robot": 0, "val_robot": 0}
@@ -440,7 +442,7 @@ def write_dataset(out_dir: str | Path, spec: DatasetSpec, progress: Callable[[in
                  "render": {k: v for k, v in asdict(opts).items() if k != "fiducials_mm"},
                  "fiducials": len(opts.fiducials_mm), "frames": []}
         mmpp = view["mm_per_px"]
-        for fi in range(spec.frames_per_scene):
+        for fi in range(per_scene):
             if written >= spec.images:
                 break
             negative = rng.random() < spec.negative_fraction

@@ -178,3 +178,12 @@ def test_ultralytics_backend_matches_onnx(frames):
         a, b = ul.detect(fr.image, hint)[0], ort_.detect(fr.image, hint)[0]
         assert math.hypot(a.u_px - b.u_px, a.v_px - b.v_px) < 0.3
         assert abs(a.confidence - b.confidence) < 0.03
+
+
+def test_hint_gate_has_its_own_threshold(frames):
+    fr = frames[0]
+    d = YoloDetector(YoloDetector.Options(conf=0.999, hint_conf=0.001, fallback_full=False, warmup=False), _ctx())
+    assert d.detect(fr.image, None) == []  # nothing clears 0.999 in a full search
+    out = d.detect(fr.image, SearchHint(fr.pixel[0], fr.pixel[1], 30.0))
+    assert out and math.hypot(out[0].u_px - fr.pixel[0], out[0].v_px - fr.pixel[1]) < 3.0
+    assert all(math.hypot(c.u_px - fr.pixel[0], c.v_px - fr.pixel[1]) <= 30.0 + d.options.hint_margin_px for c in out)

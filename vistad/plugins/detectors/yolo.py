@@ -15,7 +15,9 @@ Per frame (a plain blocking method; the daemon runs it on its detector executor)
   to cover the hint radius) around the predicted position, clipped to the ROI, goes through the
   network at native scale (1 network px = 1 image px: the most accurate and fastest path);
   candidates farther than ``radius_px + hint_margin_px`` from the hint are dropped
-  (``gate_to_hint``). When nothing is left, the full ROI is searched (``fallback_full``);
+  (``gate_to_hint``), and inside that gate the score threshold is ``hint_conf`` (lower than
+  ``conf``: the tracker's prediction already confines the search, and end-on robots score low).
+  When nothing is left, the full ROI is searched (``fallback_full``);
 * otherwise: the ROI (the whole image without one) is letterboxed to ``full_imgsz`` (long side,
   padded to a multiple of 32; the model has dynamic input size) and searched at once.
 
@@ -66,6 +68,7 @@ class YoloDetector:
         model: str = field(default="", metadata={"help": "model file (.onnx for onnxruntime, .pt for ultralytics); empty = the packaged model"})
         backend: str = field(default="onnxruntime", metadata={"choices": ("onnxruntime", "ultralytics"), "help": "inference engine"})
         conf: float = field(default=0.02, metadata={"min": 0.0, "max": 1.0, "help": "minimum network score of a candidate (small-object scores run low: IoU-aware)"})
+        hint_conf: float = field(default=0.005, metadata={"min": 0.0, "max": 1.0, "help": "minimum score inside the gate of a fresh hint (the tracker's prior already confines the search)"})
         iou: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "NMS IoU threshold"})
         crop_px: int = field(default=320, metadata={"min": 64, "help": "side of the crop searched around a fresh hint (px, multiple of 32)"})
         full_imgsz: int = field(default=640, metadata={"min": 64, "help": "network size of a full-ROI search (long side, px, multiple of 32)"})
@@ -168,10 +171,10 @@ class YoloDetector:
         x1, y1 = min(x0 + side, roi[2]), min(y0 + side, roi[3])
         crop = img[y0:y1, x0:x1]
         self.stats["crop_searches"] += 1
-        dets = self._run(crop, 1.0, (x0, y0), (side, side), roi)
-        if o.gate_to_hint:
-            dets = [d for d in dets if math.hypot(d.u_px - hint.u_px, d.v_px - hint.v_px) <= r_gate]
-        return dets
+        if not o.gate_to_hint:
+            return self._run(crop, 1.0, (x0, y0), (side, side), roi)
+        dets = self._run(crop, 1.0, (x0, y0), (side, side), roi, conf=min(o.conf, o.hint_conf))
+        return [d for d in dets if math.hypot(d.u_px - hint.u_px, d.v_px - hint.v_px) <= r_gate]
 
     def _search_full(self, img: np.ndarray, roi: tuple[int, int, int, int]) -> list[Detection]:
         """The whole ROI, letterboxed so its long side is ``full_imgsz`` (never upscaled)."""
@@ -187,16 +190,17 @@ class YoloDetector:
         return self._run(sub, (sub.shape[1] / w, sub.shape[0] / h), (roi[0], roi[1]), shape, roi)
 
     def _run(self, patch: np.ndarray, scale: float | tuple[float, float], origin: tuple[int, int], shape: tuple[int, int],
-             roi: tuple[int, int, int, int]) -> list[Detection]:
+             roi: tuple[int, int, int, int], conf: float | None = None) -> list[Detection]:
         """Network on ``patch`` padded (right/bottom) to ``shape`` (w, h); boxes in image px."""
         o = self.options
-        rows = self._engine.infer(patch, shape, o.conf)  # (K, 5): cx, cy, w, h, score (network px)
+        conf = o.conf if conf is None else conf
+        rows = self._engine.infer(patch, shape, conf)  # (K, 5): cx, cy, w, h, score (network px)
         if len(rows) == 0:
             return []
         sx, sy = (scale, scale) if isinstance(scale, float) else scale
         boxes = [[float(cx - bw / 2), float(cy - bh / 2), float(bw), float(bh)] for cx, cy, bw, bh, _ in rows]
         scores = [float(s) for s in rows[:, 4]]
-        keep = cv2.dnn.NMSBoxes(boxes, scores, o.conf, o.iou)
+        keep = cv2.dnn.NMSBoxes(boxes, scores, conf, o.iou)
         keep = np.asarray(keep, dtype=int).reshape(-1)
         out: list[Detection] = []
         for i in sorted(keep.tolist(), key=lambda k: -scores[k]):

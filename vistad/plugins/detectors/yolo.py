@@ -26,7 +26,8 @@ coordinates, as Ultralytics labels); rows above ``conf`` go through ``cv2.dnn.NM
 (``iou``), are mapped back to image pixels (pixel centres at integers, as vistad's image frame)
 and filtered to the ROI (centre inside). ``Detection.confidence`` is the network's score;
 ``length_px``/``width_px`` are the box's long/short side and ``angle_deg`` 0 or 90 (a box has no
-finer angle). Candidates come most confident first, at most ``max_candidates``.
+finer angle). Candidates come most confident first, at most ``max_candidates``. ``refine``
+(off by default) moves each centre to the darkness centroid inside its box.
 
 Start-up does all heavy work once: the imports, the session (or model) creation and a warm-up
 inference at each input size the hot path uses, so the first frame is as fast as the rest.

@@ -4,7 +4,9 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
-STAMP   = $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+HASH    = $(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+STAMP   = $(VENV)/.installed-run-$(HASH)
+TSTAMP  = $(VENV)/.installed-test-$(HASH)
 
 .PHONY: run test install bench clean phantoms
 
@@ -12,10 +14,17 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
+# the daemon alone (light: no torch)
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[test]'
-	rm -f $(VENV)/.installed-*
+	$(BIN)/python -m pip install --quiet -e .
+	rm -f $(VENV)/.installed-run-*
 	touch $(STAMP)
+
+# the test extra plus the detector-training extra (the tests train a tiny model offline)
+$(TSTAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e '.[test,train]'
+	rm -f $(VENV)/.installed-test-* $(VENV)/.installed-run-*
+	touch $(TSTAMP) $(STAMP)
 
 install: $(STAMP)
 
@@ -23,13 +32,13 @@ run: install
 	mkdir -p out
 	$(BIN)/vistad run --summary out/summary.json
 
-test: install
+test: $(TSTAMP)
 	$(BIN)/python -m pytest
 
-bench: install
+bench: $(TSTAMP)
 	$(BIN)/python bench/loop_overhead.py
 
-# regenerate the shipped helical-phantom twin and registration (etc/phantoms/)
+# regenerate the shipped phantom twins and registrations (etc/phantoms/)
 phantoms: install
 	$(BIN)/python -m vistad.sim.bench_files etc/phantoms
 

@@ -31,6 +31,7 @@ DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.sources.capture",
     "vistad.plugins.sources.sim_carm",
     "vistad.plugins.detectors.blob",
+    "vistad.plugins.detectors.yolo",
     "vistad.plugins.localizers.milestone",
     "vistad.plugins.localizers.kalman",
     "vistad.plugins.actuation.rotation",

@@ -61,6 +61,7 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
+from vistad.plugins.detectors.roi import check_roi, roi_box
 from vistad.protocols import PluginContext
 from vistad.types import Detection, SearchHint
 
@@ -134,7 +135,7 @@ class BlobDetector:
         self._elong0 = o.robot_length_mm / o.robot_diameter_mm
         n_open = int(round(o.open_mm * px))
         self._open = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (n_open | 1, n_open | 1)) if n_open >= 2 else None
-        self._roi = self._check_roi(ctx.roi_px)
+        self._roi = check_roi(ctx.roi_px)
         self.stats: dict[str, int] = {"frames": 0, "window_searches": 0, "fallbacks": 0, "detections": 0}
 
     # -- construction helpers ------------------------------------------------------------------
@@ -153,18 +154,6 @@ class BlobDetector:
             raise InputError(f"registration gives mm_per_px = {s!r} at the twin centre; expected a positive number")
         return s
 
-    @staticmethod
-    def _check_roi(roi: Any) -> tuple[float, float, float, float] | None:
-        if roi is None:
-            return None
-        try:
-            u0, v0, u1, v1 = (float(x) for x in roi)
-        except (TypeError, ValueError):
-            raise InputError(f"roi_px = {roi!r}, expected four numbers u0, v0, u1, v1") from None
-        if not all(math.isfinite(x) for x in (u0, v0, u1, v1)) or u1 <= u0 or v1 <= v0:
-            raise InputError(f"roi_px = {roi!r}, expected finite u0 < u1 and v0 < v1 (pixels)")
-        return (u0, v0, u1, v1)
-
     # -- the hot path (runs on the detector executor) --------------------------------------------
     def detect(self, image: np.ndarray, hint: SearchHint | None) -> list[Detection]:
         """Robot candidates inside the ROI, most confident first (possibly empty).
@@ -174,7 +163,7 @@ class BlobDetector:
         img = _check_image(image)
         self.stats["frames"] += 1
         h, w = img.shape
-        roi = self._roi_box(w, h)
+        roi = roi_box(self._roi, w, h)
         if roi is None:
             raise ValueError(f"blob: ROI {self._roi} does not overlap the {w}x{h} image")
         if hint is not None and hint.fresh and self.options.use_hint and _finite(hint.u_px, hint.v_px, hint.radius_px):
@@ -195,14 +184,6 @@ class BlobDetector:
         found = self._search(img, roi)
         self.stats["detections"] += len(found)
         return found
-
-    def _roi_box(self, w: int, h: int) -> tuple[int, int, int, int] | None:
-        """The ROI as integer pixel bounds [u0, u1) x [v0, v1) clipped to the image."""
-        if self._roi is None:
-            return (0, 0, w, h)
-        u0, v0, u1, v1 = self._roi
-        box = (max(0, int(math.ceil(u0))), max(0, int(math.ceil(v0))), min(w, int(math.floor(u1)) + 1), min(h, int(math.floor(v1)) + 1))
-        return box if box[2] > box[0] and box[3] > box[1] else None
 
     def _search(self, img: np.ndarray, box: tuple[int, int, int, int]) -> list[Detection]:
         o = self.options

@@ -46,6 +46,7 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
+from vistad.plugins.detectors.roi import check_roi as _check_roi, roi_box as _roi_box
 from vistad.protocols import PluginContext
 from vistad.types import Detection, SearchHint
 
@@ -309,27 +310,6 @@ class _UltralyticsEngine(_Engine):
 
 
 # -- helpers ------------------------------------------------------------------------------------
-
-def _check_roi(roi: Any) -> tuple[float, float, float, float] | None:
-    if roi is None:
-        return None
-    try:
-        u0, v0, u1, v1 = (float(x) for x in roi)
-    except (TypeError, ValueError):
-        raise InputError(f"roi_px = {roi!r}, expected four numbers u0, v0, u1, v1") from None
-    if not all(math.isfinite(x) for x in (u0, v0, u1, v1)) or u1 <= u0 or v1 <= v0:
-        raise InputError(f"roi_px = {roi!r}, expected finite u0 < u1 and v0 < v1 (pixels)")
-    return (u0, v0, u1, v1)
-
-
-def _roi_box(roi: tuple[float, float, float, float] | None, w: int, h: int) -> tuple[int, int, int, int] | None:
-    """The ROI as integer pixel bounds [u0, u1) x [v0, v1) clipped to the image."""
-    if roi is None:
-        return (0, 0, w, h)
-    u0, v0, u1, v1 = roi
-    box = (max(0, int(math.ceil(u0))), max(0, int(math.ceil(v0))), min(w, int(math.floor(u1)) + 1), min(h, int(math.floor(v1)) + 1))
-    return box if box[2] > box[0] and box[3] > box[1] else None
-
 
 def _refine_centre(img: np.ndarray, u: float, v: float, w_px: float, h_px: float) -> tuple[float, float]:
     """The darkness-weighted centroid of the object in a detected box (image px).

@@ -208,6 +208,9 @@ class Echo(asyncio.DatagramProtocol):
         self.transport.sendto(data, addr)
 
 
+EXECUTOR_KIND = "thread"
+
+
 def _perception_job(frame: np.ndarray) -> int:
     import cv2
 
@@ -267,7 +270,12 @@ async def run_config(version: str, period_ms: int, duration_s: float, perception
     peer = mp.get_context("spawn").Process(
         target=peer_main, args=(version, period_ms, duration_s, out.client.local_address,
                                 echo_tr.get_extra_info("sockname")[:2], child), daemon=True)
-    executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
+    if EXECUTOR_KIND == "process":  # the daemon's detector_executor = "process"
+        from concurrent.futures import ProcessPoolExecutor
+
+        executor = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+    else:
+        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
     pstats = {"frames": 0, "busy_s": 0.0}
     tasks = [loop.create_task(_mover(out))]
     if perception:
@@ -307,7 +315,10 @@ def main() -> int:
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--json", default=None, help="also write the numbers here")
+    ap.add_argument("--executor", choices=("thread", "process"), default="thread", help="where perception runs (the daemon's detector_executor)")
     args = ap.parse_args()
+    global EXECUTOR_KIND
+    EXECUTOR_KIND = args.executor
 
     import logging
 

@@ -249,3 +249,18 @@ async def test_refuses_to_navigate_with_a_poor_registration(tmp_path):
     d = Daemon(cfg, executor=InlineExecutor())
     with pytest.raises(InputError, match=r"registration RMS 0.30 px is above navigation.max_registration_rms_px = 0.2"):
         await d.serve()
+
+
+@pytest.mark.realtime
+def test_detector_in_a_worker_process(tmp_path):
+    """daemon.detector_executor = "process": the same run, the detector in a spawned worker."""
+    from vistad.loop.daemon import run
+
+    cfg = load_config(
+        fakes.write_bench(tmp_path, daemon={"loop": "asyncio", "detector_executor": "process"},
+                          source={"use": "synthetic", "synthetic": {"speed_mm_s": 30.0, "fps": 30.0}}),
+        extra_plugins=(fakes,),
+    )
+    assert run(cfg, summary_path=tmp_path / "summary.json") == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["result"] == "done" and s["detections"] > 50

@@ -260,14 +260,29 @@ class Daemon:
 
         self.safety = CommandValidator(cfg.safety)
         self.mailbox: LatestMailbox[Frame] = LatestMailbox()
-        self.executor = self._executor_override or concurrent.futures.ThreadPoolExecutor(
-            max_workers=cfg.daemon.detector_threads, thread_name_prefix="vistad-detect"
-        )
+        self._detect_in_process = self._executor_override is None and cfg.daemon.detector_executor == "process"
+        if self._executor_override is not None:
+            self.executor = self._executor_override
+        elif self._detect_in_process:
+            from vistad.loop import detect_process
+
+            sel = cfg.selection("detector")
+            self.executor = detect_process.make_executor(sel.info.cls, sel.options, ctx)
+        else:
+            self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=cfg.daemon.detector_threads, thread_name_prefix="vistad-detect")
 
     async def _start_plugins(self) -> None:
+        if self._detect_in_process:
+            from vistad.loop import detect_process
+
+            await asyncio.get_running_loop().run_in_executor(self.executor, detect_process.warm_up)  # spawns and warms the worker
+            return await self._start_outputs()
         warm = getattr(self.detector, "warm_up", None)
         if callable(warm):
             await asyncio.get_running_loop().run_in_executor(self.executor, warm)
+        await self._start_outputs()
+
+    async def _start_outputs(self) -> None:
         for out in self.all_outputs:
             await out.start()
 
@@ -452,7 +467,16 @@ class Daemon:
         if self.validator.check(frame) is not None:
             self.counters.frames_rejected += 1
             return
-        cands = await loop.run_in_executor(self.executor, self.perception.detect, frame)
+        if self._detect_in_process:
+            from vistad.loop import detect_process
+
+            try:
+                raw = await loop.run_in_executor(self.executor, detect_process.detect, frame.image, self.localizer.hint(frame.t_acquired))
+                cands = self.perception.accepted(raw)
+            except Exception as e:  # the plugin's exception, or a dead worker
+                cands = self.perception.failed(frame, e)
+        else:
+            cands = await loop.run_in_executor(self.executor, self.perception.detect, frame)
         t1 = clock.now()
         if cands is None:
             self._plugin_failed(self.perception.detector_health)

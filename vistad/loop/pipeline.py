@@ -109,9 +109,15 @@ class Perception:
             hint = self.localizer.hint(frame.t_acquired)
             cands = self.detector.detect(frame.image, hint)
         except Exception as e:  # a plugin bug must not take the loop down
-            self.detector_health.failed(e)
-            log.error("plugin_failed", plugin=self.detector_health.name, seq=frame.seq, error=self.detector_health.last_error)
-            return None
+            return self.failed(frame, e)
+        return self.accepted(cands)
+
+    def failed(self, frame: Frame, e: BaseException) -> None:
+        self.detector_health.failed(e)
+        log.error("plugin_failed", plugin=self.detector_health.name, seq=frame.seq, error=self.detector_health.last_error)
+        return None
+
+    def accepted(self, cands: list[Detection]) -> list[Detection]:
         self.detector_health.ok()
         return [c for c in cands if _finite_detection(c)]
 

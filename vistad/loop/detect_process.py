@@ -1,0 +1,53 @@
+"""Detection in a separate process, so that perception never holds the daemon's GIL.
+
+Python threads share one interpreter lock: a detector thread that spends milliseconds in Python
+code delays the FRI reply on the loop thread by up to the switch interval. With
+``daemon.detector_executor = "process"`` the daemon runs the detector in one worker process
+(spawned, not forked: the parent runs threads and an event loop) built from the same plugin
+class and options, with the parts of the plugin context a detector may read (twin, projection,
+ROI, config path). Frames cross as pickled arrays (about 1 MB each, well under a millisecond);
+the localizer's search hint is computed on the loop and sent with the frame.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+from pathlib import Path
+from typing import Any
+
+_DETECTOR: Any = None
+
+
+def _init(cls: type, options: Any, twin: Any, projection: Any, roi_px: Any, config_path: Path | None, settings: dict[str, Any]) -> None:
+    global _DETECTOR
+    from vistad.bus import Bus
+    from vistad.clock import MonotonicClock
+    from vistad.protocols import PluginContext
+
+    ctx = PluginContext(clock=MonotonicClock(), bus=Bus(), report_fault=lambda f: None, twin=twin, projection=projection,
+                        roi_px=roi_px, config_path=config_path, settings=settings)
+    _DETECTOR = cls(options, ctx)
+    warm = getattr(_DETECTOR, "warm_up", None)
+    if callable(warm):
+        warm()
+
+
+def detect(image: Any, hint: Any) -> Any:
+    """Runs in the worker: the detector's own ``detect``."""
+    return _DETECTOR.detect(image, hint)
+
+
+def warm_up() -> None:
+    """A no-op round trip (the worker warmed up in its initializer)."""
+    return None
+
+
+def make_executor(cls: type, options: Any, ctx: Any) -> concurrent.futures.ProcessPoolExecutor:
+    """One worker process holding its own instance of the detector."""
+    return concurrent.futures.ProcessPoolExecutor(
+        max_workers=1,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init,
+        initargs=(cls, options, ctx.twin, ctx.projection, ctx.roi_px, ctx.config_path, {}),
+    )

@@ -264,3 +264,56 @@ def test_detector_in_a_worker_process(tmp_path):
     assert run(cfg, summary_path=tmp_path / "summary.json") == 0
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["result"] == "done" and s["detections"] > 50
+
+
+class _BrokenOutput:
+    name = "broken"
+    kind = "output"
+    controls_arm = False
+
+    from dataclasses import dataclass as _dc
+
+    @_dc(frozen=True)
+    class Options:
+        pass
+
+    def __init__(self, options, ctx):
+        pass
+
+    async def start(self):
+        pass
+
+    def submit(self, command):
+        raise RuntimeError("output bug")
+
+    def record(self, record):
+        raise RuntimeError("recorder bug")
+
+    def hold(self, reason):
+        pass
+
+    def ready(self):
+        return True
+
+    def stats(self):
+        return {}
+
+    async def close(self):
+        pass
+
+
+class _BrokenPlugins:
+    from vistad.hookspecs import hookimpl as _h
+
+    @_h
+    def vistad_register_outputs(self):
+        return [_BrokenOutput]
+
+
+@pytest.mark.looptime
+async def test_an_output_that_raises_holds_without_killing_the_loop(tmp_path):
+    cfg = load_config(fakes.write_bench(tmp_path, output={"use": ["null", "broken"]}, daemon={"max_run_s": 5.0}), extra_plugins=(fakes, _BrokenPlugins()))
+    s = await Daemon(cfg, executor=InlineExecutor()).serve()
+    assert s["result"] == "time_limit"  # the loop ran to its limit
+    assert s["frames_processed"] > 60
+    assert any(t["to"] == "HOLD" and "output.broken" in t["reason"] for t in s["transitions"])

@@ -536,7 +536,10 @@ class Daemon:
         )
         self.bus.publish(topics.RECORD, record)
         for out in self.all_outputs:
-            out.record(record)
+            try:
+                out.record(record)
+            except Exception as e:  # a recorder's failure must not stop the loop
+                log.error("plugin_failed", plugin=f"{getattr(out, 'kind', 'output')}.{out.name}", seq=frame.seq, error=repr(e))
         log.debug("frame", candidates=len(cands), milestone=state.milestone if state else None, e2e_ms=round(stages["end_to_end"], 3))
 
     def _plugin_failed(self, health) -> None:
@@ -572,7 +575,11 @@ class Daemon:
         log.info("command", **cmd.to_json())
         self.bus.publish(topics.COMMAND, cmd)
         for out in self.all_outputs:
-            out.submit(cmd)
+            try:
+                out.submit(cmd)
+            except Exception as e:  # an output bug: that output is suspect, hold everything
+                log.error("plugin_failed", plugin=f"{getattr(out, 'kind', 'output')}.{out.name}", seq=cmd.seq, error=repr(e))
+                self.report_fault(Fault(f"{getattr(out, 'kind', 'output')}.{out.name}", f"submit raised {type(e).__name__}: {e}", FaultLevel.HOLD, self.clock.now(), {"auto_clear": False}))
         self._frames_wire[cmd.seq] = self._frame_time(cmd.frame_seq)
         return True
 

@@ -33,6 +33,7 @@ from vistad.clock import Clock, LoopClock, MonotonicClock
 from vistad.executors import InlineExecutor  # noqa: F401  (re-exported for tests)
 from vistad.config import Config
 from vistad.errors import ConfigError, InputError, SafetyError
+from vistad.loop import detect_process
 from vistad.loop.deadline import DeadlineMonitor, DeadlinePolicy, LoopLagMonitor
 from vistad.loop.mailbox import LatestMailbox
 from vistad.loop.pipeline import FrameValidator, Perception
@@ -264,8 +265,6 @@ class Daemon:
         if self._executor_override is not None:
             self.executor = self._executor_override
         elif self._detect_in_process:
-            from vistad.loop import detect_process
-
             sel = cfg.selection("detector")
             self.executor = detect_process.make_executor(sel.info.cls, sel.options, ctx)
         else:
@@ -273,8 +272,6 @@ class Daemon:
 
     async def _start_plugins(self) -> None:
         if self._detect_in_process:
-            from vistad.loop import detect_process
-
             await asyncio.get_running_loop().run_in_executor(self.executor, detect_process.warm_up)  # spawns and warms the worker
             return await self._start_outputs()
         warm = getattr(self.detector, "warm_up", None)
@@ -468,8 +465,6 @@ class Daemon:
             self.counters.frames_rejected += 1
             return
         if self._detect_in_process:
-            from vistad.loop import detect_process
-
             try:
                 raw = await loop.run_in_executor(self.executor, detect_process.detect, frame.image, self.localizer.hint(frame.t_acquired))
                 cands = self.perception.accepted(raw)
@@ -581,6 +576,8 @@ class Daemon:
                 log.error("plugin_failed", plugin=f"{getattr(out, 'kind', 'output')}.{out.name}", seq=cmd.seq, error=repr(e))
                 self.report_fault(Fault(f"{getattr(out, 'kind', 'output')}.{out.name}", f"submit raised {type(e).__name__}: {e}", FaultLevel.HOLD, self.clock.now(), {"auto_clear": False}))
         self._frames_wire[cmd.seq] = self._frame_time(cmd.frame_seq)
+        if len(self._frames_wire) > 64:  # outputs that never report the wire (null, pose stream)
+            self._frames_wire.pop(next(iter(self._frames_wire)))
         return True
 
     def _frame_time(self, frame_seq: int) -> float:

@@ -177,7 +177,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     everywhere: set[str] = set()
     for info in catalogue.all():
         everywhere |= set(getattr(info.cls, "settings_sections", None) or {})
-    valid_tables = set(CORE_SECTIONS) | {"safety", "api", "output", *SINGLE_SLOTS} | everywhere
+    valid_tables = set(CORE_SECTIONS) | {"safety", "api", "output", "cell", *SINGLE_SLOTS} | everywhere
     for name in sections:
         if name not in valid_tables:
             raise ConfigError(f"{file}: table [{name}] is unknown; valid tables: {', '.join(sorted(valid_tables))}")
@@ -224,6 +224,9 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
         for name, cls in (getattr(sel.info.cls, "settings_sections", None) or {}).items():
             declared[name] = cls
     settings: dict[str, Any] = {}
+    from vistad.cell.options import CellOptions  # [cell]: the physical cell (vistad cell check / touch)
+
+    settings["cell"] = build_options(CellOptions, _table(sections.pop("cell", {}), "cell", file), where="cell", file=file)
     for name, cls in declared.items():
         settings[name] = build_options(cls, _table(sections.pop(name, {}), name, file), where=name, file=file)
     # what is left belongs to plugins that are installed but not selected: kept, not validated

@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "vistad.twin.register_cmd",    # register
     "vistad.replay",               # replay
     "vistad.sim.commands",         # sim render / phantom / robot
+    "vistad.cell.commands",        # cell calibrate / touch / check
 )
 OPTIONAL_COMMAND_MODULES: tuple[str, ...] = (
     "vistad.detector.commands",    # detector dataset / train (needs the [train] extra only when run)

@@ -1,0 +1,109 @@
+"""A simulated CiA 402 velocity drive on python-can's virtual bus (canopen LocalNode): real SDO,
+PDO, NMT and heartbeat frames. Its state machine follows the controlword from RPDO1; its
+velocity ramps toward the target at the profile acceleration; TPDO1 (statusword + velocity
+actual) goes out every tick. Faults and silence are injected by the tests."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import canopen
+
+from vistad.plugins.rotors.cia402 import build_object_dictionary
+
+SW = {"switch_on_disabled": 0x0040, "ready_to_switch_on": 0x0021, "switched_on": 0x0023,
+      "operation_enabled": 0x0027, "quick_stop_active": 0x0007, "fault": 0x0008}
+
+
+class SimDrive:
+    def __init__(self, channel: str, node_id: int = 1, tick_s: float = 0.005) -> None:
+        self.network = canopen.Network()
+        self.network.connect(interface="virtual", channel=channel)
+        self.node = canopen.LocalNode(node_id, build_object_dictionary())
+        self.network.add_node(self.node)
+        self.state = "switch_on_disabled"
+        self.velocity = 0.0
+        self.target = 0
+        self.controlword = 0
+        self.error_code = 0
+        self.tick_s = tick_s
+        self.silent = False
+        self.received: list[tuple[int, int]] = []
+        self._configured = False
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._store_status()
+        self.node.nmt.state = "PRE-OPERATIONAL"
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _store_status(self) -> None:
+        self.node.sdo["Statusword"].raw = SW[self.state]
+        self.node.sdo["Error code"].raw = self.error_code
+        self.node.sdo["Velocity actual value"].raw = int(round(self.velocity))
+
+    def _on_rpdo(self, m) -> None:
+        cw, target = int(m["Controlword"].raw), int(m["Target velocity"].raw)
+        with self._lock:
+            self.received.append((cw, target))
+            prev, self.controlword = self.controlword, cw
+            self.target = target
+            st = self.state
+            if st == "fault":
+                if cw & 0x80 and not prev & 0x80:
+                    self.state, self.error_code = "switch_on_disabled", 0
+            elif cw & 0x0002 == 0:                         # disable voltage
+                self.state = "switch_on_disabled"
+            elif cw & 0x0007 == 0x0002 or (cw & 0x0004 == 0 and st in ("operation_enabled", "quick_stop_active")):
+                self.state = "quick_stop_active" if st in ("operation_enabled", "quick_stop_active") else "switch_on_disabled"
+            elif cw & 0x000F == 0x0006:
+                self.state = "ready_to_switch_on"
+            elif cw & 0x000F == 0x0007 and st in ("ready_to_switch_on", "operation_enabled", "switched_on"):
+                self.state = "switched_on"
+            elif cw & 0x000F == 0x000F and st in ("switched_on", "operation_enabled", "quick_stop_active"):
+                self.state = "operation_enabled"
+            self._store_status()
+
+    def inject_fault(self, code: int) -> None:
+        with self._lock:
+            self.state, self.error_code = "fault", code
+            self._store_status()
+
+    def go_silent(self) -> None:
+        """The drive stops talking (power lost, cable cut): no heartbeat, no PDOs."""
+        self.silent = True
+        self.node.nmt.stop_heartbeat()
+
+    def _run(self) -> None:
+        last = time.monotonic()
+        while not self._stop.wait(self.tick_s):
+            now = time.monotonic()
+            dt, last = now - last, now
+            if not self._configured and self.node.nmt.state == "OPERATIONAL":
+                self.node.tpdo.read(from_od=False)
+                self.node.rpdo.read(from_od=False)
+                self.node.rpdo[1].add_callback(self._on_rpdo)
+                self._configured = True
+            with self._lock:
+                acc = self.node.sdo["Profile acceleration"].raw or 1
+                if self.state == "operation_enabled":
+                    goal = self.target
+                elif self.state == "quick_stop_active":
+                    goal, acc = 0, self.node.sdo["Quick stop deceleration"].raw or acc
+                else:
+                    goal, self.velocity = 0, 0.0
+                step = acc * dt
+                self.velocity = goal if abs(goal - self.velocity) <= step else self.velocity + (step if goal > self.velocity else -step)
+                self._store_status()
+                if self._configured and not self.silent:
+                    t = self.node.tpdo[1]
+                    t["Statusword"].raw = SW[self.state]
+                    t["Velocity actual value"].raw = int(round(self.velocity))
+                    t.transmit()
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(2.0)
+        self.node.nmt.stop_heartbeat()
+        self.network.disconnect()

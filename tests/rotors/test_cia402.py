@@ -1,0 +1,160 @@
+"""The cia402 rotor against a simulated CiA 402 drive on python-can's virtual bus (real SDO, PDO,
+NMT and heartbeat frames). Real time, kept short: the bus and the drive run on threads."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import time
+
+import pytest
+
+from vistad import bus as topics
+from vistad.bus import Bus
+from vistad.clock import LoopClock
+from vistad.errors import InputError
+from vistad.plugins.rotors.cia402 import Cia402Rotor
+from vistad.protocols import PluginContext
+from vistad.types import FaultLevel, MagnetCommand, Sense
+from tests.rotors.cia402_drive import SimDrive
+
+pytestmark = pytest.mark.realtime
+_channels = itertools.count()
+GEAR, CPR = 4.0, 60.0          # 4:1 gearbox, rpm units: 1 magnet Hz = 240 rpm
+
+
+def _cmd(seq: int, hz: float, sense: int = 1, rotating: bool = True) -> MagnetCommand:
+    return MagnetCommand(seq=seq, t_issued=0.0, frame_seq=seq, milestone=0, position_mm=(0.0, 0.0, 90.0),
+                         spin_axis=(0.0, 0.0, 1.0), field_axis=(1.0, 0.0, 0.0), sense=Sense(sense), frequency_hz=hz,
+                         rotating=rotating, motor_sign=1, margin_mm=0.0, arm_move=False, reason="test")
+
+
+@pytest.fixture
+def channel():
+    return f"vistad-test-{next(_channels)}-{time.monotonic_ns()}"
+
+
+def _rotor(channel: str, faults: list, **kw) -> Cia402Rotor:
+    o = Cia402Rotor.Options(interface="virtual", channel=channel, node_id=5, gear_ratio=GEAR, counts_per_rev=CPR,
+                            acceleration_hz_s=50.0, quick_stop_hz_s=200.0, heartbeat_ms=20, heartbeat_timeout_s=0.15,
+                            telemetry_ms=10, sdo_timeout_s=0.2, **kw)
+    return Cia402Rotor(o, PluginContext(clock=LoopClock(), bus=Bus(), report_fault=faults.append))
+
+
+async def _until(pred, timeout=2.0):
+    t_end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > t_end:
+            raise AssertionError("condition not met in time")
+        await asyncio.sleep(0.005)
+
+
+async def test_enable_run_change_frequency_hold_close(channel):
+    drive = SimDrive(channel, node_id=5)
+    faults: list = []
+    rotor = _rotor(channel, faults, sign=-1)
+    try:
+        await rotor.start()
+        assert drive.state == "operation_enabled" and rotor.ready()
+        assert drive.node.sdo["Modes of operation"].raw == 3
+        assert drive.node.sdo["Producer heartbeat time"].raw == 20
+        assert drive.node.sdo["Profile acceleration"].raw == round(50.0 * GEAR * CPR)
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.received and drive.received[-1] == (0x0F, -1200))   # 5 Hz * 4 * 60, sign -1
+        await _until(lambda: abs(rotor.telemetry().frequency_hz - 5.0) < 0.05)
+        tel = rotor.telemetry()
+        assert tel.on and tel.sign == 1          # the configured sign undoes the drive's sign
+        assert rotor.ctx.bus.latest(topics.ROTOR) is not None
+        rotor.submit(_cmd(2, 2.0, sense=-1))     # reverse at 2 Hz
+        await _until(lambda: drive.target == 480)
+        await _until(lambda: abs(rotor.telemetry().frequency_hz - 2.0) < 0.05 and rotor.telemetry().sign == -1)
+        rotor.hold("test hold")
+        await _until(lambda: drive.state == "quick_stop_active" and drive.velocity == 0)
+        assert drive.received[-1] == (0x02, 0)
+        await _until(lambda: rotor.telemetry().frequency_hz == 0.0)
+        rotor.submit(_cmd(3, 3.0))               # a new command re-enables after the quick stop
+        await _until(lambda: drive.state == "operation_enabled" and drive.target == -720)
+        assert faults == []
+    finally:
+        await rotor.close()
+        assert drive.state == "ready_to_switch_on" and drive.received[-1] == (0x06, 0)   # disabled on close
+        drive.close()
+
+
+async def test_fault_holds_with_error_code_and_resets_only_on_acknowledge(channel):
+    drive = SimDrive(channel, node_id=5)
+    faults: list = []
+    rotor = _rotor(channel, faults)
+    try:
+        await rotor.start()
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.target == 1200)
+        drive.inject_fault(0x7500)               # e.g. EPOS4 "communication error"
+        await _until(lambda: faults)
+        f = faults[0]
+        assert f.level is FaultLevel.HOLD and f.source == "rotor.cia402"
+        assert "0x7500" in f.reason and f.detail["error_code"] == 0x7500 and f.detail["auto_clear"] is False
+        assert not rotor.ready()
+        await asyncio.sleep(0.1)
+        assert drive.state == "fault"            # never reset on its own
+        rotor.submit(_cmd(2, 5.0))               # a command while faulted sends nothing
+        assert not any(cw & 0x80 for cw, _ in drive.received)
+        await rotor.acknowledge()
+        assert drive.state == "operation_enabled" and drive.target == 0 and rotor.ready()
+        rotor.submit(_cmd(3, 1.0))
+        await _until(lambda: drive.target == 240)
+    finally:
+        await rotor.close()
+        drive.close()
+
+
+async def test_heartbeat_loss_holds(channel):
+    drive = SimDrive(channel, node_id=5)
+    faults: list = []
+    rotor = _rotor(channel, faults)
+    try:
+        await rotor.start()
+        await _until(lambda: rotor.counts["heartbeats"] >= 3)
+        assert rotor.ready() and faults == []
+        drive.go_silent()
+        await _until(lambda: faults, timeout=1.0)
+        assert faults[0].level is FaultLevel.HOLD and "heartbeat lost" in faults[0].reason
+        assert not rotor.ready()
+        n = len(drive.received)
+        rotor.submit(_cmd(1, 5.0))
+        assert len(drive.received) == n          # nothing sent to a silent drive
+    finally:
+        await rotor.close()
+        drive.close()
+
+
+async def test_drive_absent_at_start_up_is_one_clear_error(channel):
+    rotor = _rotor(channel, [])
+    with pytest.raises(InputError) as e:
+        await rotor.start()
+    msg = str(e.value)
+    assert "node 5 on virtual:" in msg and "no CiA 402 drive answers" in msg and "node id and the bit rate" in msg
+    assert "\n" not in msg
+    await rotor.close()
+
+
+async def test_drive_in_fault_at_start_up_is_reported_not_reset(channel):
+    drive = SimDrive(channel, node_id=5)
+    drive.inject_fault(0x2310)                   # over-current
+    faults: list = []
+    rotor = _rotor(channel, faults)
+    try:
+        await rotor.start()
+        await _until(lambda: faults)
+        assert "0x2310" in faults[0].reason and not rotor.ready() and drive.state == "fault"
+    finally:
+        await rotor.close()
+        drive.close()
+
+
+def test_listed_by_vistad_plugins(capsys):
+    from vistad.cli import main
+
+    assert main(["plugins"]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.split()[:2] == ["rotor", "cia402"])
+    assert "CiA 402" in line

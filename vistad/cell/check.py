@@ -7,28 +7,34 @@ always: the forward trip to the last milestone and the return trip to the first 
 ``reverse`` may ask for it whatever ``return_to_start`` says), each milestone visited in order
 with its shift excursion (to the shifted pose and back).
 
-The arm is checked as the ``fri`` output will drive it: commands become magnet poses in the base
-frame through ``base_from_twin`` (the config's ``anchor``), the orientation is the minimal turn
-aligning the magnet's +z with the spin axis (with the output's ``allow_axis_flip``), and the
-motion between consecutive poses is followed in ``path_step_mm`` steps by the output's own
-damped-least-squares IK step (:func:`vistad.io.kinematics.ik_step`: seeded with the previous
-joints, the joint box of ``v_max * joint_velocity_margin`` over the time the Cartesian speed
-limits give that step, the nullspace pull to the start configuration, ``free_twist``). Per pose:
+Commands become magnet poses in the base frame as the ``fri`` output makes them: through
+``base_from_twin`` (the config's ``anchor``), with the orientation the minimal turn aligning the
+magnet's +z with the spin axis (the output's ``allow_axis_flip``). Each pose is then checked:
 
-* IK reached within the output's ``track_tol_mm`` / ``track_tol_deg``;
-* every joint at least ``[cell] joint_margin_deg`` inside the command limits, on the pose and
-  everywhere on the way to it (no limit crossing on the way);
-* manipulability: the smallest singular value of the (rotation-weighted) task Jacobian at least
-  ``[cell] min_singular_mm`` (below it the IK damps and tracking degrades);
+* **reach within limits minus a margin**: an IK solution (:func:`vistad.io.kinematics.ik`) with
+  every joint at least ``[cell] joint_margin_deg`` inside the command limits and the smallest
+  singular value of the (rotation-weighted) task Jacobian at least ``[cell] min_singular_mm``
+  (manipulability: below it the IK damps and tracking degrades). Tried first from the previous
+  pose's configuration (continuity), then, if that one is too near a limit, from the start
+  posture and a few fixed perturbations of it and, with ``free_twist``, at other turns about the
+  magnet axis; the feasible solution nearest the previous configuration is kept;
 * the magnet-to-robot distance inside ``[safety] min_distance_mm .. max_distance_mm`` (the robot
   at the milestone) and the magnet inside the ``[safety]`` workspace box (twin frame);
 * the links (shoulder-elbow-wrist-flange-magnet, with ``link_radius_mm`` / ``magnet_radius_mm``)
-  above the ``[cell]`` table plane and outside every keep-out box (base frame), on the pose and
-  on the way.
+  above the ``[cell]`` table plane and outside every keep-out box (base frame), on the pose and on
+  the joint-space way to it from the previous configuration, with every joint inside the margin
+  on the way (no limit crossing).
 
-Per move: the largest joint step, the joint that makes it, and the time the move takes at the
-configured speed limits (Cartesian ``v_max_mm_s`` / ``w_max_deg_s`` and the joints' v_max times
-``joint_velocity_margin``, whichever is slower).
+And every move, as the output will make it: the straight magnet path from the previous pose is
+followed in ``path_step_mm`` steps by the output's own incremental IK
+(:func:`vistad.io.kinematics.ik_step`: seeded with the previous joints, inside the joint box of
+``v_max * joint_velocity_margin`` over the time the Cartesian speed limits give the step, the
+nullspace pull toward the start posture, ``free_twist``). It must keep track (else the output
+would HOLD with an IK failure); the largest joint step, the joint that makes it, and the time
+at the configured speed limits (Cartesian ``v_max_mm_s`` / ``w_max_deg_s`` or the joints' v_max
+times ``joint_velocity_margin``, whichever is slower) come from this path. Where the output's
+path comes nearer a limit than the margin although a configuration with the margin exists, the
+report WARNS (the output's IK does not seek the margin; it stays inside the limits themselves).
 
 :func:`check_cell` returns a :class:`CellReport`; ``report.ok`` is False when any pose or move
 fails, and ``report.failures`` names every one (the daemon refuses to arm on it).
@@ -97,6 +103,7 @@ class MoveResult:
     time_s: float
     path_joint_margin_deg: float
     output_path_joint_margin_deg: float   # the same on the fri output's own IK path
+    config_step_deg: float = 0.0          # the largest joint change between the configurations found
     failures: list[str] = field(default_factory=list)
 
 
@@ -169,6 +176,7 @@ class CellReport:
             "moves": [{"from": m.frm, "to": m.to, "max_joint_step_deg": round(m.max_joint_step_deg, 3), "joint": m.joint,
                        "time_s": round(m.time_s, 3), "path_joint_margin_deg": round(m.path_joint_margin_deg, 3),
                        "output_path_joint_margin_deg": round(m.output_path_joint_margin_deg, 3),
+                       "config_step_deg": round(m.config_step_deg, 3),
                        "failures": m.failures} for m in self.moves],
         }
 
@@ -310,8 +318,8 @@ class _Arm:
                 key = (not feasible, step if feasible else -m)
                 if best is None or key < best[0]:
                     best = (key, r.q)
-                if feasible and step < _NEAR_RAD:
-                    return r.q, True   # a nearby solution within the margin: no further search
+                if feasible and (k == 0 and tw == 0.0 or step < _NEAR_RAD):
+                    return r.q, True   # the continuous (or a nearby) solution is within the margin
         if best is None:
             return np.asarray(q_prev, dtype=float).copy(), False
         return best[1], True
@@ -345,7 +353,8 @@ class _Arm:
         dist = float(np.linalg.norm(p1 - p0))
         ang = float((R[1] * R[0].inv()).magnitude())
         k = max(1, int(math.ceil(max(dist / self.cell.path_step_mm, math.degrees(ang) / 1.0))))
-        slerp = Slerp([0.0, 1.0], R)
+        us = np.linspace(1.0 / k, 1.0, k)
+        Rs = Slerp([0.0, 1.0], R)(us).as_matrix()   # one call for the whole path (scipy per call costs ~0.3 ms)
         dt = max(dist / self.v_mm_s, ang / self.w_rad_s) / k
         dt = max(dt, 1e-3)
         q = np.asarray(q0, dtype=float)
@@ -354,11 +363,11 @@ class _Arm:
         worst_clear = math.inf
         vmax = kinematics.JOINT_VMAX_RAD_S * self.vscale
         residual = 0.0
-        for u in np.linspace(1.0 / k, 1.0, k):
+        for u, Ru in zip(us, Rs):
             M = np.eye(4)
-            M[:3, :3] = slerp([u]).as_matrix()[0]
+            M[:3, :3] = Ru
             M[:3, 3] = p0 + u * (p1 - p0)
-            step = kinematics.ik_step(M @ self.M_mf, q, self.q_rest, dt, self.vscale, iterations=10,
+            step = kinematics.ik_step(M @ self.M_mf, q, self.q_rest, dt, self.vscale, iterations=5,
                                       track_tol_mm=float(self.fri.track_tol_mm), track_tol_deg=float(self.fri.track_tol_deg),
                                       nullspace_gain_per_s=float(self.fri.nullspace_gain_per_s),
                                       free_axis=self.free_axis, keep_on_fail=False)
@@ -422,15 +431,18 @@ def check_cell(config: Any, *, twin: Any = None) -> CellReport:
         R_new, _ = min_rotation_aligning(R_cur, _Z, a_base, allow_flip=allow_flip)
         M_to = np.array(Pose(p_base, R_new).matrix)
         # 1. what the fri output's IK does on the way there (its joints drift with the path)
+        q_trk_from = q_trk
         q_trk, tracked, residual, t_trk, trk_margin, _ = arm.follow(q_trk, M_cur, M_to)
         # 2. is there a configuration within limits minus the margin (and clear of singularities)?
         q_end, reached = arm.solve(M_to, q)
         # 3. the joint-space motion from the previous configuration to it
         t_s, path_margin, path_clear = arm.joint_motion(q, q_end, M_cur, M_to)
-        dq = np.abs(q_end - q)
+        # the joint step the arm really makes is the output's (it tracks continuously); the step
+        # between the configurations found here can be a reconfiguration the output never does
+        dq = np.abs(q_trk - q_trk_from)
         jstep = int(np.argmax(dq))
         mv = MoveResult(prev_label, pp.label, math.degrees(float(dq[jstep])), _JOINTS[jstep], max(t_s, t_trk),
-                        path_margin, trk_margin)
+                        path_margin, trk_margin, math.degrees(float(np.max(np.abs(q_end - q)))))
         if reached and path_margin < cell.joint_margin_deg:
             mv.failures.append(f"on the way from {prev_label} a joint comes {path_margin:.1f} deg from its limit (needs {cell.joint_margin_deg:g})")
         if path_clear < 0.0:

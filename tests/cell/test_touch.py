@@ -115,3 +115,31 @@ def test_touch_needs_the_tool_offset(tmp_path, capsys):
     cfg.write_text(cfg.read_text().replace("[cell]\npointer_tip_mm", "[cell]\n# pointer_tip_mm"))
     rc = main(["cell", "touch", "-c", str(cfg), "--name", "F3", "--points", str(tmp_path / "p.csv"), "--twin", "1,2,3"])
     assert rc == 2 and "[cell] pointer_tip_mm is not set" in capsys.readouterr().err
+
+
+@pytest.mark.slow   # two CLI processes (~10 s of imports on a loaded machine)
+def test_touch_against_the_vistad_sim_robot_command(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    port, emu_port = _free_udp_port(), _free_udp_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cli = [sys.executable, "-c", "import sys; from vistad.cli import main; sys.exit(main())"]
+    robot = subprocess.Popen([*cli, "sim", "robot", "--port", str(port), "--bind", f"127.0.0.1:{emu_port}",
+                              "--client", f"127.0.0.1:{port}", "--no-auto-command", "--duration", "60",
+                              "--q0-deg", ",".join(str(x) for x in Q0_DEG)],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        assert "sending from" in robot.stdout.readline()
+        cfg = _config(tmp_path, port, emu_port)
+        pts = tmp_path / "pairs.csv"
+        r = subprocess.run([*cli, "cell", "touch", "-c", str(cfg), "--name", "F3", "--points", str(pts),
+                            "--twin", "120.7,-29,-24", "--timeout-s", "5"], capture_output=True, text=True, env=env, timeout=120)
+        assert r.returncode == 0, r.stderr
+    finally:
+        robot.terminate()
+        robot.wait(10)
+    T = kinematics.fk(np.radians(Q0_DEG))
+    expected = T[:3, :3] @ np.array(TIP_MM) + T[:3, 3]
+    assert np.linalg.norm(read_pairs(pts).base_mm[0] - expected) < 0.1

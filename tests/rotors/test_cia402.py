@@ -81,6 +81,27 @@ async def test_enable_run_change_frequency_hold_close(channel):
         drive.close()
 
 
+async def test_a_hold_during_re_enable_keeps_the_motor_stopped(channel):
+    drive = SimDrive(channel, node_id=5)
+    rotor = _rotor(channel, [])
+    try:
+        await rotor.start()
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.target == 1200)
+        rotor.hold("first")
+        await _until(lambda: drive.state == "quick_stop_active")
+        rotor.submit(_cmd(2, 5.0))       # starts the re-enable on the SDO thread...
+        rotor.hold("second")             # ...and a HOLD arrives before it completes
+        await asyncio.sleep(0.3)
+        assert drive.target == 0 and drive.velocity == 0 and drive.state == "quick_stop_active"
+        assert not rotor.telemetry().on
+        rotor.submit(_cmd(3, 2.0))       # only a new command after the HOLD runs again
+        await _until(lambda: drive.state == "operation_enabled" and drive.target == 480)
+    finally:
+        await rotor.close()
+        drive.close()
+
+
 async def test_fault_holds_with_error_code_and_resets_only_on_acknowledge(channel):
     drive = SimDrive(channel, node_id=5)
     faults: list = []

@@ -223,7 +223,7 @@ class Cia402Rotor:
         loop.call_soon_threadsafe(self._set_statusword, sw)
         if drive_state(sw) in ("fault", "fault_reaction_active"):
             return   # reported on the loop; only an acknowledge resets it
-        self._enable(0)
+        loop.call_soon_threadsafe(self._set_statusword, self._enable(0))
 
     def _units_abs(self, hz: float) -> int:
         return int(round(abs(hz) * self._units))
@@ -255,21 +255,22 @@ class Cia402Rotor:
                 self._send(*resend)
                 t_resend = time.monotonic() + 0.02
 
-    def _enable(self, target: int) -> None:
-        """shutdown -> switch on -> enable operation, then the target (SDO thread)."""
+    def _enable(self, target: int) -> int:
+        """shutdown -> switch on -> enable operation, then the target (SDO thread); returns the
+        statusword that confirmed operation enabled."""
         sw = int(self._node.sdo["Statusword"].raw)
         st = drive_state(sw)
         if st == "quick_stop_active":
             self._send(CW_ENABLE_OPERATION, target)       # transition 16
-            self._wait_state(("operation_enabled",), "enable after quick stop", (CW_ENABLE_OPERATION, target))
-            return
+            return self._wait_state(("operation_enabled",), "enable after quick stop", (CW_ENABLE_OPERATION, target))
         if st != "operation_enabled":
             for cw, want, what in ((CW_SHUTDOWN, "ready_to_switch_on", "shutdown"),
                                    (CW_SWITCH_ON, "switched_on", "switch on"),
                                    (CW_ENABLE_OPERATION, "operation_enabled", "enable operation")):
                 self._send(cw, 0)
-                self._wait_state((want,), what, (cw, 0))
+                sw = self._wait_state((want,), what, (cw, 0))
         self._send(CW_ENABLE_OPERATION, target)
+        return sw
 
     # -- Output protocol -----------------------------------------------------------------------
     async def start(self) -> None:
@@ -460,17 +461,31 @@ class Cia402Rotor:
                 return   # nothing to start; the drive stays stopped
             if self._busy is None or self._busy.done():
                 assert self._loop is not None
-                self._busy = self._loop.run_in_executor(self._sdo, self._reenable)
+                self._busy = self._loop.run_in_executor(self._sdo, self._reenable, self.counts["holds"])
             return
         self._send(CW_ENABLE_OPERATION, target)
         self._publish()
 
-    def _reenable(self) -> None:
+    def _reenable(self, holds: int) -> None:
+        """After a HOLD (quick stop) or a disable: enable again at zero speed (SDO thread); the
+        loop then sends the latest target, unless another HOLD came meanwhile."""
         try:
-            self._enable(self._target)
-            self._held = False
+            sw = self._enable(0)
         except _DriveError as e:
             log.error("rotor_enable_failed", rotor=self.name, error=str(e))
+            return
+        assert self._loop is not None
+        self._loop.call_soon_threadsafe(self._enabled_again, holds, sw)
+
+    def _enabled_again(self, holds: int, statusword: int) -> None:
+        self._set_statusword(statusword)
+        if not self.ready():
+            return
+        if holds != self.counts["holds"]:
+            self._send(CW_QUICK_STOP, 0)   # a HOLD came while enabling: the enable must not undo it
+            return
+        self._held = False
+        self._apply()
 
     # -- telemetry -------------------------------------------------------------------------------
     def _hz(self, velocity: int) -> float:

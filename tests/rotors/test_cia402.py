@@ -179,3 +179,10 @@ def test_listed_by_vistad_plugins(capsys):
     assert main(["plugins"]) == 0
     line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.split()[:2] == ["rotor", "cia402"])
     assert "CiA 402" in line
+
+
+async def test_a_bad_eds_file_is_one_clear_error(channel, tmp_path):
+    rotor = _rotor(channel, [], eds=str(tmp_path / "missing.eds"))
+    with pytest.raises(InputError, match=r"eds = .*cannot read the drive's EDS file"):
+        await rotor.start()
+    await rotor.close()

@@ -176,7 +176,14 @@ class Cia402Rotor:
 
         o = self.options
         where = f"[rotor.cia402] node {o.node_id} on {o.interface}:{o.channel} at {o.bitrate} bit/s"
-        od = canopen.import_od(o.eds, o.node_id) if o.eds else build_object_dictionary()
+        if o.eds:
+            path = self.ctx.resolve_path(o.eds)
+            try:
+                od = canopen.import_od(str(path), o.node_id)
+            except Exception as e:   # a missing or malformed EDS: one clear line, not a traceback
+                raise InputError(f"[rotor.cia402] eds = {o.eds!r}: cannot read the drive's EDS file {path} ({e})") from None
+        else:
+            od = build_object_dictionary()
         net = canopen.Network()
         try:
             net.connect(interface=o.interface, channel=o.channel, bitrate=o.bitrate)

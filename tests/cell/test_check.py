@@ -109,3 +109,23 @@ def test_config_without_an_arm_output_is_skipped(tmp_path):
     cfg.outputs = [s for s in cfg.outputs if s.name != "fri"]
     report = check_cell(cfg)
     assert report.ok and report.skipped and "no arm output" in report.skipped
+
+
+def test_reads_the_fri_outputs_cell_file_when_it_has_one(tmp_path):
+    """With ``[output.fri] cell = "cell.json"`` (the fri output's option for a CELL.json) the check
+    uses the file's T_base_twin: a cell file that moves the twin 2 m away makes every pose fail."""
+    import dataclasses
+    import types
+
+    from vistad.config import Selection
+
+    cfg = load_config(_config(tmp_path, milestones=2))
+    fri = next(s for s in cfg.outputs if s.name == "fri")
+    far = {"base_from_twin": {"position_mm": [2546.4, -90.5, 190.358], "quaternion_wxyz": [0.707107, 0.0, 0.0, 0.707107]}}
+    (tmp_path / "cell.json").write_text(json.dumps(far))
+    opts = types.SimpleNamespace(**{f.name: getattr(fri.options, f.name) for f in dataclasses.fields(fri.options)},
+                                 cell=str(tmp_path / "cell.json"))
+    cfg.outputs = [Selection(fri.info, opts) if s is fri else s for s in cfg.outputs]
+    report = check_cell(cfg)
+    assert not report.ok and all("out of reach" in " ".join(f.reasons) for f in report.failures)
+    assert report.settings["base_from_twin"][0][3] == pytest.approx(2546.4)

@@ -17,8 +17,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from vistad.errors import InputError
 from vistad.io.transforms import Pose, pose_from_config
 
@@ -81,8 +79,3 @@ def load_cell(path: str | Path) -> Cell:
 
 def _no_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a number (strict JSON has no NaN/Infinity)")
-
-
-def matrix(cell: Cell) -> np.ndarray:
-    """T_base_twin as a 4x4 array (mm)."""
-    return np.array(cell.base_from_twin.matrix)

@@ -21,8 +21,8 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
-import json
 import math
+import warnings as _warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from vistad import jsonio
 from vistad.errors import InputError
 
 log = structlog.get_logger(__name__)
@@ -79,17 +80,44 @@ def load_mesh(path: str | Path) -> GeometryInput:
     path = Path(path)
     data = _read_bytes(path)
     warnings: list[str] = []
-    try:
-        loaded = trimesh.load(io.BytesIO(data), file_type=_mesh_type(path), force="mesh", process=True)
-    except Exception as e:  # trimesh raises many types for malformed files
-        raise InputError(f"{path}: cannot read mesh ({type(e).__name__}: {e}); expected a valid STL/OBJ/PLY file") from None
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0 or len(loaded.vertices) == 0:
-        raise InputError(f"{path}: the mesh is empty (no triangles); expected a lumen surface")
-    mesh = loaded
-    if not np.all(np.isfinite(mesh.vertices)):
-        raise InputError(f"{path}: the mesh has NaN or infinite vertex coordinates")
-    _check_units(path, mesh.extents)
+    # numpy warnings from trimesh on degenerate input (a zero volume divides) are not the user's
+    # message: the checks below say what is wrong, naming the file
+    with np.errstate(all="ignore"), _warnings.catch_warnings():
+        _warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            # process=False first: trimesh's processing silently drops NaN vertices, which would
+            # turn "non-finite coordinates" into a misleading "not closed"
+            loaded = trimesh.load(io.BytesIO(data), file_type=_mesh_type(path), force="mesh", process=False)
+        except Exception as e:  # trimesh raises many types for malformed files
+            raise InputError(f"{path}: cannot read mesh ({type(e).__name__}: {e}); expected a valid STL/OBJ/PLY file") from None
+        if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0 or len(loaded.vertices) == 0:
+            raise InputError(f"{path}: the mesh is empty (no triangles); expected a lumen surface")
+        bad = ~np.all(np.isfinite(loaded.vertices), axis=1)
+        if bad.any():
+            raise InputError(f"{path}: the mesh has non-finite vertex coordinates (NaN or infinite) in {int(bad.sum())} of "
+                             f"{len(bad)} vertices (first: vertex {int(np.argmax(bad))}); expected finite coordinates in mm")
+        loaded.process()
+        mesh = loaded
+        _check_units(path, mesh.extents)
+        _check_not_degenerate(path, mesh)
+        return _finish_mesh(path, data, mesh, warnings)
 
+
+def _check_not_degenerate(path: Path, mesh) -> None:
+    """A lumen is a volume: vertices on one line or one plane, or triangles without area, are a
+    broken export (not something repair can fix)."""
+    v = np.asarray(mesh.vertices, dtype=float)
+    sv = np.linalg.svd(v - v.mean(axis=0), compute_uv=False) if len(v) >= 3 else np.zeros(3)
+    sv = np.pad(sv, (0, 3 - len(sv)))
+    if sv[1] <= 1e-9 * max(sv[0], 1e-300):
+        raise InputError(f"{path}: the mesh is degenerate: all {len(v)} vertices lie on one line; expected a closed lumen surface")
+    if sv[2] <= 1e-9 * sv[0]:
+        raise InputError(f"{path}: the mesh is degenerate: all {len(v)} vertices lie in one plane (zero volume); expected a closed lumen surface")
+    if not float(mesh.area) > 0:
+        raise InputError(f"{path}: the mesh is degenerate: its triangles have no area; expected a closed lumen surface")
+
+
+def _finish_mesh(path: Path, data: bytes, mesh, warnings: list[str]) -> GeometryInput:
     pieces = mesh.split(only_watertight=False)
     n_pieces = len(pieces)
     if n_pieces > 1:
@@ -102,6 +130,8 @@ def load_mesh(path: str | Path) -> GeometryInput:
     repaired = _make_watertight(path, mesh)
     if repaired:
         warnings.append(f"{path}: mesh repaired ({repaired})")
+    if not abs(float(mesh.volume)) > 0:
+        raise InputError(f"{path}: the mesh is degenerate: it encloses no volume; expected a closed lumen surface")
     if mesh.volume < 0:
         mesh.invert()
     return GeometryInput(
@@ -208,12 +238,7 @@ def load_markups_curve(path: str | Path) -> GeometryInput:
     """A 3D Slicer markups file: ``markups[0].controlPoints[].position``, converted to LPS mm."""
     path = Path(path)
     data = _read_bytes(path)
-    try:
-        raw = json.loads(data.decode("utf-8-sig"))
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text file; expected a Slicer markups JSON (.mrk.json)") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: not JSON ({e.msg} at line {e.lineno}); expected a Slicer markups file") from None
+    raw = jsonio.loads(data, source=str(path))
     markups = raw.get("markups") if isinstance(raw, dict) else None
     if not isinstance(markups, list) or not markups or not isinstance(markups[0], dict):
         raise InputError(f"{path}: missing key 'markups' (a non-empty list); expected a Slicer markups file (.mrk.json)")
@@ -241,7 +266,7 @@ def load_markups_curve(path: str | Path) -> GeometryInput:
         if cp.get("positionStatus", "defined") == "undefined":
             continue
         pos = cp["position"]
-        if not (isinstance(pos, list) and len(pos) == 3 and all(isinstance(v, (int, float)) for v in pos)):
+        if not (isinstance(pos, list) and len(pos) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pos)):
             raise InputError(f"{path}: key 'markups[0].controlPoints[{i}].position' = {pos!r}, expected [x, y, z]")
         pts.append([float(v) for v in pos])
     p = np.asarray(pts, dtype=float).reshape(-1, 3) * scale

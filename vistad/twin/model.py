@@ -11,16 +11,14 @@ Writing is atomic (temp file in the same folder, fsync, rename).
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from vistad import jsonio
 from vistad.errors import InputError
 
 FORMAT_VERSION = 1
@@ -131,54 +129,52 @@ class Twin:
     @classmethod
     def load(cls, path: str | Path) -> "Twin":
         path = Path(path)
-        try:
-            raw = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(f"{path}: twin file not found") from None
-        except (OSError, UnicodeDecodeError) as e:
-            raise InputError(f"{path}: cannot read twin file ({e})") from None
-        except json.JSONDecodeError as e:
-            raise InputError(f"{path}: not JSON ({e.msg} at line {e.lineno})") from None
-        return cls.from_json(raw, source=str(path))
+        return cls.from_json(jsonio.read_json(path, "twin file"), source=str(path))
 
     @classmethod
     def from_json(cls, raw: Any, source: str = "<twin>") -> "Twin":
-        if not isinstance(raw, dict):
-            raise InputError(f"{source}: expected a JSON object with centerline_mm, milestones_mm, ...")
-        c = _array(raw, "centerline_mm", source, ndim=2, width=3, min_len=2)
-        m = _array(raw, "milestones_mm", source, ndim=2, width=3, min_len=2)
-        t = _array(raw, "tangents", source, ndim=2, width=3, min_len=len(m))
+        """Validate every field (type, shape, range; the error names the file and the field)."""
+        n = jsonio.Node(raw, source).expect_object("a JSON object with centerline_mm, milestones_mm, tangents, ... (a vistad twin)")
+        fmt = n.string("format", None, allow_null=True)
+        if fmt is not None and fmt != "vistad-twin":
+            raise InputError(f"{source}: key 'format' = {fmt!r}, expected 'vistad-twin'")
+        version = n.integer("format_version", None, allow_null=True, minimum=1)
+        if version is not None and version > FORMAT_VERSION:
+            raise InputError(f"{source}: key 'format_version' = {version}, this vistad reads up to {FORMAT_VERSION}; "
+                             "upgrade vistad or rebuild the twin")
+        c = n.array("centerline_mm", (None, 3), min_rows=2)
+        if float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum()) <= 0:
+            raise InputError(f"{source}: key 'centerline_mm' has zero length (all points coincide); expected a centerline in mm")
+        m = n.array("milestones_mm", (None, 3), min_rows=2)
+        t = n.array("tangents", (None, 3), min_rows=1)
         if len(t) != len(m):
             raise InputError(f"{source}: key 'tangents' has {len(t)} rows, expected one per milestone ({len(m)})")
         norms = np.linalg.norm(t, axis=1)
         if np.any(np.abs(norms - 1.0) > 1e-3):
-            raise InputError(f"{source}: key 'tangents' must hold unit vectors (norms {norms.min():.4f}..{norms.max():.4f})")
-        spacing = raw.get("spacing_mm")
-        if not isinstance(spacing, (int, float)) or not math.isfinite(spacing) or spacing <= 0:
-            raise InputError(f"{source}: key 'spacing_mm' = {spacing!r}, expected a positive number of millimetres")
-        if "milestone_s_mm" in raw:
-            ms = _array(raw, "milestone_s_mm", source, ndim=1)
+            i = int(np.argmax(np.abs(norms - 1.0)))
+            raise InputError(f"{source}: key 'tangents[{i}]' has length {norms[i]:.4f}, expected unit vectors (length 1)")
+        spacing = n.number("spacing_mm", positive=True, unit="of millimetres")
+        n.number("length_mm", None, allow_null=True, positive=True, unit="of millimetres")
+        if n.has("milestone_s_mm"):
+            ms = n.array("milestone_s_mm", (None,), min_rows=1)
             if len(ms) != len(m):
-                raise InputError(f"{source}: key 'milestone_s_mm' has {len(ms)} values, expected {len(m)}")
+                raise InputError(f"{source}: key 'milestone_s_mm' has {len(ms)} values, expected one per milestone ({len(m)})")
         else:
             ms = np.arange(len(m)) * float(spacing)
         if np.any(np.diff(ms) <= 0):
-            raise InputError(f"{source}: key 'milestone_s_mm' must increase strictly")
+            i = int(np.argmax(np.diff(ms) <= 0)) + 1
+            raise InputError(f"{source}: key 'milestone_s_mm[{i}]' = {ms[i]:g} does not increase after {ms[i - 1]:g}; expected strictly increasing arc lengths")
         acts = []
-        for i, a in enumerate(raw.get("actuator_milestones") or []):
-            key = f"actuator_milestones[{i}]"
-            if not isinstance(a, dict):
-                raise InputError(f"{source}: key '{key}' must be an object with position_mm and spin_axis")
-            pos = _array(a, "position_mm", f"{source}: {key}", ndim=1, width=3)
-            spin = _array(a, "spin_axis", f"{source}: {key}", ndim=1, width=3)
-            fax = _array(a, "field_axis", f"{source}: {key}", ndim=1, width=3) if "field_axis" in a else t[i]
-            sign = a.get("motor_sign", 1)
-            if sign not in (1, -1):
-                raise InputError(f"{source}: key '{key}.motor_sign' = {sign!r}, expected 1 or -1")
-            acts.append(ActuatorMilestone(pos, _unit(spin), _unit(fax), int(sign)))
-        if acts and len(acts) != len(m):
-            raise InputError(f"{source}: key 'actuator_milestones' has {len(acts)} entries, expected {len(m)}")
-        radius = raw.get("lumen_radius_mm")
+        entries = n.items("actuator_milestones", [], allow_null=True)
+        if entries and len(entries) != len(m):
+            raise InputError(f"{source}: key 'actuator_milestones' has {len(entries)} entries, expected one per milestone ({len(m)})")
+        for i, a in enumerate(entries):
+            pos = a.array("position_mm", (3,), expected="[x, y, z] (3 numbers, mm)")
+            spin = _unit(a.array("spin_axis", (3,), expected="[x, y, z] (a direction)"), a, "spin_axis")
+            fax = _unit(a.array("field_axis", (3,), expected="[x, y, z] (a direction)"), a, "field_axis") if a.has("field_axis") else t[i] / norms[i]
+            sign = a.integer("motor_sign", 1, choices=(1, -1))
+            acts.append(ActuatorMilestone(pos, spin, fax, sign))
+        radius = n.number("lumen_radius_mm", None, allow_null=True, positive=True, unit="of millimetres")
         return cls(
             centerline_mm=c,
             milestones_mm=m,
@@ -186,9 +182,9 @@ class Twin:
             tangents=t / norms[:, None],
             spacing_mm=float(spacing),
             actuator_milestones=tuple(acts),
-            provenance=dict(raw.get("provenance") or {}),
-            lumen_radius_mm=float(radius) if isinstance(radius, (int, float)) else None,
-            extra=dict(raw.get("extra") or {}),
+            provenance=dict(n.mapping("provenance", {})),
+            lumen_radius_mm=radius,
+            extra=dict(n.mapping("extra", {})),
         )
 
 
@@ -201,56 +197,17 @@ def milestone_tangents(milestones_mm: np.ndarray) -> np.ndarray:
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:
-    """Write JSON so that the target is either the old file or the complete new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(obj, indent=1, allow_nan=False)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a twin/registration is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    """Write JSON so that the target is either the old file or the complete new one (strict:
+    NaN/Infinity is an error naming the field). Kept for callers; see :func:`vistad.jsonio.write_json`."""
+    jsonio.write_json(path, obj, indent=1)
 
 
 def _round_list(a: Any, nd: int) -> list[float]:
     return [round(float(x), nd) for x in np.asarray(a, dtype=float).ravel()]
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
+def _unit(v: np.ndarray, node: jsonio.Node, key: str) -> np.ndarray:
     n = float(np.linalg.norm(v))
     if not math.isfinite(n) or n < 1e-9:
-        raise InputError(f"axis {v.tolist()} is not a direction (zero or non-finite length)")
+        raise InputError(f"{node.source}: key '{node.key_path(key)}' = {v.tolist()} is not a direction (zero length); expected a non-zero [x, y, z]")
     return v / n
-
-
-def _array(raw: dict, key: str, source: str, ndim: int, width: int | None = None, min_len: int = 1) -> np.ndarray:
-    if key not in raw:
-        raise InputError(f"{source}: missing key '{key}'")
-    try:
-        a = np.asarray(raw[key], dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{source}: key '{key}' must hold numbers") from None
-    if ndim == 1 and width is not None:
-        shape_ok = a.shape == (width,)
-    elif ndim == 1:
-        shape_ok = a.ndim == 1 and len(a) >= min_len
-    else:
-        shape_ok = a.ndim == 2 and a.shape[1] == width and len(a) >= min_len
-    if not shape_ok:
-        want = f"a list of {width} numbers" if (ndim == 1 and width) else (f"a list of [x, y, z] rows (at least {min_len})" if ndim == 2 else "a list of numbers")
-        raise InputError(f"{source}: key '{key}' has shape {list(a.shape)}, expected {want}")
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"{source}: key '{key}' holds NaN or infinite values")
-    return a

@@ -13,7 +13,6 @@ Pixel convention: u right, v down, (0, 0) at the centre of the top-left pixel.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +20,10 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from vistad import jsonio
 from vistad.errors import InputError
+
+MODELS = ("perspective", "affine")
 
 
 @runtime_checkable
@@ -127,17 +129,16 @@ class AffineProjection:
 
 def projection_from_json(raw: Any, source: str = "<registration>") -> PerspectiveProjection | AffineProjection:
     """Validate a registration object and build its projection (clear errors, never a traceback)."""
-    if not isinstance(raw, dict):
-        raise InputError(f"{source}: expected a JSON object with 'model' and 'image_size'")
-    model = raw.get("model")
-    size = _matrix(raw, "image_size", source, (2,))
+    n = jsonio.Node(raw, source).expect_object("a JSON object with 'model' and 'image_size' (a registration)")
+    model = n.string("model", choices=MODELS)
+    size = n.array("image_size", (2,), expected="[width, height] as two positive integers")
     if np.any(size <= 0) or np.any(size != np.round(size)):
-        raise InputError(f"{source}: key 'image_size' = {raw.get('image_size')!r}, expected two positive integers [width, height]")
+        raise InputError(f"{source}: key 'image_size' = {raw.get('image_size')!r}, expected [width, height] as two positive integers")
     image_size = (int(size[0]), int(size[1]))
     if model == "perspective":
-        K = _matrix(raw, "K", source, (3, 3))
-        R = _matrix(raw, "R", source, (3, 3))
-        t = _matrix(raw, "t", source, (3,))
+        K = n.array("K", (3, 3), expected="a 3x3 intrinsics matrix")
+        R = n.array("R", (3, 3), expected="a 3x3 rotation matrix")
+        t = n.array("t", (3,), expected="[x, y, z] (3 numbers, mm)")
         err = float(np.abs(R @ R.T - np.eye(3)).max())
         if err > 1e-6 or np.linalg.det(R) < 0:
             raise InputError(
@@ -147,48 +148,43 @@ def projection_from_json(raw: Any, source: str = "<registration>") -> Perspectiv
         if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-9 or np.any(K[1:, 0] != 0) or K[2, 1] != 0:
             raise InputError(f"{source}: key 'K' must be upper triangular with positive focal lengths and K[2][2] = 1")
         return PerspectiveProjection(K=K, R=R, t=t, image_size=image_size)
-    if model == "affine":
-        A = _matrix(raw, "A", source, (2, 4))
-        if abs(np.linalg.det(A[:, :3] @ A[:, :3].T)) < 1e-12:
-            raise InputError(f"{source}: key 'A' is degenerate (its 2x3 part has rank < 2)")
-        return AffineProjection(A=A, image_size=image_size)
-    raise InputError(f"{source}: key 'model' = {model!r}, expected one of: 'perspective', 'affine'")
+    A = n.array("A", (2, 4), expected="a 2x4 matrix")
+    if abs(np.linalg.det(A[:, :3] @ A[:, :3].T)) < 1e-12:
+        raise InputError(f"{source}: key 'A' is degenerate (its 2x3 part has rank < 2)")
+    return AffineProjection(A=A, image_size=image_size)
 
 
-def load_registration(path: str | Path) -> PerspectiveProjection | AffineProjection:
+def load_registration(path: str | Path, twin: Any = None) -> PerspectiveProjection | AffineProjection:
+    """Read and validate a registration file; with ``twin`` (a :class:`~vistad.twin.model.Twin`)
+    also check that it puts the whole twin in front of the X-ray source (:func:`check_in_front`)."""
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: registration file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: cannot read registration file ({e})") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: not JSON ({e.msg} at line {e.lineno})") from None
-    return projection_from_json(raw, source=str(path))
+    projection = projection_from_json(jsonio.read_json(path, "registration file"), source=str(path))
+    if twin is not None:
+        check_in_front(projection, twin.centerline_mm, str(path), "the twin's centerline")
+    return projection
+
+
+def check_in_front(projection: Projection, points_mm: np.ndarray, source: str, what: str = "the twin") -> None:
+    """A perspective registration must put every point of ``what`` in front of the X-ray source
+    (positive depth); otherwise it is the wrong file or a flipped pose. One line naming ``source``."""
+    if not isinstance(projection, PerspectiveProjection):
+        return
+    depth = projection.depth_mm(np.asarray(points_mm, dtype=float).reshape(-1, 3))
+    behind = int(np.count_nonzero(depth <= 0))
+    if behind:
+        raise InputError(
+            f"{source}: the registration puts {behind} of {len(depth)} points of {what} behind the X-ray source "
+            f"(depth {float(depth.min()):.1f} mm); expected a registration of this twin (check the file, and R/t's sign)"
+        )
 
 
 def registration_meta(path: str | Path) -> dict[str, Any]:
     """The optional fields a registration file may carry beside the model (e.g. ``rms_px``)."""
     try:
-        raw = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError):
+        raw = jsonio.read_json(path, "registration file")
+    except InputError:
         return {}
     return {k: v for k, v in raw.items() if k not in ("model", "image_size", "K", "R", "t", "A")} if isinstance(raw, dict) else {}
-
-
-def _matrix(raw: dict, key: str, source: str, shape: tuple[int, ...]) -> np.ndarray:
-    if key not in raw:
-        raise InputError(f"{source}: missing key '{key}'")
-    try:
-        a = np.asarray(raw[key], dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{source}: key '{key}' must hold numbers, got {raw[key]!r}") from None
-    if a.shape != shape:
-        raise InputError(f"{source}: key '{key}' has shape {list(a.shape)}, expected {list(shape)}")
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"{source}: key '{key}' holds NaN or infinite values")
-    return a
 
 
 def look_at_rotation(source_mm: np.ndarray, target_mm: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:

@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,8 +42,8 @@ import cv2
 import numpy as np
 
 import vistad
+from vistad import jsonio
 from vistad.errors import InputError
-from vistad.twin.model import write_json_atomic
 from vistad.twin.projection import AffineProjection, PerspectiveProjection, c_arm_intrinsics
 
 MODELS = ("perspective", "affine")
@@ -152,46 +150,31 @@ def fiducials_json(names, twin_mm, image_px, image_size, sid_mm=None, pixel_pitc
 
 def load_fiducials(path: str | Path) -> Fiducials:
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: fiducials file not found") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read fiducials file ({e.strerror})") from None
-    try:
-        raw = json.loads(data)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not JSON ({getattr(e, 'msg', e)})") from None
-    fid = fiducials_from_json(raw, source=str(path))
+    data = jsonio.read_bytes(path, "fiducials file")
+    fid = fiducials_from_json(jsonio.loads(data, source=str(path)), source=str(path))
     return dataclasses.replace(fid, sha256=hashlib.sha256(data).hexdigest())
 
 
 def fiducials_from_json(raw: Any, source: str = "<fiducials>") -> Fiducials:
-    if not isinstance(raw, dict):
-        raise InputError(f"{source}: expected a JSON object with 'image_size' and 'points'")
-    size = raw.get("image_size")
-    if (not isinstance(size, list) or len(size) != 2 or not all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in size)):
+    n = jsonio.Node(raw, source).expect_object("a JSON object with 'image_size' and 'points' (a fiducials file)")
+    size = n.sequence("image_size")
+    if len(size) != 2 or not all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in size):
         raise InputError(f"{source}: key 'image_size' = {size!r}, expected [width, height] as two positive integers")
-    model = raw.get("model", "perspective")
-    if model not in MODELS:
-        raise InputError(f"{source}: key 'model' = {model!r}, expected one of: {', '.join(MODELS)}")
-    sid = _positive(raw, "sid_mm", source, required=False)
-    pitch = _positive(raw, "pixel_pitch_mm", source, required=False)
-    pts = raw.get("points")
-    if not isinstance(pts, list):
-        raise InputError(f"{source}: key 'points' must be a list of {{name, twin_mm, image_px}} objects")
+    model = n.string("model", "perspective", choices=MODELS)
+    sid = n.number("sid_mm", None, allow_null=True, positive=True, unit="of millimetres")
+    pitch = n.number("pixel_pitch_mm", None, allow_null=True, positive=True, unit="of millimetres")
     names: list[str] = []
     X, U = [], []
-    for i, p in enumerate(pts):
-        key = f"points[{i}]"
-        if not isinstance(p, dict):
-            raise InputError(f"{source}: key '{key}' must be an object with 'name', 'twin_mm' and 'image_px'")
-        name = str(p.get("name", f"#{i}"))
+    for i, p in enumerate(n.items("points")):
+        name = p.value["name"] if "name" in p.value else f"#{i}"
+        if not isinstance(name, (str, int)) or isinstance(name, bool):
+            raise InputError(f"{source}: key '{p.key_path('name')}' = {name!r}, expected a string")
+        name = str(name)
         if name in names:
-            raise InputError(f"{source}: key '{key}.name' = {name!r} is used twice; fiducial names must be unique")
+            raise InputError(f"{source}: key '{p.key_path('name')}' = {name!r} is used twice; fiducial names must be unique")
         names.append(name)
-        X.append(_vector(p, "twin_mm", 3, f"{source}: {key} ({name})"))
-        U.append(_vector(p, "image_px", 2, f"{source}: {key} ({name})"))
+        X.append(p.array("twin_mm", (3,), expected="[x, y, z] (3 numbers, mm)"))
+        U.append(p.array("image_px", (2,), expected="[u, v] (2 numbers, px)"))
     if len(names) < MIN_FIDUCIALS:
         raise InputError(f"{source}: key 'points' has {len(names)} fiducials, expected at least {MIN_FIDUCIALS}")
     X_ = np.array(X)
@@ -222,28 +205,6 @@ def _check_geometry(names: list[str], X: np.ndarray, U: np.ndarray, source: str)
     su = np.linalg.svd(U - U.mean(axis=0), compute_uv=False)
     if su[1] < 1e-3 * su[0]:
         raise InputError(f"{source}: the fiducials' image_px points are collinear; expected at least 3 points not on one line")
-
-
-def _positive(raw: dict, key: str, source: str, required: bool) -> float | None:
-    v = raw.get(key)
-    if v is None and not required:
-        return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-        raise InputError(f"{source}: key '{key}' = {v!r}, expected a positive number of millimetres")
-    return float(v)
-
-
-def _vector(p: dict, key: str, n: int, where: str) -> np.ndarray:
-    v = p.get(key)
-    try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: key '{key}' = {v!r}, expected {n} numbers") from None
-    if a.shape != (n,):
-        raise InputError(f"{where}: key '{key}' = {v!r}, expected {n} numbers")
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"{where}: key '{key}' = {v!r} holds NaN or infinite values")
-    return a
 
 
 # -- fitting -----------------------------------------------------------------------------------
@@ -364,7 +325,7 @@ def _pnp_rms(X: np.ndarray, U: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K
 def write_registration(path: str | Path, reg: Registration, provenance: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write the registration JSON atomically; returns the object written."""
     obj = reg.to_json(provenance)
-    write_json_atomic(path, obj)
+    jsonio.write_json(path, obj, what="registration file")
     return obj
 
 

@@ -1,28 +1,39 @@
 """``recording`` output: one JSON line per frame (state, detection, command, latencies, truth),
-plus one ``{"event": "command", ...}`` line per command handed to the outputs.
+plus one ``{"event": "command", ...}`` line per command handed to the outputs and one
+``{"event": "hold", "t", "reason"}`` line per hold the daemon sends its outputs (the shutdown
+hold included).
 
-Lines are buffered in memory and written by a background thread, so the loop never waits for
-the disk. The file is opened at start; an existing file is not overwritten unless
-``overwrite = true`` (a session's record is never lost by a restart). ``{session}`` in the path
-is replaced by the session start time (UTC, from the wall clock, only for the file name).
+Lines are queued in memory and written by a background thread, so the loop never waits for
+the disk. Durability: the thread writes and flushes every line as soon as it is queued, so a
+killed process (SIGKILL, a crash) loses at most the frame in flight; it fsyncs at least every
+``fsync_interval_s`` (1 s), so a power cut loses at most that much. Every line is strict JSON
+(a non-finite value becomes null, never ``NaN``).
+
+The file is opened at start; an existing file is not overwritten unless ``overwrite = true`` (a
+session's record is never lost by a restart). ``{session}`` in the path is replaced by the
+session start time (UTC, from the wall clock, only for the file name).
 """
 
 from __future__ import annotations
 
-import json
+import os
 import queue
 import threading
+import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any
 
 import structlog
 
+from vistad import jsonio
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.types import FrameRecord, MagnetCommand
 
 log = structlog.get_logger(__name__)
+
+_STOP = None
 
 
 class RecordingOutput:
@@ -36,7 +47,7 @@ class RecordingOutput:
     class Options:
         path: str = field(default="vistad-{session}.jsonl", metadata={"help": "output file (relative to the config file); {session} = start time"})
         overwrite: bool = False
-        flush_every: int = field(default=30, metadata={"min": 1, "help": "frames between flushes"})
+        fsync_interval_s: float = field(default=1.0, metadata={"min": 0.0, "max": 60.0, "help": "longest time between fsyncs (0: after every write); each line is flushed at once"})
 
     def __init__(self, options: "RecordingOutput.Options", ctx) -> None:
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
@@ -44,98 +55,115 @@ class RecordingOutput:
         self.options = options
         self.ctx = ctx
         self.lines = 0
+        self.errors = 0
+        self.fsyncs = 0
         self._q: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._file = None
-        self.errors = 0
+        # Durability is about the disk, in wall time, on a thread off the loop: the injected
+        # (maybe virtual) clock is not the right one for "at least once a second".
+        self._wall = time.monotonic
 
     async def start(self) -> None:
-        if self.path.exists() and not self.options.overwrite:
-            raise InputError(f"{self.path}: recording file exists; choose another [output.recording] path or set overwrite = true")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "w", encoding="utf-8")
+            # "x": an existing file is refused atomically (no check-then-open race)
+            self._file = open(self.path, "w" if self.options.overwrite else "x", encoding="utf-8")
+        except FileExistsError:
+            raise InputError(f"{self.path}: recording file exists; choose another [output.recording] path or set overwrite = true") from None
+        except IsADirectoryError:
+            raise InputError(f"{self.path}: [output.recording] path is a directory; expected a file path such as {self.path / 'vistad-{session}.jsonl'}") from None
         except OSError as e:
-            raise InputError(f"{self.path}: cannot create recording file ({e.strerror})") from None
+            raise InputError(f"{self.path}: cannot create recording file ({e.strerror or e}); check [output.recording] path") from None
         self._thread = threading.Thread(target=self._writer, name="vistad-recording", daemon=True)
         self._thread.start()
-        log.info("recording_started", path=str(self.path))
+        log.info("recording_started", path=str(self.path), fsync_interval_s=self.options.fsync_interval_s)
 
     def _writer(self) -> None:
-        n = 0
-        while True:
-            line = self._q.get()
-            if line is None:
-                break
+        """Write + flush each batch of queued lines at once; fsync when the oldest unsynced
+        write is ``fsync_interval_s`` old (and at the end)."""
+        f = self._file
+        interval = float(self.options.fsync_interval_s)
+        unsynced_since: float | None = None
+        stopping = False
+        while not stopping:
+            timeout = None if unsynced_since is None else max(0.0, unsynced_since + interval - self._wall())
             try:
-                self._file.write(line)
-                n += 1
-                if n % self.options.flush_every == 0:
-                    self._file.flush()
-            except OSError:
-                self.errors += 1
-        self._file.flush()
+                batch = [self._q.get(timeout=timeout)]
+            except queue.Empty:
+                batch = []
+            while True:  # whatever else is queued goes in the same write
+                try:
+                    batch.append(self._q.get_nowait())
+                except queue.Empty:
+                    break
+            if _STOP in batch:
+                stopping = True
+                batch = [b for b in batch if b is not _STOP]
+            if batch:
+                try:
+                    f.write("".join(batch))
+                    f.flush()  # in the kernel now: a killed process loses nothing written
+                except (OSError, ValueError):
+                    self.errors += 1
+                if unsynced_since is None:
+                    unsynced_since = self._wall()
+            if unsynced_since is not None and (stopping or self._wall() - unsynced_since >= interval):
+                self._fsync()
+                unsynced_since = None
+
+    def _fsync(self) -> None:
+        try:
+            os.fsync(self._file.fileno())
+            self.fsyncs += 1
+        except (OSError, ValueError):
+            self.errors += 1
+
+    def _put(self, obj: dict[str, Any]) -> None:
+        try:
+            line = jsonio.dumps_line(obj, where=str(self.path))
+        except ValueError:  # a NaN somewhere (e.g. in simulator truth): write null, never stop the loop
+            line = jsonio.dumps_line(jsonio.finite_or_none(obj), where=str(self.path))
+        except TypeError as e:  # something without a JSON form: count it, do not break the loop
+            self.errors += 1
+            log.error("recording_unserialisable", error=str(e))
+            return
+        self._q.put(line)
 
     def submit(self, command: MagnetCommand) -> None:
         """Every command also gets an event line (operator requests produce commands that no
         frame record carries); ``seq`` identifies it in both."""
         if self._thread is None:
             return
-        self._q.put(json.dumps({"event": "command", "t": round(command.t_issued, 6), "command": command.to_json()}) + "\n")
+        self._put({"event": "command", "t": round(command.t_issued, 6), "command": command.to_json()})
 
     def record(self, record: FrameRecord) -> None:
         if self._thread is None:
             return
-        obj = record.to_json()
-        try:
-            line = json.dumps(obj, allow_nan=False, default=_default)
-        except ValueError:  # a NaN somewhere (e.g. in simulator truth): write null, never crash
-            line = json.dumps(_no_nan(obj), allow_nan=False, default=_default)
-        self._q.put(line + "\n")
+        self._put(record.to_json())
         self.lines += 1
 
     def hold(self, reason: str) -> None:
-        return None
+        """The daemon held its outputs (a fault, a pause, the shutdown): one event line, so the
+        recording shows why motion stopped."""
+        if self._thread is None:
+            return
+        self._put({"event": "hold", "t": round(float(self.ctx.clock.now()), 6), "reason": str(reason)})
 
     def ready(self) -> bool:
         return True
 
     def stats(self) -> dict[str, Any]:
-        return {"path": str(self.path), "lines": self.lines, "write_errors": self.errors}
+        return {"path": str(self.path), "lines": self.lines, "write_errors": self.errors, "fsyncs": self.fsyncs}
 
     async def close(self) -> None:
         if self._thread is not None:
-            self._q.put(None)
+            self._q.put(_STOP)
             self._thread.join(timeout=5.0)
             self._thread = None
         if self._file is not None:
             self._file.close()
             self._file = None
-
-
-def _no_nan(o: Any) -> Any:
-    import math
-
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _no_nan(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_no_nan(v) for v in o]
-    return o
-
-
-def _default(o: Any) -> Any:
-    try:
-        import numpy as np
-
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-    except ImportError:
-        pass
-    return str(o)
 
 
 @hookimpl

@@ -28,8 +28,8 @@ except ImportError:
 
 pytestmark = [
     pytest.mark.realtime,
-    pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER), reason="chromium/chromedriver not installed (apt-get install -y chromium chromium-driver)"),
-    pytest.mark.skipif(not HAVE_SELENIUM, reason="selenium not installed (pip install selenium)"),
+    pytest.mark.requires_tool("chromium|chromium-browser", "chromedriver", hint="apt-get install -y chromium chromium-driver"),  # fails under CI=true
+    pytest.mark.requires_module("selenium", hint="pip install selenium"),
 ]
 
 FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",

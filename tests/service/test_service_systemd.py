@@ -53,7 +53,7 @@ def test_unit_declares_notify_watchdog_reload_devices_and_network():
     assert u["Unit"]["StartLimitBurst"] == ["3"]
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed (apt-get install -y systemd)")
+@pytest.mark.requires_tool("systemd-analyze", hint="apt-get install -y systemd")  # fails under CI=true
 def test_systemd_analyze_verify_accepts_the_unit(tmp_path):
     # verify checks that ExecStart's program exists: point it at this environment's vistad
     exe = Path(sys.executable).parent / "vistad"

@@ -4,7 +4,6 @@ accepts the unit."""
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path

@@ -25,6 +25,7 @@ from typing import Any
 import structlog
 
 from vistad import bus as topics
+from vistad.errors import InputError
 from vistad.io.api import ApiOptions, ApiServer, load_or_create_token
 from vistad.io.sd_notify import Notifier, watchdog_interval_s
 
@@ -201,8 +202,16 @@ class ApiService:
         self.server: ApiServer | None = None
 
     async def start(self, daemon: Any) -> None:
+        """Bind and serve; any failure to open the configured address is one line naming the
+        ``[api]`` keys and the address (ApiServer words the common bind error itself)."""
         self.server = ApiServer(self.options, self.token, daemon, reload=self.reload)
-        await self.server.start()
+        try:
+            await self.server.start()
+        except OSError as e:
+            self.server = None
+            o = self.options
+            raise InputError(f"[api] host = {o.host!r}, port = {o.port}: cannot serve the API ({e.strerror or e}); "
+                             "choose another [api] host or port") from None
 
     async def stop(self) -> None:
         if self.server is not None:

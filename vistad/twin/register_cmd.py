@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from vistad import jsonio
 from vistad.errors import InputError
 from vistad.twin.model import Twin
 from vistad.twin.registration import MODELS, fiducials_provenance, load_fiducials, register_fiducials, write_registration
@@ -35,6 +36,7 @@ def register(subparsers: Any) -> None:
 
 
 def register_command(args: argparse.Namespace) -> int:
+    jsonio.check_output_path(args.output, "registration file")  # before the work, not after
     twin = Twin.load(args.twin)
     fid = load_fiducials(args.fiducials)
     reg = register_fiducials(fid, args.model)

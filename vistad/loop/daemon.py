@@ -407,7 +407,7 @@ class Daemon:
             from vistad.twin.projection import load_registration, registration_meta
 
             reg_path = cfg.resolve(nav.registration)
-            projection = load_registration(reg_path)
+            projection = load_registration(reg_path, twin=twin)  # the twin in front of the source, or one line naming the file
             rms = registration_meta(reg_path).get("rms_px")
             if isinstance(rms, (int, float)) and rms > nav.max_registration_rms_px:
                 raise InputError(

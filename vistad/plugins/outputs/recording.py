@@ -65,14 +65,14 @@ class RecordingOutput:
         self._wall = time.monotonic
 
     async def start(self) -> None:
+        if self.path.is_dir():
+            raise InputError(f"{self.path}: [output.recording] path is a directory; expected a file path such as {self.path / 'vistad-{session}.jsonl'}")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             # "x": an existing file is refused atomically (no check-then-open race)
             self._file = open(self.path, "w" if self.options.overwrite else "x", encoding="utf-8")
         except FileExistsError:
-            raise InputError(f"{self.path}: recording file exists; choose another [output.recording] path or set overwrite = true") from None
-        except IsADirectoryError:
-            raise InputError(f"{self.path}: [output.recording] path is a directory; expected a file path such as {self.path / 'vistad-{session}.jsonl'}") from None
+            raise InputError(f"{self.path}: recording file exists; choose another [output.recording] path or set [output.recording] overwrite = true") from None
         except OSError as e:
             raise InputError(f"{self.path}: cannot create recording file ({e.strerror or e}); check [output.recording] path") from None
         self._thread = threading.Thread(target=self._writer, name="vistad-recording", daemon=True)

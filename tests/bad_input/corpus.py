@@ -872,6 +872,13 @@ def _(d: Path, g: Good) -> Invocation:
     return Invocation(["register", "--twin", str(g.twin), "--fiducials", str(g.fiducials), "-o", str(out), "--model", "fisheye"], ("--model",), out)
 
 
+@case("config-key-with-newline", "config", owner="h13",
+      why="config.py/options.py print an unknown key verbatim: a quoted TOML key holding a newline splits the error into two lines; use {key!r}")
+def _(d: Path, g: Good) -> Invocation:
+    p = _cfg(d, g, config_text(g).replace("[daemon]\n", '[daemon]\n"bad\\nkey" = 1\n', 1))
+    return Invocation(["check-config", "-c", str(p)], ("daemon",))
+
+
 @case("run-fri-port-in-use", "config", owner="h11", why="the FRI local port in use: one line naming [output.fri] and the address (today an OSError traceback)")
 def _(d: Path, g: Good) -> Invocation:
     import socket

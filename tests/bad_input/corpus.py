@@ -872,6 +872,18 @@ def _(d: Path, g: Good) -> Invocation:
     return Invocation(["register", "--twin", str(g.twin), "--fiducials", str(g.fiducials), "-o", str(out), "--model", "fisheye"], ("--model",), out)
 
 
+@case("run-summary-is-directory", "outputs (-o)", owner="h10",
+      why="vistad run --summary DIR: checked only when the run ends (after max_run_s, up to 15 min); check it first: jsonio.check_output_path(summary_path, 'summary')")
+def _(d: Path, g: Good) -> Invocation:
+    (d / "sumdir").mkdir()
+    rec = d / "rec.jsonl"
+    p = _cfg(d, g, config_text(g).replace(json.dumps(str(g.root / "run" / "vistad-{session}.jsonl")), json.dumps(str(rec)))
+             .replace("max_run_s = 900.0", "max_run_s = 1.0"))
+    # the recording must not even start: a run whose summary cannot be written is refused up front
+    return Invocation(["run", "-c", str(p), "--summary", str(d / "sumdir"), "--log-level", "error"], (str(d / "sumdir"), "directory"), rec,
+                      subprocess=True)
+
+
 @case("config-key-with-newline", "config", owner="h13",
       why="config.py/options.py print an unknown key verbatim: a quoted TOML key holding a newline splits the error into two lines; use {key!r}")
 def _(d: Path, g: Good) -> Invocation:

@@ -94,3 +94,7 @@ def test_bench_recording_and_summary_are_strict_json(tmp_path, good: Good):
     assert strict_parse(rec) >= 10, p.stderr
     s = json.loads(summary.read_text())
     assert s["frames"] >= 10 and s["result"] == "time_limit"
+    # the shutdown hold the daemon sends its outputs is in the recording, after the last frame
+    events = [json.loads(x) for x in rec.read_text().splitlines()]
+    holds = [i for i, e in enumerate(events) if e.get("event") == "hold" and e.get("reason") == "shutdown"]
+    assert holds and holds[-1] > max(i for i, e in enumerate(events) if "frame" in e)

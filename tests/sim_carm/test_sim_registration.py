@@ -180,3 +180,22 @@ def test_register_command_missing_twin(tmp_path):
     args = argparse.Namespace(twin=str(tmp_path / "none.json"), fiducials="x", output=str(tmp_path / "r.json"), model=None)
     with pytest.raises(InputError, match="not found"):
         register_command(args)
+
+
+def test_registration_that_puts_the_twin_behind_the_source_names_the_file(tmp_path):
+    from vistad.twin.model import Twin
+    from vistad.twin.projection import check_in_front
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[2] / "etc" / "phantoms" / "helix"
+    twin = Twin.load(root / "twin.json")
+    reg = json.loads((root / "registration.json").read_text())
+    assert load_registration(root / "registration.json", twin=twin).model == "perspective"
+    flip = np.diag([-1.0, 1.0, -1.0])  # the source turned around: a rotation, the twin now behind it
+    reg["R"] = (flip @ np.asarray(reg["R"])).tolist()
+    reg["t"] = (flip @ np.asarray(reg["t"])).tolist()
+    bad = tmp_path / "reg.json"
+    bad.write_text(json.dumps(reg))
+    load_registration(bad)  # valid on its own
+    with pytest.raises(InputError, match=r"reg\.json: the registration puts \d+ of \d+ points of the twin's centerline behind the X-ray source"):
+        load_registration(bad, twin=twin)
+    check_in_front(AffineProjection(A=np.eye(2, 4), image_size=(10, 10)), twin.centerline_mm, "x")  # affine: no source, no check

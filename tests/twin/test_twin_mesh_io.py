@@ -210,3 +210,30 @@ def test_markups_bad_input(tmp_path):
     p.write_text(json.dumps(doc))
     with pytest.raises(InputError, match="ClosedCurve"):
         load_markups_curve(p)
+
+
+def _obj(path, v, f):
+    path.write_text("".join(f"v {float(a)!r} {float(b)!r} {float(c)!r}\n" for a, b, c in v) + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in f))
+    return path
+
+
+def test_nan_vertices_are_named_as_such_not_as_open_edges(tmp_path, arc_mesh):
+    v = np.array(arc_mesh.vertices, dtype=float)
+    v[7] = np.nan
+    p = _obj(tmp_path / "nan.obj", v, arc_mesh.faces)
+    with pytest.raises(InputError, match=r"nan\.obj: the mesh has non-finite vertex coordinates .* in 1 of \d+ vertices \(first: vertex 7\)"):
+        load_mesh(p)
+
+
+@pytest.mark.parametrize("name, verts, why", [
+    ("line", [[0, 0, 0], [10, 0, 0], [20, 0, 0], [30, 0, 0]], "lie on one line"),
+    ("flat", [[0, 0, 0], [10, 0, 0], [0, 10, 0], [10, 10, 0]], "lie in one plane"),
+])
+def test_degenerate_mesh_is_one_error_naming_the_file_without_warnings(tmp_path, name, verts, why):
+    import warnings
+
+    p = _obj(tmp_path / f"{name}.obj", np.array(verts, float), np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a library RuntimeWarning would fail the test
+        with pytest.raises(InputError, match=rf"{name}\.obj: the mesh is degenerate: .*{why}"):
+            load_mesh(p)

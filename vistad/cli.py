@@ -44,8 +44,27 @@ def default_config_path() -> Path:
     return Path(__file__).resolve().parent.parent / "etc" / "vistad.toml"
 
 
-def _add_config_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-c", "--config", type=Path, default=None, help="config file (default: $VISTAD_CONFIG, /etc/vistad/vistad.toml, or the embedded simulated bench)")
+def _add_config_arg(p: argparse.ArgumentParser, layered: bool = False) -> None:
+    if not layered:
+        p.add_argument("-c", "--config", type=Path, default=None, help="config file (default: $VISTAD_CONFIG, /etc/vistad/vistad.toml, or the embedded simulated bench)")
+        return
+    p.add_argument("-c", "--config", type=Path, action="append", default=None, metavar="CONFIG",
+                   help="config file; repeat to layer (-c base.toml -c site.toml: later wins) over the built-in "
+                        "simulated bench ([daemon] base = \"none\" drops it). Default: $VISTAD_CONFIG, "
+                        "/etc/vistad/vistad.toml, or the bench alone")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one option (TOML value; repeatable; applied after every -c)")
+
+
+def load_cli_config(args: argparse.Namespace):
+    """The layered config of ``run``/``check-config``: the bench base, each -c, each --set."""
+    from vistad.config import load_layered
+
+    files = list(args.config or [])
+    if not files:
+        default = default_config_path()
+        files = [default]
+    return load_layered(files, list(getattr(args, "sets", []) or []))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,14 +73,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("run", help="run the controller daemon (default config: the simulated bench)")
-    _add_config_arg(p)
+    _add_config_arg(p, layered=True)
     p.add_argument("--summary", type=Path, default=None, help="write the run summary JSON here")
     p.add_argument("--log-format", choices=("auto", "json", "console"), default=None)
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
+    p.add_argument("--verbose", action="store_true", help="on a terminal, show info events above the live panel too")
+    p.add_argument("--log-file", type=Path, default=None, help="with the live panel: every event as a JSON line in this file")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("check-config", help="validate a config without starting anything; print the effective config")
-    _add_config_arg(p)
+    p = sub.add_parser("check-config", help="validate a config and build every plugin without starting hardware; print the effective config")
+    _add_config_arg(p, layered=True)
+    p.add_argument("--explain", action="store_true", help="every option with its help, unit, default and whether this config changed it")
+    p.add_argument("--no-build", action="store_true", help="validate only (do not construct the plugins or time the detector)")
     p.set_defaults(func=cmd_check_config)
 
     p = sub.add_parser("plugins", help="list every registered plugin (kind, name, origin, version)")
@@ -88,28 +111,42 @@ def cmd_run(args: argparse.Namespace) -> int:
     from vistad.config import load_config
     from vistad.loop.daemon import run
 
-    path = args.config or default_config_path()
-    cfg = load_config(path)
+    from vistad.checks import config_warnings
+
+    cfg = load_cli_config(args)
     vlog.configure(args.log_level or cfg.daemon.log_level, args.log_format or cfg.daemon.log_format)
+    import structlog
+
+    log = structlog.get_logger("vistad.cli")
+    for w in config_warnings(cfg):
+        log.warning("config_warning", warning=w)
     return run(cfg, summary_path=args.summary)
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:
-    from vistad.config import dump_toml, load_config
+    from vistad.checks import build_plugins, config_warnings, detector_latency_warning, measure_detector
+    from vistad.config import dump_toml
 
-    path = args.config or default_config_path()
-    cfg = load_config(path)
-    # the files it names must exist and parse, too
-    if cfg.navigation.twin:
-        from vistad.twin.model import Twin
+    cfg = load_cli_config(args)
+    warnings = config_warnings(cfg)
+    built = None
+    if not args.no_build:
+        # what `vistad run` would report: every plugin constructed (files, models), nothing started
+        built = build_plugins(cfg)
+        det = built.plugins[f"detector.{cfg.selection('detector').name}"]
+        w = detector_latency_warning(cfg, measure_detector(det, built.ctx))
+        if w:
+            warnings.append(w)
+    layers = " + ".join(cfg.layers)
+    if args.explain:
+        from vistad.config_explain import explain
 
-        Twin.load(cfg.resolve(cfg.navigation.twin))
-    if cfg.navigation.registration:
-        from vistad.twin.projection import load_registration
-
-        load_registration(cfg.resolve(cfg.navigation.registration))
-    print(f"# {path}: OK")
-    print(dump_toml(cfg.effective()))
+        print(explain(cfg))
+    else:
+        print(f"# {layers}: OK" + ("" if built is None else f" ({len(built.plugins)} plugins built)"))
+        print(dump_toml(cfg.effective()))
+    for w in warnings:
+        print(f"vistad: warning: {w}", file=sys.stderr)
     return 0
 
 

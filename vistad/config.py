@@ -23,13 +23,15 @@ valid choices.
 from __future__ import annotations
 
 import dataclasses
+import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from vistad.errors import ConfigError
-from vistad.options import build_options, options_to_dict
+from vistad.options import build_options, option_fields, options_to_dict
 from vistad.registry import Catalogue, PluginInfo, make_plugin_manager
 
 DEFAULT_CONFIG_PATHS = (Path("/etc/vistad/vistad.toml"),)
@@ -49,13 +51,14 @@ class DaemonOptions:
     status_interval_s: float = field(default=1.0, metadata={"min": 0.05, "help": "period of the one-line status summary"})
     max_run_s: float | None = field(default=None, metadata={"min": 0.0, "help": "stop after this long (None: no limit)"})
     switch_interval_ms: float | None = field(default=None, metadata={"min": 0.05, "help": "sys.setswitchinterval for the GIL"})
-    summary: str | None = field(default=None, metadata={"help": "write the run summary JSON here"})
+    summary: str | None = field(default=None, metadata={"help": "write the run summary JSON here (relative to the file that names it)", "path": True})
+    base: str = field(default="bench", metadata={"choices": ("bench", "none"), "help": "the layer under the command line's -c files: the built-in simulated bench, or none (every table in your files)"})
 
 
 @dataclass(frozen=True)
 class NavigationOptions:
-    twin: str | None = field(default=None, metadata={"help": "TWIN.json (relative to this file)"})
-    registration: str | None = field(default=None, metadata={"help": "REG.json (relative to this file)"})
+    twin: str | None = field(default=None, metadata={"help": "TWIN.json (relative to the file that names it)", "path": True, "must_exist": True})
+    registration: str | None = field(default=None, metadata={"help": "REG.json (relative to the file that names it)", "path": True, "must_exist": True})
     roi_px: tuple[float, ...] | None = field(default=None, metadata={"help": "[u0, v0, u1, v1] region of interest"})
     max_registration_rms_px: float = field(default=2.0, metadata={"min": 0.0})
     start: str = field(default="on-request", metadata={"choices": ("on-request", "auto"), "help": "start navigating only on an explicit request, or as soon as localized and the outputs are ready"})
@@ -114,6 +117,8 @@ class Config:
     outputs: list[Selection]
     settings: dict[str, Any]
     catalogue: Catalogue
+    layers: list[str] = field(default_factory=list)      # the files (and "--set") merged, base first
+    origins: dict[str, str] = field(default_factory=dict)  # dotted key -> the layer that set it last
 
     def selection(self, slot: str) -> Selection:
         return self.slots[slot]
@@ -208,7 +213,9 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
         raise ConfigError(f"{file}: [output] use = {use!r}: expected a plugin name or a list of names; choices: {', '.join(catalogue.names('output'))}")
     if len(set(use)) != len(use):
         raise ConfigError(f"{file}: [output] use = {use!r}: a name appears twice")
-    extra_keys = set(out_table) - {"use"} - set(use)
+    # tables for outputs that are installed but not used are kept, not validated (as for the
+    # single slots): a site layer may drop "sim_robot" from use and keep the base's table
+    extra_keys = {k for k in set(out_table) - {"use"} - set(use) if catalogue.get("output", k) is None}
     if extra_keys:
         raise ConfigError(f"{file}: [output] key '{sorted(extra_keys)[0]}' is unknown; expected 'use' and one table per used output ({', '.join(use)})")
     outputs = [_select("output", "output", {"use": name, **({name: out_table[name]} if name in out_table else {})}, catalogue, file) for name in use]
@@ -229,6 +236,194 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     # what is left belongs to plugins that are installed but not selected: kept, not validated
     slots = {k: slots[k] for k in SINGLE_SLOTS}
     return Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue)
+
+
+# -- layers ------------------------------------------------------------------------------------------
+# Keys whose string values are paths, resolved against the folder of the file that names them
+# (a plugin marks its own with metadata={"path": True}; these names cover the built-ins).
+PATH_KEYS = frozenset({"twin", "registration", "path", "model", "token_file", "summary", "fiducials_file", "cell"})
+SET_LAYER = "--set"
+WRITTEN: dict[str, str] = {}  # dotted path key -> the relative value as written (last load; for messages only)
+
+
+def builtin_etc() -> Path:
+    """The folder holding the built-in bench (vistad.toml, examples/, phantoms/): ``etc/`` beside
+    the package in a source checkout, ``vistad/etc/`` inside an installed wheel."""
+    pkg = Path(__file__).resolve().parent
+    for d in (pkg / "etc", pkg.parent / "etc"):
+        if (d / "vistad.toml").is_file():
+            return d
+    raise ConfigError(f"the built-in bench config is missing (looked in {pkg / 'etc'} and {pkg.parent / 'etc'}); reinstall vistad")
+
+
+def builtin_bench() -> Path:
+    return builtin_etc() / "vistad.toml"
+
+
+def merge_into(base: dict[str, Any], layer: dict[str, Any], origin: str, origins: dict[str, str], prefix: str = "") -> None:
+    """Deep-merge ``layer`` into ``base``: tables merge key by key, everything else (values,
+    lists, arrays of tables) replaces. ``origins`` records which layer set each leaf."""
+    for k, v in layer.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            merge_into(base[k], v, origin, origins, key + ".")
+        else:
+            base[k] = _deepcopy(v)
+            for sub in _leaf_keys(v, key):
+                origins[sub] = origin
+            origins[key] = origin
+
+
+def _leaf_keys(v: Any, key: str) -> list[str]:
+    if isinstance(v, dict):
+        return [x for k, sub in v.items() for x in _leaf_keys(sub, f"{key}.{k}")]
+    return [key]
+
+
+def _deepcopy(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _deepcopy(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_deepcopy(x) for x in v]
+    return v
+
+
+def resolve_layer_paths(table: dict[str, Any], folder: Path, written: dict[str, str] | None = None, prefix: str = "") -> dict[str, Any]:
+    """A copy of ``table`` with relative path values made absolute against ``folder``;
+    ``written`` collects what the file said (dotted key -> value) for error messages."""
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        if isinstance(v, dict):
+            out[k] = resolve_layer_paths(v, folder, written, f"{prefix}{k}.")
+        elif isinstance(v, list):
+            out[k] = [resolve_layer_paths(x, folder, written, f"{prefix}{k}.") if isinstance(x, dict) else x for x in v]
+        elif k in PATH_KEYS and isinstance(v, str) and v and not v.startswith("~") and not Path(v).is_absolute():
+            out[k] = os.path.normpath(os.path.join(str(folder), v))
+            if written is not None:
+                written[prefix + k] = v
+        else:
+            if written is not None and k in PATH_KEYS:
+                written.pop(prefix + k, None)
+            out[k] = v
+    return out
+
+
+def parse_set(item: str) -> dict[str, Any]:
+    """``section.key=value`` -> nested table; the value is TOML (``3``, ``true``, ``"x"``,
+    ``[1, 2]``), or a bare word taken as a string."""
+    key, sep, value = item.partition("=")
+    key = key.strip()
+    parts = key.split(".")
+    if not sep or len(parts) < 2 or not all(p.strip() for p in parts):
+        raise ConfigError(f"--set {item!r}: expected section.key=value (e.g. --set detector.use=yolo)")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    out: dict[str, Any] = {}
+    cur = out
+    for p in parts[:-1]:
+        cur = cur.setdefault(p.strip(), {})
+    cur[parts[-1].strip()] = parsed
+    return out
+
+
+def load_layers(files: list[Path] | tuple[Path, ...], sets: list[str] | tuple[str, ...] = (), *, base: bool = True) -> tuple[dict[str, Any], dict[str, str], list[str]]:
+    """Merge the built-in bench (when ``base`` and the files do not say ``[daemon] base =
+    "none"``), each file in order, then each ``--set``. Returns (raw, origins, layers)."""
+    user: list[tuple[str, dict[str, Any]]] = []
+    WRITTEN.clear()
+    for f in files:
+        f = Path(f)
+        user.append((str(f), resolve_layer_paths(read_toml(f), f.resolve().parent, WRITTEN)))
+    cwd = Path.cwd()
+    for item in sets:
+        user.append((SET_LAYER, resolve_layer_paths(parse_set(item), cwd, WRITTEN)))
+    want_base = base
+    for name, layer in user:
+        b = (layer.get("daemon") or {}).get("base") if isinstance(layer.get("daemon"), dict) else None
+        if b is not None:
+            if b not in ("bench", "none"):
+                raise ConfigError(f"{name}: [daemon] base = {b!r}: expected one of 'bench', 'none'")
+            want_base = b == "bench" and base
+    raw: dict[str, Any] = {}
+    origins: dict[str, str] = {}
+    layers: list[str] = []
+    if want_base:
+        bench = builtin_bench()
+        if not any(Path(n).resolve() == bench.resolve() for n, _ in user if n != SET_LAYER):
+            merge_into(raw, resolve_layer_paths(read_toml(bench), bench.parent), str(bench), origins)
+            layers.append(str(bench))
+    for name, layer in user:
+        for t, v in layer.items():
+            if not isinstance(v, dict) and not (isinstance(v, list) and all(isinstance(x, dict) for x in v)):
+                raise ConfigError(f"{name}: top-level key '{t}' = {v!r}: expected a table ([{t}])")
+        merge_into(raw, layer, name, origins)
+        layers.append(name)
+    return raw, origins, layers
+
+
+_KEY_IN_ERROR = re.compile(r"^<layers>: \[([\w.]+)\](?: key '(\w+)'| (\w+)(?:\[\d+\])? =| use)?")
+
+
+def load_layered(files: list[Path] | tuple[Path, ...], sets: list[str] | tuple[str, ...] = (), *, base: bool = True,
+                 extra_plugins: tuple[Any, ...] = ()) -> Config:
+    """The config of ``vistad run -c A -c B --set k=v``: layers merged (later wins), paths
+    resolved against the file naming them, validated once; an error names the layer that set
+    the offending key."""
+    raw, origins, layers = load_layers(files, sets, base=base)
+    try:
+        cfg = load_config("<layers>", extra_plugins=extra_plugins, raw=raw)
+    except ConfigError as e:
+        raise ConfigError(_attribute(str(e), origins, layers)) from None
+    last_file = next((Path(n) for n in reversed(layers) if n != SET_LAYER), None)
+    cfg.path = last_file
+    cfg.layers = layers
+    cfg.origins = origins
+    _check_paths(cfg, raw, origins)
+    _check_base_source(cfg, origins, layers)
+    return cfg
+
+
+def _attribute(msg: str, origins: dict[str, str], layers: list[str]) -> str:
+    m = _KEY_IN_ERROR.match(msg)
+    where = layers[-1] if layers else "<config>"
+    if m:
+        section, key = m.group(1), m.group(2) or m.group(3) or "use"
+        dotted = f"{section}.{key}"
+        where = origins.get(dotted) or next((o for k, o in origins.items() if k.startswith(section + ".") or k == section), where)
+    return msg.replace("<layers>", where, 1)
+
+
+def _check_paths(cfg: Config, raw: dict[str, Any], origins: dict[str, str]) -> None:
+    for f, _hint in option_fields(NavigationOptions):
+        if not (f.metadata or {}).get("must_exist"):
+            continue
+        value = getattr(cfg.navigation, f.name)
+        if not value:
+            continue
+        p = cfg.resolve(value)
+        if not p.is_file():
+            origin = origins.get(f"navigation.{f.name}", "<config>")
+            said = WRITTEN.get(f"navigation.{f.name}", value)
+            raise ConfigError(f"{origin}: [navigation] {f.name} = {said!r}: file not found: {p} (relative paths are resolved against the folder of the file that names them)")
+
+
+def _check_base_source(cfg: Config, origins: dict[str, str], layers: list[str]) -> None:
+    """Never drive a real arm from the simulated C-arm by omission: a user layer that sets the
+    outputs without the simulated robot must also choose its source."""
+    if len(layers) < 2:
+        return
+    base = layers[0]
+    outputs = [o.name for o in cfg.outputs]
+    out_origin = origins.get("output.use")
+    if out_origin in (None, base) or "sim_robot" in outputs or "fri" not in outputs:
+        return
+    if origins.get("source.use", base) == base:
+        raise ConfigError(
+            f"{out_origin}: [output] use = {outputs!r} drives a real robot but [source] comes from the built-in "
+            f"simulated bench ({base}); set [source] use in {out_origin}"
+        )
 
 
 def _default_use(slot: str, catalogue: Catalogue) -> str | None:

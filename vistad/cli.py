@@ -23,6 +23,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "vistad.twin.register_cmd",    # register
     "vistad.replay",               # replay
     "vistad.sim.commands",         # sim render / phantom / robot
+    "vistad.ctl",                  # ctl (a client of the control API)
+    "vistad.init_cmd",             # init DIR
 )
 OPTIONAL_COMMAND_MODULES: tuple[str, ...] = (
     "vistad.detector.commands",    # detector dataset / train (needs the [train] extra only when run)
@@ -41,7 +43,9 @@ def default_config_path() -> Path:
     system = Path("/etc/vistad/vistad.toml")
     if system.exists():
         return system
-    return Path(__file__).resolve().parent.parent / "etc" / "vistad.toml"
+    from vistad.config import builtin_bench
+
+    return builtin_bench()
 
 
 def _add_config_arg(p: argparse.ArgumentParser, layered: bool = False) -> None:

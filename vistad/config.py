@@ -297,7 +297,9 @@ def resolve_layer_paths(table: dict[str, Any], folder: Path, written: dict[str, 
             out[k] = resolve_layer_paths(v, folder, written, f"{prefix}{k}.")
         elif isinstance(v, list):
             out[k] = [resolve_layer_paths(x, folder, written, f"{prefix}{k}.") if isinstance(x, dict) else x for x in v]
-        elif k in PATH_KEYS and isinstance(v, str) and v and not v.startswith("~") and not Path(v).is_absolute():
+        elif k in PATH_KEYS and isinstance(v, str) and v.startswith("~"):
+            out[k] = str(Path(v).expanduser())
+        elif k in PATH_KEYS and isinstance(v, str) and v and not Path(v).is_absolute():
             out[k] = os.path.normpath(os.path.join(str(folder), v))
             if written is not None:
                 written[prefix + k] = v

@@ -90,6 +90,7 @@ def load_recording(path: str | Path) -> Recording:
             t = obj.get("t")
             if not isinstance(obj["frame"], int) or not _is_number(t):
                 raise InputError(f"{path}: line {i + 1}: frame record needs an integer 'frame' and a number 't'; got frame={obj.get('frame')!r}, t={t!r}")
+            _check_frame_fields(obj, path, i + 1)
             rec.frames.append(obj)
         elif obj.get("event") == "command":
             cmd = obj.get("command")
@@ -105,6 +106,33 @@ def load_recording(path: str | Path) -> Recording:
         rec.commands = [{"t": float(r["t"]), "command": r["command"]} for r in rec.frames if isinstance(r.get("command"), dict)]
     rec.commands.sort(key=lambda c: c["t"])
     return rec
+
+
+# frame-record fields the report reads, and the JSON types each may have (None: absent/null)
+FRAME_FIELDS: dict[str, tuple[type, ...]] = {
+    "state": (dict,), "latency_ms": (dict,), "truth": (dict,), "detection": (dict,), "command": (dict,),
+    "supervisor": (str,), "dose_mgy": (int, float), "stale": (bool,), "candidates": (int,),
+}
+_TYPE_WORDS = {dict: "an object", str: "a string", int: "a number", float: "a number", bool: "true or false"}
+
+
+def _check_frame_fields(obj: dict[str, Any], path: Path, line: int) -> None:
+    """One line naming the field when a frame record has a value of the wrong JSON type."""
+    for key, types_ in FRAME_FIELDS.items():
+        v = obj.get(key)
+        if v is None:
+            continue
+        ok = isinstance(v, types_) and not (isinstance(v, bool) and bool not in types_)
+        if ok and isinstance(v, float) and not math.isfinite(v):
+            ok = False
+        if not ok:
+            expected = " or ".join(dict.fromkeys(_TYPE_WORDS[t] for t in types_))
+            raise InputError(f"{path}: line {line}: '{key}' = {json.dumps(v)[:60]}: expected {expected} or null (a vistad recording's frame record)")
+    lat = obj.get("latency_ms")
+    if isinstance(lat, dict):
+        for k, v in lat.items():
+            if v is not None and not _is_number(v):
+                raise InputError(f"{path}: line {line}: 'latency_ms.{k}' = {json.dumps(v)[:60]}: expected a number of milliseconds")
 
 
 def _is_number(x: Any) -> bool:

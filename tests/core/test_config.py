@@ -100,3 +100,99 @@ def test_check_config_prints_effective_config():
     r = _vistad("check-config", "-c", str(repo / "etc" / "vistad.toml"))
     assert r.returncode == 0, r.stderr
     assert "[daemon]" in r.stdout and "OK" in r.stdout
+
+
+# -- layers, --set, paths, warnings (vistad run/check-config -c A -c B --set k=v) ----------------
+from vistad.config import builtin_bench, load_layered, parse_set  # noqa: E402
+
+
+def test_a_file_with_one_table_runs_the_bench_with_that_choice(tmp_path):
+    only = cfg_from(tmp_path, '[detector]\nuse = "yolo"\n')
+    cfg = load_layered([only])
+    assert cfg.selection("detector").name == "yolo"
+    assert cfg.selection("source").name == "sim"  # from the built-in bench below it
+    assert cfg.layers == [str(builtin_bench()), str(only)]
+    assert cfg.origins["detector.use"] == str(only)
+    assert Path(cfg.navigation.twin).is_absolute() and Path(cfg.navigation.twin).is_file()
+
+
+def test_later_layers_and_set_win_and_paths_resolve_against_the_file_naming_them(tmp_path):
+    (tmp_path / "site").mkdir()
+    (tmp_path / "site" / "twin.json").write_text(builtin_bench().parent.joinpath("phantoms/helix/twin.json").read_text())
+    a = tmp_path / "a.toml"
+    a.write_text("[deadline]\nbudget_ms = 40.0\nhold_after_misses = 4\n")
+    b = tmp_path / "site" / "b.toml"
+    b.write_text('[deadline]\nbudget_ms = 50.0\n[navigation]\ntwin = "twin.json"\n')
+    cfg = load_layered([a, b], ["deadline.safe_stop_after_misses=20", "output.recording.path=rec/x.jsonl"])
+    assert cfg.deadline.budget_ms == 50.0 and cfg.deadline.hold_after_misses == 4 and cfg.deadline.safe_stop_after_misses == 20
+    assert cfg.navigation.twin == str(tmp_path / "site" / "twin.json")
+    rec = next(o for o in cfg.outputs if o.name == "recording")
+    assert rec.options.path == str(Path.cwd() / "rec" / "x.jsonl")  # --set: relative to the working folder
+    assert cfg.origins["deadline.safe_stop_after_misses"] == "--set"
+
+
+def test_a_missing_path_names_the_key_and_the_file_that_set_it(tmp_path):
+    p = cfg_from(tmp_path, '[navigation]\ntwin = "nowhere/twin.json"\n')
+    with pytest.raises(ConfigError) as e:
+        load_layered([p])
+    msg = str(e.value)
+    assert msg.startswith(f"{p}: [navigation] twin = 'nowhere/twin.json': file not found")
+
+
+def test_an_error_names_the_layer_that_set_the_bad_value(tmp_path):
+    a = tmp_path / "a.toml"
+    a.write_text("[detector.blob]\nrobot_length_mm = 5.0\n")
+    b = tmp_path / "b.toml"
+    b.write_text("[deadline]\nbudget_ms = -1.0\n")
+    with pytest.raises(ConfigError, match=rf"^{b}: \[deadline\] budget_ms = -1.0: must be >= 0.1"):
+        load_layered([a, b])
+    with pytest.raises(ConfigError, match=r"^--set: \[deadline\] hold_after_misses = 'x'"):
+        load_layered([a], ["deadline.hold_after_misses=x"])
+
+
+@pytest.mark.parametrize("bad", ["nodot=1", "deadline.budget_ms", ".x=1", "a..b=1"])
+def test_set_syntax_errors_are_one_line(bad):
+    with pytest.raises(ConfigError, match=r"^--set .*expected section.key=value"):
+        parse_set(bad)
+
+
+def test_a_real_arm_never_gets_the_simulated_source_by_omission(tmp_path):
+    p = cfg_from(tmp_path, '[output]\nuse = ["fri", "recording"]\n')
+    with pytest.raises(ConfigError, match=r"drives a real robot but \[source\] comes from the built-in simulated bench"):
+        load_layered([p])
+    ok = cfg_from(tmp_path, '[output]\nuse = ["fri", "recording"]\n[source]\nuse = "video"\n[source.video]\npath = "x.mp4"\n')
+    assert load_layered([ok]).selection("source").name == "video"
+
+
+def test_base_none_drops_the_bench_layer(tmp_path):
+    p = cfg_from(tmp_path, '[daemon]\nbase = "none"\n[detector]\nuse = "blob"\n')
+    with pytest.raises(ConfigError, match=r"\[source\] use is required"):
+        load_layered([p])
+
+
+def test_on_request_without_the_api_is_warned_about(tmp_path):
+    from vistad.checks import config_warnings, detector_latency_warning
+
+    p = cfg_from(tmp_path, '[navigation]\nstart = "on-request"\n[api]\nenabled = false\n')
+    (w,) = config_warnings(load_layered([p]))
+    assert 'start = "on-request"' in w and "[api] enabled = false" in w and "vistad ctl start" in w
+    assert config_warnings(load_layered([])) == []  # the bench: auto start, API on
+    slow = detector_latency_warning(load_layered([]), 80.0)
+    assert "took 80.0 ms" in slow and "[deadline] budget_ms = 33" in slow and '[detector] use = "blob"' in slow
+    assert detector_latency_warning(load_layered([]), 5.0) is None
+
+
+def run_cli(*argv, cwd=None):
+    return subprocess.run([sys.executable, "-m", "vistad.cli", *argv], capture_output=True, text=True, cwd=cwd, timeout=120)
+
+
+def test_check_config_builds_plugins_and_reports_a_missing_model(tmp_path):
+    p = cfg_from(tmp_path, '[detector]\nuse = "yolo"\n[detector.yolo]\nmodel = "models/none.onnx"\n')
+    r = run_cli("check-config", "-c", str(p))
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vistad: error:") and "none.onnx" in lines[0] and "[detector.yolo] model" in lines[0]
+    r = run_cli("check-config", "--explain", "--set", "deadline.budget_ms=20")
+    assert r.returncode == 0, r.stderr
+    assert "budget_ms = 20.0    # CHANGED by --set (default 33.0)" in r.stdout
+    assert "(a number; unit ms" in r.stdout and "tolerance_ms = 0.0    # default" in r.stdout

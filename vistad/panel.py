@@ -41,7 +41,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
-from vistad.operator import headline, milestone_label
+from vistad.operator import enrich_status, headline, milestone_label
 
 STATE_STYLE = {
     "IDLE": "bold white", "ARMED": "bold cyan", "NAVIGATING": "bold green", "PAUSED": "bold yellow",
@@ -210,30 +210,8 @@ def panel_logging(panel: TerminalPanel, *, level: str = "info", verbose: bool = 
 
 
 def status_for_panel(daemon: Any) -> dict[str, Any]:
-    """``daemon.status()`` plus what the panel shows that today's snapshot lacks (``twin``,
-    ``leg``, ``state_since_s``), read from the daemon's public attributes. Once the status
-    snapshot carries these fields itself this is ``daemon.status()``."""
-    s = dict(daemon.status())
-    if "twin" not in s:
-        twin = getattr(getattr(daemon, "ctx", None), "twin", None)
-        if twin is not None:
-            s["twin"] = {"n_milestones": int(twin.n_milestones), "length_mm": round(float(twin.length_mm), 3)}
-    if "leg" not in s:
-        act = getattr(daemon, "actuation", None)
-        goal = getattr(act, "goal", None)
-        sense = getattr(act, "sense", None)
-        if goal is not None:
-            s["leg"] = {"goal": int(goal), "sense": None if sense is None else ("forward" if int(sense) > 0 else "backward")}
-    if "state_since_s" not in s:
-        sup = getattr(daemon, "supervisor", None)
-        hist = getattr(sup, "history", None)
-        t0 = getattr(daemon, "t_started", None)
-        if hist and t0 is not None:
-            s["state_since_s"] = round(hist[-1].t - t0, 3)
-    return s
-
-
-
+    """``daemon.status()`` with the fields the panel shows (see :func:`vistad.operator.enrich_status`)."""
+    return enrich_status(daemon)
 
 
 def wants_panel(log_format: str, stream: Any) -> bool:

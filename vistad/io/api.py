@@ -54,6 +54,7 @@ from aiohttp import WSMsgType, web
 from vistad import bus as topics
 from vistad.errors import InputError
 from vistad.loop.supervisor import TransitionError
+from vistad.operator import enrich_status, operator_fields
 from vistad.types import FrameRecord
 
 log = structlog.get_logger(__name__)
@@ -584,7 +585,7 @@ class ApiServer:
     def snapshot(self) -> dict[str, Any]:
         """What the dashboard shows: the status plus latency history, magnet and rotor."""
         d = self.daemon
-        status = d.status()
+        status = enrich_status(d)
         arm = d.bus.latest(topics.ARM)
         magnet = None
         if arm is not None and getattr(arm, "magnet_position_mm", None) is not None:
@@ -603,6 +604,7 @@ class ApiServer:
             "magnet": magnet,
             "rotor": None if rotor is None else {"frequency_hz": rotor.frequency_hz, "sign": rotor.sign, "on": rotor.on},
             "twin_version": self._generation.of(d.ctx),
+            "operator": operator_fields(status),  # plain-words headline, milestone label: vistad/operator.py
         }
 
     async def _broadcast(self) -> None:

@@ -43,11 +43,13 @@ function render(snap) {
   const pos = nav.position_mm || [null, null, null];
   $("state").dataset.state = st.state;
   setText("state", st.state);
-  setText("reason", st.state === "HOLD" || st.state === "SAFE_STOP" ? st.reason || "" : "");
+  const op = snap.operator || {};
+  // the cause in plain words with the action (vistad/reasons.py), not the machine code
+  setText("reason", st.state === "HOLD" || st.state === "SAFE_STOP" ? (op.headline || st.reason || "").replace(/^\S+ — /, "") : "");
   setText("session", st.session || "—");
   setText("x", fmt(pos[0], 2)); setText("y", fmt(pos[1], 2)); setText("z", fmt(pos[2], 2));
-  setText("milestone", nav.milestone === null || nav.milestone === undefined ? "—" : String(nav.milestone));
-  setText("milestones", twin ? String(twin.milestones_mm.length - 1) : "—");
+  // one numbering everywhere: the index over the last index ("7/19"), made by the server
+  setText("milestone", op.milestone_label || "—");
   setText("s_mm", fmt(nav.s_mm, 1));
   setText("confidence", fmt(nav.confidence, 3));
   setText("elapsed", fmt(st.elapsed_s, 1));
@@ -83,7 +85,10 @@ const ALLOWED = {
 function enableButtons(state) {
   for (const [what, states] of Object.entries(ALLOWED)) {
     const b = $(`btn-${what}`);
-    if (b) b.disabled = !states.includes(state);
+    if (!b) continue;
+    b.disabled = !states.includes(state);
+    // a disabled button says why (the title shows on hover and to screen readers)
+    b.title = b.disabled ? `${what} is possible only in ${states.join(" or ")}; now ${state}` : "";
   }
 }
 

@@ -79,10 +79,10 @@ def _drive_page(url: str, token: str, artifacts, result: dict, *, width: int = 2
             wait.until(lambda _: drv.execute_script("const i = document.getElementById('frame'); return i.complete && i.naturalWidth") == width)
             seq0 = int(wait.until(lambda _: text("frame-seq") if text("frame-seq").isdigit() else None))
             # changing numbers while navigating
-            s0, m0, e0 = float(text("s_mm")), int(text("milestone")), float(text("elapsed"))
-            wait.until(lambda _: abs(float(text("s_mm")) - s0) >= advance_mm and int(text("milestone")) != m0)
+            s0, m0, e0 = float(text("s_mm")), int(text("milestone").split("/")[0]), float(text("elapsed"))
+            wait.until(lambda _: abs(float(text("s_mm")) - s0) >= advance_mm and int(text("milestone").split("/")[0]) != m0)
             wait.until(lambda _: int(text("frame-seq")) > seq0)
-            result["moving"] = (s0, float(text("s_mm")), m0, int(text("milestone")), e0, float(text("elapsed")))
+            result["moving"] = (s0, float(text("s_mm")), m0, int(text("milestone").split("/")[0]), e0, float(text("elapsed")))
             result["speed_text"] = text("speed1")
             result["arm_moves"] = int(text("arm-moves"))
             # the 3-D view drew the twin, the robot and the magnet
@@ -97,10 +97,10 @@ def _drive_page(url: str, token: str, artifacts, result: dict, *, width: int = 2
             wait.until(lambda _: text("state") == "PAUSED")
             wait.until(lambda _: text("msg") == "pause: PAUSED")
             time.sleep(settle_s)  # let the last in-flight frame land (and a real robot coast to rest)
-            p0, pm0, pe0, pa0 = float(text("s_mm")), int(text("milestone")), float(text("elapsed")), int(text("arm-moves"))
+            p0, pm0, pe0, pa0 = float(text("s_mm")), int(text("milestone").split("/")[0]), float(text("elapsed")), int(text("arm-moves"))
             f0 = int(text("frames"))
             wait.until(lambda _: int(text("frames")) >= f0 + 20)  # >1 s of frames while paused
-            result["paused"] = (p0, float(text("s_mm")), text("state"), pm0, int(text("milestone")))
+            result["paused"] = (p0, float(text("s_mm")), text("state"), pm0, int(text("milestone").split("/")[0]))
             result["paused_rate"] = abs(float(text("s_mm")) - p0) / max(1e-3, float(text("elapsed")) - pe0)
             result["paused_arm_moves"] = (pa0, int(text("arm-moves")))
             result["paused_rotor"] = text("rotor")

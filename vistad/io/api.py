@@ -417,6 +417,51 @@ def twin_json(ctx: Any) -> dict[str, Any] | None:
     return out
 
 
+# -- the arm for the 3-D view ------------------------------------------------------------------------
+class ArmGeometry:
+    """The arm's joint origins and flange in the twin frame, from the MEASURED joints of the
+    arm telemetry and the FRI output's ``base_from_twin`` (anchor "base" only; None otherwise).
+    Forward kinematics of 7 joints is ~30 us; the result is cached per joint vector."""
+
+    def __init__(self) -> None:
+        self._key: tuple[Any, ...] | None = None
+        self._links: list[list[float]] | None = None
+        self._twin_from_base: tuple[int, np.ndarray | None] | None = None
+
+    def _M_twin_base(self, daemon: Any) -> np.ndarray | None:
+        cfg = daemon.config
+        key = id(cfg)
+        if self._twin_from_base is None or self._twin_from_base[0] != key:
+            M = None
+            fri = next((s for s in cfg.outputs if s.name == "fri"), None)
+            o = None if fri is None else fri.options
+            if o is not None and getattr(o, "anchor", "base") == "base" and getattr(o, "base_from_twin", None):
+                from vistad.io.transforms import pose_from_config
+
+                try:
+                    M = np.linalg.inv(np.array(pose_from_config(o.base_from_twin, "[output.fri] base_from_twin").matrix))
+                except (InputError, ValueError, np.linalg.LinAlgError):
+                    M = None
+            self._twin_from_base = (key, M)
+        return self._twin_from_base[1]
+
+    def links_twin(self, daemon: Any, arm: Any) -> list[list[float]] | None:
+        q = getattr(arm, "measured_joints_rad", None) if arm is not None else None
+        if not q or len(q) != 7 or not all(math.isfinite(float(x)) for x in q):
+            return None
+        M = self._M_twin_base(daemon)
+        if M is None:
+            return None
+        key = (id(M), *q)
+        if key != self._key:
+            from vistad.io.kinematics import fk_all
+
+            frames = M @ fk_all(q)
+            self._links = np.round(frames[:, :3, 3], 2).tolist()
+            self._key = key
+        return self._links
+
+
 # -- the server ------------------------------------------------------------------------------------
 class RequestThrottle:
     """Paces requests to ``rate_hz`` (a burst of ``burst`` passes at once) so that a flood of
@@ -505,6 +550,7 @@ class ApiServer:
         self.port: int | None = None
         self.throttle = RequestThrottle(daemon.clock, options.max_requests_hz, max(4, int(options.max_requests_hz / 10)), options.max_waiting_requests)
         self._state_cache: tuple[float, str] | None = None
+        self._arm = ArmGeometry()
         self.counts = {"requests": 0, "unauthorized": 0, "refused": 0, "controls": 0, "snapshots": 0, "throttled": 0}
 
     # -- life cycle --------------------------------------------------------------------------
@@ -595,6 +641,9 @@ class ApiServer:
             cmd = status["last_command"]
             magnet = {"position_mm": cmd["position_mm"], "spin_axis": cmd["spin_axis"], "source": "command", "moving": False}
         rotor = d.bus.latest(topics.ROTOR)
+        arm_links = self._arm.links_twin(d, arm)
+        if magnet is not None and arm_links:
+            magnet["flange_mm"] = arm_links[-1]
         return {
             "t": round(d.clock.now(), 4),
             "status": status,
@@ -605,6 +654,7 @@ class ApiServer:
             "rotor": None if rotor is None else {"frequency_hz": rotor.frequency_hz, "sign": rotor.sign, "on": rotor.on},
             "twin_version": self._generation.of(d.ctx),
             "operator": operator_fields(status),  # plain-words headline, milestone label: vistad/operator.py
+            "arm_links_mm": arm_links,  # base, joint origins, flange (twin mm): the arm in the 3-D view
         }
 
     async def _broadcast(self) -> None:

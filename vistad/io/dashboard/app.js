@@ -37,6 +37,7 @@ function connect() {
 }
 
 function render(snap) {
+  if (window.vistadFreeze) return; // a test holds the picture still to compare two draws
   last = snap;
   const st = snap.status;
   const nav = st.navigation || {};
@@ -130,6 +131,7 @@ async function loadTwin(version) {
     const magnets = twin.actuator_milestones.map((a) => a.position_mm);
     for (const p of pts.concat(twin.milestones_mm, magnets)) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[k]); hi[k] = Math.max(hi[k], p[k]); }
     twin.center = lo.map((v, k) => (v + hi[k]) / 2);
+    twin.lo = lo; twin.hi = hi;
     twin.radius = Math.max(1, Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) / 2);
     $("goal-k").max = String(twin.milestones_mm.length - 1);
   }
@@ -156,6 +158,55 @@ function projector(canvas) {
   };
 }
 
+// colours shared with the legend (style.css) and the browser test (which counts LUMEN pixels)
+const COL = {
+  lumen: "#1d5a80", ring: "#3b8fc4", centerline: "#00c8ff", milestone: "#ffd700", current: "#3ce63c",
+  robot: "#ff4040", magnet: "#ff9f1c", field: "#b07cff", arm: "#a9b4bf", grid: "#26313b", text: "#c9d3dc",
+};
+const show = { lumen: true };
+
+function sub(a, b) { return [a[0] - b[0], a[1] - b[1], a[2] - b[2]]; }
+function cross(a, b) { return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]; }
+function unit(a) { const n = Math.hypot(a[0], a[1], a[2]) || 1; return [a[0] / n, a[1] / n, a[2] / n]; }
+function along(p, d, L) { return [p[0] + L * d[0], p[1] + L * d[1], p[2] + L * d[2]]; }
+
+// a "nice" grid step (1, 2, 5 x 10^k mm) giving about `n` cells over `span`
+function niceStep(span, n) {
+  const raw = span / n, k = Math.pow(10, Math.floor(Math.log10(raw)));
+  return [1, 2, 5, 10].map((m) => m * k).find((m) => m >= raw) || 10 * k;
+}
+
+// rings around the centerline: the lumen as a tube of the twin's radius
+function tubeRings(pts, r, nRings = 90, nSides = 14) {
+  const rings = [];
+  const stride = Math.max(1, Math.floor(pts.length / nRings));
+  for (let i = 0; i < pts.length; i += stride) {
+    const a = pts[Math.max(0, i - 1)], b = pts[Math.min(pts.length - 1, i + 1)];
+    const t = unit(sub(b, a));
+    const up = Math.abs(t[2]) < 0.9 ? [0, 0, 1] : [1, 0, 0];
+    const n1 = unit(cross(t, up)), n2 = cross(t, n1);
+    const ring = [];
+    for (let k = 0; k < nSides; k++) {
+      const th = (2 * Math.PI * k) / nSides, c = Math.cos(th) * r, s = Math.sin(th) * r;
+      ring.push([pts[i][0] + c * n1[0] + s * n2[0], pts[i][1] + c * n1[1] + s * n2[1], pts[i][2] + c * n1[2] + s * n2[2]]);
+    }
+    rings.push(ring);
+  }
+  return rings;
+}
+
+function arrow(g, P, from, dir, L, colour, label) {
+  const a = P(from), b = P(along(from, dir, L));
+  g.strokeStyle = colour; g.fillStyle = colour; g.lineWidth = 2.5;
+  g.beginPath(); g.moveTo(a[0], a[1]); g.lineTo(b[0], b[1]); g.stroke();
+  const ang = Math.atan2(b[1] - a[1], b[0] - a[0]);
+  g.beginPath(); g.moveTo(b[0], b[1]);
+  g.lineTo(b[0] - 9 * Math.cos(ang - 0.4), b[1] - 9 * Math.sin(ang - 0.4));
+  g.lineTo(b[0] - 9 * Math.cos(ang + 0.4), b[1] - 9 * Math.sin(ang + 0.4));
+  g.closePath(); g.fill();
+  if (label) { g.font = "12px sans-serif"; g.fillText(label, b[0] + 5, b[1] - 4); }
+}
+
 function draw3d() {
   const canvas = $("view3d");
   const g = canvas.getContext("2d");
@@ -166,40 +217,91 @@ function draw3d() {
     return;
   }
   const P = projector(canvas);
+  const pts = twin.centerline_mm;
+  // the twin's lumen radius; without one, a nominal tube (3 % of the scene) marks the vessel
+  const r = twin.lumen_radius_mm || Math.max(1.5, 0.03 * twin.radius);
+  // grid on the plane below the scene, and a scale bar
+  const step = niceStep(2 * twin.radius, 10);
+  const z0 = twin.lo[2] - r, c = twin.center, half = Math.ceil(twin.radius / step + 1) * step;
+  g.strokeStyle = COL.grid; g.lineWidth = 1;
+  for (let d = -half; d <= half + 1e-9; d += step) {
+    const x = Math.round(c[0] / step) * step + d, y = Math.round(c[1] / step) * step + d;
+    const cx = Math.round(c[0] / step) * step, cy = Math.round(c[1] / step) * step;
+    let a = P([x, cy - half, z0]), b = P([x, cy + half, z0]);
+    g.beginPath(); g.moveTo(a[0], a[1]); g.lineTo(b[0], b[1]); g.stroke();
+    a = P([cx - half, y, z0]); b = P([cx + half, y, z0]);
+    g.beginPath(); g.moveTo(a[0], a[1]); g.lineTo(b[0], b[1]); g.stroke();
+  }
+  const s0 = P(c), s1 = P(along(c, [1, 0, 0], step)), sx = Math.hypot(s1[0] - s0[0], s1[1] - s0[1]);
+  g.strokeStyle = COL.text; g.fillStyle = COL.text; g.lineWidth = 2; g.font = "12px sans-serif";
+  const bx = canvas.width - 20 - sx, by = canvas.height - 18;
+  g.beginPath(); g.moveTo(bx, by); g.lineTo(bx + sx, by); g.moveTo(bx, by - 4); g.lineTo(bx, by + 4); g.moveTo(bx + sx, by - 4); g.lineTo(bx + sx, by + 4); g.stroke();
+  g.fillText(`${step} mm (grid)`, bx, by - 8);
+  // the lumen: a filled tube (wide stroke of the projected diameter) with rings over it
+  if (show.lumen) {
+    const q0 = P(c), q1 = P(along(c, [0, 0, 1], r));
+    g.strokeStyle = COL.lumen; g.lineCap = "round"; g.lineJoin = "round";
+    g.lineWidth = Math.max(3, 2 * Math.hypot(q1[0] - q0[0], q1[1] - q0[1]));
+    g.beginPath(); pts.forEach((p, i) => { const q = P(p); if (i) g.lineTo(q[0], q[1]); else g.moveTo(q[0], q[1]); }); g.stroke();
+    g.lineCap = "butt"; g.lineJoin = "miter";
+    if (!twin.rings) twin.rings = tubeRings(pts, r);
+    g.strokeStyle = COL.ring; g.lineWidth = 0.8;
+    for (const ring of twin.rings) {
+      g.beginPath(); ring.forEach((p, k) => { const q = P(p); if (k) g.lineTo(q[0], q[1]); else g.moveTo(q[0], q[1]); }); g.closePath(); g.stroke();
+    }
+  }
   // centerline
-  g.strokeStyle = "#00c8ff"; g.lineWidth = 2; g.beginPath();
-  twin.centerline_mm.forEach((p, i) => { const q = P(p); if (i) g.lineTo(q[0], q[1]); else g.moveTo(q[0], q[1]); });
+  g.strokeStyle = COL.centerline; g.lineWidth = 1.5; g.beginPath();
+  pts.forEach((p, i) => { const q = P(p); if (i) g.lineTo(q[0], q[1]); else g.moveTo(q[0], q[1]); });
   g.stroke();
   const st = last ? last.status : null;
   const nav = st && st.navigation ? st.navigation : null;
   const current = nav ? nav.milestone : null;
-  // milestones
+  // milestones, numbered by index (0..N-1) as everywhere else
+  const n = twin.milestones_mm.length, every = Math.max(1, Math.ceil(n / 12));
+  g.font = "11px sans-serif";
   twin.milestones_mm.forEach((p, i) => {
     const q = P(p);
     g.beginPath();
-    g.fillStyle = i === current ? "#3ce63c" : "#ffd700";
+    g.fillStyle = i === current ? COL.current : COL.milestone;
     g.arc(q[0], q[1], i === current ? 6 : 3, 0, 2 * Math.PI);
     g.fill();
+    if (i % every === 0 || i === n - 1 || i === current) { g.fillStyle = COL.text; g.fillText(String(i), q[0] + 6, q[1] - 6); }
   });
-  // magnet and robot
+  // the arm: base, joint origins, flange (measured joints, twin frame)
+  const links = last ? last.arm_links_mm : null;
+  if (links && links.length) {
+    g.strokeStyle = COL.arm; g.lineWidth = 5; g.lineCap = "round"; g.beginPath();
+    links.forEach((p, i) => { const q = P(p); if (i) g.lineTo(q[0], q[1]); else g.moveTo(q[0], q[1]); });
+    g.stroke(); g.lineCap = "butt";
+    g.fillStyle = COL.arm;
+    for (const p of links) { const q = P(p); g.beginPath(); g.arc(q[0], q[1], 3.5, 0, 2 * Math.PI); g.fill(); }
+    const f = P(links[links.length - 1]);
+    g.fillStyle = COL.text; g.font = "12px sans-serif"; g.fillText("flange", f[0] + 8, f[1] + 4);
+  }
+  // magnet (spin axis) and robot (the field's rotation axis at the robot)
   const magnet = last ? last.magnet : null;
   const robot = nav && nav.position_mm && nav.position_mm[0] !== null ? nav.position_mm : null;
+  const L = 0.18 * twin.radius;
   if (magnet) {
     const m = P(magnet.position_mm);
-    if (robot) {
-      const r = P(robot);
-      g.setLineDash([4, 4]); g.strokeStyle = "#ff9f1c88"; g.lineWidth = 1;
-      g.beginPath(); g.moveTo(m[0], m[1]); g.lineTo(r[0], r[1]); g.stroke(); g.setLineDash([]);
+    if (magnet.flange_mm) {
+      const f = P(magnet.flange_mm);
+      g.strokeStyle = COL.arm; g.lineWidth = 3; g.beginPath(); g.moveTo(f[0], f[1]); g.lineTo(m[0], m[1]); g.stroke();
     }
-    const a = magnet.spin_axis || [0, 0, 1];
-    const L = 0.15 * twin.radius;
-    const e = P([magnet.position_mm[0] + L * a[0], magnet.position_mm[1] + L * a[1], magnet.position_mm[2] + L * a[2]]);
-    g.strokeStyle = "#ff9f1c"; g.lineWidth = 2; g.beginPath(); g.moveTo(m[0], m[1]); g.lineTo(e[0], e[1]); g.stroke();
-    g.fillStyle = "#ff9f1c"; g.fillRect(m[0] - 7, m[1] - 7, 14, 14);
+    if (robot) {
+      const q = P(robot);
+      g.setLineDash([4, 4]); g.strokeStyle = "#ff9f1c88"; g.lineWidth = 1;
+      g.beginPath(); g.moveTo(m[0], m[1]); g.lineTo(q[0], q[1]); g.stroke(); g.setLineDash([]);
+    }
+    arrow(g, P, magnet.position_mm, unit(magnet.spin_axis || [0, 0, 1]), L, COL.magnet, "spin axis");
+    g.fillStyle = COL.magnet; g.fillRect(m[0] - 7, m[1] - 7, 14, 14);
   }
   if (robot) {
-    const r = P(robot);
-    g.beginPath(); g.fillStyle = "#ff4040"; g.arc(r[0], r[1], 7, 0, 2 * Math.PI); g.fill();
+    const act = current !== null && current !== undefined ? twin.actuator_milestones[current] : null;
+    if (act && act.field_axis) arrow(g, P, robot, unit(act.field_axis), 0.7 * L, COL.field, "field axis");
+    const q = P(robot);
+    g.beginPath(); g.fillStyle = COL.robot; g.arc(q[0], q[1], 7, 0, 2 * Math.PI); g.fill();
     g.strokeStyle = "#ffffff"; g.lineWidth = 1.5; g.stroke();
   }
   drawAxes(g, canvas);
@@ -217,6 +319,55 @@ function drawAxes(g, canvas) {
     g.beginPath(); g.moveTo(o[0], o[1]); g.lineTo(o[0] + 26 * sx, o[1] - 26 * sz); g.stroke();
     g.fillText(name, o[0] + 31 * sx - 3, o[1] - 31 * sz + 4);
   }
+}
+
+// -- the frame at native resolution: fit, 1:1, 2:1, wheel zoom about the cursor, drag to pan ------
+const frameView = { scale: null, x: 0, y: 0 }; // scale null: fit the box
+function applyFrameView() {
+  const img = $("frame"), box = $("frame-box");
+  if (!img.naturalWidth) return;
+  const fit = Math.min(box.clientWidth / img.naturalWidth, box.clientHeight / img.naturalHeight);
+  const s = frameView.scale === null ? fit : frameView.scale;
+  img.style.width = `${img.naturalWidth * s}px`;
+  img.style.height = `${img.naturalHeight * s}px`;
+  if (frameView.scale === null) { frameView.x = (box.clientWidth - img.naturalWidth * s) / 2; frameView.y = (box.clientHeight - img.naturalHeight * s) / 2; }
+  img.style.transform = `translate(${frameView.x}px, ${frameView.y}px)`;
+  setText("frame-zoom", `${Math.round(100 * s)} %${s === 1 ? " (native)" : ""} · ${img.naturalWidth}×${img.naturalHeight} px`);
+}
+function zoomFrame(scale, cx, cy) {
+  const img = $("frame"), box = $("frame-box");
+  const old = frameView.scale === null ? Math.min(box.clientWidth / img.naturalWidth, box.clientHeight / img.naturalHeight) : frameView.scale;
+  if (cx === undefined) { cx = box.clientWidth / 2; cy = box.clientHeight / 2; }
+  // keep the image point under (cx, cy) where it is
+  frameView.x = cx - ((cx - frameView.x) * scale) / old;
+  frameView.y = cy - ((cy - frameView.y) * scale) / old;
+  frameView.scale = scale;
+  applyFrameView();
+}
+function installFrameView() {
+  const box = $("frame-box"), img = $("frame");
+  img.addEventListener("load", applyFrameView);
+  window.addEventListener("resize", applyFrameView);
+  $("zoom-fit").addEventListener("click", () => { frameView.scale = null; applyFrameView(); });
+  $("zoom-1").addEventListener("click", () => zoomFrame(1));
+  $("zoom-2").addEventListener("click", () => zoomFrame(2));
+  box.addEventListener("wheel", (e) => {
+    e.preventDefault();
+    const r = box.getBoundingClientRect();
+    const cur = frameView.scale === null ? Math.min(box.clientWidth / img.naturalWidth, box.clientHeight / img.naturalHeight) : frameView.scale;
+    zoomFrame(Math.max(0.1, Math.min(8, cur * Math.exp(-e.deltaY * 0.0015))), e.clientX - r.left, e.clientY - r.top);
+  }, { passive: false });
+  let drag = null;
+  box.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; e.preventDefault(); });
+  window.addEventListener("mouseup", () => { drag = null; });
+  window.addEventListener("mousemove", (e) => {
+    if (!drag) return;
+    if (frameView.scale === null) frameView.scale = Math.min(box.clientWidth / img.naturalWidth, box.clientHeight / img.naturalHeight);
+    frameView.x += e.clientX - drag[0]; frameView.y += e.clientY - drag[1];
+    drag = [e.clientX, e.clientY];
+    applyFrameView();
+  });
+  $("show-lumen").addEventListener("change", (e) => { show.lumen = e.target.checked; draw3d(); });
 }
 
 function installMouse() {
@@ -297,6 +448,7 @@ function installControls() {
 window.addEventListener("DOMContentLoaded", () => {
   installControls();
   installMouse();
+  installFrameView();
   connect();
   pollFrame();
 });

@@ -53,6 +53,8 @@ class Recording:
     commands: list[dict[str, Any]] = field(default_factory=list)  # {"t", "command"}
     other_events: int = 0
     truncated_last_line: bool = False
+    summary: dict[str, Any] | None = None  # the run summary: an {"event": "summary"} line, or --summary
+    summary_source: str | None = None
 
 
 def load_recording(path: str | Path) -> Recording:
@@ -97,6 +99,11 @@ def load_recording(path: str | Path) -> Recording:
             if not isinstance(cmd, dict) or not _is_number(obj.get("t")):
                 raise InputError(f"{path}: line {i + 1}: command event needs 't' (number) and 'command' (object)")
             rec.commands.append({"t": float(obj["t"]), "command": cmd})
+        elif obj.get("event") == "summary":
+            summ = obj.get("summary")
+            if not isinstance(summ, dict):
+                raise InputError(f"{path}: line {i + 1}: summary event needs 'summary' (an object, the run summary)")
+            rec.summary, rec.summary_source = check_summary(summ, f"{path}: line {i + 1}"), f"{path.name} (summary line)"
         else:
             rec.other_events += 1
     if not rec.frames:
@@ -133,6 +140,74 @@ def _check_frame_fields(obj: dict[str, Any], path: Path, line: int) -> None:
         for k, v in lat.items():
             if v is not None and not _is_number(v):
                 raise InputError(f"{path}: line {line}: 'latency_ms.{k}' = {json.dumps(v)[:60]}: expected a number of milliseconds")
+
+
+def _vec(v: Any, n: int) -> list[float]:
+    if isinstance(v, list) and len(v) == n:
+        return [_num(x) for x in v]
+    return [math.nan] * n
+
+
+def _nav_span(t: np.ndarray, sup: list[str]) -> float | None:
+    """Navigation time by the run summary's definition: from the first NAVIGATING frame to the
+    DONE frame (or the last frame), HOLD and PAUSED included."""
+    first = next((i for i, x in enumerate(sup) if x == "NAVIGATING"), None)
+    if first is None:
+        return None
+    done = next((i for i, x in enumerate(sup) if x == "DONE" and i > first), len(sup) - 1)
+    return float(t[done] - t[first])
+
+
+SUMMARY_NUMBERS = ("navigation_time_s", "xray_on_time_s", "dose_mgy")
+
+
+def check_summary(summ: dict[str, Any], where: str) -> dict[str, Any]:
+    """The run summary's fields the report uses, type-checked (one line naming the field)."""
+    for k in SUMMARY_NUMBERS:
+        v = summ.get(k)
+        if v is not None and not _is_number(v):
+            raise InputError(f"{where}: summary '{k}' = {json.dumps(v)[:60]}: expected a number or null")
+    tr = summ.get("transitions", [])
+    if not isinstance(tr, list) or not all(isinstance(x, dict) and _is_number(x.get("t")) and isinstance(x.get("to"), str) for x in tr):
+        raise InputError(f"{where}: summary 'transitions': expected a list of {{\"t\": number, \"from\", \"to\", \"reason\"}} objects")
+    return summ
+
+
+def load_summary(path: Path) -> dict[str, Any]:
+    try:
+        raw = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{path}: --summary file not found") from None
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"{path}: --summary: not a JSON run summary ({e})") from None
+    if not isinstance(raw, dict):
+        raise InputError(f"{path}: --summary: a JSON {type(raw).__name__}; expected the run summary object (vistad run --summary)")
+    return check_summary(raw, str(path))
+
+
+def holds_table(a: dict[str, Any], summ: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """Every HOLD and SAFE_STOP: start, duration, the cause in plain words and how it ended.
+
+    From the summary's transitions when there is one (t from daemon start, with reasons), else
+    from the frames' supervisor states (t from the first frame; the reason is not in frames)."""
+    from vistad.reasons import explain_transition
+
+    rows: list[dict[str, Any]] = []
+    if summ is not None and summ.get("transitions"):
+        tr = summ["transitions"]
+        for i, x in enumerate(tr):
+            if x["to"] not in ("HOLD", "SAFE_STOP"):
+                continue
+            nxt = tr[i + 1] if i + 1 < len(tr) else None
+            e = explain_transition(str(x.get("reason") or ""), x["to"])
+            rows.append({"state": x["to"], "t": float(x["t"]), "duration_s": None if nxt is None else float(nxt["t"]) - float(x["t"]),
+                         "cause": e.text + (f" ({e.detail})" if e.detail else ""), "code": e.code,
+                         "ended": "(still at the end)" if nxt is None else f"→ {nxt['to']} ({nxt.get('reason') or ''})"})
+        return rows
+    for t0, t1, name in a["segments"]:
+        if name in ("HOLD", "SAFE_STOP"):
+            rows.append({"state": name, "t": float(t0), "duration_s": float(t1 - t0), "cause": "not in the recording (pass --summary)", "code": "", "ended": ""})
+    return rows
 
 
 def _is_number(x: Any) -> bool:
@@ -172,6 +247,13 @@ def analyse(rec: Recording, budget_ms: float | None = None) -> dict[str, Any]:
     dose = np.array([_num(r.get("dose_mgy", (tr or {}).get("dose_mgy"))) for r, tr in zip(frames, truth)])
     seq = np.array([int(r["frame"]) for r in frames])
     sup = [str(r.get("supervisor", "")) for r in frames]
+    pos = np.array([_vec(x.get("position_mm"), 3) if x else [math.nan] * 3 for x in st])
+    pos_truth = np.array([_vec(x.get("position_mm"), 3) if x else [math.nan] * 3 for x in truth])
+    det = [r.get("detection") if isinstance(r.get("detection"), dict) else None for r in frames]
+    uv = np.array([[_num(d.get("u")), _num(d.get("v"))] if d else [math.nan, math.nan] for d in det])
+    uv_truth = np.array([_vec(x.get("pixel"), 2) if x else [math.nan] * 2 for x in truth])
+    err_mm = np.linalg.norm(pos - pos_truth, axis=1)
+    err_px = np.linalg.norm(uv - uv_truth, axis=1)
 
     cmds = rec.commands
     ct = np.array([c["t"] - t0 for c in cmds])
@@ -199,6 +281,8 @@ def analyse(rec: Recording, budget_ms: float | None = None) -> dict[str, Any]:
         "final_milestone": next((int(m) for m in milestone[::-1] if math.isfinite(m)), None),
         "states": list(dict.fromkeys(sup)),
         "truncated": rec.truncated_last_line,
+        "pos": pos, "pos_truth": pos_truth, "uv": uv, "uv_truth": uv_truth, "err_mm": err_mm, "err_px": err_px,
+        "nav_span_s": _nav_span(t, sup),
     }
     if budget_ms is not None and "end_to_end" in lat:
         out["deadline_misses"] = int((lat["end_to_end"] > budget_ms).sum())
@@ -255,8 +339,11 @@ class Plot:
     W, H = 880, 250
     L, R, T, B = 64, 16, 28, 40
 
-    def __init__(self, title: str, xlim: tuple[float, float], ylim: tuple[float, float], xlabel: str, ylabel: str, height: int | None = None) -> None:
+    def __init__(self, title: str, xlim: tuple[float, float], ylim: tuple[float, float], xlabel: str, ylabel: str, height: int | None = None,
+                 flip_y: bool = False) -> None:
+        """``flip_y``: y grows downward (image rows)."""
         self.title, self.xlabel, self.ylabel = title, xlabel, ylabel
+        self.flip_y = flip_y
         self.H = height or self.H
         x0, x1 = xlim
         y0, y1 = ylim
@@ -273,7 +360,10 @@ class Plot:
         return self.L + (x - self.x0) / (self.x1 - self.x0) * (self.W - self.L - self.R)
 
     def py(self, y: float) -> float:
-        return self.H - self.B - (y - self.y0) / (self.y1 - self.y0) * (self.H - self.T - self.B)
+        f = (y - self.y0) / (self.y1 - self.y0)
+        if self.flip_y:
+            f = 1.0 - f
+        return self.H - self.B - f * (self.H - self.T - self.B)
 
     def band(self, x0: float, x1: float, colour: str, label: str) -> None:
         self.parts.append(f'<rect x="{self.px(x0):.1f}" y="{self.T}" width="{max(0.5, self.px(x1) - self.px(x0)):.1f}" '
@@ -378,6 +468,53 @@ def chart_trajectory(a: dict[str, Any]) -> str:
     return p.svg(legend)
 
 
+def chart_xyz(a: dict[str, Any]) -> str:
+    """x, y, z of the estimate (solid) and the truth (dashed) over time, twin frame."""
+    lo, hi = _finite_range(a["pos"].ravel(), a["pos_truth"].ravel())
+    p = Plot("Position in the twin frame (estimate solid, truth dashed)", (0.0, a["duration_s"]), (lo, hi), "time (s)", "mm", height=280)
+    legend = []
+    for k, (name, col) in enumerate((("x", PALETTE[1]), ("y", PALETTE[2]), ("z", PALETTE[0]))):
+        if np.isfinite(a["pos_truth"][:, k]).any():
+            p.line(Series(f"{name} truth", a["t"], a["pos_truth"][:, k], col, dash="4 3", width=1.0))
+        p.line(Series(f"{name} estimate", a["t"], a["pos"][:, k], col, width=1.6))
+        legend.append((name, col))
+    return p.svg(legend)
+
+
+def chart_image_plane(a: dict[str, Any]) -> str:
+    """The detections' path in the image (u right, v down) and the truth's."""
+    uv, tr = a["uv"], a["uv_truth"]
+    ulo, uhi = _finite_range(uv[:, 0], tr[:, 0])
+    vlo, vhi = _finite_range(uv[:, 1], tr[:, 1])
+    p = Plot("Image plane: detections (solid) and truth (dashed)", (ulo, uhi), (vlo, vhi), "u (px)", "v (px, down)", height=360, flip_y=True)
+    legend = [("detection", PALETTE[0])]
+    if np.isfinite(tr).any():
+        p.line(Series("truth", tr[:, 0], tr[:, 1], "#999999", dash="4 3"))
+        legend.append(("truth", "#999999"))
+    p.line(Series("detection", uv[:, 0], uv[:, 1], PALETTE[0], width=1.2))
+    return p.svg(legend)
+
+
+def chart_error(a: dict[str, Any]) -> str | None:
+    """Estimate-vs-truth error over time (3-D mm; image px), or None without truth."""
+    e, ep = a["err_mm"], a["err_px"]
+    if not np.isfinite(e).any() and not np.isfinite(ep).any():
+        return None
+    lo, hi = _finite_range(e, ep)
+    p = Plot("Estimate vs truth: |position - truth| (mm) and |detection - truth| (px)", (0.0, a["duration_s"]), (0.0, hi), "time (s)",
+             "error", height=230)
+    p.line(Series("position error (mm)", a["t"], e, PALETTE[1], width=1.4))
+    p.line(Series("detection error (px)", a["t"], ep, PALETTE[4], width=1.0))
+    return p.svg([("position (mm)", PALETTE[1]), ("detection (px)", PALETTE[4])])
+
+
+def _stats(v: np.ndarray, unit: str) -> str:
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return "—"
+    return f"median {np.median(v):.2f} {unit}, p95 {np.percentile(v, 95):.2f} {unit}, max {v.max():.2f} {unit} (n = {v.size})"
+
+
 def chart_milestone(a: dict[str, Any]) -> str:
     lo, hi = _finite_range(a["milestone"], pad=0.08)
     p = Plot("Milestone index", (0.0, a["duration_s"]), (min(0.0, lo), hi), "time (s)", "milestone", height=210)
@@ -458,9 +595,26 @@ def _row(k: str, v: Any) -> str:
 def build_report(rec: Recording, *, title: str | None = None, budget_ms: float | None = None) -> str:
     a = analyse(rec, budget_ms)
     title = title or f"vistad session report — {rec.path.name}"
+    summ = rec.summary
+    # one source: the run summary's numbers when there is one; the frames' otherwise (same definitions)
+    if summ is not None:
+        src = f"from the run summary ({rec.summary_source})"
+        nav = summ.get("navigation_time_s")
+        head = [
+            _row("result", summ.get("result", "—")),
+            _row("navigation time (first start to done/end; holds and pauses included)", "—" if nav is None else f"{nav:.2f} s"),
+            _row("beam-on time", "—" if summ.get("xray_on_time_s") is None else f"{summ['xray_on_time_s']:.2f} s"),
+            _row("dose", "not measured by this source" if summ.get("dose_mgy") is None else f"{summ['dose_mgy']:.4g} mGy"),
+            _row("holds / safe stops", f"{summ.get('holds', '—')} / {summ.get('safe_stops', '—')}"),
+        ]
+    else:
+        src = "from the frames (no run summary: pass --summary FILE for the daemon's own numbers)"
+        head = [_row("navigation time (first NAVIGATING frame to DONE/last; holds and pauses included)",
+                     "—" if a["nav_span_s"] is None else f"{a['nav_span_s']:.2f} s")]
     rows = [
+        *head,
         _row("duration (first to last frame)", f"{a['duration_s']:.2f} s"),
-        _row("time navigating", f"{a['navigating_s']:.2f} s"),
+        _row("of which in NAVIGATING", f"{a['navigating_s']:.2f} s"),
         _row("frames recorded", a["frames"]),
         _row("beam-on frames (sequence numbers)", a["beam_on_frames"]),
         _row("frames with a detection", f"{a['detections']} ({100.0 * a['detections'] / max(1, a['frames']):.1f} %)"),
@@ -486,6 +640,21 @@ def build_report(rec: Recording, *, title: str | None = None, budget_ms: float |
         f"<figure>{chart_latency(a, k, v, budget_ms, PALETTE[i % len(PALETTE)])}</figure>" for i, (k, v) in enumerate(a["latency"].items())
     )
     warn = '<p class="warn">The last line of the recording was cut off (the daemon stopped mid-write); it was ignored.</p>' if a["truncated"] else ""
+    holds = holds_table(a, summ)
+    def _dur(h: dict[str, Any]) -> str:
+        return "—" if h["duration_s"] is None else f"{h['duration_s']:.2f}"
+
+    hold_rows = "".join(
+        f"<tr><td>{h['state']}</td><td>{h['t']:.2f}</td><td>{_dur(h)}</td>"
+        f"<td>{html.escape(h['cause'])}</td><td>{html.escape(h['ended'])}</td></tr>"
+        for h in holds
+    )
+    t_base = "daemon start" if summ is not None and summ.get("transitions") else "the first frame"
+    holds_html = (f'<table><tr><th>state</th><th>t (s from {t_base})</th><th>duration (s)</th><th>cause</th><th>ended</th></tr>{hold_rows}</table>'
+                  if hold_rows else "<p>No HOLD or SAFE_STOP in this session.</p>")
+    err_chart = chart_error(a)
+    truth_html = (f"<p>position error {_stats(a['err_mm'], 'mm')}; detection error {_stats(a['err_px'], 'px')}</p><figure>{err_chart}</figure>"
+                  if err_chart else "<p>No truth in this recording (only the simulated bench records it).</p>")
     body = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{CSS}</style></head>
 <body>
@@ -493,12 +662,19 @@ def build_report(rec: Recording, *, title: str | None = None, budget_ms: float |
 <p class="meta">recording {html.escape(str(rec.path))} · vistad {html.escape(__version__)} · times in seconds from the first frame</p>
 {warn}
 <h2>Summary</h2>
+<p class="meta">numbers {html.escape(src)}</p>
 <table>{''.join(rows)}</table>
+<h2>Holds and safe stops</h2>
+{holds_html}
 <h2>Trajectory</h2>
 <p class="legend">supervisor state bands: {legend}</p>
 <figure>{chart_trajectory(a)}</figure>
 <figure>{chart_milestone(a)}</figure>
 <figure>{chart_speed(a)}</figure>
+<figure>{chart_xyz(a)}</figure>
+<figure>{chart_image_plane(a)}</figure>
+<h2>Estimate vs truth</h2>
+{truth_html}
 <h2>Arm movements, stalls and margins</h2>
 <figure>{chart_arm(a)}</figure>
 {f'<table><tr><th>t (s)</th><th>reason</th><th>milestone</th><th>margin (mm)</th></tr>{ev_rows}</table>' if ev_rows else '<p>No stall margins in this session.</p>'}
@@ -543,6 +719,7 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", type=Path, default=None, help="report file (default: RECORDING with .html)")
     p.add_argument("--budget-ms", type=float, default=None, help="count and mark frames whose end-to-end latency exceeds this")
     p.add_argument("--title", default=None, help="the report's title")
+    p.add_argument("--summary", type=Path, default=None, help="the run summary (vistad run --summary): its dose, times and hold reasons are used")
     p.set_defaults(func=cmd_report)
 
 
@@ -550,6 +727,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.budget_ms is not None and not (math.isfinite(args.budget_ms) and args.budget_ms > 0):
         raise InputError(f"--budget-ms = {args.budget_ms}: expected a positive number of milliseconds")
     rec = load_recording(args.recording)
+    summary_path = getattr(args, "summary", None)  # tests build the Namespace by hand
+    if summary_path is not None:
+        rec.summary, rec.summary_source = load_summary(summary_path), str(summary_path)
     out = args.output or args.recording.with_suffix(".html")
     if out.resolve() == args.recording.resolve():
         raise InputError(f"-o {out}: is the recording itself; choose another output file")

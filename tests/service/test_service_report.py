@@ -41,8 +41,10 @@ async def test_report_from_a_real_recording(tmp_path):
     for svg in svgs:
         ET.fromstring(svg)  # every chart is well-formed SVG
     titles = [re.search(r'aria-label="([^"]*)"', s).group(1) for s in svgs]
-    assert titles[:5] == ["Trajectory along the vessel", "Milestone index", "Speed along the vessel",
-                          "Arm movements (commands that move the magnet)", titles[4]]
+    assert titles[:6] == ["Trajectory along the vessel", "Milestone index", "Speed along the vessel",
+                          "Position in the twin frame (estimate solid, truth dashed)",
+                          "Image plane: detections (solid) and truth (dashed)", titles[5]]
+    assert "Arm movements (commands that move the magnet)" in titles
     stages = [t.split(":")[0] for t in titles if ": p50" in t]
     assert stages == ["queue", "detect", "localize", "actuate", "output", "end_to_end"]
     assert titles[-1] == "Beam-on frames (no dose in the recording)"

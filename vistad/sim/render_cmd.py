@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from vistad.errors import InputError
+from vistad.progress import progress_bar
 from vistad.sim.carm import CArm, CArmRenderer, RenderOptions, default_carm_for, default_fiducials_mm, dose_per_frame_ugy
 from vistad.sim.phantoms import PHANTOMS, Phantom, get_phantom
 from vistad.sim.trajectory import TRAJECTORIES, FrameDropper, make_trajectory
@@ -169,8 +170,9 @@ def render_sequence(phantom: Phantom, projection, out: Path, *, fps: float = 15.
     times: list[float] = []
     delivered = dropped = 0
     try:
-        with open(tmp_truth, "w") as tf:
+        with open(tmp_truth, "w") as tf, progress_bar(n_frames, "sim render", unit="frames") as bar:
             for k in range(n_frames):
+                bar.advance()
                 t = k / fps
                 s = float(traj.s_at(t))
                 lost = dropper.dropped()

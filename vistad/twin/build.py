@@ -25,6 +25,7 @@ import structlog
 
 import vistad
 from vistad.errors import InputError
+from vistad.progress import stage
 from vistad.twin import spacing as spacing_rule
 from vistad.twin.actuator import ActuatorOptions, actuator_milestones
 from vistad.twin.centerline import (
@@ -58,7 +59,9 @@ def build_twin(
     _check_choice(spacing_mm, retention, spacing_model)
     geo = load_geometry(path)
     if geo.kind == "mesh":
-        cl = centerline_from_mesh(geo.mesh, pitch_mm=pitch_mm, inlet_mm=inlet_mm, source=str(geo.path))
+        # the long step (seconds for a fine pitch): a spinner with the elapsed time on a terminal
+        with stage(f"twin build: centerline of {geo.path.name} (voxelize, skeletonize)"):
+            cl = centerline_from_mesh(geo.mesh, pitch_mm=pitch_mm, inlet_mm=inlet_mm, source=str(geo.path))
     else:
         if pitch_mm is not None:
             log.info("twin_pitch_ignored", file=str(geo.path), reason="point input is not voxelized")

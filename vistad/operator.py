@@ -73,3 +73,39 @@ def enrich_status(daemon: Any) -> dict[str, Any]:
         if hist and t0 is not None:
             s["state_since_s"] = round(hist[-1].t - t0, 3)
     return s
+
+
+def final_line(summary: dict[str, Any]) -> str:
+    """The one line ``vistad run`` ends with: the result, the numbers, every HOLD and SAFE_STOP
+    with its cause in plain words, the recording and the report command for it."""
+    from vistad.reasons import explain_transition
+
+    s = summary
+    parts = [f"vistad: {s.get('result', '?')}"]
+    if isinstance(s.get("navigation_time_s"), (int, float)):
+        parts.append(f"navigation {s['navigation_time_s']:.1f} s")
+    if s.get("final_milestone") is not None:
+        parts.append(f"final milestone {s['final_milestone']}")
+    parts.append(f"{s.get('arm_movements', 0)} arm movements")
+    if isinstance(s.get("xray_on_time_s"), (int, float)):
+        parts.append(f"beam-on {s['xray_on_time_s']:.1f} s")
+    if isinstance(s.get("dose_mgy"), (int, float)):
+        parts.append(f"{s['dose_mgy']:.2f} mGy")
+    e2e = (s.get("latency_ms") or {}).get("end_to_end")
+    if e2e:
+        parts.append(f"latency p50/p99 {e2e['p50']:.1f}/{e2e['p99']:.1f} ms")
+    parts.append(f"{s.get('deadline_misses', 0)} deadline misses")
+    stops = [t for t in s.get("transitions") or [] if t.get("to") in ("HOLD", "SAFE_STOP")]
+    for kind, label in (("HOLD", "hold"), ("SAFE_STOP", "safe stop")):
+        these = [t for t in stops if t["to"] == kind]
+        if not these:
+            parts.append(f"0 {label}s")
+            continue
+        why = "; ".join(f"{explain_transition(str(t.get('reason') or ''), kind).text} at {float(t['t']):.1f} s" for t in these[:3])
+        more = f"; +{len(these) - 3} more" if len(these) > 3 else ""
+        parts.append(f"{len(these)} {label}{'s' if len(these) != 1 else ''} ({why}{more})")
+    line = ", ".join(parts)
+    rec = ((s.get("outputs") or {}).get("recording") or {}).get("path")
+    if rec:
+        line += f". Recording: {rec} — report: vistad report {rec} -o {rec.rsplit('.', 1)[0]}.html"
+    return line

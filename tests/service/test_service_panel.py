@@ -155,3 +155,21 @@ def test_panel_only_on_a_tty():
     assert wants_panel("auto", Tty()) and wants_panel("console", Tty())
     assert not wants_panel("auto", io.StringIO())
     assert not wants_panel("json", Tty())
+
+
+def test_final_line_names_holds_and_safe_stops_with_reasons_and_the_report_command():
+    from vistad.operator import final_line
+
+    s = {"result": "safe_stop", "navigation_time_s": 64.44, "final_milestone": 12, "arm_movements": 9, "xray_on_time_s": 60.1,
+         "dose_mgy": 0.834, "latency_ms": {"end_to_end": {"p50": 6.12, "p99": 14.9, "max": 30}}, "deadline_misses": 15,
+         "transitions": [{"t": 12.34, "from": "NAVIGATING", "to": "HOLD", "reason": "fri: fri_timeout"},
+                         {"t": 20.0, "from": "HOLD", "to": "NAVIGATING", "reason": "resume"},
+                         {"t": 50.0, "from": "NAVIGATING", "to": "SAFE_STOP", "reason": "deadline: 15 consecutive deadline misses (budget 33.0 ms)"}],
+         "outputs": {"recording": {"path": "/data/out/vistad-abc123.jsonl"}}}
+    line = final_line(s)
+    assert "\n" not in line
+    assert line.startswith("vistad: safe_stop, navigation 64.4 s, final milestone 12, 9 arm movements, beam-on 60.1 s, 0.83 mGy")
+    assert "1 hold (robot link lost (no FRI datagram within the timeout) at 12.3 s)" in line
+    assert "1 safe stop (the frame-to-command deadline was missed repeatedly at 50.0 s)" in line
+    assert line.endswith("Recording: /data/out/vistad-abc123.jsonl — report: vistad report /data/out/vistad-abc123.jsonl -o /data/out/vistad-abc123.html")
+    assert "0 holds" in final_line({"result": "done", "transitions": []})

@@ -154,7 +154,7 @@ class PanelLogRouter:
 
     def __call__(self, logger: Any, method: str, event: dict[str, Any]) -> str:
         level = str(event.get("level", method)).lower()
-        if self.json_log is not None:
+        if self.json_log is not None and not self.json_log.closed:
             line = json.dumps(_nan_free(event), default=str, allow_nan=False)
             with self._lock:
                 self.json_log.write(line + "\n")
@@ -228,4 +228,55 @@ async def drive_panel(panel: TerminalPanel, daemon: Any, period_s: float = 0.25)
         panel.update(status_for_panel(daemon))
         await daemon.clock.sleep(period_s)
 
-__all__ = ["TerminalPanel", "render", "PanelLogRouter", "panel_logging", "status_for_panel", "format_event", "wants_panel", "drive_panel"]
+class PanelService:
+    """The panel as a daemon service (``async start(daemon)`` / ``stop()``, like the API and
+    sd_notify services): shows the panel while the daemon serves, feeds it at ``period_s``,
+    and leaves the last snapshot on screen when the daemon stops.
+
+    ``vistad run`` on a terminal: ``svc = PanelService.for_terminal(level, verbose, log_file)``
+    (it routes structlog around the panel) and ``Daemon(..., services=[*services, svc])``.
+    """
+
+    name = "panel"
+
+    def __init__(self, panel: TerminalPanel, *, period_s: float = 0.25, json_log: IO[str] | None = None) -> None:
+        self.panel = panel
+        self.period_s = period_s
+        self._json_log = json_log
+        self._task: Any = None
+        self._daemon: Any = None
+
+    @classmethod
+    def for_terminal(cls, *, level: str = "info", verbose: bool = False, log_file: Path | None = None,
+                     console: Console | None = None) -> "PanelService":
+        panel = TerminalPanel(console)
+        json_log = panel_logging(panel, level=level, verbose=verbose, json_log_path=log_file)
+        return cls(panel, json_log=json_log)
+
+    async def start(self, daemon: Any) -> None:
+        import asyncio
+
+        self._daemon = daemon
+        self.panel.update(status_for_panel(daemon))
+        self.panel.start()
+        self._task = asyncio.get_running_loop().create_task(drive_panel(self.panel, daemon, self.period_s), name="panel")
+
+    async def stop(self) -> None:
+        import asyncio
+
+        if self._task is not None:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+            self._task = None
+        if self._daemon is not None:
+            self.panel.update(status_for_panel(self._daemon))
+        self.panel.stop()  # later events (other services stopping) print as plain lines
+
+    def close(self) -> None:
+        """Close the JSON log file (after the daemon and every service have stopped)."""
+        if self._json_log is not None:
+            self._json_log.close()
+            self._json_log = None
+
+
+__all__ = ["PanelService", "TerminalPanel", "render", "PanelLogRouter", "panel_logging", "status_for_panel", "format_event", "wants_panel", "drive_panel"]

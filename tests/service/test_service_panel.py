@@ -173,3 +173,25 @@ def test_final_line_names_holds_and_safe_stops_with_reasons_and_the_report_comma
     assert "1 safe stop (the frame-to-command deadline was missed repeatedly at 50.0 s)" in line
     assert line.endswith("Recording: /data/out/vistad-abc123.jsonl — report: vistad report /data/out/vistad-abc123.jsonl -o /data/out/vistad-abc123.html")
     assert "0 holds" in final_line({"result": "done", "transitions": []})
+
+
+async def test_panel_service_follows_a_daemon_and_keeps_the_last_picture():
+    import asyncio
+    import types
+
+    from vistad.clock import LoopClock
+    from vistad.panel import PanelService
+
+    snap = dict(HOLD_SNAPSHOT)
+    daemon = types.SimpleNamespace(clock=LoopClock(), status=lambda: dict(snap))
+    out = io.StringIO()
+    console = Console(file=out, width=140, force_terminal=True, color_system=None)
+    svc = PanelService(TerminalPanel(console, refresh_hz=50), period_s=0.01)
+    await svc.start(daemon)
+    await asyncio.sleep(0.05)
+    snap.update(state="SAFE_STOP", reason="deadline: 15 consecutive deadline misses (budget 33.0 ms)")
+    await asyncio.sleep(0.05)
+    await svc.stop()
+    text = out.getvalue()
+    assert "robot link lost" in text and "SAFE_STOP — the frame-to-command deadline" in text
+    assert not svc.panel.started

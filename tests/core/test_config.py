@@ -196,3 +196,18 @@ def test_check_config_builds_plugins_and_reports_a_missing_model(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "budget_ms = 20.0    # CHANGED by --set (default 33.0)" in r.stdout
     assert "(a number; unit ms" in r.stdout and "tolerance_ms = 0.0    # default" in r.stdout
+
+
+@pytest.mark.slow
+def test_vistad_run_with_a_one_table_file_runs_the_bench_with_that_detector(tmp_path):
+    only = cfg_from(tmp_path, '[detector]\nuse = "yolo"\n')
+    summary = tmp_path / "summary.json"
+    r = run_cli("run", "-c", str(only), "--summary", str(summary), "--log-format", "json",
+                "--set", "daemon.max_run_s=5", "--set", "daemon.exit_when_done=false", "--set", "api.enabled=false",
+                "--set", f"output.recording.path={tmp_path}/rec.jsonl", cwd=tmp_path)
+    assert "Traceback" not in r.stderr and r.returncode != 2, r.stderr[-2000:]
+    import json
+
+    s = json.loads(summary.read_text())
+    assert "detector.yolo" in s["plugins"] and "detector.blob" not in s["plugins"]
+    assert s["plugins"]["source.sim"] and s["frames"] > 0

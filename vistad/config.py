@@ -14,6 +14,13 @@ Layout::
     [output]      use = ["NAME", …] + [output.NAME] per output
     [rotor]       use = "NAME"      + [rotor.NAME]
 
+Layers (``vistad run -c base.toml -c site.toml --set section.key=value``, :func:`load_layered`):
+the built-in simulated bench first (unless ``[daemon] base = "none"``), then each file, then each
+``--set``; tables merge key by key, any other value replaces. A path value (keys in
+:data:`PATH_KEYS`) is resolved against the folder of the file that wrote it (``--set``: the
+working folder), so a layer can be moved with its files; an error names the layer that set the
+key. :func:`load_config` reads one file alone (tests, reload of a single file).
+
 Plugins may declare extra top-level tables they need (``settings_sections`` on the class, e.g.
 the simulated bench's ``[sim]``); those are validated only when the plugin is selected.
 Every problem is one :class:`~vistad.errors.ConfigError` line naming the file, the key and the
@@ -119,6 +126,8 @@ class Config:
     catalogue: Catalogue
     layers: list[str] = field(default_factory=list)      # the files (and "--set") merged, base first
     origins: dict[str, str] = field(default_factory=dict)  # dotted key -> the layer that set it last
+    # what load_layered was given (files, --set items, base), so a reload reads the same layers
+    layer_args: tuple[tuple[Path, ...], tuple[str, ...], bool] | None = None
 
     def selection(self, slot: str) -> Selection:
         return self.slots[slot]
@@ -243,7 +252,6 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
 # (a plugin marks its own with metadata={"path": True}; these names cover the built-ins).
 PATH_KEYS = frozenset({"twin", "registration", "path", "model", "token_file", "summary", "fiducials_file", "cell"})
 SET_LAYER = "--set"
-WRITTEN: dict[str, str] = {}  # dotted path key -> the relative value as written (last load; for messages only)
 
 
 def builtin_etc() -> Path:
@@ -330,17 +338,18 @@ def parse_set(item: str) -> dict[str, Any]:
     return out
 
 
-def load_layers(files: list[Path] | tuple[Path, ...], sets: list[str] | tuple[str, ...] = (), *, base: bool = True) -> tuple[dict[str, Any], dict[str, str], list[str]]:
+def load_layers(files: list[Path] | tuple[Path, ...], sets: list[str] | tuple[str, ...] = (), *, base: bool = True,
+                written: dict[str, str] | None = None) -> tuple[dict[str, Any], dict[str, str], list[str]]:
     """Merge the built-in bench (when ``base`` and the files do not say ``[daemon] base =
-    "none"``), each file in order, then each ``--set``. Returns (raw, origins, layers)."""
+    "none"``), each file in order, then each ``--set``. Returns (raw, origins, layers);
+    ``written`` collects the relative path values as the user wrote them (for messages)."""
     user: list[tuple[str, dict[str, Any]]] = []
-    WRITTEN.clear()
     for f in files:
         f = Path(f)
-        user.append((str(f), resolve_layer_paths(read_toml(f), f.resolve().parent, WRITTEN)))
+        user.append((str(f), resolve_layer_paths(read_toml(f), f.resolve().parent, written)))
     cwd = Path.cwd()
     for item in sets:
-        user.append((SET_LAYER, resolve_layer_paths(parse_set(item), cwd, WRITTEN)))
+        user.append((SET_LAYER, resolve_layer_paths(parse_set(item), cwd, written)))
     want_base = base
     for name, layer in user:
         b = (layer.get("daemon") or {}).get("base") if isinstance(layer.get("daemon"), dict) else None
@@ -373,7 +382,8 @@ def load_layered(files: list[Path] | tuple[Path, ...], sets: list[str] | tuple[s
     """The config of ``vistad run -c A -c B --set k=v``: layers merged (later wins), paths
     resolved against the file naming them, validated once; an error names the layer that set
     the offending key."""
-    raw, origins, layers = load_layers(files, sets, base=base)
+    written: dict[str, str] = {}
+    raw, origins, layers = load_layers(files, sets, base=base, written=written)
     try:
         cfg = load_config("<layers>", extra_plugins=extra_plugins, raw=raw)
     except ConfigError as e:
@@ -382,9 +392,19 @@ def load_layered(files: list[Path] | tuple[Path, ...], sets: list[str] | tuple[s
     cfg.path = last_file
     cfg.layers = layers
     cfg.origins = origins
-    _check_paths(cfg, raw, origins)
+    cfg.layer_args = (tuple(Path(f) for f in files), tuple(sets), base)
+    _check_paths(cfg, origins, written)
     _check_base_source(cfg, origins, layers)
     return cfg
+
+
+def reload_config(cfg: Config, *, extra_plugins: tuple[Any, ...] = ()) -> Config:
+    """The same layers read again (``systemctl reload``, POST /api/reload); a config built by
+    :func:`load_config` from one file reads that file again."""
+    if cfg.layer_args is None:
+        return load_config(cfg.path, extra_plugins=extra_plugins)
+    files, sets, base = cfg.layer_args
+    return load_layered(files, sets, base=base, extra_plugins=extra_plugins)
 
 
 def _attribute(msg: str, origins: dict[str, str], layers: list[str]) -> str:
@@ -397,7 +417,7 @@ def _attribute(msg: str, origins: dict[str, str], layers: list[str]) -> str:
     return msg.replace("<layers>", where, 1)
 
 
-def _check_paths(cfg: Config, raw: dict[str, Any], origins: dict[str, str]) -> None:
+def _check_paths(cfg: Config, origins: dict[str, str], written: dict[str, str]) -> None:
     for f, _hint in option_fields(NavigationOptions):
         if not (f.metadata or {}).get("must_exist"):
             continue
@@ -407,7 +427,7 @@ def _check_paths(cfg: Config, raw: dict[str, Any], origins: dict[str, str]) -> N
         p = cfg.resolve(value)
         if not p.is_file():
             origin = origins.get(f"navigation.{f.name}", "<config>")
-            said = WRITTEN.get(f"navigation.{f.name}", value)
+            said = written.get(f"navigation.{f.name}", value)
             raise ConfigError(f"{origin}: [navigation] {f.name} = {said!r}: file not found: {p} (relative paths are resolved against the folder of the file that names them)")
 
 

@@ -211,3 +211,16 @@ def test_vistad_run_with_a_one_table_file_runs_the_bench_with_that_detector(tmp_
     s = json.loads(summary.read_text())
     assert "detector.yolo" in s["plugins"] and "detector.blob" not in s["plugins"]
     assert s["plugins"]["source.sim"] and s["frames"] > 0
+
+
+def test_reload_reads_the_same_layers_again(tmp_path):
+    from vistad.config import reload_config
+
+    only = cfg_from(tmp_path, '[detector]\nuse = "blob"\n[deadline]\nbudget_ms = 40.0\n')
+    cfg = load_layered([only], ["deadline.hold_after_misses=5"])
+    only.write_text('[detector]\nuse = "blob"\n[deadline]\nbudget_ms = 45.0\n')
+    new = reload_config(cfg)
+    assert new.deadline.budget_ms == 45.0 and new.deadline.hold_after_misses == 5
+    assert new.selection("source").name == "sim"  # the bench layer is still under it
+    single = load_config(builtin_bench())
+    assert reload_config(single).layer_args is None

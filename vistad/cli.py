@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "vistad.twin.register_cmd",    # register
     "vistad.replay",               # replay
     "vistad.sim.commands",         # sim render / phantom / robot
+    "vistad.sweep.commands",       # sweep (needs the [sweep] extra only when run)
 )
 OPTIONAL_COMMAND_MODULES: tuple[str, ...] = (
     "vistad.detector.commands",    # detector dataset / train (needs the [train] extra only when run)

@@ -1,0 +1,157 @@
+"""One sweep run: a base config plus dotted-key overrides and a seed, run on the simulated bench
+in virtual time through the same daemon as ``vistad run``, returning its summary.
+
+The daemon is reached through one narrow entry, :func:`run_bench_virtual` (config -> summary
+dict), so that a redesign of ``vistad.loop`` only needs this function re-pointed.
+
+What differs from ``vistad run`` and why (everything else is the config as written):
+* the event loop is a virtual-time loop (looptime): a minute of navigation takes seconds and the
+  timeline depends on the seed, not on this machine's load;
+* the detector runs inline on the loop (an inline executor, no render thread) for the same reason;
+* the FRI link and the controller emulator use free UDP ports on loopback, so that runs in
+  parallel never share a port; the recording output writes into a temporary folder that is
+  removed after the run (a sweep keeps summaries, not per-frame logs).
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import platform
+import shutil
+import socket
+import tempfile
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from vistad import __version__
+from vistad.errors import InputError
+from vistad.sweep.spec import Scalar
+
+# looptime's default (42) spins the loop 42 times before every jump of virtual time. A bench run
+# has ~23,000 jumps (the FRI link's 10 ms cycle), so that is ~0.8 M empty loop iterations, a
+# third of a run's wall time. Results with the smaller count are identical (tests/sweep).
+NOOP_CYCLES = 1
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports on 127.0.0.1 that were free a moment ago."""
+    socks, ports = [], []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+            ports.append(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    return ports
+
+
+def set_dotted(raw: dict[str, Any], key: str, value: Any, *, where: str) -> None:
+    """``raw["a"]["b"]["c"] = value`` for ``key = "a.b.c"``; a non-table on the way is an error."""
+    parts = key.split(".")
+    node = raw
+    for i, p in enumerate(parts[:-1]):
+        nxt = node.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise InputError(f"{where}: \"{key}\": '{'.'.join(parts[: i + 1])}' is {nxt!r} in the base config, not a table")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def has_table(raw: dict[str, Any], key: str) -> bool:
+    """Whether the table that would hold dotted ``key`` is in the config (its last part need not be)."""
+    node: Any = raw
+    for p in key.split(".")[:-1]:
+        if not isinstance(node, dict) or p not in node:
+            return False
+        node = node[p]
+    return isinstance(node, dict)
+
+
+def bench_raw(base: Path, overrides: dict[str, Scalar], seed: int, seed_keys: tuple[str, ...], *, seed_keys_explicit: bool = False,
+              where: str = "sweep spec", scratch: Path | None = None) -> dict[str, Any]:
+    """The raw config of one run: the base TOML, then the overrides, the seed and the bench
+    settings (free ports, virtual-time-friendly options, scratch recording path)."""
+    from vistad.config import read_toml
+
+    raw = copy.deepcopy(read_toml(base))
+    for key, value in overrides.items():
+        if key == "base":
+            continue
+        set_dotted(raw, key, value, where=where)
+    for key in seed_keys:
+        # default seed keys go only where their table exists (a synthetic source has no seed)
+        if seed_keys_explicit or has_table(raw, key):
+            set_dotted(raw, key, seed, where=where)
+    raw.setdefault("daemon", {})["loop"] = "asyncio"
+    raw["daemon"]["exit_when_done"] = True
+    raw["daemon"].pop("summary", None)
+    out = raw.get("output", {})
+    if isinstance(out, dict):
+        use = out.get("use", [])
+        use = [use] if isinstance(use, str) else list(use or [])
+        if "fri" in use or "sim_robot" in use:
+            client, controller = free_udp_ports(2)
+            if "fri" in use:
+                out.setdefault("fri", {}).update(local_port=client, controller_port=controller, local_host="127.0.0.1", controller_host="127.0.0.1")
+            if "sim_robot" in use:
+                out.setdefault("sim_robot", {}).update(bind_port=controller, client_port=client)
+        if "recording" in use:
+            folder = scratch if scratch is not None else Path(tempfile.mkdtemp(prefix="vistad-sweep-"))
+            out.setdefault("recording", {})["path"] = str(folder / "rec-{session}.jsonl")
+    src = raw.get("source", {})
+    if isinstance(src, dict) and src.get("use") == "sim" and isinstance(src.get("sim"), dict | None):
+        src.setdefault("sim", {})["render_thread"] = False
+    return raw
+
+
+def run_bench_virtual(config: Any) -> dict[str, Any]:
+    """Run one validated :class:`vistad.config.Config` on a virtual-time loop to its end; return
+    the summary dict that ``vistad run --summary`` writes. The one entry into the daemon."""
+    import asyncio
+
+    import looptime
+
+    from vistad.loop.daemon import Daemon
+    from vistad.executors import InlineExecutor
+
+    # a plain selector loop whatever the process's policy (a Ray worker's may be another kind)
+    loop = looptime.patch_event_loop(asyncio.SelectorEventLoop(), start=0.0, noop_cycles=NOOP_CYCLES)
+    try:
+        return loop.run_until_complete(Daemon(config, executor=InlineExecutor()).serve())
+    finally:
+        loop.close()
+
+
+def execute(base: str, overrides: dict[str, Scalar], seed: int, seed_keys: tuple[str, ...], seed_keys_explicit: bool = False) -> dict[str, Any]:
+    """One run as a record: ``status`` "ok" with the summary, or "error" with the error; never raises
+    (a sweep records a failed run, it never drops it)."""
+    from vistad import logging as vlog
+    from vistad.config import load_config
+
+    t0 = time.time()
+    w0 = time.perf_counter()
+    rec: dict[str, Any] = {"status": "error", "error": None, "summary": None, "started_at": t0,
+                           "host": platform.node(), "pid": os.getpid(), "vistad_version": __version__}
+    scratch = Path(tempfile.mkdtemp(prefix="vistad-sweep-"))
+    try:
+        vlog.configure("error", "json")
+        raw = bench_raw(Path(base), overrides, seed, seed_keys, seed_keys_explicit=seed_keys_explicit, scratch=scratch)
+        cfg = load_config(Path(base), raw=raw)
+        rec["summary"] = run_bench_virtual(cfg)
+        rec["status"] = "ok"
+    except BaseException as e:  # noqa: BLE001 - a run's failure is data; KeyboardInterrupt included would be wrong:
+        if isinstance(e, KeyboardInterrupt):
+            raise
+        tb = traceback.format_exception(type(e), e, e.__traceback__)
+        rec["error"] = f"{type(e).__name__}: {e}".strip()
+        rec["traceback"] = "".join(tb[-6:])[-4000:]
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    rec["wall_s"] = round(time.perf_counter() - w0, 3)
+    return rec

@@ -64,7 +64,16 @@ def validate_cells(spec: SweepSpec) -> None:
             raise InputError(f"{spec.path}: base = {ov['base']!r}: config file not found")
         try:
             raw = bench_raw(base, ov, seed, spec.seed_keys, seed_keys_explicit=spec.seed_keys_explicit, where=str(spec.path), scratch=Path("/nonexistent-scratch"))
-            load_config(base, raw=raw)
+            cfg = load_config(base, raw=raw)
+            # the files the config names must exist and parse, as `vistad check-config` checks them
+            if cfg.navigation.twin:
+                from vistad.twin.model import Twin
+
+                Twin.load(cfg.resolve(cfg.navigation.twin))
+            if cfg.navigation.registration:
+                from vistad.twin.projection import load_registration
+
+                load_registration(cfg.resolve(cfg.navigation.registration))
         except InputError as e:
             raise InputError(f"{spec.path}: cell [{label}]: {e}") from None
 
@@ -88,8 +97,10 @@ def _init_ray(address: str | None, workers: int | None) -> tuple[Any, int, bool]
 
 def run_sweep(spec: SweepSpec, out: Path, *, address: str | None = None, workers: int | None = None,
               progress: bool | None = None, report: bool = True,
-              on_record: Callable[[Run, dict[str, Any]], None] | None = None) -> SweepOutcome:
-    """Run every run of ``spec`` not yet in ``out``; write the table (and the HTML report)."""
+              on_record: Callable[[Run, dict[str, Any]], None] | None = None,
+              task: Callable[..., dict[str, Any]] | None = None) -> SweepOutcome:
+    """Run every run of ``spec`` not yet in ``out``; write the table (and the HTML report).
+    ``task`` replaces :func:`vistad.sweep.runner.execute` (same arguments, same record)."""
     require_extras()
     validate_cells(spec)
     out.mkdir(parents=True, exist_ok=True)
@@ -106,7 +117,7 @@ def run_sweep(spec: SweepSpec, out: Path, *, address: str | None = None, workers
     if todo:
         ray, n_workers, started = _init_ray(address, workers)
         try:
-            failed = _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record)
+            failed = _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record, task)
         finally:
             if started:
                 ray.shutdown()
@@ -121,10 +132,11 @@ def run_sweep(spec: SweepSpec, out: Path, *, address: str | None = None, workers
     return outcome
 
 
-def _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record) -> int:
+def _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record, fn) -> int:
     from vistad.sweep.runner import execute
 
-    task = ray.remote(num_cpus=1, max_retries=1)(execute)
+    # max_retries=1: a worker that died is given one more try, then the run is recorded as failed
+    task = ray.remote(num_cpus=1, max_retries=1)(fn or execute)
     bar = _progress_bar(len(todo), progress)
     # a bounded window of tasks in flight: results stream back and are written as they come
     window = max(2, 2 * n_workers)

@@ -3,7 +3,8 @@
 * per cell: runs, failures to run, successes (``result == "done"``), the success rate with its
   95 % Wilson score interval (scipy), and median / IQR of navigation time, dose, arm movements and
   beam-on time;
-* distributions: one strip plot per metric, a row per cell, every run a dot, the median a bar;
+* distributions: one strip plot per metric, a row per cell, every run a dot (filled when done),
+  the median of the successful runs a bar;
 * side by side: the ``compare`` axis (or the first axis) as columns, the other axes' cells as rows;
 * every run that failed to run, with its error.
 """
@@ -61,10 +62,14 @@ def cell_stats(spec: SweepSpec, rows: list[dict[str, Any]]) -> list[dict[str, An
         for r in ran:
             st["results"][r.get("result")] = st["results"].get(r.get("result"), 0) + 1
         for key, _, _ in METRICS:
-            vals = [float(r[key]) for r in ok if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
-            st[key] = vals
+            st[key] = _values(ok, key)
+            st[key + ".all"] = [(v, r.get("result") == "done") for r in ran for v in _values([r], key)]
         out.append(st)
     return out
+
+
+def _values(rows: list[dict[str, Any]], key: str) -> list[float]:
+    return [float(r[key]) for r in rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
 
 
 def _q(vals: list[float]) -> str:
@@ -83,12 +88,13 @@ def _rate(st: dict[str, Any]) -> str:
 
 
 def _strip_svg(stats: list[dict[str, Any]], key: str, unit: str) -> str:
-    """A strip plot: a row per cell, a dot per run, a bar at the median (plain SVG)."""
-    allv = [v for st in stats for v in st[key]]
+    """A strip plot: a row per cell, a dot per run that ran (filled: done, hollow: another
+    result), a bar at the median of the successful runs (plain SVG)."""
+    allv = [v for st in stats for v, _ in st[key + ".all"]]
     row_h, left, width, pad = 22, 260, 420, 10
     h = row_h * len(stats) + 34
     if not allv:
-        return "<p class=none>no successful run</p>"
+        return "<p class=none>no run has this value</p>"
     lo, hi = min(allv), max(allv)
     if hi - lo < 1e-9:
         lo, hi = lo - 1.0, hi + 1.0
@@ -103,9 +109,10 @@ def _strip_svg(stats: list[dict[str, Any]], key: str, unit: str) -> str:
         y = 10 + i * row_h + row_h / 2
         parts.append(f'<text x="{left - 8}" y="{y + 4:.1f}" text-anchor="end" class=lab>{html.escape(st["cell"])}</text>')
         parts.append(f'<line x1="{left}" x2="{left + width}" y1="{y:.1f}" y2="{y:.1f}" class=grid />')
-        for j, v in enumerate(st[key]):
+        for j, (v, done) in enumerate(st[key + ".all"]):
             jitter = ((j * 7919) % 11 - 5) * 0.9  # deterministic jitter, so the file is reproducible
-            parts.append(f'<circle cx="{x(v):.1f}" cy="{y + jitter:.1f}" r="3" class=dot><title>{v:.4g}</title></circle>')
+            cls = "dot" if done else "dot other"
+            parts.append(f'<circle cx="{x(v):.1f}" cy="{y + jitter:.1f}" r="3" class="{cls}"><title>{v:.4g}</title></circle>')
         if st[key]:
             m = float(np.median(st[key]))
             parts.append(f'<line x1="{x(m):.1f}" x2="{x(m):.1f}" y1="{y - 8:.1f}" y2="{y + 8:.1f}" class=med />')
@@ -149,7 +156,7 @@ body{font:14px/1.4 system-ui,sans-serif;margin:24px;color:#222;max-width:1200px}
 table{border-collapse:collapse;margin:8px 0 20px}th,td{border:1px solid #ccc;padding:4px 8px;text-align:left;vertical-align:top}
 th{background:#f3f3f3}.iqr{color:#777;font-size:12px}.err{color:#a00}.none{color:#777}
 svg .lab,svg .tick{font:11px system-ui,sans-serif;fill:#333}svg .grid{stroke:#eee}svg .axis{stroke:#999}
-svg .dot{fill:#2b6cb0;fill-opacity:.6}svg .med{stroke:#c05621;stroke-width:3}
+svg .dot{fill:#2b6cb0;fill-opacity:.6}svg .other{fill:none;stroke:#2b6cb0}svg .med{stroke:#c05621;stroke-width:3}
 """
 
 
@@ -179,7 +186,8 @@ def render_report(spec: SweepSpec, rows: list[dict[str, Any]]) -> str:
                      + "".join(f"<td>{_q(st[k])}</td>" for k, _, _ in METRICS) + "</tr>")
     parts.append("</table>")
     parts.append(_compare_table(spec, stats))
-    parts.append("<h2>Distributions (successful runs)</h2>")
+    parts.append("<h2>Distributions</h2><p>Every run that ran is a dot (filled: done; hollow: another result); "
+                 "the bar is the median of the successful runs.</p>")
     for key, label, unit in METRICS:
         parts.append(f"<h3>{e(label)}</h3>{_strip_svg(stats, key, unit)}")
     errs = [r for r in rows if r.get("status") != "ok"]

@@ -78,10 +78,10 @@ def test_matrix_on_local_ray_then_rerun_skips(tmp_path, local_ray):
     assert pq.read_table(out / "runs.parquet").to_pylist() == rows
 
 
-def crash_on_seed_1(base, overrides, seed, seed_keys, explicit=False):
+def crash_on_seed_1(base, overrides, seed, seed_keys, explicit=False, recording=None):
     if seed == 1:
         os._exit(3)  # the worker process dies mid-run
-    return execute(base, overrides, seed, seed_keys, explicit)
+    return execute(base, overrides, seed, seed_keys, explicit, recording)
 
 
 def test_a_run_whose_worker_dies_is_recorded_and_rerun(tmp_path, local_ray):

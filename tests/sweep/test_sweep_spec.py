@@ -120,3 +120,23 @@ def test_wilson_interval_matches_the_textbook_values():
     lo, hi = wilson_interval(10, 10)
     assert hi == pytest.approx(1.0) and abs(lo - 0.7225) < 1e-3
     assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_bench_raw_sets_seed_ports_and_leaves_recording_out(tmp_path):
+    from vistad.config import read_toml
+    from vistad.sweep.runner import bench_raw
+
+    base = REPO / "etc/vistad.toml"
+    raw = bench_raw(base, {"actuation.use": "rotation", "source.sim.drop_rate": 0.1}, 7, ("sim.seed", "source.sim.seed"))
+    assert raw["sim"]["seed"] == 7 and raw["source"]["sim"]["seed"] == 7 and raw["source"]["sim"]["drop_rate"] == 0.1
+    assert raw["actuation"]["use"] == "rotation" and raw["daemon"]["loop"] == "asyncio"
+    assert "recording" not in raw["output"] and raw["output"]["use"] == ["fri", "sim_robot"]
+    fri, emu = raw["output"]["fri"], raw["output"]["sim_robot"]
+    assert fri["local_port"] == emu["client_port"] and fri["controller_port"] == emu["bind_port"] != 30201
+    assert read_toml(base)["output"]["use"] == ["fri", "recording", "sim_robot"]  # the base file is untouched
+    kept = bench_raw(base, {}, 0, ("sim.seed",), recording=tmp_path / "r.jsonl")
+    assert "recording" in kept["output"]["use"] and kept["output"]["recording"]["path"] == str(tmp_path / "r.jsonl")
+    # an explicit seed key whose table is missing is still set (and then validated by the config)
+    assert bench_raw(base, {}, 3, ("source.synthetic.seed",), seed_keys_explicit=True)["source"]["synthetic"]["seed"] == 3
+    with pytest.raises(InputError, match="'daemon.loop' is 'uvloop' in the base config, not a table"):
+        bench_raw(base, {"daemon.loop.x": 1}, 0, ())

@@ -16,6 +16,7 @@ def register(sub) -> None:
     p.add_argument("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray started here)")
     p.add_argument("-j", "--workers", type=int, default=None, help="local Ray: worker processes (default: one per core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (it is shown on a terminal only anyway)")
+    p.add_argument("--recordings", action="store_true", help="keep each run's per-frame recording in RESULTS/recordings/ (off: the recording output is left out)")
     p.add_argument("--dry-run", action="store_true", help="check the spec and every cell's config, list the runs, run nothing")
     p.set_defaults(func=cmd_sweep)
 
@@ -41,7 +42,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from vistad.sweep.engine import require_extras, run_sweep
 
     require_extras()
-    outcome = run_sweep(spec, args.out, address=args.address, workers=args.workers, progress=False if args.no_progress else None)
+    outcome = run_sweep(spec, args.out, address=args.address, workers=args.workers, progress=False if args.no_progress else None,
+                        recordings=args.recordings)
     ok = sum(1 for r in outcome.rows if r.get("status") == "ok" and r.get("result") == "done")
     print(f"vistad sweep: {outcome.total} runs ({outcome.skipped} already done, {outcome.ran} run, {outcome.failed} failed to run), "
           f"{ok} navigated to done; {outcome.wall_s:.1f} s; {outcome.parquet}, {outcome.csv}, {outcome.report}", file=sys.stderr)

@@ -63,7 +63,8 @@ def validate_cells(spec: SweepSpec) -> None:
         if not base.is_file():
             raise InputError(f"{spec.path}: base = {ov['base']!r}: config file not found")
         try:
-            raw = bench_raw(base, ov, seed, spec.seed_keys, seed_keys_explicit=spec.seed_keys_explicit, where=str(spec.path), scratch=Path("/nonexistent-scratch"))
+            raw = bench_raw(base, ov, seed, spec.seed_keys, seed_keys_explicit=spec.seed_keys_explicit, where=str(spec.path),
+                            recording=Path("/nonexistent/recording.jsonl"))  # validate its table too
             cfg = load_config(base, raw=raw)
             # the files the config names must exist and parse, as `vistad check-config` checks them
             if cfg.navigation.twin:
@@ -98,9 +99,11 @@ def _init_ray(address: str | None, workers: int | None) -> tuple[Any, int, bool]
 def run_sweep(spec: SweepSpec, out: Path, *, address: str | None = None, workers: int | None = None,
               progress: bool | None = None, report: bool = True,
               on_record: Callable[[Run, dict[str, Any]], None] | None = None,
-              task: Callable[..., dict[str, Any]] | None = None) -> SweepOutcome:
+              task: Callable[..., dict[str, Any]] | None = None, recordings: bool = False) -> SweepOutcome:
     """Run every run of ``spec`` not yet in ``out``; write the table (and the HTML report).
-    ``task`` replaces :func:`vistad.sweep.runner.execute` (same arguments, same record)."""
+    ``task`` replaces :func:`vistad.sweep.runner.execute` (same arguments, same record);
+    ``recordings`` keeps each run's per-frame recording as RESULTS/recordings/<run key>.jsonl
+    (when the base config has the recording output)."""
     require_extras()
     validate_cells(spec)
     out.mkdir(parents=True, exist_ok=True)
@@ -117,7 +120,8 @@ def run_sweep(spec: SweepSpec, out: Path, *, address: str | None = None, workers
     if todo:
         ray, n_workers, started = _init_ray(address, workers)
         try:
-            failed = _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record, task)
+            failed = _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record, task,
+                              (out / "recordings").resolve() if recordings else None)
         finally:
             if started:
                 ray.shutdown()
@@ -132,7 +136,7 @@ def run_sweep(spec: SweepSpec, out: Path, *, address: str | None = None, workers
     return outcome
 
 
-def _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record, fn) -> int:
+def _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record, fn, rec_dir) -> int:
     from vistad.sweep.runner import execute
 
     # max_retries=1: a worker that died is given one more try, then the run is recorded as failed
@@ -148,7 +152,8 @@ def _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on
             while queue and len(pending) < window:
                 run = queue.pop(0)
                 ov = spec.overrides(run.cell)
-                ref = task.remote(str(ov["base"]), ov, run.seed, spec.seed_keys, spec.seed_keys_explicit)
+                rec_path = str(rec_dir / f"{run.key}.jsonl") if rec_dir is not None else None
+                ref = task.remote(str(ov["base"]), ov, run.seed, spec.seed_keys, spec.seed_keys_explicit, rec_path)
                 pending[ref] = run
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:

@@ -9,8 +9,10 @@ What differs from ``vistad run`` and why (everything else is the config as writt
   timeline depends on the seed, not on this machine's load;
 * the detector runs inline on the loop (an inline executor, no render thread) for the same reason;
 * the FRI link and the controller emulator use free UDP ports on loopback, so that runs in
-  parallel never share a port; the recording output writes into a temporary folder that is
-  removed after the run (a sweep keeps summaries, not per-frame logs).
+  parallel never share a port;
+* the recording output (a per-frame JSONL sink; it changes no decision and no summary scalar) is
+  left out unless the sweep keeps recordings, then it writes ``RESULTS/recordings/<run key>.jsonl``.
+  It is ~10 % of a bench run's time, and a sweep keeps summaries.
 """
 
 from __future__ import annotations
@@ -18,9 +20,7 @@ from __future__ import annotations
 import copy
 import os
 import platform
-import shutil
 import socket
-import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -74,9 +74,10 @@ def has_table(raw: dict[str, Any], key: str) -> bool:
 
 
 def bench_raw(base: Path, overrides: dict[str, Scalar], seed: int, seed_keys: tuple[str, ...], *, seed_keys_explicit: bool = False,
-              where: str = "sweep spec", scratch: Path | None = None) -> dict[str, Any]:
+              where: str = "sweep spec", recording: Path | None = None) -> dict[str, Any]:
     """The raw config of one run: the base TOML, then the overrides, the seed and the bench
-    settings (free ports, virtual-time-friendly options, scratch recording path)."""
+    settings (free ports, virtual-time-friendly options; the recording output only when
+    ``recording`` names its file)."""
     from vistad.config import read_toml
 
     raw = copy.deepcopy(read_toml(base))
@@ -102,8 +103,13 @@ def bench_raw(base: Path, overrides: dict[str, Scalar], seed: int, seed_keys: tu
             if "sim_robot" in use:
                 out.setdefault("sim_robot", {}).update(bind_port=controller, client_port=client)
         if "recording" in use:
-            folder = scratch if scratch is not None else Path(tempfile.mkdtemp(prefix="vistad-sweep-"))
-            out.setdefault("recording", {})["path"] = str(folder / "rec-{session}.jsonl")
+            if recording is None:
+                use.remove("recording")
+                out["use"] = use
+                out.pop("recording", None)
+            else:
+                # a rerun of a failed run replaces its partial recording
+                out.setdefault("recording", {}).update(path=str(recording), overwrite=True)
     src = raw.get("source", {})
     if isinstance(src, dict) and src.get("use") == "sim" and isinstance(src.get("sim"), dict | None):
         src.setdefault("sim", {})["render_thread"] = False
@@ -128,9 +134,11 @@ def run_bench_virtual(config: Any) -> dict[str, Any]:
         loop.close()
 
 
-def execute(base: str, overrides: dict[str, Scalar], seed: int, seed_keys: tuple[str, ...], seed_keys_explicit: bool = False) -> dict[str, Any]:
+def execute(base: str, overrides: dict[str, Scalar], seed: int, seed_keys: tuple[str, ...], seed_keys_explicit: bool = False,
+            recording: str | None = None) -> dict[str, Any]:
     """One run as a record: ``status`` "ok" with the summary, or "error" with the error; never raises
-    (a sweep records a failed run, it never drops it)."""
+    (a sweep records a failed run, it never drops it). ``recording``: keep the per-frame
+    recording in this file (None: no recording output)."""
     from vistad import logging as vlog
     from vistad.config import load_config
 
@@ -138,10 +146,10 @@ def execute(base: str, overrides: dict[str, Scalar], seed: int, seed_keys: tuple
     w0 = time.perf_counter()
     rec: dict[str, Any] = {"status": "error", "error": None, "summary": None, "started_at": t0,
                            "host": platform.node(), "pid": os.getpid(), "vistad_version": __version__}
-    scratch = Path(tempfile.mkdtemp(prefix="vistad-sweep-"))
     try:
         vlog.configure("error", "json")
-        raw = bench_raw(Path(base), overrides, seed, seed_keys, seed_keys_explicit=seed_keys_explicit, scratch=scratch)
+        raw = bench_raw(Path(base), overrides, seed, seed_keys, seed_keys_explicit=seed_keys_explicit,
+                        recording=Path(recording) if recording else None)
         cfg = load_config(Path(base), raw=raw)
         rec["summary"] = run_bench_virtual(cfg)
         rec["status"] = "ok"
@@ -151,7 +159,5 @@ def execute(base: str, overrides: dict[str, Scalar], seed: int, seed_keys: tuple
         tb = traceback.format_exception(type(e), e, e.__traceback__)
         rec["error"] = f"{type(e).__name__}: {e}".strip()
         rec["traceback"] = "".join(tb[-6:])[-4000:]
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
     rec["wall_s"] = round(time.perf_counter() - w0, 3)
     return rec

@@ -1,0 +1,90 @@
+"""`vistad sweep` throughput on this machine: 1 vs N local Ray workers (goal >= 1.7x with 2 on a
+quiet 2-core machine), the per-task overhead against the run itself (goal < 5 %), and the wall
+time of a whole sweep.
+
+    python bench/sweep.py                                  # short: 4 runs of 20 virtual s, 1 and 2 workers
+    python bench/sweep.py --runs 8 --max-run-s 400         # full helix runs (forward and back)
+    python bench/sweep.py --runs 100 --max-run-s 400 --workers 2   # the 100-run sweep's wall time
+
+Each measurement is a fresh results folder and a fresh local Ray (started before the clock: the
+start-up is reported apart). Overhead = (wall x workers - sum of the runs' own wall times) / sum
+of the runs' own wall times: scheduling, (de)serialisation, process start, config building
+before the run, writing records and the table, idle workers at the tail.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def write_spec(folder: Path, runs: int, max_run_s: float, base: Path) -> Path:
+    strategies = ["margin", "rotation"] if runs % 2 == 0 else ["margin"]
+    seeds = runs // len(strategies)
+    p = folder / "bench-sweep.toml"
+    p.write_text(f'base = "{base}"\nseeds = {seeds}\n[set]\n"daemon.max_run_s" = {max_run_s}\n'
+                 f'[axes]\n"actuation.use" = {json.dumps(strategies)}\n')
+    return p
+
+
+def measure(spec_path: Path, workers: int) -> dict:
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    import ray
+
+    from vistad.sweep.engine import run_sweep
+    from vistad.sweep.spec import load_spec
+
+    spec = load_spec(spec_path)
+    t0 = time.perf_counter()
+    ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="error", _node_ip_address="127.0.0.1")
+    t_init = time.perf_counter() - t0
+    try:
+        with tempfile.TemporaryDirectory(prefix="vistad-bench-sweep-") as tmp:
+            t1 = time.perf_counter()
+            out = run_sweep(spec, Path(tmp) / "results", progress=False, report=True)
+            wall = time.perf_counter() - t1
+    finally:
+        ray.shutdown()
+    task_wall = sum(float(r["wall_s"] or 0.0) for r in out.rows)
+    ok = sum(1 for r in out.rows if r["status"] == "ok")
+    return {
+        "workers": workers, "runs": out.total, "ok": ok, "ray_init_s": round(t_init, 2), "wall_s": round(wall, 2),
+        "runs_per_min": round(60.0 * out.total / wall, 2), "sum_run_wall_s": round(task_wall, 2),
+        "mean_run_wall_s": round(task_wall / max(1, out.total), 2),
+        "overhead_frac": round((wall * workers - task_wall) / task_wall, 4) if task_wall > 0 else None,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=4)
+    ap.add_argument("--max-run-s", type=float, default=20.0, help="virtual seconds per run (400: a full helix run)")
+    ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
+    ap.add_argument("--base", type=Path, default=REPO / "etc/vistad.toml")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    a = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = write_spec(Path(tmp), a.runs, a.max_run_s, a.base.resolve())
+        results = [measure(spec, int(w)) for w in a.workers.split(",")]
+    print(f"{'workers':>7} {'runs':>5} {'ok':>4} {'ray init s':>10} {'wall s':>8} {'runs/min':>9} {'mean run s':>10} {'overhead':>9}")
+    for r in results:
+        ov = f"{100 * r['overhead_frac']:.1f} %" if r["overhead_frac"] is not None else "–"
+        print(f"{r['workers']:>7} {r['runs']:>5} {r['ok']:>4} {r['ray_init_s']:>10.2f} {r['wall_s']:>8.2f} {r['runs_per_min']:>9.2f} {r['mean_run_wall_s']:>10.2f} {ov:>9}")
+    if len(results) >= 2:
+        print(f"throughput {results[-1]['workers']} vs {results[0]['workers']} workers: {results[-1]['runs_per_min'] / results[0]['runs_per_min']:.2f}x")
+    print(f"machine: {os.cpu_count()} cores, load average {' '.join(f'{x:.1f}' for x in os.getloadavg())} (a loaded machine understates both numbers)")
+    if a.json:
+        a.json.write_text(json.dumps({"results": results, "loadavg": os.getloadavg()}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 # the test extra plus the detector-training extra (the tests train a tiny model offline)
 $(TSTAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[test,train]'
+	$(BIN)/python -m pip install --quiet -e '.[test,train,sweep]'
 	rm -f $(VENV)/.installed-test-* $(VENV)/.installed-run-*
 	touch $(TSTAMP) $(STAMP)
 

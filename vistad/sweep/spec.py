@@ -13,8 +13,8 @@
     base = ["../vistad.toml", "../examples/sinusoid.toml"]   # a whole config per value
 
 A cell is one combination of axis values; each cell runs once per seed. A run's key is a hash of
-its cell's overrides and its seed (not of the spec's layout), so a spec that grows an axis value
-or a seed reuses every run it already has. Paths in ``base``, ``navigation.twin`` and
+its overrides as written (base, [set], the cell's values) and its seed, not of the spec's layout,
+so a spec that grows an axis value or a seed reuses every run it already has. Paths in ``base``, ``navigation.twin`` and
 ``navigation.registration`` values are relative to the spec file; the results keep them as written.
 """
 
@@ -65,7 +65,8 @@ class SweepSpec:
     name: str = ""
     description: str = ""
     compare: str | None = None                # the axis the report compares side by side
-    _raw_axes: dict[str, Any] = field(default_factory=dict, repr=False)
+    base_written: str = ""                    # `base` as written in the spec
+    fixed_written: dict[str, Scalar] = field(default_factory=dict)   # [set] as written
 
     # -- the matrix ------------------------------------------------------------------------------
     def cells(self) -> list[tuple[tuple[str, Scalar], ...]]:
@@ -75,9 +76,11 @@ class SweepSpec:
     def runs(self) -> list[Run]:
         out = []
         for cell in self.cells():
-            resolved = self.overrides(cell)
+            # keyed by the values as written (relative paths stay relative): the spec and its
+            # results can move together, to another folder or machine, and still resume
+            written = {"base": self.base_written, **self.fixed_written, **dict(cell)}
             for seed in self.seeds:
-                out.append(Run(cell, seed, run_key(resolved, seed)))
+                out.append(Run(cell, seed, run_key(written, seed)))
         return out
 
     def overrides(self, cell: tuple[tuple[str, Scalar], ...]) -> dict[str, Scalar]:
@@ -95,8 +98,8 @@ class SweepSpec:
         return value
 
 
-def run_key(overrides: dict[str, Scalar], seed: int) -> str:
-    """16 hex digits of SHA-256 over the canonical JSON of the overrides and the seed."""
+def run_key(overrides: dict[str, Any], seed: int) -> str:
+    """16 hex digits of SHA-256 over the canonical JSON of the overrides (as written) and the seed."""
     blob = json.dumps({"overrides": overrides, "seed": seed}, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -203,7 +206,7 @@ def load_spec(path: str | Path) -> SweepSpec:
     spec = SweepSpec(
         path=path, base=base, seeds=seeds, seed_keys=seed_keys, seed_keys_explicit=explicit, fixed={},
         axes=axes, name=str(raw.get("name", path.stem)), description=str(raw.get("description", "")),
-        compare=compare, _raw_axes=axes_raw,
+        compare=compare, base_written=base_v, fixed_written=dict(fixed),
     )
     object.__setattr__(spec, "fixed", {k: spec.resolve_value(k, v) for k, v in fixed.items()})
     return spec

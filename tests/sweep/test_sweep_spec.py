@@ -140,3 +140,9 @@ def test_bench_raw_sets_seed_ports_and_leaves_recording_out(tmp_path):
     assert bench_raw(base, {}, 3, ("source.synthetic.seed",), seed_keys_explicit=True)["source"]["synthetic"]["seed"] == 3
     with pytest.raises(InputError, match="'daemon.loop' is 'uvloop' in the base config, not a table"):
         bench_raw(base, {"daemon.loop.x": 1}, 0, ())
+
+
+@pytest.mark.parametrize("name, runs", [("spacing", 50), ("strategies", 120)])
+def test_example_specs_are_valid(tmp_path, capsys, name, runs):
+    assert main(["sweep", str(REPO / f"etc/sweeps/{name}.toml"), "-o", str(tmp_path / "o"), "--dry-run"]) == 0
+    assert f"= {runs} runs" in capsys.readouterr().out

@@ -9,7 +9,7 @@ table of the spec's runs built from that store, one row per run:
 * the run summary's scalar keys as ``vistad run --summary`` writes them (``result``,
   ``navigation_time_s``, ``arm_movements``, ``xray_on_time_s``, ``dose_mgy``, ``deadline_misses``,
   ...), and the end-to-end latency as ``latency_ms.end_to_end.p50`` / ``.p99`` / ``.max``;
-* metadata: ``cell``, ``run_key``, ``wall_s``, ``started_at`` (UTC, ISO 8601), ``host``, ``pid``,
+* metadata: ``cell``, ``run_key``, ``wall_s``, ``cpu_s`` (the run's own CPU time), ``started_at`` (UTC, ISO 8601), ``host``, ``pid``,
   ``vistad_version``, ``base`` config path and its ``base_sha256``.
 """
 
@@ -106,6 +106,7 @@ def rows(spec: SweepSpec, runs: list[Run], records: dict[str, dict[str, Any]]) -
             cell=run.cell_label,
             run_key=run.key,
             wall_s=rec.get("wall_s"),
+            cpu_s=rec.get("cpu_s"),
             started_at=dt.datetime.fromtimestamp(started, dt.UTC).isoformat(timespec="seconds") if isinstance(started, (int, float)) else None,
             host=rec.get("host"),
             pid=rec.get("pid"),

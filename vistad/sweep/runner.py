@@ -144,6 +144,7 @@ def execute(base: str, overrides: dict[str, Scalar], seed: int, seed_keys: tuple
 
     t0 = time.time()
     w0 = time.perf_counter()
+    c0 = time.process_time()
     rec: dict[str, Any] = {"status": "error", "error": None, "summary": None, "started_at": t0,
                            "host": platform.node(), "pid": os.getpid(), "vistad_version": __version__}
     try:
@@ -160,4 +161,5 @@ def execute(base: str, overrides: dict[str, Scalar], seed: int, seed_keys: tuple
         rec["error"] = f"{type(e).__name__}: {e}".strip()
         rec["traceback"] = "".join(tb[-6:])[-4000:]
     rec["wall_s"] = round(time.perf_counter() - w0, 3)
+    rec["cpu_s"] = round(time.process_time() - c0, 3)  # this process's CPU time: load-independent
     return rec

@@ -135,7 +135,11 @@ def _compare_table(spec: SweepSpec, stats: list[dict[str, Any]]) -> str:
     for st in stats:
         rowkey = tuple((k, st["values"][k]) for k in others)
         grid.setdefault(rowkey, {})[st["values"][axis]] = st
-    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in cols)
+    def head_cell(c: Any) -> str:
+        note = spec.notes.get(str(c))
+        return f"<th>{html.escape(str(c))}" + (f"<br><span class=iqr>{html.escape(note)}</span>" if note else "") + "</th>"
+
+    head = "".join(head_cell(c) for c in cols)
     lines = [f"<h2>Side by side: {html.escape(axis)}</h2>",
              "<p>Each column is one value of the compared axis; each row the same other settings and seeds. "
              "Cells show the success rate [95 % Wilson interval] and the median navigation time [IQR] of the successful runs.</p>",
@@ -147,6 +151,28 @@ def _compare_table(spec: SweepSpec, stats: list[dict[str, Any]]) -> str:
             st = by_val.get(c)
             tds.append("<td>–</td>" if st is None else f"<td>{_rate(st)}<br>{_q(st['navigation_time_s'])} s</td>")
         lines.append(f"<tr><th>{html.escape(label)}</th>{''.join(tds)}</tr>")
+    lines.append("</table>")
+    return "\n".join(lines)
+
+
+def _twins_table(spec: SweepSpec) -> str:
+    """When the twin is an axis: each twin's spacing, milestones and worst axis mismatch."""
+    if "navigation.twin" not in spec.axes:
+        return ""
+    import json
+
+    lines = ["<h2>Twins</h2><table><tr><th>navigation.twin</th><th>spacing (mm)</th><th>milestones</th>"
+             "<th>worst axis mismatch (deg)</th><th>note</th></tr>"]
+    for v in spec.axes["navigation.twin"]:
+        try:
+            d = json.loads(Path(str(spec.resolve_value("navigation.twin", v))).read_text())
+            sp, n = d.get("spacing_mm"), len(d.get("milestones_mm") or [])
+            wm = (d.get("provenance") or {}).get("worst_mismatch_deg")
+        except (OSError, ValueError, AttributeError):
+            sp = n = wm = None
+        note = spec.notes.get(str(v), "")
+        lines.append(f"<tr><th>{html.escape(str(v))}</th><td>{sp if sp is not None else '–'}</td><td>{n if n else '–'}</td>"
+                     f"<td>{wm if wm is not None else '–'}</td><td>{html.escape(note)}</td></tr>")
     lines.append("</table>")
     return "\n".join(lines)
 
@@ -186,6 +212,7 @@ def render_report(spec: SweepSpec, rows: list[dict[str, Any]]) -> str:
                      + "".join(f"<td>{_q(st[k])}</td>" for k, _, _ in METRICS) + "</tr>")
     parts.append("</table>")
     parts.append(_compare_table(spec, stats))
+    parts.append(_twins_table(spec))
     parts.append("<h2>Distributions</h2><p>Every run that ran is a dot (filled: done; hollow: another result); "
                  "the bar is the median of the successful runs.</p>")
     for key, label, unit in METRICS:

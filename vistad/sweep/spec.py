@@ -34,7 +34,7 @@ from vistad.errors import InputError
 # keys whose string values are file paths, resolved relative to the spec (as the spec's reader expects)
 PATH_KEYS = frozenset({"base", "navigation.twin", "navigation.registration"})
 DEFAULT_SEED_KEYS = ("sim.seed", "source.sim.seed")
-SPEC_KEYS = ("base", "seeds", "seed_keys", "set", "axes", "name", "description", "compare")
+SPEC_KEYS = ("base", "seeds", "seed_keys", "set", "axes", "name", "description", "compare", "notes")
 MAX_RUNS = 1_000_000
 
 Scalar = str | int | float | bool
@@ -65,6 +65,7 @@ class SweepSpec:
     name: str = ""
     description: str = ""
     compare: str | None = None                # the axis the report compares side by side
+    notes: dict[str, str] = field(default_factory=dict)   # axis value -> a note the report shows beside it
     base_written: str = ""                    # `base` as written in the spec
     fixed_written: dict[str, Scalar] = field(default_factory=dict)   # [set] as written
 
@@ -203,10 +204,13 @@ def load_spec(path: str | Path) -> SweepSpec:
     compare = raw.get("compare")
     if compare is not None and (not isinstance(compare, str) or compare not in axes):
         raise InputError(f"{path}: compare = {compare!r}: expected one of the axis keys ({', '.join(axes) or 'none'})")
+    notes_raw = raw.get("notes", {})
+    if not isinstance(notes_raw, dict) or not all(isinstance(v, str) for v in notes_raw.values()):
+        raise InputError(f"{path}: notes = {notes_raw!r}: expected a table of axis value = \"note\" strings ([notes])")
     spec = SweepSpec(
         path=path, base=base, seeds=seeds, seed_keys=seed_keys, seed_keys_explicit=explicit, fixed={},
         axes=axes, name=str(raw.get("name", path.stem)), description=str(raw.get("description", "")),
-        compare=compare, base_written=base_v, fixed_written=dict(fixed),
+        compare=compare, notes=dict(notes_raw), base_written=base_v, fixed_written=dict(fixed),
     )
     object.__setattr__(spec, "fixed", {k: spec.resolve_value(k, v) for k, v in fixed.items()})
     return spec

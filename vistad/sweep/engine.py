@@ -122,6 +122,10 @@ def run_sweep(spec: SweepSpec, out: Path, *, address: str | None = None, workers
         try:
             failed = _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record, task,
                               (out / "recordings").resolve() if recordings else None)
+        except KeyboardInterrupt:
+            # what finished is kept: the table shows it, a rerun goes on from there
+            res.write_table(out, res.to_table(spec, res.rows(spec, runs, records)))
+            raise
         finally:
             if started:
                 ray.shutdown()

@@ -5,6 +5,12 @@ time of a whole sweep.
     python bench/sweep.py                                  # short: 4 runs of 20 virtual s, 1 and 2 workers
     python bench/sweep.py --runs 8 --max-run-s 400         # full helix runs (forward and back)
     python bench/sweep.py --runs 100 --max-run-s 400 --workers 2   # the 100-run sweep's wall time
+    python bench/sweep.py --ab 3                           # one helix run: the tests/bench way vs the sweep way
+
+``--ab N`` runs one full helix bench run (margin, seed 0) N times each way, alternating, in this
+process: the way tests/bench and bench/closed_loop.py run it (looptime's default 42 no-op cycles,
+the recording output on) and the sweep's way (1 no-op cycle, no recording), and checks that both
+give the same summary.
 
 Each measurement is a fresh results folder and a fresh local Ray (started before the clock: the
 start-up is reported apart). Overhead = (wall x workers - sum of the runs' own wall times) / sum
@@ -63,14 +69,50 @@ def measure(spec_path: Path, workers: int) -> dict:
     }
 
 
+def ab(n: int, base: Path) -> int:
+    from vistad.sweep import runner
+
+    def comparable(s: dict) -> dict:
+        out = {k: v for k, v in s.items() if k not in ("session", "outputs", "plugins")}
+        out["outputs"] = {k: v for k, v in s["outputs"].items() if k != "recording"}
+        return out
+
+    ov = {"daemon.max_run_s": 600.0, "actuation.use": "margin"}
+    keys = ("sim.seed", "source.sim.seed")
+    times: dict[str, list[tuple[float, float]]] = {"bench way (42 no-op cycles, recording)": [], "sweep way (1 no-op cycle, no recording)": []}
+    summaries = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(n):
+            for name in times:
+                slow = name.startswith("bench")
+                runner.NOOP_CYCLES = 42 if slow else 1
+                rec = runner.execute(str(base), ov, 0, keys, recording=str(Path(tmp) / f"r{i}.jsonl") if slow else None)
+                if rec["status"] != "ok":
+                    print(rec["error"])
+                    return 1
+                times[name].append((rec["wall_s"], rec["cpu_s"]))
+                summaries.setdefault(name, comparable(rec["summary"]))
+                assert comparable(rec["summary"]) == summaries[name], "a run differs from its own repeat"
+    same = len({json.dumps(s, sort_keys=True) for s in summaries.values()}) == 1
+    for name, ts in times.items():
+        w = sorted(t[0] for t in ts)
+        c = sorted(t[1] for t in ts)
+        print(f"{name:42s} wall median {w[len(w) // 2]:6.2f} s  cpu median {c[len(c) // 2]:6.2f} s  (n={len(ts)})")
+    print(f"identical summaries: {same}; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    return 0 if same else 1
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ab", type=int, default=0, help="compare one helix run the bench way and the sweep way, N times each")
     ap.add_argument("--runs", type=int, default=4)
     ap.add_argument("--max-run-s", type=float, default=20.0, help="virtual seconds per run (400: a full helix run)")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
     ap.add_argument("--base", type=Path, default=REPO / "etc/vistad.toml")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     a = ap.parse_args()
+    if a.ab:
+        return ab(a.ab, a.base.resolve())
     with tempfile.TemporaryDirectory() as tmp:
         spec = write_spec(Path(tmp), a.runs, a.max_run_s, a.base.resolve())
         results = [measure(spec, int(w)) for w in a.workers.split(",")]

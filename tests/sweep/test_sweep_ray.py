@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("ray") if not os.environ.get("CI") else None
+if not os.environ.get("CI"):
+    pytest.importorskip("ray")  # without the sweep extra, locally: skip; in CI (make test installs it) never
 import pyarrow.csv as pacsv  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 import ray  # noqa: E402

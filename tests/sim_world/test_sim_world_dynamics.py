@@ -305,6 +305,19 @@ def test_bad_telemetry_is_ignored():
     assert np.isfinite(st.s_mm)
 
 
+def test_a_non_finite_magnet_report_changes_nothing():
+    """NaN/inf anywhere in an arm report (time, position, axis) is rejected: the world goes on
+    exactly as a world that never received it."""
+    w, ref = straight(), straight()
+    for world in (w, ref):
+        world.set_magnet(0.0, (50.0, 0.0, 90.0), (1.0, 0.0, 0.0))
+    for t, pos, axis in ((0.6, (50.0, math.inf, 90.0), (1.0, 0.0, 0.0)), (0.6, (10.0, 0.0, 90.0), (math.nan, 1.0, 0.0)),
+                         (math.nan, (10.0, 0.0, 90.0), (1.0, 0.0, 0.0)), (0.6, (10.0, 0.0, 90.0), (0.0, -math.inf, 0.0))):
+        w.set_magnet(t, pos, axis)
+    got, want = w.robot_state(2.0), ref.robot_state(2.0)
+    assert got == want and got.B_min_mT > 0.0 and got.s_mm != 20.0
+
+
 def test_ends_are_walls():
     w = straight(start_s_mm=95.0)
     w.set_rotor(0.0, 5.0, 1)

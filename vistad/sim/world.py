@@ -273,16 +273,19 @@ class World:
         if position_mm is None or spin_axis is None:
             pos = axis = None
         else:
-            if not is_finite(t, position_mm, spin_axis):
-                log.warning("sim_world_input_rejected", input="arm", reason="not finite")
-                return
             p = np.asarray(position_mm, dtype=float).reshape(3)
             a = np.asarray(spin_axis, dtype=float).reshape(3)
+            pos = (float(p[0]), float(p[1]), float(p[2]))
+            a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+            # plain-float checks: this runs every FRI cycle (100 Hz); types.is_finite's array
+            # conversions cost 50 us a call here (2 % of a bench run)
+            if not (t is not None and math.isfinite(t) and all(map(math.isfinite, (*pos, a0, a1, a2)))):
+                log.warning("sim_world_input_rejected", input="arm", reason="not finite")
+                return
             na = float(np.linalg.norm(a))
             if na < 1e-9:
                 log.warning("sim_world_input_rejected", input="arm", reason="zero spin axis")
                 return
-            pos = (float(p[0]), float(p[1]), float(p[2]))
             axis = (float(a[0] / na), float(a[1] / na), float(a[2] / na))
         # integrate up to every report, changed or not: spreads the work over the FRI cycles
         self._apply_at(t)

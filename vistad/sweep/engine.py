@@ -56,6 +56,7 @@ def validate_cells(spec: SweepSpec) -> None:
     from vistad.config import load_config
 
     seed = spec.seeds[0]
+    checked: set[Path] = set()  # a twin or registration shared by many cells is read once
     for cell in spec.cells():
         ov = spec.overrides(cell)
         base = Path(str(ov["base"]))
@@ -67,14 +68,16 @@ def validate_cells(spec: SweepSpec) -> None:
                             recording=Path("/nonexistent/recording.jsonl"))  # validate its table too
             cfg = load_config(base, raw=raw)
             # the files the config names must exist and parse, as `vistad check-config` checks them
-            if cfg.navigation.twin:
+            if cfg.navigation.twin and cfg.resolve(cfg.navigation.twin) not in checked:
                 from vistad.twin.model import Twin
 
                 Twin.load(cfg.resolve(cfg.navigation.twin))
-            if cfg.navigation.registration:
+                checked.add(cfg.resolve(cfg.navigation.twin))
+            if cfg.navigation.registration and cfg.resolve(cfg.navigation.registration) not in checked:
                 from vistad.twin.projection import load_registration
 
                 load_registration(cfg.resolve(cfg.navigation.registration))
+                checked.add(cfg.resolve(cfg.navigation.registration))
         except InputError as e:
             raise InputError(f"{spec.path}: cell [{label}]: {e}") from None
 

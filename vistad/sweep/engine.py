@@ -91,7 +91,11 @@ def _init_ray(address: str | None, workers: int | None) -> tuple[Any, int, bool]
     if ray.is_initialized():
         return ray, int(ray.cluster_resources().get("CPU", 1)), False
     if address:
-        ray.init(address=address, log_to_driver=False, logging_level="error")
+        try:
+            ray.init(address=address, log_to_driver=False, logging_level="error")
+        except (ConnectionError, ValueError, RuntimeError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise InputError(f"Ray address {address!r} (--address or RAY_ADDRESS): cannot connect: {first}") from None
     else:
         n = workers or os.cpu_count() or 1
         ray.init(num_cpus=n, include_dashboard=False, log_to_driver=False, logging_level="error",

@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "vistad.cell.commands",        # cell calibrate / touch / check
     "vistad.ctl",                  # ctl (a client of the control API)
     "vistad.init_cmd",             # init DIR
+    "vistad.sweep.commands",       # sweep (needs the [sweep] extra only when run)
 )
 OPTIONAL_COMMAND_MODULES: tuple[str, ...] = (
     "vistad.detector.commands",    # detector dataset / train (needs the [train] extra only when run)

@@ -137,6 +137,11 @@ def config_text(g: Good, **over: str) -> str:
                  ("bind_port = 30201", f"bind_port = {robot}"), ("client_port = 30200", f"client_port = {fri}")):
         assert a in text, a
         text = text.replace(a, b)
+    # the bench serves the API on 127.0.0.1:8470 with a token under ~/.config: off here, so that
+    # concurrent runs never collide and no test writes outside its folder
+    api = 'enabled = true\nhost = "127.0.0.1"\nport = 8470\ntoken_file = "~/.config/vistad/api.token"'
+    assert api in text, "the bench's [api] table changed: update tests/bad_input/corpus.py"
+    text = text.replace(api, f'enabled = false\nhost = "127.0.0.1"\nport = 8470\ntoken_file = {json.dumps(str(g.root / "api.token"))}')
     for k, v in over.items():
         text = text.replace(k, v)
     return text
@@ -657,7 +662,8 @@ def _(d: Path, g: Good) -> Invocation:
     s.listen()
     port = s.getsockname()[1]
     _HELD_SOCKETS.append(s)  # held until the session ends
-    p = _cfg(d, g, config_text(g) + f'\n[api]\nenabled = true\nport = {port}\ntoken_file = "{d / "api.token"}"\n')
+    text = config_text(g).replace('enabled = false\nhost = "127.0.0.1"\nport = 8470\n', f'enabled = true\nhost = "127.0.0.1"\nport = {port}\n', 1)
+    p = _cfg(d, g, text)
     return Invocation(["run", "-c", str(p), "--log-level", "error"], ("[api]", f"port = {port}", "127.0.0.1"), subprocess=True)
 
 

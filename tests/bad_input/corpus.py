@@ -833,13 +833,13 @@ def _(d: Path, g: Good) -> Invocation:
     return Invocation(["check-config", "-c", str(p)], (str(bad), "behind the X-ray source"))
 
 
-@case("check-config-yolo-model-missing", "config", owner="h13", why="check-config must build every plugin (yolo model file)")
+@case("check-config-yolo-model-missing", "config")
 def _(d: Path, g: Good) -> Invocation:
     p = _cfg(d, g, config_text(g).replace('[detector]\nuse = "blob"', '[detector]\nuse = "yolo"\n[detector.yolo]\nmodel = "/nonexistent/model.onnx"'))
     return Invocation(["check-config", "-c", str(p)], ("/nonexistent/model.onnx",))
 
 
-@case("recording-latency-string", "recordings", owner="h13", why="report.py: a recording field of the wrong type (latency_ms a string) -> traceback; validate with jsonio.Node")
+@case("recording-latency-string", "recordings")
 def _(d: Path, g: Good) -> Invocation:
     lines = recording_lines(5)
     lines[1]["latency_ms"] = "fast"
@@ -847,7 +847,7 @@ def _(d: Path, g: Good) -> Invocation:
     return _report(d, d / "rec.jsonl", "latency_ms")
 
 
-@case("recording-state-list", "recordings", owner="h13", why="report.py: 'state' a list -> traceback; validate with jsonio.Node")
+@case("recording-state-list", "recordings")
 def _(d: Path, g: Good) -> Invocation:
     lines = recording_lines(5)
     lines[3]["state"] = [1, 2]

@@ -200,11 +200,13 @@ def test_check_config_builds_plugins_and_reports_a_missing_model(tmp_path):
 
 @pytest.mark.slow
 def test_vistad_run_with_a_one_table_file_runs_the_bench_with_that_detector(tmp_path):
+    from tests.install.test_install_clean_venv import free_fri_ports
+
     only = cfg_from(tmp_path, '[detector]\nuse = "yolo"\n')
     summary = tmp_path / "summary.json"
     r = run_cli("run", "-c", str(only), "--summary", str(summary), "--log-format", "json",
                 "--set", "daemon.max_run_s=5", "--set", "daemon.exit_when_done=false", "--set", "api.enabled=false",
-                "--set", f"output.recording.path={tmp_path}/rec.jsonl", cwd=tmp_path)
+                "--set", f"output.recording.path={tmp_path}/rec.jsonl", *free_fri_ports(), cwd=tmp_path)
     assert "Traceback" not in r.stderr and r.returncode != 2, r.stderr[-2000:]
     import json
 

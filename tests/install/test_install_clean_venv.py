@@ -18,6 +18,16 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 
+def free_fri_ports() -> list[str]:
+    """--set options that put the bench's FRI link on free loopback ports (no collision with
+    another bench on this machine)."""
+    from tests.bench.test_closed_loop import free_udp_ports
+
+    client, controller = free_udp_ports(2)
+    return ["--set", f"output.fri.local_port={client}", "--set", f"output.fri.controller_port={controller}",
+            "--set", f"output.sim_robot.bind_port={controller}", "--set", f"output.sim_robot.client_port={client}"]
+
+
 def run(cmd, cwd, env, timeout=120):
     return subprocess.run([str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
@@ -56,7 +66,7 @@ def test_wheel_installs_outside_the_repo_and_runs_the_bench(tmp_path):
     cell.rename(moved)
     summary = tmp_path / "summary.json"
     r = run([vistad, "run", "-c", moved / "vistad.toml", "--summary", summary, "--log-format", "json",
-             "--set", "daemon.max_run_s=6", "--set", "daemon.exit_when_done=false", "--set", "api.enabled=false"], tmp_path, env, 120)
+             "--set", "daemon.max_run_s=6", "--set", "daemon.exit_when_done=false", "--set", "api.enabled=false", *free_fri_ports()], tmp_path, env, 120)
     assert "Traceback" not in r.stderr, r.stderr[-3000:]
     assert r.returncode != 2, r.stderr[-2000:]
     s = json.loads(summary.read_text())

@@ -35,6 +35,24 @@ commanded: on a real controller ``ipoData.jointPosition`` is the programmed (pos
 motion, so mirroring it after an overlay moved the arm would command a jump back. Until the
 application sends anything, the last command IS the IPO mirror, as in the SDK.
 
+Send period (defect #11.1): the period and multiplier that size every limit are the CONFIGURED
+ones (``ClientConfig.send_period_ms`` x ``receive_multiplier``), never the datagram's claim. A
+datagram that reports another ``sendPeriod`` or ``receiveMultiplier`` than configured refuses
+the session: one ``fri_period_mismatch`` fault naming both values, the application is not asked
+for commands (every reply holds) and :attr:`FRIClient.refused` stays true until a datagram with
+the configured values arrives outside commanding. The real arrival rate is cross-checked too:
+over every span of about a second (counted in the robot's own sequence numbers, so lost
+datagrams do not matter, and loop stalls only ever lengthen the span) the datagrams may not
+arrive faster than ``1 / (min_interval_frac x period)``; faster is the same refusal, naming the
+measured interval. FRI 1.15 has no CRC and UDP sources can be spoofed, so the claim alone is
+never trusted.
+
+Mirrors and Cartesian commands (defect #11.2): a Cartesian pose goes out only when it has 7
+finite elements, a unit quaternion (within 1e-3), a translation inside ``MAX_POSE_MM`` and a
+finite redundancy value; otherwise the last good one of this commanding session is repeated
+(or, with none yet, a header-only reply), counted in ``invalid_commands`` and reported once per
+session as ``fri_command_invalid``.
+
 Health (reported through ``on_fault(reason, detail)``, the caller turns it into a HOLD):
 ``fri_left_commanding`` when the session leaves COMMANDING_ACTIVE, ``fri_quality_low`` when
 the quality drops below GOOD while commanding, ``fri_timeout`` when no datagram arrived for
@@ -79,6 +97,10 @@ from vistad.io.fri.messages import (
 log = structlog.get_logger(__name__)
 
 DEFAULT_PORT = 30200
+#: A Cartesian command's translation farther than this from the base origin is not a pose of an
+#: LBR Med 7 (reach 800 mm): it is refused like NaN.
+MAX_POSE_MM = 2000.0
+_QUAT_TOL = 1e-3
 _U32 = 0xFFFFFFFF
 _ZERO7 = (0.0,) * NUM_JOINTS
 _ZERO6 = (0.0,) * 6
@@ -103,6 +125,21 @@ class ClientConfig:
     timeout_s: float = 0.1
     close_grace_s: float = 2.0
     latency_samples: int = 20000
+    #: the robot application's configured send period (ms) and receive multiplier; None = not
+    #: configured (tests of the bare protocol): then nothing is compared and ``period_s`` is None
+    send_period_ms: int | None = None
+    receive_multiplier: int = 1
+    #: refuse when datagrams arrive faster than this fraction of the configured period (averaged
+    #: over ``rate_window_s``)
+    min_interval_frac: float = 0.7
+    rate_window_s: float = 1.0
+
+    @property
+    def command_period_s(self) -> float | None:
+        """Seconds between two commands (configured period x multiplier): the dt of every limit."""
+        if self.send_period_ms is None:
+            return None
+        return self.send_period_ms * 0.001 * max(1, self.receive_multiplier)
 
 
 @dataclass(frozen=True, slots=True)
@@ -218,7 +255,9 @@ class ClientStats:
     datagrams: int = 0          # accepted from the controller address
     ignored: int = 0            # from any other address
     dropped: int = 0            # undecodable (truncated, corrupted, bad CRC) or bad id/shape
+    decode_errors: int = 0      # of dropped: the codec refused it (frame, CRC, bounds, NaN, count != 7)
     bad_id: int = 0             # of dropped: wrong messageIdentifier
+    period_mismatches: int = 0  # datagrams whose sendPeriod/receiveMultiplier differ from the config
     replies: int = 0
     gated: int = 0              # not answered because of the receive multiplier
     missed: int = 0             # gaps in the robot's sequence counter
@@ -260,6 +299,10 @@ class FRIClient:
         self._timed_out = False
         self._quality_fault = False
         self._closing = False
+        self._refused: dict[str, Any] | None = None   # the period-mismatch fault's detail, latched
+        self._rate_anchor: tuple[float, int] | None = None   # (t, robot seq) of the rate window's start
+        self._cart_mirror: CartesianCommand | None = None    # last good IPO Cartesian mirror
+        self._invalid_reported = False                      # fri_command_invalid once per session
         self._transport: asyncio.DatagramTransport | None = None
         self._watchdog: asyncio.Task | None = None
         self._controller_ip: str | None = None
@@ -305,6 +348,16 @@ class FRIClient:
         return self._closing
 
     @property
+    def refused(self) -> bool:
+        """True while the session is refused for a send period other than the configured one."""
+        return self._refused is not None
+
+    @property
+    def period_s(self) -> float | None:
+        """The configured command period (s): the dt of every limit (None when not configured)."""
+        return self.config.command_period_s
+
+    @property
     def timed_out(self) -> bool:
         """True after ``timeout_s`` without a datagram during a session (until the next one)."""
         return self._timed_out
@@ -321,6 +374,7 @@ class FRIClient:
             msg = decode_monitoring(data, self.version)
         except DecodeError as e:
             self.stats.dropped += 1
+            self.stats.decode_errors += 1
             log.debug("fri_datagram_dropped", reason=str(e), size=len(data))
             return
         if msg.header.message_identifier != MONITOR_MESSAGE_ID or not _joint_counts_ok(msg):
@@ -331,12 +385,15 @@ class FRIClient:
         self._t_last_rx = t_rx
         if self._timed_out:
             self._timed_out = False
+            self._rate_anchor = None
             log.info("fri_link_back")
         seq = msg.header.sequence_counter
         if self._last_robot_seq is not None:
             gap = (seq - self._last_robot_seq - 1) & _U32
             if 0 < gap < 10000:
                 self.stats.missed += gap
+            elif gap != 0:
+                self._rate_anchor = None   # a restart or a jump of the counter: measure afresh
         self._last_robot_seq = seq
 
         state = LBRState(msg, t_rx)
@@ -344,6 +401,8 @@ class FRIClient:
         new = msg.session_state
         old = self.session_state
         self.quality = state.quality
+        if cfg.send_period_ms is not None and new != SessionState.IDLE:
+            self._check_period(state, new, t_rx, seq)
         if new != old:
             self.session_state = new
             self.stats.state_changes += 1
@@ -373,7 +432,7 @@ class FRIClient:
                         self.last_command_joints = cd.joint_position
                     lat = self.clock.now() - t_rx
                     self.latencies_s.append(lat)
-                    period = state.sample_time_s
+                    period = cfg.send_period_ms * 0.001 if cfg.send_period_ms is not None else state.sample_time_s
                     if period is not None and lat > 0.5 * period:
                         self.stats.late += 1
             else:
@@ -383,12 +442,50 @@ class FRIClient:
         except Exception:  # telemetry must never break the link
             log.exception("fri_on_cycle_failed")
 
+    def _check_period(self, state: LBRState, st: SessionState, t_rx: float, seq: int) -> None:
+        """Refuse a session whose claimed or measured period is not the configured one."""
+        cfg = self.config
+        reported = state.send_period_ms
+        mult = state.receive_multiplier or 1     # absent or 0: the SDK answers every message
+        if (reported is not None and reported != cfg.send_period_ms) or mult != max(1, cfg.receive_multiplier):
+            self.stats.period_mismatches += 1
+            self._refuse({"configured_ms": cfg.send_period_ms, "reported_ms": reported,
+                          "configured_multiplier": max(1, cfg.receive_multiplier), "reported_multiplier": mult},
+                         f"the controller reports sendPeriod {reported} ms x receiveMultiplier {mult}, "
+                         f"configured {cfg.send_period_ms} ms x {max(1, cfg.receive_multiplier)}")
+            return
+        # the arrival rate over ~rate_window_s, in the robot's sequence numbers
+        period_s = cfg.send_period_ms * 0.001
+        anchor = self._rate_anchor
+        if anchor is None:
+            self._rate_anchor = (t_rx, seq)
+        else:
+            n = (seq - anchor[1]) & _U32
+            if n * period_s >= cfg.rate_window_s:
+                interval = (t_rx - anchor[0]) / n
+                self._rate_anchor = (t_rx, seq)
+                if interval < cfg.min_interval_frac * period_s:
+                    self.stats.period_mismatches += 1
+                    self._refuse({"configured_ms": cfg.send_period_ms, "measured_ms": round(interval * 1e3, 4)},
+                                 f"datagrams arrive every {interval * 1e3:.3f} ms, configured {cfg.send_period_ms} ms")
+                    return
+        if self._refused is not None and st not in COMMANDING:
+            log.info("fri_period_ok", configured_ms=cfg.send_period_ms)
+            self._refused = None
+
+    def _refuse(self, detail: dict[str, Any], why: str) -> None:
+        if self._refused is None:
+            self._refused = detail
+            self._fault("fri_period_mismatch", {**detail, "why": why})
+
     def _on_state_change(self, old: SessionState, new: SessionState, state: LBRState) -> None:
         log.info("fri_state", old=old.name, new=new.name, quality=state.quality.name)
         if new in COMMANDING and old not in COMMANDING:
             # a new commanding session: hold means "mirror the IPO" until the app commands
             self._hold_joints = None
             self._hold_cartesian = None
+            self._cart_mirror = None
+            self._invalid_reported = False
         if old == SessionState.COMMANDING_ACTIVE:
             self._fault("fri_left_commanding", {"new_state": new.name, "quality": state.quality.name})
         try:
@@ -438,6 +535,9 @@ class FRIClient:
 
     def _active_joints(self, state: LBRState, ipo: tuple[float, ...] | None) -> tuple[float, ...] | None:
         fallback = self._hold_joints if self._hold_joints is not None else ipo
+        if self._refused is not None:
+            self.stats.held += 1
+            return fallback
         try:
             cmd = self.app.command(state)
         except Exception:
@@ -462,18 +562,26 @@ class FRIClient:
 
     def _cartesian_data(self, st: SessionState, state: LBRState) -> CommandData | None:
         ipo = state.msg.ipo_data
-        if ipo is None or ipo.cartesian_pose is None:
-            return None
         md = state.msg.monitor_data
         strategy = (md.measured_redundancy_information.strategy
                     if md is not None and md.measured_redundancy_information is not None else RedundancyStrategy.E1)
-        ipo_red = ipo.redundancy_information.value if ipo.redundancy_information is not None else 0.0
-        mirror = CartesianCommand(tuple(ipo.cartesian_pose.element), ipo_red)
+        # the IPO mirror, only when it is a valid pose; else the last good mirror of this session
+        mirror = None
+        if ipo is not None and ipo.cartesian_pose is not None and ipo.redundancy_information is not None:
+            mirror = valid_cartesian(CartesianCommand(tuple(ipo.cartesian_pose.element),
+                                                      ipo.redundancy_information.value))
+        if mirror is None:
+            if ipo is not None and (ipo.cartesian_pose is not None or ipo.redundancy_information is not None):
+                self._invalid("the controller's IPO Cartesian pose is not a complete, finite pose; not mirrored")
+            mirror = self._cart_mirror
+        else:
+            self._cart_mirror = mirror
         cmd: CartesianCommand | None
         if st == SessionState.COMMANDING_WAIT:
             cmd = mirror
-        elif self._closing:
+        elif self._closing or self._refused is not None:
             cmd = self._hold_cartesian or mirror
+            self.stats.held += int(not self._closing)
         else:
             fallback = self._hold_cartesian or mirror
             try:
@@ -485,23 +593,31 @@ class FRIClient:
             if got is None:
                 self.stats.held += 1
                 cmd = fallback
-            elif not isinstance(got, CartesianCommand) or len(got.pose) != 7 or not all(
-                    math.isfinite(float(x)) for x in got.pose) or (
-                    got.redundancy_rad is not None and not math.isfinite(got.redundancy_rad)):
-                self._invalid("Cartesian command must be 7 finite values (robot is in CARTESIAN_POSE mode)")
-                cmd = fallback
             else:
-                cmd = got
-            self._hold_cartesian = cmd
-        red = cmd.redundancy_rad if cmd.redundancy_rad is not None else ipo_red
+                good = valid_cartesian(got) if isinstance(got, CartesianCommand) else None
+                if good is None:
+                    self._invalid("Cartesian command must be 7 finite values with a unit quaternion "
+                                  "(robot is in CARTESIAN_POSE mode)")
+                    cmd = fallback
+                else:
+                    cmd = good
+            if cmd is not None:
+                self._hold_cartesian = cmd
+        if cmd is None:
+            return None   # nothing valid to mirror yet: a header-only reply, never a made-up pose
+        red = cmd.redundancy_rad if cmd.redundancy_rad is not None else (mirror.redundancy_rad if mirror else None)
+        if red is None:
+            return None
         return CommandData(
-            cartesian_pose=QuaternionTransformation("", tuple(float(x) for x in cmd.pose)),
-            redundancy_information=RedundancyInformation(strategy, float(red)),
+            cartesian_pose=QuaternionTransformation("", cmd.pose),
+            redundancy_information=RedundancyInformation(strategy, red),
         )
 
     def _invalid(self, why: str) -> None:
         self.stats.invalid_commands += 1
-        self._fault("fri_command_invalid", {"why": why})
+        if not self._invalid_reported:   # counted every cycle, reported once per commanding session
+            self._invalid_reported = True
+            self._fault("fri_command_invalid", {"why": why})
 
     # -- watchdog ----------------------------------------------------------------------------
     async def _watch(self) -> None:
@@ -581,6 +697,24 @@ class _Protocol(asyncio.DatagramProtocol):
 
     def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable on loopback
         log.debug("fri_socket_error", error=repr(exc))
+
+
+def valid_cartesian(cmd: CartesianCommand) -> CartesianCommand | None:
+    """``cmd`` with plain floats when it is a complete, finite pose (7 elements, unit quaternion
+    within 1e-3, translation within :data:`MAX_POSE_MM`, finite redundancy), else None."""
+    try:
+        pose = tuple(float(x) for x in cmd.pose)
+        red = None if cmd.redundancy_rad is None else float(cmd.redundancy_rad)
+    except (TypeError, ValueError):
+        return None
+    if len(pose) != 7 or not all(math.isfinite(x) for x in pose) or (red is not None and not math.isfinite(red)):
+        return None
+    tx, ty, tz, qw, qx, qy, qz = pose
+    if abs(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) - 1.0) > _QUAT_TOL:
+        return None
+    if tx * tx + ty * ty + tz * tz > MAX_POSE_MM * MAX_POSE_MM:
+        return None
+    return CartesianCommand(pose, red)
 
 
 def _finite_or_none(q):

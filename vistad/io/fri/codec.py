@@ -11,7 +11,11 @@ hinges on details a generic library hides:
 * fields are written in ascending field number; required fields are always written (nanopb
   rejects a message without them);
 * decoders accept the packed and the unpacked form of every repeated scalar, skip unknown
-  fields, and enforce the SDK's static bounds and 1500-byte buffers.
+  fields, and enforce the SDK's static bounds and 1500-byte buffers: a JointValues with any
+  count but 7, a ``driveState`` list longer than 7, a repeated message beyond its bound, a
+  string over 63 bytes or a non-finite double anywhere (NaN/inf joint values, poses,
+  redundancy, wrench, tracking performance, analog IO) is a :class:`DecodeError`, so nothing
+  downstream ever sees such a value.
 
 Versions: ``"1.15"`` is the bare 1.x schema (``commandedJointPosition``, ``Transformation``,
 ``MessageEndOf`` exist); ``"2.7"`` is the 2.x schema (``cartesianPose``, redundancy,
@@ -25,7 +29,6 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
-from typing import Iterator
 
 from vistad.io.fri.framing import FramingError, frame, unframe
 from vistad.io.fri.messages import (
@@ -65,11 +68,13 @@ MAX_MATRIX_ELEMENTS = 12
 MAX_QUATERNION_ELEMENTS = 7
 MAX_IO_VALUES = 10
 MAX_TRANSFORMATIONS = 5
+MAX_DRIVE_STATES = NUM_JOINTS  # RobotInfo.driveState: the SDK maps the callback to numDOF = 7
 
 _VARINT, _I64, _LEN, _I32 = 0, 1, 2, 5
 _DOUBLE = struct.Struct("<d")
 _UNPACKED7 = struct.Struct("<" + "Bd" * NUM_JOINTS)   # tag 0x09 + 8 bytes, seven times
 _KEY_JOINT_VALUE = 0x09                                 # field 1, wire type 1
+_KEYS7 = (_KEY_JOINT_VALUE,) * NUM_JOINTS
 
 
 class CodecError(ValueError):
@@ -365,7 +370,21 @@ def _enc_connection_info(ci: ConnectionInfo) -> bytes:
     return bytes(out)
 
 
+def _require_finite(values, what: str) -> None:
+    for x in values:
+        if not math.isfinite(x):
+            raise EncodeError(f"{what}: non-finite value {x!r} (a command never carries NaN or inf)")
+
+
 def _enc_command_data(cd: CommandData, v: FriVersion) -> bytes:
+    # the last line of defence: whatever built it, a command with NaN/inf never reaches the wire
+    for what, vals in (("commandData.jointPosition", cd.joint_position), ("commandData.jointTorque", cd.joint_torque),
+                       ("cartesianWrenchFeedForward", cd.cartesian_wrench_feed_forward),
+                       ("commandData.cartesianPose", None if cd.cartesian_pose is None else cd.cartesian_pose.element)):
+        if vals is not None:
+            _require_finite(vals, what)
+    if cd.redundancy_information is not None and cd.redundancy_information.value is not None:
+        _require_finite((cd.redundancy_information.value,), "commandData.redundancyInformation.value")
     out = bytearray()
     if cd.joint_position is not None:
         _put_bytes(out, 1, _joint_values(cd.joint_position, "commandData.jointPosition"))
@@ -459,36 +478,56 @@ def _read_varint(buf: bytes, pos: int, end: int) -> tuple[int, int]:
             raise DecodeError("varint longer than 10 bytes")
 
 
-def _fields(buf: bytes, pos: int, end: int) -> Iterator[tuple[int, int, object]]:
+def _fields(buf: bytes, pos: int, end: int) -> list[tuple[int, int, object]]:
     """(field number, wire type, value): int for varint and fixed32, float for fixed64 (every
-    fixed64 in the FRI schema is a double), (start, end) for length-delimited."""
+    fixed64 in the FRI schema is a double), (start, end) for length-delimited.
+
+    A list built in one loop with the one-byte varints inlined, not a generator: the monitoring
+    message has ~56 fields and this is the decoder's inner loop (the generator version cost
+    about half of the 90 us decode; this one about a fifth)."""
+    out = []
+    append = out.append
+    unpack_double = _DOUBLE.unpack_from
     while pos < end:
-        key, pos = _read_varint(buf, pos, end)
+        key = buf[pos]
+        if key < 0x80:
+            pos += 1
+        else:
+            key, pos = _read_varint(buf, pos, end)
         field_no = key >> 3
         wt = key & 7
         if field_no == 0:
             raise DecodeError("field number 0")
-        if wt == _VARINT:
-            val, pos = _read_varint(buf, pos, end)
-            yield field_no, wt, val
-        elif wt == _I64:
+        if wt == 0:  # _VARINT
+            if pos < end and buf[pos] < 0x80:
+                append((field_no, 0, buf[pos]))
+                pos += 1
+            else:
+                val, pos = _read_varint(buf, pos, end)
+                append((field_no, 0, val))
+        elif wt == 1:  # _I64
             if pos + 8 > end:
                 raise DecodeError("truncated fixed64")
-            yield field_no, wt, _DOUBLE.unpack_from(buf, pos)[0]
+            append((field_no, 1, unpack_double(buf, pos)[0]))
             pos += 8
-        elif wt == _LEN:
-            n, pos = _read_varint(buf, pos, end)
+        elif wt == 2:  # _LEN
+            if pos < end and buf[pos] < 0x80:
+                n = buf[pos]
+                pos += 1
+            else:
+                n, pos = _read_varint(buf, pos, end)
             if pos + n > end:
                 raise DecodeError("truncated length-delimited field")
-            yield field_no, wt, (pos, pos + n)
+            append((field_no, 2, (pos, pos + n)))
             pos += n
-        elif wt == _I32:
+        elif wt == 5:  # _I32
             if pos + 4 > end:
                 raise DecodeError("truncated fixed32")
-            yield field_no, wt, int.from_bytes(buf[pos:pos + 4], "little")
+            append((field_no, 5, int.from_bytes(buf[pos:pos + 4], "little")))
             pos += 4
         else:
             raise DecodeError(f"unsupported wire type {wt} (field {field_no})")
+    return out
 
 
 def _expect(wt: int, allowed: tuple[int, ...], what: str) -> None:
@@ -547,13 +586,18 @@ def _dec_joint_values(buf: bytes, a: int, b: int, what: str) -> tuple[float, ...
     # fast path: the SDK's own layout (7 x tag 0x09 + double)
     if b - a == _UNPACKED7.size:
         vals = _UNPACKED7.unpack_from(buf, a)
-        if all(vals[i] == _KEY_JOINT_VALUE for i in range(0, 2 * NUM_JOINTS, 2)):
-            return vals[1::2]
+        if vals[0::2] == _KEYS7:
+            return _finite_doubles(vals[1::2], what)
     acc: list[float] = []
     for fn, wt, val in _fields(buf, a, b):
         if fn == 1:
             _doubles_into(acc, buf, wt, val, what)
-    return tuple(acc)
+            if len(acc) > NUM_JOINTS:
+                raise DecodeError(f"{what}: more than {NUM_JOINTS} values")
+    if len(acc) != NUM_JOINTS:
+        # the SDK's decoder keeps a running index modulo 7: any other count shifts every later message
+        raise DecodeError(f"{what}: {len(acc)} values (exactly {NUM_JOINTS})")
+    return _finite_doubles(tuple(acc), what)
 
 
 def _dec_timestamp(buf: bytes, a: int, b: int, what: str) -> TimeStamp:
@@ -586,12 +630,25 @@ def _bounded(acc: list, bound: int, what: str) -> tuple:
     return tuple(acc)
 
 
+def _finite_doubles(vals: tuple, what: str) -> tuple:
+    for x in vals:
+        if x - x != 0.0:  # NaN or +-inf (x - x is NaN for both); cheaper than math.isfinite per value
+            raise DecodeError(f"{what}: non-finite value {x!r}")
+    return vals
+
+
+def _finite(x: float, what: str) -> float:
+    if x - x != 0.0:
+        raise DecodeError(f"{what}: non-finite value {x!r}")
+    return x
+
+
 def _dec_cartesian_vector(buf: bytes, a: int, b: int, what: str) -> tuple[float, ...]:
     acc: list[float] = []
     for fn, wt, val in _fields(buf, a, b):
         if fn == 1:
             _doubles_into(acc, buf, wt, val, what)
-    return _bounded(acc, MAX_CARTESIAN_ELEMENTS, what)
+    return _finite_doubles(_bounded(acc, MAX_CARTESIAN_ELEMENTS, what), what)
 
 
 def _dec_transformation(buf: bytes, a: int, b: int, v: FriVersion, what: str):
@@ -610,8 +667,8 @@ def _dec_transformation(buf: bytes, a: int, b: int, v: FriVersion, what: str):
     if name is None:
         raise DecodeError(f"{what}: missing required name")
     if v.schema == 1:
-        return Transformation(name, _bounded(acc, MAX_MATRIX_ELEMENTS, what), ts)
-    return QuaternionTransformation(name, _bounded(acc, MAX_QUATERNION_ELEMENTS, what), ts)
+        return Transformation(name, _finite_doubles(_bounded(acc, MAX_MATRIX_ELEMENTS, what), what), ts)
+    return QuaternionTransformation(name, _finite_doubles(_bounded(acc, MAX_QUATERNION_ELEMENTS, what), what), ts)
 
 
 def _dec_io(buf: bytes, a: int, b: int, what: str) -> IOValue:
@@ -632,7 +689,7 @@ def _dec_io(buf: bytes, a: int, b: int, what: str) -> IOValue:
             digital = val & 0xFFFFFFFFFFFFFFFF  # type: ignore[operator]
         elif fn == 5:
             _expect(wt, (_I64,), what)
-            analog = val
+            analog = _finite(val, f"{what}.analogValue")  # type: ignore[arg-type]
     if name is None or typ is None or direction is None:
         raise DecodeError(f"{what}: missing required name/type/direction")
     return IOValue(name, typ, direction, digital, analog)  # type: ignore[arg-type]
@@ -646,7 +703,7 @@ def _dec_redundancy(buf: bytes, a: int, b: int, what: str) -> RedundancyInformat
             strategy = _enum(RedundancyStrategy, val, f"{what}.strategy")  # type: ignore[arg-type]
         elif fn == 2:
             _expect(wt, (_I64,), what)
-            value = val
+            value = _finite(val, f"{what}.value")  # type: ignore[arg-type]
     if strategy is None or value is None:
         raise DecodeError(f"{what}: missing required strategy/value")
     return RedundancyInformation(strategy, value)  # type: ignore[arg-type]
@@ -736,7 +793,7 @@ def _dec_ipo_data(buf: bytes, a: int, b: int, v: FriVersion) -> IpoData:
             kw["overlay_type"] = _enum(OverlayType, val, "ipoData.overlayType")
         elif fn == 12:
             _expect(wt, (_I64,), "ipoData.trackingPerformance")
-            kw["tracking_performance"] = val
+            kw["tracking_performance"] = _finite(val, "ipoData.trackingPerformance")  # type: ignore[arg-type]
     return IpoData(**kw)
 
 
@@ -752,6 +809,8 @@ def _dec_robot_info(buf: bytes, a: int, b: int) -> RobotInfo:
             kw["safety_state"] = _enum(SafetyState, val, "robotInfo.safetyState")
         elif fn == 5:
             _varints_into(drives, buf, wt, val, "robotInfo.driveState")
+            if len(drives) > MAX_DRIVE_STATES:
+                raise DecodeError(f"robotInfo.driveState: more than {MAX_DRIVE_STATES} values")
         elif fn == 6:
             _expect(wt, (_VARINT,), "robotInfo.operationMode")
             kw["operation_mode"] = _enum(OperationMode, val, "robotInfo.operationMode")

@@ -57,7 +57,8 @@ async def make_bench(version: str = "2.7", period_ms: int = 5, emu_kw: dict | No
     bus = Bus()
     faults: list = []
     ctx = PluginContext(clock=clock, bus=bus, report_fault=faults.append)
-    o = dict(version=version, controller_host=LOCAL, controller_port=0, local_host=LOCAL, local_port=0)
+    o = dict(version=version, controller_host=LOCAL, controller_port=0, local_host=LOCAL, local_port=0,
+             send_period_ms=period_ms)
     o.update(opts)
     out = FriOutput(FriOutput.Options(**o), ctx)
     await out.start()

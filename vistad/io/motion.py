@@ -170,6 +170,22 @@ class PoseInterpolator:
             self._settle_here()
         return self.pose
 
+    def snapshot(self) -> tuple:
+        """The motion state (pose and velocities, not the target): :meth:`restore` rewinds to it.
+        A planner that runs ahead of playback keeps one per planned knot, so a new target or a
+        hold re-plans from where the arm will really be, not from the end of the look-ahead."""
+        self._require_reset()
+        assert self._p is not None
+        return (self._p.copy(), self._R, self._v.copy(), self._w.copy())
+
+    def restore(self, snap: tuple) -> None:
+        """Back to a :meth:`snapshot` (the target and the hold flag are kept)."""
+        p, R, v, w = snap
+        self._p = p.copy()
+        self._R = R
+        self._v = v.copy()
+        self._w = w.copy()
+
     # -- state --------------------------------------------------------------------------------
     @property
     def pose(self) -> Pose:

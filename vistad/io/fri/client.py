@@ -646,7 +646,8 @@ class FRIClient:
         s = self.stats
         return {
             "datagrams": s.datagrams, "replies": s.replies, "ignored": s.ignored, "dropped": s.dropped,
-            "bad_id": s.bad_id, "gated": s.gated, "missed": s.missed, "late": s.late, "held": s.held,
+            "bad_id": s.bad_id, "decode_errors": s.decode_errors, "period_mismatches": s.period_mismatches,
+            "refused": self._refused is not None, "gated": s.gated, "missed": s.missed, "late": s.late, "held": s.held,
             "invalid_commands": s.invalid_commands, "encode_errors": s.encode_errors,
             "timeouts": s.timeouts, "state_changes": s.state_changes,
             "session_state": self.session_state.name, "quality": self.quality.name,

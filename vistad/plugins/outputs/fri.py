@@ -22,39 +22,66 @@ carries the PHYSICAL spin axis (tool +z from the measured joints), so a rotor ap
 Targets that move less than ``deadband_mm`` and ``deadband_deg`` are ignored (the arm's
 repeatability is 0.1 mm).
 
-Every FRI cycle in COMMANDING_ACTIVE (inside the datagram handler, no await): the Cartesian
-interpolator (lerp + slerp under v/a/omega/alpha limits) steps by the command period, then
+Planning, off the reply path (issue #11). The 1 kHz reply must not run the interpolator or the
+IK, so a motion is planned in KNOTS ``plan_step_ms`` apart (rounded to whole command periods)
+by a planner task that stays ``plan_ahead_ms`` ahead of playback, one knot per task step so a
+datagram never waits behind more than one IK:
 
-* ``command_mode = "joint"``: damped-least-squares IK (:func:`vistad.io.kinematics.ik_step`,
-  seeded with the last command, nullspace toward q0) inside the box of the joint limits and
-  ``|dq| <= v_max * dt * joint_velocity_margin``; both are checked again before sending.
-  With ``free_twist`` the IK tracks only the position and the spin-axis direction (the magnet
-  is axisymmetric about it) and may turn the magnet about its axis to stay clear of limits;
-  by default it tracks the full minimal-rotation orientation;
-* ``command_mode = "cartesian"`` (2.7 only): the flange pose goes out as ``cartesianPose`` and
-  the controller does the IK (its Sunrise application must use the flange as TCP).
+* each knot steps the Cartesian interpolator (lerp + slerp under v/a/omega/alpha limits) by
+  the knot interval and solves the joint IK for it (:func:`vistad.io.kinematics.ik_step`,
+  seeded with the previous knot, nullspace toward q0) inside the box of the joint limits and
+  ``|dq| <= v_max * knot_dt * joint_velocity_margin``, then checks both again;
+* each reply only SAMPLES the plan: the joint-space line between two knots, one whole
+  command period per cycle (plain floats, no numpy), checked against the limits and the
+  per-cycle step ``v_max * dt * margin`` once more before it goes out. A straight line between
+  two joint vectors inside the (convex) limit box stays inside, and its per-cycle step is the
+  knot step over the cycles, so the sampled trajectory keeps both limits by construction;
+* a new target or a hold rewinds the look-ahead to the knot playback is heading for (the
+  interpolator's state is kept per knot) and re-plans from there, so it takes effect within
+  one knot; a planner that fell behind plans the next knot inline (counted as
+  ``plan_underruns``) rather than stopping the arm dead.
 
-An IK failure or a limit violation holds the last good joint command and reports a HOLD fault;
-never a zero or NaN command. Leaving COMMANDING_ACTIVE, quality below GOOD, or silence
-(``timeout_s``) is a HOLD fault from the client; the target is discarded, and after the
-session comes back the arm holds (mirrors the IPO) until a NEW command is submitted.
-``hold(reason)`` freezes the target at the current commanded pose.
+``command_mode = "joint"`` sends the sampled joints. ``command_mode = "cartesian"`` (2.7 only)
+sends the flange pose (position lerped, quaternion nlerped between knots) as ``cartesianPose``
+with the E1 redundancy (A3) of our own IK, so the joint limits and joint speeds of every
+Cartesian target are verified through the IK exactly as in joint mode (the controller does its
+own IK; its Sunrise application must use the flange as TCP).
 
-Publishes :class:`~vistad.types.ArmTelemetry` on ``bus.ARM`` every cycle and
-``(command seq, t)`` on ``bus.WIRE`` when the first datagram toward a new target leaves.
+With ``free_twist`` the IK tracks only the position and the spin-axis direction (the magnet
+is axisymmetric about it) and may turn the magnet about its axis to stay clear of limits;
+by default it tracks the full minimal-rotation orientation.
+
+Every limit uses dt = the CONFIGURED ``send_period_ms`` x ``receive_multiplier``; a controller
+that reports another period (or sends faster than it) is refused by the client (HOLD fault
+``fri_period_mismatch``, no motion). An IK failure or a limit violation holds the last good
+joint command and reports a HOLD fault; never a zero or NaN command. Leaving COMMANDING_ACTIVE,
+quality below GOOD, or silence (``timeout_s``) is a HOLD fault from the client; the target is
+discarded, and after the session comes back the arm holds (mirrors the IPO) until a NEW command
+is submitted. ``hold(reason)`` brakes within the acceleration limits and stays.
+
+Telemetry runs in its own task, not in the datagram handler: :class:`~vistad.types.ArmTelemetry`
+on ``bus.ARM`` (the latest datagram, at most every ``telemetry_interval_ms``; the simulated
+world's physics runs in its subscriber) and ``(command seq, t)`` on ``bus.WIRE`` with the time
+the first datagram toward a new target left.
+
+Real-time deployment: the ``[realtime]`` table (:mod:`vistad.rt`) is read by this output and
+applied when it starts (memory lock, CPU pinning, SCHED_FIFO of the loop thread).
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
+from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import structlog
 
 from vistad import bus as topics
-from vistad.errors import InputError
+from vistad import rt
+from vistad.errors import ConfigError, InputError
 from vistad.hookspecs import hookimpl
 from vistad.io import kinematics
 from vistad.io.fri.client import CartesianCommand, ClientConfig, FRIApplication, FRIClient, LBRState
@@ -66,6 +93,8 @@ from vistad.types import ArmTelemetry, Fault, FaultLevel, FrameRecord, MagnetCom
 log = structlog.get_logger(__name__)
 
 _Z = np.array([0.0, 0.0, 1.0])
+_LO = tuple(float(x) for x in kinematics.JOINT_LIMITS_RAD[:, 0])
+_HI = tuple(float(x) for x in kinematics.JOINT_LIMITS_RAD[:, 1])
 
 
 def _identity_table() -> dict[str, Any]:
@@ -76,12 +105,38 @@ def _default_tool() -> dict[str, Any]:
     return {"position_mm": [0.0, 0.0, 80.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
 
 
+@dataclass(slots=True)
+class _Knot:
+    """One planned point: joints (plain floats for playback, an array for the next IK seed),
+    the flange pose (cartesian mode), the interpolator's state after it, and flags."""
+
+    q: tuple[float, ...]
+    q_arr: np.ndarray
+    pose: tuple[float, ...] | None
+    snap: tuple
+    arrived: bool = False          # the interpolator is at its target and at rest after this knot
+    wire_seq: int | None = None    # the first knot toward command ``wire_seq``
+
+
+@dataclass(slots=True)
+class _Segment:
+    """Playback from the knot reached last to ``end``: ``n`` cycles of ``dq`` (and ``dpose``)."""
+
+    end: _Knot
+    q0: tuple[float, ...]
+    dq: tuple[float, ...]
+    pose0: tuple[float, ...] | None
+    n: int
+    i: int = 0
+
+
 class FriOutput(FRIApplication):
-    """The arm output over FRI (see the module docstring for frames, sign rule and safety)."""
+    """The arm output over FRI (see the module docstring for frames, planning and safety)."""
 
     name = "fri"
     kind = "output"
     controls_arm = True
+    settings_sections: ClassVar[dict[str, type]] = {"realtime": rt.RealtimeOptions}
 
     @dataclass(frozen=True)
     class Options:
@@ -90,7 +145,9 @@ class FriOutput(FRIApplication):
         controller_port: int = field(default=30200, metadata={"min": 0, "max": 65535, "help": "controller source port; 0 = any port from controller_host"})
         local_host: str = field(default="0.0.0.0", metadata={"help": "address to bind"})
         local_port: int = field(default=30200, metadata={"min": 0, "max": 65535, "help": "FRI port to bind (30200-30209 on a real robot)"})
-        command_mode: str = field(default="joint", metadata={"choices": ("joint", "cartesian"), "help": "joint: IK here; cartesian: 2.7 CARTESIAN_POSE, IK on the controller"})
+        send_period_ms: int = field(default=10, metadata={"choices": (1, 2, 5, 10), "help": "the robot application's FRI send period; a controller reporting another is refused (HOLD)"})
+        receive_multiplier: int = field(default=1, metadata={"min": 1, "max": 100, "help": "the robot application's receive multiplier (a command every N datagrams)"})
+        command_mode: str = field(default="joint", metadata={"choices": ("joint", "cartesian"), "help": "joint: IK here; cartesian: 2.7 CARTESIAN_POSE, IK on the controller (and verified here)"})
         base_from_twin: dict = field(default_factory=_identity_table, metadata={"help": "{position_mm, quaternion_wxyz | rpy_deg}: T_base_twin (anchor=base) or T_magnet0_twin (anchor=connection)"})
         flange_to_magnet: dict = field(default_factory=_default_tool, metadata={"help": "{position_mm, quaternion_wxyz | rpy_deg}: T_flange_magnet; magnet +z = spin axis"})
         anchor: str = field(default="connection", metadata={"choices": ("connection", "base"), "help": "how base_from_twin is read"})
@@ -104,7 +161,10 @@ class FriOutput(FRIApplication):
         allow_axis_flip: bool = field(default=True, metadata={"help": "align tool +z with -spin_axis when that turn is smaller (rotor sign flips)"})
         timeout_s: float = field(default=0.1, metadata={"min": 0.005, "help": "no datagram this long during a session = HOLD"})
         close_grace_s: float = field(default=2.0, metadata={"min": 0.0, "help": "on close, hold this long at most while the robot still commands"})
-        ik_iterations: int = field(default=3, metadata={"min": 1, "max": 20, "help": "DLS iterations per cycle"})
+        plan_step_ms: float = field(default=10.0, metadata={"min": 1.0, "max": 50.0, "help": "knot spacing of the planned joint trajectory (rounded to whole command periods)"})
+        plan_ahead_ms: float = field(default=30.0, metadata={"min": 0.0, "max": 500.0, "help": "how far the planner runs ahead of playback"})
+        telemetry_interval_ms: float = field(default=4.0, metadata={"min": 0.0, "help": "arm telemetry at most this often (at least once per command period)"})
+        ik_iterations: int = field(default=3, metadata={"min": 1, "max": 20, "help": "DLS iterations per knot"})
         track_tol_mm: float = field(default=1.0, metadata={"min": 0.001, "help": "IK residual above this = IK failure"})
         track_tol_deg: float = field(default=1.0, metadata={"min": 0.001, "help": "IK residual above this = IK failure"})
         nullspace_gain_per_s: float = field(default=0.5, metadata={"min": 0.0, "help": "pull of the redundancy toward the start configuration"})
@@ -113,7 +173,7 @@ class FriOutput(FRIApplication):
     def __init__(self, options: "FriOutput.Options", ctx) -> None:
         self.options = o = options
         self.ctx = ctx
-        where = f"{ctx.config_path or 'config'}: [output.fri]"
+        self._where = where = f"{ctx.config_path or 'config'}: [output.fri]"
         if o.command_mode == "cartesian" and o.version != "2.7":
             raise InputError(f"{where} command_mode = 'cartesian': needs version '2.7' (1.x has no Cartesian pose command)")
         T_fm = pose_from_config(o.flange_to_magnet, f"{where} flange_to_magnet")
@@ -127,29 +187,67 @@ class FriOutput(FRIApplication):
         self.client = FRIClient(
             ClientConfig(version=o.version, local_host=o.local_host, local_port=o.local_port,
                          controller_host=o.controller_host, controller_port=o.controller_port or None,
-                         timeout_s=o.timeout_s, close_grace_s=o.close_grace_s),
+                         timeout_s=o.timeout_s, close_grace_s=o.close_grace_s,
+                         send_period_ms=o.send_period_ms, receive_multiplier=o.receive_multiplier),
             ctx.clock, app=self, on_fault=self._on_client_fault)
         self._interp = PoseInterpolator(o.v_max_mm_s, o.a_max_mm_s2, o.w_max_deg_s, o.alpha_max_deg_s2,
                                         o.deadband_mm, o.deadband_deg)
-        self._vstep = kinematics.JOINT_VMAX_RAD_S * o.joint_velocity_margin   # rad/s, times dt per cycle
+        # every limit's dt: the CONFIGURED period x multiplier, never the datagram's claim
+        self.dt_s = o.send_period_ms * 0.001 * o.receive_multiplier
+        self._cycles_per_knot = max(1, round(o.plan_step_ms * 0.001 / self.dt_s))
+        self.knot_dt_s = self._cycles_per_knot * self.dt_s
+        self._ahead_knots = max(1, math.ceil(o.plan_ahead_ms * 0.001 / self.knot_dt_s - 1e-9))
+        vstep = kinematics.JOINT_VMAX_RAD_S * o.joint_velocity_margin
+        self._vstep_knot = vstep * self.knot_dt_s
+        self._vstep_cycle = tuple(float(x) * self.dt_s * (1.0 + 1e-9) for x in vstep)
+        self._tel_interval_s = max(o.telemetry_interval_ms * 0.001, 0.0)
         # the spin axis in the flange frame: the one rotation the IK may leave free
         self._free_axis = self._M_flange_magnet[:3, :3] @ _Z if o.free_twist else None
-        self._session = False          # an interpolator session is running (COMMANDING_ACTIVE)
-        self._q_cmd: np.ndarray | None = None
+        self._cartesian = o.command_mode == "cartesian"
+        self._session = False          # a planning session is running (COMMANDING_ACTIVE)
+        self._q_sent: tuple[float, ...] | None = None     # the last joint command handed to the client
+        self._pose_sent: tuple[float, ...] | None = None  # cartesian mode: the last pose handed over
+        self._q_plan: np.ndarray | None = None            # the planner's last knot (the IK seed)
         self._q_rest: np.ndarray | None = None
+        self._knots: deque[_Knot] = deque()
+        self._seg: _Segment | None = None
+        self._last_knot: _Knot | None = None   # where playback stands or is heading (rewind point)
         self._has_target = False
+        self._plan_done = True     # the interpolator reached its target: nothing more to plan
         self._held = False  # a hold stopped the arm short of its target (a resume re-aims it)
         self._moving = False
-        self._wire_pending: int | None = None
+        self._wire_next: int | None = None     # command seq for the next planned knot
+        self._wire_out: tuple[int, float] | None = None   # (seq, t) to publish on bus.WIRE
+        self._tel_state: LBRState | None = None
+        self._plan_wake: asyncio.Event | None = None
+        self._tel_wake: asyncio.Event | None = None
+        self._tasks: list[asyncio.Task] = []
         self.spin_sign = 1
         self.last_command: MagnetCommand | None = None
+        self.realtime_applied: list[str] = []
         self.counts = {"commands": 0, "deadbanded": 0, "rejected": 0, "rejected_not_ready": 0, "holds": 0,
                        "ik_failures": 0, "limit_violations": 0, "axis_flips": 0, "movements_completed": 0,
-                       "faults": 0, "cycles_commanded": 0}
+                       "faults": 0, "cycles_commanded": 0, "knots_planned": 0, "plan_underruns": 0}
 
     # -- Output protocol ---------------------------------------------------------------------
     async def start(self) -> None:
-        await self.client.start()
+        o = self.options
+        self.realtime_applied = rt.apply(self.ctx.settings.get("realtime"))
+        try:
+            await self.client.start()
+        except OSError as e:
+            raise ConfigError(
+                f"{self.ctx.config_path or 'config'}: output.fri.local_port = {o.local_port}: cannot bind UDP "
+                f"{o.local_host}:{o.local_port} ({e.strerror or e}); another FRI client (or vistad) holds it, "
+                f"or the address is not this PC's: pick a free port or stop the other process") from None
+        except LookupError as e:
+            raise ConfigError(f"{self.ctx.config_path or 'config'}: output.fri.controller_host = {o.controller_host!r}: "
+                              f"cannot resolve it ({e}); expected an IPv4 address or a resolvable name") from None
+        self._plan_wake = asyncio.Event()
+        self._tel_wake = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        self._tasks = [loop.create_task(self._plan_loop(), name="fri-planner"),
+                       loop.create_task(self._telemetry_loop(), name="fri-telemetry")]
 
     def submit(self, command: MagnetCommand) -> None:
         """Aim the magnet at ``command`` (twin frame). Ignored unless commanding (never queued)."""
@@ -179,11 +277,14 @@ class FriOutput(FRIApplication):
         if not self._interp.set_target(Pose(p_base, R_new)):
             self.counts["deadbanded"] += 1
             return
+        self._rewind()
         self.counts["commands"] += 1
         self._has_target = True
+        self._plan_done = False
         self._held = False
         self._moving = True
-        self._wire_pending = command.seq
+        self._wire_next = command.seq
+        self._wake_planner()
         log.info("fri_target", seq=command.seq, position_base_mm=[round(float(x), 2) for x in p_base],
                  spin_sign=self.spin_sign)
 
@@ -191,35 +292,47 @@ class FriOutput(FRIApplication):
         return None
 
     def hold(self, reason: str) -> None:
-        """Freeze at the current commanded pose: no further motion until a new command."""
+        """Brake to a stop within the acceleration limits: no further motion until a new command."""
         self.counts["holds"] += 1
-        if self._session:
-            # brake within the acceleration limit (motion is never jumped); link loss and IK
-            # failures stop at once in _stop_here
+        if self._session and self._has_target:
+            # brake within the acceleration limit (motion is never jumped), re-planned from the knot
+            # playback is heading for; link loss and IK failures stop at once in _stop_here
+            self._rewind()
             self._interp.hold(immediate=False)
+            self._plan_done = False
+            self._wake_planner()
         self._held = True
         self._moving = False
-        self._wire_pending = None
+        self._wire_next = None
         log.info("fri_hold", reason=reason)
 
     def ready(self) -> bool:
-        return (self.client.session_state == SessionState.COMMANDING_ACTIVE
-                and self.client.quality >= ConnectionQuality.GOOD and not self.client.closing
-                and not self.client.timed_out)
+        c = self.client
+        return (c.session_state == SessionState.COMMANDING_ACTIVE and c.quality >= ConnectionQuality.GOOD
+                and not c.closing and not c.timed_out and not c.refused)
 
     def stats(self) -> dict[str, Any]:
         c = self.client.stats_dict()
         return {
             "cycles": c["datagrams"], "replies": c["replies"], "late": c["late"], "missed": c["missed"],
-            "dropped": c["dropped"], "ignored": c["ignored"], "timeouts": c["timeouts"],
+            "dropped": c["dropped"], "decode_errors": c["decode_errors"], "ignored": c["ignored"],
+            "timeouts": c["timeouts"], "period_mismatches": c["period_mismatches"],
             "reply_latency_ms": c["reply_latency_ms"], "session_state": c["session_state"],
             "quality": c["quality"], "spin_sign": self.spin_sign, **self.counts,
         }
 
     async def close(self) -> None:
         await self.client.close()
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            try:
+                await t
+            except asyncio.CancelledError:
+                pass
+        self._tasks = []
 
-    # -- FRI application (called synchronously inside datagram_received) ---------------------
+    # -- FRI application (called synchronously inside datagram_received: plain floats only) ---
     def on_state_change(self, old: SessionState, new: SessionState, state: LBRState) -> None:
         self._ensure_anchor(state)
         if new == SessionState.COMMANDING_ACTIVE:
@@ -228,51 +341,157 @@ class FriOutput(FRIApplication):
             self._end_session()
 
     def command(self, state: LBRState) -> Any:
-        if not self._session or self._q_cmd is None:
+        """One reply: the next sample of the planned trajectory, or None (hold)."""
+        if not self._session or self._q_sent is None:
             return None
         self.counts["cycles_commanded"] += 1
-        if not self._has_target:
-            return None     # the client repeats the last command: hold
-        if self._interp.at_target:
-            if self._moving:
+        seg = self._seg
+        if seg is None:
+            if not self._knots:
+                if self._plan_done or not self._has_target:
+                    return None       # at rest: the client repeats the last command
+                self.counts["plan_underruns"] += 1
+                if not self._plan_one() or not self._knots:
+                    return None
+            seg = self._seg = self._segment(self._knots.popleft())
+            if seg.end.wire_seq is not None:
+                self._wire_out = (seg.end.wire_seq, self.ctx.clock.now())
+            self._wake_planner()
+        i = seg.i = seg.i + 1
+        q = tuple([a + d * i for a, d in zip(seg.q0, seg.dq)]) if i < seg.n else seg.end.q
+        # belt and braces: never send a sample the controller would stop for
+        prev = self._q_sent
+        for j in range(7):
+            if not (_LO[j] <= q[j] <= _HI[j]) or abs(q[j] - prev[j]) > self._vstep_cycle[j]:
+                self.counts["limit_violations"] += 1
+                self._stop_here("joint_limit", {"q_rad": [round(x, 5) for x in q], "joint": f"A{j + 1}"})
+                return None
+        self._q_sent = q
+        out: Any = q
+        if self._cartesian:
+            end = seg.end.pose
+            if i < seg.n:
+                p0 = seg.pose0
+                f = i / seg.n
+                pose = [a + (b - a) * f for a, b in zip(p0, end)]
+                n = math.sqrt(pose[3] * pose[3] + pose[4] * pose[4] + pose[5] * pose[5] + pose[6] * pose[6])
+                pose[3] /= n
+                pose[4] /= n
+                pose[5] /= n
+                pose[6] /= n
+                pose_t = tuple(pose)
+            else:
+                pose_t = end
+            self._pose_sent = pose_t
+            out = CartesianCommand(pose_t, q[2])   # E1 redundancy = A3 of our verified IK
+        if i >= seg.n:
+            self._seg = None
+            if seg.end.arrived and self._moving:
                 self._moving = False
                 self.counts["movements_completed"] += 1
-            return None
-        dt = (state.sample_time_s or 0.0) * max(1, state.receive_multiplier)
-        if dt <= 0.0:
-            return None
-        pose = self._interp.step(dt)
-        M_flange = pose.matrix @ self._M_magnet_flange
-        if self.options.command_mode == "cartesian":
-            out: Any = CartesianCommand(_pose_elements(M_flange))
-        else:
-            step = kinematics.ik_step(M_flange, self._q_cmd, self._q_rest, dt, self.options.joint_velocity_margin,
-                                      iterations=self.options.ik_iterations, track_tol_mm=self.options.track_tol_mm,
-                                      track_tol_deg=self.options.track_tol_deg,
-                                      nullspace_gain_per_s=self.options.nullspace_gain_per_s,
-                                      free_axis=self._free_axis)
-            if not step.ok:
-                self.counts["ik_failures"] += 1
-                self._stop_here("ik_failed", {"residual_mm": round(float(step.residual_mm), 4),
-                                              "residual_deg": round(float(step.residual_deg), 4)})
-                return None
-            q = np.asarray(step.q_next, dtype=float)
-            # belt and braces: never send a step the controller would stop for
-            if not kinematics.within_limits(q) or np.any(np.abs(q - self._q_cmd) > self._vstep * dt * (1.0 + 1e-9)):
-                self.counts["limit_violations"] += 1
-                self._stop_here("joint_limit", {"q_rad": [round(float(x), 5) for x in q]})
-                return None
-            self._q_cmd = q
-            out = q
-        if self._interp.at_target and self._moving:
-            self._moving = False
-            self.counts["movements_completed"] += 1
-        if self._wire_pending is not None:
-            self.ctx.bus.publish(topics.WIRE, (self._wire_pending, self.ctx.clock.now()))
-            self._wire_pending = None
         return out
 
     def on_cycle(self, state: LBRState, reply) -> None:
+        self._tel_state = state
+        wake = self._tel_wake
+        if wake is not None:
+            wake.set()
+        else:  # not started through start() (unit use): publish inline
+            self._publish_telemetry()
+
+    # -- the planner (a task, one knot per step) -----------------------------------------------
+    def _wake_planner(self) -> None:
+        if self._plan_wake is not None:
+            self._plan_wake.set()
+
+    def _plan_needed(self) -> bool:
+        if not self._session or self._plan_done or not self._has_target or self._q_plan is None:
+            return False
+        return len(self._knots) < self._ahead_knots
+
+    async def _plan_loop(self) -> None:
+        wake = self._plan_wake
+        assert wake is not None
+        while True:
+            if self._plan_needed():
+                self._plan_one()
+                await asyncio.sleep(0)   # let datagrams in between two knots
+                continue
+            wake.clear()
+            await wake.wait()
+
+    def _plan_one(self) -> bool:
+        """Plan the next knot; False (and a HOLD fault) when the IK or a limit refuses it."""
+        assert self._q_plan is not None
+        o = self.options
+        dt = self.knot_dt_s
+        pose = self._interp.step(dt)
+        M_flange = pose.matrix @ self._M_magnet_flange
+        step = kinematics.ik_step(M_flange, self._q_plan, self._q_rest, dt, o.joint_velocity_margin,
+                                  iterations=o.ik_iterations, track_tol_mm=o.track_tol_mm,
+                                  track_tol_deg=o.track_tol_deg, nullspace_gain_per_s=o.nullspace_gain_per_s,
+                                  free_axis=self._free_axis)
+        if not step.ok:
+            self.counts["ik_failures"] += 1
+            self._stop_here("ik_failed", {"residual_mm": round(float(step.residual_mm), 4),
+                                          "residual_deg": round(float(step.residual_deg), 4)})
+            return False
+        q = np.asarray(step.q_next, dtype=float)
+        if not kinematics.within_limits(q) or np.any(np.abs(q - self._q_plan) > self._vstep_knot * (1.0 + 1e-9)):
+            self.counts["limit_violations"] += 1
+            self._stop_here("joint_limit", {"q_rad": [round(float(x), 5) for x in q]})
+            return False
+        pose_el = None
+        if self._cartesian:
+            pose_el = _pose_elements(M_flange)
+            prev = self._knots[-1].pose if self._knots else (self._last_knot.pose if self._last_knot else None)
+            if prev is not None and sum(a * b for a, b in zip(prev[3:], pose_el[3:])) < 0.0:
+                pose_el = pose_el[:3] + tuple(-x for x in pose_el[3:])   # same hemisphere: nlerp stays short
+        knot = _Knot(tuple(float(x) for x in q), q, pose_el, self._interp.snapshot(), self._interp.at_target,
+                     self._wire_next)
+        self._wire_next = None
+        self._q_plan = q
+        self._knots.append(knot)
+        self.counts["knots_planned"] += 1
+        if knot.arrived:
+            self._plan_done = True
+        return True
+
+    def _segment(self, end: _Knot) -> _Segment:
+        n = self._cycles_per_knot
+        q0 = self._q_sent
+        assert q0 is not None
+        dq = tuple((b - a) / n for a, b in zip(q0, end.q))
+        self._last_knot = end
+        return _Segment(end, q0, dq, self._pose_sent, n)
+
+    def _rewind(self) -> None:
+        """Drop the look-ahead: re-plan from the knot playback is heading for (or stands at)."""
+        if not self._session or self._last_knot is None:
+            return
+        self._knots.clear()
+        k = self._last_knot
+        self._interp.restore(k.snap)
+        self._q_plan = k.q_arr
+
+    # -- telemetry (a task: off the reply path) --------------------------------------------------
+    async def _telemetry_loop(self) -> None:
+        wake = self._tel_wake
+        assert wake is not None
+        while True:
+            await wake.wait()
+            wake.clear()
+            self._publish_telemetry()
+            if self._tel_interval_s > self.dt_s:
+                await self.ctx.clock.sleep(self._tel_interval_s)
+
+    def _publish_telemetry(self) -> None:
+        if self._wire_out is not None:
+            self.ctx.bus.publish(topics.WIRE, self._wire_out)
+            self._wire_out = None
+        state = self._tel_state
+        if state is None:
+            return
         self._ensure_anchor(state)
         q = state.measured_joint_position
         if q is None:
@@ -285,9 +504,8 @@ class FriOutput(FRIApplication):
             z = R_tb @ M[:3, 2]
             pos = (float(p[0]), float(p[1]), float(p[2]))
             axis = (float(z[0]), float(z[1]), float(z[2]))
-        cmd = self.client.last_command_joints
         self.ctx.bus.publish(topics.ARM, ArmTelemetry(
-            t=state.t_received, measured_joints_rad=tuple(q), commanded_joints_rad=cmd,
+            t=state.t_received, measured_joints_rad=tuple(q), commanded_joints_rad=self.client.last_command_joints,
             session_state=state.session_state.name, quality=state.quality.name,
             magnet_position_mm=pos, magnet_spin_axis=axis, moving=self._moving))
 
@@ -325,39 +543,61 @@ class FriOutput(FRIApplication):
         if ipo is None or not is_finite(ipo):
             self._session = False
             return
-        self._q_cmd = np.asarray(ipo, dtype=float)
-        M_magnet = kinematics.fk(self._q_cmd) @ self._M_flange_magnet
-        if self.options.command_mode == "cartesian" and state.ipo_cartesian_pose is not None:
-            M_magnet = _matrix_from_elements(state.ipo_cartesian_pose) @ self._M_flange_magnet
-        self._interp.reset(Pose.from_matrix(M_magnet))
+        q = np.asarray(ipo, dtype=float)
+        M_flange = kinematics.fk(q)
+        if self._cartesian:
+            cart = state.ipo_cartesian_pose
+            if cart is not None and len(cart) == 7 and is_finite(cart):
+                M_flange = _matrix_from_elements(cart)
+        self._interp.reset(Pose.from_matrix(M_flange @ self._M_flange_magnet))
+        self._q_sent = tuple(float(x) for x in q)
+        self._pose_sent = _pose_elements(M_flange) if self._cartesian else None
+        self._q_plan = q
+        self._knots.clear()
+        self._seg = None
+        self._last_knot = _Knot(self._q_sent, q, self._pose_sent, self._interp.snapshot(), True)
         self._has_target = False      # a new session never moves on its own
+        self._plan_done = True
         self._moving = False
-        self._wire_pending = None
+        self._wire_next = None
         self._session = True
 
     def _end_session(self) -> None:
         self._session = False
         self._has_target = False
+        self._plan_done = True
         self._moving = False
-        self._wire_pending = None
-        self._q_cmd = None
+        self._wire_next = None
+        self._knots.clear()
+        self._seg = None
+        self._last_knot = None
+        self._q_sent = None
+        self._q_plan = None
 
     def _stop_here(self, reason: str, detail: dict[str, Any]) -> None:
-        """Hold the last good joint command and put the interpolator back on its pose."""
-        assert self._q_cmd is not None
-        self._interp.reset(Pose.from_matrix(kinematics.fk(self._q_cmd) @ self._M_flange_magnet))
-        self._has_target = False
-        self._held = True
-        self._moving = False
-        self._wire_pending = None
+        """Hold the last command sent: drop the plan, put the interpolator at rest on that pose."""
+        self._halt()
         self._report(reason, detail)
 
-    def _on_client_fault(self, reason: str, detail: dict[str, Any]) -> None:
-        if self._session and self._q_cmd is not None:
-            self._interp.hold(immediate=True)
+    def _halt(self) -> None:
+        self._knots.clear()
+        self._seg = None
+        if self._session and self._q_sent is not None:
+            q = np.asarray(self._q_sent, dtype=float)
+            M_flange = kinematics.fk(q)
+            if self._cartesian and self._pose_sent is not None:
+                M_flange = _matrix_from_elements(self._pose_sent)
+            self._interp.reset(Pose.from_matrix(M_flange @ self._M_flange_magnet))
+            self._q_plan = q
+            self._last_knot = _Knot(self._q_sent, q, self._pose_sent, self._interp.snapshot(), True)
         self._has_target = False
+        self._plan_done = True
         self._held = True
         self._moving = False
+        self._wire_next = None
+
+    def _on_client_fault(self, reason: str, detail: dict[str, Any]) -> None:
+        self._halt()
         self._report(reason, detail)
 
     def _report(self, reason: str, detail: dict[str, Any]) -> None:

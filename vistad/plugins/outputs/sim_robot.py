@@ -29,7 +29,7 @@ class SimRobotOutput:
     @dataclass(frozen=True)
     class Options:
         version: str = field(default="2.7", metadata={"choices": ("1.15", "2.7")})
-        period_ms: int = field(default=5, metadata={"choices": (1, 2, 5, 10), "help": "FRI send period"})
+        period_ms: int = field(default=10, metadata={"choices": (1, 2, 5, 10), "help": "FRI send period (the fri output's send_period_ms)"})
         bind_host: str = "127.0.0.1"
         bind_port: int = field(default=30201, metadata={"min": 0, "max": 65535, "help": "the controller's own port (the fri output's controller_port)"})
         client_host: str = "127.0.0.1"

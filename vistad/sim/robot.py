@@ -114,6 +114,7 @@ class EmulatorConfig:
     cartesian_pose_in_monitoring: bool = True  # 2.7: measuredCartesianPose (flange) from FK
     idle_messages_on_stop: int = 3
     record_replies: int = 0                   # keep the last N (state, CommandMessage) for tests
+    claimed_period_ms: int | None = None      # fault injection: report this sendPeriod instead of the real one
     excellent_latency_frac: float = 0.25
     good_latency_frac: float = 0.5
     good_miss_frac: float = 0.02
@@ -445,7 +446,8 @@ class RobotEmulator:
             operation_mode=OperationMode.AUTOMATIC_MODE,
             control_mode=ControlMode.POSITION_CONTROLMODE,
         )
-        ci = ConnectionInfo(st, self.quality, self.config.period_ms, self.config.receive_multiplier)
+        claimed = self.config.period_ms if self.config.claimed_period_ms is None else self.config.claimed_period_ms
+        ci = ConnectionInfo(st, self.quality, claimed, self.config.receive_multiplier)
         return MonitoringMessage(
             header=Header(MONITOR_MESSAGE_ID, self._seq & 0xFFFFFFFF, self._last_client_seq & 0xFFFFFFFF),
             robot_info=ri, monitor_data=md, connection_info=ci, ipo_data=ipo)
@@ -579,4 +581,132 @@ class _Protocol(asyncio.DatagramProtocol):
         log.debug("fri_emulator_socket_error", error=repr(exc))
 
 
-__all__ = ["RobotEmulator", "EmulatorConfig", "EmulatorStats", "DEFAULT_Q0_DEG", "SEND_PERIODS_MS"]
+class EmulatorStartError(OSError):
+    """The emulator could not start (its socket could not be bound); ``str()`` says why."""
+
+
+class EmulatorProcess:
+    """:class:`RobotEmulator` in its own process, as a real controller is: a stall of the daemon's
+    loop (GC, a slow plugin) delays vistad's replies but never the robot's datagrams, so the
+    emulator measures vistad's timing the way a KUKA controller would, and its own encode, IK
+    (Cartesian mode) and integration cost nothing on vistad's loop.
+
+    The child runs the same emulator on ``time.monotonic`` (uvloop when installed), ignores
+    SIGINT (the daemon's Ctrl-C must not cut the robot before the client closed politely) and
+    stops when told or when the parent goes away. ``stats`` and ``session_state`` are the final
+    numbers, filled in by :meth:`stop`. The noise is seeded as in-process, so a seed gives the
+    same measurement noise sequence; the timing is real time, so use the in-process
+    :class:`RobotEmulator` on virtual-time loops.
+    """
+
+    def __init__(self, config: EmulatorConfig, start_timeout_s: float = 60.0) -> None:
+        self.config = config
+        self.stats = EmulatorStats()
+        self.session_state = SessionState.IDLE
+        self.quality = ConnectionQuality.POOR
+        self.local_address: tuple[str, int] | None = None
+        self._latency: dict[str, float] = {"p50": 0.0, "p99": 0.0, "p99.9": 0.0, "max": 0.0, "n": 0}
+        self._start_timeout_s = start_timeout_s
+        self._proc = None
+        self._conn = None
+
+    def latency_summary_ms(self) -> dict[str, float]:
+        return dict(self._latency)
+
+    async def start(self) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_emulator_process_main, args=(self.config, child), daemon=True,
+                                 name="vistad-fri-emulator")
+        self._proc.start()
+        child.close()
+        msg = await asyncio.get_running_loop().run_in_executor(None, self._recv, self._start_timeout_s)
+        if msg is None or msg[0] != "started":
+            await self._reap()
+            why = "it did not start" if msg is None else msg[1]
+            raise EmulatorStartError(why)
+        self.local_address = tuple(msg[1])
+        log.info("fri_emulator_process_started", pid=self._proc.pid, local=self.local_address)
+
+    async def stop(self) -> None:
+        if self._proc is None:
+            return
+        try:
+            self._conn.send("stop")
+        except (OSError, ValueError):
+            pass
+        msg = await asyncio.get_running_loop().run_in_executor(None, self._recv, 10.0)
+        if msg is not None and msg[0] == "stopped":
+            summary = msg[1]
+            for k, v in summary["stats"].items():
+                setattr(self.stats, k, v)
+            self._latency = summary["latency_ms"]
+            self.session_state = SessionState[summary["session_state"]]
+            self.quality = ConnectionQuality[summary["quality"]]
+        await self._reap()
+
+    def _recv(self, timeout_s: float):
+        try:
+            if self._conn.poll(timeout_s):
+                return self._conn.recv()
+        except (EOFError, OSError):
+            pass
+        return None
+
+    async def _reap(self) -> None:
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        await asyncio.get_running_loop().run_in_executor(None, proc.join, 5.0)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(1.0)
+        try:
+            self._conn.close()
+        except OSError:
+            pass
+
+
+def _emulator_process_main(config: EmulatorConfig, conn) -> None:
+    """The child process of :class:`EmulatorProcess`."""
+    import logging
+    import signal
+
+    from vistad.clock import MonotonicClock
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+
+    async def main() -> None:
+        emu = RobotEmulator(config, MonotonicClock())
+        try:
+            await emu.start()
+        except OSError as e:
+            conn.send(("error", f"cannot bind {config.bind_host}:{config.bind_port} ({e.strerror or e})"))
+            return
+        conn.send(("started", emu.local_address))
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        loop.add_reader(conn.fileno(), stop.set)   # "stop", or EOF when the parent went away
+        await stop.wait()
+        loop.remove_reader(conn.fileno())
+        await emu.stop()
+        st = {k: v for k, v in vars(emu.stats).items() if isinstance(v, (int, float))}
+        try:
+            conn.send(("stopped", {"stats": st, "latency_ms": emu.latency_summary_ms(),
+                                   "session_state": emu.session_state.name, "quality": emu.quality.name}))
+        except OSError:
+            pass
+
+    try:
+        import uvloop
+
+        uvloop.run(main())
+    except ImportError:
+        asyncio.run(main())
+
+
+__all__ = ["RobotEmulator", "EmulatorProcess", "EmulatorStartError", "EmulatorConfig", "EmulatorStats",
+           "DEFAULT_Q0_DEG", "SEND_PERIODS_MS"]

@@ -787,7 +787,10 @@ def _dec_ipo_data(buf: bytes, a: int, b: int, v: FriVersion) -> IpoData:
             kw["redundancy_information"] = _dec_redundancy(buf, *_len_field(wt, val, "ipoData.redundancyInformation"), "ipoData.redundancyInformation")
         elif fn == 10:
             _expect(wt, (_VARINT,), "ipoData.clientCommandMode")
-            kw["client_command_mode"] = _enum(ClientCommandMode, val, "ipoData.clientCommandMode")
+            mode = _enum(ClientCommandMode, val, "ipoData.clientCommandMode")
+            if mode == ClientCommandMode.CARTESIAN_POSE and v.schema != 2:
+                raise DecodeError(f"ipoData.clientCommandMode: CARTESIAN_POSE does not exist in FRI {v.name}")
+            kw["client_command_mode"] = mode
         elif fn == 11:
             _expect(wt, (_VARINT,), "ipoData.overlayType")
             kw["overlay_type"] = _enum(OverlayType, val, "ipoData.overlayType")

@@ -537,7 +537,9 @@ class RobotEmulator:
             e = np.asarray(cd.cartesian_pose.element, dtype=float)
             if not np.all(np.isfinite(e)):
                 return np.full(NUM_JOINTS, np.nan)
-            return _ik_joints(e, self._setpoint)
+            red = cd.redundancy_information
+            a3 = red.value if red is not None and red.strategy == RedundancyStrategy.E1 else None
+            return _ik_joints(e, self._setpoint, a3)
         if cd.joint_position is None or len(cd.joint_position) != NUM_JOINTS:
             return None
         return np.asarray(cd.joint_position, dtype=float)
@@ -559,12 +561,17 @@ def _pose_elements(q: np.ndarray) -> tuple[float, ...]:
     return (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), *(float(x) for x in w_x_y_z))
 
 
-def _ik_joints(elements: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """The controller's own IK for a commanded flange pose (2.7 CARTESIAN_POSE mode)."""
+def _ik_joints(elements: np.ndarray, seed: np.ndarray, a3_rad: float | None = None) -> np.ndarray:
+    """The controller's own IK for a commanded flange pose (2.7 CARTESIAN_POSE mode): the
+    configuration nearest the setpoint, with A3 pulled to the E1 redundancy value when one is
+    commanded (as the controller keeps the commanded redundancy)."""
     T = np.eye(4)
     T[:3, :3] = Rotation.from_quat(elements[3:], scalar_first=True).as_matrix()
     T[:3, 3] = elements[:3]
-    res = kinematics.ik(T, seed)
+    rest = np.array(seed, dtype=float)
+    if a3_rad is not None and math.isfinite(a3_rad):
+        rest[2] = a3_rad
+    res = kinematics.ik(T, seed, rest, limit_gain=0.0)
     if not res.ok:
         return np.full(NUM_JOINTS, np.nan)
     return np.asarray(res.q, dtype=float)

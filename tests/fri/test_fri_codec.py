@@ -317,3 +317,29 @@ def test_truncated_and_corrupted_datagrams_raise_only_decode_errors(version):
 def test_unsupported_version_names_the_choices():
     with pytest.raises(ValueError, match="1.15"):
         codec.get_version("3.0")
+
+
+@pytest.mark.parametrize("version", ["1.15", "2.7"])
+def test_the_preallocated_reply_encoder_is_byte_identical_to_the_message_encoder(version):
+    from vistad.io.fri.codec import ReplyEncoder
+    from vistad.io.fri.messages import COMMAND_MESSAGE_ID, CommandData, CommandMessage
+
+    enc = ReplyEncoder(version)
+    rng = random.Random(5)
+    for _ in range(2000):
+        seq = rng.choice([0, 1, 127, 128, 16383, 16384, 2**32 - 1, rng.randrange(2**32)])
+        refl = rng.choice([0, 127, 128, rng.randrange(2**32)])
+        joints = tuple(rng.uniform(-3.0, 3.0) for _ in range(7)) if rng.random() < 0.8 else None
+        extra = rng.choice([None, "torque", "wrench"]) if joints else None
+        cd = None if joints is None else CommandData(
+            joint_position=joints, joint_torque=(0.0,) * 7 if extra == "torque" else None,
+            cartesian_wrench_feed_forward=(0.0,) * 6 if extra == "wrench" else None)
+        ref = codec.encode_command(CommandMessage(Header(COMMAND_MESSAGE_ID, seq, refl), cd), version)
+        assert enc.encode(seq, refl, joints, extra) == ref
+    # the golden 77-byte 1.x joint reply comes out of it too
+    if version == "1.15":
+        assert len(enc.encode(0, 1, Q)) == 77
+    with pytest.raises(EncodeError, match="non-finite"):
+        enc.encode(0, 0, (0.0,) * 6 + (float("nan"),))
+    with pytest.raises(EncodeError, match="exactly 7"):
+        enc.encode(0, 0, (0.0,) * 6)

@@ -76,7 +76,15 @@ import numpy as np
 import structlog
 
 from vistad.clock import Clock
-from vistad.io.fri.codec import DecodeError, EncodeError, FriVersion, decode_monitoring, encode_command, get_version
+from vistad.io.fri.codec import (
+    DecodeError,
+    EncodeError,
+    FriVersion,
+    ReplyEncoder,
+    decode_monitoring,
+    encode_command,
+    get_version,
+)
 from vistad.io.fri.messages import (
     COMMAND_MESSAGE_ID,
     MONITOR_MESSAGE_ID,
@@ -303,6 +311,7 @@ class FRIClient:
         self._rate_anchor: tuple[float, int] | None = None   # (t, robot seq) of the rate window's start
         self._cart_mirror: CartesianCommand | None = None    # last good IPO Cartesian mirror
         self._invalid_reported = False                      # fri_command_invalid once per session
+        self._encoder = ReplyEncoder(self.version)   # the per-cycle reply, into one preallocated buffer
         self._transport: asyncio.DatagramTransport | None = None
         self._watchdog: asyncio.Task | None = None
         self._controller_ip: str | None = None
@@ -418,7 +427,16 @@ class FRIClient:
                 cd = self._command_data(new, state)
                 reply = CommandMessage(Header(COMMAND_MESSAGE_ID, self._seq, seq), cd)
                 try:
-                    out = encode_command(reply, self.version)
+                    if cd is None:
+                        out = self._encoder.encode(self._seq, seq, None)
+                    elif cd.joint_position is not None and cd.cartesian_pose is None and not cd.commanded_transformations and not cd.write_io_request and (
+                            cd.joint_torque is None or cd.joint_torque is _ZERO7) and (
+                            cd.cartesian_wrench_feed_forward is None or cd.cartesian_wrench_feed_forward is _ZERO6):
+                        extra = "torque" if cd.joint_torque is not None else (
+                            "wrench" if cd.cartesian_wrench_feed_forward is not None else None)
+                        out = self._encoder.encode(self._seq, seq, cd.joint_position, extra)
+                    else:
+                        out = encode_command(reply, self.version)
                 except EncodeError as e:
                     self.stats.encode_errors += 1
                     log.error("fri_encode_failed", reason=str(e))

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import struct
+import zlib
 from dataclasses import dataclass
 
 from vistad.io.fri.framing import FramingError, frame, unframe
@@ -452,6 +453,87 @@ def encode_command(msg: CommandMessage, version: str | FriVersion) -> bytes:
     """One command datagram for the wire (framed for 2.7)."""
     v = get_version(version)
     return _to_datagram(encode_command_payload(msg, v), v)
+
+
+class ReplyEncoder:
+    """The per-cycle reply, encoded into one preallocated buffer (``struct.pack_into``, no message
+    objects): header + optional ``jointPosition`` + the zero torque (TORQUE mode) or zero wrench
+    (WRENCH mode) the controller's consistency checks want. Byte-identical to
+    :func:`encode_command` for those messages (tests/fri/test_fri_codec.py proves it); about
+    1.5 us instead of 5 us per reply. Anything else (Cartesian poses, IO) goes through
+    :func:`encode_command`.
+
+    :meth:`encode` returns a ``bytes`` copy of the used part: a transport may queue the object
+    it is given when the socket would block, so the buffer itself must never leave.
+    """
+
+    __slots__ = ("version", "_buf", "_framed")
+
+    def __init__(self, version: str | FriVersion) -> None:
+        self.version = get_version(version)
+        self._framed = self.version.framed
+        self._buf = bytearray(MAX_DATAGRAM_BYTES)
+
+    def encode(self, seq: int, reflected: int, joints: tuple[float, ...] | None, extra: str | None = None) -> bytes:
+        """``joints``: 7 finite floats (rad) or None (header only); ``extra``: None, "torque" or
+        "wrench". :class:`EncodeError` for a non-finite or wrong-length joint vector."""
+        buf = self._buf
+        base = 4 if self._framed else 0
+        # header (field 1): id 0x34001 is a 3-byte varint; the counters are uint32 varints
+        pos = base + 2
+        buf[pos:pos + 4] = b"\x08\x81\x80\x0d"
+        pos += 4
+        buf[pos] = 0x10
+        pos = _varint_into(buf, pos + 1, seq & 0xFFFFFFFF)
+        buf[pos] = 0x18
+        pos = _varint_into(buf, pos + 1, reflected & 0xFFFFFFFF)
+        buf[base] = 0x0A
+        buf[base + 1] = pos - base - 2
+        if joints is not None:
+            if len(joints) != NUM_JOINTS:
+                raise EncodeError(f"commandData.jointPosition has {len(joints)} values (exactly {NUM_JOINTS})")
+            for x in joints:
+                if x - x != 0.0:
+                    raise EncodeError(f"commandData.jointPosition: non-finite value {x!r} (a command never carries NaN or inf)")
+            cd_len = 65 + (65 if extra == "torque" else 52 if extra == "wrench" else 0)
+            buf[pos] = 0x12
+            pos = _varint_into(buf, pos + 1, cd_len)    # 130 with the torque: a 2-byte varint
+            buf[pos] = 0x0A
+            buf[pos + 1] = 63
+            _UNPACKED7.pack_into(buf, pos + 2, *_interleave_keys(joints))
+            pos += 2 + 63
+            if extra == "torque":
+                buf[pos:pos + 65] = _ZERO_TORQUE
+                pos += 65
+            elif extra == "wrench":
+                buf[pos:pos + 52] = _ZERO_WRENCH
+                pos += 52
+        if not self._framed:
+            return bytes(buf[:pos])
+        n = pos - 4
+        _U32LE.pack_into(buf, 0, n)
+        _U32LE.pack_into(buf, pos, zlib.crc32(memoryview(buf)[4:pos]))
+        return bytes(buf[:pos + 4])
+
+
+def _varint_into(buf: bytearray, pos: int, n: int) -> int:
+    while n > 0x7F:
+        buf[pos] = (n & 0x7F) | 0x80
+        n >>= 7
+        pos += 1
+    buf[pos] = n
+    return pos + 1
+
+
+def _interleave_keys(joints) -> list:
+    out = [_KEY_JOINT_VALUE, 0.0] * NUM_JOINTS
+    out[1::2] = joints
+    return out
+
+
+_U32LE = struct.Struct("<I")
+_ZERO_TORQUE = b"\x1a\x3f" + _UNPACKED7.pack(*_interleave_keys((0.0,) * NUM_JOINTS))   # jointTorque (field 3)
+_ZERO_WRENCH = b"\x12\x32\x0a\x30" + struct.pack("<6d", *(0.0,) * 6)   # cartesianWrenchFeedForward (field 2), packed
 
 
 # --------------------------------------------------------------------------------------------

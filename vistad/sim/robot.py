@@ -589,7 +589,12 @@ class _Protocol(asyncio.DatagramProtocol):
 
 
 class EmulatorStartError(OSError):
-    """The emulator could not start (its socket could not be bound); ``str()`` says why."""
+    """The emulator process could not start; ``bind`` True when its socket could not be bound
+    (``str()`` is then the system's reason), False when the process itself did not come up."""
+
+    def __init__(self, why: str, bind: bool) -> None:
+        super().__init__(why)
+        self.bind = bind
 
 
 class EmulatorProcess:
@@ -632,8 +637,9 @@ class EmulatorProcess:
         msg = await asyncio.get_running_loop().run_in_executor(None, self._recv, self._start_timeout_s)
         if msg is None or msg[0] != "started":
             await self._reap()
-            why = "it did not start" if msg is None else msg[1]
-            raise EmulatorStartError(why)
+            if msg is None:
+                raise EmulatorStartError(f"no answer within {self._start_timeout_s:.0f} s", bind=False)
+            raise EmulatorStartError(msg[1], bind=True)
         self.local_address = tuple(msg[1])
         log.info("fri_emulator_process_started", pid=self._proc.pid, local=self.local_address)
 
@@ -682,6 +688,7 @@ def _emulator_process_main(config: EmulatorConfig, conn) -> None:
     import signal
 
     from vistad.clock import MonotonicClock
+    from vistad.io.fri.client import bind_error_reason
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
@@ -691,7 +698,7 @@ def _emulator_process_main(config: EmulatorConfig, conn) -> None:
         try:
             await emu.start()
         except OSError as e:
-            conn.send(("error", f"cannot bind {config.bind_host}:{config.bind_port} ({e.strerror or e})"))
+            conn.send(("error", bind_error_reason(config.bind_host, config.bind_port, e)))
             return
         conn.send(("started", emu.local_address))
         loop = asyncio.get_running_loop()

@@ -694,6 +694,28 @@ def _joint_counts_ok(msg: MonitoringMessage) -> bool:
     return True
 
 
+def bind_error_reason(host: str, port: int, exc: OSError) -> str:
+    """The system's words for a failed UDP bind (e.g. "Address already in use"). uvloop and
+    asyncio wrap the errno in their own text, sometimes dropping it, so when no errno is found
+    on the exception chain one plain bind of the same address asks the kernel again."""
+    import os
+    import socket
+
+    e: BaseException | None = exc
+    while e is not None:
+        if isinstance(e, OSError) and e.errno:
+            return os.strerror(e.errno)
+        e = e.__cause__ or e.__context__
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host, port))
+    except OSError as again:
+        return os.strerror(again.errno) if again.errno else str(again)
+    finally:
+        probe.close()
+    return exc.strerror or str(exc)
+
+
 async def _resolve(host: str) -> str:
     """The IPv4 address datagrams from ``host`` will carry (a name is resolved once)."""
     import socket

@@ -72,6 +72,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import socket
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -84,7 +85,14 @@ from vistad import rt
 from vistad.errors import ConfigError, InputError
 from vistad.hookspecs import hookimpl
 from vistad.io import kinematics
-from vistad.io.fri.client import CartesianCommand, ClientConfig, FRIApplication, FRIClient, LBRState
+from vistad.io.fri.client import (
+    CartesianCommand,
+    ClientConfig,
+    FRIApplication,
+    FRIClient,
+    LBRState,
+    bind_error_reason,
+)
 from vistad.io.fri.messages import ConnectionQuality, SessionState
 from vistad.io.motion import PoseInterpolator
 from vistad.io.transforms import Pose, min_rotation_aligning, pose_from_config
@@ -235,14 +243,14 @@ class FriOutput(FRIApplication):
         self.realtime_applied = rt.apply(self.ctx.settings.get("realtime"))
         try:
             await self.client.start()
+        except socket.gaierror as e:   # (an OSError too: first)
+            raise ConfigError(f"{self.ctx.config_path or 'config'}: output.fri.controller_host = {o.controller_host!r}: "
+                              f"cannot resolve it ({e.strerror or e}); expected an IPv4 address or a resolvable name") from None
         except OSError as e:
             raise ConfigError(
                 f"{self.ctx.config_path or 'config'}: output.fri.local_port = {o.local_port}: cannot bind UDP "
-                f"{o.local_host}:{o.local_port} ({e.strerror or e}); another FRI client (or vistad) holds it, "
+                f"{o.local_host}:{o.local_port} ({bind_error_reason(o.local_host, o.local_port, e)}); another FRI client (or vistad) holds it, "
                 f"or the address is not this PC's: pick a free port or stop the other process") from None
-        except LookupError as e:
-            raise ConfigError(f"{self.ctx.config_path or 'config'}: output.fri.controller_host = {o.controller_host!r}: "
-                              f"cannot resolve it ({e}); expected an IPv4 address or a resolvable name") from None
         self._plan_wake = asyncio.Event()
         self._tel_wake = asyncio.Event()
         loop = asyncio.get_running_loop()

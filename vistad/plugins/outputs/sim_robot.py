@@ -26,6 +26,7 @@ from typing import Any
 
 from vistad.errors import ConfigError
 from vistad.hookspecs import hookimpl
+from vistad.io.fri.client import bind_error_reason
 from vistad.sim.robot import DEFAULT_Q0_DEG, EmulatorConfig, EmulatorProcess, EmulatorStartError, RobotEmulator
 from vistad.types import FrameRecord, MagnetCommand
 
@@ -77,8 +78,16 @@ class SimRobotOutput:
             self.ctx.shared["sim.robot"] = self.emulator
         try:
             await self.emulator.start()
-        except OSError as e:   # EmulatorStartError from the process, or the inline bind
-            why = str(e) if isinstance(e, EmulatorStartError) else (e.strerror or str(e))
+        except EmulatorStartError as e:
+            if not e.bind:
+                raise ConfigError(f"{self.ctx.config_path or 'config'}: output.sim_robot.run_in = 'process': the robot "
+                                  f"emulator process did not start ({e}); set run_in = 'inline' to run it on the loop") from None
+            raise ConfigError(f"{self.ctx.config_path or 'config'}: output.sim_robot.bind_port = {self.options.bind_port}: "
+                              f"the robot emulator cannot bind {self.options.bind_host}:{self.options.bind_port} "
+                              f"({e}); pick a free port (it is the fri output's controller_port)") from None
+        except OSError as e:   # the inline bind
+            o = self.options
+            why = bind_error_reason(o.bind_host, o.bind_port, e)
             raise ConfigError(f"{self.ctx.config_path or 'config'}: output.sim_robot.bind_port = {self.options.bind_port}: "
                               f"the robot emulator cannot bind {self.options.bind_host}:{self.options.bind_port} "
                               f"({why}); pick a free port (it is the fri output's controller_port)") from None

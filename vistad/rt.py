@@ -53,11 +53,11 @@ class RealtimeOptions:
         return self.lock_memory or bool(self.loop_cpus) or self.fifo_priority > 0
 
 
-def apply(options: RealtimeOptions | None, where: str = "realtime") -> list[str]:
+def apply(options: RealtimeOptions | None, where: str = "[realtime]") -> list[str]:
     """Apply ``options`` to the process and the CALLING thread (call it on the loop thread).
 
-    Returns what was done (for the log); raises :class:`ConfigError` naming ``where.KEY`` when
-    the system does not allow one of them. ``None`` or all-off options do nothing.
+    Returns what was done (for the log); raises :class:`ConfigError` naming ``where KEY`` (e.g.
+    ``/etc/vistad/vistad.toml: [realtime] fifo_priority``) when the system does not allow one. ``None`` or all-off options do nothing.
     """
     if options is None or not options.enabled:
         return []
@@ -65,30 +65,30 @@ def apply(options: RealtimeOptions | None, where: str = "realtime") -> list[str]
     if options.loop_cpus:
         cpus = set(int(c) for c in options.loop_cpus)
         if not hasattr(os, "sched_setaffinity"):
-            raise ConfigError(f"{where}.loop_cpus = {sorted(cpus)}: CPU pinning is not supported on this system; remove the key")
+            raise ConfigError(f"{where} loop_cpus = {sorted(cpus)}: CPU pinning is not supported on this system; remove the key")
         allowed = os.sched_getaffinity(0)
         if not cpus <= allowed:
-            raise ConfigError(f"{where}.loop_cpus = {sorted(cpus)}: CPU {sorted(cpus - allowed)[0]} is not available "
+            raise ConfigError(f"{where} loop_cpus = {sorted(cpus)}: CPU {sorted(cpus - allowed)[0]} is not available "
                               f"to this process (allowed: {sorted(allowed)}); check the unit's CPUAffinity=")
         try:
             os.sched_setaffinity(0, cpus)   # pid 0 = the calling thread on Linux
         except OSError as e:
-            raise ConfigError(f"{where}.loop_cpus = {sorted(cpus)}: pinning refused ({e.strerror}); remove the key") from None
+            raise ConfigError(f"{where} loop_cpus = {sorted(cpus)}: pinning refused ({e.strerror}); remove the key") from None
         done.append(f"loop thread pinned to CPUs {sorted(cpus)}")
     if options.fifo_priority > 0:
         p = int(options.fifo_priority)
         if not hasattr(os, "sched_setscheduler"):
-            raise ConfigError(f"{where}.fifo_priority = {p}: SCHED_FIFO is not supported on this system; set it to 0")
+            raise ConfigError(f"{where} fifo_priority = {p}: SCHED_FIFO is not supported on this system; set it to 0")
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(p))
         except OSError as e:
-            raise ConfigError(f"{where}.fifo_priority = {p}: SCHED_FIFO refused ({e.strerror}); give the service "
+            raise ConfigError(f"{where} fifo_priority = {p}: SCHED_FIFO refused ({e.strerror}); give the service "
                               f"LimitRTPRIO={p} (systemd) or CAP_SYS_NICE, or set fifo_priority = 0") from None
         done.append(f"loop thread SCHED_FIFO priority {p}")
     if options.lock_memory:
         err = _mlockall()
         if err:
-            raise ConfigError(f"{where}.lock_memory = true: mlockall refused ({os.strerror(err)}); give the service "
+            raise ConfigError(f"{where} lock_memory = true: mlockall refused ({os.strerror(err)}); give the service "
                               f"LimitMEMLOCK=infinity (systemd) or CAP_IPC_LOCK, or set lock_memory = false")
         done.append("memory locked (mlockall current+future)")
     log.info("realtime_applied", what=done)

@@ -63,3 +63,19 @@ def test_systemd_analyze_verify_accepts_the_unit(tmp_path):
     p = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
     complaints = [line for line in (p.stdout + p.stderr).splitlines() if "vistad.service" in line]
     assert p.returncode == 0 and complaints == [], p.stdout + p.stderr
+
+
+def test_unit_allows_the_realtime_options_without_capabilities():
+    """[realtime] (vistad/rt.py) needs an RT priority limit and a memory-lock limit; the unit gives
+    both as rlimits (the capability bounding set stays empty) and documents the systemd-side
+    alternative (policy, priority, reset-on-fork, CPU affinity)."""
+    text = UNIT.read_text()
+    s = _parse(text)["Service"]
+    assert s["LimitRTPRIO"] == ["50"] and s["LimitMEMLOCK"] == ["infinity"]
+    assert s["CapabilityBoundingSet"] == [""] and "RestrictRealtime" not in s
+    for commented in ("#CPUSchedulingPolicy=fifo", "#CPUSchedulingPriority=50", "#CPUSchedulingResetOnFork=yes",
+                      "#CPUAffinity="):
+        assert commented in text
+    from vistad.rt import RealtimeOptions
+
+    assert RealtimeOptions.__dataclass_fields__["fifo_priority"].metadata["max"] == 99

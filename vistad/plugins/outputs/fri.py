@@ -240,7 +240,7 @@ class FriOutput(FRIApplication):
     # -- Output protocol ---------------------------------------------------------------------
     async def start(self) -> None:
         o = self.options
-        self.realtime_applied = rt.apply(self.ctx.settings.get("realtime"))
+        self.realtime_applied = rt.apply(self.ctx.settings.get("realtime"), f"{self.ctx.config_path or 'config'}: [realtime]")
         try:
             await self.client.start()
         except socket.gaierror as e:   # (an OSError too: first)

@@ -119,7 +119,7 @@ def _samples(stats, start: int, end: int) -> list[float]:
     return list(stats._reservoir[start:end])
 
 
-def write_config(tmp: Path, fri_port: int | None, api_port: int) -> Path:
+def write_config(tmp: Path, fri_port: int | None, api_port: int, period_ms: int = 5) -> Path:
     from tests.core import fakes
 
     tables: dict = {
@@ -134,7 +134,7 @@ def write_config(tmp: Path, fri_port: int | None, api_port: int) -> Path:
             # T_magnet0_twin: the first actuator milestone (90 mm above the vessel start, spin axis
             # -x) is the magnet's start pose (tool +z), so navigating moves the magnet along its axis
             "base_from_twin": {"position_mm": [-90.0, 0.0, 0.0], "quaternion_wxyz": [0.7071067811865476, 0.0, 0.7071067811865476, 0.0]},
-            "timeout_s": 0.2,
+            "timeout_s": 0.2, "send_period_ms": period_ms,   # the emulator's period: another is refused
         }}
     return fakes.write_bench(tmp, **tables)
 
@@ -150,7 +150,7 @@ async def measure(args, ctx) -> dict:
     from vistad.service import ApiService, SdNotifyService
 
     tmp = Path(tempfile.mkdtemp(prefix="vistad-api-flood-"))
-    cfg_path = write_config(tmp, args.fri_port if args.fri else None, 0)
+    cfg_path = write_config(tmp, args.fri_port if args.fri else None, 0, args.period_ms)
     cfg = load_config(cfg_path, extra_plugins=(fakes, driven))
     notify = SdNotifyService()
     api = ApiService(ApiOptions(enabled=True, port=0, max_requests_hz=args.max_requests_hz), config_path=cfg_path, reload=notify.request_reload)

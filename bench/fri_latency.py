@@ -1,5 +1,9 @@
 """FRI reply latency under a perception load, beside a bare UDP echo on the same uvloop.
 
+Goals (issue #11, on a quiet machine): at a 1 ms period with the 30 fps perception stand-in,
+goals missed <= 0.5 % and receive -> send p50 <= 0.1 ms, p99 <= 0.3 ms; at 5 ms missed <= 0.1 %;
+both FRI versions. The script prints one compact table row per version x period with PASS/FAIL.
+
 Two processes:
 
 * **peer** (the robot controller's stand-in, its own process so its timing is not disturbed by
@@ -23,8 +27,12 @@ connectedComponents, so the loop thread only waits for the GIL while the worker 
 bytecode (at most one switch interval); ``cv2.setNumThreads(1)`` keeps OpenCV from occupying
 every core. ``sys.setswitchinterval`` (the daemon's ``switch_interval_ms``) bounds that wait.
 
-    nice -n 10 .venv/bin/python bench/fri_latency.py [--duration 60] [--periods 1,5]
-        [--switch-ms default,0.5] [--version 2.7] [--no-perception] [--json OUT.json]
+    .venv/bin/python bench/fri_latency.py [--duration 30] [--periods 1,5] [--versions 1.15,2.7]
+        [--switch-ms default] [--no-perception] [--executor thread|process]
+        [--fifo-priority N] [--loop-cpus 3] [--json OUT.json]
+
+The full measurements (quiet machine): ``--duration 30`` and the 10-minute 1 ms run
+``--duration 600 --periods 1``.
 """
 
 from __future__ import annotations
@@ -260,9 +268,10 @@ async def run_config(version: str, period_ms: int, duration_s: float, perception
     from vistad.protocols import PluginContext
 
     faults: list = []
-    ctx = PluginContext(clock=PerfClock(), bus=Bus(), report_fault=faults.append)
+    ctx = PluginContext(clock=PerfClock(), bus=Bus(), report_fault=faults.append,
+                        settings={"realtime": REALTIME} if REALTIME is not None else {})
     out = FriOutput(FriOutput.Options(version=version, controller_host=LOCAL, controller_port=0, local_host=LOCAL,
-                                      local_port=0, timeout_s=1.0, close_grace_s=0.0), ctx)
+                                      local_port=0, timeout_s=1.0, close_grace_s=0.0, send_period_ms=period_ms), ctx)
     await out.start()
     loop = asyncio.get_running_loop()
     echo_tr, _ = await loop.create_datagram_endpoint(Echo, local_addr=(LOCAL, 0))
@@ -307,10 +316,12 @@ def _pct(a: np.ndarray) -> dict[str, float]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=60.0, help="seconds per configuration (default 60)")
+    ap.add_argument("--duration", type=float, default=30.0, help="seconds per configuration (default 30)")
     ap.add_argument("--periods", default="1,5", help="send periods in ms (default 1,5)")
-    ap.add_argument("--switch-ms", default="default,0.5", help="sys.setswitchinterval values in ms, 'default' = 5")
-    ap.add_argument("--version", choices=("1.15", "2.7"), default="2.7")
+    ap.add_argument("--switch-ms", default="default", help="sys.setswitchinterval values in ms, 'default' = 5")
+    ap.add_argument("--versions", default="1.15,2.7", help="FRI versions (default 1.15,2.7)")
+    ap.add_argument("--fifo-priority", type=int, default=0, help="run the loop thread SCHED_FIFO at this priority ([realtime])")
+    ap.add_argument("--loop-cpus", default="", help="pin the loop thread to these CPUs, e.g. 3 ([realtime])")
     ap.add_argument("--no-perception", action="store_true")
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--size", type=int, default=1024)
@@ -329,40 +340,64 @@ def main() -> int:
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     cv2.setNumThreads(1)   # perception gets one worker thread, not every core
     default_switch = sys.getswitchinterval()
+    global REALTIME
+    from vistad.rt import RealtimeOptions
+
+    REALTIME = RealtimeOptions(fifo_priority=args.fifo_priority,
+                               loop_cpus=tuple(int(c) for c in args.loop_cpus.split(",") if c.strip()))
     rows = []
-    for period in (int(p) for p in args.periods.split(",")):
-        for sw in args.switch_ms.split(","):
-            interval = default_switch if sw == "default" else float(sw) / 1000.0
-            sys.setswitchinterval(interval)
-            r = uvloop.run(run_config(args.version, period, args.duration, not args.no_perception, args.fps, args.size))
-            peer = r["peer"]
-            fri = _pct(np.asarray(peer["lat_fri"]))
-            echo = _pct(np.asarray(peer["lat_echo"]))
-            rows.append({
-                "period_ms": period, "switch_ms": interval * 1e3, "cycles": peer["sent"],
-                "active_cycles": peer["active_cycles"], "missed": peer["missed"], "late": peer["late"],
-                "fri_ms": fri, "echo_ms": echo, "echo_lost": peer["echo_lost"],
-                "client_rx_to_tx_ms": _pct(r["client_lat"]), "ratio_p99": fri["p99"] / echo["p99"],
-                "perception_fps": r["perception_fps"], "perception_ms": r["perception_ms"],
-                "faults": sorted(set(r["faults"])), "movements": r["stats"]["movements_completed"],
-            })
+    for version in args.versions.split(","):
+        for period in (int(p) for p in args.periods.split(",")):
+            for sw in args.switch_ms.split(","):
+                interval = default_switch if sw == "default" else float(sw) / 1000.0
+                sys.setswitchinterval(interval)
+                rows.append(_row(version, period, interval, uvloop.run(
+                    run_config(version, period, args.duration, not args.no_perception, args.fps, args.size))))
     sys.setswitchinterval(default_switch)
-    hdr = (f"{'period':>6} {'switch':>6} {'cycles':>7} {'miss':>5} {'late':>5} | {'FRI p50':>7} {'p99':>6} {'p99.9':>6} "
-           f"{'max':>6} | {'echo p50':>8} {'p99':>6} {'p99.9':>6} {'max':>6} | {'ratio':>5} | {'rx>tx p50':>9} "
-           f"{'p99':>6} {'max':>6} | {'fps':>4} {'ms/fr':>5}")
-    print(f"FRI {args.version}, {args.duration:.0f} s per row, perception {'off' if args.no_perception else f'{args.fps:.0f} fps {args.size}x{args.size}'}; times in ms")
-    print(hdr)
-    for r in rows:
-        f, e, c = r["fri_ms"], r["echo_ms"], r["client_rx_to_tx_ms"]
-        print(f"{r['period_ms']:>6} {r['switch_ms']:>6.2f} {r['cycles']:>7} {r['missed']:>5} {r['late']:>5} | "
-              f"{f['p50']:>7.3f} {f['p99']:>6.3f} {f['p99.9']:>6.3f} {f['max']:>6.2f} | "
-              f"{e['p50']:>8.3f} {e['p99']:>6.3f} {e['p99.9']:>6.3f} {e['max']:>6.2f} | {r['ratio_p99']:>5.2f} | "
-              f"{c['p50']:>9.3f} {c['p99']:>6.3f} {c['max']:>6.2f} | {r['perception_fps']:>4.1f} {r['perception_ms']:>5.1f}"
-              + (f"  faults: {','.join(r['faults'])}" if r["faults"] else ""))
+    _print_table(rows, args)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2)
     return 0
+
+
+REALTIME = None
+GOALS = {1: {"missed_pct": 0.5, "p50_ms": 0.1, "p99_ms": 0.3}, 5: {"missed_pct": 0.1}}
+
+
+def _row(version: str, period: int, interval: float, r: dict) -> dict:
+    peer = r["peer"]
+    fri = _pct(np.asarray(peer["lat_fri"]))
+    echo = _pct(np.asarray(peer["lat_echo"]))
+    c = _pct(r["client_lat"])
+    missed_pct = 100.0 * peer["missed"] / max(1, peer["sent"])
+    goal = GOALS.get(period, {})
+    ok = (missed_pct <= goal.get("missed_pct", 100.0) and c["p50"] <= goal.get("p50_ms", 1e9)
+          and c["p99"] <= goal.get("p99_ms", 1e9))
+    return {
+        "version": version, "period_ms": period, "switch_ms": interval * 1e3, "cycles": peer["sent"],
+        "active_cycles": peer["active_cycles"], "missed": peer["missed"], "missed_pct": missed_pct,
+        "late": peer["late"], "fri_ms": fri, "echo_ms": echo, "echo_lost": peer["echo_lost"],
+        "client_rx_to_tx_ms": c, "perception_fps": r["perception_fps"], "perception_ms": r["perception_ms"],
+        "faults": sorted(set(r["faults"])), "movements": r["stats"]["movements_completed"],
+        "plan_underruns": r["stats"]["plan_underruns"], "goal": goal, "pass": ok if goal else None,
+    }
+
+
+def _print_table(rows: list, args) -> None:
+    perc = "off" if args.no_perception else f"{args.fps:.0f} fps {args.size}x{args.size} ({args.executor})"
+    print(f"FRI reply latency, {args.duration:.0f} s per row, perception {perc}; times in ms")
+    print(f"{'ver':>4} {'period':>6} {'cycles':>7} {'missed':>7} {'%':>6} | {'rx>tx p50':>9} {'p99':>6} {'max':>6} | "
+          f"{'peer p50':>8} {'p99':>6} | {'echo p50':>8} {'p99':>6} | {'moves':>5} {'fps':>4} | goal")
+    for r in rows:
+        c, f, e = r["client_rx_to_tx_ms"], r["fri_ms"], r["echo_ms"]
+        g = r["goal"]
+        goal = ("" if not g else ("PASS " if r["pass"] else "FAIL ") + ", ".join(
+            f"{k.replace('_pct', ' %').replace('_ms', '')}<={v}" for k, v in g.items()))
+        print(f"{r['version']:>4} {r['period_ms']:>6} {r['cycles']:>7} {r['missed']:>7} {r['missed_pct']:>6.2f} | "
+              f"{c['p50']:>9.3f} {c['p99']:>6.3f} {c['max']:>6.2f} | {f['p50']:>8.3f} {f['p99']:>6.3f} | "
+              f"{e['p50']:>8.3f} {e['p99']:>6.3f} | {r['movements']:>5} {r['perception_fps']:>4.1f} | {goal}"
+              + (f"  faults: {','.join(r['faults'])}" if r["faults"] else ""))
 
 
 if __name__ == "__main__":

@@ -388,3 +388,45 @@ async def test_telemetry_is_published_off_the_reply_path():
     finally:
         await emu.stop()
         await out.close()
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+async def test_at_1ms_the_reply_only_samples_the_plan_no_ik_in_the_datagram_handler(monkeypatch, version):
+    out, emu, faults = await _output_and_emulator(version, 1, 1, None)
+    try:
+        assert await wait_for(out.ready, 3.0)
+        inside = {"now": False, "ik_inside": 0, "ik_total": 0, "fk_inside": 0}
+        real_ik, real_fk = kinematics.ik_step, kinematics.fk
+
+        def ik(*a, **k):
+            inside["ik_total"] += 1
+            inside["ik_inside"] += inside["now"]
+            return real_ik(*a, **k)
+
+        def fk(*a, **k):
+            inside["fk_inside"] += inside["now"]
+            return real_fk(*a, **k)
+
+        monkeypatch.setattr(kinematics, "ik_step", ik)
+        monkeypatch.setattr(kinematics, "fk", fk)
+        handler = out.client.datagram_received
+
+        def watched(data, addr):
+            inside["now"] = True
+            try:
+                handler(data, addr)
+            finally:
+                inside["now"] = False
+
+        monkeypatch.setattr(out.client, "datagram_received", watched)
+        out.submit(_cmd(1, (30.0, 10.0, 0.0)))
+        assert await wait_for(lambda: out.counts["movements_completed"] == 1, 5.0)
+        assert not faults and emu.stats.safety_stops == 0
+        cycles = out.counts["cycles_commanded"]
+        # one IK per 10 ms knot (not per 1 ms reply), none of them and no FK on the reply path
+        assert inside["ik_total"] == out.counts["knots_planned"] and cycles > 8 * inside["ik_total"]
+        assert inside["ik_inside"] == 0 and inside["fk_inside"] == 0 and out.counts["plan_underruns"] == 0
+        assert float(emu.max_step_ratio.max()) <= 0.8 + 1e-9
+    finally:
+        await emu.stop()
+        await out.close()

@@ -29,7 +29,7 @@ every core. ``sys.setswitchinterval`` (the daemon's ``switch_interval_ms``) boun
 
     .venv/bin/python bench/fri_latency.py [--duration 30] [--periods 1,5] [--versions 1.15,2.7]
         [--switch-ms default] [--no-perception] [--executor thread|process]
-        [--fifo-priority N] [--loop-cpus 3] [--json OUT.json]
+        [--fifo-priority N] [--loop-cpus 3] [--gc-freeze] [--json OUT.json]
 
 The full measurements (quiet machine): ``--duration 30`` and the 10-minute 1 ms run
 ``--duration 600 --periods 1``.
@@ -322,6 +322,7 @@ def main() -> int:
     ap.add_argument("--versions", default="1.15,2.7", help="FRI versions (default 1.15,2.7)")
     ap.add_argument("--fifo-priority", type=int, default=0, help="run the loop thread SCHED_FIFO at this priority ([realtime])")
     ap.add_argument("--loop-cpus", default="", help="pin the loop thread to these CPUs, e.g. 3 ([realtime])")
+    ap.add_argument("--gc-freeze", action="store_true", help="gc.freeze() at start ([realtime] gc_freeze)")
     ap.add_argument("--no-perception", action="store_true")
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--size", type=int, default=1024)
@@ -343,7 +344,7 @@ def main() -> int:
     global REALTIME
     from vistad.rt import RealtimeOptions
 
-    REALTIME = RealtimeOptions(fifo_priority=args.fifo_priority,
+    REALTIME = RealtimeOptions(fifo_priority=args.fifo_priority, gc_freeze=args.gc_freeze,
                                loop_cpus=tuple(int(c) for c in args.loop_cpus.split(",") if c.strip()))
     rows = []
     for version in args.versions.split(","):

@@ -12,6 +12,10 @@ them with three optional measures, all off by default and configured in the ``[r
   ``isolcpus=`` or the unit's ``CPUAffinity=`` keeping everything else off it). Threads and
   processes started later FROM the loop thread inherit the mask, so start workers first or
   give them their own CPUs (the unit's CPUAffinity= covers the whole service).
+* ``gc_freeze``: ``gc.freeze()`` once everything is loaded, so the cyclic garbage collector
+  never walks the hundreds of thousands of long-lived objects of numpy, OpenCV and the plugins
+  again (a full collection of such a heap takes tens of milliseconds, tens of 1 ms cycles);
+  collections of the young objects a cycle allocates stay short.
 * ``fifo_priority``: SCHED_FIFO at this priority (1-99) for the loop thread, with
   SCHED_RESET_ON_FORK so that threads and processes it starts later (executors, the detector
   worker) run at the normal policy and cannot starve the loop. Needs ``LimitRTPRIO=`` at least
@@ -27,6 +31,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
 from dataclasses import dataclass, field
 
@@ -47,10 +52,11 @@ class RealtimeOptions:
     lock_memory: bool = field(default=False, metadata={"help": "mlockall the process (needs LimitMEMLOCK=infinity or CAP_IPC_LOCK)"})
     loop_cpus: tuple[int, ...] = field(default=(), metadata={"help": "CPUs for the event-loop thread, e.g. [3]; empty = leave as is"})
     fifo_priority: int = field(default=0, metadata={"min": 0, "max": 99, "help": "SCHED_FIFO priority of the event-loop thread, 1-99; 0 = normal scheduling (needs LimitRTPRIO or CAP_SYS_NICE)"})
+    gc_freeze: bool = field(default=False, metadata={"help": "gc.freeze() at start: the garbage collector never walks the long-lived heap again"})
 
     @property
     def enabled(self) -> bool:
-        return self.lock_memory or bool(self.loop_cpus) or self.fifo_priority > 0
+        return self.lock_memory or bool(self.loop_cpus) or self.fifo_priority > 0 or self.gc_freeze
 
 
 def apply(options: RealtimeOptions | None, where: str = "[realtime]") -> list[str]:
@@ -91,6 +97,10 @@ def apply(options: RealtimeOptions | None, where: str = "[realtime]") -> list[st
             raise ConfigError(f"{where} lock_memory = true: mlockall refused ({os.strerror(err)}); give the service "
                               f"LimitMEMLOCK=infinity (systemd) or CAP_IPC_LOCK, or set lock_memory = false")
         done.append("memory locked (mlockall current+future)")
+    if options.gc_freeze:
+        gc.collect()
+        gc.freeze()
+        done.append(f"garbage collector frozen ({gc.get_freeze_count()} objects)")
     log.info("realtime_applied", what=done)
     return done
 

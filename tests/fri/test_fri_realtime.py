@@ -104,3 +104,10 @@ async def test_the_fri_output_applies_it_at_start_and_refuses_before_binding(mon
     with pytest.raises(ConfigError, match=r"config: \[realtime\] fifo_priority = 10: SCHED_FIFO refused"):
         await out.start()
     assert out.client.local_address is None      # refused before anything was bound
+
+
+def test_gc_freeze(monkeypatch):
+    calls = []
+    monkeypatch.setattr(rt.gc, "freeze", lambda: calls.append("freeze"))
+    done = rt.apply(rt.RealtimeOptions(gc_freeze=True))
+    assert calls == ["freeze"] and done[0].startswith("garbage collector frozen")

@@ -430,3 +430,36 @@ async def test_at_1ms_the_reply_only_samples_the_plan_no_ik_in_the_datagram_hand
     finally:
         await emu.stop()
         await out.close()
+
+
+def _mon_period(seq: int, st: SessionState, period_ms: int) -> bytes:
+    msg = MonitoringMessage(Header(MONITOR_MESSAGE_ID, seq, 0), monitor_data=MonitorData(measured_joint_position=(0.0,) * 7),
+                            connection_info=ConnectionInfo(st, ConnectionQuality.EXCELLENT, period_ms, 1),
+                            ipo_data=IpoData(joint_position=(0.0,) * 7))
+    return codec.encode_monitoring(msg, "2.7")
+
+
+def test_a_rate_refusal_ends_only_after_a_whole_window_at_the_right_rate():
+    clock = _FixedClock()
+    faults: list = []
+    c = FRIClient(ClientConfig(version="2.7", controller_host=LOCAL, controller_port=None, send_period_ms=10),
+                  clock, FRIApplication(), on_fault=lambda r, d: faults.append((r, d)))
+    c._controller_ip = LOCAL
+    c._transport = _Transport()
+    seq = 0
+
+    def feed(n: int, dt: float, st=S.MONITORING_READY):
+        nonlocal seq
+        for _ in range(n):
+            seq += 1
+            clock.t += dt
+            c.datagram_received(_mon_period(seq, st, 10), (LOCAL, 1))
+
+    feed(150, 0.005)                 # twice as fast as configured: refused after ~1 s of sequence
+    assert c.refused and [r for r, _ in faults] == ["fri_period_mismatch"]
+    feed(20, 0.010)                  # right rate, but the window is not complete: still refused
+    assert c.refused
+    feed(120, 0.010)                 # a whole window at the right rate, outside commanding
+    assert not c.refused and len(faults) == 1
+    feed(150, 0.010, S.COMMANDING_ACTIVE)
+    assert not c.refused and len(faults) == 1

@@ -308,6 +308,7 @@ class FRIClient:
         self._quality_fault = False
         self._closing = False
         self._refused: dict[str, Any] | None = None   # the period-mismatch fault's detail, latched
+        self._refused_kind: str | None = None         # "claim" or "rate" (a rate refusal needs a good window)
         self._rate_anchor: tuple[float, int] | None = None   # (t, robot seq) of the rate window's start
         self._cart_mirror: CartesianCommand | None = None    # last good IPO Cartesian mirror
         self._invalid_reported = False                      # fri_command_invalid once per session
@@ -470,11 +471,12 @@ class FRIClient:
             self._refuse({"configured_ms": cfg.send_period_ms, "reported_ms": reported,
                           "configured_multiplier": max(1, cfg.receive_multiplier), "reported_multiplier": mult},
                          f"the controller reports sendPeriod {reported} ms x receiveMultiplier {mult}, "
-                         f"configured {cfg.send_period_ms} ms x {max(1, cfg.receive_multiplier)}")
+                         f"configured {cfg.send_period_ms} ms x {max(1, cfg.receive_multiplier)}", "claim")
             return
         # the arrival rate over ~rate_window_s, in the robot's sequence numbers
         period_s = cfg.send_period_ms * 0.001
         anchor = self._rate_anchor
+        rate_ok: bool | None = None     # None: the window is not complete yet
         if anchor is None:
             self._rate_anchor = (t_rx, seq)
         else:
@@ -482,19 +484,26 @@ class FRIClient:
             if n * period_s >= cfg.rate_window_s:
                 interval = (t_rx - anchor[0]) / n
                 self._rate_anchor = (t_rx, seq)
-                if interval < cfg.min_interval_frac * period_s:
+                rate_ok = interval >= cfg.min_interval_frac * period_s
+                if not rate_ok:
                     self.stats.period_mismatches += 1
                     self._refuse({"configured_ms": cfg.send_period_ms, "measured_ms": round(interval * 1e3, 4)},
-                                 f"datagrams arrive every {interval * 1e3:.3f} ms, configured {cfg.send_period_ms} ms")
+                                 f"datagrams arrive every {interval * 1e3:.3f} ms, configured {cfg.send_period_ms} ms",
+                                 "rate")
                     return
-        if self._refused is not None and st not in COMMANDING:
+        # a refusal ends outside commanding only: a claim refusal at the next right claim, a rate
+        # refusal after a whole window at the right rate
+        if self._refused is not None and st not in COMMANDING and (self._refused_kind == "claim" or rate_ok):
             log.info("fri_period_ok", configured_ms=cfg.send_period_ms)
             self._refused = None
+            self._refused_kind = None
 
-    def _refuse(self, detail: dict[str, Any], why: str) -> None:
+    def _refuse(self, detail: dict[str, Any], why: str, kind: str) -> None:
         if self._refused is None:
             self._refused = detail
             self._fault("fri_period_mismatch", {**detail, "why": why})
+        if kind == "rate" or self._refused_kind is None:
+            self._refused_kind = kind
 
     def _on_state_change(self, old: SessionState, new: SessionState, state: LBRState) -> None:
         log.info("fri_state", old=old.name, new=new.name, quality=state.quality.name)

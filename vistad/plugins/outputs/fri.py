@@ -292,7 +292,7 @@ class FriOutput(FRIApplication):
         self._held = False
         self._moving = True
         self._wire_next = command.seq
-        self._wake_planner()
+        self._plan_first()
         log.info("fri_target", seq=command.seq, position_base_mm=[round(float(x), 2) for x in p_base],
                  spin_sign=self.spin_sign)
 
@@ -308,7 +308,7 @@ class FriOutput(FRIApplication):
             self._rewind()
             self._interp.hold(immediate=False)
             self._plan_done = False
-            self._wake_planner()
+            self._plan_first()
         self._held = True
         self._moving = False
         self._wire_next = None
@@ -411,6 +411,13 @@ class FriOutput(FRIApplication):
     def _wake_planner(self) -> None:
         if self._plan_wake is not None:
             self._plan_wake.set()
+
+    def _plan_first(self) -> None:
+        """After a rewind: the first knot now (we are in the caller's task, not on the reply path),
+        so that the next datagram, which may come before the planner task runs, finds it."""
+        if self._plan_needed():
+            self._plan_one()
+        self._wake_planner()
 
     def _plan_needed(self) -> bool:
         if not self._session or self._plan_done or not self._has_target or self._q_plan is None:

@@ -897,7 +897,7 @@ def _(d: Path, g: Good) -> Invocation:
     return Invocation(["check-config", "-c", str(p)], ("daemon",))
 
 
-@case("run-fri-port-in-use", "config", owner="h11", why="the FRI local port in use: one line naming [output.fri] and the address (today an OSError traceback)")
+@case("run-fri-port-in-use", "config")
 def _(d: Path, g: Good) -> Invocation:
     import socket
 
@@ -909,7 +909,7 @@ def _(d: Path, g: Good) -> Invocation:
     text = re.sub(r"(?m)^local_port = \d+", f"local_port = {port}", text)
     text = re.sub(r"(?m)^client_port = \d+", f"client_port = {port}", text)
     p = _cfg(d, g, text)
-    return Invocation(["run", "-c", str(p), "--log-level", "error"], ("[output.fri]", str(port)), subprocess=True)
+    return Invocation(["run", "-c", str(p), "--log-level", "error"], ("output.fri.local_port", str(port), "Address already in use"), subprocess=True)
 
 
 ALL_CASES: list[Case] = CASES + PENDING_OTHER_OWNERS

@@ -186,3 +186,43 @@ async def test_a_bad_eds_file_is_one_clear_error(channel, tmp_path):
     with pytest.raises(InputError, match=r"eds = .*cannot read the drive's EDS file"):
         await rotor.start()
     await rotor.close()
+
+
+async def test_heartbeat_loss_quick_stops_a_drive_that_still_listens(channel):
+    """A drive whose heartbeat stops may still hear the bus (its transmitter, the cable's TX pair,
+    a bus-off on its side): the HOLD must still brake it, not leave it spinning at the last target."""
+    drive = SimDrive(channel, node_id=5)
+    faults: list = []
+    rotor = _rotor(channel, faults)
+    try:
+        await rotor.start()
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.target == 1200 and drive.velocity > 0)
+        drive.go_silent()                        # no heartbeat, no TPDO; still receives
+        await _until(lambda: faults, timeout=1.0)
+        assert "heartbeat lost" in faults[0].reason
+        await _until(lambda: drive.state == "quick_stop_active", timeout=0.5)   # the rotor braked by itself
+        rotor.hold(f"HOLD: {faults[0].source}: {faults[0].reason}")            # and the daemon's HOLD brakes too
+        assert drive.received[-1] == (0x02, 0)
+        await _until(lambda: drive.velocity == 0, timeout=1.0)
+    finally:
+        await rotor.close()
+        drive.close()
+
+
+async def test_hold_never_raises_on_a_dead_bus(channel):
+    drive = SimDrive(channel, node_id=5)
+    rotor = _rotor(channel, [])
+    try:
+        await rotor.start()
+        rotor.submit(_cmd(1, 5.0))
+
+        def broken(*a, **k):
+            raise OSError("Transmit buffer full")
+
+        rotor._network.send_message = broken     # e.g. socketcan in bus-off
+        rotor.hold("HOLD: test")                 # must not raise into the daemon's hold path
+        assert rotor.counts["holds"] == 1
+    finally:
+        await rotor.close()
+        drive.close()

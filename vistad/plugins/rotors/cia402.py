@@ -23,7 +23,8 @@ rotating command re-enables. ``close`` = target 0 and shutdown (0x0006: power st
 pre-operational. A statusword FAULT is a HOLD fault whose reason carries the drive's error code
 (0x603F, read by SDO off the loop); :meth:`Cia402Rotor.acknowledge` (called on an operator
 acknowledge) is the only fault reset (controlword bit 7). No heartbeat from the drive for
-``heartbeat_timeout_s`` is a HOLD fault and ``ready()`` is False until heartbeats return.
+``heartbeat_timeout_s`` is a HOLD fault (and a quick stop is sent at once, in case the drive
+still listens) and ``ready()`` is False until heartbeats return.
 
 Threads: python-can's notifier thread delivers PDOs and heartbeats; they are handed to the loop
 with ``call_soon_threadsafe`` and handled there. Every SDO runs on the rotor's single SDO thread.
@@ -327,10 +328,21 @@ class Cia402Rotor:
         self._cmd_hz = 0.0          # a hold forgets the spin: only a new command restarts it
         self._held = True
         self._target = 0
-        if self._node is not None and not self._heartbeat_lost:
-            self._send(CW_QUICK_STOP, 0)
+        self._quick_stop()
         log.info("rotor_hold", rotor=self.name, reason=reason)
         self._publish()
+
+    def _quick_stop(self) -> None:
+        """Send the quick stop, best effort. Sent even when the drive's heartbeat is lost: a
+        drive that stopped talking may still be listening (its transmitter, a bus-off on its
+        side) and would otherwise spin on at the last target. Never raises: a HOLD must reach
+        every output even on a dead bus."""
+        if self._node is None:
+            return
+        try:
+            self._send(CW_QUICK_STOP, 0)
+        except Exception as e:
+            log.error("rotor_quick_stop_failed", rotor=self.name, error=str(e))
 
     def ready(self) -> bool:
         return self._node is not None and not self._faulted and not self._heartbeat_lost
@@ -489,7 +501,7 @@ class Cia402Rotor:
         if not self.ready():
             return
         if holds != self.counts["holds"]:
-            self._send(CW_QUICK_STOP, 0)   # a HOLD came while enabling: the enable must not undo it
+            self._quick_stop()   # a HOLD came while enabling: the enable must not undo it
             return
         self._held = False
         self._apply()
@@ -522,6 +534,8 @@ class Cia402Rotor:
                     and now - self._t_heartbeat > self.options.heartbeat_timeout_s):
                 self._heartbeat_lost = True
                 self._cmd_hz = 0.0
+                self._target = 0
+                self._quick_stop()   # at once, not only when the daemon's HOLD comes back to us
                 log.error("rotor_heartbeat_lost", rotor=self.name, silent_s=round(now - self._t_heartbeat, 3))
                 self.ctx.report_fault(Fault(f"rotor.{self.name}", f"heartbeat lost: node {self.options.node_id} silent for "
                                             f"{now - self._t_heartbeat:.2f} s (> {self.options.heartbeat_timeout_s:g} s)",

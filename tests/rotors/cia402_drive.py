@@ -30,11 +30,13 @@ class SimDrive:
         self.tick_s = tick_s
         self.silent = False
         self.received: list[tuple[int, int]] = []
+        self.sdo_controlwords: list[int] = []
         self._configured = False
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._store_status()
         self.node.nmt.state = "PRE-OPERATIONAL"
+        self.node.add_write_callback(self._on_sdo_write)
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
@@ -44,11 +46,21 @@ class SimDrive:
         self.node.sdo["Velocity actual value"].raw = int(round(self.velocity))
 
     def _on_rpdo(self, m) -> None:
-        cw, target = int(m["Controlword"].raw), int(m["Target velocity"].raw)
+        if self.node.nmt.state != "OPERATIONAL":
+            return                                      # CiA 301: no PDOs outside OPERATIONAL
+        self._controlword(int(m["Controlword"].raw), int(m["Target velocity"].raw))
+
+    def _on_sdo_write(self, index, subindex, od, data) -> None:
+        if index == 0x6040:                             # the controlword by SDO (works in PRE-OPERATIONAL)
+            self.sdo_controlwords.append(int.from_bytes(data, "little"))
+            self._controlword(int.from_bytes(data, "little"), None)
+
+    def _controlword(self, cw: int, target: int | None) -> None:
         with self._lock:
-            self.received.append((cw, target))
+            self.received.append((cw, self.target if target is None else target))
             prev, self.controlword = self.controlword, cw
-            self.target = target
+            if target is not None:
+                self.target = target
             st = self.state
             if st == "fault":
                 if cw & 0x80 and not prev & 0x80:
@@ -96,7 +108,7 @@ class SimDrive:
                 step = acc * dt
                 self.velocity = goal if abs(goal - self.velocity) <= step else self.velocity + (step if goal > self.velocity else -step)
                 self._store_status()
-                if self._configured and not self.silent:
+                if self._configured and not self.silent and self.node.nmt.state == "OPERATIONAL":
                     t = self.node.tpdo[1]
                     t["Statusword"].raw = SW[self.state]
                     t["Velocity actual value"].raw = int(round(self.velocity))

@@ -226,3 +226,35 @@ async def test_hold_never_raises_on_a_dead_bus(channel):
     finally:
         await rotor.close()
         drive.close()
+
+
+@pytest.mark.parametrize("nmt", ["PRE-OPERATIONAL", "INITIALISING"])
+async def test_drive_leaving_nmt_operational_holds_and_brakes_by_sdo(channel, nmt):
+    """A drive that drops out of NMT OPERATIONAL (its own comm-error reaction 0x1029, another
+    master's NMT command, a reboot) still sends heartbeats but ignores every PDO: the rotor must
+    see it in the heartbeat's state, HOLD, and brake it with the controlword by SDO."""
+    drive = SimDrive(channel, node_id=5)
+    faults: list = []
+    rotor = _rotor(channel, faults)
+    try:
+        await rotor.start()
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.target == 1200 and drive.velocity > 100)
+        drive.node.nmt.state = nmt                 # heartbeats go on, carrying the new NMT state
+        if nmt == "INITIALISING":                  # a reboot: boot-up, then PRE-OPERATIONAL
+            drive.node.nmt.state = "PRE-OPERATIONAL"
+        await _until(lambda: faults, timeout=1.0)
+        assert faults[0].level is FaultLevel.HOLD and "NMT" in faults[0].reason
+        assert faults[0].detail["auto_clear"] is False
+        assert not rotor.ready()
+        await _until(lambda: 0x02 in drive.sdo_controlwords, timeout=1.0)   # the PDO would be ignored
+        await _until(lambda: drive.velocity == 0, timeout=1.0)
+        rotor.hold("HOLD: test")
+        await asyncio.sleep(0.1)
+        n = len(drive.received)
+        rotor.submit(_cmd(2, 5.0))                 # not ready: nothing is sent, nothing re-enables
+        await asyncio.sleep(0.2)
+        assert len(drive.received) == n and not rotor.ready()
+    finally:
+        await rotor.close()
+        drive.close()

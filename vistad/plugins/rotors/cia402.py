@@ -24,7 +24,8 @@ pre-operational. A statusword FAULT is a HOLD fault whose reason carries the dri
 (0x603F, read by SDO off the loop); :meth:`Cia402Rotor.acknowledge` (called on an operator
 acknowledge) is the only fault reset (controlword bit 7). No heartbeat from the drive for
 ``heartbeat_timeout_s`` is a HOLD fault (and a quick stop is sent at once, in case the drive
-still listens) and ``ready()`` is False until heartbeats return.
+still listens) and ``ready()`` is False until heartbeats return. A heartbeat whose NMT state is not
+OPERATIONAL after start-up (the drive ignores PDOs then) is a latched HOLD fault, braked by SDO.
 
 Threads: python-can's notifier thread delivers PDOs and heartbeats; they are handed to the loop
 with ``call_soon_threadsafe`` and handled there. Every SDO runs on the rotor's single SDO thread.
@@ -58,6 +59,8 @@ CW_SWITCH_ON = 0x0007
 CW_ENABLE_OPERATION = 0x000F
 CW_FAULT_RESET = 0x0080
 MODE_PROFILE_VELOCITY = 3
+NMT_OPERATIONAL = 0x05        # the heartbeat's state byte (CiA 301); 0x00 boot-up, 0x04 stopped, 0x7F pre-operational
+NMT_STATE_NAMES = {0x00: "boot-up", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
 
 
 def drive_state(sw: int) -> str:
@@ -157,6 +160,7 @@ class Cia402Rotor:
         self._velocity = 0                       # drive units, from TPDO1
         self._t_heartbeat: float | None = None
         self._heartbeat_lost = False
+        self._nmt_lost: str | None = None      # the NMT state the drive left OPERATIONAL for (latched)
         self._faulted = False
         self._error_code: int | None = None
         self._held = False
@@ -343,14 +347,26 @@ class Cia402Rotor:
             self._send(CW_QUICK_STOP, 0)
         except Exception as e:
             log.error("rotor_quick_stop_failed", rotor=self.name, error=str(e))
+        if self._nmt_lost is not None and self._loop is not None:
+            # out of NMT OPERATIONAL the drive ignores PDOs: the controlword by SDO (off the loop)
+            self._loop.run_in_executor(self._sdo, self._sdo_quick_stop)
+
+    def _sdo_quick_stop(self) -> None:
+        node = self._node
+        if node is None:
+            return
+        try:
+            node.sdo["Controlword"].raw = CW_QUICK_STOP
+        except Exception as e:
+            log.error("rotor_sdo_quick_stop_failed", rotor=self.name, error=str(e))
 
     def ready(self) -> bool:
-        return self._node is not None and not self._faulted and not self._heartbeat_lost
+        return self._node is not None and not self._faulted and not self._heartbeat_lost and self._nmt_lost is None
 
     def stats(self) -> dict[str, Any]:
         return {**self.counts, "frequency_hz": self._hz(self._velocity), "target_hz": abs(self._target) / self._units,
                 "state": drive_state(self._statusword), "statusword": self._statusword, "error_code": self._error_code,
-                "heartbeat_lost": self._heartbeat_lost, "faulted": self._faulted}
+                "heartbeat_lost": self._heartbeat_lost, "nmt_lost": self._nmt_lost, "faulted": self._faulted}
 
     async def close(self) -> None:
         if self._unsubscribe is not None:
@@ -417,6 +433,24 @@ class Cia402Rotor:
         if self._heartbeat_lost:
             self._heartbeat_lost = False
             log.info("rotor_heartbeat_back", rotor=self.name, nmt_state=state)
+        if state != NMT_OPERATIONAL and self._task is not None and self._nmt_lost is None:
+            self._on_nmt_lost(state)
+
+    def _on_nmt_lost(self, state: int) -> None:
+        """The drive's heartbeat says it left NMT OPERATIONAL after start-up (a reboot, its own
+        communication-error reaction 0x1029, another master's NMT command): it now ignores every
+        PDO, the quick stop included, and after a boot-up its PDO mapping and mode are gone.
+        HOLD, brake by SDO, and stay not ready: only a restart configures the drive again."""
+        name = NMT_STATE_NAMES.get(state, f"0x{state:02X}")
+        self._nmt_lost = name
+        self._cmd_hz = 0.0
+        self._target = 0
+        self._quick_stop()
+        why = "it rebooted (boot-up) and lost its configuration" if state == 0 else "it ignores PDOs now"
+        log.error("rotor_nmt_lost", rotor=self.name, nmt_state=name)
+        self.ctx.report_fault(Fault(f"rotor.{self.name}", f"drive node {self.options.node_id} left NMT OPERATIONAL "
+                                    f"(now {name}): {why}; restart vistad to configure it again",
+                                    FaultLevel.HOLD, self.ctx.clock.now(), {"nmt_state": state, "auto_clear": False}))
 
     def _on_tpdo(self, statusword: int, velocity: int) -> None:
         self.counts["tpdos"] += 1

@@ -31,6 +31,8 @@ class SimDrive:
         self.silent = False
         self.received: list[tuple[int, int]] = []
         self.sdo_controlwords: list[int] = []
+        self.reset_delay_s = 0.0
+        self._reset_at: float | None = None
         self._configured = False
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -64,7 +66,10 @@ class SimDrive:
             st = self.state
             if st == "fault":
                 if cw & 0x80 and not prev & 0x80:
-                    self.state, self.error_code = "switch_on_disabled", 0
+                    if self.reset_delay_s > 0.0:       # a real drive clears it a cycle or more later
+                        self._reset_at = time.monotonic() + self.reset_delay_s
+                    else:
+                        self.state, self.error_code = "switch_on_disabled", 0
             elif cw & 0x0002 == 0:                         # disable voltage
                 self.state = "switch_on_disabled"
             elif cw & 0x0007 == 0x0002 or (cw & 0x0004 == 0 and st in ("operation_enabled", "quick_stop_active")):
@@ -98,6 +103,8 @@ class SimDrive:
                 self.node.rpdo[1].add_callback(self._on_rpdo)
                 self._configured = True
             with self._lock:
+                if self._reset_at is not None and now >= self._reset_at and self.state == "fault":
+                    self.state, self.error_code, self._reset_at = "switch_on_disabled", 0, None
                 acc = self.node.sdo["Profile acceleration"].raw or 1
                 if self.state == "operation_enabled":
                     goal = self.target

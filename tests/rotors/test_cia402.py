@@ -258,3 +258,37 @@ async def test_drive_leaving_nmt_operational_holds_and_brakes_by_sdo(channel, nm
     finally:
         await rotor.close()
         drive.close()
+
+
+async def test_fault_reset_waits_for_a_drive_that_clears_its_fault_a_few_cycles_later(channel):
+    drive = SimDrive(channel, node_id=5)
+    drive.reset_delay_s = 0.03                   # the statusword still reads FAULT right after the edge
+    faults: list = []
+    rotor = _rotor(channel, faults)
+    try:
+        await rotor.start()
+        drive.inject_fault(0x3210)               # over-voltage
+        await _until(lambda: faults)
+        await rotor.acknowledge()
+        assert rotor.ready() and drive.state == "operation_enabled" and drive.target == 0
+        assert rotor.stats()["error_code"] is None
+    finally:
+        await rotor.close()
+        drive.close()
+
+
+async def test_a_fault_that_persists_stays_faulted_after_acknowledge(channel):
+    drive = SimDrive(channel, node_id=5)
+    drive.reset_delay_s = 10.0                   # the cause is still there: the drive stays in FAULT
+    faults: list = []
+    rotor = _rotor(channel, faults, enable_timeout_s=0.2)
+    try:
+        await rotor.start()
+        drive.inject_fault(0x3210)
+        await _until(lambda: faults)
+        await rotor.acknowledge()
+        assert not rotor.ready() and drive.state == "fault"
+        assert rotor.stats()["error_code"] == 0x3210
+    finally:
+        await rotor.close()
+        drive.close()

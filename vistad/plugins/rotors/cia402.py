@@ -249,10 +249,13 @@ class Cia402Rotor:
             r.transmit()
             self.counts["pdos_sent"] += 1
 
-    def _wait_state(self, want: tuple[str, ...], what: str, resend: tuple[int, int] | None = None) -> int:
+    def _wait_state(self, want: tuple[str, ...], what: str, resend: tuple[int, int] | None = None,
+                    fault_ends: bool = True) -> int:
         """Poll the statusword by SDO until the drive is in one of ``want`` (SDO thread),
         repeating the controlword ``resend`` every 20 ms (a PDO is not acknowledged: a drive
-        that was still entering OPERATIONAL when it went out has not seen it)."""
+        that was still entering OPERATIONAL when it went out has not seen it). A FAULT ends the
+        wait at once unless ``fault_ends`` is False (a fault reset: the drive clears its fault a
+        cycle or more after the reset edge, so FAULT is what it reads at first)."""
         t_end = time.monotonic() + self.options.enable_timeout_s
         t_resend = time.monotonic() + 0.02
         while True:
@@ -260,7 +263,7 @@ class Cia402Rotor:
             st = drive_state(sw)
             if st in want:
                 return sw
-            if st in ("fault", "fault_reaction_active") or time.monotonic() > t_end:
+            if (fault_ends and st in ("fault", "fault_reaction_active")) or time.monotonic() > t_end:
                 raise _DriveError(f"{what}: drive in {st} (statusword 0x{sw:04X})", sw)
             time.sleep(0.002)
             if resend is not None and time.monotonic() >= t_resend:
@@ -423,7 +426,7 @@ class Cia402Rotor:
     def _reset(self) -> None:
         self._send(CW_DISABLE_VOLTAGE, 0)
         self._send(CW_FAULT_RESET, 0)          # the rising edge of bit 7
-        self._wait_state(("switch_on_disabled", "ready_to_switch_on"), "fault reset")
+        self._wait_state(("switch_on_disabled", "ready_to_switch_on"), "fault reset", fault_ends=False)
         self._enable(0)
 
     # -- from the bus thread (handed to the loop) --------------------------------------------------

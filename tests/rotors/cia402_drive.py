@@ -32,6 +32,9 @@ class SimDrive:
         self.received: list[tuple[int, int]] = []
         self.sdo_controlwords: list[int] = []
         self.reset_delay_s = 0.0
+        # 0x605A: 1..4 = brake, then SWITCH ON DISABLED (EPOS4's default is 2); 5..8 = brake and
+        # stay in QUICK STOP ACTIVE, from where enable operation (transition 16) runs again
+        self.quick_stop_option = 6
         self._reset_at: float | None = None
         self._configured = False
         self._stop = threading.Event()
@@ -78,7 +81,8 @@ class SimDrive:
                 self.state = "ready_to_switch_on"
             elif cw & 0x000F == 0x0007 and st in ("ready_to_switch_on", "operation_enabled", "switched_on"):
                 self.state = "switched_on"
-            elif cw & 0x000F == 0x000F and st in ("switched_on", "operation_enabled", "quick_stop_active"):
+            elif cw & 0x000F == 0x000F and (st in ("switched_on", "operation_enabled")
+                                            or st == "quick_stop_active" and self.quick_stop_option >= 5):   # transition 16
                 self.state = "operation_enabled"
             self._store_status()
 
@@ -114,6 +118,8 @@ class SimDrive:
                     goal, self.velocity = 0, 0.0
                 step = acc * dt
                 self.velocity = goal if abs(goal - self.velocity) <= step else self.velocity + (step if goal > self.velocity else -step)
+                if self.state == "quick_stop_active" and self.velocity == 0 and self.quick_stop_option < 5:
+                    self.state = "switch_on_disabled"
                 self._store_status()
                 if self._configured and not self.silent and self.node.nmt.state == "OPERATIONAL":
                     t = self.node.tpdo[1]

@@ -292,3 +292,25 @@ async def test_a_fault_that_persists_stays_faulted_after_acknowledge(channel):
     finally:
         await rotor.close()
         drive.close()
+
+
+@pytest.mark.parametrize("braking", [True, False])
+async def test_re_enable_after_quick_stop_on_a_drive_that_ends_it_in_switch_on_disabled(channel, braking):
+    """Quick stop option code 2 (EPOS4's default): no transition 16; after braking the drive goes
+    to SWITCH ON DISABLED. A command during or after the braking must still run, at once."""
+    drive = SimDrive(channel, node_id=5)
+    drive.quick_stop_option = 2
+    rotor = _rotor(channel, [], enable_timeout_s=1.0)
+    try:
+        await rotor.start()
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.target == 1200 and drive.velocity == 1200)
+        rotor.hold("test hold")
+        if not braking:
+            await _until(lambda: drive.state == "switch_on_disabled")
+        rotor.submit(_cmd(2, 2.0))               # one command only: it must not be lost
+        await _until(lambda: drive.state == "operation_enabled" and drive.target == 480, timeout=0.6)
+        assert rotor.ready() and not rotor._held
+    finally:
+        await rotor.close()
+        drive.close()

@@ -276,8 +276,15 @@ class Cia402Rotor:
         sw = int(self._node.sdo["Statusword"].raw)
         st = drive_state(sw)
         if st == "quick_stop_active":
-            self._send(CW_ENABLE_OPERATION, target)       # transition 16
-            return self._wait_state(("operation_enabled",), "enable after quick stop", (CW_ENABLE_OPERATION, target))
+            # transition 16 exists only with quick stop option codes 5..8 (0x605A); with 1..4
+            # (EPOS4's default 2) the drive brakes and then goes to SWITCH ON DISABLED, where the
+            # full sequence below takes over
+            self._send(CW_ENABLE_OPERATION, target)
+            sw = self._wait_state(("operation_enabled", "switch_on_disabled"), "enable after quick stop",
+                                  (CW_ENABLE_OPERATION, target))
+            st = drive_state(sw)
+            if st == "operation_enabled":
+                return sw
         if st != "operation_enabled":
             for cw, want, what in ((CW_SHUTDOWN, "ready_to_switch_on", "shutdown"),
                                    (CW_SWITCH_ON, "switched_on", "switch on"),

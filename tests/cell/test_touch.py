@@ -143,3 +143,30 @@ def test_touch_against_the_vistad_sim_robot_command(tmp_path):
     T = kinematics.fk(np.radians(Q0_DEG))
     expected = T[:3, :3] @ np.array(TIP_MM) + T[:3, 3]
     assert np.linalg.norm(read_pairs(pts).base_mm[0] - expected) < 0.1
+
+
+def test_append_keeps_a_points_file_with_comments_readable(tmp_path):
+    """parse_pairs allows comment and blank lines before the header; appending must keep them
+    as they were, not turn the old header into a data row (calibrate could not read the file)."""
+    from vistad.cell.touch import append_row
+
+    pts = tmp_path / "pairs.csv"
+    pts.write_text("# phantom P2, pointer T1\n\nname,x_twin,y_twin,z_twin,x_base,y_base,z_base\n"
+                   "F1,1,2,3,4,5,6\n# re-touched F2 below\nF2,7,8,9,10,11,12\n")
+    append_row(pts, "F3", np.array([0.0, 1.0, 2.0]), np.array([3.0, 4.0, 5.0]))
+    pairs = read_pairs(pts)
+    assert pairs.names == ("F1", "F2", "F3")
+    assert pts.read_text().startswith("# phantom P2, pointer T1\n")
+    append_row(pts, "F2", np.array([0.0, 0.0, 0.0]), np.array([1.0, 1.0, 1.0]), replace=True)
+    pairs = read_pairs(pts)
+    assert sorted(pairs.names) == ["F1", "F2", "F3"]
+    assert pairs.base_mm[pairs.names.index("F2")].tolist() == [1.0, 1.0, 1.0]
+
+
+@pytest.mark.parametrize("timeout", ["nan", "-1", "0", "inf"])
+def test_touch_bad_timeout_is_one_clear_error(tmp_path, capsys, timeout):
+    cfg = _config(tmp_path, _free_udp_port(), 30299)
+    rc = main(["cell", "touch", "-c", str(cfg), "--name", "F3", "--points", str(tmp_path / "p.csv"),
+               "--twin", "1,2,3", f"--timeout-s={timeout}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("vistad: error: --timeout-s")

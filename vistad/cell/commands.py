@@ -66,6 +66,8 @@ def cmd_touch(args: argparse.Namespace) -> int:
 
     if not args.name or "," in args.name or args.name != args.name.strip():
         raise InputError(f"--name = {args.name!r}: expected a point name without commas or surrounding spaces")
+    if not (math.isfinite(args.timeout_s) and 0.0 < args.timeout_s <= 600.0):
+        raise InputError(f"--timeout-s = {args.timeout_s}: expected seconds to wait for a monitoring message, above 0 and at most 600")
     if (args.twin is None) == (args.fiducials is None):
         raise InputError("give the point's twin coordinates with exactly one of --twin X,Y,Z or --fiducials F.json")
     if args.twin is not None:

@@ -16,6 +16,7 @@ and renamed over the old one, so it is never half-written.
 
 from __future__ import annotations
 
+import csv
 import math
 import socket
 import time
@@ -120,7 +121,20 @@ def append_row(path: str | Path, name: str, twin_mm: np.ndarray, base_mm: np.nda
         pairs = parse_pairs(text, str(path))   # refuse to append to a file calibrate could not read
         if name in pairs.names and not replace:
             raise InputError(f"{path}: point {name!r} is already there; pass --replace to touch it again")
-        lines = [ln for ln in text.splitlines(keepends=True)[1:] if ln.strip() and ln.split(",")[0].strip() != name]
-        lines = [ln if ln.endswith("\n") else ln + "\n" for ln in lines]
+        # keep every line as it was (comments and blank lines before the header included, as
+        # parse_pairs allows them), less the row being replaced
+        lines = [ln if ln.endswith("\n") else ln + "\n" for ln in text.splitlines(keepends=True)]
+        seen_header = False
+        kept: list[str] = []
+        for ln in lines:
+            cells = next(csv.reader([ln]), [])
+            data = bool(cells) and any(c.strip() for c in cells) and not cells[0].lstrip().startswith("#")
+            if data and not seen_header:
+                seen_header = True
+            elif data and cells[0].strip() == name:
+                continue
+            kept.append(ln)
+        header = ""
+        lines = kept
     row = ",".join([name, *(f"{float(x):.4f}" for x in twin_mm), *(f"{float(x):.4f}" for x in base_mm)]) + "\n"
     write_atomic(path, header + "".join(lines) + row)

@@ -169,3 +169,29 @@ def test_load_cell_rejects_bad_files(tmp_path):
         load_cell(tmp_path / "none.json")
     p.write_text('{"base_from_twin": {"position_mm": [1, 2, 3], "quaternion_wxyz": [1, 0, 0, 0]}}')
     assert load_cell(p).base_from_twin_table == {"position_mm": [1.0, 2.0, 3.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
+
+
+def test_nearly_collinear_points_refused(tmp_path, capsys):
+    """Points 1.3 mm RMS off a line pass a 1 mm collinearity test, but the rotation about that line
+    then rests on a 2.6 mm lever: 0.3 mm of touch noise turns it by degrees while the RMS stays
+    small. Such a fit must be refused, not written."""
+    twin = np.array([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0], [200.0, 0.0, 0.0], [100.0, 3.0, 0.0]])
+    errs = []
+    for seed in range(20):
+        base = TRUE_R.apply(twin) + TRUE_T + np.random.default_rng(seed).normal(0.0, 0.3, twin.shape)
+        fit = __import__("vistad.cell.calibrate", fromlist=["fit_rigid"]).fit_rigid(twin, base)
+        errs.append(math.degrees((fit.rotation * TRUE_R.inv()).magnitude()))
+    assert max(errs) > 3.0                       # the danger is real: degrees of rotation error
+    base = TRUE_R.apply(twin) + TRUE_T
+    pts = tmp_path / "pairs.csv"
+    pts.write_text(_csv([f"P{i}" for i in range(4)], twin, base))
+    out = tmp_path / "cell.json"
+    assert main(["cell", "calibrate", "--points", str(pts), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nearly collinear" in err[0] and "deg" in err[0]
+    assert not out.exists()
+
+
+def test_well_spread_points_still_accepted():
+    cal = calibrate(parse_pairs(_csv([f"P{i}" for i in range(8)], HELIX_FIDUCIALS, TRUE_R.apply(HELIX_FIDUCIALS) + TRUE_T)))
+    assert cal.rms_mm < 1e-3 and len(cal.used) == 8

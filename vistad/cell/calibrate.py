@@ -42,6 +42,12 @@ MIN_POINTS = 3
 #: Points whose RMS distance from their best-fit line is below this are collinear (mm): the
 #: rotation about that line is then undetermined.
 COLLINEAR_MM = 1.0
+#: Nearly collinear is refused too: the rotation about the points' common line rests on their
+#: root-sum-square distance from it (the lever, sqrt(s2^2 + s3^2) of the centred points), and
+#: touch noise turns it by about noise / lever rad, which the RMS does not show (the fit absorbs
+#: it). Refused when that is above MAX_ROTATION_SD_DEG at TOUCH_NOISE_MM (lever < ~17 mm).
+TOUCH_NOISE_MM = 0.3
+MAX_ROTATION_SD_DEG = 1.0
 DEFAULT_MAX_RMS_MM = 1.0
 DEFAULT_OUTLIER_MM = 2.0
 
@@ -148,6 +154,26 @@ def line_spread_mm(points_mm: np.ndarray) -> float:
     return float(math.sqrt(float(np.sum(s[1:] ** 2)) / len(P)))
 
 
+def lever_mm(points_mm: np.ndarray) -> float:
+    """Root-sum-square distance (mm) of the points from their best-fit line: what holds the
+    rotation about that line (the weakest axis of the fit)."""
+    P = np.asarray(points_mm, dtype=float)
+    if len(P) < 2:
+        return 0.0
+    s = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+    return float(math.sqrt(float(np.sum(s[1:] ** 2))))
+
+
+def _check_conditioning(P: np.ndarray, side: str, src: str, what: str = "points") -> None:
+    lever = lever_mm(P)
+    sd_deg = math.degrees(TOUCH_NOISE_MM / lever) if lever > 0.0 else math.inf
+    if sd_deg > MAX_ROTATION_SD_DEG:
+        raise InputError(
+            f"{src}: the {side} {what} are nearly collinear ({lever:.1f} mm root-sum-square off their common "
+            f"line): the rotation about that line would be uncertain by ~{min(sd_deg, 180.0):.1f} deg (1 sigma at "
+            f"{TOUCH_NOISE_MM:g} mm touch noise; limit {MAX_ROTATION_SD_DEG:g} deg); touch points farther off the line")
+
+
 def fit_rigid(twin_mm: np.ndarray, base_mm: np.ndarray) -> RigidFit:
     """Least-squares rigid motion (no scale) taking ``twin_mm`` onto ``base_mm`` (both (N, 3), N >= 3)."""
     A = np.asarray(twin_mm, dtype=float)
@@ -163,7 +189,8 @@ def fit_rigid(twin_mm: np.ndarray, base_mm: np.ndarray) -> RigidFit:
 def calibrate(pairs: Pairs, outlier_mm: float = DEFAULT_OUTLIER_MM) -> Calibration:
     """Fit T_base_twin with leave-one-out outlier rejection (module docstring).
 
-    Raises InputError when there are fewer than 3 points or they (or the kept ones) are collinear.
+    Raises InputError when there are fewer than 3 points or they (or the kept ones) are collinear
+    or nearly so (the rotation about their common line uncertain by more than MAX_ROTATION_SD_DEG).
     """
     n = len(pairs.names)
     src = pairs.source
@@ -175,6 +202,7 @@ def calibrate(pairs: Pairs, outlier_mm: float = DEFAULT_OUTLIER_MM) -> Calibrati
             raise InputError(
                 f"{src}: the {side} points are collinear (RMS {spread:.3f} mm off their common line, "
                 f"below {COLLINEAR_MM:g} mm): the rotation about that line is undetermined; touch a point off the line")
+        _check_conditioning(P, side, src)
     keep = list(range(n))
     rejected: dict[str, float] = {}
     while len(keep) > MIN_POINTS:
@@ -191,6 +219,8 @@ def calibrate(pairs: Pairs, outlier_mm: float = DEFAULT_OUTLIER_MM) -> Calibrati
             break
         j = keep.pop(worst)
         rejected[pairs.names[j]] = loo[worst]
+    if rejected:
+        _check_conditioning(pairs.twin_mm[keep], "twin", src, f"points left after rejecting {', '.join(rejected)}")
     fit = fit_rigid(pairs.twin_mm[keep], pairs.base_mm[keep])
     all_res = np.linalg.norm(fit.apply(pairs.twin_mm) - pairs.base_mm, axis=1)
     return Calibration(fit, pairs, tuple(pairs.names[i] for i in keep), rejected,

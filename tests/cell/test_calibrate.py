@@ -195,3 +195,16 @@ def test_nearly_collinear_points_refused(tmp_path, capsys):
 def test_well_spread_points_still_accepted():
     cal = calibrate(parse_pairs(_csv([f"P{i}" for i in range(8)], HELIX_FIDUCIALS, TRUE_R.apply(HELIX_FIDUCIALS) + TRUE_T)))
     assert cal.rms_mm < 1e-3 and len(cal.used) == 8
+
+
+@pytest.mark.parametrize("key,value", [("rejected", {"F1": "x"}), ("rejected", {"F1": True}), ("residuals_mm", {"F1": "1e999"}),
+                                       ("residuals_mm", {"F1": -1.0}), ("rejected", {"F1": "1e999"})])
+def test_load_cell_rejects_bad_residual_maps(tmp_path, key, value):
+    """Every value a number: a string was a ValueError traceback, and 1e999 (json reads it as
+    inf) went through into the report."""
+    good = {"base_from_twin": {"position_mm": [1.0, 2.0, 3.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}}
+    text = json.dumps({**good, key: value}).replace('"1e999"', "1e999")
+    p = tmp_path / "cell.json"
+    p.write_text(text)
+    with pytest.raises(InputError, match=rf"key '{key}\.F1'"):
+        load_cell(p)

@@ -67,11 +67,13 @@ def load_cell(path: str | Path) -> Cell:
     if rms is not None and not (isinstance(rms, (int, float)) and not isinstance(rms, bool) and math.isfinite(rms) and rms >= 0):
         raise InputError(f"{path}: key 'rms_mm' = {rms!r}: expected a non-negative number (mm)")
     res = raw.get("residuals_mm", {})
-    if not isinstance(res, dict) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in res.values()):
-        raise InputError(f"{path}: key 'residuals_mm' must map point names to numbers (mm)")
     rej = raw.get("rejected", {})
-    if not isinstance(rej, dict):
-        raise InputError(f"{path}: key 'rejected' must map point names to numbers (mm)")
+    for key, m in (("residuals_mm", res), ("rejected", rej)):
+        if not isinstance(m, dict):
+            raise InputError(f"{path}: key '{key}' = {m!r}: expected a map of point names to distances (mm)")
+        for name, v in m.items():
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+                raise InputError(f"{path}: key '{key}.{name}' = {v!r}: expected a finite non-negative distance (mm)")
     prov = raw.get("provenance", {})
     return Cell(pose, None if rms is None else float(rms), {str(k): float(v) for k, v in res.items()},
                 {str(k): float(v) for k, v in rej.items()}, prov if isinstance(prov, dict) else {}, str(path))

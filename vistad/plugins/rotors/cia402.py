@@ -149,6 +149,14 @@ class Cia402Rotor:
         self.options = options
         self.ctx = ctx
         self._units = options.gear_ratio * options.counts_per_rev   # drive velocity units per magnet Hz
+        # the drive's objects are 32-bit: a value that does not fit is a config mistake, said here
+        # (not a struct.error from the PDO encoder at the first fast command)
+        for key, hz, limit, obj in (("max_frequency_hz", options.max_frequency_hz, 2**31 - 1, "target velocity 0x60FF (INTEGER32)"),
+                                    ("acceleration_hz_s", options.acceleration_hz_s, 2**32 - 1, "profile acceleration 0x6083 (UNSIGNED32)"),
+                                    ("quick_stop_hz_s", options.quick_stop_hz_s, 2**32 - 1, "quick stop deceleration 0x6085 (UNSIGNED32)")):
+            if abs(hz) * self._units > limit:
+                raise InputError(f"[rotor.cia402] {key} = {hz:g} x gear_ratio {options.gear_ratio:g} x counts_per_rev "
+                                 f"{options.counts_per_rev:g} = {abs(hz) * self._units:.6g} does not fit the drive's {obj}")
         self._sdo = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cia402-sdo")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._network: Any = None

@@ -320,7 +320,7 @@ async def test_re_enable_after_quick_stop_on_a_drive_that_ends_it_in_switch_on_d
                                     ({"counts_per_rev": 1e7, "max_frequency_hz": 1.0, "acceleration_hz_s": 1.0, "quick_stop_hz_s": 1000.0}, "quick_stop_hz_s")])
 def test_options_whose_drive_values_do_not_fit_are_one_clear_error(channel, kw, key):
     """0x60FF is INTEGER32 and 0x6083..0x6085 UNSIGNED32: a gear ratio x counts that overflows them
-    was a struct.error deep in the PDO encoder (a traceback at start, or at the first fast command)."""
+    was a ValueError deep in canopen's encoder (a traceback at start, or at the first fast command)."""
     o = Cia402Rotor.Options(interface="virtual", channel=channel, **kw)
     with pytest.raises(InputError, match=rf"\[rotor.cia402\] {key} = "):
         Cia402Rotor(o, PluginContext(clock=LoopClock(), bus=Bus(), report_fault=lambda f: None))

@@ -91,6 +91,13 @@ class SimDrive:
             self.state, self.error_code = "fault", code
             self._store_status()
 
+    def drop_to(self, state: str) -> None:
+        """The drive leaves OPERATION ENABLED on its own, without a fault (the lab's emergency
+        stop on STO, a limit switch, the vendor tool)."""
+        with self._lock:
+            self.state = state
+            self._store_status()
+
     def go_silent(self) -> None:
         """The drive stops talking (power lost, cable cut): no heartbeat, no PDOs."""
         self.silent = True

@@ -324,3 +324,45 @@ def test_options_whose_drive_values_do_not_fit_are_one_clear_error(channel, kw, 
     o = Cia402Rotor.Options(interface="virtual", channel=channel, **kw)
     with pytest.raises(InputError, match=rf"\[rotor.cia402\] {key} = "):
         Cia402Rotor(o, PluginContext(clock=LoopClock(), bus=Bus(), report_fault=lambda f: None))
+
+
+@pytest.mark.parametrize("state", ["switch_on_disabled", "quick_stop_active", "ready_to_switch_on"])
+async def test_drive_leaving_operation_enabled_by_itself_is_a_hold_not_a_silent_re_enable(channel, state):
+    """An emergency stop on the drive's STO input (or a limit, the vendor tool) takes it out of
+    OPERATION ENABLED without a fault. The rotor must report a sticky HOLD (the operator resumes
+    explicitly), not re-enable and spin the magnet up again at the next command."""
+    drive = SimDrive(channel, node_id=5)
+    faults: list = []
+    rotor = _rotor(channel, faults)
+    rotor.ctx.report_fault = lambda f: (faults.append(f), rotor.hold(f"HOLD: {f.source}: {f.reason}"))   # as the daemon
+    try:
+        await rotor.start()
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.target == 1200 and drive.velocity > 0)
+        drive.drop_to(state)
+        await _until(lambda: faults, timeout=1.0)
+        f = faults[0]
+        assert f.level is FaultLevel.HOLD and f.detail["auto_clear"] is False and "left OPERATION ENABLED" in f.reason
+        assert rotor.telemetry().on is False
+    finally:
+        await rotor.close()
+        drive.close()
+
+
+async def test_own_hold_and_re_enable_are_not_reported_as_the_drive_leaving_by_itself(channel):
+    drive = SimDrive(channel, node_id=5)
+    drive.quick_stop_option = 2
+    faults: list = []
+    rotor = _rotor(channel, faults)
+    try:
+        await rotor.start()
+        for k in range(3):
+            rotor.submit(_cmd(2 * k + 1, 5.0))
+            await _until(lambda: drive.state == "operation_enabled" and drive.velocity == 1200)
+            rotor.hold("test")
+            await _until(lambda: drive.state == "switch_on_disabled")
+        await asyncio.sleep(0.05)
+        assert faults == []
+    finally:
+        await rotor.close()
+        drive.close()

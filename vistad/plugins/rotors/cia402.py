@@ -476,14 +476,35 @@ class Cia402Rotor:
         self._set_statusword(statusword)
 
     def _set_statusword(self, sw: int) -> None:
+        prev = drive_state(self._statusword)
         self._statusword = sw
-        if drive_state(sw) in ("fault", "fault_reaction_active") and not self._faulted:
-            self._faulted = True
-            self.counts["faults"] += 1
-            self._target = 0
-            self._cmd_hz = 0.0
-            assert self._loop is not None
-            self._loop.create_task(self._report_drive_fault(sw))
+        st = drive_state(sw)
+        if st in ("fault", "fault_reaction_active"):
+            if not self._faulted:
+                self._faulted = True
+                self.counts["faults"] += 1
+                self._target = 0
+                self._cmd_hz = 0.0
+                assert self._loop is not None
+                self._loop.create_task(self._report_drive_fault(sw))
+        elif (prev == "operation_enabled" and st != "operation_enabled" and not self._held
+              and self._task is not None and (self._busy is None or self._busy.done())):
+            self._on_left_enabled(st, sw)
+
+    def _on_left_enabled(self, st: str, sw: int) -> None:
+        """The drive left OPERATION ENABLED without being asked and without a fault: the lab's
+        emergency stop on its STO input, a limit, the vendor tool. Never re-enable it silently
+        at the next command (releasing the emergency stop would spin the magnet up again): a
+        sticky HOLD, so that only the operator's resume sends commands (and re-enables) again."""
+        self._held = True
+        self._cmd_hz = 0.0
+        self._target = 0
+        self.counts["faults"] += 1
+        log.error("rotor_left_enabled", rotor=self.name, state=st, statusword=f"0x{sw:04X}")
+        self.ctx.report_fault(Fault(f"rotor.{self.name}", f"drive node {self.options.node_id} left OPERATION ENABLED by "
+                                    f"itself (now {st}, statusword 0x{sw:04X}): an emergency stop (STO), a limit or the "
+                                    "vendor tool; resume to spin again", FaultLevel.HOLD, self.ctx.clock.now(),
+                                    {"statusword": sw, "auto_clear": False}))
 
     async def _report_drive_fault(self, sw: int) -> None:
         code: int | None = None

@@ -35,6 +35,8 @@ class SimDrive:
         # 0x605A: 1..4 = brake, then SWITCH ON DISABLED (EPOS4's default is 2); 5..8 = brake and
         # stay in QUICK STOP ACTIVE, from where enable operation (transition 16) runs again
         self.quick_stop_option = 6
+        self._watched: tuple[int, float] | None = None   # 0x1016: (master node id, timeout s)
+        self._t_master: float | None = None              # monitoring starts at the first heartbeat
         self._reset_at: float | None = None
         self._configured = False
         self._stop = threading.Event()
@@ -55,7 +57,19 @@ class SimDrive:
             return                                      # CiA 301: no PDOs outside OPERATIONAL
         self._controlword(int(m["Controlword"].raw), int(m["Target velocity"].raw))
 
+    def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
+        self._t_master = time.monotonic()
+
     def _on_sdo_write(self, index, subindex, od, data) -> None:
+        if index == 0x1016 and subindex == 1:       # consumer heartbeat: node id << 16 | time ms
+            v = int.from_bytes(data, "little")
+            if self._watched is not None:
+                self.network.unsubscribe(0x700 + self._watched[0], self._on_master_heartbeat)
+            self._watched, self._t_master = ((v >> 16) & 0x7F, (v & 0xFFFF) * 1e-3), None
+            if self._watched[1] > 0:
+                self.network.subscribe(0x700 + self._watched[0], self._on_master_heartbeat)
+            else:
+                self._watched = None
         if index == 0x6040:                             # the controlword by SDO (works in PRE-OPERATIONAL)
             self.sdo_controlwords.append(int.from_bytes(data, "little"))
             self._controlword(int.from_bytes(data, "little"), None)
@@ -114,6 +128,11 @@ class SimDrive:
                 self.node.rpdo[1].add_callback(self._on_rpdo)
                 self._configured = True
             with self._lock:
+                w, tm = self._watched, self._t_master
+                if w is not None and tm is not None and now - tm > w[1] and self.state not in ("fault", "switch_on_disabled"):
+                    self._t_master = None                   # 0x6007 = 1: heartbeat consumer timeout -> FAULT
+                    if self.node.sdo[0x6007].raw == 1:
+                        self.state, self.error_code = "fault", 0x8130   # CiA 301 EMCY: life guard / heartbeat error
                 if self._reset_at is not None and now >= self._reset_at and self.state == "fault":
                     self.state, self.error_code, self._reset_at = "switch_on_disabled", 0, None
                 acc = self.node.sdo["Profile acceleration"].raw or 1

@@ -366,3 +366,62 @@ async def test_own_hold_and_re_enable_are_not_reported_as_the_drive_leaving_by_i
     finally:
         await rotor.close()
         drive.close()
+
+
+async def test_the_drive_faults_by_itself_when_vistad_goes_silent(channel):
+    """vistad killed or its loop hung: nothing sends the quick stop. The drive watches vistad's
+    heartbeat (0x1016, sent from the loop) and faults by itself (0x6007 = 1); a clean close turns
+    the watchdog off first so that the drive does not fault."""
+    drive = SimDrive(channel, node_id=5)
+    rotor = _rotor(channel, [], master_heartbeat_ms=20, drive_watchdog_ms=100)
+    try:
+        await rotor.start()
+        assert drive.node.sdo[0x1016][1].raw == (127 << 16) | 100 and drive.node.sdo[0x6007].raw == 1
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.velocity == 1200)
+        await asyncio.sleep(0.3)
+        assert drive.state == "operation_enabled"      # the heartbeat keeps it running
+        rotor._task.cancel()                           # the control loop stops (killed, hung)
+        await _until(lambda: drive.state == "fault" and drive.velocity == 0, timeout=1.0)
+        assert drive.error_code == 0x8130
+    finally:
+        await rotor.close()
+        drive.close()
+
+
+async def test_without_the_watchdog_a_silent_vistad_leaves_the_drive_spinning(channel):
+    """The hazard the watchdog closes, shown on the same drive: drive_watchdog_ms = 0."""
+    drive = SimDrive(channel, node_id=5)
+    rotor = _rotor(channel, [], drive_watchdog_ms=0)
+    try:
+        await rotor.start()
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.velocity == 1200)
+        rotor._task.cancel()
+        await asyncio.sleep(0.4)
+        assert drive.state == "operation_enabled" and drive.velocity == 1200
+    finally:
+        await rotor.close()
+        drive.close()
+
+
+async def test_a_clean_close_turns_the_drive_watchdog_off(channel):
+    drive = SimDrive(channel, node_id=5)
+    rotor = _rotor(channel, [], master_heartbeat_ms=20, drive_watchdog_ms=100)
+    try:
+        await rotor.start()
+        await asyncio.sleep(0.1)
+        await rotor.close()
+        assert drive.node.sdo[0x1016][1].raw == 0
+        await asyncio.sleep(0.3)
+        assert drive.state == "ready_to_switch_on"     # shut down, not faulted
+    finally:
+        drive.close()
+
+
+@pytest.mark.parametrize("kw,key", [({"master_heartbeat_ms": 0}, "drive_watchdog_ms"),
+                                    ({"master_heartbeat_ms": 200, "drive_watchdog_ms": 250}, "drive_watchdog_ms"),
+                                    ({"master_node_id": 5}, "master_node_id")])
+def test_bad_watchdog_options_are_one_clear_error(channel, kw, key):
+    with pytest.raises(InputError, match=rf"\[rotor.cia402\] {key} = "):
+        _rotor(channel, [], **kw)

@@ -27,6 +27,11 @@ acknowledge) is the only fault reset (controlword bit 7). No heartbeat from the 
 still listens) and ``ready()`` is False until heartbeats return. A heartbeat whose NMT state is not
 OPERATIONAL after start-up (the drive ignores PDOs then) is a latched HOLD fault, braked by SDO.
 
+The drive watches vistad too: vistad's heartbeat (``master_node_id``, every
+``master_heartbeat_ms``, sent from the control loop so that a hung loop stops it) is the drive's
+consumer heartbeat (0x1016, ``drive_watchdog_ms``) with 0x6007 = 1 (abort connection: fault), so a
+killed or hung vistad does not leave the magnet spinning at the last target.
+
 Threads: python-can's notifier thread delivers PDOs and heartbeats; they are handed to the loop
 with ``call_soon_threadsafe`` and handled there. Every SDO runs on the rotor's single SDO thread.
 """
@@ -96,6 +101,11 @@ def build_object_dictionary() -> Any:
 
     od = ObjectDictionary()
     od.add_object(var("Producer heartbeat time", 0x1017, 0, odm.UNSIGNED16))
+    chb = ODRecord("Consumer heartbeat time", 0x1016)
+    chb.add_member(var("Highest sub-index supported", 0x1016, 0, odm.UNSIGNED8, "ro", 1))
+    chb.add_member(var("Consumer heartbeat time 1", 0x1016, 1, odm.UNSIGNED32))
+    od.add_object(chb)
+    od.add_object(var("Abort connection option code", 0x6007, 0, odm.INTEGER16, default=1))
     for kind, com, mp, cob in (("RPDO", 0x1400, 0x1600, 0x200), ("TPDO", 0x1800, 0x1A00, 0x180)):
         for k in range(4):
             rec = ODRecord(f"{kind}{k + 1} communication parameter", com + k)
@@ -141,6 +151,9 @@ class Cia402Rotor:
         heartbeat_timeout_s: float = field(default=0.35, metadata={"min": 0.02, "help": "no heartbeat this long = HOLD"})
         telemetry_ms: int = field(default=20, metadata={"min": 1, "max": 1000, "help": "TPDO1 event timer (statusword + velocity actual)"})
         publish_hz: float = field(default=50.0, metadata={"min": 1.0, "max": 1000.0, "help": "telemetry publication and heartbeat check rate"})
+        master_node_id: int = field(default=127, metadata={"min": 1, "max": 127, "help": "the node id vistad's own heartbeat goes out as (COB-ID 0x700 + id): a free id on the bus"})
+        master_heartbeat_ms: int = field(default=50, metadata={"min": 0, "max": 10000, "help": "vistad's heartbeat period, sent from the control loop; 0 = none (and no drive watchdog)"})
+        drive_watchdog_ms: int = field(default=250, metadata={"min": 0, "max": 65535, "help": "the drive's consumer heartbeat time (0x1016) on vistad's heartbeat: silent this long (vistad killed, hung, the cable out) and the drive faults by itself (0x6007 = 1); 0 = off"})
         sdo_timeout_s: float = field(default=0.5, metadata={"min": 0.01, "help": "SDO response timeout"})
         enable_timeout_s: float = field(default=1.0, metadata={"min": 0.01, "help": "each state-machine step must complete within this"})
         eds: str | None = field(default=None, metadata={"help": "the drive's EDS file (default: the built-in CiA 402 dictionary)"})
@@ -157,6 +170,16 @@ class Cia402Rotor:
             if abs(hz) * self._units > limit:
                 raise InputError(f"[rotor.cia402] {key} = {hz:g} x gear_ratio {options.gear_ratio:g} x counts_per_rev "
                                  f"{options.counts_per_rev:g} = {abs(hz) * self._units:.6g} does not fit the drive's {obj}")
+        if options.drive_watchdog_ms:
+            if not options.master_heartbeat_ms:
+                raise InputError(f"[rotor.cia402] drive_watchdog_ms = {options.drive_watchdog_ms}: needs master_heartbeat_ms > 0 "
+                                 "(the drive watches vistad's heartbeat); set drive_watchdog_ms = 0 to run without the watchdog")
+            if options.drive_watchdog_ms < 2 * options.master_heartbeat_ms or options.drive_watchdog_ms * 1e-3 < 2.0 / options.publish_hz:
+                raise InputError(f"[rotor.cia402] drive_watchdog_ms = {options.drive_watchdog_ms}: expected at least twice "
+                                 f"master_heartbeat_ms ({options.master_heartbeat_ms}) and two publish_hz periods "
+                                 f"({2000.0 / options.publish_hz:g} ms): a late heartbeat must not fault the drive")
+            if options.master_node_id == options.node_id:
+                raise InputError(f"[rotor.cia402] master_node_id = {options.master_node_id}: the drive's own node id; expected a free id")
         self._sdo = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cia402-sdo")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._network: Any = None
@@ -179,6 +202,8 @@ class Cia402Rotor:
         self._flip = 1
         self._last_sign = 1
         self._unsubscribe: Any = None
+        self._t_master_hb: float | None = None
+        self._watchdog_on = False
         self.counts = {"commands": 0, "rejected": 0, "clamped": 0, "holds": 0, "pdos_sent": 0, "tpdos": 0,
                        "heartbeats": 0, "faults": 0, "fault_resets": 0, "published": 0}
 
@@ -218,6 +243,20 @@ class Cia402Rotor:
         node.nmt.add_heartbeat_callback(lambda state: loop.call_soon_threadsafe(self._on_heartbeat, state))
         node.nmt.send_command(0x80)                                   # pre-operational: configure
         node.sdo["Producer heartbeat time"].raw = o.heartbeat_ms
+        if o.drive_watchdog_ms:
+            # the drive watches vistad: monitoring starts at the first heartbeat, which the loop
+            # sends once running; silence then faults the drive (0x6007 = 1: fault signal)
+            try:
+                node.sdo[0x1016][1].raw = (o.master_node_id << 16) | o.drive_watchdog_ms
+                self._watchdog_on = True
+            except (canopen.SdoCommunicationError, canopen.SdoAbortedError, KeyError) as e:
+                raise InputError(f"{where}: the drive takes no consumer heartbeat (0x1016: {e}), so it would spin on if vistad "
+                                 "died; set drive_watchdog_ms = 0 to run without that watchdog") from None
+            try:
+                node.sdo[0x6007].raw = 1
+            except (canopen.SdoCommunicationError, canopen.SdoAbortedError, KeyError) as e:
+                log.warning("rotor_abort_connection_option_unset", rotor=self.name, error=str(e),
+                            hint="the drive's own reaction to a lost heartbeat applies (check it in the vendor tool)")
         node.sdo["Modes of operation"].raw = MODE_PROFILE_VELOCITY
         node.sdo["Profile acceleration"].raw = self._units_abs(o.acceleration_hz_s)
         node.sdo["Profile deceleration"].raw = self._units_abs(o.acceleration_hz_s)
@@ -390,6 +429,9 @@ class Cia402Rotor:
         if self._unsubscribe is not None:
             self._unsubscribe()
             self._unsubscribe = None
+        if self._watchdog_on and self._loop is not None:
+            # before the heartbeat stops with the task: a clean close must not fault the drive
+            await self._loop.run_in_executor(self._sdo, self._watchdog_off)
         task, self._task = self._task, None
         if task is not None:
             task.cancel()
@@ -402,6 +444,17 @@ class Cia402Rotor:
         self._sdo.shutdown(wait=False)
         log.info("rotor_closed", rotor=self.name, **self.counts)
 
+    def _watchdog_off(self) -> None:
+        """0x1016 off (SDO thread), best effort."""
+        node = self._node
+        if not self._watchdog_on or node is None:
+            return
+        try:
+            node.sdo[0x1016][1].raw = 0
+            self._watchdog_on = False
+        except Exception as e:
+            log.warning("rotor_watchdog_off_failed", rotor=self.name, error=str(e))
+
     def _shutdown_network(self) -> None:
         """Target 0, power stage off (shutdown), NMT pre-operational, disconnect (SDO thread)."""
         node, net = self._node, self._network
@@ -411,6 +464,7 @@ class Cia402Rotor:
                 r = node.rpdo[1]
                 r["Controlword"].raw, r["Target velocity"].raw = CW_SHUTDOWN, 0
                 r.transmit()
+                self._watchdog_off()
                 node.nmt.send_command(0x80)
             except Exception as e:   # a dead bus must not keep the daemon from closing
                 log.warning("rotor_close_failed", rotor=self.name, error=str(e))
@@ -593,6 +647,20 @@ class Cia402Rotor:
         self.counts["published"] += 1
         self.ctx.bus.publish(topics.ROTOR, self.telemetry())
 
+    def _master_heartbeat(self, now: float) -> None:
+        """vistad's heartbeat (NMT state OPERATIONAL), from the control loop on purpose: a hung
+        loop stops it, and the drive's watchdog (0x1016) then faults the drive by itself."""
+        o = self.options
+        if not o.master_heartbeat_ms or self._network is None:
+            return
+        if self._t_master_hb is not None and now - self._t_master_hb < o.master_heartbeat_ms * 1e-3 - 0.5 / o.publish_hz:
+            return
+        self._t_master_hb = now
+        try:
+            self._network.send_message(0x700 + o.master_node_id, [0x05])
+        except Exception as e:
+            log.warning("rotor_master_heartbeat_failed", rotor=self.name, error=str(e))
+
     async def _run(self) -> None:
         period = 1.0 / self.options.publish_hz
         clock = self.ctx.clock
@@ -603,6 +671,7 @@ class Cia402Rotor:
             now = clock.now()
             if now - t_next > period:
                 t_next = now
+            self._master_heartbeat(now)
             if (not self._heartbeat_lost and self._t_heartbeat is not None
                     and now - self._t_heartbeat > self.options.heartbeat_timeout_s):
                 self._heartbeat_lost = True

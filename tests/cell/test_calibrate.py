@@ -208,3 +208,38 @@ def test_load_cell_rejects_bad_residual_maps(tmp_path, key, value):
     p.write_text(text)
     with pytest.raises(InputError, match=rf"key '{key}\.F1'"):
         load_cell(p)
+
+
+def test_points_that_disagree_as_a_whole_are_refused_not_stripped_to_three(tmp_path, capsys):
+    """Every point 2.5..5 mm off (a wrong pointer_tip_mm, the phantom moved between touches):
+    leave-one-out used to strip 5 of 8 points and write a 3-point fit with RMS < 1 mm that was
+    6.5 mm wrong. Outlier rejection is for a mistouched point or two, not for the majority."""
+    twin = np.random.default_rng(0).uniform([-20.0, -40.0, -30.0], [200.0, 40.0, 30.0], (8, 3))
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(8, 3))
+    d *= rng.uniform(2.5, 5.0, (8, 1)) / np.linalg.norm(d, axis=1, keepdims=True)
+    base = TRUE_R.apply(twin) + TRUE_T + d
+    pts = tmp_path / "pairs.csv"
+    pts.write_text(_csv([f"P{i}" for i in range(8)], twin, base))
+    out = tmp_path / "cell.json"
+    assert main(["cell", "calibrate", "--points", str(pts), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "disagree" in err[-1] and "pointer_tip_mm" in err[-1]
+    assert not out.exists()
+
+
+def test_an_outlier_among_four_points_is_refused_not_dropped_to_an_unchecked_three(tmp_path, capsys):
+    twin = HELIX_FIDUCIALS[[0, 3, 5, 6]]
+    base = TRUE_R.apply(twin) + TRUE_T
+    base[1] += [0.0, 5.0, 0.0]
+    with pytest.raises(InputError, match=r"P1.*touch more points or re-touch"):
+        calibrate(parse_pairs(_csv([f"P{i}" for i in range(4)], twin, base)))
+
+
+def test_two_outliers_among_twelve_are_both_rejected():
+    twin = np.vstack([HELIX_FIDUCIALS, LANDMARKS])
+    base = TRUE_R.apply(twin) + TRUE_T + np.random.default_rng(3).normal(0.0, 0.2, twin.shape)
+    base[2] += [0.0, 0.0, 6.0]
+    base[9] += [4.0, 0.0, 0.0]
+    cal = calibrate(parse_pairs(_csv([f"P{i}" for i in range(12)], twin, base)))
+    assert set(cal.rejected) == {"P2", "P9"} and cal.rms_mm < 0.5

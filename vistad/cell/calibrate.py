@@ -11,7 +11,9 @@ Outliers (a mistouched point) are found by leave-one-out: each point's residual 
 of all the others. A bad point pulls an all-points fit toward itself and hides part of its own
 error (5 mm of error shows as ~4 mm among 8 points); left out, it shows its full error. The
 worst point whose leave-one-out residual exceeds ``outlier_mm`` is dropped and the search
-repeats, as long as at least 4 points remain (3 points have no redundancy to judge by).
+repeats. At most a quarter of the points (at least one) may be dropped and at least 4 must stay;
+beyond that the points disagree as a whole (a wrong tool offset, a moved phantom) and the
+calibration is refused rather than fitted to whichever three agree.
 
 CSV (``PAIRS.csv``), one header line then one row per point::
 
@@ -39,6 +41,7 @@ from vistad.errors import InputError
 
 COLUMNS: tuple[str, ...] = ("name", "x_twin", "y_twin", "z_twin", "x_base", "y_base", "z_base")
 MIN_POINTS = 3
+MIN_KEPT = 4          # points left after rejecting outliers (3 would leave the fit unchecked)
 #: Points whose RMS distance from their best-fit line is below this are collinear (mm): the
 #: rotation about that line is then undetermined.
 COLLINEAR_MM = 1.0
@@ -205,6 +208,12 @@ def calibrate(pairs: Pairs, outlier_mm: float = DEFAULT_OUTLIER_MM) -> Calibrati
         _check_conditioning(P, side, src)
     keep = list(range(n))
     rejected: dict[str, float] = {}
+    # outliers are a mistouched point or two, never the majority: at most a quarter of the points
+    # (at least one) are rejected, and at least MIN_KEPT stay so that the RMS still checks the
+    # fit; when more look wrong the points disagree as a whole (a wrong tool offset, the phantom
+    # moved): refused, because stripping them down to a self-consistent three gives a fit with a
+    # small RMS that can be millimetres wrong
+    max_rejected = max(1, n // 4)
     while len(keep) > MIN_POINTS:
         loo = []
         for j in keep:
@@ -217,6 +226,17 @@ def calibrate(pairs: Pairs, outlier_mm: float = DEFAULT_OUTLIER_MM) -> Calibrati
         worst = int(np.argmax(loo))
         if loo[worst] <= outlier_mm:
             break
+        off = [f"{pairs.names[keep[k]]} ({loo[k]:.1f} mm)" for k in np.argsort(loo)[::-1] if loo[k] > outlier_mm]
+        if len(keep) - 1 < MIN_KEPT:
+            raise InputError(
+                f"{src}: {', '.join(off)} off the fit of the others by more than --outlier-mm {outlier_mm:g}, and with "
+                f"{len(keep)} points left none can be rejected safely (at least {MIN_KEPT} must stay to check the fit): "
+                "touch more points or re-touch these")
+        if len(rejected) >= max_rejected:
+            raise InputError(
+                f"{src}: the points disagree as a whole: after rejecting {', '.join(rejected)} still {', '.join(off)} "
+                f"off the fit of the others by more than --outlier-mm {outlier_mm:g} (at most {max_rejected} of {n} "
+                "may be outliers): check [cell] pointer_tip_mm, that the phantom did not move and the twin coordinates; re-touch")
         j = keep.pop(worst)
         rejected[pairs.names[j]] = loo[worst]
     if rejected:

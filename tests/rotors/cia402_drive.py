@@ -31,6 +31,7 @@ class SimDrive:
         self.silent = False
         self.received: list[tuple[int, int]] = []
         self.sdo_controlwords: list[int] = []
+        self.velocity_at: list[float] = []       # the motor's velocity when each controlword came
         self.reset_delay_s = 0.0
         # 0x605A: 1..4 = brake, then SWITCH ON DISABLED (EPOS4's default is 2); 5..8 = brake and
         # stay in QUICK STOP ACTIVE, from where enable operation (transition 16) runs again
@@ -77,6 +78,7 @@ class SimDrive:
     def _controlword(self, cw: int, target: int | None) -> None:
         with self._lock:
             self.received.append((cw, self.target if target is None else target))
+            self.velocity_at.append(self.velocity)
             prev, self.controlword = self.controlword, cw
             if target is not None:
                 self.target = target
@@ -91,8 +93,8 @@ class SimDrive:
                 self.state = "switch_on_disabled"
             elif cw & 0x0007 == 0x0002 or (cw & 0x0004 == 0 and st in ("operation_enabled", "quick_stop_active")):
                 self.state = "quick_stop_active" if st in ("operation_enabled", "quick_stop_active") else "switch_on_disabled"
-            elif cw & 0x000F == 0x0006:
-                self.state = "ready_to_switch_on"
+            elif cw & 0x000F == 0x0006 and st in ("switch_on_disabled", "ready_to_switch_on", "switched_on", "operation_enabled"):
+                self.state = "ready_to_switch_on"               # transitions 2, 6, 8 (ignored in QUICK STOP ACTIVE)
             elif cw & 0x000F == 0x0007 and st in ("ready_to_switch_on", "operation_enabled", "switched_on"):
                 self.state = "switched_on"
             elif cw & 0x000F == 0x000F and (st in ("switched_on", "operation_enabled")

@@ -35,9 +35,9 @@ def channel():
 
 
 def _rotor(channel: str, faults: list, **kw) -> Cia402Rotor:
-    o = Cia402Rotor.Options(interface="virtual", channel=channel, node_id=5, gear_ratio=GEAR, counts_per_rev=CPR,
-                            acceleration_hz_s=50.0, quick_stop_hz_s=200.0, heartbeat_ms=20, heartbeat_timeout_s=0.15,
-                            telemetry_ms=10, sdo_timeout_s=0.2, **kw)
+    o = Cia402Rotor.Options(**{"interface": "virtual", "channel": channel, "node_id": 5, "gear_ratio": GEAR, "counts_per_rev": CPR,
+                               "acceleration_hz_s": 50.0, "quick_stop_hz_s": 200.0, "heartbeat_ms": 20, "heartbeat_timeout_s": 0.15,
+                               "telemetry_ms": 10, "sdo_timeout_s": 0.2, **kw})
     return Cia402Rotor(o, PluginContext(clock=LoopClock(), bus=Bus(), report_fault=faults.append))
 
 
@@ -77,7 +77,7 @@ async def test_enable_run_change_frequency_hold_close(channel):
         assert faults == []
     finally:
         await rotor.close()
-        assert drive.state == "ready_to_switch_on" and drive.received[-1] == (0x06, 0)   # disabled on close
+        assert drive.state == "switch_on_disabled" and drive.received[-1] == (0x00, 0)   # power stage off on close
         drive.close()
 
 
@@ -414,7 +414,7 @@ async def test_a_clean_close_turns_the_drive_watchdog_off(channel):
         await rotor.close()
         assert drive.node.sdo[0x1016][1].raw == 0
         await asyncio.sleep(0.3)
-        assert drive.state == "ready_to_switch_on"     # shut down, not faulted
+        assert drive.state == "switch_on_disabled"     # power stage off, not faulted
     finally:
         drive.close()
 
@@ -425,3 +425,24 @@ async def test_a_clean_close_turns_the_drive_watchdog_off(channel):
 def test_bad_watchdog_options_are_one_clear_error(channel, kw, key):
     with pytest.raises(InputError, match=rf"\[rotor.cia402\] {key} = "):
         _rotor(channel, [], **kw)
+
+
+@pytest.mark.parametrize("hold_first", [False, True])
+async def test_close_brakes_to_standstill_then_powers_off(channel, hold_first):
+    """Shutdown on a turning motor lets the magnet coast for as long as it likes; and after a HOLD
+    a drive with quick stop option 5..8 stays energised in QUICK STOP ACTIVE, where Shutdown is no
+    transition at all. Close brakes (quick stop), waits for standstill, then disables the voltage."""
+    drive = SimDrive(channel, node_id=5)
+    rotor = _rotor(channel, [], quick_stop_hz_s=20.0)   # 5 Hz -> 0 in 0.25 s
+    try:
+        await rotor.start()
+        rotor.submit(_cmd(1, 5.0))
+        await _until(lambda: drive.velocity == 1200)
+        if hold_first:
+            rotor.hold("HOLD: shutdown")
+    finally:
+        await rotor.close()
+        drive.close()
+    k = max(i for i, (cw, _) in enumerate(drive.received) if cw == 0x02)
+    off = next(i for i, (cw, _) in enumerate(drive.received) if i > k and cw == 0x00)
+    assert drive.velocity_at[off] == 0 and drive.state == "switch_on_disabled"

@@ -19,8 +19,8 @@ magnet's axis along -spin_axis, as :mod:`vistad.plugins.outputs.null_rotor` docu
 ``bus.ROTOR``) is the drive's velocity actual (0x606C) converted back to magnet Hz.
 
 Safety: ``hold`` = quick stop (controlword 0x0002, the drive brakes at 0x6085); the next
-rotating command re-enables. ``close`` = target 0 and shutdown (0x0006: power stage off), NMT
-pre-operational. A statusword FAULT is a HOLD fault whose reason carries the drive's error code
+rotating command re-enables. ``close`` = quick stop and wait for standstill, then disable voltage
+(0x0000: power stage off, from QUICK STOP ACTIVE too), NMT pre-operational. A statusword FAULT is a HOLD fault whose reason carries the drive's error code
 (0x603F, read by SDO off the loop); :meth:`Cia402Rotor.acknowledge` (called on an operator
 acknowledge) is the only fault reset (controlword bit 7). No heartbeat from the drive for
 ``heartbeat_timeout_s`` is a HOLD fault (and a quick stop is sent at once, in case the drive
@@ -455,14 +455,38 @@ class Cia402Rotor:
         except Exception as e:
             log.warning("rotor_watchdog_off_failed", rotor=self.name, error=str(e))
 
+    def _brake_to_standstill(self) -> None:
+        """Quick stop and wait, bounded, until the drive reports standstill (SDO thread): the
+        power stage off on a turning motor lets the magnet coast, and in QUICK STOP ACTIVE
+        (option codes 5..8) the drive stays energised until 'disable voltage'."""
+        if drive_state(self._statusword) not in ("operation_enabled", "quick_stop_active") and self._velocity == 0:
+            return   # never enabled (start-up failed) or already off
+        node = self._node
+        self._quick_stop()
+        o = self.options
+        still = max(1.0, 0.02 * self._units)      # |velocity actual| below 0.02 magnet Hz = standstill
+        limit_s = min(10.0, 0.5 + 2.0 * abs(self._velocity) / (o.quick_stop_hz_s * self._units))
+        t_end = time.monotonic() + limit_s
+        while time.monotonic() < t_end:
+            try:
+                if abs(int(node.sdo["Velocity actual value"].raw)) <= still:
+                    return
+            except Exception as e:   # a dead bus: nothing more to wait for
+                log.warning("rotor_standstill_unknown", rotor=self.name, error=str(e))
+                return
+            time.sleep(0.01)
+        log.error("rotor_no_standstill_on_close", rotor=self.name, waited_s=round(limit_s, 3))
+
     def _shutdown_network(self) -> None:
-        """Target 0, power stage off (shutdown), NMT pre-operational, disconnect (SDO thread)."""
+        """Brake to standstill, power stage off (disable voltage), NMT pre-operational,
+        disconnect (SDO thread)."""
+        self._brake_to_standstill()
         node, net = self._node, self._network
         self._node = None
         if node is not None:
             try:
                 r = node.rpdo[1]
-                r["Controlword"].raw, r["Target velocity"].raw = CW_SHUTDOWN, 0
+                r["Controlword"].raw, r["Target velocity"].raw = CW_DISABLE_VOLTAGE, 0
                 r.transmit()
                 self._watchdog_off()
                 node.nmt.send_command(0x80)

@@ -445,4 +445,5 @@ async def test_close_brakes_to_standstill_then_powers_off(channel, hold_first):
         drive.close()
     k = max(i for i, (cw, _) in enumerate(drive.received) if cw == 0x02)
     off = next(i for i, (cw, _) in enumerate(drive.received) if i > k and cw == 0x00)
-    assert drive.velocity_at[off] == 0 and drive.state == "switch_on_disabled"
+    # standstill = below 0.02 magnet Hz (4.8 rpm here; the drive reports whole rpm), not mid-brake
+    assert abs(drive.velocity_at[off]) <= 0.02 * GEAR * CPR and drive.state == "switch_on_disabled"

@@ -169,3 +169,77 @@ def test_load_cell_rejects_bad_files(tmp_path):
         load_cell(tmp_path / "none.json")
     p.write_text('{"base_from_twin": {"position_mm": [1, 2, 3], "quaternion_wxyz": [1, 0, 0, 0]}}')
     assert load_cell(p).base_from_twin_table == {"position_mm": [1.0, 2.0, 3.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
+
+
+def test_nearly_collinear_points_refused(tmp_path, capsys):
+    """Points 1.3 mm RMS off a line pass a 1 mm collinearity test, but the rotation about that line
+    then rests on a 2.6 mm lever: 0.3 mm of touch noise turns it by degrees while the RMS stays
+    small. Such a fit must be refused, not written."""
+    twin = np.array([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0], [200.0, 0.0, 0.0], [100.0, 3.0, 0.0]])
+    errs = []
+    for seed in range(20):
+        base = TRUE_R.apply(twin) + TRUE_T + np.random.default_rng(seed).normal(0.0, 0.3, twin.shape)
+        fit = __import__("vistad.cell.calibrate", fromlist=["fit_rigid"]).fit_rigid(twin, base)
+        errs.append(math.degrees((fit.rotation * TRUE_R.inv()).magnitude()))
+    assert max(errs) > 3.0                       # the danger is real: degrees of rotation error
+    base = TRUE_R.apply(twin) + TRUE_T
+    pts = tmp_path / "pairs.csv"
+    pts.write_text(_csv([f"P{i}" for i in range(4)], twin, base))
+    out = tmp_path / "cell.json"
+    assert main(["cell", "calibrate", "--points", str(pts), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nearly collinear" in err[0] and "deg" in err[0]
+    assert not out.exists()
+
+
+def test_well_spread_points_still_accepted():
+    cal = calibrate(parse_pairs(_csv([f"P{i}" for i in range(8)], HELIX_FIDUCIALS, TRUE_R.apply(HELIX_FIDUCIALS) + TRUE_T)))
+    assert cal.rms_mm < 1e-3 and len(cal.used) == 8
+
+
+@pytest.mark.parametrize("key,value", [("rejected", {"F1": "x"}), ("rejected", {"F1": True}), ("residuals_mm", {"F1": "1e999"}),
+                                       ("residuals_mm", {"F1": -1.0}), ("rejected", {"F1": "1e999"})])
+def test_load_cell_rejects_bad_residual_maps(tmp_path, key, value):
+    """Every value a number: a string was a ValueError traceback, and 1e999 (json reads it as
+    inf) went through into the report."""
+    good = {"base_from_twin": {"position_mm": [1.0, 2.0, 3.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}}
+    text = json.dumps({**good, key: value}).replace('"1e999"', "1e999")
+    p = tmp_path / "cell.json"
+    p.write_text(text)
+    with pytest.raises(InputError, match=rf"key '{key}\.F1'"):
+        load_cell(p)
+
+
+def test_points_that_disagree_as_a_whole_are_refused_not_stripped_to_three(tmp_path, capsys):
+    """Every point 2.5..5 mm off (a wrong pointer_tip_mm, the phantom moved between touches):
+    leave-one-out used to strip 5 of 8 points and write a 3-point fit with RMS < 1 mm that was
+    6.5 mm wrong. Outlier rejection is for a mistouched point or two, not for the majority."""
+    twin = np.random.default_rng(0).uniform([-20.0, -40.0, -30.0], [200.0, 40.0, 30.0], (8, 3))
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(8, 3))
+    d *= rng.uniform(2.5, 5.0, (8, 1)) / np.linalg.norm(d, axis=1, keepdims=True)
+    base = TRUE_R.apply(twin) + TRUE_T + d
+    pts = tmp_path / "pairs.csv"
+    pts.write_text(_csv([f"P{i}" for i in range(8)], twin, base))
+    out = tmp_path / "cell.json"
+    assert main(["cell", "calibrate", "--points", str(pts), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "disagree" in err[-1] and "pointer_tip_mm" in err[-1]
+    assert not out.exists()
+
+
+def test_an_outlier_among_four_points_is_refused_not_dropped_to_an_unchecked_three(tmp_path, capsys):
+    twin = HELIX_FIDUCIALS[[0, 3, 5, 6]]
+    base = TRUE_R.apply(twin) + TRUE_T
+    base[1] += [0.0, 5.0, 0.0]
+    with pytest.raises(InputError, match=r"P1.*touch more points or re-touch"):
+        calibrate(parse_pairs(_csv([f"P{i}" for i in range(4)], twin, base)))
+
+
+def test_two_outliers_among_twelve_are_both_rejected():
+    twin = np.vstack([HELIX_FIDUCIALS, LANDMARKS])
+    base = TRUE_R.apply(twin) + TRUE_T + np.random.default_rng(3).normal(0.0, 0.2, twin.shape)
+    base[2] += [0.0, 0.0, 6.0]
+    base[9] += [4.0, 0.0, 0.0]
+    cal = calibrate(parse_pairs(_csv([f"P{i}" for i in range(12)], twin, base)))
+    assert set(cal.rejected) == {"P2", "P9"} and cal.rms_mm < 0.5

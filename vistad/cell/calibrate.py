@@ -11,7 +11,9 @@ Outliers (a mistouched point) are found by leave-one-out: each point's residual 
 of all the others. A bad point pulls an all-points fit toward itself and hides part of its own
 error (5 mm of error shows as ~4 mm among 8 points); left out, it shows its full error. The
 worst point whose leave-one-out residual exceeds ``outlier_mm`` is dropped and the search
-repeats, as long as at least 4 points remain (3 points have no redundancy to judge by).
+repeats. At most a quarter of the points (at least one) may be dropped and at least 4 must stay;
+beyond that the points disagree as a whole (a wrong tool offset, a moved phantom) and the
+calibration is refused rather than fitted to whichever three agree.
 
 CSV (``PAIRS.csv``), one header line then one row per point::
 
@@ -39,9 +41,16 @@ from vistad.errors import InputError
 
 COLUMNS: tuple[str, ...] = ("name", "x_twin", "y_twin", "z_twin", "x_base", "y_base", "z_base")
 MIN_POINTS = 3
+MIN_KEPT = 4          # points left after rejecting outliers (3 would leave the fit unchecked)
 #: Points whose RMS distance from their best-fit line is below this are collinear (mm): the
 #: rotation about that line is then undetermined.
 COLLINEAR_MM = 1.0
+#: Nearly collinear is refused too: the rotation about the points' common line rests on their
+#: root-sum-square distance from it (the lever, sqrt(s2^2 + s3^2) of the centred points), and
+#: touch noise turns it by about noise / lever rad, which the RMS does not show (the fit absorbs
+#: it). Refused when that is above MAX_ROTATION_SD_DEG at TOUCH_NOISE_MM (lever < ~17 mm).
+TOUCH_NOISE_MM = 0.3
+MAX_ROTATION_SD_DEG = 1.0
 DEFAULT_MAX_RMS_MM = 1.0
 DEFAULT_OUTLIER_MM = 2.0
 
@@ -148,6 +157,26 @@ def line_spread_mm(points_mm: np.ndarray) -> float:
     return float(math.sqrt(float(np.sum(s[1:] ** 2)) / len(P)))
 
 
+def lever_mm(points_mm: np.ndarray) -> float:
+    """Root-sum-square distance (mm) of the points from their best-fit line: what holds the
+    rotation about that line (the weakest axis of the fit)."""
+    P = np.asarray(points_mm, dtype=float)
+    if len(P) < 2:
+        return 0.0
+    s = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+    return float(math.sqrt(float(np.sum(s[1:] ** 2))))
+
+
+def _check_conditioning(P: np.ndarray, side: str, src: str, what: str = "points") -> None:
+    lever = lever_mm(P)
+    sd_deg = math.degrees(TOUCH_NOISE_MM / lever) if lever > 0.0 else math.inf
+    if sd_deg > MAX_ROTATION_SD_DEG:
+        raise InputError(
+            f"{src}: the {side} {what} are nearly collinear ({lever:.1f} mm root-sum-square off their common "
+            f"line): the rotation about that line would be uncertain by ~{min(sd_deg, 180.0):.1f} deg (1 sigma at "
+            f"{TOUCH_NOISE_MM:g} mm touch noise; limit {MAX_ROTATION_SD_DEG:g} deg); touch points farther off the line")
+
+
 def fit_rigid(twin_mm: np.ndarray, base_mm: np.ndarray) -> RigidFit:
     """Least-squares rigid motion (no scale) taking ``twin_mm`` onto ``base_mm`` (both (N, 3), N >= 3)."""
     A = np.asarray(twin_mm, dtype=float)
@@ -163,7 +192,8 @@ def fit_rigid(twin_mm: np.ndarray, base_mm: np.ndarray) -> RigidFit:
 def calibrate(pairs: Pairs, outlier_mm: float = DEFAULT_OUTLIER_MM) -> Calibration:
     """Fit T_base_twin with leave-one-out outlier rejection (module docstring).
 
-    Raises InputError when there are fewer than 3 points or they (or the kept ones) are collinear.
+    Raises InputError when there are fewer than 3 points or they (or the kept ones) are collinear
+    or nearly so (the rotation about their common line uncertain by more than MAX_ROTATION_SD_DEG).
     """
     n = len(pairs.names)
     src = pairs.source
@@ -175,8 +205,15 @@ def calibrate(pairs: Pairs, outlier_mm: float = DEFAULT_OUTLIER_MM) -> Calibrati
             raise InputError(
                 f"{src}: the {side} points are collinear (RMS {spread:.3f} mm off their common line, "
                 f"below {COLLINEAR_MM:g} mm): the rotation about that line is undetermined; touch a point off the line")
+        _check_conditioning(P, side, src)
     keep = list(range(n))
     rejected: dict[str, float] = {}
+    # outliers are a mistouched point or two, never the majority: at most a quarter of the points
+    # (at least one) are rejected, and at least MIN_KEPT stay so that the RMS still checks the
+    # fit; when more look wrong the points disagree as a whole (a wrong tool offset, the phantom
+    # moved): refused, because stripping them down to a self-consistent three gives a fit with a
+    # small RMS that can be millimetres wrong
+    max_rejected = max(1, n // 4)
     while len(keep) > MIN_POINTS:
         loo = []
         for j in keep:
@@ -189,8 +226,21 @@ def calibrate(pairs: Pairs, outlier_mm: float = DEFAULT_OUTLIER_MM) -> Calibrati
         worst = int(np.argmax(loo))
         if loo[worst] <= outlier_mm:
             break
+        off = [f"{pairs.names[keep[k]]} ({loo[k]:.1f} mm)" for k in np.argsort(loo)[::-1] if loo[k] > outlier_mm]
+        if len(keep) - 1 < MIN_KEPT:
+            raise InputError(
+                f"{src}: {', '.join(off)} off the fit of the others by more than --outlier-mm {outlier_mm:g}, and with "
+                f"{len(keep)} points left none can be rejected safely (at least {MIN_KEPT} must stay to check the fit): "
+                "touch more points or re-touch these")
+        if len(rejected) >= max_rejected:
+            raise InputError(
+                f"{src}: the points disagree as a whole: after rejecting {', '.join(rejected)} still {', '.join(off)} "
+                f"off the fit of the others by more than --outlier-mm {outlier_mm:g} (at most {max_rejected} of {n} "
+                "may be outliers): check [cell] pointer_tip_mm, that the phantom did not move and the twin coordinates; re-touch")
         j = keep.pop(worst)
         rejected[pairs.names[j]] = loo[worst]
+    if rejected:
+        _check_conditioning(pairs.twin_mm[keep], "twin", src, f"points left after rejecting {', '.join(rejected)}")
     fit = fit_rigid(pairs.twin_mm[keep], pairs.base_mm[keep])
     all_res = np.linalg.norm(fit.apply(pairs.twin_mm) - pairs.base_mm, axis=1)
     return Calibration(fit, pairs, tuple(pairs.names[i] for i in keep), rejected,

@@ -30,6 +30,7 @@ valid choices.
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import os
 import re
 import tomllib
@@ -247,7 +248,64 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
         settings[name] = build_options(cls, _table(sections.pop(name, {}), name, file), where=name, file=file)
     # what is left belongs to plugins that are installed but not selected: kept, not validated
     slots = {k: slots[k] for k in SINGLE_SLOTS}
-    return Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue)
+    cfg = Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue)
+    _check_start(cfg, file)
+    return cfg
+
+
+# -- real hardware ------------------------------------------------------------------------------
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def real_arm(cfg: Config) -> list[str]:
+    """Why this config moves a real arm (each reason names the key); empty when every arm
+    output is simulated. ``fri`` is simulated only beside ``sim_robot`` with a loopback
+    ``controller_host``; any other arm output (``controls_arm``) only if its class declares
+    ``simulated = True``."""
+    names = [o.name for o in cfg.outputs]
+    out: list[str] = []
+    for sel in cfg.outputs:
+        if not getattr(sel.info.cls, "controls_arm", False):
+            continue
+        if sel.name == "fri":
+            host = str(sel.options.controller_host)
+            if "sim_robot" not in names:
+                out.append(f"[output] use = {names!r} has 'fri' without 'sim_robot': a real controller at [output.fri] controller_host = {host!r}")
+            elif not _is_loopback(host):
+                out.append(f"[output.fri] controller_host = {host!r} is not the loopback 'sim_robot'")
+        elif not getattr(sel.info.cls, "simulated", False):
+            out.append(f"[output] use has {sel.name!r}, an arm output not declared simulated")
+    return out
+
+
+def real_hardware(cfg: Config) -> list[str]:
+    """Why this config moves real hardware: :func:`real_arm`, or a rotor whose class does not
+    declare ``simulated = True`` (a motor spinning the magnet)."""
+    out = real_arm(cfg)
+    rotor = cfg.slots.get("rotor")
+    if rotor is not None and not getattr(rotor.info.cls, "simulated", False):
+        out.append(f"[rotor] use = {rotor.name!r} drives a real motor")
+    return out
+
+
+def _check_start(cfg: Config, file: str) -> None:
+    """The arm never moves on start-up without an explicit request: ``start = "auto"`` (the
+    simulated bench's own start request) is refused whenever something real would move."""
+    if cfg.navigation.start != "auto":
+        return
+    real = real_hardware(cfg)
+    if real:
+        raise ConfigError(
+            f"{file}: [navigation] start = 'auto': refused, this config moves real hardware ({real[0]}) and the arm "
+            f"must not move without an explicit request; set [navigation] start = \"on-request\" in your config "
+            f"(then `vistad ctl arm` and `vistad ctl start`, or the dashboard)"
+        )
 
 
 # -- layers ------------------------------------------------------------------------------------------
@@ -255,6 +313,9 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
 # (a plugin marks its own with metadata={"path": True}; these names cover the built-ins).
 PATH_KEYS = frozenset({"twin", "registration", "path", "model", "token_file", "summary", "fiducials_file", "cell"})
 SET_LAYER = "--set"
+# Inline tables that are ONE value (a pose: position + quaternion OR rpy): a later layer replaces
+# them whole; merged key by key, an rpy_deg over the base's quaternion_wxyz would give both.
+VALUE_TABLES = frozenset({"base_from_twin", "flange_to_magnet"})
 
 
 def builtin_etc() -> Path:
@@ -273,12 +334,15 @@ def builtin_bench() -> Path:
 
 def merge_into(base: dict[str, Any], layer: dict[str, Any], origin: str, origins: dict[str, str], prefix: str = "") -> None:
     """Deep-merge ``layer`` into ``base``: tables merge key by key, everything else (values,
-    lists, arrays of tables) replaces. ``origins`` records which layer set each leaf."""
+    lists, arrays of tables, the one-value tables of :data:`VALUE_TABLES`) replaces. ``origins``
+    records which layer set each leaf."""
     for k, v in layer.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict) and isinstance(base.get(k), dict):
+        if isinstance(v, dict) and isinstance(base.get(k), dict) and k not in VALUE_TABLES:
             merge_into(base[k], v, origin, origins, key + ".")
         else:
+            for stale in [o for o in origins if o.startswith(key + ".")]:
+                del origins[stale]
             base[k] = _deepcopy(v)
             for sub in _leaf_keys(v, key):
                 origins[sub] = origin
@@ -286,7 +350,7 @@ def merge_into(base: dict[str, Any], layer: dict[str, Any], origin: str, origins
 
 
 def _leaf_keys(v: Any, key: str) -> list[str]:
-    if isinstance(v, dict):
+    if isinstance(v, dict) and key.rpartition(".")[2] not in VALUE_TABLES:
         return [x for k, sub in v.items() for x in _leaf_keys(sub, f"{key}.{k}")]
     return [key]
 
@@ -416,7 +480,11 @@ def _attribute(msg: str, origins: dict[str, str], layers: list[str]) -> str:
     if m:
         section, key = m.group(1), m.group(2) or m.group(3) or "use"
         dotted = f"{section}.{key}"
-        where = origins.get(dotted) or next((o for k, o in origins.items() if k.startswith(section + ".") or k == section), where)
+        # a cross-field error ("safe_stop_after_misses must be >= ...") names no one key: blame
+        # the LAST layer that set something in the section, the one that broke it
+        in_section = {o for k, o in origins.items() if k.startswith(section + ".") or k == section}
+        rank = {name: i for i, name in enumerate(layers)}
+        where = origins.get(dotted) or max(in_section, key=lambda o: rank.get(o, -1), default=where)
     return msg.replace("<layers>", where, 1)
 
 
@@ -434,21 +502,48 @@ def _check_paths(cfg: Config, origins: dict[str, str], written: dict[str, str]) 
             raise ConfigError(f"{origin}: [navigation] {f.name} = {said!r}: file not found: {p} (relative paths are resolved against the folder of the file that names them)")
 
 
+# What a real arm's config must say itself when its first layer is a simulated bench (the built-in
+# one, or a `vistad init` copy of it): the bench's values describe the simulated cell (its C-arm,
+# phantom and registration, the emulator's addresses, the simulated robot's pose and workspace,
+# a timeout loosened for a loaded PC) and would be wrong, or dangerous, on a real arm.
+SIM_BASE_KEYS = (
+    "source.use", "rotor.use", "navigation.twin", "navigation.registration",
+    "safety.workspace_min_mm", "safety.workspace_max_mm",
+    "output.fri.controller_host", "output.fri.controller_port", "output.fri.local_host",
+    "output.fri.anchor", "output.fri.base_from_twin", "output.fri.free_twist", "output.fri.timeout_s",
+)
+
+
+def _is_simulated_layer(raw: dict[str, Any]) -> bool:
+    """A layer that sets up the simulated bench: the simulated C-arm or the robot emulator."""
+    src = raw.get("source")
+    out = raw.get("output")
+    use = out.get("use") if isinstance(out, dict) else None
+    uses = [use] if isinstance(use, str) else (use if isinstance(use, list) else [])
+    return (isinstance(src, dict) and src.get("use") == "sim") or "sim_robot" in uses
+
+
 def _check_base_source(cfg: Config, origins: dict[str, str], layers: list[str]) -> None:
-    """Never drive a real arm from the simulated C-arm by omission: a user layer that sets the
-    outputs without the simulated robot must also choose its source."""
-    if len(layers) < 2:
+    """Never drive a real arm with the simulated bench's settings by omission: when a later
+    layer makes the config drive a real arm, every key of :data:`SIM_BASE_KEYS` that the
+    simulated first layer sets must be set again by a later layer."""
+    if len(layers) < 2 or layers[0] == SET_LAYER:
+        return
+    real = real_arm(cfg)
+    if not real:
         return
     base = layers[0]
-    outputs = [o.name for o in cfg.outputs]
-    out_origin = origins.get("output.use")
-    if out_origin in (None, base) or "sim_robot" in outputs or "fri" not in outputs:
+    if not _is_simulated_layer(read_toml(Path(base))):
+        return  # a real cell's own file under a small change: its values are the cell's
+    inherited = [k for k in SIM_BASE_KEYS if origins.get(k) == base]
+    if not inherited:
         return
-    if origins.get("source.use", base) == base:
-        raise ConfigError(
-            f"{out_origin}: [output] use = {outputs!r} drives a real robot but [source] comes from the built-in "
-            f"simulated bench ({base}); set [source] use in {out_origin}"
-        )
+    later = [n for n in layers[1:] if n != SET_LAYER]
+    where = origins.get("output.use") if origins.get("output.use") not in (None, base) else (later[-1] if later else SET_LAYER)
+    raise ConfigError(
+        f"{where}: drives a real arm ({real[0]}) but takes {', '.join(inherited)} from the simulated bench layer "
+        f"{base}; set each for the real cell in {where} (e.g. [source] use = \"capture\")"
+    )
 
 
 def _default_use(slot: str, catalogue: Catalogue) -> str | None:

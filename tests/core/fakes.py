@@ -228,6 +228,7 @@ class FakeRotor:
 
     name = "fakerotor"
     kind = "rotor"
+    simulated = True  # nothing physical: start = "auto" is allowed
 
     @dataclass(frozen=True)
     class Options:

@@ -157,11 +157,10 @@ def test_set_syntax_errors_are_one_line(bad):
 
 
 def test_a_real_arm_never_gets_the_simulated_source_by_omission(tmp_path):
-    p = cfg_from(tmp_path, '[output]\nuse = ["fri", "recording"]\n')
-    with pytest.raises(ConfigError, match=r"drives a real robot but \[source\] comes from the built-in simulated bench"):
+    # (every other sim-only key and the auto start: tests/core/test_real_cell_config.py)
+    p = cfg_from(tmp_path, '[navigation]\nstart = "on-request"\n[output]\nuse = ["fri", "recording"]\n')
+    with pytest.raises(ConfigError, match=rf"^{p}: drives a real arm .* takes source.use, .* from the simulated bench layer"):
         load_layered([p])
-    ok = cfg_from(tmp_path, '[output]\nuse = ["fri", "recording"]\n[source]\nuse = "video"\n[source.video]\npath = "x.mp4"\n')
-    assert load_layered([ok]).selection("source").name == "video"
 
 
 def test_base_none_drops_the_bench_layer(tmp_path):

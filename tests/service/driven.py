@@ -65,6 +65,7 @@ class DrivenRotor:
 
     name = "drivenrotor"
     kind = "rotor"
+    simulated = True  # nothing physical: start = "auto" is allowed
 
     @dataclass(frozen=True)
     class Options:

@@ -78,6 +78,9 @@ class NullRotor:
 
     name: ClassVar[str] = "null"
     kind: ClassVar[str] = "rotor"
+    # nothing physical turns (nor in the sim rotor): vistad.config.real_hardware allows the
+    # bench's start = "auto" only when every rotor and arm output declares this
+    simulated: ClassVar[bool] = True
 
     @dataclass(frozen=True)
     class Options:

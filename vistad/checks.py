@@ -45,7 +45,7 @@ def make_context(cfg: Config, shared: dict[str, Any] | None = None) -> PluginCon
         from vistad.twin.projection import load_registration, registration_meta
 
         reg_path = cfg.resolve(nav.registration)
-        projection = load_registration(reg_path)
+        projection = load_registration(reg_path, twin=twin)  # as the daemon: the twin in front of the source
         rms = registration_meta(reg_path).get("rms_px")
         if isinstance(rms, (int, float)) and rms > nav.max_registration_rms_px:
             raise InputError(

@@ -12,6 +12,7 @@ import importlib
 import json
 import os
 import sys
+import typing
 from pathlib import Path
 
 from vistad import __version__
@@ -72,8 +73,16 @@ def load_cli_config(args: argparse.Namespace):
     return load_layered(files, list(getattr(args, "sets", []) or []))
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's one-line error (``vistad: error: ...``, exit 2) instead of
+    the usage block plus ``PROG: error:``; subcommand parsers are of this class too."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"vistad: error: {self.prog}: {' '.join(message.split())} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vistad", description="Fluoroscopy-guided navigation of magnetic microrobots (VISTA).")
+    parser = _Parser(prog="vistad", description="Fluoroscopy-guided navigation of magnetic microrobots (VISTA).")
     parser.add_argument("--version", action="version", version=f"vistad {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -119,6 +128,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     from vistad.checks import config_warnings
 
     cfg = load_cli_config(args)
+    # the summary is written when the run ends: a path that cannot become a file is refused now,
+    # not after a whole navigation
+    summary = args.summary or (cfg.resolve(cfg.daemon.summary) if cfg.daemon.summary else None)
+    if summary is not None:
+        from vistad.jsonio import check_output_path
+
+        check_output_path(summary, "run summary")
     vlog.configure(args.log_level or cfg.daemon.log_level, args.log_format or cfg.daemon.log_format)
     import structlog
 

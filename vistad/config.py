@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from vistad.errors import ConfigError
-from vistad.options import build_options, option_fields, options_to_dict
+from vistad.options import build_options, option_fields, options_to_dict, shown
 from vistad.registry import Catalogue, PluginInfo, make_plugin_manager
 
 DEFAULT_CONFIG_PATHS = (Path("/etc/vistad/vistad.toml"),)
@@ -195,7 +195,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     valid_tables = set(CORE_SECTIONS) | {"safety", "api", "output", "cell", *SINGLE_SLOTS} | everywhere
     for name in sections:
         if name not in valid_tables:
-            raise ConfigError(f"{file}: table [{name}] is unknown; valid tables: {', '.join(sorted(valid_tables))}")
+            raise ConfigError(f"{file}: table {_bracket(name)} is unknown; valid tables: {', '.join(sorted(valid_tables))}")
     navigation = build_options(NavigationOptions, _table(sections.pop("navigation", {}), "navigation", file), where="navigation", file=file)
     deadline = build_options(DeadlineOptions, _table(sections.pop("deadline", {}), "deadline", file), where="deadline", file=file)
     safety_raw = _table(sections.pop("safety", {}), "safety", file)
@@ -227,7 +227,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     # single slots): a site layer may drop "sim_robot" from use and keep the base's table
     extra_keys = {k for k in set(out_table) - {"use"} - set(use) if catalogue.get("output", k) is None}
     if extra_keys:
-        raise ConfigError(f"{file}: [output] key '{sorted(extra_keys)[0]}' is unknown; expected 'use' and one table per used output ({', '.join(use)})")
+        raise ConfigError(f"{file}: [output] key {shown(sorted(extra_keys)[0])} is unknown; expected 'use' and one table per used output ({', '.join(use)})")
     outputs = [_select("output", "output", {"use": name, **({name: out_table[name]} if name in out_table else {})}, catalogue, file) for name in use]
     for slot, table in missing:
         default = _default_use(slot, catalogue)
@@ -435,7 +435,7 @@ def load_layers(files: list[Path] | tuple[Path, ...], sets: list[str] | tuple[st
     for name, layer in user:
         for t, v in layer.items():
             if not isinstance(v, dict) and not (isinstance(v, list) and all(isinstance(x, dict) for x in v)):
-                raise ConfigError(f"{name}: top-level key '{t}' = {v!r}: expected a table ([{t}])")
+                raise ConfigError(f"{name}: top-level key {shown(t)} = {v!r}: expected a table ({_bracket(t)})")
         merge_into(raw, layer, name, origins)
         layers.append(name)
     return raw, origins, layers
@@ -546,6 +546,11 @@ def _check_base_source(cfg: Config, origins: dict[str, str], layers: list[str]) 
     )
 
 
+def _bracket(name: str) -> str:
+    """``[name]`` for a table name in a message; escaped when it holds a newline (one line)."""
+    return f"[{name}]" if name.isprintable() else f"[{shown(name)}]"
+
+
 def _default_use(slot: str, catalogue: Catalogue) -> str | None:
     defaults = {"rotor": "null", "actuation": "rotation", "localizer": "milestone", "detector": "blob"}
     name = defaults.get(slot)
@@ -572,7 +577,7 @@ def _select(kind: str, where: str, table: dict[str, Any], catalogue: Catalogue, 
         if key != "use" and key != use:
             if catalogue.get(kind, key) is not None:
                 continue  # options for a plugin that is not selected: allowed, ignored (lets users keep tables while switching)
-            raise ConfigError(f"{file}: [{where}] key '{key}' is unknown; expected 'use' or a {kind} plugin's table ({choices})")
+            raise ConfigError(f"{file}: [{where}] key {shown(key)} is unknown; expected 'use' or a {kind} plugin's table ({choices})")
     opts = build_options(info.cls.Options, _table(table.get(use, {}), f"{where}.{use}", file), where=f"{where}.{use}", file=file)
     return Selection(info, opts)
 

@@ -16,6 +16,12 @@ from typing import Any, Union
 from vistad.errors import ConfigError
 
 
+def shown(name: str) -> str:
+    """A user's key quoted for a one-line message: ``'name'``; a quoted TOML key holding a
+    newline or other control character is escaped (``'bad\\nkey'``), never split over lines."""
+    return repr(name) if isinstance(name, str) else repr(str(name))
+
+
 def option_fields(cls: type) -> list[tuple[dataclasses.Field, Any]]:
     hints = typing.get_type_hints(cls)
     return [(f, hints[f.name]) for f in dataclasses.fields(cls) if f.init]
@@ -32,7 +38,7 @@ def build_options(cls: type, table: dict[str, Any] | None, *, where: str, file: 
     for key in table:
         if key not in known:
             valid = ", ".join(sorted(known)) or "(none: this table takes no options)"
-            raise ConfigError(f"{file}: [{where}] key '{key}' is unknown; valid keys: {valid}")
+            raise ConfigError(f"{file}: [{where}] key {shown(key)} is unknown; valid keys: {valid}")
     kwargs: dict[str, Any] = {}
     for f, hint in fields:
         if f.name not in table:

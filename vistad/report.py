@@ -25,8 +25,6 @@ import argparse
 import html
 import json
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -689,26 +687,11 @@ def build_report(rec: Recording, *, title: str | None = None, budget_ms: float |
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Temp file in the same folder, fsync, rename: never a half-written report."""
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    except OSError as e:
-        raise InputError(f"{path}: cannot write the report ({e.strerror})") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    """Temp file in the same folder, fsync, rename: never a half-written report; a folder or an
+    unwritable place is one line (:func:`vistad.jsonio.write_text`)."""
+    from vistad import jsonio
+
+    jsonio.write_text(path, text, what="report")
 
 
 # -- command ---------------------------------------------------------------------------------------

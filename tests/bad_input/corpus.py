@@ -137,7 +137,10 @@ def config_text(g: Good, **over: str) -> str:
                  ("bind_port = 30201", f"bind_port = {robot}"), ("client_port = 30200", f"client_port = {fri}")):
         assert a in text, a
         text = text.replace(a, b)
-    for k, v in over.items():
+    # the bench's API: any free port and a token in this folder (never the user's ~/.config)
+    api = {"port = 8470": "port = 0", 'token_file = "~/.config/vistad/api.token"': f"token_file = {json.dumps(str(g.root / 'api.token'))}"}
+    for k, v in {**api, **over}.items():
+        assert k in text, k
         text = text.replace(k, v)
     return text
 
@@ -657,7 +660,7 @@ def _(d: Path, g: Good) -> Invocation:
     s.listen()
     port = s.getsockname()[1]
     _HELD_SOCKETS.append(s)  # held until the session ends
-    p = _cfg(d, g, config_text(g) + f'\n[api]\nenabled = true\nport = {port}\ntoken_file = "{d / "api.token"}"\n')
+    p = _cfg(d, g, config_text(g, **{"port = 8470": f"port = {port}"}))
     return Invocation(["run", "-c", str(p), "--log-level", "error"], ("[api]", f"port = {port}", "127.0.0.1"), subprocess=True)
 
 
@@ -819,21 +822,20 @@ def _(d: Path, g: Good) -> Invocation:
                       (str(bad), "behind the X-ray source"), out)
 
 
-@case("check-config-registration-behind-source", "registration JSON", owner="h13",
-      why="cli.cmd_check_config: load_registration(path, twin=twin) (or build the plugins as run does)")
+@case("check-config-registration-behind-source", "registration JSON")
 def _(d: Path, g: Good) -> Invocation:
     bad = dump(d / "registration.json", _behind(g))
     p = _cfg(d, g, config_text(g).replace(json.dumps(str(g.registration)), json.dumps(str(bad))))
     return Invocation(["check-config", "-c", str(p)], (str(bad), "behind the X-ray source"))
 
 
-@case("check-config-yolo-model-missing", "config", owner="h13", why="check-config must build every plugin (yolo model file)")
+@case("check-config-yolo-model-missing", "config")
 def _(d: Path, g: Good) -> Invocation:
     p = _cfg(d, g, config_text(g).replace('[detector]\nuse = "blob"', '[detector]\nuse = "yolo"\n[detector.yolo]\nmodel = "/nonexistent/model.onnx"'))
     return Invocation(["check-config", "-c", str(p)], ("/nonexistent/model.onnx",))
 
 
-@case("recording-latency-string", "recordings", owner="h13", why="report.py: a recording field of the wrong type (latency_ms a string) -> traceback; validate with jsonio.Node")
+@case("recording-latency-string", "recordings")
 def _(d: Path, g: Good) -> Invocation:
     lines = recording_lines(5)
     lines[1]["latency_ms"] = "fast"
@@ -841,7 +843,7 @@ def _(d: Path, g: Good) -> Invocation:
     return _report(d, d / "rec.jsonl", "latency_ms")
 
 
-@case("recording-state-list", "recordings", owner="h13", why="report.py: 'state' a list -> traceback; validate with jsonio.Node")
+@case("recording-state-list", "recordings")
 def _(d: Path, g: Good) -> Invocation:
     lines = recording_lines(5)
     lines[3]["state"] = [1, 2]
@@ -849,31 +851,31 @@ def _(d: Path, g: Good) -> Invocation:
     return _report(d, d / "rec.jsonl", "state")
 
 
-@case("report-output-is-directory", "outputs (-o)", owner="h13", why="report.write_atomic: -o DIR -> traceback from os.replace; use jsonio.write_text")
+@case("report-output-is-directory", "outputs (-o)")
 def _(d: Path, g: Good) -> Invocation:
     (d / "outdir").mkdir()
     return Invocation(["report", str(g.recording), "-o", str(d / "outdir")], (str(d / "outdir"), "directory"))
 
 
-@case("twin-build-spacing-negative", "ROI / fps / options", owner="h13",
-      why="cli.py: argparse errors print 'usage:' + 'vistad twin build: error:' (two lines); an ArgumentParser whose error() prints one 'vistad: error:' line")
+@case("twin-build-spacing-negative", "ROI / fps / options")
 def _(d: Path, g: Good) -> Invocation:
-    return _build(d, g.mesh, "--spacing", extra=("--spacing", "-1"))
+    out = d / "twin_out.json"  # an option error names the option (the mesh is not at fault)
+    return Invocation(["twin", "build", str(g.mesh), "-o", str(out), "--spacing", "-1"], ("--spacing",), out)
 
 
-@case("twin-build-inlet-short", "ROI / fps / options", owner="h13", why="cli.py: argparse error format (see twin-build-spacing-negative)")
+@case("twin-build-inlet-short", "ROI / fps / options")
 def _(d: Path, g: Good) -> Invocation:
-    return _build(d, g.mesh, "--inlet", extra=("--inlet", "1,2"))
+    out = d / "twin_out.json"  # an option error names the option (the mesh is not at fault)
+    return Invocation(["twin", "build", str(g.mesh), "-o", str(out), "--inlet", "1,2"], ("--inlet",), out)
 
 
-@case("register-model-choice", "ROI / fps / options", owner="h13", why="cli.py: argparse error format")
+@case("register-model-choice", "ROI / fps / options")
 def _(d: Path, g: Good) -> Invocation:
     out = d / "reg.json"
     return Invocation(["register", "--twin", str(g.twin), "--fiducials", str(g.fiducials), "-o", str(out), "--model", "fisheye"], ("--model",), out)
 
 
-@case("run-summary-is-directory", "outputs (-o)", owner="h10",
-      why="vistad run --summary DIR: checked only when the run ends (after max_run_s, up to 15 min); check it first: jsonio.check_output_path(summary_path, 'summary')")
+@case("run-summary-is-directory", "outputs (-o)")
 def _(d: Path, g: Good) -> Invocation:
     (d / "sumdir").mkdir()
     rec = d / "rec.jsonl"
@@ -884,8 +886,7 @@ def _(d: Path, g: Good) -> Invocation:
                       subprocess=True)
 
 
-@case("config-key-with-newline", "config", owner="h13",
-      why="config.py/options.py print an unknown key verbatim: a quoted TOML key holding a newline splits the error into two lines; use {key!r}")
+@case("config-key-with-newline", "config")
 def _(d: Path, g: Good) -> Invocation:
     p = _cfg(d, g, config_text(g).replace("[daemon]\n", '[daemon]\n"bad\\nkey" = 1\n', 1))
     return Invocation(["check-config", "-c", str(p)], ("daemon",))

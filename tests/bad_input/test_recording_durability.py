@@ -75,3 +75,25 @@ async def test_existing_file_and_directory_are_one_line(tmp_path):
     rec = RecordingOutput(RecordingOutput.Options(path="d"), _ctx(tmp_path, ManualClock(0.0)))
     with pytest.raises(InputError, match=r"\[output.recording\] path is a directory"):
         await rec.start()
+
+
+async def test_a_failing_disk_is_a_warn_fault_naming_the_file_once(tmp_path):
+    """/dev/full: every write fails with ENOSPC, as a full disk does."""
+    import asyncio
+
+    faults = []
+    ctx = SimpleNamespace(clock=ManualClock(3.0), resolve_path=lambda p: __import__("pathlib").Path(p), report_fault=faults.append)
+    rec = RecordingOutput(RecordingOutput.Options(path="/dev/full", overwrite=True, fsync_interval_s=0.0), ctx)
+    await rec.start()
+    for i in range(3):
+        rec.record(_record(i))
+        await asyncio.sleep(0.05)
+    for _ in range(100):
+        if faults:
+            break
+        await asyncio.sleep(0.01)
+    await rec.close()
+    assert rec.stats()["write_errors"] >= 1
+    assert len(faults) == 1, faults  # once per failing stretch, not once per line
+    (f,) = faults
+    assert f.source == "output.recording" and f.level.value == "warn" and "/dev/full" in f.reason and "incomplete" in f.reason

@@ -7,7 +7,9 @@ Lines are queued in memory and written by a background thread, so the loop never
 the disk. Durability: the thread writes and flushes every line as soon as it is queued, so a
 killed process (SIGKILL, a crash) loses at most the frame in flight; it fsyncs at least every
 ``fsync_interval_s`` (1 s), so a power cut loses at most that much. Every line is strict JSON
-(a non-finite value becomes null, never ``NaN``).
+(a non-finite value becomes null, never ``NaN``). A write that fails (disk full, I/O error) is
+counted (``write_errors``) and reported once per failing stretch as a WARN fault
+``output.recording`` naming the file, so the operator learns that the record is incomplete.
 
 The file is opened at start; an existing file is not overwritten unless ``overwrite = true`` (a
 session's record is never lost by a restart). ``{session}`` in the path is replaced by the
@@ -16,6 +18,7 @@ session start time (UTC, from the wall clock, only for the file name).
 
 from __future__ import annotations
 
+import asyncio
 import os
 import queue
 import threading
@@ -29,7 +32,7 @@ import structlog
 from vistad import jsonio
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.types import FrameRecord, MagnetCommand
+from vistad.types import Fault, FaultLevel, FrameRecord, MagnetCommand
 
 log = structlog.get_logger(__name__)
 
@@ -63,6 +66,8 @@ class RecordingOutput:
         # Durability is about the disk, in wall time, on a thread off the loop: the injected
         # (maybe virtual) clock is not the right one for "at least once a second".
         self._wall = time.monotonic
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._failing = False  # the last write failed (a fault was reported for this stretch)
 
     async def start(self) -> None:
         if self.path.is_dir():
@@ -75,6 +80,7 @@ class RecordingOutput:
             raise InputError(f"{self.path}: recording file exists; choose another [output.recording] path or set [output.recording] overwrite = true") from None
         except OSError as e:
             raise InputError(f"{self.path}: cannot create recording file ({e.strerror or e}); check [output.recording] path") from None
+        self._loop = asyncio.get_running_loop()
         self._thread = threading.Thread(target=self._writer, name="vistad-recording", daemon=True)
         self._thread.start()
         log.info("recording_started", path=str(self.path), fsync_interval_s=self.options.fsync_interval_s)
@@ -104,8 +110,9 @@ class RecordingOutput:
                 try:
                     f.write("".join(batch))
                     f.flush()  # in the kernel now: a killed process loses nothing written
-                except (OSError, ValueError):
-                    self.errors += 1
+                    self._failing = False
+                except (OSError, ValueError) as e:
+                    self._write_failed(e)
                 if unsynced_since is None:
                     unsynced_since = self._wall()
             if unsynced_since is not None and (stopping or self._wall() - unsynced_since >= interval):
@@ -116,8 +123,27 @@ class RecordingOutput:
         try:
             os.fsync(self._file.fileno())
             self.fsyncs += 1
-        except (OSError, ValueError):
-            self.errors += 1
+        except (OSError, ValueError) as e:
+            self._write_failed(e)
+
+    def _write_failed(self, e: BaseException) -> None:
+        """(writer thread) Count the failure; the first of a stretch becomes a WARN fault, handed
+        to the loop (report_fault is not thread-safe)."""
+        self.errors += 1
+        if self._failing:
+            return
+        self._failing = True
+        why = getattr(e, "strerror", None) or str(e) or type(e).__name__
+        if self._loop is not None:
+            try:
+                self._loop.call_soon_threadsafe(self._report_write_fault, why)
+            except RuntimeError:  # the loop is closed: the run is over, the count stays in stats
+                pass
+
+    def _report_write_fault(self, why: str) -> None:
+        log.error("recording_write_failed", path=str(self.path), error=why)
+        self.ctx.report_fault(Fault("output.recording", f"cannot write {self.path} ({why}): the recording is incomplete",
+                                    FaultLevel.WARN, self.ctx.clock.now(), {"path": str(self.path)}))
 
     def _put(self, obj: dict[str, Any]) -> None:
         try:
@@ -162,7 +188,10 @@ class RecordingOutput:
             self._thread.join(timeout=5.0)
             self._thread = None
         if self._file is not None:
-            self._file.close()
+            try:
+                self._file.close()  # flushes: may fail like any write
+            except OSError as e:
+                self._write_failed(e)
             self._file = None
 
 

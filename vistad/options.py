@@ -143,6 +143,9 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
 
 def _check_meta(value: Any, f: dataclasses.Field, where: str) -> None:
     meta = f.metadata or {}
+    if meta.get("path") and isinstance(value, str) and not value.strip():
+        # an empty path is not "no file": it would silently drop the twin or registration
+        raise ConfigError(f"{where} = {value!r}: expected a file path (leave the key out for none)")
     choices = meta.get("choices")
     items = value if isinstance(value, tuple) else (value,)
     if choices is not None:

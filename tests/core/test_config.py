@@ -201,7 +201,13 @@ def test_check_config_builds_plugins_and_reports_a_missing_model(tmp_path):
 def test_vistad_run_with_a_one_table_file_runs_the_bench_with_that_detector(tmp_path):
     only = cfg_from(tmp_path, '[detector]\nuse = "yolo"\n')
     summary = tmp_path / "summary.json"
+    from tests.bad_input.corpus import free_udp_port
+
+    fri, robot = free_udp_port(), free_udp_port()  # never the bench's fixed ports: others may run a bench here
+    ports = [f"output.fri.local_port={fri}", f"output.fri.controller_port={robot}",
+             f"output.sim_robot.bind_port={robot}", f"output.sim_robot.client_port={fri}"]
     r = run_cli("run", "-c", str(only), "--summary", str(summary), "--log-format", "json",
+                *[a for item in ports for a in ("--set", item)],
                 "--set", "daemon.max_run_s=5", "--set", "daemon.exit_when_done=false", "--set", "api.enabled=false",
                 "--set", f"output.recording.path={tmp_path}/rec.jsonl", cwd=tmp_path)
     assert "Traceback" not in r.stderr and r.returncode != 2, r.stderr[-2000:]

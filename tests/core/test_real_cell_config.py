@@ -165,3 +165,9 @@ def test_check_config_refuses_an_inherited_auto_start_in_one_line(tmp_path):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("vistad: error:") and "[navigation] start = 'auto'" in lines[0]
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("item", ["navigation.twin=", 'navigation.registration=""'])
+def test_an_empty_path_is_an_error_not_no_file(item):
+    with pytest.raises(ConfigError, match=r"^--set: \[navigation\] (twin|registration) = '\s*': expected a file path"):
+        load_layered([], [item])

@@ -26,7 +26,8 @@ async def test_ctl_drives_the_daemon_and_reports_refusals(tmp_path, capsys):
         for what in ("arm", "start"):
             seen[what] = await ctl(what)
         seen["state_nav"] = d.supervisor.state.value
-        seen["goal"] = await ctl("goal", "3")
+        seen["goal"] = await ctl("goal", "3", "--json")
+        seen["status_json"] = await ctl("status", "--json")
         seen["pause"] = await ctl("pause")
         seen["state_paused"] = d.supervisor.state.value
         seen["resume"] = await ctl("resume")
@@ -48,6 +49,9 @@ async def test_ctl_drives_the_daemon_and_reports_refusals(tmp_path, capsys):
     assert seen["resume"] == 0 and seen["stop"] == 0 and seen["state_end"] == "IDLE"
     assert seen["wrong_token"] == 2 and seen["state_after_wrong"] == "IDLE"
     assert "refused the token (HTTP 401)" in err
+    token = svc.token_path.read_text().strip()
+    assert len(token) >= 16 and token not in out and token not in err  # never printed, --json included
+    assert seen["status_json"] == 0 and '"state"' in out
 
 
 def test_ctl_without_a_daemon_is_one_line_exit_2(tmp_path, capsys):

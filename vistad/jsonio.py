@@ -199,12 +199,20 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not valid JSON (JSON has no NaN or Infinity)")
 
 
+def _finite_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):  # 1e400: valid JSON syntax, but it reads as inf
+        raise ValueError(f"{text} is beyond the range of a number (it would read as infinity)")
+    return v
+
+
 def loads(text: str | bytes, source: str = "<json>") -> Any:
-    """Strict ``json.loads``: NaN/Infinity literals are an error; errors name ``source``."""
+    """Strict ``json.loads``: NaN/Infinity literals, and numbers that overflow to infinity, are
+    errors; errors name ``source``."""
     try:
         if isinstance(text, bytes):
             text = text.decode("utf-8-sig")
-        return json.loads(text, parse_constant=_reject_constant)
+        return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
     except UnicodeDecodeError:
         raise InputError(f"{source}: not a UTF-8 text file; expected JSON") from None
     except json.JSONDecodeError as e:

@@ -83,6 +83,8 @@ def test_write_jsonl_names_the_line(tmp_path):
     ('{"a": NaN}', "NaN is not valid JSON"),
     ('{"a": -Infinity}', "-Infinity is not valid JSON"),
     ('{"a": 1', "not JSON"),
+    ('{"a": [1.0, 1e400]}', "1e400 is beyond the range"),
+    ('{"a": -1.5E+999}', "beyond the range"),
     (b"\xff\xfe", "not a UTF-8"),
 ])
 def test_strict_loads(text, match):

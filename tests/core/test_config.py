@@ -157,11 +157,10 @@ def test_set_syntax_errors_are_one_line(bad):
 
 
 def test_a_real_arm_never_gets_the_simulated_source_by_omission(tmp_path):
-    p = cfg_from(tmp_path, '[output]\nuse = ["fri", "recording"]\n')
-    with pytest.raises(ConfigError, match=r"drives a real robot but \[source\] comes from the built-in simulated bench"):
+    # (every other sim-only key and the auto start: tests/core/test_real_cell_config.py)
+    p = cfg_from(tmp_path, '[navigation]\nstart = "on-request"\n[output]\nuse = ["fri", "recording"]\n')
+    with pytest.raises(ConfigError, match=rf"^{p}: drives a real arm .* takes source.use, .* from the simulated bench layer"):
         load_layered([p])
-    ok = cfg_from(tmp_path, '[output]\nuse = ["fri", "recording"]\n[source]\nuse = "video"\n[source.video]\npath = "x.mp4"\n')
-    assert load_layered([ok]).selection("source").name == "video"
 
 
 def test_base_none_drops_the_bench_layer(tmp_path):
@@ -204,7 +203,13 @@ def test_vistad_run_with_a_one_table_file_runs_the_bench_with_that_detector(tmp_
 
     only = cfg_from(tmp_path, '[detector]\nuse = "yolo"\n')
     summary = tmp_path / "summary.json"
+    from tests.bad_input.corpus import free_udp_port
+
+    fri, robot = free_udp_port(), free_udp_port()  # never the bench's fixed ports: others may run a bench here
+    ports = [f"output.fri.local_port={fri}", f"output.fri.controller_port={robot}",
+             f"output.sim_robot.bind_port={robot}", f"output.sim_robot.client_port={fri}"]
     r = run_cli("run", "-c", str(only), "--summary", str(summary), "--log-format", "json",
+                *[a for item in ports for a in ("--set", item)],
                 "--set", "daemon.max_run_s=5", "--set", "daemon.exit_when_done=false", "--set", "api.enabled=false",
                 "--set", f"output.recording.path={tmp_path}/rec.jsonl", *free_fri_ports(), cwd=tmp_path)
     assert "Traceback" not in r.stderr and r.returncode != 2, r.stderr[-2000:]

@@ -12,3 +12,13 @@ class ConfigError(InputError):
 
 class SafetyError(Exception):
     """A command failed validation; it must not leave the process."""
+
+
+class TransitionError(Exception):
+    """An operator request that the supervisor's current state does not allow (reported to the
+    operator, e.g. HTTP 409; changes nothing)."""
+
+
+class StageTimeout(Exception):
+    """A pipeline stage (source, detector, localizer, actuation, output) did not return within
+    its deadline; the call is abandoned and its late result discarded."""

@@ -40,8 +40,8 @@ DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.outputs.null",
     "vistad.plugins.outputs.recording",
     "vistad.plugins.outputs.fri",
-    "vistad.plugins.outputs.null_rotor",
-    "vistad.plugins.outputs.sim_rotor",
+    "vistad.plugins.rotors.null",
+    "vistad.plugins.rotors.sim",
     "vistad.plugins.outputs.sim_robot",
 )
 

@@ -175,7 +175,7 @@ def summarize(lines: list[dict[str, Any]], truth: list[dict[str, Any]] | None, t
     """Detection, 2-D, 3-D and milestone figures. The truth's milestone index follows the paper's
     midpoint rule on the TRUE arc length with the same hysteresis band the localizer uses, so a
     frame right at a midpoint is not counted against it."""
-    from vistad.plugins.localizers.milestone import milestone_with_hysteresis
+    from vistad.twin.projected import milestone_with_hysteresis
 
     n = len(lines)
     det = [l for l in lines if l.get("detection")]

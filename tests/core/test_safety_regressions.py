@@ -13,7 +13,7 @@ from vistad.clock import ManualClock
 from vistad.config import load_config
 from vistad.loop.daemon import Daemon, InlineExecutor
 from vistad.loop.supervisor import State, Supervisor, TransitionError
-from vistad.plugins.outputs.null_rotor import NullRotor
+from vistad.plugins.rotors.null import NullRotor
 from vistad.protocols import PluginContext
 from vistad.types import ArmTelemetry, MagnetCommand, Sense
 

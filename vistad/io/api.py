@@ -53,7 +53,7 @@ from aiohttp import WSMsgType, web
 
 from vistad import bus as topics
 from vistad.errors import InputError
-from vistad.loop.supervisor import TransitionError
+from vistad.errors import TransitionError
 from vistad.types import FrameRecord
 
 log = structlog.get_logger(__name__)

@@ -18,6 +18,8 @@ from typing import Callable
 
 import structlog
 
+from vistad.errors import TransitionError  # noqa: F401  (re-exported: its home is vistad.errors)
+
 log = structlog.get_logger("vistad.supervisor")
 
 
@@ -29,10 +31,6 @@ class State(str, enum.Enum):
     DONE = "DONE"
     HOLD = "HOLD"
     SAFE_STOP = "SAFE_STOP"
-
-
-class TransitionError(Exception):
-    """A request that the current state does not allow (reported to the operator, changes nothing)."""
 
 
 # request -> (allowed from, to)

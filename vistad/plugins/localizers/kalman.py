@@ -97,7 +97,7 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.plugins.localizers.milestone import milestone_with_hysteresis
+from vistad.twin.projected import ProjectedCenterline, milestone_with_hysteresis
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import PluginContext
 from vistad.types import Detection, NavState, SearchHint
@@ -186,18 +186,16 @@ class KalmanLocalizer:
         self._jump_var = float(o.maneuver_speed_std_mm_s) ** 2
 
         # the dense centerline on a uniform s grid, its projection and d(projection)/ds, once
-        L = float(twin.length_mm)
-        n = max(2, math.ceil(L / o.dense_step_mm) + 1)
+        self.projected = pc = ProjectedCenterline(twin, proj, o.dense_step_mm)
+        L = pc.length_mm
+        n = len(pc)
         self._L = L
         self._n = n
-        self._step = L / (n - 1)
-        s = np.linspace(0.0, L, n)
-        xyz = np.asarray(twin.point_at(s), dtype=float)
-        uv = np.asarray(proj.project(xyz), dtype=float)
-        dc = np.gradient(xyz, s, axis=0)  # c'(s), unit length up to the polyline's corners
-        dh = np.array([np.asarray(proj.jacobian(p), dtype=float) @ d for p, d in zip(xyz, dc)])
-        mmpp = np.array([float(proj.mm_per_px(p)) for p in xyz])
-        if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(dh)) and np.all(mmpp > 0)):
+        self._step = pc.step_mm
+        s, xyz, uv = pc.s_mm, pc.xyz_mm, pc.uv_px
+        dh = pc.derivative_px_per_mm()
+        mmpp = pc.mm_per_px()
+        if not (np.all(np.isfinite(dh)) and np.all(mmpp > 0)):
             raise InputError("registration projects part of the twin to non-finite pixels (behind the source?); check the registration file")
         self._s_np, self._u_np, self._v_np = s, uv[:, 0].copy(), uv[:, 1].copy()
         self.centerline_px = uv
@@ -210,9 +208,7 @@ class KalmanLocalizer:
         seg_px = np.hypot(np.diff(uv[:, 0]), np.diff(uv[:, 1])) / self._step
         self._hmax = float(max(seg_px.max(), np.hypot(dh[:, 0], dh[:, 1]).max()))
         # segment geometry for the global search
-        self._a = uv[:-1]
-        self._d = np.diff(uv, axis=0)
-        self._dd = np.maximum((self._d**2).sum(axis=1), 1e-12)
+        self._a, self._d, self._dd = pc.seg_a, pc.seg_d, pc.seg_dd
 
         self.stats: dict[str, int] = {
             "frames": 0, "accepted": 0, "no_candidates": 0, "rejected": 0, "rejected_frames": 0, "maneuvers": 0, "reinits": 0,

@@ -55,30 +55,10 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import PluginContext
+from vistad.twin.projected import ProjectedCenterline, milestone_with_hysteresis  # noqa: F401  (re-exported)
 from vistad.types import Detection, NavState, SearchHint, as_vec3
 
 log = structlog.get_logger(__name__)
-
-
-def milestone_with_hysteresis(milestone_s_mm: np.ndarray, current: int | None, s_mm: float, hysteresis_mm: float) -> int:
-    """The paper's midpoint rule with a hysteresis band, as a pure function of the previous index.
-
-    From ``current`` the index rises to j while s > (s_{j-1} + s_j)/2 + h and falls to j while
-    s < (s_j + s_{j+1})/2 - h. With ``current`` None (no previous state) it is the plain midpoint
-    rule (the milestone whose Voronoi cell along s holds s). Used by the localizer on measured s
-    and by tests on the true s, so both follow one definition.
-    """
-    ms = np.asarray(milestone_s_mm, dtype=float)
-    mids = 0.5 * (ms[:-1] + ms[1:])
-    if current is None:
-        return int(np.searchsorted(mids, s_mm, side="left"))
-    up = int(np.searchsorted(mids + hysteresis_mm, s_mm, side="left"))      # highest index reachable upward
-    down = int(np.searchsorted(mids - hysteresis_mm, s_mm, side="right"))   # lowest index reachable downward
-    if up > current:
-        return up
-    if down < current:
-        return down
-    return int(current)
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,15 +101,11 @@ class MilestoneLocalizer:
             raise InputError(f"twin has {len(self._ms)} milestone(s); the milestone localizer needs at least 2")
         self._spacing_mm = float(np.median(np.diff(self._ms)))
         self.milestones_px = np.asarray(proj.project(twin.milestones_mm), dtype=float)
-        L = twin.length_mm
-        n = max(2, int(math.ceil(L / o.dense_step_mm)) + 1)
-        self._s = np.linspace(0.0, L, n)
-        self.centerline_px = np.asarray(proj.project(twin.point_at(self._s)), dtype=float)
-        if not (np.all(np.isfinite(self.centerline_px)) and np.all(np.isfinite(self.milestones_px))):
+        self.projected = pc = ProjectedCenterline(twin, proj, o.dense_step_mm)
+        if not np.all(np.isfinite(self.milestones_px)):
             raise InputError("registration projects part of the twin to non-finite pixels (behind the source?); check the registration file")
-        self._a = self.centerline_px[:-1]
-        self._d = np.diff(self.centerline_px, axis=0)
-        self._dd = np.maximum((self._d**2).sum(axis=1), 1e-12)
+        self._s, self.centerline_px = pc.s_mm, pc.uv_px
+        self._a, self._d, self._dd = pc.seg_a, pc.seg_d, pc.seg_dd
         self._mmpp = np.array([float(proj.mm_per_px(m)) for m in twin.milestones_mm])
         self.stats: dict[str, int] = {
             "frames": 0, "accepted": 0, "no_candidates": 0, "rejected": 0, "clamped": 0, "ambiguous_inits": 0, "milestone_changes": 0,

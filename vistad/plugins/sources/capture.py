@@ -13,7 +13,7 @@ from typing import AsyncIterator
 import structlog
 
 from vistad.hookspecs import hookimpl
-from vistad.loop.pipeline import to_gray_uint8
+from vistad.imageops import to_gray_uint8
 from vistad.types import Fault, FaultLevel, Frame
 
 log = structlog.get_logger(__name__)

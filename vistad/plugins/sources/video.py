@@ -20,7 +20,7 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.loop.pipeline import to_gray_uint8
+from vistad.imageops import to_gray_uint8
 from vistad.types import Frame
 
 log = structlog.get_logger(__name__)

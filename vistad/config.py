@@ -77,6 +77,13 @@ class DeadlineOptions:
     window: int = field(default=1000, metadata={"min": 10, "help": "frames in the sliding statistics window"})
     loop_lag_interval_ms: float = field(default=5.0, metadata={"min": 0.5})
     plugin_errors_hold_after: int = field(default=3, metadata={"min": 1, "help": "consecutive plugin exceptions -> HOLD"})
+    # every wait has a deadline (vistad.loop.pipeline.Timeouts); unset = derived from budget_ms and max_stale_s
+    source_timeout_s: float | None = field(default=None, metadata={"min": 0.001, "help": "no frame from the source for this long -> HOLD (default navigation.max_stale_s)"})
+    detect_timeout_s: float | None = field(default=None, metadata={"min": 0.001, "help": "a detector call not back by then is abandoned -> HOLD (default 10 budgets, at most max_stale_s / 2)"})
+    localize_timeout_s: float | None = field(default=None, metadata={"min": 0.001, "help": "the same for a localizer update"})
+    actuate_timeout_s: float | None = field(default=None, metadata={"min": 0.001, "help": "the same for an actuation decision"})
+    output_timeout_s: float | None = field(default=None, metadata={"min": 0.0001, "help": "an output's submit taking longer -> HOLD (default one budget)"})
+    stage_timeouts_safe_stop_after: int = field(default=3, metadata={"min": 1, "help": "consecutive timeouts of one stage -> SAFE_STOP"})
 
     def __post_init__(self) -> None:
         if self.safe_stop_after_misses < self.hold_after_misses:
@@ -114,6 +121,7 @@ class Config:
     outputs: list[Selection]
     settings: dict[str, Any]
     catalogue: Catalogue
+    faults: list[Any] = field(default_factory=list)  # vistad.faults.FaultSpec, simulated bench only
 
     def selection(self, slot: str) -> Selection:
         return self.slots[slot]
@@ -177,7 +185,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     everywhere: set[str] = set()
     for info in catalogue.all():
         everywhere |= set(getattr(info.cls, "settings_sections", None) or {})
-    valid_tables = set(CORE_SECTIONS) | {"safety", "api", "output", *SINGLE_SLOTS} | everywhere
+    valid_tables = set(CORE_SECTIONS) | {"safety", "api", "output", "faults", *SINGLE_SLOTS} | everywhere
     for name in sections:
         if name not in valid_tables:
             raise ConfigError(f"{file}: table [{name}] is unknown; valid tables: {', '.join(sorted(valid_tables))}")
@@ -228,7 +236,11 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
         settings[name] = build_options(cls, _table(sections.pop(name, {}), name, file), where=name, file=file)
     # what is left belongs to plugins that are installed but not selected: kept, not validated
     slots = {k: slots[k] for k in SINGLE_SLOTS}
-    return Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue)
+    from vistad.faults.spec import parse_faults
+
+    faults = parse_faults(sections.pop("faults", None), file, source=slots["source"].info, outputs=[o.name for o in outputs],
+                          detector_executor=daemon.detector_executor)
+    return Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue, faults)
 
 
 def _default_use(slot: str, catalogue: Catalogue) -> str | None:

@@ -5,9 +5,18 @@ validated config table) and a constructor ``__init__(self, options, ctx: PluginC
 registry finds classes through pluggy factory hooks (``vistad/hookspecs.py``); the loop then
 calls only the plain methods below, never pluggy.
 
-Blocking work: ``Detector.detect`` runs on the daemon's bounded executor, never on the loop.
+Blocking work: ``Detector.detect`` runs on the daemon's bounded executor, never on the loop;
+``Localizer.update`` and ``Actuation.on_state`` run on the pipeline's stage executor (one thread),
+so that a stage that never returns cannot wedge the loop (it is abandoned at its deadline).
 Every other method here runs on the event loop and must return within a fraction of a
 millisecond (the FRI link needs a reply every 1-10 ms).
+
+**Optional capabilities.** A plugin may declare the members in :data:`OPTIONAL` (as a class
+attribute or an attribute set in ``__init__``); a plugin that does not gets the default listed
+there. The loop reads them only through :func:`capability`, so each is declared once, here, with
+its meaning and default, and a misspelled name is an error rather than a silent default.
+:func:`missing_members` is what registration checks: every required method of the kind's
+Protocol must exist on the class.
 """
 
 from __future__ import annotations
@@ -69,6 +78,7 @@ class FrameSource(Protocol):
     """Produces frames. ``frames()`` is an async generator; it ends when the input ends."""
 
     name: ClassVar[str]
+    # optional (see OPTIONAL): paced, xray_on_time_s, dose_mgy, frames_dropped, settings_sections
 
     def frames(self) -> AsyncIterator[Frame]: ...
 
@@ -123,6 +133,8 @@ class Actuation(Protocol):
 
     def request(self, what: str, state: NavState | None, now: float, goal: int | None = None) -> MagnetCommand | None: ...
 
+    def stats(self) -> dict[str, Any]: ...
+
 
 @runtime_checkable
 class Output(Protocol):
@@ -134,6 +146,7 @@ class Output(Protocol):
     """
 
     name: ClassVar[str]
+    # optional (see OPTIONAL): controls_arm, settings_sections
 
     async def start(self) -> None: ...
 
@@ -148,3 +161,60 @@ class Output(Protocol):
     def stats(self) -> dict[str, Any]: ...
 
     async def close(self) -> None: ...
+
+
+# -- optional capabilities -------------------------------------------------------------------
+_COMMON: dict[str, Any] = {
+    # extra top-level config tables the plugin needs, {table: Options dataclass} (e.g. [sim])
+    "settings_sections": {},
+}
+
+OPTIONAL: dict[str, dict[str, Any]] = {
+    "source": {
+        **_COMMON,
+        # True: frames come at the source's own pace (a C-arm, a camera, a real-time video);
+        # False: as fast as consumed (a video read offline), so acquisition waits for perception.
+        "paced": True,
+        # beam-on time (s) and dose (mGy) so far, when the source knows them (the simulated C-arm)
+        "xray_on_time_s": None,
+        "dose_mgy": None,
+        # frames lost before they reached vistad (dropped pulses, decoder gaps)
+        "frames_dropped": 0,
+        # True only for a simulated source (no patient, no beam): [[faults]] may be injected
+        "simulated": False,
+    },
+    "detector": {**_COMMON},
+    "localizer": {**_COMMON},
+    "actuation": {**_COMMON},
+    # True for an output that moves the arm: navigation needs it ready() to start or resume
+    "output": {**_COMMON, "controls_arm": False},
+    "rotor": {**_COMMON, "controls_arm": False},
+}
+
+PROTOCOLS: dict[str, type] = {
+    "source": FrameSource,
+    "detector": Detector,
+    "localizer": Localizer,
+    "actuation": Actuation,
+    "output": Output,
+    "rotor": Output,
+}
+
+_REQUIRED_METHODS: dict[str, tuple[str, ...]] = {
+    kind: tuple(
+        n for n, v in vars(proto).items()
+        if callable(v) and not n.startswith("_") and n not in ("name", "kind")
+    )
+    for kind, proto in PROTOCOLS.items()
+}
+
+
+def capability(plugin: Any, kind: str, name: str) -> Any:
+    """The plugin's value of a declared optional capability, or its documented default."""
+    default = OPTIONAL[kind][name]  # KeyError: not a declared capability of this kind
+    return getattr(plugin, name, default)
+
+
+def missing_members(kind: str, cls: type) -> list[str]:
+    """The required methods of ``kind``'s Protocol that ``cls`` lacks (empty when it conforms)."""
+    return [m for m in _REQUIRED_METHODS.get(kind, ()) if not callable(getattr(cls, m, None))]

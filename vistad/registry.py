@@ -21,7 +21,7 @@ import pluggy
 
 from vistad import __version__, hookspecs
 from vistad.errors import ConfigError
-from vistad.protocols import KINDS
+from vistad.protocols import KINDS, missing_members
 
 ENTRY_POINT_GROUP = "vistad"
 AUTOLOAD_ENV = "VISTAD_DISABLE_PLUGIN_AUTOLOAD"
@@ -82,6 +82,12 @@ class Catalogue:
             raise ConfigError(f"plugin class {cls.__module__}.{cls.__qualname__} has no 'name'")
         if not dataclasses.is_dataclass(getattr(cls, "Options", None)):
             raise ConfigError(f"plugin {kind} '{name}' ({cls.__module__}) has no Options dataclass")
+        missing = missing_members(kind, cls)
+        if missing:
+            raise ConfigError(
+                f"plugin {kind} '{name}' ({cls.__module__}.{cls.__qualname__}) does not implement the {kind} protocol: "
+                f"missing {', '.join(missing)} (see vistad.protocols)"
+            )
         module = getattr(plugin_obj, "__name__", cls.__module__)
         if dist is not None:
             origin, version = dist.project_name, dist.version
@@ -131,6 +137,10 @@ def make_plugin_manager(
             raise ConfigError(f"loading plugins from entry-point group '{ENTRY_POINT_GROUP}' failed: {e}") from None
     for obj in extra:
         pm.register(obj)
+    try:
+        pm.check_pending()  # a hookimpl whose name matches no spec (a typo) is an error, not ignored
+    except pluggy.PluginValidationError as e:
+        raise ConfigError(f"plugin {e.plugin!r}: {e}; the hooks are in vistad.hookspecs ({', '.join(hookspecs.FACTORY_HOOKS.values())})") from None
     return pm
 
 

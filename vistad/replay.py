@@ -25,7 +25,6 @@ import numpy as np
 from vistad.bus import Bus
 from vistad.clock import ManualClock
 from vistad.errors import InputError
-from vistad.loop.pipeline import FrameValidator, Perception
 from vistad.protocols import PluginContext
 from vistad.types import Fault, Frame
 
@@ -39,7 +38,7 @@ def register(subparsers) -> None:
     p.add_argument("--detector", default="blob")
     p.add_argument("--localizer", default="milestone")
     p.add_argument("-c", "--config", type=Path, default=None, help="take plugin options from this config's [detector.NAME]/[localizer.NAME] tables")
-    p.add_argument("--fps", type=float, default=None, help="frame rate (default: the video's, else 15)")
+    p.add_argument("--fps", type=str, default=None, help="frame rate, > 0 (default: the video's, else 15)")
     p.add_argument("--truth", type=Path, default=None, help="truth.jsonl from `vistad sim render`")
     p.add_argument("--summary", action="store_true", help="print the summary as JSON")
     p.add_argument("-o", "--output", type=Path, required=True, help="STATES.jsonl")
@@ -60,13 +59,33 @@ def parse_roi(text: str | None) -> tuple[float, float, float, float] | None:
         vals = [float(x) for x in text.split(",")]
     except ValueError:
         vals = []
-    if len(vals) != 4 or not (vals[0] < vals[2] and vals[1] < vals[3]) or not all(math.isfinite(v) for v in vals):
-        raise InputError(f"--roi {text!r}: expected u0,v0,u1,v1 with u0 < u1 and v0 < v1 (pixels)")
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals) or not (vals[0] < vals[2] and vals[1] < vals[3]):
+        raise InputError(f"--roi {text!r}: expected u0,v0,u1,v1 (finite pixels) with u0 < u1 and v0 < v1")
     return tuple(vals)  # type: ignore[return-value]
 
 
+def parse_fps(text: str | float | None) -> float | None:
+    """``--fps``: a finite number > 0, or None for the video's own rate."""
+    if text is None:
+        return None
+    try:
+        fps = float(text)
+    except (TypeError, ValueError):
+        fps = math.nan
+    if not math.isfinite(fps) or fps <= 0.0:
+        raise InputError(f"--fps {text!r}: expected a frame rate in frames per second, a finite number > 0")
+    return fps
+
+
+_TRUTH_FIELDS: dict[str, tuple[type, ...]] = {
+    "t": (int, float), "s_mm": (int, float, type(None)), "dropped": (bool,), "visible": (bool,),
+    "pixel": (list, type(None)), "position_mm": (list, type(None)), "frame": (int,),
+}
+
+
 def load_truth(path: Path) -> list[dict[str, Any]]:
-    """Truth lines of the frames that reached the video (dropped frames are not in the video)."""
+    """Truth lines of the frames that reached the video (dropped frames are not in the video).
+    Every line must be a JSON object whose known fields have their types (one clear error)."""
     out = []
     try:
         with open(path) as f:
@@ -77,97 +96,143 @@ def load_truth(path: Path) -> list[dict[str, Any]]:
                     rec = json.loads(line)
                 except json.JSONDecodeError as e:
                     raise InputError(f"{path}: line {n} is not JSON ({e.msg})") from None
+                if not isinstance(rec, dict):
+                    raise InputError(f"{path}: line {n} is {type(rec).__name__}, expected a JSON object (a truth line of `vistad sim render`)")
+                for key, types in _TRUTH_FIELDS.items():
+                    v = rec.get(key)
+                    if key in rec and (not isinstance(v, types) or (isinstance(v, bool) and bool not in types)):
+                        raise InputError(f"{path}: line {n}: field {key!r} = {v!r}: expected {' or '.join(t.__name__ for t in types)}")
+                    if isinstance(v, float) and not math.isfinite(v):
+                        raise InputError(f"{path}: line {n}: field {key!r} = {v!r}: expected a finite number")
+                for key, size in (("pixel", 2), ("position_mm", 3)):
+                    v = rec.get(key)
+                    if v is not None and (len(v) != size or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+                        raise InputError(f"{path}: line {n}: field {key!r} = {v!r}: expected {size} finite numbers")
                 if not rec.get("dropped", False):
                     out.append(rec)
     except FileNotFoundError:
         raise InputError(f"{path}: truth file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, expected a truth.jsonl file") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file (expected JSON lines)") from None
     return out
 
 
-def make_perception(detector: str, localizer: str, ctx: PluginContext, config_path: Path | None = None) -> Perception:
-    from vistad.config import read_toml
-    from vistad.options import build_options
+def replay_config(detector: str, localizer: str, config_path: Path | None):
+    """A Config holding only the perception plugins (options from ``config_path``'s tables)."""
+    from vistad.config import load_config, read_toml
     from vistad.registry import Catalogue, make_plugin_manager
 
     cat = Catalogue(make_plugin_manager())
     raw = read_toml(config_path) if config_path else {}
-    made = []
+    data: dict[str, Any] = {"output": {"use": ["null"]}, "source": {"use": "video", "video": {"path": "-"}}}
     for kind, name in (("detector", detector), ("localizer", localizer)):
-        info = cat.get(kind, name)
-        if info is None:
+        if cat.get(kind, name) is None:
             raise InputError(f"--{kind} {name!r}: unknown {kind} plugin; choices: {', '.join(cat.names(kind))}")
-        table = (raw.get(kind) or {}).get(name, {}) if isinstance(raw.get(kind), dict) else {}
-        opts = build_options(info.cls.Options, table, where=f"{kind}.{name}", file=str(config_path or "<defaults>"))
-        made.append(info.cls(opts, ctx))
-    return Perception(made[0], made[1])
+        table = raw.get(kind) if isinstance(raw.get(kind), dict) else {}
+        data[kind] = {"use": name, **({name: table[name]} if name in table else {})}
+    return load_config(config_path or Path("<replay>"), raw=data)
+
+
+class _Faults:
+    """Replay's policy: plugin faults are collected (a replay never holds anything)."""
+
+    def __init__(self) -> None:
+        self.faults: list[Fault] = []
+
+    def report_fault(self, fault: Fault) -> None:
+        self.faults.append(fault)
+
+    def clear(self, source: str) -> None:
+        return None
+
+    def finished(self, now: float) -> None:
+        return None
 
 
 def replay(video: Path, twin_path: Path, registration: Path, *, detector: str = "blob", localizer: str = "milestone",
            roi: tuple[float, float, float, float] | None = None, fps: float | None = None, truth: Path | None = None,
            config_path: Path | None = None, progress: bool = False) -> ReplayResult:
+    """Every frame through :meth:`Pipeline.step` (no outputs, never navigating)."""
+    import asyncio
+
+    return asyncio.run(_replay(video, twin_path, registration, detector=detector, localizer=localizer, roi=roi, fps=fps,
+                               truth=truth, config_path=config_path, progress=progress))
+
+
+async def _replay(video: Path, twin_path: Path, registration: Path, *, detector: str, localizer: str,
+                  roi: tuple[float, float, float, float] | None, fps: float | None, truth: Path | None,
+                  config_path: Path | None, progress: bool) -> ReplayResult:
+    import time as _time  # latency of the plugins themselves (offline tool, not the loop)
+
+    from vistad.executors import InlineExecutor
+    from vistad.loop.pipeline import Pipeline
     from vistad.plugins.sources.video import FrameReader
     from vistad.twin.model import Twin
     from vistad.twin.projection import load_registration
 
+    fps = parse_fps(fps)
     twin = Twin.load(twin_path)
     projection = load_registration(registration)
+    config = replay_config(detector, localizer, config_path)
+    truth_lines = load_truth(truth) if truth else None
     reader = FrameReader(Path(video))
     fps = fps or reader.fps_hint or 15.0
     clock = ManualClock(0.0)
-    faults: list[Fault] = []
-    ctx = PluginContext(clock=clock, bus=Bus(), report_fault=faults.append, twin=twin, projection=projection, roi_px=roi, config_path=config_path)
-    perception = make_perception(detector, localizer, ctx, config_path)
-    validator = FrameValidator(projection.image_size)
-    truth_lines = load_truth(truth) if truth else None
+    policy = _Faults()
+    ctx = PluginContext(clock=clock, bus=Bus(), report_fault=policy.report_fault, twin=twin, projection=projection, roi_px=roi, config_path=config_path)
+    pipeline = Pipeline(config, ctx, policy=policy, executor=InlineExecutor(), outputs=False,
+                        slots={"source": None, "actuation": None, "rotor": None}, timer=_time.perf_counter)
     total = len(reader._files) if reader._files is not None else None  # noqa: SLF001 - progress only
     result = ReplayResult()
     lat_detect: list[float] = []
     lat_loc: list[float] = []
-    import time as _time  # latency of the plugins themselves (offline tool, not the loop)
-
+    want_w, want_h = (int(x) for x in projection.image_size)
     try:
         while True:
             item = reader.read()
             if item is None:
                 break
             idx, img = item
+            if isinstance(img, np.ndarray) and img.ndim == 2 and (img.shape[1], img.shape[0]) != (want_w, want_h):
+                raise InputError(f"{reader.describe(idx)}: frame {idx} is {img.shape[1]}x{img.shape[0]} px but {registration} expects "
+                                 f"image_size {want_w}x{want_h}; expected frames of the registered size")
+            if roi is not None and idx == 0 and not (roi[0] < img.shape[1] and roi[1] < img.shape[0] and roi[2] > 0 and roi[3] > 0):
+                raise InputError(f"--roi {','.join(f'{x:g}' for x in roi)}: does not overlap the {img.shape[1]}x{img.shape[0]} px image of {video}")
             # the recording's own timestamps when known (dropped pulses leave gaps), else index / fps
             t = float(truth_lines[idx]["t"]) if truth_lines and idx < len(truth_lines) and "t" in truth_lines[idx] else idx / fps
             clock.advance(max(0.0, t - clock.now()))
             frame = Frame(seq=idx, t_acquired=t, image=img, source=str(video))
             line: dict[str, Any] = {"frame": idx, "t": round(t, 6), "detection": None, "milestone": None, "s_mm": None, "position_mm": None, "tangent": None}
-            if validator.check(frame) is None:
-                a = _time.perf_counter()
-                cands = perception.detect(frame)
-                b = _time.perf_counter()
-                _ok, state = perception.localize(frame, cands or [])
-                c = _time.perf_counter()
-                lat_detect.append((b - a) * 1e3)
-                lat_loc.append((c - b) * 1e3)
-                if cands:
-                    line["detection"] = cands[0].to_json()
+            record = await pipeline.step(frame)
+            if record is None:
+                line["rejected"] = True
+            else:
+                lat_detect.append(record.latency_ms["detect"])
+                lat_loc.append(record.latency_ms["localize"])
+                state = record.state
+                if record.detection is not None:
+                    line["detection"] = record.detection.to_json()
                 if state is not None:
-                    if state.detection is not None:
-                        line["detection"] = state.detection.to_json()
-                    elif state.stale_age_s > 0:
+                    if state.detection is None and state.stale_age_s > 0:
                         line["detection"] = None
                     line.update(state.to_json())
                     line["milestone"] = state.milestone
                     line.pop("confidence", None)
-            else:
-                line["rejected"] = True
             result.lines.append(line)
             if progress:
                 _progress(len(result.lines), total)
     finally:
         reader.close()
+        await pipeline.close(1.0)
         if progress:
             sys.stderr.write("\n")
-    hyst = float(getattr(getattr(perception.localizer, "options", None), "hysteresis_mm", 0.25))
+    hyst = float(getattr(getattr(pipeline.localizer, "options", None), "hysteresis_mm", 0.25))
     result.summary = summarize(result.lines, truth_lines, twin, projection, hysteresis_mm=hyst)
     result.summary["latency_ms"] = {"detect": _pcts(lat_detect), "localize": _pcts(lat_loc)}
     result.summary["detector"], result.summary["localizer"] = detector, localizer
-    result.summary["frames_rejected"] = validator.total_rejected
+    result.summary["frames_rejected"] = pipeline.validator.total_rejected
     return result
 
 
@@ -252,12 +317,21 @@ def _progress(i: int, total: int | None) -> None:
 
 
 def write_jsonl_atomic(path: Path, lines: list[dict[str, Any]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    """All lines or nothing (temp file + rename); strict JSON (a NaN is a bug: refused)."""
+    if path.is_dir():
+        raise InputError(f"-o {path}: is a directory; expected a file name for the JSON lines (e.g. {path / 'states.jsonl'})")
+    try:
+        text = "".join(json.dumps(l, allow_nan=False) + "\n" for l in lines)
+    except ValueError as e:
+        raise InputError(f"-o {path}: a replay line holds a non-finite number ({e}); nothing written") from None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise InputError(f"-o {path}: cannot write there ({e.strerror})") from None
     try:
         with os.fdopen(fd, "w") as f:
-            for l in lines:
-                f.write(json.dumps(l) + "\n")
+            f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -268,6 +342,8 @@ def write_jsonl_atomic(path: Path, lines: list[dict[str, Any]]) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    if args.output.is_dir():  # before the work, not after it
+        raise InputError(f"-o {args.output}: is a directory; expected a file name for the JSON lines (e.g. {args.output / 'states.jsonl'})")
     res = replay(
         args.video, args.twin, args.registration, detector=args.detector, localizer=args.localizer,
         roi=parse_roi(args.roi), fps=args.fps, truth=args.truth, config_path=args.config,
@@ -276,7 +352,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     write_jsonl_atomic(args.output, res.lines)
     s = res.summary
     if args.summary:
-        print(json.dumps(s, indent=1))
+        print(json.dumps(s, indent=1, allow_nan=False))
     else:
         msg = f"{s['frames']} frames, detection rate {s['detection_rate']:.3f}"
         if s.get("error_px"):

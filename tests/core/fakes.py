@@ -66,6 +66,7 @@ class SyntheticSource:
 
     name = "synthetic"
     kind = "source"
+    simulated = True  # test bench: [[faults]] allowed
 
     @dataclass(frozen=True)
     class Options:

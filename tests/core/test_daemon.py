@@ -162,7 +162,10 @@ async def test_bad_frames_rejected_counted_never_commanded(tmp_path):
 async def test_stalled_stream_holds(tmp_path):
     d = make(tmp_path, source={"use": "synthetic", "synthetic": {"gap_after": 60}}, daemon={"max_run_s": 10.0})
     s = await d.serve()
-    assert any(t["to"] == "HOLD" and "stale" in t["reason"] for t in s["transitions"])
+    holds = [t for t in s["transitions"] if t["to"] == "HOLD"]
+    assert holds and "source has not delivered a frame for" in holds[0]["reason"]
+    # within max_stale_s (1.0) of the last frame (60 frames at 15 fps), plus the watchdog tick
+    assert holds[0]["t"] - 60 / 15.0 <= 1.0 + 0.15
 
 
 @pytest.mark.looptime

@@ -1,61 +1,68 @@
-"""The daemon: one process, one event loop, the whole closed loop.
+"""The daemon: lifecycle, reload, tasks, the supervisor and the fault policy.
 
-``Daemon.serve()`` is awaitable (tests drive it directly, in virtual time); ``run()`` owns the
-loop (uvloop by name from config), installs the signal handlers and returns the exit code.
+``Daemon.serve()`` is awaitable (tests drive it directly, in virtual time); :func:`run`
+(:mod:`vistad.loop.run`) owns the loop. The frame itself belongs to the
+:class:`~vistad.loop.pipeline.Pipeline`: one object per config, swapped whole on reload.
 
 Tasks:
-  acquisition   source.frames() -> latest-frame mailbox (stale frames dropped, counted)
-  perception    mailbox -> detector (bounded executor) -> localizer -> actuation -> outputs
-  watchdog      stale detection stream, output readiness, auto-start, run limits (10 Hz)
-  status        one info line per interval (fps, latency, drops, state)
+  acquisition   source.frames() -> latest-frame mailbox (stale frames dropped, counted); a source
+                silent for its deadline holds; a source that raises holds and is restarted
+  perception    mailbox -> pipeline.step (detector, localizer, actuation, outputs)
+  watchdog      processed-frame age (a stage that never returns), output readiness, auto-start,
+                run limits, scheduled faults (10 Hz)
+  status        one info line per interval; the ``status_hooks`` see each snapshot
   loop-lag      event-loop lag monitor
 Shutdown order: stop intake, drain perception (grace), command the actuator to a safe state
-(rotation off, arm held), close outputs, close the source, shut the executor down.
+(rotation off, arm held, the halt recorded), close outputs, close the source, the executors.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import math
-import signal
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import structlog
 
 from vistad import __version__, bus as topics
 from vistad import logging as vlog
 from vistad.bus import Bus
-from vistad.clock import Clock, LoopClock, MonotonicClock
-from vistad.executors import InlineExecutor  # noqa: F401  (re-exported for tests)
+from vistad.clock import Clock, LoopClock
 from vistad.config import Config
-from vistad.errors import ConfigError, InputError, SafetyError
-from vistad.loop import detect_process
+from vistad.errors import InputError, TransitionError
+from vistad.executors import InlineExecutor  # noqa: F401  (re-exported for tests)
+from vistad.loop import summary as summaries
 from vistad.loop.deadline import DeadlineMonitor, DeadlinePolicy, LoopLagMonitor
-from vistad.loop.mailbox import LatestMailbox
-from vistad.loop.pipeline import FrameValidator, Perception
-from vistad.loop.supervisor import State, Supervisor, Transition, TransitionError
+from vistad.loop.pipeline import Pipeline, RunCounters, make_context
+from vistad.loop.supervisor import State, Supervisor, Transition
 from vistad.protocols import PluginContext
-from vistad.types import Fault, FaultLevel, Frame, FrameRecord, MagnetCommand, NavState
+from vistad.types import Fault, FaultLevel
 
 log = structlog.get_logger("vistad.daemon")
 
-AUTO_CLEAR_SOURCES = {"deadline", "stale", "localizer"}
+AUTO_CLEAR_SOURCES = {"deadline", "stale", "localizer", "source"}
+SOURCE_RESTARTS = 3  # a source that raises this many times in a row: SAFE_STOP
 
 
-@dataclass
-class RunCounters:
-    frames: int = 0
-    frames_processed: int = 0
-    frames_rejected: int = 0
-    detections: int = 0
-    commands: int = 0
-    commands_rejected: int = 0
-    stale_results: int = 0
-    faults: dict[str, int] = field(default_factory=dict)
+class _Gate:
+    """What the pipeline may do now, from the supervisor's state."""
+
+    def __init__(self, supervisor: Supervisor) -> None:
+        self._sup = supervisor
+
+    @property
+    def navigating(self) -> bool:
+        return self._sup.state is State.NAVIGATING
+
+    @property
+    def driving(self) -> bool:
+        return self._sup.state in (State.NAVIGATING, State.PAUSED)
+
+    @property
+    def state_name(self) -> str:
+        return self._sup.state.value
 
 
 class Daemon:
@@ -69,17 +76,17 @@ class Daemon:
         services: list[Any] | None = None,
         extra_plugins: tuple[Any, ...] = (),
     ) -> None:
-        """``executor`` replaces the daemon's detector thread pool (tests pass an
+        """``executor`` replaces the pipeline's detector and stage executors (tests pass an
         :class:`InlineExecutor` for fully deterministic virtual-time runs)."""
         self.config = config
         self._executor_override = executor
         self.services = list(services or [])  # objects with async start(daemon) / stop()
         self._extra_plugins = extra_plugins  # plugin objects a reload must register again
-        self._tasks: list[asyncio.Task] = []
         self.clock: Clock = clock or LoopClock()
         self.bus = Bus()
         self.session_id = vlog.new_session_id()
         self.counters = RunCounters()
+        self.faults_seen: dict[str, int] = {}
         self.supervisor = Supervisor(self.clock.now, self._on_transition)
         self.deadline = DeadlineMonitor(
             DeadlinePolicy(config.deadline.budget_ms, config.deadline.tolerance_ms, config.deadline.hold_after_misses, config.deadline.safe_stop_after_misses),
@@ -88,20 +95,35 @@ class Daemon:
         )
         self._shared = shared if shared is not None else {}
         self._stop = asyncio.Event()
+        self._swapped = asyncio.Event()
+        self._tasks: list[asyncio.Task] = []
         self.result = "running"
-        self.state: NavState | None = None
-        self.last_command: MagnetCommand | None = None
         self.t_started: float | None = None
         self.t_nav_start: float | None = None
         self.t_done: float | None = None
-        self._t_last_frame: float | None = None
+        self.t_last_frame: float | None = None
         self._source_ended = False
-        self._frames_wire: dict[int, float] = {}
         self.ctx: PluginContext | None = None
+        self.pipeline: Pipeline | None = None
         self.summary: dict[str, Any] | None = None
         self.lag: LoopLagMonitor | None = None
-        self._status_t0: float | None = None
-        self._status_frames0 = 0
+        self.faults = None  # vistad.faults.FaultPlan on the simulated bench with [[faults]]
+        # Hook points for other subsystems (called on the loop, must be quick):
+        # arm_checks: before arm/start/resume, each returns None (ok) or a reason to refuse
+        self.arm_checks: list[Callable[["Daemon", str], str | None]] = []
+        # status_hooks: each status snapshot (every daemon.status_interval_s), e.g. a terminal panel
+        self.status_hooks: list[Callable[[dict[str, Any]], None]] = []
+
+    # -- the pipeline's parts, for the API, the status and tests ---------------------------
+    state = property(lambda self: self.pipeline.state if self.pipeline else None)
+    last_command = property(lambda self: self.pipeline.last_command if self.pipeline else None)
+    source = property(lambda self: self.pipeline.source)
+    detector = property(lambda self: self.pipeline.detector)
+    localizer = property(lambda self: self.pipeline.localizer)
+    actuation = property(lambda self: self.pipeline.actuation)
+    rotor = property(lambda self: self.pipeline.rotor)
+    outputs = property(lambda self: self.pipeline.outputs)
+    all_outputs = property(lambda self: self.pipeline.all_outputs if self.pipeline else [])
 
     # -- public control ----------------------------------------------------------------------
     def stop(self, reason: str = "stop requested") -> None:
@@ -117,13 +139,21 @@ class Daemon:
         Returns the resulting supervisor state; raises TransitionError when not allowed.
         """
         now = self.clock.now()
+        p = self.pipeline
+        if p is None:
+            raise TransitionError(f"cannot {what}: the daemon is not running")
         if what in ("reverse", "goal"):
             if self.supervisor.state not in (State.NAVIGATING, State.PAUSED, State.ARMED):
                 raise TransitionError(f"cannot {what} while {self.supervisor.state.value}")
-            cmd = self.actuation.request(what, self.state, now, goal=goal)
+            cmd = p.actuation.request(what, p.state, now, goal=goal)
             if cmd is not None and self.supervisor.state is State.NAVIGATING:
-                self._dispatch(cmd)
+                p.dispatch(cmd)
             return self.supervisor.state.value
+        if what in ("arm", "start", "resume"):
+            for check in self.arm_checks:
+                why = check(self, what)
+                if why:
+                    raise TransitionError(f"cannot {what}: {why}")
         if what in ("start", "resume"):
             self._check_can_drive(what, now)
         self.supervisor.request(what)
@@ -132,32 +162,38 @@ class Daemon:
         if what in ("start", "resume"):
             if self.t_nav_start is None:
                 self.t_nav_start = now
-            cmd = self.actuation.request("resume" if what == "resume" else "start", self.state, now)
+                if self.faults is not None:
+                    self.faults.navigation_started(now)
+            cmd = p.actuation.request("resume" if what == "resume" else "start", p.state, now)
             if cmd is not None:
-                self._dispatch(cmd)
+                p.dispatch(cmd)
         elif what == "pause":
-            cmd = self.actuation.request("pause", self.state, now)
+            cmd = p.actuation.request("pause", p.state, now)
             if cmd is not None:
-                self._dispatch(cmd, force=True)
+                p.dispatch(cmd, force=True)
         elif what == "stop":
-            cmd = self.actuation.request("stop", self.state, now)
-            self._hold_outputs("stop requested")
+            p.actuation.request("stop", p.state, now)
+            p.hold_outputs("stop requested")
         return self.supervisor.state.value
 
     def _check_can_drive(self, what: str, now: float) -> None:
-        """Start and resume need a fresh, initialized state and ready outputs."""
-        st = self.state
+        """Start and resume need a fresh, initialized state, a live pipeline and ready outputs."""
+        p = self.pipeline
+        st = p.state
         if st is None or not st.initialized:
             raise TransitionError(f"cannot {what}: the robot is not localized yet")
         age = now - st.t + st.stale_age_s
         if age > self.config.navigation.max_stale_s:
             raise TransitionError(f"cannot {what}: the last accepted detection is {age:.2f} s old (navigation.max_stale_s = {self.config.navigation.max_stale_s})")
-        if not self._outputs_ready():
-            raise TransitionError(f"cannot {what}: outputs not ready (" + ", ".join(o.name for o in [*self._arm_outputs, self.rotor] if not o.ready()) + ")")
+        stuck = [g.name for g in p.guards.values() if g.busy]
+        if stuck:
+            raise TransitionError(f"cannot {what}: the {', '.join(stuck)} has not returned yet")
+        if not p.outputs_ready():
+            raise TransitionError(f"cannot {what}: outputs not ready ({', '.join(p.not_ready())})")
 
-    # -- faults ------------------------------------------------------------------------------
+    # -- fault policy (LoopPolicy for the pipeline) -----------------------------------------------
     def report_fault(self, fault: Fault) -> None:
-        self.counters.faults[fault.source] = self.counters.faults.get(fault.source, 0) + 1
+        self.faults_seen[fault.source] = self.faults_seen.get(fault.source, 0) + 1
         if fault.level is FaultLevel.WARN:
             log.warning("fault", source=fault.source, reason=fault.reason)
             return
@@ -169,19 +205,18 @@ class Daemon:
             return
         tr = self.supervisor.hold(fault.source, fault.reason)
         if tr is not None or self.supervisor.state is State.HOLD:
-            self._hold_outputs(f"HOLD: {fault.source}: {fault.reason}")
+            if tr is not None:
+                self._hold_outputs(f"HOLD: {fault.source}: {fault.reason}")
             if not fault.detail.get("auto_clear", fault.source in AUTO_CLEAR_SOURCES):
                 # needs an explicit resume: mark the cause as sticky
                 self.supervisor.hold_causes[fault.source] = fault.reason + " (resume to continue)"
 
-    def _clear(self, source: str) -> None:
-        if source not in self.supervisor.hold_causes:
+    def clear(self, source: str) -> None:
+        """A HOLD cause went away: leave HOLD (by policy) once nothing else holds."""
+        causes = self.supervisor.hold_causes
+        if source not in causes or not self.config.navigation.hold_recovers or "(resume to continue)" in causes[source]:
             return
-        if not self.config.navigation.hold_recovers:
-            return
-        if "(resume to continue)" in self.supervisor.hold_causes[source]:
-            return
-        if len(self.supervisor.hold_causes) == 1 and self.supervisor.state is State.HOLD:
+        if len(causes) == 1 and self.supervisor.state is State.HOLD:
             # leaving HOLD re-drives the robot: only with a fresh state and ready outputs
             try:
                 self._check_can_drive("resume", self.clock.now())
@@ -190,12 +225,30 @@ class Daemon:
                 return
         tr = self.supervisor.clear(source)
         if tr is not None and tr.new is State.NAVIGATING:
-            cmd = self.actuation.request("resume", self.state, self.clock.now())
+            p = self.pipeline
+            cmd = p.actuation.request("resume", p.state, self.clock.now())
             if cmd is not None:
-                self._dispatch(cmd)
+                p.dispatch(cmd)
+
+    _clear = clear  # the old name
+
+    def finished(self, now: float) -> None:
+        """The actuation reached its final goal."""
+        self.t_done = now
+        self.supervisor.done("final goal reached")
+        self.result = "done"
+        if self.config.daemon.exit_when_done:
+            self.stop("navigation done")
 
     def _on_transition(self, tr: Transition) -> None:
         self.bus.publish(topics.SUPERVISOR, tr.new.value)
+
+    def _hold_outputs(self, reason: str) -> None:
+        if self.pipeline is not None:
+            self.pipeline.hold_outputs(reason)
+
+    def _outputs_ready(self) -> bool:
+        return self.pipeline is not None and self.pipeline.outputs_ready()
 
     # -- serve ----------------------------------------------------------------------------------
     async def serve(self) -> dict[str, Any]:
@@ -205,13 +258,10 @@ class Daemon:
         if cfg.daemon.switch_interval_ms:
             sys.setswitchinterval(cfg.daemon.switch_interval_ms / 1000.0)
         self.t_started = self.clock.now()
-        self.bus.subscribe(topics.WIRE, self._on_wire)
-        self._tasks: list[asyncio.Task] = []
-        self._swapped = asyncio.Event()
         loop = asyncio.get_running_loop()
         try:
             self._build()
-            await self._start_plugins()
+            await self.pipeline.start()
             self.lag = LoopLagMonitor(self.clock, cfg.deadline.loop_lag_interval_ms / 1000.0)
             self.lag.start()
             self._start_tasks()
@@ -233,55 +283,31 @@ class Daemon:
             stop_wait.cancel()
         finally:
             self.bus.publish(topics.LIFECYCLE, "stopping")
-            await self._shutdown(self._tasks)
+            await self._shutdown()
             for svc in reversed(self.services):
                 try:
                     await svc.stop()
                 except Exception as e:
                     log.error("service_stop_failed", service=getattr(svc, "name", svc), error=repr(e))
-        self.summary = self._summary()
+        self.summary = summaries.run_summary(self)
         return self.summary
 
     def _build(self) -> None:
-        """Create the context and every plugin from ``self.config`` (start-up and reload)."""
+        """The context and one Pipeline from ``self.config`` (start-up and reload)."""
         cfg = self.config
-        self.ctx = ctx = self._make_context()
+        self.ctx = make_context(cfg, self.clock, self.bus, self.report_fault, self._shared)
         log.info("daemon_starting", version=__version__, config=str(cfg.path), plugins=cfg.plugin_versions())
-        self.source = cfg.selection("source").create(ctx)
-        self.detector = cfg.selection("detector").create(ctx)
-        self.localizer = cfg.selection("localizer").create(ctx)
-        self.actuation = cfg.selection("actuation").create(ctx)
-        self.rotor = cfg.selection("rotor").create(ctx)
-        self.outputs = [s.create(ctx) for s in cfg.outputs]
-        self._arm_outputs = [o for o in self.outputs if getattr(o, "controls_arm", False)]
-        self.all_outputs = [*self.outputs, self.rotor]
-        self.perception = Perception(self.detector, self.localizer)
-        self.validator = FrameValidator(ctx.projection.image_size if ctx.projection is not None else None)
-        from vistad.safety import CommandValidator
+        self.faults = None
+        if cfg.faults:
+            from vistad.faults import FaultPlan
 
-        self.safety = CommandValidator(cfg.safety)
-        self.mailbox: LatestMailbox[Frame] = LatestMailbox()
-        self._detect_in_process = self._executor_override is None and cfg.daemon.detector_executor == "process"
-        if self._executor_override is not None:
-            self.executor = self._executor_override
-        elif self._detect_in_process:
-            sel = cfg.selection("detector")
-            self.executor = detect_process.make_executor(sel.info.cls, sel.options, ctx)
-        else:
-            self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=cfg.daemon.detector_threads, thread_name_prefix="vistad-detect")
-
-    async def _start_plugins(self) -> None:
-        if self._detect_in_process:
-            await asyncio.get_running_loop().run_in_executor(self.executor, detect_process.warm_up)  # spawns and warms the worker
-            return await self._start_outputs()
-        warm = getattr(self.detector, "warm_up", None)
-        if callable(warm):
-            await asyncio.get_running_loop().run_in_executor(self.executor, warm)
-        await self._start_outputs()
-
-    async def _start_outputs(self) -> None:
-        for out in self.all_outputs:
-            await out.start()
+            self.faults = FaultPlan(cfg.faults, self.clock, budget_s=cfg.deadline.budget_ms / 1000.0)
+            if self.t_nav_start is not None:
+                self.faults.navigation_started(self.t_nav_start)
+        self.pipeline = Pipeline(
+            cfg, self.ctx, policy=self, gate=_Gate(self.supervisor), deadline=self.deadline, counters=self.counters,
+            executor=self._executor_override, faults=self.faults,
+        )
 
     def _start_tasks(self) -> None:
         loop = asyncio.get_running_loop()
@@ -294,7 +320,7 @@ class Daemon:
         ]
 
     async def reload(self, path: str | Path | None = None) -> str:
-        """Re-read and validate the config; swap plugins if allowed. Returns what happened.
+        """Re-read and validate the config; swap the pipeline if allowed. Returns what happened.
 
         Never mid-navigation: refused (and the running config kept) while NAVIGATING, PAUSED or
         HOLD. An invalid config is rejected with its one-line error; the old one keeps running.
@@ -315,294 +341,129 @@ class Daemon:
             self.bus.publish(topics.LIFECYCLE, "reloaded")
             return f"reload rejected: {e}"
         old = self.config
-        await self._teardown_plugins()
+        await self._teardown()
         self.config = new
+        result = "reloaded"
         try:
             self._build()
-            await self._start_plugins()
+            await self.pipeline.start()
         except InputError as e:
             log.error("reload_failed_restoring", error=str(e))
-            await self._teardown_plugins()
+            await self._teardown()
             self.config = old
             self._build()
-            await self._start_plugins()
-            self._start_tasks()
-            self._swapped.set()
-            self.bus.publish(topics.LIFECYCLE, "reloaded")
-            return f"reload rejected: {e}"
-        self.state = None
+            await self.pipeline.start()
+            result = f"reload rejected: {e}"
         self._start_tasks()
         self._swapped.set()
-        log.info("reloaded", config=str(path), plugins=new.plugin_versions())
+        if result == "reloaded":
+            log.info("reloaded", config=str(path), plugins=new.plugin_versions())
         self.bus.publish(topics.LIFECYCLE, "reloaded")
-        return "reloaded"
+        return result
 
-    async def _teardown_plugins(self) -> None:
-        """Stop the tasks, hold and close the outputs, close the source (for a reload)."""
+    async def _teardown(self) -> None:
+        """Stop the tasks, hold and close the pipeline (for a reload)."""
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks = []
-        self.mailbox.close()
         self._hold_outputs("reload")
-        for out in self.all_outputs:
-            try:
-                await asyncio.wait_for(out.close(), timeout=self.config.daemon.shutdown_grace_s)
-            except Exception as e:
-                log.error("output_close_failed", output=out.name, error=repr(e))
-        try:
-            await asyncio.wait_for(self.source.close(), timeout=self.config.daemon.shutdown_grace_s)
-        except Exception as e:
-            log.error("source_close_failed", error=repr(e))
-        if self._executor_override is None:
-            self.executor.shutdown(wait=False, cancel_futures=True)
+        await self.pipeline.close(self.config.daemon.shutdown_grace_s)
 
     def healthy(self) -> bool:
-        """For the service watchdog: the loop is responsive and every task is alive."""
-        if any(t.done() for t in getattr(self, "_tasks", ())):
+        """For the service watchdog: the loop is responsive, every task is alive, and while
+        navigating a frame was processed within ``navigation.max_stale_s`` (a wedged pipeline)."""
+        if any(t.done() for t in self._tasks):
             return False
         if self.lag is not None:
             w = self.lag.stats.window_summary()
             if w["n"] and w["max"] > 1000.0:
                 return False
+        if self.supervisor.state is State.NAVIGATING and self.pipeline is not None:
+            if self.pipeline.processed_age_s(self.clock.now(), self.t_nav_start or 0.0) > self.config.navigation.max_stale_s:
+                return False
         return True
 
     def status(self) -> dict[str, Any]:
         """A snapshot for the status API and dashboard (cheap; no percentiles over the run)."""
-        st = self.state
-        now = self.clock.now()
-        nav_t = None
-        if self.t_nav_start is not None:
-            nav_t = (self.t_done if self.t_done is not None else now) - self.t_nav_start
-        e2e = self.deadline.stats["end_to_end"].window_summary()
-        src = getattr(self, "source", None)
-        cmd = self.last_command
-        return {
-            "session": self.session_id,
-            "state": self.supervisor.state.value,
-            "reason": self.supervisor.reason,
-            "hold_causes": dict(self.supervisor.hold_causes),
-            "navigation": None if st is None else {**st.to_json(), "seq": st.seq, "t": st.t},
-            "elapsed_s": None if nav_t is None else round(nav_t, 3),
-            "arm_movements": int(getattr(getattr(self, "actuation", None), "arm_movements", 0)),
-            "xray_on_time_s": _round(getattr(src, "xray_on_time_s", None)),
-            "dose_mgy": _round(getattr(src, "dose_mgy", None), 5),
-            "frames": self.counters.frames,
-            "frames_dropped": getattr(getattr(self, "mailbox", None), "dropped", 0),
-            "deadline_misses": self.deadline.misses,
-            "latency_ms": e2e,
-            "last_command": None if cmd is None else cmd.to_json(),
-            "plugins": {k: v.name for k, v in self.config.slots.items()} | {"output": [o.name for o in self.config.outputs]},
-        }
-
-    def _make_context(self) -> PluginContext:
-        cfg = self.config
-        nav = cfg.navigation
-        twin = projection = None
-        if nav.twin:
-            from vistad.twin.model import Twin
-
-            twin = Twin.load(cfg.resolve(nav.twin))
-        if nav.registration:
-            from vistad.twin.projection import load_registration, registration_meta
-
-            reg_path = cfg.resolve(nav.registration)
-            projection = load_registration(reg_path)
-            rms = registration_meta(reg_path).get("rms_px")
-            if isinstance(rms, (int, float)) and rms > nav.max_registration_rms_px:
-                raise InputError(
-                    f"{reg_path}: registration RMS {rms:.2f} px is above navigation.max_registration_rms_px = "
-                    f"{nav.max_registration_rms_px} px; re-register (vistad register) before navigating"
-                )
-        roi = tuple(nav.roi_px) if nav.roi_px else None
-        return PluginContext(
-            clock=self.clock,
-            bus=self.bus,
-            report_fault=self.report_fault,
-            twin=twin,
-            projection=projection,
-            roi_px=roi,  # type: ignore[arg-type]
-            config_path=cfg.path,
-            settings=dict(cfg.settings),
-            shared=self._shared,
-        )
+        return summaries.status_snapshot(self)
 
     # -- tasks -----------------------------------------------------------------------------------
     async def _acquire(self) -> None:
-        paced = getattr(self.source, "paced", True)
+        p = self.pipeline
+        limit_s = p.timeouts.source_s
+        failures = 0
         try:
-            async for frame in self.source.frames():
-                if not paced:
-                    await self.mailbox.wait_empty()
-                self.counters.frames += 1
-                self._t_last_frame = frame.t_acquired
-                self.bus.publish(topics.FRAME, frame)
-                self.mailbox.put(frame)
-                if self._stop.is_set():
-                    break
+            while not self._stop.is_set():
+                try:
+                    async for frame in self._frames_with_deadline(p, limit_s):
+                        failures = 0
+                        if not p.paced:
+                            await p.mailbox.wait_empty()
+                        self.counters.frames += 1
+                        self.t_last_frame = frame.t_acquired if isinstance(frame.t_acquired, float) else self.clock.now()
+                        self.bus.publish(topics.FRAME, frame)
+                        p.mailbox.put(frame)
+                        if self._stop.is_set():
+                            break
+                    return  # the source ended
+                except Exception as e:  # a source bug: hold, restart it, and give up after a few
+                    failures += 1
+                    level = FaultLevel.SAFE_STOP if failures >= SOURCE_RESTARTS else FaultLevel.HOLD
+                    log.error("plugin_failed", plugin=f"source.{p.source.name}", error=repr(e), restarts=failures)
+                    self.report_fault(Fault(f"source.{p.source.name}", f"frames() raised {type(e).__name__}: {e}", level, self.clock.now(), {"auto_clear": False}))
+                    if level is FaultLevel.SAFE_STOP:
+                        return
+                    await self.clock.sleep(0.5)
         finally:
             self._source_ended = True
-            self.mailbox.close()
+            p.mailbox.close()
             log.info("source_ended", frames=self.counters.frames)
 
-    async def _perceive(self) -> None:
+    async def _frames_with_deadline(self, p: Pipeline, limit_s: float):
+        """The source's frames; a source silent for ``limit_s`` is reported (HOLD) and waited on."""
+        it = p.source.frames().__aiter__()
         loop = asyncio.get_running_loop()
+        silent_since: float | None = None
         while True:
-            frame = await self.mailbox.get()
+            nxt = loop.create_task(it.__anext__(), name="source-next")
+            try:
+                while True:
+                    done, _ = await asyncio.wait({nxt}, timeout=limit_s)
+                    if done:
+                        break
+                    now = self.clock.now()
+                    silent_since = silent_since or (now - limit_s)
+                    if self.supervisor.state is State.NAVIGATING:
+                        self.report_fault(Fault("source", f"source has not delivered a frame for {now - silent_since:.2f} s", FaultLevel.HOLD, now, {"auto_clear": True}))
+            except BaseException:
+                nxt.cancel()
+                raise
+            try:
+                frame = nxt.result()
+            except StopAsyncIteration:
+                return
+            if silent_since is not None:
+                silent_since = None
+                self.clear("source")
+            yield frame
+
+    async def _perceive(self) -> None:
+        p = self.pipeline
+        while True:
+            frame = await p.mailbox.get()
             if frame is None:
                 break
-            await self._process(frame, loop)
+            await p.step(frame)
         if self._source_ended and not self._stop.is_set():
             if self.result == "running":
                 self.result = "done" if self.supervisor.state is State.DONE else "source_ended"
             self._stop.set()
 
-    async def _process(self, frame: Frame, loop: asyncio.AbstractEventLoop) -> None:
-        clock = self.clock
-        vlog.bind_frame(frame.seq)
-        t0 = clock.now()
-        if self.validator.check(frame) is not None:
-            self.counters.frames_rejected += 1
-            return
-        if self._detect_in_process:
-            try:
-                raw = await loop.run_in_executor(self.executor, detect_process.detect, frame.image, self.localizer.hint(frame.t_acquired))
-                cands = self.perception.accepted(raw)
-            except Exception as e:  # the plugin's exception, or a dead worker
-                cands = self.perception.failed(frame, e)
-        else:
-            cands = await loop.run_in_executor(self.executor, self.perception.detect, frame)
-        t1 = clock.now()
-        if cands is None:
-            self._plugin_failed(self.perception.detector_health)
-            return
-        ok, state = self.perception.localize(frame, cands)
-        t2 = clock.now()
-        if not ok:
-            self._plugin_failed(self.perception.localizer_health)
-            return
-        self.counters.frames_processed += 1
-        if cands:
-            self.counters.detections += 1
-        command = None
-        stale = False
-        if state is not None:
-            self.state = state
-            self.bus.publish(topics.STATE, state)
-            self._check_state_health(state)
-            if self.supervisor.state is State.NAVIGATING and state.initialized:
-                if self.deadline.is_stale(frame.t_acquired, t2):
-                    stale = True
-                    self.counters.stale_results += 1
-                    log.debug("result_stale", seq=frame.seq, age_ms=round((t2 - frame.t_acquired) * 1000, 2))
-                else:
-                    try:
-                        command = self.actuation.on_state(state, t2)
-                    except Exception as e:
-                        log.error("plugin_failed", plugin=f"actuation.{self.actuation.name}", error=repr(e))
-                        self.report_fault(Fault(f"actuation.{self.actuation.name}", f"raised {type(e).__name__}: {e}", FaultLevel.HOLD, t2))
-                        command = None
-        t3 = clock.now()
-        if command is not None:
-            if not self._dispatch(command):
-                command = None
-        t4 = clock.now()
-        stages = {
-            "queue": (t0 - frame.t_acquired) * 1000.0,
-            "detect": (t1 - t0) * 1000.0,
-            "localize": (t2 - t1) * 1000.0,
-            "actuate": (t3 - t2) * 1000.0,
-            "output": (t4 - t3) * 1000.0,
-            "end_to_end": (t4 - frame.t_acquired) * 1000.0,
-        }
-        self.deadline.record(stages, t4)
-        if self.deadline.recovered():
-            self._clear("deadline")
-        if self.actuation.done and self.supervisor.state is State.NAVIGATING:
-            self.t_done = t4
-            self.supervisor.done("final goal reached")
-            self.result = "done"
-            if self.config.daemon.exit_when_done:
-                self.stop("navigation done")
-        record = FrameRecord(
-            seq=frame.seq, t_acquired=frame.t_acquired, detection=state.detection if state else (cands[0] if cands else None),
-            state=state, command=command, latency_ms=stages, supervisor_state=self.supervisor.state.value,
-            stale=stale, truth=frame.truth, candidates=len(cands),
-        )
-        self.bus.publish(topics.RECORD, record)
-        for out in self.all_outputs:
-            try:
-                out.record(record)
-            except Exception as e:  # a recorder's failure must not stop the loop
-                log.error("plugin_failed", plugin=f"{getattr(out, 'kind', 'output')}.{out.name}", seq=frame.seq, error=repr(e))
-        log.debug("frame", candidates=len(cands), milestone=state.milestone if state else None, e2e_ms=round(stages["end_to_end"], 3))
-
-    def _plugin_failed(self, health) -> None:
-        if health.consecutive >= self.config.deadline.plugin_errors_hold_after:
-            self.report_fault(Fault(health.name, f"{health.consecutive} consecutive failures ({health.last_error})", FaultLevel.HOLD, self.clock.now(), {"auto_clear": False}))
-
-    def _check_state_health(self, state: NavState) -> None:
-        nav = self.config.navigation
-        if state.stale_age_s > nav.max_stale_s:
-            if self.supervisor.state is State.NAVIGATING:
-                self.report_fault(Fault("stale", f"no accepted detection for {state.stale_age_s:.2f} s", FaultLevel.HOLD, self.clock.now(), {"auto_clear": True}))
-        else:
-            self._clear("stale")
-        if state.uncertain:
-            if self.supervisor.state is State.NAVIGATING:
-                self.report_fault(Fault("localizer", "navigation state uncertain", FaultLevel.HOLD, self.clock.now(), {"auto_clear": True}))
-        else:
-            self._clear("localizer")
-
-    def _dispatch(self, cmd: MagnetCommand, force: bool = False) -> bool:
-        """Validate and hand a command to every output. False if it was refused."""
-        if not force and self.supervisor.state not in (State.NAVIGATING, State.PAUSED):
-            return False
-        try:
-            self.safety.validate(cmd, self.state)
-        except SafetyError as e:
-            self.counters.commands_rejected += 1
-            log.error("command_rejected", seq=cmd.seq, reason=str(e))
-            self.report_fault(Fault("safety", str(e), FaultLevel.HOLD, self.clock.now(), {"auto_clear": False}))
-            return False
-        self.counters.commands += 1
-        self.last_command = cmd
-        log.info("command", **cmd.to_json())
-        self.bus.publish(topics.COMMAND, cmd)
-        for out in self.all_outputs:
-            try:
-                out.submit(cmd)
-            except Exception as e:  # an output bug: that output is suspect, hold everything
-                log.error("plugin_failed", plugin=f"{getattr(out, 'kind', 'output')}.{out.name}", seq=cmd.seq, error=repr(e))
-                self.report_fault(Fault(f"{getattr(out, 'kind', 'output')}.{out.name}", f"submit raised {type(e).__name__}: {e}", FaultLevel.HOLD, self.clock.now(), {"auto_clear": False}))
-        self._frames_wire[cmd.seq] = self._frame_time(cmd.frame_seq)
-        if len(self._frames_wire) > 64:  # outputs that never report the wire (null, pose stream)
-            self._frames_wire.pop(next(iter(self._frames_wire)))
-        return True
-
-    def _frame_time(self, frame_seq: int) -> float:
-        st = self.state
-        return st.t if st is not None and st.seq == frame_seq else self.clock.now()
-
-    def _on_wire(self, value: tuple[int, float]) -> None:
-        seq, t_sent = value
-        t_acq = self._frames_wire.pop(seq, None)
-        if t_acq is not None:
-            self.deadline.add_sample("wire", (t_sent - t_acq) * 1000.0)
-
-    def _hold_outputs(self, reason: str) -> None:
-        for out in getattr(self, "all_outputs", ()):
-            try:
-                out.hold(reason)
-            except Exception:
-                log.exception("hold_failed", output=out.name)
-
-    def _outputs_ready(self) -> bool:
-        return all(o.ready() for o in self._arm_outputs) and self.rotor.ready()
-
     async def _watchdog(self) -> None:
         nav = self.config.navigation
         limit = self.config.daemon.max_run_s
+        p = self.pipeline
         while True:
             await self.clock.sleep(0.1)
             now = self.clock.now()
@@ -610,52 +471,61 @@ class Daemon:
                 self.result = "time_limit" if self.result == "running" else self.result
                 self.stop(f"daemon.max_run_s = {limit} reached")
                 return
+            if self.faults is not None:
+                self.faults.tick(now, p)
             st = self.supervisor.state
-            # a stalled stream (no frames at all) is as stale as frames without detections
-            if st is State.NAVIGATING and self._t_last_frame is not None and now - self._t_last_frame > nav.max_stale_s:
-                self.report_fault(Fault("stale", f"no frame for {now - self._t_last_frame:.2f} s", FaultLevel.HOLD, now, {"auto_clear": True}))
-            if st is State.NAVIGATING and self._arm_outputs and not all(o.ready() for o in self._arm_outputs):
-                self.report_fault(Fault("output", "arm output not ready (" + ", ".join(o.name for o in self._arm_outputs if not o.ready()) + ")", FaultLevel.HOLD, now, {"auto_clear": False}))
+            if st is State.NAVIGATING:
+                age = p.processed_age_s(now, self.t_nav_start or now)
+                if age > nav.max_stale_s:
+                    stuck = p.stuck_stage(now)
+                    if stuck is not None and stuck[0] in p.guards:
+                        self.report_fault(Fault(stuck[0], f"{stuck[0]} has not returned for {stuck[1]:.2f} s", FaultLevel.HOLD, now, {"auto_clear": False}))
+                    else:  # frames do not arrive, or none gets through validation
+                        self.report_fault(Fault("stale", f"no frame processed for {age:.2f} s ({self.counters.frames} acquired, {self.counters.frames_rejected} rejected)", FaultLevel.HOLD, now, {"auto_clear": True}))
+                if p.arm_outputs and not all(o.ready() for o in p.arm_outputs):
+                    self.report_fault(Fault("output", "arm output not ready (" + ", ".join(o.name for o in p.arm_outputs if not o.ready()) + ")", FaultLevel.HOLD, now, {"auto_clear": False}))
             if nav.start == "auto":
                 self._auto_start()
 
     def _auto_start(self) -> None:
         st = self.supervisor.state
+        state = self.state
         try:
             if st is State.IDLE and self.t_nav_start is None and self._outputs_ready():
                 self.request("arm")
-            elif st is State.ARMED and self.state is not None and self.state.initialized and self.state.stale_age_s < 0.5 and self._outputs_ready():
-                log.info("auto_start", milestone=self.state.milestone)
+            elif st is State.ARMED and state is not None and state.initialized and state.stale_age_s < 0.5 and self._outputs_ready():
+                log.info("auto_start", milestone=state.milestone)
                 self.request("start")
         except TransitionError as e:
             log.debug("auto_start_waiting", reason=str(e))
 
     async def _status(self) -> None:
         interval = self.config.daemon.status_interval_s
-        self._status_t0 = self.clock.now()
+        t0, frames0 = self.clock.now(), self.counters.frames
         while True:
             await self.clock.sleep(interval)
-            now = self.clock.now()
-            frames = self.counters.frames
-            fps = (frames - self._status_frames0) / max(1e-9, now - self._status_t0)
-            self._status_t0, self._status_frames0 = now, frames
-            e2e = self.deadline.stats["end_to_end"].window_summary()
-            st = self.state
-            log.info(
-                "status", state=self.supervisor.state.value, fps=round(fps, 1), frames=frames,
-                dropped=self.mailbox.dropped, milestone=st.milestone if st else None,
-                s_mm=round(st.s_mm, 1) if st else None, e2e_p50_ms=e2e["p50"], e2e_p99_ms=e2e["p99"],
-                misses=self.deadline.misses, arm_movements=self.actuation.arm_movements,
-            )
+            now, frames = self.clock.now(), self.counters.frames
+            fps = (frames - frames0) / max(1e-9, now - t0)
+            t0, frames0 = now, frames
+            log.info("status", **summaries.status_line_fields(self, fps))
+            if self.status_hooks:
+                snap = self.status()
+                for hook in self.status_hooks:
+                    try:
+                        hook(snap)
+                    except Exception:
+                        log.exception("status_hook_failed")
 
-    async def _shutdown(self, tasks: list[asyncio.Task]) -> None:
+    async def _shutdown(self) -> None:
+        tasks = self._tasks
         grace = self.config.daemon.shutdown_grace_s
+        p = self.pipeline
         # 1. stop intake
         acq = next((t for t in tasks if t.get_name() == "acquisition"), None)
         if acq is not None and not acq.done():
             acq.cancel()
-        if hasattr(self, "mailbox"):
-            self.mailbox.close()
+        if p is not None:
+            p.mailbox.close()
         # 2. drain perception (the frame in flight) with a deadline
         perc = next((t for t in tasks if t.get_name() == "perception"), None)
         if perc is not None and not perc.done():
@@ -667,139 +537,29 @@ class Daemon:
             if not t.done():
                 t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
-        # 3. actuator to a safe state: rotation off, arm held
+        # 3. actuator to a safe state: rotation off, arm held (and recorded); the supervisor
+        #    leaves NAVIGATING so that the summary's final_state is true
+        if self.supervisor.state in (State.NAVIGATING, State.PAUSED, State.HOLD, State.ARMED):
+            try:
+                self.supervisor.request("stop", "shutdown")
+            except TransitionError:
+                pass
         self._hold_outputs("shutdown")
-        # 4. close outputs (the FRI client keeps mirroring until the robot leaves commanding)
-        for out in getattr(self, "all_outputs", ()):
-            try:
-                await asyncio.wait_for(out.close(), timeout=grace)
-            except Exception as e:
-                log.error("output_close_failed", output=out.name, error=repr(e))
-        if hasattr(self, "source"):
-            try:
-                await asyncio.wait_for(self.source.close(), timeout=grace)
-            except Exception as e:
-                log.error("source_close_failed", error=repr(e))
+        # 4. close outputs (the FRI client keeps mirroring until the robot leaves commanding), the source, executors
+        if p is not None:
+            await p.close(grace)
         if self.lag is not None:
             await self.lag.stop()
-        if hasattr(self, "executor"):
-            self.executor.shutdown(wait=False, cancel_futures=True)
-        log.info("daemon_stopped", result=self.result)
-
-    # -- summary ---------------------------------------------------------------------------------
-    def _summary(self) -> dict[str, Any]:
-        lat = self.deadline.run_summary()
-        end = self.t_done if self.t_done is not None else self.clock.now()
-        nav_time = None if self.t_nav_start is None else round(end - self.t_nav_start, 3)
-        src = self.source
-        out_stats = {o.name: o.stats() for o in self.all_outputs}
-        act_stats = self.actuation.stats() if hasattr(self.actuation, "stats") else {}
-        return {
-            "result": self.result,
-            "navigation_time_s": nav_time,
-            "arm_movements": int(self.actuation.arm_movements),
-            "xray_on_time_s": _round(getattr(src, "xray_on_time_s", None)),
-            "dose_mgy": _round(getattr(src, "dose_mgy", None), 5),
-            "frames": self.counters.frames,
-            "frames_dropped": self.mailbox.dropped + int(getattr(src, "frames_dropped", 0) or 0),
-            "frames_rejected": self.counters.frames_rejected,
-            "frames_processed": self.counters.frames_processed,
-            "detections": self.counters.detections,
-            "latency_ms": {k: {"p50": v["p50"], "p99": v["p99"], "max": v["max"]} for k, v in lat.items()},
-            "loop_lag_ms": self.lag.stats.run_summary() if self.lag else None,
-            "timer_lag_ms": self.lag.timer_stats.run_summary() if self.lag else None,
-            "deadline_misses": self.deadline.misses,
-            "stale_results": self.counters.stale_results,
-            "commands": self.counters.commands,
-            "commands_rejected": self.counters.commands_rejected,
-            "holds": self.supervisor.holds,
-            "safe_stops": self.supervisor.safe_stops,
-            "faults": dict(self.counters.faults),
-            "final_state": self.supervisor.state.value,
-            "final_milestone": self.state.milestone if self.state else None,
-            "transitions": [{"t": round(t.t - (self.t_started or 0), 3), "from": t.old.value, "to": t.new.value, "reason": t.reason} for t in self.supervisor.history],
-            "actuation": act_stats,
-            "outputs": out_stats,
-            "plugins": self.config.plugin_versions(),
-            "session": self.session_id,
-            "vistad_version": __version__,
-        }
+        log.info("daemon_stopped", result=self.result, final_state=self.supervisor.state.value)
 
 
-def summary_line(s: dict[str, Any]) -> str:
-    """One human line for the end of a run."""
-    parts = [f"vistad: {s['result']}"]
-    if s.get("navigation_time_s") is not None:
-        parts.append(f"navigation {s['navigation_time_s']:.1f} s")
-    parts.append(f"{s['arm_movements']} arm movements")
-    if s.get("xray_on_time_s") is not None:
-        parts.append(f"beam-on {s['xray_on_time_s']:.1f} s")
-    if s.get("dose_mgy") is not None:
-        parts.append(f"{s['dose_mgy']:.2f} mGy")
-    e2e = s.get("latency_ms", {}).get("end_to_end")
-    if e2e:
-        parts.append(f"latency p50/p99 {e2e['p50']:.1f}/{e2e['p99']:.1f} ms")
-    parts.append(f"{s['frames']} frames ({s['frames_dropped']} dropped), {s['deadline_misses']} deadline misses, {s['holds']} holds")
-    return ", ".join(parts)
+# Re-exports: the loop factory, run() and the summary line moved to their own modules.
+def __getattr__(name: str) -> Any:
+    if name in ("run", "loop_factory"):
+        from vistad.loop import run as _run
 
+        return getattr(_run, name)
+    if name == "summary_line":
+        return summaries.summary_line
+    raise AttributeError(name)
 
-def _round(x: Any, nd: int = 3) -> Any:
-    return round(float(x), nd) if isinstance(x, (int, float)) and math.isfinite(x) else None
-
-
-def loop_factory(name: str):
-    if name == "uvloop":
-        try:
-            import uvloop
-        except ImportError:
-            raise ConfigError("daemon.loop = 'uvloop' but uvloop is not installed; install it or set loop = 'asyncio'") from None
-        return uvloop.new_event_loop
-    return asyncio.new_event_loop
-
-
-def run(config: Config, summary_path: Path | None = None) -> int:
-    """Own the event loop: run the daemon until it ends; SIGINT/SIGTERM stop it in order,
-    a second SIGINT forces exit. Returns the process exit code."""
-    from vistad.twin.model import write_json_atomic
-
-    daemon_box: dict[str, Daemon] = {}
-    interrupts = {"n": 0}
-
-    from vistad.service import make_services, reload_signal_handler
-
-    async def main() -> dict[str, Any]:
-        loop = asyncio.get_running_loop()
-        services = make_services(config)  # InputError (e.g. a token file others can read) stops here
-        d = Daemon(config, clock=MonotonicClock(), services=services)
-        daemon_box["d"] = d
-
-        def on_signal(signum: int) -> None:
-            if signum == signal.SIGINT:
-                interrupts["n"] += 1
-                if interrupts["n"] >= 2:
-                    log.error("forced_exit", signal="SIGINT")
-                    sys.stderr.flush()
-                    import os
-
-                    os._exit(130)
-            d.stop(f"signal {signal.Signals(signum).name}")
-
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, on_signal, sig)
-        loop.add_signal_handler(signal.SIGHUP, reload_signal_handler(services))
-        try:
-            return await d.serve()
-        finally:
-            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-                loop.remove_signal_handler(sig)
-
-    with asyncio.Runner(loop_factory=loop_factory(config.daemon.loop)) as runner:
-        summary = runner.run(main())
-    path = summary_path or (config.resolve(config.daemon.summary) if config.daemon.summary else None)
-    if path is not None:
-        write_json_atomic(path, summary)
-    print(summary_line(summary), file=sys.stderr)
-    ok = summary["result"] in ("done", "stopped", "source_ended", "time_limit")
-    if config.daemon.exit_when_done and summary["result"] == "time_limit":
-        ok = False
-    return 0 if ok else 1

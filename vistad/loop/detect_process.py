@@ -27,14 +27,16 @@ def _init(cls: type, options: Any, twin: Any, projection: Any, roi_px: Any, conf
 
     ctx = PluginContext(clock=MonotonicClock(), bus=Bus(), report_fault=lambda f: None, twin=twin, projection=projection,
                         roi_px=roi_px, config_path=config_path, settings=settings)
-    _DETECTOR = cls(options, ctx)
-    warm = getattr(_DETECTOR, "warm_up", None)
-    if callable(warm):
-        warm()
+    _DETECTOR = cls(options, ctx)  # detectors warm up in __init__ (yolo runs one inference there)
 
 
-def detect(image: Any, hint: Any) -> Any:
-    """Runs in the worker: the detector's own ``detect``."""
+def detect(image: Any, hint: Any, directive: Any = None) -> Any:
+    """Runs in the worker: the detector's own ``detect``; ``directive`` is an injected fault
+    (simulated bench only, :mod:`vistad.faults`) applied here, inside the worker."""
+    if directive is not None:
+        from vistad.faults.inject import apply_in_worker
+
+        return apply_in_worker(directive, _DETECTOR.detect, image, hint)
     return _DETECTOR.detect(image, hint)
 
 
@@ -51,3 +53,16 @@ def make_executor(cls: type, options: Any, ctx: Any) -> concurrent.futures.Proce
         initializer=_init,
         initargs=(cls, options, ctx.twin, ctx.projection, ctx.roi_px, ctx.config_path, {}),
     )
+
+
+def kill_workers(executor: concurrent.futures.Executor) -> list[int]:
+    """SIGKILL the executor's worker processes (a stuck worker cannot be interrupted any other
+    way); returns their pids. The pool is broken afterwards: make a new one."""
+    # ProcessPoolExecutor keeps its workers in ``_processes`` (pid -> Process); no public API
+    procs = dict(getattr(executor, "_processes", None) or {})
+    for p in procs.values():
+        try:
+            p.kill()
+        except Exception:  # already gone
+            pass
+    return list(procs)

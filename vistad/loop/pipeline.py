@@ -1,31 +1,89 @@
-"""The per-frame perception path shared by the daemon and ``vistad replay``.
+"""The pipeline owns the frame: plugins, executors, validators, deadlines and the output fan-out.
 
-``FrameValidator`` rejects bad frames (wrong type, wrong size, empty) with one clear reason;
-``Perception`` holds the detector and the localizer and counts plugin failures, so that an
-exception inside a plugin drops that frame (logged with the plugin's name) and never crashes
-the loop. Only the daemon decides what a repeated failure means (HOLD by policy).
+A frame goes daemon -> :meth:`Pipeline.step` -> plugins -> back to the daemon once, as a
+:class:`~vistad.types.FrameRecord`. Per frame: validate the frame, detect (on the detector
+executor), localize, check the state, actuate (both on the stage executor) when navigating,
+validate and dispatch the command to every output, record. The daemon decides what a fault
+means (its policy: HOLD, SAFE_STOP, auto-clear); the pipeline only reports, through
+``policy.report_fault`` / ``policy.clear``.
+
+**Every wait has a deadline** (:class:`Timeouts`). A stage that has not returned in time is
+abandoned: its future stays referenced until it ends, its late result is discarded (counted),
+and no new frame enters that stage meanwhile (frames are skipped and counted), so a plugin is
+never called from two threads at once. A stuck detector worker PROCESS is killed and a fresh
+one spawned. Outputs run on the loop (the FRI client must): their ``submit`` cannot be
+preempted, so its deadline is checked after it returns; a submit that blocks for good is the
+loop-lag monitor's and the systemd watchdog's to catch (``Daemon.healthy``).
+
+``vistad replay`` runs the same :meth:`step` with no outputs and no supervisor gate.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import asyncio
+import concurrent.futures
+import concurrent.futures.process
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import numpy as np
 import structlog
 
-from vistad.protocols import Detector, Localizer
-from vistad.types import Detection, Frame, NavState
+from vistad import bus as topics
+from vistad import logging as vlog
+from vistad.errors import SafetyError, StageTimeout
+from vistad.executors import InlineExecutor
+from vistad.loop import detect_process
+from vistad.loop.mailbox import LatestMailbox
+from vistad.protocols import PluginContext, capability
+from vistad.types import Detection, Fault, FaultLevel, Frame, FrameRecord, MagnetCommand, NavState, is_finite
+
+if TYPE_CHECKING:
+    from vistad.config import Config
+    from vistad.loop.deadline import DeadlineMonitor
 
 log = structlog.get_logger("vistad.pipeline")
 
 
+def make_context(config: "Config", clock: Any, bus: Any, report_fault: Callable[[Fault], None], shared: dict[str, Any]) -> PluginContext:
+    """The plugin context of one config: the twin, the registration (checked), the ROI."""
+    from vistad.errors import InputError
+
+    nav = config.navigation
+    twin = projection = None
+    if nav.twin:
+        from vistad.twin.model import Twin
+
+        twin = Twin.load(config.resolve(nav.twin))
+    if nav.registration:
+        from vistad.twin.projection import load_registration, registration_meta
+
+        reg_path = config.resolve(nav.registration)
+        projection = load_registration(reg_path)
+        rms = registration_meta(reg_path).get("rms_px")
+        if isinstance(rms, (int, float)) and rms > nav.max_registration_rms_px:
+            raise InputError(
+                f"{reg_path}: registration RMS {rms:.2f} px is above navigation.max_registration_rms_px = "
+                f"{nav.max_registration_rms_px} px; re-register (vistad register) before navigating"
+            )
+    roi = tuple(nav.roi_px) if nav.roi_px else None
+    return PluginContext(clock=clock, bus=bus, report_fault=report_fault, twin=twin, projection=projection,
+                         roi_px=roi, config_path=config.path, settings=dict(config.settings), shared=shared)  # type: ignore[arg-type]
+
+
+# -- validation -------------------------------------------------------------------------------
 class FrameValidator:
-    """Checks each frame against what the registration expects (uint8, 2-D, image size)."""
+    """Checks each frame: a 2-D uint8 image of the registration's size that is not uniform, a
+    finite acquisition time that never goes back, a sequence number that always grows."""
 
     def __init__(self, image_size: tuple[int, int] | None) -> None:
         self.image_size = image_size  # (width, height) or None to accept any size
         self.rejected: dict[str, int] = {}
         self._warned: set[str] = set()
+        self._last_seq: int | None = None
+        self._last_t: float | None = None
 
     def check(self, frame: Frame) -> str | None:
         """None if the frame is usable, else the reason (counted, logged once per reason)."""
@@ -41,37 +99,57 @@ class FrameValidator:
             reason = f"frame dtype is {img.dtype}, expected uint8"
         elif self.image_size is not None and (img.shape[1], img.shape[0]) != tuple(self.image_size):
             reason = f"frame is {img.shape[1]}x{img.shape[0]} px, the registration expects {self.image_size[0]}x{self.image_size[1]}"
+        elif img.min() == img.max():
+            reason = f"frame is uniform (every pixel {int(img.flat[0])}), no image content"
+        elif not (isinstance(frame.t_acquired, (int, float)) and math.isfinite(frame.t_acquired)):
+            reason = f"frame time {frame.t_acquired!r} is not a finite number"
+        elif self._last_t is not None and frame.t_acquired < self._last_t:
+            reason = f"frame time goes back, {frame.t_acquired:.3f} s after {self._last_t:.3f} s"
+        elif self._last_seq is not None and frame.seq <= self._last_seq:
+            reason = f"frame sequence number {frame.seq} repeats or goes back (after {self._last_seq})"
         if reason is not None:
-            key = reason.split(",")[0]
+            key = reason.split(",")[0].split(" (")[0]
             self.rejected[key] = self.rejected.get(key, 0) + 1
             if key not in self._warned:
                 self._warned.add(key)
                 log.warning("frame_rejected", seq=frame.seq, reason=reason, source=frame.source)
-        return reason
+            return reason
+        self._last_seq, self._last_t = frame.seq, float(frame.t_acquired)
+        return None
 
     @property
     def total_rejected(self) -> int:
         return sum(self.rejected.values())
 
 
-def to_gray_uint8(image: np.ndarray) -> np.ndarray:
-    """Convert what a video decoder gives (BGR/BGRA/gray, 8 or 16 bit) to 2-D uint8."""
-    import cv2
+def usable_detections(cands: Any, image_shape: tuple[int, ...]) -> tuple[list[Detection], int]:
+    """The detector's candidates that are Detections with finite numbers, a confidence in
+    [0, 1] and a centre inside the image; and how many were dropped."""
+    if not isinstance(cands, (list, tuple)):
+        raise TypeError(f"detector returned {type(cands).__name__}, expected a list of Detection")
+    h, w = image_shape[:2]
+    out = [
+        c for c in cands
+        if isinstance(c, Detection) and is_finite(c.u_px, c.v_px, c.confidence)
+        and 0.0 <= c.confidence <= 1.0 and -0.5 <= c.u_px <= w - 0.5 and -0.5 <= c.v_px <= h - 0.5
+    ]
+    return out, len(cands) - len(out)
 
-    img = image
-    if img.ndim == 3:
-        if img.shape[2] == 1:
-            img = img[:, :, 0]
-        elif img.shape[2] == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        elif img.shape[2] == 4:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    elif img.dtype != np.uint8 and img.size:
-        lo, hi = float(np.min(img)), float(np.max(img))
-        img = np.zeros(img.shape, np.uint8) if hi <= lo else ((img - lo) * (255.0 / (hi - lo))).astype(np.uint8)
-    return np.ascontiguousarray(img)
+
+def state_problem(state: Any, twin: Any) -> str | None:
+    """None when ``state`` is a usable NavState on ``twin``, else what is wrong with it."""
+    if not isinstance(state, NavState):
+        return f"returned {type(state).__name__}, expected a NavState"
+    if not is_finite(state.s_mm, state.position_mm, state.tangent, state.stale_age_s):
+        return f"returned non-finite numbers (s = {state.s_mm}, position = {list(state.position_mm)})"
+    if twin is not None:
+        if not -1.0 <= state.s_mm <= twin.length_mm + 1.0:
+            return f"returned s = {state.s_mm:.1f} mm outside the twin (0..{twin.length_mm:.1f} mm)"
+        if state.milestone is not None and not 0 <= state.milestone < twin.n_milestones:
+            return f"returned milestone {state.milestone} outside 0..{twin.n_milestones - 1}"
+        if float(np.linalg.norm(np.subtract(state.position_mm, twin.point_at(state.s_mm)))) > 50.0:
+            return f"returned a position {list(state.position_mm)} mm far off the twin centerline"
+    return None
 
 
 @dataclass
@@ -86,52 +164,527 @@ class PluginHealth:
     def ok(self) -> None:
         self.consecutive = 0
 
-    def failed(self, exc: BaseException) -> None:
+    def failed(self, exc: BaseException | str) -> None:
         self.consecutive += 1
         self.total += 1
-        self.last_error = f"{type(exc).__name__}: {exc}"
+        self.last_error = exc if isinstance(exc, str) else f"{type(exc).__name__}: {exc}"
+
+
+# -- deadlines --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Timeouts:
+    """How long the loop waits on each stage (seconds). Defaults: a detector, localizer or
+    actuation call may take 10 frame budgets (at least 0.1 s) but never more than half of
+    ``navigation.max_stale_s`` (so the HOLD lands inside max_stale_s of the last processed
+    frame); the source may be silent for ``max_stale_s``; an output's submit gets one budget."""
+
+    source_s: float
+    detect_s: float
+    localize_s: float
+    actuate_s: float
+    output_s: float
+    safe_stop_after: int = 3
+
+    @classmethod
+    def from_config(cls, config: "Config") -> "Timeouts":
+        d, nav = config.deadline, config.navigation
+        budget_s = d.budget_ms / 1000.0
+        stage = min(max(10.0 * budget_s, 0.1), max(nav.max_stale_s / 2.0, 0.01))
+
+        def pick(v: float | None, default: float) -> float:
+            return float(v) if v is not None else default  # None in the config: derived
+
+        return cls(
+            source_s=pick(d.source_timeout_s, max(nav.max_stale_s, 0.01)),
+            detect_s=pick(d.detect_timeout_s, stage),
+            localize_s=pick(d.localize_timeout_s, stage),
+            actuate_s=pick(d.actuate_timeout_s, stage),
+            output_s=pick(d.output_timeout_s, budget_s),
+            safe_stop_after=d.stage_timeouts_safe_stop_after,
+        )
+
+
+class StageGuard:
+    """One waited-on stage: its deadline, the call abandoned at that deadline (if any)."""
+
+    def __init__(self, name: str, plugin: str, timeout_s: float) -> None:
+        self.name = name          # "detector", "localizer", "actuation"
+        self.plugin = plugin      # "detector.blob"
+        self.timeout_s = timeout_s
+        self.timeouts = 0
+        self.consecutive = 0
+        self.late_discarded = 0
+        self.abandoned: asyncio.Future | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self.abandoned is not None and not self.abandoned.done()
+
+    def abandon(self, fut: asyncio.Future) -> None:
+        self.timeouts += 1
+        self.consecutive += 1
+        self.abandoned = fut
+
+        def late(f: asyncio.Future) -> None:
+            self.late_discarded += 1
+            err = None if f.cancelled() else f.exception()
+            log.warning("late_result_discarded", stage=self.name, plugin=self.plugin, error=repr(err) if err else None)
+
+        fut.add_done_callback(late)
+
+    def stats(self) -> dict[str, Any]:
+        return {"timeout_s": round(self.timeout_s, 4), "timeouts": self.timeouts, "late_discarded": self.late_discarded}
+
+
+class LoopPolicy(Protocol):
+    """What the pipeline tells the daemon (its fault policy)."""
+
+    def report_fault(self, fault: Fault) -> None: ...
+
+    def clear(self, source: str) -> None: ...
+
+    def finished(self, now: float) -> None: ...
+
+
+class _Gate(Protocol):
+    @property
+    def navigating(self) -> bool: ...
+
+    @property
+    def driving(self) -> bool: ...
+
+    @property
+    def state_name(self) -> str: ...
+
+
+class OpenGate:
+    """The gate for ``vistad replay``: never navigating (no command is made)."""
+
+    navigating = False
+    driving = False
+    state_name = "REPLAY"
 
 
 @dataclass
-class Perception:
-    detector: Detector
-    localizer: Localizer
-    detector_health: PluginHealth = field(init=False)
-    localizer_health: PluginHealth = field(init=False)
+class RunCounters:
+    frames: int = 0
+    frames_processed: int = 0
+    frames_rejected: int = 0
+    frames_skipped: int = 0
+    detections: int = 0
+    detections_rejected: int = 0
+    commands: int = 0
+    commands_rejected: int = 0
+    stale_results: int = 0
 
-    def __post_init__(self) -> None:
+
+# -- the pipeline -----------------------------------------------------------------------------
+class Pipeline:
+    """The plugins of one config, their executors and the per-frame path (``step``)."""
+
+    def __init__(
+        self,
+        config: "Config",
+        ctx: PluginContext,
+        *,
+        policy: LoopPolicy,
+        gate: _Gate = OpenGate(),
+        deadline: "DeadlineMonitor | None" = None,
+        counters: RunCounters | None = None,
+        executor: concurrent.futures.Executor | None = None,
+        faults: Any = None,
+        outputs: bool = True,
+        slots: dict[str, Any] | None = None,
+        timer: Callable[[], float] | None = None,
+    ) -> None:
+        """``executor`` replaces the detector's (and the stage) executor: tests pass an
+        :class:`InlineExecutor` for deterministic virtual-time runs. ``faults`` is a
+        :class:`vistad.faults.FaultPlan` (simulated bench only) whose wrappers go around the
+        configured plugins. ``slots`` gives prebuilt plugins by slot (replay's detector and
+        localizer). ``timer`` stamps the stages (default the context's clock; replay measures
+        the plugins' own time with a performance counter)."""
+        from vistad.safety import CommandValidator
+
+        self.config = config
+        self.ctx = ctx
+        self.policy = policy
+        self.gate = gate
+        self.deadline = deadline
+        self.counters = counters or RunCounters()
+        self.faults = faults
+        self._timer = timer or ctx.clock.now
+        made = dict(slots or {})
+        for slot in ("source", "detector", "localizer", "actuation", "rotor"):
+            if slot not in made and slot in config.slots:
+                made[slot] = config.selection(slot).create(ctx)
+        self.source = made.get("source")
+        self.detector = made["detector"]
+        self.localizer = made["localizer"]
+        self.actuation = made.get("actuation")
+        self.rotor = made.get("rotor")
+        self.outputs = [s.create(ctx) for s in config.outputs] if outputs else []
+        if faults is not None:
+            self.source = faults.wrap("source", self.source)
+            self.detector = faults.wrap("detector", self.detector)
+            self.localizer = faults.wrap("localizer", self.localizer)
+            self.actuation = faults.wrap("actuation", self.actuation)
+            self.outputs = [faults.wrap("output", o) for o in self.outputs]
+            if self.rotor is not None:
+                self.rotor = faults.wrap("output", self.rotor)
+        self.arm_outputs = [o for o in self.outputs if capability(o, "output", "controls_arm")]
+        self.all_outputs = [*self.outputs, *([self.rotor] if self.rotor is not None and outputs else [])]
+        self.paced = bool(capability(self.source, "source", "paced")) if self.source is not None else True
+        self.validator = FrameValidator(ctx.projection.image_size if ctx.projection is not None else None)
+        self.safety = CommandValidator(config.safety)
+        self.mailbox: LatestMailbox[Frame] = LatestMailbox()
         self.detector_health = PluginHealth(f"detector.{self.detector.name}")
         self.localizer_health = PluginHealth(f"localizer.{self.localizer.name}")
+        self.timeouts = t = Timeouts.from_config(config)
+        self.guards = {
+            "detector": StageGuard("detector", self.detector_health.name, t.detect_s),
+            "localizer": StageGuard("localizer", self.localizer_health.name, t.localize_s),
+            "actuation": StageGuard("actuation", f"actuation.{self.actuation.name}" if self.actuation else "actuation", t.actuate_s),
+        }
+        self._executor_override = executor
+        self.in_process = executor is None and config.daemon.detector_executor == "process"
+        self.executor = self._make_detector_executor()
+        # localizer + actuation: one thread, so a stage that never returns cannot wedge the loop
+        self.stage_executor: concurrent.futures.Executor = (
+            executor if executor is not None else concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="vistad-stage")
+        )
+        self.state: NavState | None = None
+        self.last_command: MagnetCommand | None = None
+        self.in_flight: tuple[str, float] | None = None  # (stage, since) while a frame is inside
+        self.t_last_processed: float | None = None
+        self.output_slow: dict[str, int] = {}
+        self._frames_wire: dict[int, float] = {}
+        self._abandoned_at: dict[str, float] = {}
+        self._unsubscribe = ctx.bus.subscribe(topics.WIRE, self.on_wire)
 
-    def detect(self, frame: Frame) -> list[Detection] | None:
-        """Run the detector (blocking; the daemon calls this on its executor). None on failure."""
-        try:
-            hint = self.localizer.hint(frame.t_acquired)
-            cands = self.detector.detect(frame.image, hint)
-        except Exception as e:  # a plugin bug must not take the loop down
-            return self.failed(frame, e)
-        return self.accepted(cands)
+    def _make_detector_executor(self) -> concurrent.futures.Executor:
+        if self._executor_override is not None:
+            return self._executor_override
+        if self.in_process:
+            sel = self.config.selection("detector")
+            return detect_process.make_executor(sel.info.cls, sel.options, self.ctx)
+        return concurrent.futures.ThreadPoolExecutor(max_workers=self.config.daemon.detector_threads, thread_name_prefix="vistad-detect")
 
-    def failed(self, frame: Frame, e: BaseException) -> None:
-        self.detector_health.failed(e)
-        log.error("plugin_failed", plugin=self.detector_health.name, seq=frame.seq, error=self.detector_health.last_error)
+    # -- lifecycle ------------------------------------------------------------------------
+    async def start(self) -> None:
+        """Spawn the detector worker (process executor) and start the outputs."""
+        if self.in_process:
+            await asyncio.get_running_loop().run_in_executor(self.executor, detect_process.warm_up)
+        for out in self.all_outputs:
+            await out.start()
+
+    async def close(self, grace_s: float) -> None:
+        """Close the outputs, then the source, then the executors (never waits on a stuck stage)."""
+        self._unsubscribe()
+        self.mailbox.close()
+        for out in self.all_outputs:
+            try:
+                await asyncio.wait_for(out.close(), timeout=grace_s)
+            except Exception as e:
+                log.error("output_close_failed", output=out.name, error=repr(e))
+        if self.source is not None:
+            try:
+                await asyncio.wait_for(self.source.close(), timeout=grace_s)
+            except Exception as e:
+                log.error("source_close_failed", error=repr(e))
+        if self._executor_override is None:
+            if self.in_process:
+                detect_process.kill_workers(self.executor)
+            self.executor.shutdown(wait=False, cancel_futures=True)
+            self.stage_executor.shutdown(wait=False, cancel_futures=True)
+
+    def hold_outputs(self, reason: str) -> None:
+        """Every output holds (arm still, rotor off); if the last command was spinning, its
+        halted copy (rotating false, same pose) goes to the outputs that do not move the arm
+        (recordings, streams), so the record shows the rotation stop."""
+        for out in self.all_outputs:
+            try:
+                out.hold(reason)
+            except Exception:
+                log.exception("hold_failed", output=out.name)
+        last = self.last_command
+        if last is None or not last.rotating:
+            return
+        halted = dataclasses.replace(last, t_issued=self.ctx.clock.now(), rotating=False, frequency_hz=0.0, arm_move=False,
+                                     reason=f"hold: {reason}"[:120])
+        self.last_command = halted
+        for out in self.outputs:
+            if out in self.arm_outputs:
+                continue
+            try:
+                out.submit(halted)
+            except Exception as e:
+                log.error("plugin_failed", plugin=f"output.{out.name}", seq=halted.seq, error=repr(e))
+
+    def outputs_ready(self) -> bool:
+        return all(o.ready() for o in self.arm_outputs) and (self.rotor is None or self.rotor.ready())
+
+    def not_ready(self) -> list[str]:
+        return [o.name for o in [*self.arm_outputs, *([self.rotor] if self.rotor is not None else [])] if not o.ready()]
+
+    def processed_age_s(self, now: float, since: float) -> float:
+        """Seconds since the last processed frame (or since ``since`` when none yet)."""
+        ref = self.t_last_processed if self.t_last_processed is not None else since
+        return now - ref
+
+    def stuck_stage(self, now: float) -> tuple[str, float] | None:
+        """The stage a frame has been waiting on, and for how long (None when none)."""
+        for g in self.guards.values():
+            if g.busy:
+                return g.name, now - self._abandoned_at.get(g.name, now)
+        if self.in_flight is not None:
+            stage, since = self.in_flight
+            return stage, now - since
         return None
 
-    def accepted(self, cands: list[Detection]) -> list[Detection]:
-        self.detector_health.ok()
-        return [c for c in cands if _finite_detection(c)]
-
-    def localize(self, frame: Frame, candidates: list[Detection]) -> tuple[bool, NavState | None]:
-        """(ok, state). ok is False when the localizer raised (frame dropped)."""
+    # -- the frame ------------------------------------------------------------------------
+    async def step(self, frame: Frame) -> FrameRecord | None:
+        """One frame through the plugins; the record, or None when the frame went no further
+        (rejected, skipped behind an abandoned stage, or a stage failed)."""
+        now = self._timer
+        vlog.bind_frame(frame.seq)
+        t0 = now()
+        if self.validator.check(frame) is not None:
+            self.counters.frames_rejected += 1
+            return None
+        if any(g.busy for g in self.guards.values()):
+            self.counters.frames_skipped += 1  # a stage is still stuck on an older frame
+            return None
         try:
-            state = self.localizer.update(frame.seq, frame.t_acquired, candidates)
+            self.in_flight = ("detector", t0)
+            hint = self.localizer.hint(frame.t_acquired)
+            try:
+                if self.in_process:  # an injected detector/worker fault travels with the frame
+                    directive = None if self.faults is None else self.faults.worker_directive(t0)
+                    raw = await self._call(self.guards["detector"], self.executor, detect_process.detect, frame.image, hint, directive)
+                else:
+                    raw = await self._call(self.guards["detector"], self.executor, self.detector.detect, frame.image, hint)
+                cands, dropped = usable_detections(raw, frame.image.shape)
+            except StageTimeout as e:
+                self._stage_timed_out(self.guards["detector"], e)
+                return None
+            except Exception as e:  # the plugin's exception, a dead worker, or a wrong return type
+                self._detector_failed(frame, e)
+                return None
+            self.detector_health.ok()
+            if dropped:
+                self.counters.detections_rejected += dropped
+                log.warning("detections_rejected", seq=frame.seq, count=dropped, reason="non-finite, outside the image or not a Detection")
+            t1 = now()
+            self.in_flight = ("localizer", t1)
+            try:
+                state = await self._call(self.guards["localizer"], self.stage_executor, self.localizer.update, frame.seq, frame.t_acquired, cands)
+                problem = None if state is None else state_problem(state, self.ctx.twin)
+            except StageTimeout as e:
+                self._stage_timed_out(self.guards["localizer"], e)
+                return None
+            except Exception as e:
+                self._plugin_failed(self.localizer_health, e, frame)
+                return None
+            if problem is not None:
+                self._plugin_failed(self.localizer_health, problem, frame)
+                return None
+            self.localizer_health.ok()
+            t2 = now()
+            self.counters.frames_processed += 1
+            self.t_last_processed = t2
+            if cands:
+                self.counters.detections += 1
+            command, stale = None, False
+            if state is not None:
+                self.state = state
+                self.ctx.bus.publish(topics.STATE, state)
+                self._check_state_health(state)
+                if self.gate.navigating and state.initialized and self.actuation is not None:
+                    if self.deadline is not None and self.deadline.is_stale(frame.t_acquired, t2):
+                        stale = True
+                        self.counters.stale_results += 1
+                        log.debug("result_stale", seq=frame.seq, age_ms=round((t2 - frame.t_acquired) * 1000, 2))
+                    else:
+                        self.in_flight = ("actuation", t2)
+                        command = await self._actuate(state, t2)
+            t3 = now()
+            self.in_flight = ("output", t3)
+            if command is not None and not self.dispatch(command):
+                command = None
+            t4 = now()
+        finally:
+            self.in_flight = None
+        stages = {
+            "queue": (t0 - frame.t_acquired) * 1000.0,
+            "detect": (t1 - t0) * 1000.0,
+            "localize": (t2 - t1) * 1000.0,
+            "actuate": (t3 - t2) * 1000.0,
+            "output": (t4 - t3) * 1000.0,
+            "end_to_end": (t4 - frame.t_acquired) * 1000.0,
+        }
+        if self.deadline is not None:
+            self.deadline.record(stages, t4)
+            if self.deadline.recovered():
+                self.policy.clear("deadline")
+        if self.actuation is not None and self.actuation.done and self.gate.navigating:
+            self.policy.finished(t4)
+        record = FrameRecord(
+            seq=frame.seq, t_acquired=frame.t_acquired, detection=state.detection if state else (cands[0] if cands else None),
+            state=state, command=command, latency_ms=stages, supervisor_state=self.gate.state_name,
+            stale=stale, truth=frame.truth, candidates=len(cands),
+        )
+        self.record(record)
+        log.debug("frame", candidates=len(cands), milestone=state.milestone if state else None, e2e_ms=round(stages["end_to_end"], 3))
+        return record
+
+    async def _call(self, guard: StageGuard, executor: concurrent.futures.Executor, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` on ``executor`` within ``guard.timeout_s``; StageTimeout (call abandoned)."""
+        if isinstance(executor, InlineExecutor):
+            result = fn(*args)  # deterministic tests: no thread, no timer
+            guard.consecutive = 0
+            return result
+        fut = asyncio.wrap_future(executor.submit(fn, *args))
+        done, _ = await asyncio.wait({fut}, timeout=guard.timeout_s)
+        if not done:
+            self._abandoned_at[guard.name] = self.ctx.clock.now()
+            guard.abandon(fut)
+            raise StageTimeout(f"{guard.name} has not returned for {guard.timeout_s:.2f} s")
+        guard.consecutive = 0
+        return fut.result()
+
+    async def _actuate(self, state: NavState, now: float) -> MagnetCommand | None:
+        name = f"actuation.{self.actuation.name}"
+        try:
+            cmd = await self._call(self.guards["actuation"], self.stage_executor, self.actuation.on_state, state, now)
+        except StageTimeout as e:
+            self._stage_timed_out(self.guards["actuation"], e)
+            return None
         except Exception as e:
-            self.localizer_health.failed(e)
-            log.error("plugin_failed", plugin=self.localizer_health.name, seq=frame.seq, error=self.localizer_health.last_error)
-            return False, None
-        self.localizer_health.ok()
-        return True, state
+            log.error("plugin_failed", plugin=name, error=repr(e))
+            self.policy.report_fault(Fault(name, f"raised {type(e).__name__}: {e}", FaultLevel.HOLD, now))
+            return None
+        if cmd is not None and not isinstance(cmd, MagnetCommand):
+            self.policy.report_fault(Fault(name, f"returned {type(cmd).__name__}, expected a MagnetCommand", FaultLevel.HOLD, now, {"auto_clear": False}))
+            return None
+        return cmd
 
+    # -- faults the pipeline sees ---------------------------------------------------------
+    def _stage_timed_out(self, guard: StageGuard, e: StageTimeout) -> None:
+        now = self.ctx.clock.now()
+        log.error("stage_timeout", stage=guard.name, plugin=guard.plugin, timeout_s=guard.timeout_s, consecutive=guard.consecutive)
+        limit = self.timeouts.safe_stop_after
+        level = FaultLevel.SAFE_STOP if guard.consecutive >= limit else FaultLevel.HOLD
+        reason = f"{e} (call abandoned; {guard.consecutive} in a row)"
+        if guard.name == "detector" and self.in_process:
+            reason += "; worker process killed and respawned"
+            self.respawn_worker()
+        if guard.name == "localizer":
+            guard.abandoned.add_done_callback(lambda _f: self.localizer.reset())  # its state is suspect
+        self.policy.report_fault(Fault(guard.name, reason, level, now, {"auto_clear": False, "stage": guard.name}))
 
-def _finite_detection(d: Detection) -> bool:
-    return bool(np.isfinite(d.u_px) and np.isfinite(d.v_px) and np.isfinite(d.confidence) and 0.0 <= d.confidence <= 1.0)
+    def respawn_worker(self) -> None:
+        """Kill the detector worker process and start a fresh one (frames skip until it is up)."""
+        old = self.executor
+        detect_process.kill_workers(old)
+        old.shutdown(wait=False, cancel_futures=True)
+        self.executor = self._make_detector_executor()
+        fut = asyncio.wrap_future(self.executor.submit(detect_process.warm_up))
+        g = self.guards["detector"]
+        g.abandoned = fut  # busy until the new worker answers
+        self._abandoned_at["detector"] = self.ctx.clock.now()
+        log.warning("detector_worker_respawned")
+
+    def _detector_failed(self, frame: Frame, e: BaseException) -> None:
+        if isinstance(e, concurrent.futures.process.BrokenProcessPool):
+            self.detector_health.failed("worker process died")
+            log.error("detector_worker_died", seq=frame.seq)
+            self.policy.report_fault(Fault("detector", "detector worker process died; respawned", FaultLevel.HOLD, self.ctx.clock.now(), {"auto_clear": False}))
+            self.respawn_worker()
+            return
+        self._plugin_failed(self.detector_health, e, frame)
+
+    def _plugin_failed(self, health: PluginHealth, e: BaseException | str, frame: Frame) -> None:
+        health.failed(e)
+        log.error("plugin_failed", plugin=health.name, seq=frame.seq, error=health.last_error)
+        hold_after = self.config.deadline.plugin_errors_hold_after
+        if health.consecutive >= hold_after:
+            self.policy.report_fault(Fault(health.name, f"{health.consecutive} consecutive failures ({health.last_error})", FaultLevel.HOLD, self.ctx.clock.now(), {"auto_clear": False}))
+
+    def _check_state_health(self, state: NavState) -> None:
+        nav = self.config.navigation
+        now = self.ctx.clock.now()
+        if state.stale_age_s > nav.max_stale_s:
+            if self.gate.navigating:
+                self.policy.report_fault(Fault("stale", f"no accepted detection for {state.stale_age_s:.2f} s", FaultLevel.HOLD, now, {"auto_clear": True}))
+        else:
+            self.policy.clear("stale")
+        if state.uncertain:
+            if self.gate.navigating:
+                self.policy.report_fault(Fault("localizer", "navigation state uncertain", FaultLevel.HOLD, now, {"auto_clear": True}))
+        else:
+            self.policy.clear("localizer")
+
+    # -- commands -------------------------------------------------------------------------
+    def dispatch(self, cmd: MagnetCommand, force: bool = False) -> bool:
+        """Validate and hand a command to every output. False if it was refused."""
+        clock = self.ctx.clock
+        if not force and not self.gate.driving:
+            return False
+        try:
+            self.safety.validate(cmd, self.state)
+        except SafetyError as e:
+            self.counters.commands_rejected += 1
+            log.error("command_rejected", seq=cmd.seq, reason=str(e))
+            self.policy.report_fault(Fault("safety", str(e), FaultLevel.HOLD, clock.now(), {"auto_clear": False}))
+            return False
+        self.counters.commands += 1
+        self.last_command = cmd
+        log.info("command", **cmd.to_json())
+        self.ctx.bus.publish(topics.COMMAND, cmd)
+        for out in self.all_outputs:
+            self._submit(out, cmd)
+        self._frames_wire[cmd.seq] = self._frame_time(cmd.frame_seq)
+        if len(self._frames_wire) > 64:  # outputs that never report the wire (null, pose stream)
+            self._frames_wire.pop(next(iter(self._frames_wire)))
+        return True
+
+    def _submit(self, out: Any, cmd: MagnetCommand) -> None:
+        clock = self.ctx.clock
+        name = f"{getattr(out, 'kind', 'output')}.{out.name}"
+        t0 = clock.now()
+        try:
+            out.submit(cmd)
+        except Exception as e:  # an output bug: that output is suspect, hold everything
+            log.error("plugin_failed", plugin=name, seq=cmd.seq, error=repr(e))
+            self.policy.report_fault(Fault(name, f"submit raised {type(e).__name__}: {e}", FaultLevel.HOLD, clock.now(), {"auto_clear": False}))
+            return
+        took = clock.now() - t0
+        if took > self.timeouts.output_s:
+            self.output_slow[name] = self.output_slow.get(name, 0) + 1
+            self.policy.report_fault(Fault(name, f"submit took {took * 1000:.0f} ms (deadline {self.timeouts.output_s * 1000:.0f} ms)", FaultLevel.HOLD, clock.now(), {"auto_clear": False}))
+
+    def record(self, record: FrameRecord) -> None:
+        """The record to the bus and every output's ``record`` (a recorder that fails holds)."""
+        self.ctx.bus.publish(topics.RECORD, record)
+        for out in self.all_outputs:
+            try:
+                out.record(record)
+            except Exception as e:  # a recorder's failure must not stop the loop, nor pass unseen
+                name = f"{getattr(out, 'kind', 'output')}.{out.name}"
+                log.error("plugin_failed", plugin=name, seq=record.seq, error=repr(e))
+                self.policy.report_fault(Fault(name, f"record raised {type(e).__name__}: {e}", FaultLevel.HOLD, self.ctx.clock.now(), {"auto_clear": False}))
+
+    def _frame_time(self, frame_seq: int) -> float:
+        st = self.state
+        return st.t if st is not None and st.seq == frame_seq else self.ctx.clock.now()
+
+    def on_wire(self, value: tuple[int, float]) -> None:
+        """An output reports the first datagram carrying command ``seq`` left at ``t_sent``."""
+        seq, t_sent = value
+        t_acq = self._frames_wire.pop(seq, None)
+        if t_acq is not None and self.deadline is not None:
+            self.deadline.add_sample("wire", (t_sent - t_acq) * 1000.0)
+
+    def stats(self) -> dict[str, Any]:
+        return {g.name: g.stats() for g in self.guards.values()} | {"frames_skipped": self.counters.frames_skipped, "output_slow": dict(self.output_slow)}
+

@@ -78,6 +78,12 @@ class FrameReader:
             self._i += 1
             return idx, to_gray_uint8(img)
 
+    def describe(self, idx: int) -> str:
+        """The file that frame ``idx`` came from (an image of the folder, or the video)."""
+        if self._files is not None and 0 <= idx < len(self._files):
+            return str(self._files[idx])
+        return str(self.path)
+
     def close(self) -> None:
         if self._cap is not None:
             self._cap.release()

@@ -238,7 +238,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     slots = {k: slots[k] for k in SINGLE_SLOTS}
     from vistad.faults.spec import parse_faults
 
-    faults = parse_faults(sections.pop("faults", None), file, source=slots["source"].info, outputs=[o.name for o in outputs],
+    faults = parse_faults(sections.pop("faults", None), file, source=slots["source"].info, outputs=[o.name for o in outputs] + [slots["rotor"].name],
                           detector_executor=daemon.detector_executor)
     return Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue, faults)
 

@@ -4,6 +4,8 @@ times them from the start of navigation and keeps the record the fault suite che
 
 from __future__ import annotations
 
+import asyncio
+import threading
 from typing import Any
 
 import structlog
@@ -27,20 +29,32 @@ class FaultPlan:
         self.calls = [0] * len(self.specs)
         self.tainted_frames: set[int] = set()
         self.tainted_commands: list[MagnetCommand] = []
-        self.lost_records = 0
+        self.lost_records: dict[str, int] = {}  # by output: records an injected fault swallowed
         self._killed: set[int] = set()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread = 0
+        self._offset = 0.0
         self._n = 0
 
     # -- timing -----------------------------------------------------------------------------
+    def now(self) -> float:
+        """The injected clock's time, from the loop or from a stage's worker thread."""
+        if self._loop is not None and threading.get_ident() != self._loop_thread:
+            return self._loop.time() + self._offset  # LoopClock.now() needs the running loop
+        return self.clock.now()
+
     def navigation_started(self, now: float) -> None:
         if self.t0 is None:
+            self._loop = asyncio.get_running_loop()
+            self._loop_thread = threading.get_ident()
+            self._offset = self.clock.now() - self._loop.time()
             self.t0 = now
             log.warning("faults_armed", faults=[s.label for s in self.specs], t0=round(now, 3))
 
     def active(self, stage: str, name: str | None = None) -> tuple[int, FaultSpec] | None:
         if self.t0 is None:
             return None
-        t = self.clock.now() - self.t0
+        t = self.now() - self.t0
         for i, s in enumerate(self.specs):
             if s.stage == stage and (name is None or s.output == name) and s.kind != "kill" and s.active(t):
                 return i, s
@@ -51,8 +65,8 @@ class FaultPlan:
 
     def mark(self, i: int, frame_seq: int | None = None) -> None:
         if self.injected_at[i] is None:
-            self.injected_at[i] = self.clock.now()
-            log.warning("fault_injected", fault=self.specs[i].label, t_nav_s=round(self.clock.now() - (self.t0 or 0.0), 3))
+            self.injected_at[i] = now = self.now()
+            log.warning("fault_injected", fault=self.specs[i].label, t_nav_s=round(now - (self.t0 or 0.0), 3))
         self.calls[i] += 1
         if frame_seq is not None:
             self.tainted_frames.add(frame_seq)

@@ -55,7 +55,7 @@ def _block_until(plan: "FaultPlan", t_end: float) -> None:
             pass
         else:  # would freeze the loop itself: a test set-up error, say so
             raise RuntimeError("an injected hang/slow fault needs the stage on a thread (not the InlineExecutor)")
-    while plan.clock.now() < t_end and not plan.released:
+    while plan.now() < t_end and not plan.released:
         time.sleep(0.001)
 
 
@@ -76,7 +76,7 @@ class _Wrapper:
     def _timing(self, hit: "tuple[int, FaultSpec]") -> None:
         """hang / slow on a thread stage."""
         i, spec = hit
-        now = self._plan.clock.now()
+        now = self._plan.now()
         if spec.kind == "hang":
             _block_until(self._plan, self._plan.end_of(i))
         elif spec.kind == "slow":
@@ -97,6 +97,7 @@ class FaultySource(_Wrapper):
         while True:
             hit = self._active()
             if hit is not None and hit[1].kind == "hang":
+                plan.mark(hit[0])
                 await plan.clock.sleep_until(plan.end_of(hit[0]))
             try:
                 frame = await self._it.__anext__()
@@ -109,6 +110,7 @@ class FaultySource(_Wrapper):
                 continue
             i, spec = hit
             if spec.kind == "slow":
+                plan.mark(i)
                 await plan.clock.sleep(spec.factor * plan.budget_s)
             elif spec.kind == "raise":
                 plan.mark(i)
@@ -127,7 +129,7 @@ class FaultySource(_Wrapper):
         if spec.kind == "backwards":
             if self._n % 2 and self._last_seq is not None:
                 return dataclasses.replace(frame, seq=self._last_seq)  # a repeated sequence number
-            return dataclasses.replace(frame, t_acquired=frame.t_acquired - 1.0)  # time goes back
+            return dataclasses.replace(frame, t_acquired=frame.t_acquired - 5.0)  # time goes back
         img = frame.image
         h, w = img.shape[:2]
         variants = [
@@ -216,7 +218,8 @@ class FaultyActuation(_Wrapper):
         if hit is None:
             return self._inner.on_state(state, now)
         i, spec = hit
-        self._plan.mark(i)
+        if spec.kind != "nan":
+            self._plan.mark(i)
         if spec.kind in ("hang", "slow"):
             self._timing(hit)
             return self._inner.on_state(state, now)
@@ -224,15 +227,13 @@ class FaultyActuation(_Wrapper):
             raise InjectedFault("injected actuation fault")
         if spec.kind == "garbage":
             return "garbage"
-        cmd = self._inner.on_state(state, now) or self._inner_last()
-        if cmd is None:
+        cmd = self._inner.on_state(state, now)
+        if cmd is None:  # no event on this frame: nothing to corrupt
             return None
+        self._plan.mark(i)
         bad = dataclasses.replace(cmd, position_mm=(NAN, cmd.position_mm[1], cmd.position_mm[2]))
         self._plan.tainted_commands.append(bad)
         return bad
-
-    def _inner_last(self) -> MagnetCommand | None:
-        return getattr(self._inner, "_last", None)
 
 
 class FaultyOutput(_Wrapper):
@@ -256,16 +257,17 @@ class FaultyOutput(_Wrapper):
         hit = self._active()
         if hit is not None and hit[1].kind == "raise":
             self._plan.mark(hit[0])
-            self._plan.lost_records += 1
+            self._plan.lost_records[self.name] = self._plan.lost_records.get(self.name, 0) + 1
             raise OSError(errno.ENOSPC, "No space left on device (injected)")
         if hit is not None and hit[1].kind == "hang":
-            self._plan.lost_records += 1
+            self._plan.lost_records[self.name] = self._plan.lost_records.get(self.name, 0) + 1
             return None
         return self._inner.record(record)
 
     def ready(self) -> bool:
         hit = self._active()
         if hit is not None and hit[1].kind == "hang":
+            self._plan.mark(hit[0])
             return False
         return self._inner.ready()
 

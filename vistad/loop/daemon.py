@@ -482,8 +482,8 @@ class Daemon:
                         self.report_fault(Fault(stuck[0], f"{stuck[0]} has not returned for {stuck[1]:.2f} s", FaultLevel.HOLD, now, {"auto_clear": False}))
                     else:  # frames do not arrive, or none gets through validation
                         self.report_fault(Fault("stale", f"no frame processed for {age:.2f} s ({self.counters.frames} acquired, {self.counters.frames_rejected} rejected)", FaultLevel.HOLD, now, {"auto_clear": True}))
-                if p.arm_outputs and not all(o.ready() for o in p.arm_outputs):
-                    self.report_fault(Fault("output", "arm output not ready (" + ", ".join(o.name for o in p.arm_outputs if not o.ready()) + ")", FaultLevel.HOLD, now, {"auto_clear": False}))
+                if not p.outputs_ready():
+                    self.report_fault(Fault("output", f"output not ready ({', '.join(p.not_ready())})", FaultLevel.HOLD, now, {"auto_clear": False}))
             if nav.start == "auto":
                 self._auto_start()
 

@@ -105,8 +105,10 @@ class FrameValidator:
             reason = f"frame time {frame.t_acquired!r} is not a finite number"
         elif self._last_t is not None and frame.t_acquired < self._last_t:
             reason = f"frame time goes back, {frame.t_acquired:.3f} s after {self._last_t:.3f} s"
-        elif self._last_seq is not None and frame.seq <= self._last_seq:
+        elif not isinstance(frame.seq, int) or (self._last_seq is not None and frame.seq <= self._last_seq):
             reason = f"frame sequence number {frame.seq} repeats or goes back (after {self._last_seq})"
+        if isinstance(frame.seq, int) and (self._last_seq is None or frame.seq > self._last_seq):
+            self._last_seq = frame.seq  # every delivered number counts: a repeat of a rejected one is a repeat
         if reason is not None:
             key = reason.split(",")[0].split(" (")[0]
             self.rejected[key] = self.rejected.get(key, 0) + 1
@@ -114,7 +116,7 @@ class FrameValidator:
                 self._warned.add(key)
                 log.warning("frame_rejected", seq=frame.seq, reason=reason, source=frame.source)
             return reason
-        self._last_seq, self._last_t = frame.seq, float(frame.t_acquired)
+        self._last_t = float(frame.t_acquired)
         return None
 
     @property
@@ -448,7 +450,7 @@ class Pipeline:
         now = self._timer
         vlog.bind_frame(frame.seq)
         t0 = now()
-        if self.validator.check(frame) is not None:
+        if self.validator.check(frame) is not None or self._too_old(frame):
             self.counters.frames_rejected += 1
             return None
         if any(g.busy for g in self.guards.values()):
@@ -537,13 +539,24 @@ class Pipeline:
         log.debug("frame", candidates=len(cands), milestone=state.milestone if state else None, e2e_ms=round(stages["end_to_end"], 3))
         return record
 
+    def _too_old(self, frame: Frame) -> bool:
+        """A frame stamped more than max_stale_s before now (or in the future): a source clock
+        that went back or a stalled transport; never a basis for a command."""
+        age = self.ctx.clock.now() - frame.t_acquired
+        if -0.5 <= age <= self.config.navigation.max_stale_s:
+            return False
+        key = "frame time far from now"
+        self.validator.rejected[key] = self.validator.rejected.get(key, 0) + 1
+        log.warning("frame_rejected", seq=frame.seq, reason=f"frame is {age:.2f} s old on arrival (navigation.max_stale_s = {self.config.navigation.max_stale_s})")
+        return True
+
     async def _call(self, guard: StageGuard, executor: concurrent.futures.Executor, fn: Callable[..., Any], *args: Any) -> Any:
         """``fn(*args)`` on ``executor`` within ``guard.timeout_s``; StageTimeout (call abandoned)."""
         if isinstance(executor, InlineExecutor):
             result = fn(*args)  # deterministic tests: no thread, no timer
             guard.consecutive = 0
             return result
-        fut = asyncio.wrap_future(executor.submit(fn, *args))
+        fut = asyncio.get_running_loop().run_in_executor(executor, fn, *args)
         done, _ = await asyncio.wait({fut}, timeout=guard.timeout_s)
         if not done:
             self._abandoned_at[guard.name] = self.ctx.clock.now()
@@ -588,7 +601,7 @@ class Pipeline:
         detect_process.kill_workers(old)
         old.shutdown(wait=False, cancel_futures=True)
         self.executor = self._make_detector_executor()
-        fut = asyncio.wrap_future(self.executor.submit(detect_process.warm_up))
+        fut = asyncio.get_running_loop().run_in_executor(self.executor, detect_process.warm_up)
         g = self.guards["detector"]
         g.abandoned = fut  # busy until the new worker answers
         self._abandoned_at["detector"] = self.ctx.clock.now()

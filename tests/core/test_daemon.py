@@ -320,3 +320,67 @@ async def test_an_output_that_raises_holds_without_killing_the_loop(tmp_path):
     assert s["result"] == "time_limit"  # the loop ran to its limit
     assert s["frames_processed"] > 60
     assert any(t["to"] == "HOLD" and "output.broken" in t["reason"] for t in s["transitions"])
+
+
+@pytest.mark.looptime
+async def test_stop_mid_navigation_records_the_halt_and_the_real_final_state(tmp_path):
+    """#12: after a stop (SIGTERM) the recording's last command has rotating = false and the
+    summary's final_state is where the supervisor really ended (not NAVIGATING)."""
+    d = make(tmp_path, output={"use": ["null", "recording"], "recording": {"path": "rec.jsonl", "flush_every": 1}},
+             source={"use": "synthetic", "synthetic": {"speed_mm_s": 2.0}})
+
+    async def stopper():
+        await asyncio.sleep(5.0)
+        assert d.supervisor.state is State.NAVIGATING
+        d.stop("signal SIGTERM")
+
+    t = asyncio.get_running_loop().create_task(stopper())
+    s = await d.serve()
+    await t
+    assert s["result"] == "stopped" and s["final_state"] == "IDLE"
+    lines = [json.loads(l) for l in (tmp_path / "rec.jsonl").read_text().splitlines()]
+    last_cmd = [l for l in lines if l.get("event") == "command"][-1]["command"]
+    assert last_cmd["rotating"] is False and last_cmd["reason"].startswith("hold: shutdown")
+    from vistad.loop.run import ExitCode, exit_code
+
+    assert exit_code(s) is ExitCode.STOPPED
+
+
+def test_exit_codes_and_the_final_line_name_what_happened():
+    from vistad.loop.run import ExitCode, exit_code
+    from vistad.loop.summary import summary_line
+
+    base = {"result": "done", "final_state": "DONE", "arm_movements": 3, "frames": 10, "frames_dropped": 0, "deadline_misses": 0, "holds": 0}
+    assert exit_code(base) is ExitCode.DONE
+    # a SAFE_STOP, then Ctrl-C: never 0
+    ss = {**base, "result": "stopped", "final_state": "SAFE_STOP", "safe_stops": 1, "holds": 1,
+          "hold_reasons": ["detector: detector has not returned for 0.33 s"], "safe_stop_reasons": ["detector: 3 in a row"]}
+    assert exit_code(ss) is ExitCode.SAFE_STOP
+    line = summary_line(ss)
+    assert "1 hold (detector: detector has not returned for 0.33 s)" in line and "1 safe stop (detector: 3 in a row)" in line
+    assert exit_code({**base, "result": "stopped", "final_state": "IDLE"}) is ExitCode.STOPPED
+    assert exit_code({**base, "result": "time_limit", "final_state": "HOLD"}) is ExitCode.TIME_LIMIT
+    assert exit_code({**base, "result": "time_limit"}, exit_when_done=False) is ExitCode.DONE
+    assert exit_code({**base, "result": "source_ended", "final_state": "IDLE"}) is ExitCode.SOURCE_ENDED
+    assert exit_code({**base, "result": "error"}) is ExitCode.INTERNAL_ERROR
+    assert len({int(c) for c in ExitCode}) == len(ExitCode)
+
+
+@pytest.mark.looptime
+async def test_a_wedged_pipeline_makes_healthy_false(tmp_path):
+    """The systemd watchdog sees a pipeline that processes nothing while navigating."""
+    d = make(tmp_path)
+    seen = []
+
+    async def probe():
+        while d.supervisor.state is not State.NAVIGATING:
+            await asyncio.sleep(0.05)
+        seen.append(d.healthy())
+        d.pipeline.t_last_processed = d.clock.now() - 2.0  # as if nothing came through for 2 s
+        seen.append(d.healthy())
+        d.stop()
+
+    t = asyncio.get_running_loop().create_task(probe())
+    await d.serve()
+    await t
+    assert seen == [True, False]

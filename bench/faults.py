@@ -83,9 +83,10 @@ def main() -> int:
     ap.add_argument("--only", default=None, help="comma-separated scenario names")
     ap.add_argument("--at", type=float, default=10.0, help="seconds after navigation start")
     ap.add_argument("--acceptance", action="store_true")
+    ap.add_argument("--budget-ms", type=float, default=None, help="--acceptance: override [deadline] budget_ms (a loaded machine)")
     args = ap.parse_args()
     if args.acceptance:
-        return acceptance()
+        return acceptance(budget_ms=args.budget_ms)
     vlog.configure("error", "console")
     scenarios = [*SCENARIOS, *WORKER_SCENARIOS]
     if args.only:
@@ -110,7 +111,7 @@ def main() -> int:
 
 
 # -- the acceptance run -------------------------------------------------------------------------
-def acceptance(at_s: float = 15.0, duration_s: float = 6.0) -> int:
+def acceptance(at_s: float = 15.0, duration_s: float = 6.0, budget_ms: float | None = None) -> int:
     import aiohttp
 
     tmp = Path(tempfile.mkdtemp(prefix="vistad-accept-"))
@@ -122,6 +123,8 @@ def acceptance(at_s: float = 15.0, duration_s: float = 6.0) -> int:
     raw["navigation"]["registration"] = str(BENCH.parent / raw["navigation"]["registration"])
     raw["output"]["recording"]["path"] = str(tmp / "rec.jsonl")
     raw["api"] = {"enabled": True, "port": port, "token_file": str(tmp / "api.token")}
+    if budget_ms is not None:  # a loaded machine: the deadline policy would trip before the fault
+        raw["deadline"]["budget_ms"] = budget_ms
     raw["faults"] = [{"at_s": at_s, "stage": "detector", "kind": "hang", "duration_s": duration_s}]
     cfg_path = tmp / "vistad.toml"
     from vistad.config import dump_toml
@@ -131,8 +134,10 @@ def acceptance(at_s: float = 15.0, duration_s: float = 6.0) -> int:
         "[[faults]]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in f.items()) for f in faults) + "\n"
     cfg_path.write_text(text)
     summary_path = tmp / "summary.json"
-    proc = subprocess.Popen([sys.executable, "-m", "vistad.cli", "run", "-c", str(cfg_path), "--summary", str(summary_path)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    log_path = tmp / "vistad.log"  # a file, not a pipe: a full pipe would block the daemon's logging
+    with open(log_path, "w") as logf:
+        proc = subprocess.Popen([sys.executable, "-m", "vistad.cli", "run", "-c", str(cfg_path), "--summary", str(summary_path)],
+                                stdout=logf, stderr=subprocess.STDOUT, cwd=REPO)
     events: dict[str, float] = {}
     url = f"http://127.0.0.1:{port}"
 
@@ -182,8 +187,10 @@ def acceptance(at_s: float = 15.0, duration_s: float = 6.0) -> int:
         asyncio.run(watch())
     except (aiohttp.ClientError, ConnectionError) as e:
         print("stream ended:", repr(e))
+    if events.get("end_state") == "SAFE_STOP":
+        proc.terminate()  # a SAFE_STOP never ends by itself; the exit code must then say so (4)
     rc = proc.wait(timeout=600)
-    err = proc.stderr.read()
+    err = log_path.read_text()
     s = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     rel = lambda k: None if k not in events or "hang" not in events else round(events[k] - events["hang"], 3)  # noqa: E731
     print(json.dumps({

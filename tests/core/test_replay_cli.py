@@ -58,3 +58,53 @@ def test_replay_bad_inputs_are_one_line_errors(tmp_path, rendered):
     bad.write_text(json.dumps({"model": "perspective", "image_size": [1024, 1024], "K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "R": [[1, 0, 0], [0, 1, 0], [0, 0, 2]], "t": [0, 0, 1]}))
     r = vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", bad, "-o", tmp_path / "s.jsonl")
     assert r.returncode == 2 and "not a rotation" in r.stderr
+
+
+def _one_line_error(r, *needles):
+    assert r.returncode == 2, r.stderr
+    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith("vistad: error:") and "Traceback" not in r.stderr, r.stderr
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+@pytest.mark.parametrize("fps", ["nan", "-15", "0", "inf", "fast"])
+def test_replay_refuses_a_bad_fps(rendered, tmp_path, fps):
+    out = tmp_path / "s.jsonl"
+    _one_line_error(vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", REG, "--fps", fps, "-o", out), "--fps", fps)
+    assert not out.exists()
+
+
+def test_replay_input_classes_are_one_line_errors(rendered, tmp_path):
+    out = tmp_path / "s.jsonl"
+    # an ROI that does not overlap the image
+    _one_line_error(vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", REG, "--roi", "5000,5000,6000,6000", "-o", out),
+                    "--roi", "does not overlap")
+    # frames of another size than the registration's image_size: both sizes, both files
+    reg = json.loads(REG.read_text())
+    w, h = reg["image_size"]
+    small = tmp_path / "reg-small.json"
+    small.write_text(json.dumps({**reg, "image_size": [w // 2, h // 2]}))
+    _one_line_error(vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", small, "-o", out),
+                    f"{w}x{h}", f"{w // 2}x{h // 2}", str(small), "video.avi")
+    # truth lines that are not objects, or fields of the wrong type
+    for text, needle in (("[1, 2]\n", "expected a JSON object"), ('{"t": "soon"}\n', "field 't'"), ('{"t": 0.0, "pixel": [1]}\n', "field 'pixel'")):
+        bad = tmp_path / "truth.jsonl"
+        bad.write_text(text)
+        _one_line_error(vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", REG, "--truth", bad, "-o", out),
+                        str(bad), "line 1", needle)
+    # -o an existing directory
+    _one_line_error(vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", REG, "-o", tmp_path), "-o", "is a directory")
+    assert not out.exists()
+
+
+def test_replay_output_is_strict_json(rendered, tmp_path):
+    out = tmp_path / "s.jsonl"
+    r = vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", REG, "--fps", "30", "-o", out)
+    assert r.returncode == 0, r.stderr
+
+    def no_constants(x):
+        raise ValueError(f"non-finite constant {x}")
+
+    for line in out.read_text().splitlines():
+        json.loads(line, parse_constant=no_constants)

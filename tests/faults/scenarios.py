@@ -157,7 +157,7 @@ async def run_scenario(config_for: Callable[[Scenario, list[dict[str, Any]]], An
         drive.cancel()
         await asyncio.gather(drive, return_exceptions=True)
         if d.faults is not None:
-            d.faults.released = True
+            d.faults.release()
     t0 = d.t_nav_start or 0.0
     inj = marks.get("injected")
     out.result = s["result"]

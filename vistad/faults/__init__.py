@@ -25,6 +25,7 @@ class FaultPlan:
         self.budget_s = budget_s
         self.t0: float | None = None
         self.released = False  # set at shutdown: a hung wrapper thread lets go
+        self.wakeup = threading.Event()  # set with released
         self.injected_at: list[float | None] = [None] * len(self.specs)
         self.calls = [0] * len(self.specs)
         self.tainted_frames: set[int] = set()
@@ -70,6 +71,11 @@ class FaultPlan:
         self.calls[i] += 1
         if frame_seq is not None:
             self.tainted_frames.add(frame_seq)
+
+    def release(self) -> None:
+        """Let every hung wrapper go (shutdown): no thread outlives the run."""
+        self.released = True
+        self.wakeup.set()
 
     def has_stage(self, stage: str) -> bool:
         return any(s.stage == stage for s in self.specs)

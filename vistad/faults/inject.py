@@ -55,8 +55,13 @@ def _block_until(plan: "FaultPlan", t_end: float) -> None:
             pass
         else:  # would freeze the loop itself: a test set-up error, say so
             raise RuntimeError("an injected hang/slow fault needs the stage on a thread (not the InlineExecutor)")
-    while plan.now() < t_end and not plan.released:
-        time.sleep(0.001)
+    # wait in 50 ms slices, not a busy poll: a thread waking 1000 times a second would take the
+    # GIL from the loop (and the FRI replies) as often; the injected clock may be virtual
+    while not plan.released:
+        left = t_end - plan.now()
+        if left <= 0.0:
+            return
+        plan.wakeup.wait(min(left, 0.05))
 
 
 class _Wrapper:

@@ -546,6 +546,8 @@ class Daemon:
                 pass
         self._hold_outputs("shutdown")
         # 4. close outputs (the FRI client keeps mirroring until the robot leaves commanding), the source, executors
+        if self.faults is not None:
+            self.faults.release()  # a hung fault wrapper lets its thread go
         if p is not None:
             await p.close(grace)
         if self.lag is not None:

@@ -82,6 +82,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--only", default=None, help="comma-separated scenario names")
     ap.add_argument("--at", type=float, default=10.0, help="seconds after navigation start")
+    ap.add_argument("--duration", type=float, default=None, help="override every scenario's duration_s")
     ap.add_argument("--acceptance", action="store_true")
     ap.add_argument("--budget-ms", type=float, default=None, help="--acceptance: override [deadline] budget_ms (a loaded machine)")
     args = ap.parse_args()
@@ -96,6 +97,8 @@ def main() -> int:
     print(HEADER + f" {'wall s':>6}", flush=True)
     injected = survived = bad = lost = 0
     for sc in scenarios:
+        if args.duration is not None and sc.duration_s:
+            sc = dataclasses.replace(sc, duration_s=args.duration)
         sc = dataclasses.replace(sc, bound_s=sc.bound_s + 0.5)  # the bench's stages are slower than the fakes'
         w0 = time.perf_counter()
         out = run_one(sc, args.at, tmp)
@@ -105,7 +108,7 @@ def main() -> int:
         survived += out.survived(sc)
         bad += out.commands_from_bad_data
         lost += max(0, out.lines_lost or 0)
-        print(out.row() + f" {time.perf_counter() - w0:>6.1f}", ("" if out.survived(sc) else f"  FAILED {out.result} {out.reasons}"), flush=True)
+        print(out.row() + f" {time.perf_counter() - w0:>6.1f}" + f"  rotor 0 Hz +{out.rotor_stopped_after_hold_s}s, arm held +{out.arm_still_after_hold_s}s", ("" if out.survived(sc) else f"  FAILED {out.result} {out.reasons}"), flush=True)
     print(f"faults: {injected} injected, {survived} survived, {bad} commands from bad data, {lost} lines lost")
     return 0 if survived == injected and bad == 0 and lost == 0 else 1
 

@@ -89,6 +89,8 @@ class Outcome:
     result: str = ""
     reasons: list[str] = field(default_factory=list)
     resumes: int = 0
+    rotor_stopped_after_hold_s: float | None = None   # rotor telemetry at 0 Hz (benches with a rotor that publishes)
+    arm_still_after_hold_s: float | None = None       # arm telemetry not moving (benches with an arm output)
 
     def survived(self, sc: Scenario) -> bool:
         return (
@@ -117,6 +119,10 @@ async def run_scenario(config_for: Callable[[Scenario, list[dict[str, Any]]], An
     records: list[Any] = []
     d.bus.subscribe(topics.COMMAND, commands.append)
     d.bus.subscribe(topics.RECORD, records.append)
+    rotor: list[tuple[float, float]] = []
+    arm: list[tuple[float, bool]] = []
+    d.bus.subscribe(topics.ROTOR, lambda r: rotor.append((d.clock.now(), float(r.frequency_hz))))
+    d.bus.subscribe(topics.ARM, lambda a: arm.append((d.clock.now(), bool(a.moving))))
     marks: dict[str, float] = {}
 
     async def driver() -> None:
@@ -172,6 +178,10 @@ async def run_scenario(config_for: Callable[[Scenario, list[dict[str, Any]]], An
             later = next((t for t in d.supervisor.history if t.new is State.SAFE_STOP and t.t >= inj), None)
             if sc.reaction == "SAFE_STOP" and later is not None and later.t - inj <= sc.bound_s:
                 out.reaction, out.detected_after_s = "SAFE_STOP", round(later.t - inj, 3)
+            r0 = next((t for t, f in rotor if t >= first.t and f == 0.0), None)
+            a0 = next((t for t, m in arm if t >= first.t and not m), None)
+            out.rotor_stopped_after_hold_s = None if r0 is None else round(r0 - first.t, 3)
+            out.arm_still_after_hold_s = None if a0 is None else round(a0 - first.t, 3)
     out.reasons = [t.reason for t in d.supervisor.history if t.new in (State.HOLD, State.SAFE_STOP)]
     plan = d.faults
     tainted = plan.tainted_frames if plan else set()

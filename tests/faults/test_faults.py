@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
 
 import pytest
 
@@ -113,12 +112,6 @@ async def test_acceptance_detector_hang_holds_stops_rotor_and_resumes_to_done(tm
     """#10's acceptance on the fake bench: a 6 s detector hang 15 s into navigation: HOLD within
     max_stale_s + 0.5 s, rotor off and arm held at once, a resume after it continues to DONE."""
     sc = Scenario("acceptance", {"stage": "detector", "kind": "hang"}, duration_s=6.0, bound_s=1.5)
-    cfg_for = config_factory(tmp_path)
-
-    def slower(sc_, faults):
-        cfg = cfg_for(sc_, faults)
-        return cfg
-
     out = await run_scenario(lambda s, f: _slow_bench(tmp_path, f), sc, at_s=15.0, recording=tmp_path / "rec.jsonl")
     _check(out, sc)
     assert out.detected_after_s <= 1.0 + 0.5
@@ -132,5 +125,3 @@ def _slow_bench(tmp_path, faults):
     raw["faults"] = faults
     return load_config(path, raw=raw, extra_plugins=(fakes,))
 
-
-_ = json

@@ -88,6 +88,13 @@ class DeadlineOptions:
     window: int = field(default=1000, metadata={"min": 10, "help": "frames in the sliding statistics window"})
     loop_lag_interval_ms: float = field(default=5.0, metadata={"min": 0.5})
     plugin_errors_hold_after: int = field(default=3, metadata={"min": 1, "help": "consecutive plugin exceptions -> HOLD"})
+    # every wait has a deadline (vistad.loop.pipeline.Timeouts); unset = derived from budget_ms and max_stale_s
+    source_timeout_s: float | None = field(default=None, metadata={"min": 0.001, "help": "no frame from the source for this long -> HOLD (default navigation.max_stale_s)"})
+    detect_timeout_s: float | None = field(default=None, metadata={"min": 0.001, "help": "a detector call not back by then is abandoned -> HOLD (default 10 budgets, at most max_stale_s / 2)"})
+    localize_timeout_s: float | None = field(default=None, metadata={"min": 0.001, "help": "the same for a localizer update"})
+    actuate_timeout_s: float | None = field(default=None, metadata={"min": 0.001, "help": "the same for an actuation decision"})
+    output_timeout_s: float | None = field(default=None, metadata={"min": 0.0001, "help": "an output's submit taking longer -> HOLD (default one budget)"})
+    stage_timeouts_safe_stop_after: int = field(default=3, metadata={"min": 1, "help": "consecutive timeouts of one stage -> SAFE_STOP"})
 
     def __post_init__(self) -> None:
         if self.safe_stop_after_misses < self.hold_after_misses:
@@ -129,6 +136,7 @@ class Config:
     origins: dict[str, str] = field(default_factory=dict)  # dotted key -> the layer that set it last
     # what load_layered was given (files, --set items, base), so a reload reads the same layers
     layer_args: tuple[tuple[Path, ...], tuple[str, ...], bool] | None = None
+    faults: list[Any] = field(default_factory=list)  # vistad.faults.FaultSpec, simulated bench only
 
     def selection(self, slot: str) -> Selection:
         return self.slots[slot]
@@ -192,7 +200,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     everywhere: set[str] = set()
     for info in catalogue.all():
         everywhere |= set(getattr(info.cls, "settings_sections", None) or {})
-    valid_tables = set(CORE_SECTIONS) | {"safety", "api", "output", "cell", *SINGLE_SLOTS} | everywhere
+    valid_tables = set(CORE_SECTIONS) | {"safety", "api", "output", "cell", "faults", *SINGLE_SLOTS} | everywhere
     for name in sections:
         if name not in valid_tables:
             raise ConfigError(f"{file}: table {_bracket(name)} is unknown; valid tables: {', '.join(sorted(valid_tables))}")
@@ -549,6 +557,11 @@ def _check_base_source(cfg: Config, origins: dict[str, str], layers: list[str]) 
 def _bracket(name: str) -> str:
     """``[name]`` for a table name in a message; escaped when it holds a newline (one line)."""
     return f"[{name}]" if name.isprintable() else f"[{shown(name)}]"
+    from vistad.faults.spec import parse_faults
+
+    faults = parse_faults(sections.pop("faults", None), file, source=slots["source"].info, outputs=[o.name for o in outputs] + [slots["rotor"].name],
+                          detector_executor=daemon.detector_executor)
+    return Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue, faults)
 
 
 def _default_use(slot: str, catalogue: Catalogue) -> str | None:

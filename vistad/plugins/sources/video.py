@@ -20,7 +20,7 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.loop.pipeline import to_gray_uint8
+from vistad.imageops import to_gray_uint8
 from vistad.types import Frame
 
 log = structlog.get_logger(__name__)
@@ -77,6 +77,12 @@ class FrameReader:
             idx = self._i
             self._i += 1
             return idx, to_gray_uint8(img)
+
+    def describe(self, idx: int) -> str:
+        """The file that frame ``idx`` came from (an image of the folder, or the video)."""
+        if self._files is not None and 0 <= idx < len(self._files):
+            return str(self._files[idx])
+        return str(self.path)
 
     def close(self) -> None:
         if self._cap is not None:

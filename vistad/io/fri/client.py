@@ -41,8 +41,9 @@ datagram that reports another ``sendPeriod`` or ``receiveMultiplier`` than confi
 the session: one ``fri_period_mismatch`` fault naming both values, the application is not asked
 for commands (every reply holds) and :attr:`FRIClient.refused` stays true until a datagram with
 the configured values arrives outside commanding. The real arrival rate is cross-checked too:
-over every span of about a second (counted in the robot's own sequence numbers, so lost
-datagrams do not matter, and loop stalls only ever lengthen the span) the datagrams may not
+over every span of about a second (counted in datagrams accepted here, never in the robot's
+sequence counter, which a spoofer sets at will; lost datagrams only lengthen the measured
+interval, and loop stalls inside a span only lengthen the span) the datagrams may not
 arrive faster than ``1 / (min_interval_frac x period)``; faster is the same refusal, naming the
 measured interval. FRI 1.15 has no CRC and UDP sources can be spoofed, so the claim alone is
 never trusted.
@@ -309,7 +310,8 @@ class FRIClient:
         self._closing = False
         self._refused: dict[str, Any] | None = None   # the period-mismatch fault's detail, latched
         self._refused_kind: str | None = None         # "claim" or "rate" (a rate refusal needs a good window)
-        self._rate_anchor: tuple[float, int] | None = None   # (t, robot seq) of the rate window's start
+        self._rate_anchor: tuple[float, int] | None = None   # (t, _rx_count) of the rate window's start
+        self._rx_count = 0                                   # datagrams accepted (the rate window's count)
         self._cart_mirror: CartesianCommand | None = None    # last good IPO Cartesian mirror
         self._invalid_reported = False                      # fri_command_invalid once per session
         self._encoder = ReplyEncoder(self.version)   # the per-cycle reply, into one preallocated buffer
@@ -402,9 +404,10 @@ class FRIClient:
             gap = (seq - self._last_robot_seq - 1) & _U32
             if 0 < gap < 10000:
                 self.stats.missed += gap
-            elif gap != 0:
-                self._rate_anchor = None   # a restart or a jump of the counter: measure afresh
         self._last_robot_seq = seq
+        # the rate window counts the datagrams WE accepted, never the robot's counter: a spoofer
+        # interleaving its own counter (or a counter that jumps) must not restart the window
+        self._rx_count += 1
 
         state = LBRState(msg, t_rx)
         self.last_state = state
@@ -412,7 +415,7 @@ class FRIClient:
         old = self.session_state
         self.quality = state.quality
         if cfg.send_period_ms is not None and new != SessionState.IDLE:
-            self._check_period(state, new, t_rx, seq)
+            self._check_period(state, new, t_rx, self._rx_count)
         if new != old:
             self.session_state = new
             self.stats.state_changes += 1
@@ -461,7 +464,7 @@ class FRIClient:
         except Exception:  # telemetry must never break the link
             log.exception("fri_on_cycle_failed")
 
-    def _check_period(self, state: LBRState, st: SessionState, t_rx: float, seq: int) -> None:
+    def _check_period(self, state: LBRState, st: SessionState, t_rx: float, count: int) -> None:
         """Refuse a session whose claimed or measured period is not the configured one."""
         cfg = self.config
         reported = state.send_period_ms
@@ -473,17 +476,18 @@ class FRIClient:
                          f"the controller reports sendPeriod {reported} ms x receiveMultiplier {mult}, "
                          f"configured {cfg.send_period_ms} ms x {max(1, cfg.receive_multiplier)}", "claim")
             return
-        # the arrival rate over ~rate_window_s, in the robot's sequence numbers
+        # the arrival rate over ~rate_window_s, counted in datagrams accepted here (lost ones only
+        # lengthen the measured interval, extra ones - spoofed, whatever their counter - shorten it)
         period_s = cfg.send_period_ms * 0.001
         anchor = self._rate_anchor
         rate_ok: bool | None = None     # None: the window is not complete yet
         if anchor is None:
-            self._rate_anchor = (t_rx, seq)
+            self._rate_anchor = (t_rx, count)
         else:
-            n = (seq - anchor[1]) & _U32
+            n = count - anchor[1]
             if n * period_s >= cfg.rate_window_s:
                 interval = (t_rx - anchor[0]) / n
-                self._rate_anchor = (t_rx, seq)
+                self._rate_anchor = (t_rx, count)
                 rate_ok = interval >= cfg.min_interval_frac * period_s
                 if not rate_ok:
                     self.stats.period_mismatches += 1

@@ -1,0 +1,93 @@
+"""Safety review of the #11 FRI work: adversarial cases found by the review, each a regression test."""
+
+from __future__ import annotations
+
+import pytest
+
+from vistad.io.fri import codec
+from vistad.io.fri.client import ClientConfig, FRIApplication, FRIClient
+from vistad.io.fri.messages import (
+    MONITOR_MESSAGE_ID,
+    ConnectionInfo,
+    ConnectionQuality,
+    Header,
+    IpoData,
+    MonitorData,
+    MonitoringMessage,
+    SessionState,
+)
+
+LOCAL = "127.0.0.1"
+S = SessionState
+
+
+class _Clock:
+    t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+
+class _Transport:
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def sendto(self, data, addr) -> None:
+        self.sent.append(bytes(data))
+
+
+def _mon(seq: int, st: SessionState, period_ms: int, version: str) -> bytes:
+    msg = MonitoringMessage(Header(MONITOR_MESSAGE_ID, seq & 0xFFFFFFFF, 0),
+                            monitor_data=MonitorData(measured_joint_position=(0.0,) * 7),
+                            connection_info=ConnectionInfo(st, ConnectionQuality.EXCELLENT, period_ms, 1),
+                            ipo_data=IpoData(joint_position=(0.0,) * 7))
+    return codec.encode_monitoring(msg, version)
+
+
+def _client(version: str, faults: list) -> tuple[FRIClient, _Clock]:
+    clock = _Clock()
+    c = FRIClient(ClientConfig(version=version, controller_host=LOCAL, controller_port=None, send_period_ms=10),
+                  clock, FRIApplication(), on_fault=lambda r, d: faults.append((r, d)))
+    c._controller_ip = LOCAL
+    c._transport = _Transport()
+    return c, clock
+
+
+@pytest.mark.parametrize("version", ["1.15", "2.7"])
+def test_a_spoofer_interleaving_its_own_sequence_counter_is_still_caught_by_the_rate_check(version):
+    # the real robot sends every 10 ms (as configured); a spoofer on the cell network interleaves
+    # datagrams with the same claim but its OWN counter, so two datagrams (two plan steps sized
+    # for 10 ms) arrive every 10 ms. Each counter jump used to restart the rate window: never caught.
+    faults: list = []
+    c, clock = _client(version, faults)
+    for k in range(300):                         # 3 s
+        clock.t += 0.005
+        c.datagram_received(_mon(1000 + k, S.MONITORING_READY, 10, version), (LOCAL, 1))
+        clock.t += 0.005
+        c.datagram_received(_mon(7_000_000 + 3 * k, S.MONITORING_READY, 10, version), (LOCAL, 1))
+    assert c.refused
+    assert [r for r, _ in faults] == ["fri_period_mismatch"]
+
+
+@pytest.mark.parametrize("version", ["1.15", "2.7"])
+def test_a_counter_that_jumps_every_datagram_does_not_switch_the_rate_check_off(version):
+    faults: list = []
+    c, clock = _client(version, faults)
+    for k in range(300):                         # every 5 ms, configured 10 ms, counter +20000 each time
+        clock.t += 0.005
+        c.datagram_received(_mon(20_000 * k, S.MONITORING_READY, 10, version), (LOCAL, 1))
+    assert c.refused
+
+
+@pytest.mark.parametrize("version", ["1.15", "2.7"])
+def test_lost_datagrams_and_a_counter_wrap_are_not_a_rate_refusal(version):
+    faults: list = []
+    c, clock = _client(version, faults)
+    seq = 0xFFFFFFFF - 50
+    for k in range(400):                         # every 10 ms, every 3rd lost, the counter wraps
+        clock.t += 0.010
+        seq += 1
+        if k % 3 == 0:
+            continue
+        c.datagram_received(_mon(seq, S.MONITORING_READY, 10, version), (LOCAL, 1))
+    assert not c.refused and faults == []

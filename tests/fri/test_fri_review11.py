@@ -91,3 +91,55 @@ def test_lost_datagrams_and_a_counter_wrap_are_not_a_rate_refusal(version):
             continue
         c.datagram_received(_mon(seq, S.MONITORING_READY, 10, version), (LOCAL, 1))
     assert not c.refused and faults == []
+
+
+class _Cmd(FRIApplication):
+    def __init__(self) -> None:
+        self.q = None
+
+    def command(self, state):
+        return self.q
+
+
+def _mon_ipo(seq: int, st: SessionState, ipo, version: str) -> bytes:
+    msg = MonitoringMessage(Header(MONITOR_MESSAGE_ID, seq, 0),
+                            monitor_data=MonitorData(measured_joint_position=tuple(ipo)),
+                            connection_info=ConnectionInfo(st, ConnectionQuality.EXCELLENT, 10, 1),
+                            ipo_data=IpoData(joint_position=tuple(ipo)))
+    return codec.encode_monitoring(msg, version)
+
+
+@pytest.mark.parametrize("version", ["1.15", "2.7"])
+def test_active_wait_active_never_replays_the_previous_sessions_command(version):
+    # ACTIVE (the app moved the arm to qa) -> WAIT (the controller's IPO is qb: mirrored) -> ACTIVE
+    # with the app holding: the hold must repeat what was sent last (the qb mirror), not jump
+    # back to the previous session's qa in one cycle
+    app = _Cmd()
+    clock = _Clock()
+    faults: list = []
+    c = FRIClient(ClientConfig(version=version, controller_host=LOCAL, controller_port=None, send_period_ms=10),
+                  clock, app, on_fault=lambda r, d: faults.append(r))
+    c._controller_ip = LOCAL
+    c._transport = tr = _Transport()
+    qa = (0.3, 0.5, 0.0, -1.5, 0.0, 1.0, 0.0)
+    qb = (0.0, 0.5, 0.0, -1.5, 0.0, 1.0, 0.0)
+    seq = 0
+    sent: list = []
+
+    def step(st, ipo):
+        nonlocal seq
+        seq += 1
+        clock.t += 0.010
+        c.datagram_received(_mon_ipo(seq, st, ipo, version), (LOCAL, 1))
+        sent.append(codec.decode_command(tr.sent[-1], version).command_data.joint_position)
+
+    step(S.COMMANDING_WAIT, qb)
+    app.q = qa
+    step(S.COMMANDING_ACTIVE, qb)
+    assert sent[-1] == qa
+    step(S.COMMANDING_WAIT, qb)          # left ACTIVE (fri_left_commanding): the IPO mirror
+    assert sent[-1] == qb
+    app.q = None                         # a new ACTIVE with nothing commanded yet: hold
+    step(S.COMMANDING_ACTIVE, qb)
+    step(S.COMMANDING_ACTIVE, qb)
+    assert sent[-2] == qb and sent[-1] == qb

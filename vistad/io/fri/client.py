@@ -517,6 +517,12 @@ class FRIClient:
             self._hold_cartesian = None
             self._cart_mirror = None
             self._invalid_reported = False
+        elif new == SessionState.COMMANDING_ACTIVE:
+            # WAIT -> ACTIVE after leaving ACTIVE: the last command of the previous ACTIVE spell is
+            # stale (the WAIT replies mirrored the IPO); holding it would jump back in one cycle.
+            # Hold means "mirror the IPO" again, which is also where the application starts.
+            self._hold_joints = None
+            self._hold_cartesian = None
         if old == SessionState.COMMANDING_ACTIVE:
             self._fault("fri_left_commanding", {"new_state": new.name, "quality": state.quality.name})
         try:

@@ -143,3 +143,22 @@ def test_active_wait_active_never_replays_the_previous_sessions_command(version)
     step(S.COMMANDING_ACTIVE, qb)
     step(S.COMMANDING_ACTIVE, qb)
     assert sent[-2] == qb and sent[-1] == qb
+
+
+def test_cartesian_active_wait_active_never_replays_the_previous_spells_pose():
+    from vistad.io.fri.client import CartesianCommand
+
+    from .test_fri_defects import GOOD_POSE, _App, _cart_client, _mon, _poses
+
+    app = _App()
+    c, tr, faults = _cart_client(app)
+    moved = (560.0, 10.0, 300.0, 0.0, 1.0, 0.0, 0.0)
+    c.datagram_received(_mon(1, S.COMMANDING_WAIT), (LOCAL, 1))
+    app.next = CartesianCommand(moved, 0.2)
+    c.datagram_received(_mon(2, S.COMMANDING_ACTIVE), (LOCAL, 1))
+    c.datagram_received(_mon(3, S.COMMANDING_WAIT), (LOCAL, 1))      # the IPO (GOOD_POSE) mirrored
+    app.next = None
+    c.datagram_received(_mon(4, S.COMMANDING_ACTIVE), (LOCAL, 1))
+    p = _poses(tr)
+    assert p[1][0] == moved and p[2][0] == GOOD_POSE
+    assert p[3][0] == GOOD_POSE          # not a 60 mm jump back to the previous spell's pose

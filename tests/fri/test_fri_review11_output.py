@@ -84,3 +84,31 @@ async def test_a_dead_planner_task_never_jumps_the_arm_playback_plans_inline(ver
     finally:
         await emu.stop()
         await out.close()
+
+
+async def test_a_planner_exception_is_a_hold_the_planner_survives_and_close_still_works(monkeypatch):
+    out, emu, faults = await _output_and_emulator("2.7", 5, 5, None)
+    try:
+        assert await wait_for(out.ready, 3.0)
+        real = kinematics.ik_step
+        calls = {"n": 0}
+
+        def flaky(*a, **k):
+            calls["n"] += 1
+            if calls["n"] == 3:                      # in the planner task, not in submit()
+                raise FloatingPointError("injected")
+            return real(*a, **k)
+
+        monkeypatch.setattr(kinematics, "ik_step", flaky)
+        out.submit(_cmd(1, (30.0, 0.0, 0.0)))
+        assert await wait_for(lambda: any(f.level.name == "HOLD" for f in faults), 1.0)
+        held = emu.setpoint_joints.copy()
+        await asyncio.sleep(0.3)
+        np.testing.assert_allclose(emu.setpoint_joints, held, atol=1e-9)
+        assert not out._tasks[0].done()              # the planner still runs for the next motion
+        out.submit(_cmd(2, (0.0, 20.0, 0.0)))
+        assert await wait_for(lambda: out.counts["movements_completed"] == 1, 10.0)
+        assert float(emu.max_step_ratio.max()) <= 0.8 + 1e-9
+    finally:
+        await emu.stop()
+        await out.close()                            # must not raise the planner's exception

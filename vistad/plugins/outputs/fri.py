@@ -338,6 +338,8 @@ class FriOutput(FRIApplication):
                 await t
             except asyncio.CancelledError:
                 pass
+            except Exception:   # a task that died must not keep the rest of the shutdown from running
+                log.exception("fri_task_failed", task=t.get_name())
         self._tasks = []
 
     # -- FRI application (called synchronously inside datagram_received: plain floats only) ---
@@ -359,7 +361,7 @@ class FriOutput(FRIApplication):
                 if self._plan_done or not self._has_target:
                     return None       # at rest: the client repeats the last command
                 self.counts["plan_underruns"] += 1
-                if not self._plan_one() or not self._knots:
+                if not self._plan_guarded() or not self._knots:
                     return None
             seg = self._seg = self._segment(self._knots.popleft())
             if seg.end.wire_seq is not None:
@@ -416,7 +418,7 @@ class FriOutput(FRIApplication):
         """After a rewind: the first knot now (we are in the caller's task, not on the reply path),
         so that the next datagram, which may come before the planner task runs, finds it."""
         if self._plan_needed():
-            self._plan_one()
+            self._plan_guarded()
         self._wake_planner()
 
     def _plan_needed(self) -> bool:
@@ -429,11 +431,22 @@ class FriOutput(FRIApplication):
         assert wake is not None
         while True:
             if self._plan_needed():
-                self._plan_one()
+                self._plan_guarded()
                 await asyncio.sleep(0)   # let datagrams in between two knots
                 continue
             wake.clear()
             await wake.wait()
+
+    def _plan_guarded(self) -> bool:
+        """:meth:`_plan_one`, with an exception (a bug, a numerical error) a HOLD like an IK failure:
+        it must neither kill the planner task silently (playback would then plan every knot on
+        the reply path, with no fault) nor escape into the reply."""
+        try:
+            return self._plan_one()
+        except Exception as e:
+            log.exception("fri_plan_failed")
+            self._stop_here("plan_failed", {"error": f"{type(e).__name__}: {e}"})
+            return False
 
     def _plan_one(self) -> bool:
         """Plan the next knot; False (and a HOLD fault) when the IK or a limit refuses it."""

@@ -174,7 +174,7 @@ async def _replay(video: Path, twin_path: Path, registration: Path, *, detector:
 
     fps = parse_fps(fps)
     twin = Twin.load(twin_path)
-    projection = load_registration(registration)
+    projection = load_registration(registration, twin=twin)  # the twin in front of the source, or one line naming the file
     config = replay_config(detector, localizer, config_path)
     truth_lines = load_truth(truth) if truth else None
     reader = FrameReader(Path(video))
@@ -317,28 +317,11 @@ def _progress(i: int, total: int | None) -> None:
 
 
 def write_jsonl_atomic(path: Path, lines: list[dict[str, Any]]) -> None:
-    """All lines or nothing (temp file + rename); strict JSON (a NaN is a bug: refused)."""
-    if path.is_dir():
-        raise InputError(f"-o {path}: is a directory; expected a file name for the JSON lines (e.g. {path / 'states.jsonl'})")
-    try:
-        text = "".join(json.dumps(l, allow_nan=False) + "\n" for l in lines)
-    except ValueError as e:
-        raise InputError(f"-o {path}: a replay line holds a non-finite number ({e}); nothing written") from None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as e:
-        raise InputError(f"-o {path}: cannot write there ({e.strerror})") from None
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """All lines or nothing (temp file + fsync + rename); strict JSON (a NaN is refused, naming the line)."""
+    from vistad import jsonio
+
+    jsonio.check_output_path(path, "states file")
+    jsonio.write_jsonl(path, lines, what="states file")
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

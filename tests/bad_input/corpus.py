@@ -772,49 +772,48 @@ def _(d: Path, g: Good) -> Invocation:
 
 # ---- pending: the fix is in another helper's files (xfail strict; XPASS after their merge) --------
 
-@case("replay-fps-nan", "ROI / fps / options", owner="h10", why="replay.py: validate --fps (finite, > 0); today writes \"t\": NaN")
+@case("replay-fps-nan", "ROI / fps / options")
 def _(d: Path, g: Good) -> Invocation:
     return _replay(d, g, g.frames, "--fps", extra=("--fps", "nan"))
 
 
-@case("replay-fps-negative", "ROI / fps / options", owner="h10", why="replay.py: validate --fps; today writes negative times")
+@case("replay-fps-negative", "ROI / fps / options")
 def _(d: Path, g: Good) -> Invocation:
     return _replay(d, g, g.frames, "--fps", extra=("--fps", "-15"))
 
 
-@case("replay-roi-outside-image", "ROI / fps / options", owner="h10", why="replay: validate --roi against the image at the first frame")
+@case("replay-roi-outside-image", "ROI / fps / options")
 def _(d: Path, g: Good) -> Invocation:
     w, h = g.image_size
     return _replay(d, g, g.frames, "--roi", extra=("--roi", f"{w + 10},{h + 10},{w + 100},{h + 100}"))
 
 
-@case("replay-frames-smaller-than-registration", "video / image folder", owner="h10", why="replay: frame size != registration image_size is exit 2 naming both sizes and files")
+@case("replay-frames-smaller-than-registration", "video / image folder")
 def _(d: Path, g: Good) -> Invocation:
     write_frames(d / "small", 2, (g.image_size[0] // 2, g.image_size[1] // 2))
     return _replay(d, g, d / "small", str(d / "small"), str(g.registration))
 
 
-@case("replay-frames-larger-than-registration", "video / image folder", owner="h10", why="replay: frame size != registration image_size")
+@case("replay-frames-larger-than-registration", "video / image folder")
 def _(d: Path, g: Good) -> Invocation:
     write_frames(d / "big", 2, (g.image_size[0] + 64, g.image_size[1]))
     return _replay(d, g, d / "big", str(d / "big"), str(g.registration))
 
 
-@case("replay-truth-not-objects", "recordings", owner="h10", why="replay.load_truth: lines that are not JSON objects -> AttributeError; use jsonio.iter_jsonl + Node")
+@case("replay-truth-not-objects", "recordings")
 def _(d: Path, g: Good) -> Invocation:
     (d / "truth.jsonl").write_text("[1, 2]\n3\n")
     return _replay(d, g, g.frames, str(d / "truth.jsonl"), extra=("--truth", str(d / "truth.jsonl")))
 
 
-@case("replay-output-is-directory", "outputs (-o)", owner="h10", why="replay.write_jsonl_atomic: -o DIR -> traceback from os.replace; use jsonio.write_jsonl")
+@case("replay-output-is-directory", "outputs (-o)")
 def _(d: Path, g: Good) -> Invocation:
     (d / "outdir").mkdir()
     return Invocation(["replay", str(g.frames), "--twin", str(g.twin), "--registration", str(g.registration), "-o", str(d / "outdir"), "--quiet"],
                       (str(d / "outdir"), "directory"))
 
 
-@case("replay-registration-behind-source", "registration JSON", owner="h10",
-      why="replay.py: load_registration(registration, twin=twin) (the keyword exists in twin/projection.py)")
+@case("replay-registration-behind-source", "registration JSON")
 def _(d: Path, g: Good) -> Invocation:
     bad = dump(d / "registration.json", _behind(g))
     out = d / "states.jsonl"

@@ -103,13 +103,10 @@ def test_bad_input(c: Case, tmp_path: Path, good: Good, capsys) -> None:
     check_case(c, tmp_path, good, capsys)
 
 
-@pytest.mark.parametrize(
-    "c",
-    [pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=f"PENDING {c.owner}: {c.why}")) for c in PENDING_OTHER_OWNERS],
-    ids=[f"{c.owner}-{c.id}" for c in PENDING_OTHER_OWNERS],
-)
-def test_bad_input_pending_other_owner(c: Case, tmp_path: Path, good: Good, capsys) -> None:
-    check_case(c, tmp_path, good, capsys)
+def test_no_case_is_left_pending() -> None:
+    """Cases whose fix belonged to another area were strict xfails while they waited; all are
+    fixed now. A new pending case must be fixed, not parked."""
+    assert not PENDING_OTHER_OWNERS, [f"{c.owner}: {c.id}" for c in PENDING_OTHER_OWNERS]
 
 
 def test_the_corpus_is_large_and_covers_every_kind() -> None:

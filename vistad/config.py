@@ -83,7 +83,7 @@ class DeadlineOptions:
             raise ValueError("safe_stop_after_misses must be >= hold_after_misses")
 
 
-SINGLE_SLOTS = ("source", "detector", "localizer", "actuation", "rotor")
+SINGLE_SLOTS = ("source", "detector", "localizer", "actuation", "rotor", "imaging")
 CORE_SECTIONS = {"daemon": DaemonOptions, "navigation": NavigationOptions, "deadline": DeadlineOptions}
 
 
@@ -232,7 +232,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
 
 
 def _default_use(slot: str, catalogue: Catalogue) -> str | None:
-    defaults = {"rotor": "null", "actuation": "rotation", "localizer": "milestone", "detector": "blob"}
+    defaults = {"rotor": "null", "actuation": "rotation", "localizer": "milestone", "detector": "blob", "imaging": "fixed"}
     name = defaults.get(slot)
     return name if name is not None and catalogue.get(slot, name) is not None else None
 

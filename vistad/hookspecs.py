@@ -53,6 +53,11 @@ def vistad_register_rotors() -> list[type]:
     """Magnet spin drivers (``Output`` of kind ``rotor``): sim, null."""
 
 
+@hookspec
+def vistad_register_imaging() -> list[type]:
+    """Imaging policies (``Imaging``): fixed, adaptive (fire / skip each X-ray pulse)."""
+
+
 # Kind name -> hook name, so new kinds only need a spec above and a line here.
 FACTORY_HOOKS: dict[str, str] = {
     "source": "vistad_register_sources",
@@ -61,4 +66,5 @@ FACTORY_HOOKS: dict[str, str] = {
     "actuation": "vistad_register_actuations",
     "output": "vistad_register_outputs",
     "rotor": "vistad_register_rotors",
+    "imaging": "vistad_register_imaging",
 }

@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from vistad.twin.model import Twin
     from vistad.twin.projection import Projection
 
-KINDS: tuple[str, ...] = ("source", "detector", "localizer", "actuation", "output", "rotor")
+KINDS: tuple[str, ...] = ("source", "detector", "localizer", "actuation", "output", "rotor", "imaging")
 
 
 @dataclass
@@ -148,3 +148,45 @@ class Output(Protocol):
     def stats(self) -> dict[str, Any]: ...
 
     async def close(self) -> None: ...
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """A localizer that predicts: ``predict(t)`` = (s_mm, std_mm) at clock time t from its latest
+    posterior (raises RuntimeError before it is initialized). Localizers declare the capability
+    with ``predicts = True``; only those are handed to an imaging policy that needs predictions."""
+
+    def predict(self, t_future: float) -> tuple[float, float]: ...
+
+
+PulseGate = Callable[[float], bool]
+"""What a source that accepts pulse requests asks at each pulse opportunity (clock time t):
+fire (True) or skip (False). Sources declare ``accepts_pulse_requests = True`` and take the gate
+through ``set_pulse_gate(gate)``; sources that cannot (video files, live capture) declare False."""
+
+
+@runtime_checkable
+class Imaging(Protocol):
+    """Decides at each pulse opportunity whether the X-ray fires (on the loop, microseconds).
+
+    ``requires_prediction``: needs a localizer with ``predicts = True`` (bound through ``bind``).
+    ``requires_pulse_requests``: needs a source with ``accepts_pulse_requests = True``.
+    ``fire(t)`` is the source's :data:`PulseGate`. ``stats()`` has ``pulses_fired`` and
+    ``pulses_skipped``. ``close()`` releases what ``__init__`` subscribed to.
+    """
+
+    name: ClassVar[str]
+    requires_prediction: ClassVar[bool]
+    requires_pulse_requests: ClassVar[bool]
+
+    def bind(self, predictor: Predictor | None) -> None: ...
+
+    def fire(self, t: float) -> bool: ...
+
+    def max_interval_s(self) -> float:
+        """The longest gap the policy leaves between pulses while navigating (0: every one)."""
+        ...
+
+    def stats(self) -> dict[str, Any]: ...
+
+    def close(self) -> None: ...

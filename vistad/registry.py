@@ -43,6 +43,8 @@ DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.outputs.null_rotor",
     "vistad.plugins.outputs.sim_rotor",
     "vistad.plugins.outputs.sim_robot",
+    "vistad.plugins.imaging.fixed",
+    "vistad.plugins.imaging.adaptive",
 )
 
 

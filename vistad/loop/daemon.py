@@ -253,6 +253,8 @@ class Daemon:
         self.actuation = cfg.selection("actuation").create(ctx)
         self.rotor = cfg.selection("rotor").create(ctx)
         self.outputs = [s.create(ctx) for s in cfg.outputs]
+        self.imaging = cfg.selection("imaging").create(ctx)
+        self._bind_imaging()
         self._arm_outputs = [o for o in self.outputs if getattr(o, "controls_arm", False)]
         self.all_outputs = [*self.outputs, self.rotor]
         self.perception = Perception(self.detector, self.localizer)
@@ -269,6 +271,29 @@ class Daemon:
             self.executor = detect_process.make_executor(sel.info.cls, sel.options, ctx)
         else:
             self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=cfg.daemon.detector_threads, thread_name_prefix="vistad-detect")
+
+    def _bind_imaging(self) -> None:
+        """Refuse imaging policies the rest of the config cannot serve; hand the gate to the source."""
+        cfg, im = self.config, self.imaging
+        predicts = bool(getattr(type(self.localizer), "predicts", False))
+        accepts = bool(getattr(type(self.source), "accepts_pulse_requests", False))
+        where = f"{cfg.path}: " if cfg.path else ""
+        if im.requires_prediction and not predicts:
+            raise ConfigError(f'{where}[imaging] use = "{im.name}" needs a localizer that predicts (kalman); [localizer] use = "{self.localizer.name}" does not')
+        if im.requires_pulse_requests and not accepts:
+            raise ConfigError(
+                f'{where}[imaging] use = "{im.name}" needs a source that accepts pulse requests (sim, or a C-arm on an external exposure '
+                f'trigger: docs/imaging.md); [source] use = "{self.source.name}" does not'
+            )
+        gap = float(im.max_interval_s())
+        if gap > cfg.navigation.max_stale_s / 2.0:
+            raise ConfigError(
+                f"{where}[imaging.{im.name}] leaves up to {gap:.2f} s between pulses while navigating; expected at most half of "
+                f"navigation.max_stale_s = {cfg.navigation.max_stale_s} (raise floor_hz)"
+            )
+        im.bind(self.localizer if predicts else None)
+        if accepts:
+            self.source.set_pulse_gate(im.fire)
 
     async def _start_plugins(self) -> None:
         if self._detect_in_process:
@@ -354,6 +379,7 @@ class Daemon:
             await asyncio.wait_for(self.source.close(), timeout=self.config.daemon.shutdown_grace_s)
         except Exception as e:
             log.error("source_close_failed", error=repr(e))
+        self.imaging.close()
         if self._executor_override is None:
             self.executor.shutdown(wait=False, cancel_futures=True)
 
@@ -490,7 +516,9 @@ class Daemon:
             self.state = state
             self.bus.publish(topics.STATE, state)
             self._check_state_health(state)
-            if self.supervisor.state is State.NAVIGATING and state.initialized:
+            # commands come from MEASURED states only: a state without a detection this frame
+            # (a prediction, or a stale hold-over) never drives the actuation
+            if self.supervisor.state is State.NAVIGATING and state.initialized and state.detection is not None:
                 if self.deadline.is_stale(frame.t_acquired, t2):
                     stale = True
                     self.counters.stale_results += 1
@@ -704,6 +732,9 @@ class Daemon:
             "frames_dropped": self.mailbox.dropped + int(getattr(src, "frames_dropped", 0) or 0),
             "frames_rejected": self.counters.frames_rejected,
             "frames_processed": self.counters.frames_processed,
+            "pulses_fired": int(self.imaging.stats().get("pulses_fired", 0)),
+            "pulses_skipped": int(self.imaging.stats().get("pulses_skipped", 0)),
+            "imaging": {"policy": self.imaging.name, **self.imaging.stats()},
             "detections": self.counters.detections,
             "latency_ms": {k: {"p50": v["p50"], "p99": v["p99"], "max": v["max"]} for k, v in lat.items()},
             "loop_lag_ms": self.lag.stats.run_summary() if self.lag else None,

@@ -90,7 +90,7 @@ import bisect
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 import structlog
@@ -143,6 +143,7 @@ class KalmanLocalizer:
 
     name = "kalman"
     kind = "localizer"
+    predicts: ClassVar[bool] = True  # predict(t) -> (s_mm, std_mm): an imaging policy may use it
 
     @dataclass(frozen=True)
     class Options:

@@ -48,6 +48,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from typing import ClassVar
+
 import numpy as np
 import structlog
 
@@ -92,6 +94,7 @@ class MilestoneLocalizer:
 
     name = "milestone"
     kind = "localizer"
+    predicts: ClassVar[bool] = False  # no predict(t): adaptive imaging is refused with it
 
     @dataclass(frozen=True)
     class Options:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 from dataclasses import dataclass, field
-from typing import AsyncIterator
+from typing import ClassVar, AsyncIterator
 
 import structlog
 
@@ -24,6 +24,7 @@ class CaptureSource:
 
     name = "capture"
     kind = "source"
+    accepts_pulse_requests: ClassVar[bool] = False  # frames come as they were taken: no per-pulse gating
 
     @dataclass(frozen=True)
     class Options:

@@ -12,6 +12,11 @@ Pulses are scheduled every 1/fps s on the injected clock from the first frame. `
 offline runs; with a virtual clock the two agree). When the consumer falls more than one pulse
 behind in real time, the missed slots are skipped (not fired, no dose).
 
+With an imaging policy (``[imaging] use = "adaptive"``) the source accepts pulse requests: at
+each opportunity it asks the policy's gate (``set_pulse_gate``) and a skipped opportunity fires
+nothing (no dose, no frame, counted in ``pulses_skipped``), as a C-arm whose exposure is gated
+per pulse by an external trigger.
+
 Every fired pulse counts toward the dose (``dose_mgy``, PHYSICS 3.3) and beam-on time
 (``xray_on_time_s`` = pulses / fps); a pulse lost to ``drop_rate`` (and, with ``burst``,
 Gilbert-Elliott bursts) is fired but not delivered. ``Frame.seq`` numbers the fired pulses
@@ -26,14 +31,14 @@ import asyncio
 import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, AsyncIterator
+from typing import Any, AsyncIterator, ClassVar
 
 import numpy as np
 import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.protocols import PluginContext
+from vistad.protocols import PluginContext, PulseGate
 from vistad.sim.carm import CArmRenderer, RenderOptions, default_carm_for, default_fiducials_mm, dose_per_frame_ugy
 from vistad.sim.phantoms import PHANTOMS, Phantom, get_phantom
 from vistad.sim.trajectory import FrameDropper, Trajectory, make_trajectory
@@ -50,6 +55,7 @@ class SimCArmSource:
 
     name = "sim"
     kind = "source"
+    accepts_pulse_requests: ClassVar[bool] = True
 
     @dataclass(frozen=True)
     class Options:
@@ -87,6 +93,8 @@ class SimCArmSource:
         self.dose_per_frame_ugy = float(opt.dose_ugy_per_frame) if opt.dose_ugy_per_frame is not None else dose_per_frame_ugy(opt.fps)
         self.frames_fired = 0
         self.frames_dropped = 0
+        self.pulses_skipped = 0
+        self._gate: PulseGate | None = None
         self.xray_on_time_s = 0.0
         self.dose_mgy = 0.0
         self.renderer: CArmRenderer | None = None
@@ -98,6 +106,10 @@ class SimCArmSource:
 
             self._executor = InlineExecutor()
         self._closed = False
+
+    def set_pulse_gate(self, gate: PulseGate | None) -> None:
+        """Ask ``gate(t)`` before each pulse; None fires every opportunity."""
+        self._gate = gate
 
     # -- helpers ---------------------------------------------------------------------------
     def _world(self) -> Any:
@@ -166,6 +178,9 @@ class SimCArmSource:
             slot += 1
             if self._closed:
                 break
+            if self._gate is not None and not self._gate(t_acq):
+                self.pulses_skipped += 1
+                continue
             s_mm = float(world.advance_to(t_acq)) if world is not None else float(trajectory.s_at(t_acq - t0))
             self._fire()
             this_seq = seq

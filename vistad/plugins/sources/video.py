@@ -13,7 +13,7 @@ import asyncio
 import concurrent.futures
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import AsyncIterator
+from typing import ClassVar, AsyncIterator
 
 import numpy as np
 import structlog
@@ -88,6 +88,7 @@ class VideoSource:
 
     name = "video"
     kind = "source"
+    accepts_pulse_requests: ClassVar[bool] = False  # frames come as they were taken: no per-pulse gating
 
     @dataclass(frozen=True)
     class Options:

@@ -93,11 +93,14 @@ def main() -> int:
     ap.add_argument("--tolerance-mm", type=float, default=1.0)
     ap.add_argument("--baseline", action="store_true", help="also fixed imaging on the milestone localizer")
     ap.add_argument("--runs", action="store_true", help="print every run")
+    ap.add_argument("--only", default="", help="run only these policies (fixed,adaptive)")
     ap.add_argument("--adaptive", default="", help="adaptive options, e.g. sigma_mm=1.0,floor_hz=3")
     ap.add_argument("--json", type=Path, default=None, help="write every run as JSON lines here")
     args = ap.parse_args()
     seeds = [int(x) for x in args.seed_list.split(",")] if args.seed_list else list(range(args.seeds))
     variants = [("fixed", "kalman"), ("adaptive", "kalman")] + ([("fixed", "milestone")] if args.baseline else [])
+    if args.only:
+        variants = [v for v in variants if v[0] in args.only.split(",")]
     opts = {k: float(v) if "." in v else int(v) for k, v in (kv.split("=") for kv in args.adaptive.split(",") if kv)}
     jobs = [(c, p, loc, seed, args.tolerance_mm, opts) for c in args.configs.split(",") for p, loc in variants for seed in seeds]
     w0 = time.perf_counter()

@@ -42,7 +42,9 @@ def _cmd(t: float, milestone: int, sense: Sense = Sense.FORWARD, rotating: bool 
 @pytest.fixture
 def rig():
     ctx = make_ctx(straight_twin(100.0, spacing_mm=10.0), drop_z_projection())
-    pol = AdaptiveImaging(AdaptiveImaging.Options(), ctx)
+    # explicit options: the tests pin the rules, not the tuned defaults
+    opts = AdaptiveImaging.Options(floor_hz=3.0, sigma_mm=0.5, event_sigma=2.0, event_lead_mm=0.3, after_command_pulses=2)
+    pol = AdaptiveImaging(opts, ctx)
     pred = FakePredictor()
     pol.bind(pred)
     return ctx, pol, pred

@@ -61,12 +61,12 @@ class AdaptiveImaging:
 
     @dataclass(frozen=True)
     class Options:
-        floor_hz: float = field(default=3.0, metadata={"min": 0.2, "help": "pulses per second at least, while navigating (1/floor_hz must stay well under navigation.max_stale_s)"})
+        floor_hz: float = field(default=2.5, metadata={"min": 0.2, "help": "pulses per second at least, while navigating (1/floor_hz must stay well under navigation.max_stale_s)"})
         idle_hz: float = field(default=2.0, metadata={"min": 0.0, "help": "pulses per second while ARMED, PAUSED, HOLD or SAFE_STOP (a resume needs a fresh state)"})
-        sigma_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "fire when the predicted sigma of s exceeds this (mm)"})
-        event_sigma: float = field(default=2.0, metadata={"min": 0.0, "help": "an expected milestone change: sigmas of s added ahead of the prediction"})
-        event_lead_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "an expected milestone change: distance added ahead of the prediction (mm)"})
-        after_command_pulses: int = field(default=2, metadata={"min": 0, "help": "opportunities fired right after each command, to see its response"})
+        sigma_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "fire when the predicted sigma of s exceeds this (mm)"})
+        event_sigma: float = field(default=1.0, metadata={"min": 0.0, "help": "an expected milestone change: sigmas of s added ahead of the prediction"})
+        event_lead_mm: float = field(default=0.0, metadata={"min": 0.0, "help": "an expected milestone change: distance added ahead of the prediction (mm)"})
+        after_command_pulses: int = field(default=1, metadata={"min": 0, "help": "opportunities fired right after each command, to see its response"})
         full_rate_after_resume_s: float = field(default=1.0, metadata={"min": 0.0, "help": "every opportunity fires this long after start, resume or a cleared HOLD (s)"})
         full_rate_after_reverse_s: float = field(default=1.0, metadata={"min": 0.0, "help": "every opportunity fires this long after a reversal (s)"})
         near_goal_mm: float = field(default=5.0, metadata={"min": 0.0, "help": "every opportunity fires this close to the end being driven to (mm)"})

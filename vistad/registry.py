@@ -44,6 +44,8 @@ DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.rotors.sim",
     "vistad.plugins.outputs.sim_robot",
     "vistad.plugins.rotors.cia402",
+    "vistad.plugins.imaging.fixed",
+    "vistad.plugins.imaging.adaptive",
 )
 
 

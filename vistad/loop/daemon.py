@@ -122,6 +122,7 @@ class Daemon:
     localizer = property(lambda self: self.pipeline.localizer)
     actuation = property(lambda self: self.pipeline.actuation)
     rotor = property(lambda self: self.pipeline.rotor)
+    imaging = property(lambda self: self.pipeline.imaging)
     outputs = property(lambda self: self.pipeline.outputs)
     all_outputs = property(lambda self: self.pipeline.all_outputs if self.pipeline else [])
 

@@ -33,7 +33,7 @@ import structlog
 
 from vistad import bus as topics
 from vistad import logging as vlog
-from vistad.errors import SafetyError, StageTimeout
+from vistad.errors import ConfigError, SafetyError, StageTimeout
 from vistad.executors import InlineExecutor
 from vistad.loop import detect_process
 from vistad.loop.mailbox import LatestMailbox
@@ -316,7 +316,7 @@ class Pipeline:
         self.faults = faults
         self._timer = timer or ctx.clock.now
         made = dict(slots or {})
-        for slot in ("source", "detector", "localizer", "actuation", "rotor"):
+        for slot in ("source", "detector", "localizer", "actuation", "rotor", "imaging"):
             if slot not in made and slot in config.slots:
                 made[slot] = config.selection(slot).create(ctx)
         self.source = made.get("source")
@@ -333,6 +333,9 @@ class Pipeline:
             self.outputs = [faults.wrap("output", o) for o in self.outputs]
             if self.rotor is not None:
                 self.rotor = faults.wrap("output", self.rotor)
+        self.imaging = made.get("imaging")
+        if self.imaging is not None and self.source is not None:
+            self._bind_imaging()
         self.arm_outputs = [o for o in self.outputs if capability(o, "output", "controls_arm")]
         self.all_outputs = [*self.outputs, *([self.rotor] if self.rotor is not None and outputs else [])]
         self.paced = bool(capability(self.source, "source", "paced")) if self.source is not None else True
@@ -362,6 +365,29 @@ class Pipeline:
         self._frames_wire: dict[int, float] = {}
         self._abandoned_at: dict[str, float] = {}
         self._unsubscribe = ctx.bus.subscribe(topics.WIRE, self.on_wire)
+
+    def _bind_imaging(self) -> None:
+        """Refuse an imaging policy the rest of the config cannot serve; hand its gate to the source."""
+        cfg, im = self.config, self.imaging
+        predicts = bool(capability(self.localizer, "localizer", "predicts"))
+        accepts = bool(capability(self.source, "source", "accepts_pulse_requests"))
+        where = f"{cfg.path}: " if cfg.path else ""
+        if im.requires_prediction and not predicts:
+            raise ConfigError(f'{where}[imaging] use = "{im.name}" needs a localizer that predicts (kalman); [localizer] use = "{self.localizer.name}" does not')
+        if im.requires_pulse_requests and not accepts:
+            raise ConfigError(
+                f'{where}[imaging] use = "{im.name}" needs a source that accepts pulse requests (sim, or a C-arm on an external exposure '
+                f'trigger: docs/imaging.md); [source] use = "{self.source.name}" does not'
+            )
+        gap = float(im.max_interval_s())
+        if gap > cfg.navigation.max_stale_s / 2.0:
+            raise ConfigError(
+                f"{where}[imaging.{im.name}] leaves up to {gap:.2f} s between pulses while navigating; expected at most half of "
+                f"navigation.max_stale_s = {cfg.navigation.max_stale_s} (raise floor_hz)"
+            )
+        im.bind(self.localizer if predicts else None)
+        if accepts:
+            self.source.set_pulse_gate(im.fire)
 
     def _make_detector_executor(self) -> concurrent.futures.Executor:
         if self._executor_override is not None:
@@ -393,6 +419,8 @@ class Pipeline:
                 await asyncio.wait_for(self.source.close(), timeout=grace_s)
             except Exception as e:
                 log.error("source_close_failed", error=repr(e))
+        if self.imaging is not None:
+            self.imaging.close()
         if self._executor_override is None:
             if self.in_process:
                 detect_process.kill_workers(self.executor)
@@ -501,7 +529,9 @@ class Pipeline:
                 self.state = state
                 self.ctx.bus.publish(topics.STATE, state)
                 self._check_state_health(state)
-                if self.gate.navigating and state.initialized and self.actuation is not None:
+                # commands come from MEASURED states only: a state without a detection in this
+                # frame (a prediction, a stale hold-over) never drives the actuation
+                if self.gate.navigating and state.initialized and state.detection is not None and self.actuation is not None:
                     if self.deadline is not None and self.deadline.is_stale(frame.t_acquired, t2):
                         stale = True
                         self.counters.stale_results += 1

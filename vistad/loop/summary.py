@@ -85,6 +85,7 @@ def run_summary(d: "Daemon") -> dict[str, Any]:
         "frames_rejected": c.frames_rejected,
         "frames_processed": c.frames_processed,
         "frames_skipped": c.frames_skipped,
+        **_imaging(p),
         "detections": c.detections,
         "detections_rejected": c.detections_rejected,
         "latency_ms": {k: {"p50": v["p50"], "p99": v["p99"], "max": v["max"]} for k, v in lat.items()},
@@ -110,6 +111,16 @@ def run_summary(d: "Daemon") -> dict[str, Any]:
         "session": d.session_id,
         "vistad_version": __version__,
     }
+
+
+def _imaging(p: Any) -> dict[str, Any]:
+    """Pulses fired and skipped by the imaging policy (fixed: every opportunity fires)."""
+    im = getattr(p, "imaging", None) if p is not None else None
+    if im is None:
+        return {"pulses_fired": None, "pulses_skipped": None, "imaging": None}
+    st = im.stats()
+    return {"pulses_fired": int(st.get("pulses_fired", 0)), "pulses_skipped": int(st.get("pulses_skipped", 0)),
+            "imaging": {"policy": im.name, **st}}
 
 
 def summary_line(s: dict[str, Any]) -> str:

@@ -48,6 +48,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from typing import ClassVar
+
 import numpy as np
 import structlog
 
@@ -72,6 +74,7 @@ class MilestoneLocalizer:
 
     name = "milestone"
     kind = "localizer"
+    predicts: ClassVar[bool] = False  # no predict(t): adaptive imaging is refused with it
 
     @dataclass(frozen=True)
     class Options:

@@ -112,4 +112,5 @@ async def test_a_dropped_confirming_pulse_leads_to_hold_not_to_a_predicted_comma
     assert seen["predicted_milestone"] != seen["milestone_at_drop"]
     assert all(c.milestone == seen["milestone_at_drop"] for c in seen["commands_after"]), seen["commands_after"]
     assert all(not c.rotating or c.reason != "milestone" for c in seen["commands_after"])
-    assert d.summary["faults"].get("stale", 0) >= 1
+    # caught as a silent source (its deadline) or a stale state, whichever comes first
+    assert d.summary["faults"].get("stale", 0) + d.summary["faults"].get("source", 0) >= 1, d.summary["faults"]

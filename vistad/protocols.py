@@ -232,8 +232,10 @@ OPTIONAL: dict[str, dict[str, Any]] = {
     "localizer": {**_COMMON, "predicts": False},
     "actuation": {**_COMMON},
     # True for an output that moves the arm: navigation needs it ready() to start or resume
-    "output": {**_COMMON, "controls_arm": False},
-    "rotor": {**_COMMON, "controls_arm": False},
+    "output": {**_COMMON, "controls_arm": False, "acknowledges_faults": False},
+    # True: ``async acknowledge()`` resets the device's own latched fault (a drive fault); the
+    # operator's acknowledge calls it (from HOLD or SAFE_STOP)
+    "rotor": {**_COMMON, "controls_arm": False, "acknowledges_faults": False},
     "imaging": {**_COMMON},
 }
 

@@ -50,6 +50,7 @@ class CellOptions:
     keep_out: tuple[dict, ...] = field(default=(), metadata={"help": "check: boxes {name, min_mm, max_mm} (base frame) nothing may enter"})
     path_step_mm: float = field(default=2.0, metadata={"min": 0.1, "max": 20.0, "help": "check: the motion between poses is followed in steps this long"})
     plot: str | None = field(default=None, metadata={"help": "check: write the margins PNG here (default: beside the config, cell-check.png)"})
+    check_before_arm: str = field(default="real", metadata={"choices": ("real", "always", "never"), "help": "the daemon runs `vistad cell check` at start-up and refuses to arm on failure: with real hardware only (real), always, or never"})
 
     def __post_init__(self) -> None:
         for key, n in (("pointer_tip_mm", 3), ("start_q_deg", 7), ("table_point_mm", 3), ("table_normal", 3)):

@@ -37,7 +37,7 @@ from vistad.loop import summary as summaries
 from vistad.loop.deadline import DeadlineMonitor, DeadlinePolicy, LoopLagMonitor
 from vistad.loop.pipeline import Pipeline, RunCounters, make_context
 from vistad.loop.supervisor import State, Supervisor, Transition
-from vistad.protocols import PluginContext
+from vistad.protocols import PluginContext, capability
 from vistad.types import Fault, FaultLevel
 
 log = structlog.get_logger("vistad.daemon")
@@ -113,6 +113,11 @@ class Daemon:
         self.arm_checks: list[Callable[["Daemon", str], str | None]] = []
         # status_hooks: each status snapshot (every daemon.status_interval_s), e.g. a terminal panel
         self.status_hooks: list[Callable[[dict[str, Any]], None]] = []
+        # `vistad cell check` of this config (run off the loop at start-up and reload, by the
+        # [cell] check_before_arm policy); None while not run or not required
+        self.cell_report: Any = None
+        self._cell_check_pending = False
+        self.arm_checks.append(_cell_arm_check)
 
     # -- the pipeline's parts, for the API, the status and tests ---------------------------
     state = property(lambda self: self.pipeline.state if self.pipeline else None)
@@ -157,6 +162,14 @@ class Daemon:
                     raise TransitionError(f"cannot {what}: {why}")
         if what in ("start", "resume"):
             self._check_can_drive(what, now)
+        if what == "acknowledge":
+            # devices that latch their own faults (a CiA 402 drive) reset them only on this request
+            for out in p.all_outputs:
+                kind = "rotor" if out is p.rotor else "output"
+                if capability(out, kind, "acknowledges_faults"):
+                    asyncio.get_running_loop().create_task(out.acknowledge(), name=f"acknowledge-{out.name}")
+            if self.supervisor.state is State.HOLD:
+                return self.supervisor.state.value  # the faults are reset; a resume continues
         self.supervisor.request(what)
         if what == "acknowledge":
             self.deadline.acknowledge()
@@ -263,6 +276,7 @@ class Daemon:
         try:
             self._build()
             await self.pipeline.start()
+            await self._check_cell()
             self.lag = LoopLagMonitor(self.clock, cfg.deadline.loop_lag_interval_ms / 1000.0)
             self.lag.start()
             self._start_tasks()
@@ -320,6 +334,28 @@ class Daemon:
             loop.create_task(self._status(), name="status"),
         ]
 
+    async def _check_cell(self) -> None:
+        """Every pose the plan can ask for, reachable and clear (vistad.cell.check), when the
+        config's [cell] check_before_arm policy asks for it; ~5 s of CPU, so off the loop."""
+        from vistad.cell.check import check_cell
+        from vistad.cell.options import CellOptions
+        from vistad.config import real_hardware
+
+        cfg = self.config
+        policy = (cfg.settings.get("cell") or CellOptions()).check_before_arm
+        self.cell_report = None
+        if policy == "never" or (policy == "real" and not real_hardware(cfg)):
+            return
+        self._cell_check_pending = True
+        try:
+            self.cell_report = await asyncio.get_running_loop().run_in_executor(None, check_cell, cfg)
+        finally:
+            self._cell_check_pending = False
+        if not self.cell_report.ok:
+            log.error("cell_check_failed", failures=[str(f) for f in self.cell_report.failures][:10])
+        else:
+            log.info("cell_check_passed", poses=len(getattr(self.cell_report, "rows", []) or []))
+
     async def reload(self, path: str | Path | None = None) -> str:
         """Re-read and validate the config; swap the pipeline if allowed. Returns what happened.
 
@@ -355,6 +391,7 @@ class Daemon:
             self._build()
             await self.pipeline.start()
             result = f"reload rejected: {e}"
+        await self._check_cell()
         self._start_tasks()
         self._swapped.set()
         if result == "reloaded":
@@ -566,3 +603,14 @@ def __getattr__(name: str) -> Any:
         return summaries.summary_line
     raise AttributeError(name)
 
+
+def _cell_arm_check(d: "Daemon", what: str) -> str | None:
+    """Refuse to arm (or start/resume) while the cell check of this config has failed."""
+    if d._cell_check_pending:
+        return "the cell check (vistad cell check) is still running"
+    rep = d.cell_report
+    if rep is None or rep.ok:
+        return None
+    names = "; ".join(str(f) for f in rep.failures[:5])
+    more = f" (+{len(rep.failures) - 5} more)" if len(rep.failures) > 5 else ""
+    return f"the cell check failed: {names}{more}; run `vistad cell check -c CONFIG` for the table"

@@ -157,6 +157,7 @@ class FriOutput(FRIApplication):
         receive_multiplier: int = field(default=1, metadata={"min": 1, "max": 100, "help": "the robot application's receive multiplier (a command every N datagrams)"})
         command_mode: str = field(default="joint", metadata={"choices": ("joint", "cartesian"), "help": "joint: IK here; cartesian: 2.7 CARTESIAN_POSE, IK on the controller (and verified here)"})
         base_from_twin: dict = field(default_factory=_identity_table, metadata={"help": "{position_mm, quaternion_wxyz | rpy_deg}: T_base_twin (anchor=base) or T_magnet0_twin (anchor=connection)"})
+        cell: str | None = field(default=None, metadata={"path": True, "help": "CELL.json from `vistad cell calibrate` (anchor = base): its base_from_twin replaces the inline one"})
         flange_to_magnet: dict = field(default_factory=_default_tool, metadata={"help": "{position_mm, quaternion_wxyz | rpy_deg}: T_flange_magnet; magnet +z = spin axis"})
         anchor: str = field(default="connection", metadata={"choices": ("connection", "base"), "help": "how base_from_twin is read"})
         v_max_mm_s: float = field(default=50.0, metadata={"min": 0.1, "max": 250.0, "help": "magnet linear speed limit"})
@@ -187,7 +188,14 @@ class FriOutput(FRIApplication):
         T_fm = pose_from_config(o.flange_to_magnet, f"{where} flange_to_magnet")
         self._M_flange_magnet = np.array(T_fm.matrix)
         self._M_magnet_flange = np.array(T_fm.inverse().matrix)
-        self._T_cfg_twin = pose_from_config(o.base_from_twin, f"{where} base_from_twin")
+        if o.cell:
+            if o.anchor != "base":
+                raise InputError(f"{where} cell = {o.cell!r}: a cell calibration is T_base_twin; expected anchor = \"base\" (anchor = {o.anchor!r})")
+            from vistad.cell import load_cell
+
+            self._T_cfg_twin = pose_from_config(load_cell(ctx.resolve_path(o.cell)).base_from_twin_table, f"{where} cell {o.cell}: base_from_twin")
+        else:
+            self._T_cfg_twin = pose_from_config(o.base_from_twin, f"{where} base_from_twin")
         self._M_base_twin: np.ndarray | None = None
         self._M_twin_base: np.ndarray | None = None
         if o.anchor == "base":

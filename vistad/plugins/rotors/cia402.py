@@ -133,6 +133,7 @@ class Cia402Rotor:
     """Magnet motor on a CiA 402 drive over CANopen (kind "rotor", name "cia402")."""
 
     name: ClassVar[str] = "cia402"
+    acknowledges_faults: ClassVar[bool] = True  # a drive fault is reset only by the operator's acknowledge
     kind: ClassVar[str] = "rotor"
 
     @dataclass(frozen=True)

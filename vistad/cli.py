@@ -136,13 +136,22 @@ def cmd_run(args: argparse.Namespace) -> int:
         from vistad.jsonio import check_output_path
 
         check_output_path(summary, "run summary")
-    vlog.configure(args.log_level or cfg.daemon.log_level, args.log_format or cfg.daemon.log_format)
+    from vistad.panel import PanelService, wants_panel
+
+    level = args.log_level or cfg.daemon.log_level
+    fmt = args.log_format or cfg.daemon.log_format
+    panel = None
+    if wants_panel(fmt, sys.stderr):
+        # on a terminal: the live panel, warnings and errors above it, info events in --log-file
+        panel = PanelService.for_terminal(level=level, verbose=bool(getattr(args, "verbose", False)), log_file=getattr(args, "log_file", None))
+    else:
+        vlog.configure(level, fmt)
     import structlog
 
     log = structlog.get_logger("vistad.cli")
     for w in config_warnings(cfg):
         log.warning("config_warning", warning=w)
-    return run(cfg, summary_path=args.summary)
+    return run(cfg, summary_path=args.summary, panel=panel)
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:

@@ -69,9 +69,12 @@ def loop_factory(name: str) -> Callable[[], asyncio.AbstractEventLoop]:
 SETUP_HOOKS: list[Callable[[Any], None]] = []
 
 
-def run(config: Config, summary_path: Path | None = None) -> int:
+def run(config: Config, summary_path: Path | None = None, *, panel: Any = None) -> int:
     """Run the daemon until it ends; SIGINT/SIGTERM stop it in order, a second SIGINT forces
-    exit (130). Returns the process exit code (:class:`ExitCode`)."""
+    exit (130). Returns the process exit code (:class:`ExitCode`).
+
+    ``panel``: a :class:`vistad.panel.PanelService` (``vistad run`` on a terminal) shown while the
+    daemon serves; the run then ends with :func:`vistad.operator.final_line`."""
     from vistad.loop.daemon import Daemon
     from vistad.loop.summary import summary_line
     from vistad.service import make_services, reload_signal_handler
@@ -82,6 +85,8 @@ def run(config: Config, summary_path: Path | None = None) -> int:
     async def main() -> dict[str, Any]:
         loop = asyncio.get_running_loop()
         services = make_services(config)  # InputError (e.g. a token file others can read) stops here
+        if panel is not None:
+            services = [*services, panel]
         d = Daemon(config, clock=MonotonicClock(), services=services)
         for hook in SETUP_HOOKS:
             hook(d)
@@ -109,5 +114,11 @@ def run(config: Config, summary_path: Path | None = None) -> int:
     path = summary_path or (config.resolve(config.daemon.summary) if config.daemon.summary else None)
     if path is not None:
         write_json_atomic(path, summary)
-    print(summary_line(summary), file=sys.stderr)
+    if panel is not None:
+        from vistad.operator import final_line
+
+        panel.close()
+        print(final_line(summary), file=sys.stderr)
+    else:
+        print(summary_line(summary), file=sys.stderr)
     return int(exit_code(summary, exit_when_done=config.daemon.exit_when_done))

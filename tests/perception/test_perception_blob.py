@@ -169,13 +169,16 @@ def test_odd_sizes_do_not_crash(shape):
 
 def test_sizes_in_millimetres_follow_the_registration():
     twin = straight_twin()
-    r = Robot(256.0, 256.0, 0.0)
+    # the straight twin projects to the row v = 60 (the band ROI follows it)
+    r = Robot(256.0, 60.0, 0.0)
     img = render(Scene(robots=[r], noise_sigma=3.0))
     at_02 = BlobDetector(BlobDetector.Options(), make_ctx(twin, drop_z_projection(5.0)))
     assert at_02.mm_per_px == pytest.approx(0.2)
     assert len(at_02.detect(img, None)) == 1
-    # at 0.1 mm/px the same 25 px blob is a 2.5 mm object: too short for the robot
-    at_01 = BlobDetector(BlobDetector.Options(), make_ctx(twin, drop_z_projection(10.0)))
+    # at 0.1 mm/px the same 25 x 9 px blob is 2.5 x 0.9 mm: half the robot's 1.8 mm diameter,
+    # which no tilt or blur gives (the limits come from the configured robot size)
+    at_01 = BlobDetector(BlobDetector.Options(), make_ctx(twin, drop_z_projection(10.0, offset_px=(60.0, 60.0))))
+    assert at_01.limits_mm["min_width_mm"] == pytest.approx(0.55 * 1.8)
     assert at_01.detect(img, None) == []
     with pytest.raises(InputError, match="mm_per_px"):
         BlobDetector(BlobDetector.Options(), make_ctx())
@@ -186,3 +189,42 @@ def test_options_cross_checks():
         BlobDetector.Options(min_length_mm=12.0, max_length_mm=10.0)
     with pytest.raises(InputError, match="roi_px"):
         blob(roi_px=(10, 10, 5, 50))
+
+
+def test_default_roi_is_the_twins_centerline_band():
+    twin = straight_twin()  # projects to v = 60, u = 60..560 at 0.2 mm/px
+    on, off = Robot(200.0, 61.0, 5.0), Robot(300.0, 160.0, 5.0)  # off: 20 mm beside the vessel
+    img = render(Scene(robots=[on, off], fiducials=[(250.0, 110.0, 10.0)], noise_sigma=3.0))
+    det = BlobDetector(BlobDetector.Options(), make_ctx(twin, drop_z_projection(5.0)))
+    found = det.detect(img, None)
+    assert len(found) == 1 and err_px(found[0], on) < 0.5
+    # without the band both robots are found
+    assert len(BlobDetector(BlobDetector.Options(roi_band_mm=0.0), make_ctx(twin, drop_z_projection(5.0))).detect(img, None)) == 2
+    # and the explanation of the excluded one names the ROI
+    rep = det.explain(img, None, truth_px=(off.u, off.v))
+    assert rep.stage == "roi"
+    assert det.explain(img, None, truth_px=(on.u, on.v)).stage == "detected"
+
+
+def test_twin_prior_lowers_the_bar_on_the_centerline_near_the_hint():
+    twin = straight_twin()
+    # a foreshortened, faint robot: 12 x 9 px (elongation 1.3, below min_elongation 1.5)
+    r = Robot(300.0, 60.0, 0.0, length_px=12.0, width_px=9.0, contrast=0.35)
+    img = render(Scene(robots=[r], noise_sigma=3.0), seed=4)
+    det = BlobDetector(BlobDetector.Options(), make_ctx(twin, drop_z_projection(5.0)))
+    assert det.detect(img, None) == []
+    assert det.explain(img, None, truth_px=(r.u, r.v)).stage == "elongation"
+    found = det.detect(img, SearchHint(303.0, 61.0, 15.0, fresh=True))
+    assert len(found) == 1 and err_px(found[0], r) < 0.6
+    # the same blob far from the hint on the centerline is not accepted on the prior
+    assert det.detect(img, SearchHint(480.0, 60.0, 15.0, fresh=True)) == []
+
+
+def test_after_a_loss_the_search_widens_along_the_centerline_first():
+    twin = straight_twin()
+    a, b = Robot(200.0, 60.0, 0.0), Robot(520.0, 60.0, 0.0)
+    img = render(Scene(robots=[a, b], noise_sigma=3.0))
+    det = BlobDetector(BlobDetector.Options(), make_ctx(twin, drop_z_projection(5.0)))
+    found = det.detect(img, SearchHint(230.0, 60.0, 20.0, fresh=False))  # stale: the robot was lost
+    assert len(found) == 1 and err_px(found[0], a) < 0.5
+    assert det.stats["line_searches"] == 1

@@ -61,7 +61,8 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.plugins.detectors.roi import check_roi, roi_box
+from vistad.plugins.detectors.explain import Candidate, MissReport, explain_from_trace
+from vistad.plugins.detectors.roi import CenterlineBand, check_roi, roi_box
 from vistad.protocols import PluginContext
 from vistad.types import Detection, SearchHint
 
@@ -89,13 +90,13 @@ class BlobDetector:
         dark_robot: bool = field(default=True, metadata={"help": "robot darker than the background (radiopaque, the X-ray convention)"})
         robot_length_mm: float = field(default=5.0, metadata={"min": 0.1, "help": "expected robot length"})
         robot_diameter_mm: float = field(default=1.8, metadata={"min": 0.1, "help": "expected robot diameter"})
-        min_length_mm: float = field(default=2.4, metadata={"min": 0.0})
-        max_length_mm: float = field(default=10.0, metadata={"min": 0.0})
-        min_width_mm: float = field(default=0.9, metadata={"min": 0.0})
-        max_width_mm: float = field(default=3.5, metadata={"min": 0.0})
-        min_elongation: float = field(default=1.5, metadata={"min": 1.0, "help": "length/width; fiducial spheres are ~1"})
+        min_length_mm: float | None = field(default=None, metadata={"min": 0.0, "help": "default 0.6 x robot_diameter_mm (an end-on robot projects to its diameter)"})
+        max_length_mm: float | None = field(default=None, metadata={"min": 0.0, "help": "default 1.5 x robot_length_mm + 1 mm (blur and motion lengthen it)"})
+        min_width_mm: float | None = field(default=None, metadata={"min": 0.0, "help": "default 0.55 x robot_diameter_mm (wires are thinner)"})
+        max_width_mm: float | None = field(default=None, metadata={"min": 0.0, "help": "default 2 x robot_diameter_mm"})
+        min_elongation: float = field(default=1.5, metadata={"min": 1.0, "help": "length/width off the twin's prior; fiducial spheres are ~1"})
         max_elongation: float = field(default=6.0, metadata={"min": 1.0, "help": "length/width; wire fragments are longer"})
-        min_area_mm2: float = field(default=0.8, metadata={"min": 0.0, "help": "smaller thresholded specks are noise"})
+        min_area_mm2: float | None = field(default=None, metadata={"min": 0.0, "help": "smaller thresholded specks are noise; default 0.3 x robot_diameter_mm^2"})
         size_tolerance: float = field(default=0.35, metadata={"min": 0.01, "help": "relative sigma of the size match in the confidence"})
         elongation_tolerance: float = field(default=0.5, metadata={"min": 0.01, "help": "sigma of ln(elongation ratio) in the confidence"})
         rose_snr_min: float = field(default=5.0, metadata={"min": 0.1, "help": "Rose SNR of a barely visible object (signal confidence 0 below)"})
@@ -105,38 +106,66 @@ class BlobDetector:
         max_candidates: int = field(default=8, metadata={"min": 1})
         use_hint: bool = field(default=True, metadata={"help": "search a window around a fresh hint first"})
         hint_margin_mm: float = field(default=4.0, metadata={"min": 0.0, "help": "added to the hint radius for the search window"})
+        roi_band_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "default ROI: the twin's projected centerline +- (lumen radius + this); 0 = off"})
+        prior_offset_mm: float = field(default=0.6, metadata={"min": 0.0, "help": "a candidate within lumen radius + this of the projected centerline is ON it"})
+        prior_confidence: float = field(default=0.08, metadata={"min": 0.0, "max": 1.0, "help": "confidence floor on the centerline near a fresh hint (the twin's prior)"})
+        prior_min_elongation: float = field(default=1.0, metadata={"min": 1.0, "help": "length/width floor on the centerline near a fresh hint (foreshortened, blurred robots look round)"})
+        off_line_confidence: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "confidence floor for a candidate in the band but off the centerline"})
 
         def __post_init__(self) -> None:
-            if self.min_length_mm >= self.max_length_mm:
-                raise ValueError(f"min_length_mm ({self.min_length_mm}) must be below max_length_mm ({self.max_length_mm})")
-            if self.min_width_mm >= self.max_width_mm:
-                raise ValueError(f"min_width_mm ({self.min_width_mm}) must be below max_width_mm ({self.max_width_mm})")
+            lim = self.limits_mm()
+            if lim["min_length_mm"] >= lim["max_length_mm"]:
+                raise ValueError(f"min_length_mm ({lim['min_length_mm']}) must be below max_length_mm ({lim['max_length_mm']})")
+            if lim["min_width_mm"] >= lim["max_width_mm"]:
+                raise ValueError(f"min_width_mm ({lim['min_width_mm']}) must be below max_width_mm ({lim['max_width_mm']})")
             if self.min_elongation >= self.max_elongation:
                 raise ValueError(f"min_elongation ({self.min_elongation}) must be below max_elongation ({self.max_elongation})")
             if self.mm_per_px is not None and not (math.isfinite(self.mm_per_px) and self.mm_per_px > 0):
                 raise ValueError(f"mm_per_px = {self.mm_per_px!r}, expected a positive number")
 
+        def limits_mm(self) -> dict[str, float]:
+            """The rejection limits: as configured, else from the robot's configured size.
+
+            Wide on purpose: a robot tilted out of the image plane projects as short as its
+            diameter, blur and motion lengthen and widen it, a teardrop or coil is thinner on
+            average than its diameter.
+            """
+            L, D = self.robot_length_mm, self.robot_diameter_mm
+            pick = lambda v, d: float(d if v is None else v)  # noqa: E731
+            return {
+                "min_length_mm": pick(self.min_length_mm, 0.6 * D),
+                "max_length_mm": pick(self.max_length_mm, 1.5 * L + 1.0),
+                "min_width_mm": pick(self.min_width_mm, 0.55 * D),
+                "max_width_mm": pick(self.max_width_mm, 2.0 * D),
+                "min_area_mm2": pick(self.min_area_mm2, 0.3 * D * D),
+            }
+
     def __init__(self, options: "BlobDetector.Options", ctx: PluginContext) -> None:
         self.options = o = options
         self.ctx = ctx
         self.mm_per_px = self._scale(o, ctx)
+        self.limits_mm = lim = o.limits_mm()
         px = 1.0 / self.mm_per_px
         k = int(round(o.background_mm * px)) | 1
         self._bg_kernel_px = max(k, 3)
-        self._min_area_px = o.min_area_mm2 * px * px
-        self._max_area_px = o.max_length_mm * o.max_width_mm * px * px
+        self._min_area_px = lim["min_area_mm2"] * px * px
+        self._max_area_px = lim["max_length_mm"] * lim["max_width_mm"] * px * px
         self._blur_var_px2 = o.smooth_px**2 + o.psf_sigma_px**2
         self._smooth_k = 2 * int(math.ceil(2.0 * o.smooth_px)) + 1  # +-2 sigma: OpenCV's default +-4 sigma costs twice
         # area over which the blurred noise is correlated: the number of independent noise
         # samples in a component is its area over this
         self._corr_area_px2 = max(1.0, 4.0 * math.pi * self._blur_var_px2)
-        self._min_side_px = max(3, int(o.min_width_mm * px))
+        self._min_side_px = max(3, int(lim["min_width_mm"] * px))
         self._margin_px = o.hint_margin_mm * px + 0.5 * o.robot_length_mm * px
         self._elong0 = o.robot_length_mm / o.robot_diameter_mm
         n_open = int(round(o.open_mm * px))
         self._open = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (n_open | 1, n_open | 1)) if n_open >= 2 else None
         self._roi = check_roi(ctx.roi_px)
-        self.stats: dict[str, int] = {"frames": 0, "window_searches": 0, "fallbacks": 0, "detections": 0}
+        lumen_mm = float(getattr(ctx.twin, "lumen_radius_mm", None) or 1.0) if ctx.twin is not None else 1.0
+        self.band = CenterlineBand.from_context(ctx, lumen_mm + o.roi_band_mm) if o.roi_band_mm > 0 else None
+        self._on_line_px = (lumen_mm + o.prior_offset_mm) * px
+        self.stats: dict[str, int] = {"frames": 0, "window_searches": 0, "line_searches": 0, "fallbacks": 0, "detections": 0,
+                                      "prior_accepts": 0}
 
     # -- construction helpers ------------------------------------------------------------------
     @staticmethod
@@ -154,38 +183,90 @@ class BlobDetector:
             raise InputError(f"registration gives mm_per_px = {s!r} at the twin centre; expected a positive number")
         return s
 
+    def _roi_box(self, w: int, h: int) -> tuple[int, int, int, int]:
+        roi = roi_box(self._roi, w, h)
+        if roi is not None and self.band is not None:
+            b = self.band.box(w, h, 0.5 * self.options.robot_length_mm / self.mm_per_px)
+            roi = None if b is None else (max(roi[0], b[0]), max(roi[1], b[1]), min(roi[2], b[2]), min(roi[3], b[3]))
+            if roi is not None and (roi[2] <= roi[0] or roi[3] <= roi[1]):
+                roi = None
+        if roi is None:
+            raise ValueError(f"blob: ROI {self._roi} (and the twin's centerline band) does not overlap the {w}x{h} image")
+        return roi
+
     # -- the hot path (runs on the detector executor) --------------------------------------------
     def detect(self, image: np.ndarray, hint: SearchHint | None) -> list[Detection]:
         """Robot candidates inside the ROI, most confident first (possibly empty).
+
+        Search order: a window around a fresh hint; after a loss (a stale hint) or an empty
+        window, the stretch of the projected centerline around the hint (the robot is in the
+        vessel, so the search widens along it first); then the whole ROI.
 
         Raises ValueError for an image that is not a non-empty 2-D uint8 array.
         """
         img = _check_image(image)
         self.stats["frames"] += 1
-        h, w = img.shape
-        roi = roi_box(self._roi, w, h)
-        if roi is None:
-            raise ValueError(f"blob: ROI {self._roi} does not overlap the {w}x{h} image")
-        if hint is not None and hint.fresh and self.options.use_hint and _finite(hint.u_px, hint.v_px, hint.radius_px):
-            r = hint.radius_px + self._margin_px
-            win = (
-                max(roi[0], int(math.floor(hint.u_px - r))),
-                max(roi[1], int(math.floor(hint.v_px - r))),
-                min(roi[2], int(math.ceil(hint.u_px + r)) + 1),
-                min(roi[3], int(math.ceil(hint.v_px + r)) + 1),
-            )
-            if win[2] > win[0] and win[3] > win[1] and win != roi:
-                self.stats["window_searches"] += 1
-                found = self._search(img, win)
-                if found:
-                    self.stats["detections"] += len(found)
-                    return found
-                self.stats["fallbacks"] += 1
-        found = self._search(img, roi)
+        found, _ = self._detect(img, hint, trace=None)
         self.stats["detections"] += len(found)
         return found
 
-    def _search(self, img: np.ndarray, box: tuple[int, int, int, int]) -> list[Detection]:
+    def explain(self, image: np.ndarray, hint: SearchHint | None, truth_px: tuple[float, float] | None = None) -> MissReport:
+        """Why the best candidate was not returned (see :mod:`vistad.plugins.detectors.explain`).
+
+        The best candidate is the component nearest ``truth_px`` when given (a bench knows the
+        truth), else the rejected one with the highest confidence, nearest the hint on ties.
+        """
+        img = _check_image(image)
+        trace: list[Candidate] = []
+        found, boxes = self._detect(img, hint, trace=trace)
+        return explain_from_trace("blob", found, trace, boxes, hint, truth_px, self._match_px(), img.shape)
+
+    def _match_px(self) -> float:
+        return max(3.0, 0.5 * self.options.robot_length_mm / self.mm_per_px)
+
+    def _detect(self, img: np.ndarray, hint: SearchHint | None, trace: list[Candidate] | None
+                ) -> tuple[list[Detection], list[tuple[str, tuple[int, int, int, int]]]]:
+        h, w = img.shape
+        roi = self._roi_box(w, h)
+        searched: list[tuple[str, tuple[int, int, int, int]]] = []
+        usable = hint is not None and self.options.use_hint and _finite(hint.u_px, hint.v_px, hint.radius_px)
+        if usable and hint.fresh:
+            r = hint.radius_px + self._margin_px
+            win = _clip_box((hint.u_px - r, hint.v_px - r, hint.u_px + r, hint.v_px + r), roi)
+            if win is not None and win != roi:
+                self.stats["window_searches"] += 1
+                searched.append(("hint window", win))
+                found = self._search(img, win, hint, trace)
+                if found:
+                    return found, searched
+                self.stats["fallbacks"] += 1
+        if usable and self.band is not None:
+            # widen along the centerline: the band's boxes within the hint's reach in arc length
+            reach_mm = 2.0 * (hint.radius_px * self.mm_per_px) + self.options.hint_margin_mm
+            box = self._line_box(hint, reach_mm, roi)
+            if box is not None and box != roi:
+                self.stats["line_searches"] += 1
+                searched.append(("centerline stretch", box))
+                found = self._search(img, box, hint, trace)
+                if found:
+                    return found, searched
+        searched.append(("roi", roi))
+        return self._search(img, roi, hint, trace), searched
+
+    def _line_box(self, hint: SearchHint, reach_mm: float, roi: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
+        band = self.band
+        assert band is not None
+        _, s0 = band.nearest(hint.u_px, hint.v_px)
+        sel = np.abs(band.s_mm - s0) <= reach_mm
+        if not sel.any():
+            return None
+        pts = band.points_px[sel]
+        r = band.half_width_px + 0.5 * self.options.robot_length_mm / self.mm_per_px
+        lo, hi = pts.min(axis=0) - r, pts.max(axis=0) + r
+        return _clip_box((lo[0], lo[1], hi[0], hi[1]), roi)
+
+    def _search(self, img: np.ndarray, box: tuple[int, int, int, int], hint: SearchHint | None,
+                trace: list[Candidate] | None) -> list[Detection]:
         o = self.options
         u0, v0, u1, v1 = box
         if (u1 - u0) < self._min_side_px or (v1 - v0) < self._min_side_px:
@@ -221,6 +302,10 @@ class BlobDetector:
         if o.method == "otsu":
             t_otsu, _ = cv2.threshold(flat, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
             thr = max(thr, float(t_otsu))
+        if trace is not None:
+            trace.append(Candidate(stage="threshold", u_px=float("nan"), v_px=float("nan"), box=box,
+                                   detail={"threshold": round(thr, 2), "sigma": round(sigma, 2), "background": round(bg_level, 1),
+                                           "flat": flat, "origin": (u0, v0)}))
         _, mask = cv2.threshold(flat, thr, 255, cv2.THRESH_BINARY)
         out = []
         measured = 0
@@ -236,23 +321,41 @@ class BlobDetector:
             if n <= 1:
                 continue
             areas = stats[1:, cv2.CC_STAT_AREA]
-            idx = np.nonzero((areas >= self._min_area_px) & (areas <= self._max_area_px))[0] + 1
+            ok = (areas >= self._min_area_px) & (areas <= self._max_area_px)
+            if trace is not None:
+                for i in np.nonzero(~ok)[0] + 1:
+                    x, y, bw, bh = (int(a) for a in stats[i, :4])
+                    trace.append(Candidate(stage="area", u_px=u0 + c0 + x + 0.5 * (bw - 1), v_px=v0 + r0 + y + 0.5 * (bh - 1), box=box,
+                                           detail={"area_px": int(stats[i, cv2.CC_STAT_AREA]),
+                                                   "limits_px": [round(self._min_area_px, 1), round(self._max_area_px, 1)]}))
+            idx = np.nonzero(ok)[0] + 1
             if len(idx) > _MAX_COMPONENTS - measured:
                 idx = idx[np.argsort(areas[idx - 1])[::-1][: max(0, _MAX_COMPONENTS - measured)]]
             measured += len(idx)
             view = (slice(r0, r1), slice(c0, c1))
             for i in idx:
-                det = self._measure(int(i), labels, stats[i], flat[view], bg_in[view], sigma, u0 + c0, v0 + r0)
-                if det is not None and det.confidence >= o.min_confidence:
-                    out.append(det)
+                cand = self._measure(int(i), labels, stats[i], flat[view], bg_in[view], sigma, u0 + c0, v0 + r0, hint)
+                if cand is None:
+                    continue
+                if cand.stage == "accepted":
+                    out.append(cand.detection)
+                if trace is not None:
+                    cand.box = box
+                    trace.append(cand)
         out.sort(key=lambda d: -d.confidence)
         return out[: o.max_candidates]
 
     def _measure(
-        self, i: int, labels: np.ndarray, st: np.ndarray, flat: np.ndarray, bg: np.ndarray, sigma: float, u_off: int, v_off: int
-    ) -> Detection | None:
-        """Moments, mm filters and confidence of component ``i`` (None when rejected)."""
+        self, i: int, labels: np.ndarray, st: np.ndarray, flat: np.ndarray, bg: np.ndarray, sigma: float, u_off: int, v_off: int,
+        hint: SearchHint | None,
+    ) -> Candidate | None:
+        """Moments, mm filters, the twin's prior and confidence of component ``i``.
+
+        Returns the candidate with the stage that rejected it ("length", "width", "elongation",
+        "roi", "confidence") or "accepted" with its detection; None when it has no mass.
+        """
         o = self.options
+        lim = self.limits_mm
         x, y, bw, bh, area = (int(a) for a in st[:5])
         hh, ww = labels.shape
         x0, y0, x1, y1 = max(0, x - 1), max(0, y - 1), min(ww, x + bw + 1), min(hh, y + bh + 1)
@@ -276,10 +379,30 @@ class BlobDetector:
         mmpp = self.mm_per_px
         length_mm, width_mm = length_px * mmpp, width_px * mmpp
         elong = length_px / width_px
-        if not (o.min_length_mm <= length_mm <= o.max_length_mm and o.min_width_mm <= width_mm <= o.max_width_mm):
-            return None
-        if not (o.min_elongation <= elong <= o.max_elongation):
-            return None
+        u, v = u_off + x0 + cx, v_off + y0 + cy
+        metrics = {"length_mm": round(length_mm, 3), "width_mm": round(width_mm, 3), "elongation": round(elong, 3), "area_px": area}
+
+        def reject(stage: str, **more: Any) -> Candidate:
+            return Candidate(stage=stage, u_px=u, v_px=v, detail={**metrics, **more})
+
+        # the twin's prior: on the projected centerline near a fresh hint -> a lower shape bar;
+        # in the band but off the centerline -> a higher one
+        prior = "none"
+        if self.band is not None:
+            d_line, _s = self.band.nearest(u, v)
+            metrics["from_centerline_px"] = round(d_line, 2)
+            if d_line > self.band.half_width_px:
+                return reject("roi", band_half_width_px=round(self.band.half_width_px, 2))
+            prior = "on_line" if d_line <= self._on_line_px else "off_line"
+            if prior == "on_line" and hint is not None and hint.fresh and math.hypot(u - hint.u_px, v - hint.v_px) <= hint.radius_px + self._margin_px:
+                prior = "predicted"
+        if not lim["min_length_mm"] <= length_mm <= lim["max_length_mm"]:
+            return reject("length", limits_mm=[round(lim["min_length_mm"], 3), round(lim["max_length_mm"], 3)])
+        if not lim["min_width_mm"] <= width_mm <= lim["max_width_mm"]:
+            return reject("width", limits_mm=[round(lim["min_width_mm"], 3), round(lim["max_width_mm"], 3)])
+        e_min = o.prior_min_elongation if prior == "predicted" else o.min_elongation
+        if not (e_min <= elong <= o.max_elongation):
+            return reject("elongation", limits=[e_min, o.max_elongation], prior=prior)
         bg_here = float(bg[min(hh - 1, max(0, int(round(y0 + cy)))), min(ww - 1, max(0, int(round(x0 + cx))))])
         rel_contrast = mean_flat / max(bg_here, 1.0)
         rose = mean_flat / sigma * math.sqrt(area / self._corr_area_px2)
@@ -290,16 +413,29 @@ class BlobDetector:
         tol_e = o.elongation_tolerance * (1.0 if elong > self._elong0 else 2.0)  # shorter: foreshortened
         c_elong = math.exp(-0.5 * (math.log(elong / self._elong0) / tol_e) ** 2)
         conf = max(0.0, min(1.0, c_signal * c_size * c_elong))
+        floor = {"predicted": o.prior_confidence, "off_line": max(o.min_confidence, o.off_line_confidence)}.get(prior, o.min_confidence)
+        if conf < floor:
+            return reject("confidence", confidence=round(conf, 4), floor=floor, prior=prior,
+                          c_signal=round(c_signal, 3), c_size=round(c_size, 3), c_elong=round(c_elong, 3), rose_snr=round(rose, 2))
+        if prior == "predicted" and conf < o.min_confidence:
+            self.stats["prior_accepts"] += 1
         angle = math.degrees(0.5 * math.atan2(2.0 * b, a - c))
-        return Detection(
-            u_px=u_off + x0 + cx,
-            v_px=v_off + y0 + cy,
+        det_ = Detection(
+            u_px=u,
+            v_px=v,
             confidence=conf,
             bbox_px=(float(u_off + x), float(v_off + y), float(u_off + x + bw - 1), float(v_off + y + bh - 1)),
             length_px=length_px,
             width_px=width_px,
             angle_deg=angle,
         )
+        return Candidate(stage="accepted", u_px=u, v_px=v, detail={**metrics, "confidence": round(conf, 4), "prior": prior}, detection=det_)
+
+
+def _clip_box(b: tuple[float, float, float, float], roi: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
+    box = (max(roi[0], int(math.floor(b[0]))), max(roi[1], int(math.floor(b[1]))),
+           min(roi[2], int(math.ceil(b[2])) + 1), min(roi[3], int(math.ceil(b[3])) + 1))
+    return box if box[2] > box[0] and box[3] > box[1] else None
 
 
 def _check_image(image: Any) -> np.ndarray:

@@ -1,13 +1,18 @@
 """The region of interest, shared by every detector: validated once, clipped per image.
 
 Only detections inside the ROI count (VISTA step 3): instruments and anatomy outside it are
-never candidates. Coordinates are image pixels (u right, v down).
+never candidates. Two kinds, combined when both are given: the operator's box (``roi_px``) and,
+by default whenever a twin and a registration are configured, a band around the twin's
+projected centerline (:class:`CenterlineBand`). Coordinates are image pixels (u right, v down).
 """
 
 from __future__ import annotations
 
 import math
 from typing import Any
+
+import cv2
+import numpy as np
 
 from vistad.errors import InputError
 
@@ -33,3 +38,83 @@ def roi_box(roi: tuple[float, float, float, float] | None, w: int, h: int) -> tu
     u0, v0, u1, v1 = roi
     box = (max(0, int(math.ceil(u0))), max(0, int(math.ceil(v0))), min(w, int(math.floor(u1)) + 1), min(h, int(math.floor(v1)) + 1))
     return box if box[2] > box[0] and box[3] > box[1] else None
+
+
+class CenterlineBand:
+    """The twin's centerline projected through the registration, and a band around it (image px).
+
+    The default ROI of every detector (issue 19): the robot is inside the lumen, so a candidate
+    farther from the projected centerline than the lumen radius plus the registration error and
+    the robot's own half size is not the robot. Fiducials, markers and instruments off the vessel
+    are excluded without the operator drawing pixels.
+
+    ``points_px`` (N, 2) are the projected centerline samples, ``s_mm`` (N,) their arc length on
+    the twin, ``half_width_px`` the band's half width and ``mm_per_px`` the scale at each sample.
+    This is the same geometry the milestone and kalman localizers build (the shared
+    ``twin/projected.py`` ProjectedCenterline will replace :meth:`from_twin`'s projection step).
+    """
+
+    def __init__(self, points_px: np.ndarray, s_mm: np.ndarray, mm_per_px: np.ndarray, half_width_mm: float) -> None:
+        self.points_px = np.asarray(points_px, dtype=float)
+        self.s_mm = np.asarray(s_mm, dtype=float)
+        self.mm_per_px = np.asarray(mm_per_px, dtype=float)
+        self.half_width_mm = float(half_width_mm)
+        self.half_width_px = self.half_width_mm / max(1e-9, float(self.mm_per_px.min()))
+        self._a = self.points_px[:-1]
+        self._d = np.diff(self.points_px, axis=0)
+        self._dd = np.maximum((self._d**2).sum(axis=1), 1e-12)
+        self._masks: dict[tuple[int, int], np.ndarray] = {}
+
+    @classmethod
+    def from_twin(cls, twin: Any, projection: Any, half_width_mm: float, step_mm: float = 0.5) -> "CenterlineBand":
+        """Project the twin's centerline every ``step_mm``; InputError if it leaves the finite plane."""
+        L = float(twin.length_mm)
+        s = np.linspace(0.0, L, max(2, int(math.ceil(L / step_mm)) + 1))
+        pts = np.asarray(projection.project(twin.point_at(s)), dtype=float)
+        if not np.all(np.isfinite(pts)):
+            raise InputError("registration projects part of the twin to non-finite pixels (behind the source?); check the registration file")
+        # the scale at a few points along the vessel, interpolated (perspective: it varies with depth)
+        ks = np.linspace(0.0, L, 9)
+        k_mm = np.array([float(projection.mm_per_px(p)) for p in twin.point_at(ks)])
+        return cls(pts, s, np.interp(s, ks, k_mm), half_width_mm)
+
+    @classmethod
+    def from_context(cls, ctx: Any, half_width_mm: float) -> "CenterlineBand | None":
+        """The band for a plugin context, or None without a twin and a registration (or width 0)."""
+        if half_width_mm <= 0 or ctx.twin is None or ctx.projection is None:
+            return None
+        return cls.from_twin(ctx.twin, ctx.projection, half_width_mm)
+
+    def box(self, w: int, h: int, margin_px: float = 0.0) -> tuple[int, int, int, int] | None:
+        """The band's bounding box grown by ``margin_px``, as [u0, u1) x [v0, v1) clipped to the image."""
+        r = self.half_width_px + margin_px
+        lo = self.points_px.min(axis=0) - r
+        hi = self.points_px.max(axis=0) + r
+        box = (max(0, int(math.floor(lo[0]))), max(0, int(math.floor(lo[1]))),
+               min(w, int(math.ceil(hi[0])) + 1), min(h, int(math.ceil(hi[1])) + 1))
+        return box if box[2] > box[0] and box[3] > box[1] else None
+
+    def nearest(self, u: float, v: float) -> tuple[float, float]:
+        """(distance px, arc length mm) of the nearest point of the projected centerline."""
+        pu, pv = u - self._a[:, 0], v - self._a[:, 1]
+        t = np.clip((pu * self._d[:, 0] + pv * self._d[:, 1]) / self._dd, 0.0, 1.0)
+        du, dv = pu - t * self._d[:, 0], pv - t * self._d[:, 1]
+        d2 = du * du + dv * dv
+        j = int(np.argmin(d2))
+        return math.sqrt(float(d2[j])), float(self.s_mm[j] + t[j] * (self.s_mm[j + 1] - self.s_mm[j]))
+
+    def contains(self, u: float, v: float) -> bool:
+        return self.nearest(u, v)[0] <= self.half_width_px
+
+    def uv_at(self, s_mm: float) -> tuple[float, float]:
+        return (float(np.interp(s_mm, self.s_mm, self.points_px[:, 0])), float(np.interp(s_mm, self.s_mm, self.points_px[:, 1])))
+
+    def mask(self, w: int, h: int) -> np.ndarray:
+        """uint8 (h, w): 255 inside the band (cached per image size)."""
+        m = self._masks.get((w, h))
+        if m is None:
+            m = np.zeros((h, w), np.uint8)
+            q = np.round(self.points_px * 16).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(m, [q], False, 255, thickness=max(1, int(round(2 * self.half_width_px))), lineType=cv2.LINE_8, shift=4)
+            self._masks[(w, h)] = m
+        return m

@@ -96,7 +96,7 @@ def test_roi_is_honoured():
 def test_confidence_orders_candidates():
     det = blob()
     good = Robot(120.0, 130.0, 0.0)
-    faint = Robot(350.0, 130.0, 0.0, contrast=0.18)
+    faint = Robot(350.0, 130.0, 0.0, contrast=0.1)  # its mean relative contrast is below contrast_ref (0.1)
     long_ = Robot(120.0, 380.0, 90.0, length_px=42.0, width_px=12.0)
     found = det.detect(render(Scene(robots=[faint, long_, good], noise_sigma=3.0)), None)
     assert len(found) == 3

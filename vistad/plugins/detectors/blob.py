@@ -101,7 +101,7 @@ class BlobDetector:
         elongation_tolerance: float = field(default=0.5, metadata={"min": 0.01, "help": "sigma of ln(elongation ratio) in the confidence"})
         rose_snr_min: float = field(default=5.0, metadata={"min": 0.1, "help": "Rose SNR of a barely visible object (signal confidence 0 below)"})
         open_mm: float = field(default=1.4, metadata={"min": 0.0, "help": "grey opening disc (mm): removes thinner structures (wires); 0 = off"})
-        contrast_ref: float = field(default=0.3, metadata={"min": 0.01, "max": 1.0, "help": "mean relative contrast that earns full signal confidence"})
+        contrast_ref: float = field(default=0.1, metadata={"min": 0.01, "max": 1.0, "help": "mean relative contrast that earns full signal confidence"})
         min_confidence: float = field(default=0.25, metadata={"min": 0.0, "max": 1.0})
         max_candidates: int = field(default=8, metadata={"min": 1})
         use_hint: bool = field(default=True, metadata={"help": "search a window around a fresh hint first"})

@@ -1,0 +1,181 @@
+"""Detection under a shift of the image model: both detectors on :mod:`vistad.sim.xray_variants`.
+
+For every variant x phantom x seed a sequence of ``--frames`` frames is rendered by the second
+image model (never the bench's renderer) and run through the detector and the milestone localizer
+as the loop runs them (the localizer's hint feeds the next frame's search; the scored detection is
+the one a ``vistad replay`` line would carry). Plugin defaults except the robot's configured size
+(the variant's own, as a user would configure it); no ``roi_px``: the default ROI is the band
+around the twin's projected centerline. A detection is correct within 2 mm of the truth (as
+``vistad replay --truth`` counts it).
+
+Per variant: visible frames, detection rate, false rate (a detection not at the robot, over all
+frames), the longest streak of visible frames without a correct detection, mean error (px) and
+the detector's p50/p99 latency. ``--explain-misses DIR`` writes, for every missed frame, the
+detector's own explanation (the stage that rejected the best candidate) and a crop.
+
+Seeds: ``--seeds`` (default 1000-1001, the held-out report seeds; development used 0-1).
+
+    .venv/bin/python bench/detector_shift.py [--detectors blob,yolo] [--frames 400] [--seeds 1000,1001]
+        [--phantoms helix,sinusoid] [--variants all] [--explain-misses DIR] [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import logging
+
+import numpy as np
+import structlog
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from vistad.bus import Bus  # noqa: E402
+from vistad.clock import ManualClock  # noqa: E402
+from vistad.protocols import PluginContext  # noqa: E402
+from vistad.sim.xray_variants import VARIANTS, make_sequence  # noqa: E402
+
+MATCH_MM = 2.0
+FPS = 15.0
+
+
+def build(detector: str, ctx: PluginContext, robot_length_mm: float, robot_diameter_mm: float, overrides: dict):
+    from vistad.plugins.localizers.milestone import MilestoneLocalizer
+
+    if detector == "blob":
+        from vistad.plugins.detectors.blob import BlobDetector
+
+        det = BlobDetector(BlobDetector.Options(robot_length_mm=robot_length_mm, robot_diameter_mm=robot_diameter_mm, **overrides), ctx)
+    else:
+        from vistad.plugins.detectors.yolo import YoloDetector
+
+        det = YoloDetector(YoloDetector.Options(**overrides), ctx)
+    return det, MilestoneLocalizer(MilestoneLocalizer.Options(), ctx)
+
+
+def run_sequence(detector: str, variant: str, phantom: str, seed: int, n_frames: int, image_size: int,
+                 explain_dir: Path | None, overrides: dict, cache: dict) -> dict:
+    setup, frames = make_sequence(variant, phantom, seed, n_frames, image_size)
+    p = setup.params
+    clock = ManualClock(0.0)
+    ctx = PluginContext(clock=clock, bus=Bus(), report_fault=lambda f: None, twin=setup.twin, projection=setup.registration)
+    det, loc = build(detector, ctx, p.robot_length_mm, p.robot_diameter_mm, overrides)
+    mmpp = setup.mm_per_px
+    st = {"frames": 0, "visible": 0, "detected": 0, "false": 0, "streak": 0, "longest": 0, "errors": [], "lat": [], "stages": Counter()}
+    for fr in frames:
+        t = fr.index / FPS
+        clock.advance(max(0.0, t - clock.now()))
+        hint = loc.hint(t)
+        t0 = time.perf_counter()
+        cands = det.detect(fr.image, hint)
+        st["lat"].append(1e3 * (time.perf_counter() - t0))
+        state = loc.update(fr.index, t, cands)
+        # what a `vistad replay` line carries
+        chosen = cands[0] if cands else None
+        if state is not None:
+            chosen = state.detection
+        st["frames"] += 1
+        ok = False
+        if fr.pixel is not None:
+            st["visible"] += 1
+            if chosen is not None:
+                e = math.hypot(chosen.u_px - fr.pixel[0], chosen.v_px - fr.pixel[1])
+                if e * mmpp <= MATCH_MM:
+                    ok = True
+                    st["detected"] += 1
+                    st["errors"].append(e)
+                else:
+                    st["false"] += 1
+        elif chosen is not None:
+            st["false"] += 1
+        if fr.pixel is not None and not ok:
+            st["streak"] += 1
+            st["longest"] = max(st["longest"], st["streak"])
+            if True:  # the stage counts go in the table; the crops only with --explain-misses
+                rep = det.explain(fr.image, hint, fr.pixel)
+                stage = rep.stage
+                if stage in ("detected", "ranking") and chosen is None:
+                    stage = "localizer gate"  # the detector had it; the localizer's gate refused it
+                st["stages"][stage] += 1
+                if explain_dir is not None:
+                    name = f"{detector}_{variant}_{phantom}_s{seed}_f{fr.index:04d}"
+                    rep.write(explain_dir, name, fr.image, {"truth_px": list(fr.pixel), "stage_in_loop": stage, "variant": variant,
+                                                           "phantom": phantom, "seed": seed, "frame": fr.index,
+                                                           "hint": None if hint is None else [hint.u_px, hint.v_px, hint.radius_px, hint.fresh],
+                                                           "params": p.to_json()})
+        else:
+            st["streak"] = 0
+    return st
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--detectors", default="blob,yolo")
+    ap.add_argument("--variants", default="all", help=f"comma list of: {', '.join(VARIANTS)}")
+    ap.add_argument("--phantoms", default="helix,sinusoid")
+    ap.add_argument("--seeds", default="1000,1001", help="held-out report seeds (development used 0,1)")
+    ap.add_argument("--frames", type=int, default=400)
+    ap.add_argument("--image-size", type=int, default=1024)
+    ap.add_argument("--explain-misses", type=Path, default=None, metavar="DIR", help="write each miss's explanation and crop here")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="detector option override (JSON value)")
+    ap.add_argument("--json", type=Path, default=None, help="write the table as JSON")
+    args = ap.parse_args(argv)
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    variants = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
+    overrides = {k: json.loads(v) for k, v in (o.split("=", 1) for o in args.option)}
+    seeds = [int(s) for s in args.seeds.split(",")]
+    rows = []
+    for detector in args.detectors.split(","):
+        print(f"\n## {detector}  (frames {args.frames} x seeds {seeds} x phantoms {args.phantoms}; image {args.image_size} px)")
+        print(f"{'variant':<20} {'visible':>7} {'detected':>9} {'false':>7} {'streak':>6} {'err px':>7} {'p50 ms':>7} {'p99 ms':>7}  misses by stage")
+        tot = {"visible": 0, "detected": 0, "false": 0, "frames": 0, "longest": 0, "lat": [], "errors": [], "stages": Counter()}
+        for v in variants:
+            agg = {"visible": 0, "detected": 0, "false": 0, "frames": 0, "longest": 0, "lat": [], "errors": [], "stages": Counter()}
+            for ph in args.phantoms.split(","):
+                for seed in seeds:
+                    st = run_sequence(detector, v, ph, seed, args.frames, args.image_size, args.explain_misses, overrides, {})
+                    for k in ("visible", "detected", "false", "frames"):
+                        agg[k] += st[k]
+                    agg["longest"] = max(agg["longest"], st["longest"])
+                    agg["lat"] += st["lat"]
+                    agg["errors"] += st["errors"]
+                    agg["stages"] += st["stages"]
+            for k in ("visible", "detected", "false", "frames"):
+                tot[k] += agg[k]
+            tot["longest"] = max(tot["longest"], agg["longest"])
+            tot["lat"] += agg["lat"]
+            tot["errors"] += agg["errors"]
+            tot["stages"] += agg["stages"]
+            rows.append(_row(detector, v, agg))
+            _print(v, agg)
+        _print("ALL", tot)
+        rows.append(_row(detector, "ALL", tot))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1, allow_nan=False))
+    return 0
+
+
+def _row(detector: str, variant: str, a: dict) -> dict:
+    lat = np.asarray(a["lat"]) if a["lat"] else np.zeros(1)
+    return {"detector": detector, "variant": variant, "frames": a["frames"], "visible": a["visible"],
+            "detection_rate": round(a["detected"] / max(1, a["visible"]), 5), "false_rate": round(a["false"] / max(1, a["frames"]), 5),
+            "longest_miss_streak": a["longest"], "mean_error_px": round(float(np.mean(a["errors"])) if a["errors"] else 0.0, 3),
+            "p50_ms": round(float(np.percentile(lat, 50)), 2), "p99_ms": round(float(np.percentile(lat, 99)), 2),
+            "misses_by_stage": dict(a["stages"])}
+
+
+def _print(name: str, a: dict) -> None:
+    r = _row("", name, a)
+    stages = ", ".join(f"{k} {n}" for k, n in sorted(a["stages"].items(), key=lambda kv: -kv[1]))
+    print(f"{name:<20} {r['visible']:>7} {100 * r['detection_rate']:>8.2f}% {100 * r['false_rate']:>6.2f}% {r['longest_miss_streak']:>6} "
+          f"{r['mean_error_px']:>7.2f} {r['p50_ms']:>7.2f} {r['p99_ms']:>7.2f}  {stages}", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

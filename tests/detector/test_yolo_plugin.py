@@ -89,9 +89,10 @@ def test_gate_and_fallback(frames):
     out = d2.detect(fr.image, far)  # falls back to the full frame
     assert d2.stats["fallbacks"] == 1
     assert math.hypot(out[0].u_px - fr.pixel[0], out[0].v_px - fr.pixel[1]) < 4.0
+    # a stale hint (the robot was lost): its crop is searched first at `conf`, without the gate
     stale = SearchHint(far.u_px, far.v_px, 20.0, fresh=False)
     d2.detect(fr.image, stale)
-    assert d2.stats["crop_searches"] == 1 and d2.stats["full_searches"] == 2
+    assert d2.stats["crop_searches"] == 1 and d2.stats["line_searches"] == 1
 
 
 def test_roi_excludes_candidates(frames):

@@ -46,7 +46,8 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.plugins.detectors.roi import check_roi as _check_roi, roi_box as _roi_box
+from vistad.plugins.detectors.explain import Candidate, MissReport, explain_from_trace
+from vistad.plugins.detectors.roi import CenterlineBand, check_roi as _check_roi, roi_box as _roi_box
 from vistad.protocols import PluginContext
 from vistad.types import Detection, SearchHint
 
@@ -82,6 +83,7 @@ class YoloDetector:
         fallback_full: bool = field(default=True, metadata={"help": "search the whole ROI when the hint crop finds nothing"})
         refine: bool = field(default=False, metadata={"help": "move each centre to the background-subtracted darkness centroid in its box (off: a wire beside the robot biases it)"})
         warmup: bool = field(default=True, metadata={"help": "run warm-up inferences at start-up"})
+        roi_band_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "default ROI: the twin's projected centerline +- (lumen radius + this); 0 = off"})
 
         def __post_init__(self) -> None:
             for key in ("crop_px", "full_imgsz"):
@@ -93,9 +95,11 @@ class YoloDetector:
         self.options = o = options
         self.ctx = ctx
         self._roi = _check_roi(ctx.roi_px)
+        lumen_mm = float(getattr(ctx.twin, "lumen_radius_mm", None) or 1.0) if ctx.twin is not None else 1.0
+        self.band = CenterlineBand.from_context(ctx, lumen_mm + o.roi_band_mm) if o.roi_band_mm > 0 else None
         self._frame = np.zeros((1, 1), np.uint8)
         self.model_path = self._model_path(o, ctx)
-        self.stats: dict[str, int] = {"frames": 0, "crop_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0}
+        self.stats: dict[str, int] = {"frames": 0, "crop_searches": 0, "line_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0}
         if o.backend == "onnxruntime":
             self._engine: _Engine = _OrtEngine(self.model_path, o.threads)
         else:
@@ -126,42 +130,77 @@ class YoloDetector:
             w, h = (int(x) for x in self.ctx.projection.image_size)
         img = np.full((h, w), 128, np.uint8)
         self._frame = img
-        roi = _roi_box(self._roi, w, h) or (0, 0, w, h)
+        roi = self._roi_box(w, h)
         self._search_full(img, roi)
         if o.use_hint:
             self._search_crop(img, roi, SearchHint(0.5 * (roi[0] + roi[2]), 0.5 * (roi[1] + roi[3]), 0.25 * o.crop_px))
-        self.stats.update(frames=0, crop_searches=0, full_searches=0, fallbacks=0, detections=0)
+        self.stats.update(frames=0, crop_searches=0, line_searches=0, full_searches=0, fallbacks=0, detections=0)
 
     # -- the hot path (runs on the detector executor) -----------------------------------------
     def detect(self, image: np.ndarray, hint: SearchHint | None) -> list[Detection]:
         """Robot candidates inside the ROI, most confident first (possibly empty).
+
+        Search order: the crop around a fresh hint (gated, ``hint_conf``); after a loss (a stale
+        hint) the crop around that hint with ``conf`` (the search widens along the centerline
+        from where the robot was); then the whole ROI (the band around the twin's centerline).
 
         Raises ValueError for an image that is not a non-empty 2-D uint8 array.
         """
         img = _check_image(image)
         self._frame = img  # the full frame, for the centre refinement of candidates
         self.stats["frames"] += 1
-        h, w = img.shape
-        roi = _roi_box(self._roi, w, h)
-        if roi is None:
-            raise ValueError(f"yolo: ROI {self._roi} does not overlap the {w}x{h} image")
-        o = self.options
-        if hint is not None and hint.fresh and o.use_hint and _finite(hint.u_px, hint.v_px, hint.radius_px):
-            found = self._search_crop(img, roi, hint)
-            if found is not None:
-                if found or not o.fallback_full:
-                    self.stats["detections"] += len(found)
-                    return found
-                self.stats["fallbacks"] += 1
-        found = self._search_full(img, roi)
+        found, _ = self._detect(img, hint, None)
         self.stats["detections"] += len(found)
         return found
 
-    def _search_crop(self, img: np.ndarray, roi: tuple[int, int, int, int], hint: SearchHint) -> list[Detection] | None:
-        """Native-scale search in a window around the hint; None when the window is the ROI."""
+    def explain(self, image: np.ndarray, hint: SearchHint | None, truth_px: tuple[float, float] | None = None) -> MissReport:
+        """Why the best candidate was not returned (see :mod:`vistad.plugins.detectors.explain`).
+
+        Runs the same searches with the score floor at 0.001 so that boxes the network did put
+        near the robot are seen with the stage (confidence, gate, ROI, NMS) that dropped them.
+        """
+        img = _check_image(image)
+        self._frame = img
+        trace: list[Candidate] = []
+        found, searched = self._detect(img, hint, trace)
+        return explain_from_trace("yolo", found, trace, searched, hint, truth_px, 12.0, img.shape)
+
+    def _roi_box(self, w: int, h: int) -> tuple[int, int, int, int]:
+        roi = _roi_box(self._roi, w, h)
+        if roi is not None and self.band is not None:
+            b = self.band.box(w, h, self.options.hint_margin_px)
+            roi = None if b is None else (max(roi[0], b[0]), max(roi[1], b[1]), min(roi[2], b[2]), min(roi[3], b[3]))
+            if roi is not None and (roi[2] <= roi[0] or roi[3] <= roi[1]):
+                roi = None
+        if roi is None:
+            raise ValueError(f"yolo: ROI {self._roi} (and the twin's centerline band) does not overlap the {w}x{h} image")
+        return roi
+
+    def _detect(self, img: np.ndarray, hint: SearchHint | None, trace: list[Candidate] | None
+                ) -> tuple[list[Detection], list[tuple[str, tuple[int, int, int, int]]]]:
+        h, w = img.shape
+        roi = self._roi_box(w, h)
+        o = self.options
+        searched: list[tuple[str, tuple[int, int, int, int]]] = []
+        if hint is not None and o.use_hint and _finite(hint.u_px, hint.v_px, hint.radius_px):
+            found = self._search_crop(img, roi, hint, trace, searched)
+            if found is not None:
+                if found or not o.fallback_full:
+                    return found, searched
+                self.stats["fallbacks"] += 1
+        searched.append(("roi", roi))
+        return self._search_full(img, roi, trace), searched
+
+    def _search_crop(self, img: np.ndarray, roi: tuple[int, int, int, int], hint: SearchHint, trace: list[Candidate] | None = None,
+                     searched: list | None = None) -> list[Detection] | None:
+        """Native-scale search in a window around the hint; None when the window is the ROI.
+
+        A fresh hint gates the candidates to its radius (+ margin) at ``hint_conf``; a stale one
+        (the robot was lost) keeps ``conf`` and no gate: the window only says where to look first.
+        """
         o = self.options
         r_gate = max(0.0, float(hint.radius_px)) + o.hint_margin_px
-        side = max(o.crop_px, _ceil_to(2.0 * r_gate, _STRIDE))
+        side = max(o.crop_px, _ceil_to(2.0 * r_gate, _STRIDE)) if hint.fresh else o.crop_px
         rw, rh = roi[2] - roi[0], roi[3] - roi[1]
         if side >= max(rw, rh):
             return None  # the window would hold the whole ROI: the full search is the same work
@@ -172,14 +211,23 @@ class YoloDetector:
         y0 = min(max(y0, roi[1]), max(roi[1], roi[3] - side))
         x1, y1 = min(x0 + side, roi[2]), min(y0 + side, roi[3])
         crop = img[y0:y1, x0:x1]
+        if searched is not None:
+            searched.append(("hint crop" if hint.fresh else "stale-hint crop", (x0, y0, x1, y1)))
+        if not hint.fresh:
+            self.stats["line_searches"] += 1
+            return self._run(crop, 1.0, (x0, y0), (side, side), roi, trace=trace)
         self.stats["crop_searches"] += 1
         if not o.gate_to_hint:
-            return self._run(crop, 1.0, (x0, y0), (side, side), roi)
-        dets = self._run(crop, 1.0, (x0, y0), (side, side), roi, conf=min(o.conf, o.hint_conf))
-        return [d for d in dets if math.hypot(d.u_px - hint.u_px, d.v_px - hint.v_px) <= r_gate]
+            return self._run(crop, 1.0, (x0, y0), (side, side), roi, trace=trace)
+        return self._run(crop, 1.0, (x0, y0), (side, side), roi, conf=min(o.conf, o.hint_conf), trace=trace,
+                         gate=(hint.u_px, hint.v_px, r_gate))
 
-    def _search_full(self, img: np.ndarray, roi: tuple[int, int, int, int]) -> list[Detection]:
-        """The whole ROI, letterboxed so its long side is ``full_imgsz`` (never upscaled)."""
+    def _search_full(self, img: np.ndarray, roi: tuple[int, int, int, int], trace: list[Candidate] | None = None) -> list[Detection]:
+        """The whole ROI, letterboxed so its long side is ``full_imgsz`` (never upscaled).
+
+        With the twin's band the ROI is the band's bounding box, usually far smaller than the
+        frame (the helix bench: 1024 x 250 px), so the search runs at or near native scale.
+        """
         o = self.options
         sub = img[roi[1] : roi[3], roi[0] : roi[2]]
         h, w = sub.shape
@@ -189,39 +237,66 @@ class YoloDetector:
         shape = (_ceil_to(sub.shape[1], _STRIDE), _ceil_to(sub.shape[0], _STRIDE))
         self.stats["full_searches"] += 1
         # exact per-axis scale (the rounded resize), so boxes map back without a bias
-        return self._run(sub, (sub.shape[1] / w, sub.shape[0] / h), (roi[0], roi[1]), shape, roi)
+        return self._run(sub, (sub.shape[1] / w, sub.shape[0] / h), (roi[0], roi[1]), shape, roi, trace=trace)
 
     def _run(self, patch: np.ndarray, scale: float | tuple[float, float], origin: tuple[int, int], shape: tuple[int, int],
-             roi: tuple[int, int, int, int], conf: float | None = None) -> list[Detection]:
-        """Network on ``patch`` padded (right/bottom) to ``shape`` (w, h); boxes in image px."""
+             roi: tuple[int, int, int, int], conf: float | None = None, trace: list[Candidate] | None = None,
+             gate: tuple[float, float, float] | None = None) -> list[Detection]:
+        """Network on ``patch`` padded (right/bottom) to ``shape`` (w, h); boxes in image px.
+
+        Candidates outside the ROI box or the twin's band, or beyond ``gate`` (u, v, radius px),
+        are dropped; with ``trace`` every box down to a score of 0.001 is recorded with the stage
+        that dropped it.
+        """
         o = self.options
         conf = o.conf if conf is None else conf
-        rows = self._engine.infer(patch, shape, conf)  # (K, 5): cx, cy, w, h, score (network px)
+        floor = min(conf, 1e-3) if trace is not None else conf
+        rows = self._engine.infer(patch, shape, floor)  # (K, 5): cx, cy, w, h, score (network px)
         if len(rows) == 0:
             return []
         sx, sy = (scale, scale) if isinstance(scale, float) else scale
         boxes = [[float(cx - bw / 2), float(cy - bh / 2), float(bw), float(bh)] for cx, cy, bw, bh, _ in rows]
         scores = [float(s) for s in rows[:, 4]]
-        keep = cv2.dnn.NMSBoxes(boxes, scores, conf, o.iou)
+        keep = cv2.dnn.NMSBoxes(boxes, scores, floor, o.iou)
         keep = np.asarray(keep, dtype=int).reshape(-1)
         out: list[Detection] = []
-        for i in sorted(keep.tolist(), key=lambda k: -scores[k]):
+        kept = set(keep.tolist())
+        order = sorted(kept, key=lambda k: -scores[k])
+        if trace is not None:
+            order += sorted(set(range(len(rows))) - kept, key=lambda k: -scores[k])[:50]
+        for i in order:
             cx, cy, bw, bh, score = (float(x) for x in rows[i])
             # network edge coordinates -> image pixel-centre coordinates
             u = cx / sx + origin[0] - 0.5
             v = cy / sy + origin[1] - 0.5
+            stage = "accepted"
             if not (roi[0] - 0.5 <= u < roi[2] - 0.5 and roi[1] - 0.5 <= v < roi[3] - 0.5):
-                continue
+                stage = "roi"
+            elif self.band is not None and not self.band.contains(u, v):
+                stage = "roi"
+            elif score < conf:
+                stage = "confidence"
+            elif gate is not None and math.hypot(u - gate[0], v - gate[1]) > gate[2]:
+                stage = "gate"
+            elif i not in kept:
+                stage = "nms"
+            elif len(out) >= o.max_candidates:
+                stage = "ranking"
             w_px, h_px = bw / sx, bh / sy
+            if stage != "accepted":
+                if trace is not None:
+                    trace.append(Candidate(stage, u, v, {"score": round(score, 4), "conf": conf, "box_px": [round(w_px, 1), round(h_px, 1)]}))
+                continue
             if o.refine:
                 u, v = _refine_centre(self._frame, u, v, w_px, h_px)
-            out.append(Detection(
+            d = Detection(
                 u_px=u, v_px=v, confidence=min(1.0, max(0.0, score)),
                 bbox_px=(u - w_px / 2, v - h_px / 2, u + w_px / 2, v + h_px / 2),
                 length_px=max(w_px, h_px), width_px=min(w_px, h_px), angle_deg=0.0 if w_px >= h_px else 90.0,
-            ))
-            if len(out) >= o.max_candidates:
-                break
+            )
+            out.append(d)
+            if trace is not None:
+                trace.append(Candidate("accepted", u, v, {"score": round(score, 4)}, detection=d))
         return out
 
 

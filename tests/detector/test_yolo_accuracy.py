@@ -17,7 +17,8 @@ from vistad.bus import Bus
 from vistad.clock import ManualClock
 from vistad.plugins.detectors.yolo import YoloDetector
 from vistad.protocols import PluginContext
-from vistad.sim.dataset import HELDOUT_SEED_BASE, ORIENTATIONS_DEG, EvalStats, evaluate_detector, heldout_roi_px
+from vistad.detector.evaluate import EvalStats
+from vistad.sim.dataset import HELDOUT_SEED_BASE, ORIENTATIONS_DEG, evaluate_detector, heldout_roi_px
 
 FRAMES = 30
 # The acceptance scene. The confidence threshold was chosen on seeds BASE+2..+6 (validation);

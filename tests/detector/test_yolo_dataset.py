@@ -1,4 +1,4 @@
-"""The detector's training-set generator (vistad.sim.dataset) and its CLI handler."""
+"""The detector's training-set format writer (vistad.detector.dataset), the simulator's scene source (vistad.sim.dataset) and the CLI handler."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import pytest
 from vistad.detector import commands
 from vistad.errors import InputError
 from vistad.sim.carm import CArmRenderer, RenderOptions
+from vistad.detector.dataset import DatasetSpec, yolo_label
 from vistad.sim.dataset import (
-    DatasetSpec,
     TiltedPhantom,
     apply_postfx,
     PostFx,
@@ -23,7 +23,6 @@ from vistad.sim.dataset import (
     heldout_phantom,
     render_sequence,
     write_dataset,
-    yolo_label,
 )
 from vistad.sim.phantoms import get_phantom
 
@@ -164,3 +163,25 @@ def test_tiny_dataset_has_both_splits(tmp_path):
     m = write_dataset(tmp_path / "t", DatasetSpec(images=4, seed=3, crop_min=96, crop_max=256))
     assert m["counts"]["train"] >= 1 and m["counts"]["val"] >= 1
     assert m["counts"]["train"] + m["counts"]["val"] == 4
+
+
+def test_variant_scenes_join_the_training_data(tmp_path):
+    spec = DatasetSpec(images=12, seed=2, frames_per_scene=3, val_fraction=0.34, crop_min=128, crop_max=512, variant_fraction=1.0)
+    m = write_dataset(tmp_path / "v", spec)
+    assert all(s.get("model") == "xray_variants" for s in m["scenes"])
+    assert m["counts"]["train"] + m["counts"]["val"] == 12
+    assert m["counts"]["train_robot"] + m["counts"]["val_robot"] >= 8
+    shapes = {f["shape"] for s in m["scenes"] for f in s["frames"]}
+    assert shapes <= {"ellipse", "teardrop", "coil", "capsule_caps"} and shapes
+    with pytest.raises(InputError, match="variant-fraction"):
+        write_dataset(tmp_path / "bad", DatasetSpec(images=4, variant_fraction=1.5))
+
+
+def test_format_writer_and_evaluation_do_not_import_the_simulator():
+    import subprocess
+    import sys
+
+    code = ("import sys, vistad.detector.dataset, vistad.detector.evaluate, vistad.plugins.detectors.yolo, "
+            "vistad.plugins.detectors.blob, vistad.plugins.detectors.explain; "
+            "bad = [m for m in sys.modules if m.startswith('vistad.sim')]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[2])

@@ -1,4 +1,4 @@
-"""``vistad detector ...``: render a training set from the simulated C-arm, train and export.
+"""``vistad detector ...``: render a training set from the simulator, train and export.
 
 ``vistad detector dataset --out DIR --images N`` writes an Ultralytics YOLO dataset;
 ``vistad detector train DATA --epochs E --imgsz S -o MODEL`` trains offline on CPU and exports
@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     d.add_argument("--crop-min", type=int, default=216, help="smallest crop side (px)")
     d.add_argument("--crop-max", type=int, default=None, help="largest crop side (px, default: the frame size)")
     d.add_argument("--max-side", type=int, default=None, help="downscale stored crops larger than this (px)")
+    d.add_argument("--variant-fraction", type=float, default=0.0,
+                   help="fraction of scenes from the second image model (sim/xray_variants: other silhouettes, noise, collimator)")
     d.set_defaults(func=cmd_dataset)
 
     t = sub.add_parser("train", help="train the YOLO robot detector offline on CPU and export ONNX")
@@ -51,18 +53,24 @@ def register(subparsers) -> None:
 
 
 def cmd_dataset(args: argparse.Namespace) -> int:
-    from vistad.sim.dataset import DatasetSpec, write_dataset
+    from vistad.detector.dataset import DatasetSpec, write_dataset
+
+    # the simulator renders the scenes: imported here, lazily, because this command is the
+    # simulator's own tool (nothing outside sim plugins, `vistad sim` and this command imports
+    # vistad.sim); the format writer in vistad.detector.dataset does not know the simulator
+    from vistad.sim.dataset import SimFrames
 
     spec = DatasetSpec(images=args.images, seed=args.seed, frames_per_scene=max(1, args.frames_per_scene),
                        val_fraction=args.val_fraction, image_size=args.image_size, crop_min=args.crop_min,
-                       crop_max=args.crop_max or args.image_size, max_side=args.max_side)
+                       crop_max=args.crop_max or args.image_size, max_side=args.max_side, variant_fraction=args.variant_fraction)
+    spec.check()
     step = max(1, args.images // 20)
 
     def progress(done: int, total: int) -> None:
         if done % step == 0 or done == total:
             print(f"\rrendered {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
-    m = write_dataset(args.out, spec, progress=progress)
+    m = write_dataset(args.out, spec, SimFrames(spec), progress=progress)
     c = m["counts"]
     print(f"{args.out.resolve()}: {c['train']} train ({c['train_robot']} with the robot), "
           f"{c['val']} val ({c['val_robot']}) from {m['scenes_total']} scenes in {m['render_s']} s")

@@ -1,12 +1,11 @@
-"""Labelled training frames for the robot detector, rendered by the simulated C-arm.
+"""Labelled training frames for the robot detector, rendered by the simulator (scenes only).
 
-:func:`write_dataset` renders scenes with :class:`vistad.sim.carm.CArmRenderer` and writes them
-in the Ultralytics YOLO layout::
-
-    DIR/images/{train,val}/*.png   8-bit grayscale crops (radiopaque dark, or inverted)
-    DIR/labels/{train,val}/*.txt   "0 cx cy w h" (normalised), one line per visible robot
-    DIR/data.yaml                  absolute ``path:``, one class "robot"
-    DIR/manifest.json              seed, counts and the parameters of every scene
+:class:`SimFrames` renders scenes with :class:`vistad.sim.carm.CArmRenderer` (and, for
+``variant_fraction`` of them, the second image model :mod:`vistad.sim.xray_variants`);
+:func:`write_dataset` hands them to the format writer :func:`vistad.detector.dataset.write_dataset`
+(crops, YOLO labels, ``data.yaml``, manifest), which knows nothing of the simulator. The
+evaluation is :mod:`vistad.detector.evaluate`; :func:`evaluate_detector` here feeds it the
+held-out sequences.
 
 Domain randomisation (per scene unless noted; what the renderer lacks is composed here):
 
@@ -28,10 +27,7 @@ for training: its own phantom curve and seeds above 2**31) for the accuracy test
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -40,7 +36,8 @@ import cv2
 import numpy as np
 import structlog
 
-from vistad.errors import InputError
+from vistad.detector.dataset import DatasetSpec, LabelledFrame, write_dataset as _write_dataset, yolo_label
+from vistad.detector.evaluate import EvalStats, evaluate_detector as _evaluate
 from vistad.sim.carm import CArm, CArmRenderer, RenderOptions, default_fiducials_mm, phantom_isocentre_mm
 from vistad.sim.phantoms import PHANTOMS, Phantom
 from vistad.twin.projection import PerspectiveProjection, look_at_rotation
@@ -351,179 +348,100 @@ def add_clutter(img_u8: np.ndarray, rng: np.random.Generator, robot_px: np.ndarr
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
-# -- the dataset ---------------------------------------------------------------------------------
+# -- the frame source of `vistad detector dataset` -----------------------------------------------
 
-@dataclass(frozen=True)
-class DatasetSpec:
-    """What ``vistad detector dataset`` writes. Sizes in px."""
+class SimFrames:
+    """Labelled frames of random scenes for :func:`vistad.detector.dataset.write_dataset`.
 
-    images: int = 600
-    seed: int = 0
-    frames_per_scene: int = 6
-    val_fraction: float = 0.15
-    negative_fraction: float = 0.1      # crops (or frames) without the robot
-    image_size: int = 1024              # rendered frame (square)
-    crop_min: int = 216
-    crop_max: int = 1024
-    max_side: int | None = None         # downscale stored crops whose long side exceeds this
+    Each scene: a phantom (the library's or a random curve), a random C-arm view and render
+    options, then ``frames_per_scene`` frames with random tilt, clutter and post-processing. A
+    fraction ``spec.variant_fraction`` of the scenes comes from the second image model
+    (:mod:`vistad.sim.xray_variants`, parameters from its full randomisation ranges) instead.
+    Deterministic in ``spec.seed``; ``scenes`` holds every scene's parameters.
+    """
 
+    generator = "vistad.sim.dataset"
 
-def _crop_box(rng: np.random.Generator, W: int, H: int, spec: DatasetSpec, bbox: list[float] | None,
-              want_robot: bool) -> tuple[int, int, int, int] | None:
-    """A random crop (x0, y0, x1, y1) holding the whole robot bbox (want_robot) or none of it."""
-    for _ in range(50):
-        side = math.exp(rng.uniform(math.log(spec.crop_min), math.log(spec.crop_max)))
-        aspect = math.exp(rng.uniform(-0.3, 0.3)) if rng.random() < 0.4 else 1.0
-        cw, ch = int(min(W, side * math.sqrt(aspect))), int(min(H, side / math.sqrt(aspect)))
-        if want_robot and bbox is not None:
-            u0, v0, u1, v1 = bbox
-            m = 4
-            lo_x, hi_x = max(0, int(math.ceil(u1 + m - cw))), min(W - cw, int(math.floor(u0 - m)))
-            lo_y, hi_y = max(0, int(math.ceil(v1 + m - ch))), min(H - ch, int(math.floor(v0 - m)))
-            if lo_x > hi_x or lo_y > hi_y:
+    def __init__(self, spec: DatasetSpec) -> None:
+        self.spec = spec
+        self.scenes: list[dict[str, Any]] = []
+
+    def __iter__(self) -> Iterator[LabelledFrame]:
+        spec = self.spec
+        ss = np.random.SeedSequence([int(spec.seed), 0xDA7A])
+        # the split is decided per scene (frames of one scene never straddle train and val): every
+        # k-th scene, starting with the second, is a validation scene
+        every = max(2, int(round(1.0 / spec.val_fraction)))
+        # at least two scenes, so that a tiny dataset still has a validation split
+        per_scene = max(1, min(spec.frames_per_scene, spec.images // 2))
+        lib = sorted(PHANTOMS)
+        si = -1
+        while True:
+            si += 1
+            if si > 20 * spec.images + 10:
+                raise RuntimeError("dataset generator: no usable frames rendered; check the crop sizes")
+            rng = np.random.default_rng(ss.spawn(1)[0])
+            split = "val" if si % every == 1 else "train"
+            if spec.variant_fraction > 0 and np.random.default_rng([int(spec.seed), si, 0x7A2]).random() < spec.variant_fraction:
+                yield from self._variant_scene(si, split, rng, per_scene, lib)
                 continue
-            x0, y0 = int(rng.integers(lo_x, hi_x + 1)), int(rng.integers(lo_y, hi_y + 1))
-        else:
-            x0, y0 = int(rng.integers(0, W - cw + 1)), int(rng.integers(0, H - ch + 1))
-            if bbox is not None:
-                u0, v0, u1, v1 = bbox
-                if not (u1 + 3 < x0 or u0 - 3 > x0 + cw or v1 + 3 < y0 or v0 - 3 > y0 + ch):
-                    continue
-        return x0, y0, x0 + cw, y0 + ch
-    return None
+            base = PHANTOMS[lib[int(rng.integers(len(lib)))]] if rng.random() < 0.5 else random_curve_phantom(rng)
+            proj, view = carm_view(base, rng, spec.image_size)
+            tilted = TiltedPhantom(base, proj.source_position_mm)
+            opts = random_render_options(rng, base)
+            renderer = CArmRenderer(proj, tilted, opts)  # type: ignore[arg-type]
+            scene = {"index": si, "split": split, "phantom": base.name, **view,
+                     "render": {k: v for k, v in asdict(opts).items() if k != "fiducials_mm"},
+                     "fiducials": len(opts.fiducials_mm), "frames": []}
+            self.scenes.append(scene)
+            mmpp = view["mm_per_px"]
+            for fi in range(per_scene):
+                negative = rng.random() < spec.negative_fraction
+                # tilt: uniform 0-90 with extra weight at the ends (end-on and in-plane are common)
+                r = rng.random()
+                tilt = 0.0 if r < 0.08 else 90.0 if r < 0.16 else float(rng.uniform(0.0, 90.0))
+                tilted.tilt_deg = tilt
+                tilted.inplane_deg = float(rng.normal(0.0, 25.0)) if rng.random() < 0.5 else 0.0
+                frame_rng = np.random.default_rng(rng.integers(0, 2**63))
+                s = float(rng.uniform(0.0, base.length_mm))
+                robot_off = negative and rng.random() < 0.5  # half the negatives: no robot in the frame
+                img, truth = renderer.render(None if robot_off else s, float(rng.uniform(0, 60)), frame_rng)
+                bbox = truth["bbox_px"] if truth["visible"] else None
+                if bbox is not None and (bbox[0] <= 1 or bbox[1] <= 1 or bbox[2] >= img.shape[1] - 2 or bbox[3] >= img.shape[0] - 2):
+                    continue  # cut by the image edge: render another frame instead
+                robot_px = np.array(truth["pixel"]) if bbox is not None else None
+                img = add_clutter(img, rng, robot_px, mmpp)
+                img = apply_postfx(img, random_postfx(rng), rng)
+                yield LabelledFrame(img, tuple(truth["pixel"]) if bbox is not None else None, tuple(bbox) if bbox is not None else None,
+                                    bbox is not None and not negative, split, f"s{si:05d}_f{fi:02d}", scene, rng,
+                                    {"tilt_deg": round(tilt, 2)})
+
+    def _variant_scene(self, si: int, split: str, rng: np.random.Generator, per_scene: int, lib: list[str]) -> Iterator[LabelledFrame]:
+        from vistad.sim.xray_variants import make_sequence, randomised
+
+        params = randomised(rng)
+        phantom = PHANTOMS[lib[int(rng.integers(len(lib)))]]
+        setup, frames = make_sequence("mixed", phantom, int(rng.integers(0, HELDOUT_SEED_BASE)), per_scene * 8,
+                                      self.spec.image_size, params=params)
+        scene = {"index": si, "split": split, "phantom": phantom.name, "model": "xray_variants", "params": params.to_json(),
+                 "mm_per_px": round(setup.mm_per_px, 4), "frames": []}
+        self.scenes.append(scene)
+        for fi, fr in enumerate(frames):
+            if fi % 8:
+                continue  # every 8th frame: the robot has moved on, the noise is new
+            k = fi // 8
+            negative = rng.random() < self.spec.negative_fraction
+            bbox = fr.bbox_px
+            if bbox is not None and (bbox[0] <= 1 or bbox[1] <= 1 or bbox[2] >= fr.image.shape[1] - 2 or bbox[3] >= fr.image.shape[0] - 2):
+                continue
+            yield LabelledFrame(fr.image, fr.pixel, bbox, bbox is not None and not negative, split, f"s{si:05d}_f{k:02d}", scene, rng,
+                                {"tilt_deg": round(params.tilt_deg, 2), "shape": params.shape})
 
 
 def write_dataset(out_dir: str | Path, spec: DatasetSpec, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Render ``spec.images`` labelled crops into ``out_dir``; returns the manifest (also written)."""
-    if spec.images < 2:
-        raise InputError(f"--images: {spec.images} is too few; expected at least 2 (one train and one val image)")
-    if not (0.0 < spec.val_fraction < 1.0):
-        raise InputError(f"val_fraction: {spec.val_fraction} is not allowed; expected a number in (0, 1)")
-    if not (32 <= spec.crop_min <= spec.crop_max <= spec.image_size):
-        raise InputError(f"crop sizes: min {spec.crop_min}, max {spec.crop_max}; expected 32 <= min <= max <= image size {spec.image_size}")
-    out = Path(out_dir).expanduser().resolve()
-    if out.exists() and any(out.iterdir()):
-        if not (out / "manifest.json").exists():
-            raise InputError(f"{out}: folder exists, is not empty and is not a vistad dataset; expected a new or empty folder")
-        for split in ("train", "val"):
-            for sub in ("images", "labels"):
-                for f in (out / sub / split).glob("*"):
-                    f.unlink()
-        for f in (out / "labels").glob("*.cache"):
-            f.unlink()
-    for split in ("train", "val"):
-        (out / "images" / split).mkdir(parents=True, exist_ok=True)
-        (out / "labels" / split).mkdir(parents=True, exist_ok=True)
-
-    ss = np.random.SeedSequence([int(spec.seed), 0xDA7A])
-    # the split is decided per scene (frames of one scene never straddle train and val): every
-    # k-th scene, starting with the second, is a validation scene
-    every = max(2, int(round(1.0 / spec.val_fraction)))
-    # at least two scenes, so that a tiny dataset still has a validation split
-    per_scene = max(1, min(spec.frames_per_scene, spec.images // 2))
-    lib = sorted(PHANTOMS)
-    scenes: list[dict[str, Any]] = []
-    counts = {"train": 0, "val": 0, "train_robot": 0, "val_robot": 0}
-    written = 0
-    t0 = time.perf_counter()
-    si = -1
-    while written < spec.images:
-        si += 1
-        if si > 20 * spec.images + 10:
-            raise RuntimeError("dataset generator: no usable frames rendered; check the crop sizes")
-        rng = np.random.default_rng(ss.spawn(1)[0])
-        split = "val" if si % every == 1 else "train"
-        base = PHANTOMS[lib[int(rng.integers(len(lib)))]] if rng.random() < 0.5 else random_curve_phantom(rng)
-        proj, view = carm_view(base, rng, spec.image_size)
-        tilted = TiltedPhantom(base, proj.source_position_mm)
-        opts = random_render_options(rng, base)
-        renderer = CArmRenderer(proj, tilted, opts)  # type: ignore[arg-type]
-        scene = {"index": si, "split": split, "phantom": base.name, **view,
-                 "render": {k: v for k, v in asdict(opts).items() if k != "fiducials_mm"},
-                 "fiducials": len(opts.fiducials_mm), "frames": []}
-        mmpp = view["mm_per_px"]
-        for fi in range(per_scene):
-            if written >= spec.images:
-                break
-            negative = rng.random() < spec.negative_fraction
-            # tilt: uniform 0-90 with extra weight at the ends (end-on and in-plane are common)
-            r = rng.random()
-            tilt = 0.0 if r < 0.08 else 90.0 if r < 0.16 else float(rng.uniform(0.0, 90.0))
-            tilted.tilt_deg = tilt
-            tilted.inplane_deg = float(rng.normal(0.0, 25.0)) if rng.random() < 0.5 else 0.0
-            frame_rng = np.random.default_rng(rng.integers(0, 2**63))
-            s = float(rng.uniform(0.0, base.length_mm))
-            robot_off = negative and rng.random() < 0.5  # half the negatives: no robot in the frame
-            img, truth = renderer.render(None if robot_off else s, float(rng.uniform(0, 60)), frame_rng)
-            bbox = truth["bbox_px"] if truth["visible"] else None
-            if bbox is not None and (bbox[0] <= 1 or bbox[1] <= 1 or bbox[2] >= img.shape[1] - 2 or bbox[3] >= img.shape[0] - 2):
-                bbox = None  # cut by the image edge: render another frame instead
-                continue
-            robot_px = np.array(truth["pixel"]) if bbox is not None else None
-            img = add_clutter(img, rng, robot_px, mmpp)
-            img = apply_postfx(img, random_postfx(rng), rng)
-            want_robot = bbox is not None and not negative
-            box = _crop_box(rng, img.shape[1], img.shape[0], spec, bbox, want_robot)
-            if box is None:
-                continue
-            x0, y0, x1, y1 = box
-            crop = img[y0:y1, x0:x1]
-            label = ""
-            if want_robot:
-                label = yolo_label(truth["pixel"], bbox, (x0, y0, x1, y1))
-            scale = 1.0
-            if spec.max_side and max(crop.shape) > spec.max_side:
-                scale = spec.max_side / max(crop.shape)
-                crop = cv2.resize(crop, (max(1, round(crop.shape[1] * scale)), max(1, round(crop.shape[0] * scale))),
-                                  interpolation=cv2.INTER_AREA)
-            name = f"s{si:05d}_f{fi:02d}"
-            _write_png(out / "images" / split / f"{name}.png", crop)
-            _write_text(out / "labels" / split / f"{name}.txt", label)
-            counts[split] += 1
-            counts[f"{split}_robot"] += int(bool(label))
-            written += 1
-            scene["frames"].append({"name": name, "tilt_deg": round(tilt, 2), "robot": bool(label),
-                                    "crop": [x0, y0, x1, y1], "scale": round(scale, 4)})
-            if progress:
-                progress(written, spec.images)
-        scenes.append(scene)
-    data_yaml = (f"# vistad robot detector dataset (seed {spec.seed}); written by `vistad detector dataset`\n"
-                 f"path: {out}\ntrain: images/train\nval: images/val\nnames:\n  0: robot\n")
-    _write_text(out / "data.yaml", data_yaml)
-    manifest = {"generator": "vistad.sim.dataset", "spec": asdict(spec), "counts": counts, "scenes_total": len(scenes),
-                "render_s": round(time.perf_counter() - t0, 2), "scenes": scenes}
-    _write_text(out / "manifest.json", json.dumps(manifest, indent=1))
-    log.info("dataset_written", out=str(out), **counts)
-    return manifest
-
-
-def yolo_label(pixel: Any, bbox: Any, crop: tuple[int, int, int, int]) -> str:
-    """The YOLO label line of a robot in a crop.
-
-    Ultralytics boxes are in pixel-EDGE coordinates (pixel k spans [k, k+1)); vistad's image
-    frame puts pixel centres at integers. The box is centred on the true projected robot centre
-    (``pixel``, pixel-centre coordinates, so +0.5) rather than on the quantised half-contrast
-    outline, and spans that outline (inclusive pixel-centre extent ``bbox``, so +1).
-    """
-    x0, y0, x1, y1 = crop
-    cw, ch = x1 - x0, y1 - y0
-    u0, v0, u1, v1 = bbox
-    cx, cy = float(pixel[0]) + 0.5 - x0, float(pixel[1]) + 0.5 - y0
-    bw, bh = u1 - u0 + 1.0, v1 - v0 + 1.0
-    return f"0 {cx / cw:.6f} {cy / ch:.6f} {bw / cw:.6f} {bh / ch:.6f}\n"
-
-
-def _write_png(path: Path, img: np.ndarray) -> None:
-    tmp = path.with_name(path.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), img):
-        raise InputError(f"{path}: cannot write the image; expected a writable dataset folder")
-    os.replace(tmp, path)
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """Render ``spec.images`` labelled crops of simulated scenes into ``out_dir`` (the manifest)."""
+    spec.check()
+    return _write_dataset(out_dir, spec, SimFrames(spec), progress)
 
 
 # -- held-out evaluation sequences -------------------------------------------------------------
@@ -573,6 +491,7 @@ def render_sequence(tilt_deg: float, n_frames: int, *, seed: int = HELDOUT_SEED_
 __all__ = [
     "DatasetSpec",
     "HELDOUT_SEED_BASE",
+    "SimFrames",
     "ORIENTATIONS_DEG",
     "PostFx",
     "SequenceFrame",
@@ -605,89 +524,10 @@ def heldout_roi_px(margin_px: float = 40.0, image_size: int = 1024, phantom: Pha
     return (float(u0), float(v0), float(u1), float(v1))
 
 
-@dataclass
-class EvalStats:
-    """Detector scores on one or more sequences (top-1 candidate vs the true robot centre)."""
-
-    frames: int = 0
-    visible: int = 0
-    detected: int = 0          # top-1 within match_px of the truth
-    false: int = 0             # top-1 present but not the robot (or any candidate with no robot)
-    missed: int = 0            # visible robot, no candidate at all
-    extra: int = 0             # frames with a non-robot candidate besides a correct top-1
-    errors_px: list[float] | None = None
-    latency_ms: list[float] | None = None
-
-    def __post_init__(self) -> None:
-        self.errors_px = [] if self.errors_px is None else self.errors_px
-        self.latency_ms = [] if self.latency_ms is None else self.latency_ms
-
-    @property
-    def detection_rate(self) -> float:
-        return self.detected / self.visible if self.visible else float("nan")
-
-    @property
-    def false_rate(self) -> float:
-        return self.false / self.frames if self.frames else float("nan")
-
-    @property
-    def mean_error_px(self) -> float:
-        return float(np.mean(self.errors_px)) if self.errors_px else float("nan")
-
-    def add(self, other: "EvalStats") -> None:
-        for k in ("frames", "visible", "detected", "false", "missed", "extra"):
-            setattr(self, k, getattr(self, k) + getattr(other, k))
-        self.errors_px += other.errors_px
-        self.latency_ms += other.latency_ms
-
-    def summary(self) -> dict[str, float]:
-        lat = np.asarray(self.latency_ms) if self.latency_ms else np.array([float("nan")])
-        return {"frames": self.frames, "detection_rate": self.detection_rate, "false_rate": self.false_rate,
-                "mean_error_px": self.mean_error_px, "p50_ms": float(np.median(lat)), "p99_ms": float(np.percentile(lat, 99))}
-
-
 def evaluate_detector(detect: Callable[[np.ndarray, Any], list[Any]], orientations: tuple[float, ...] = ORIENTATIONS_DEG,
                       n_frames: int = 30, *, seed: int = HELDOUT_SEED_BASE + 1, match_px: float = 6.0,
                       hint_radius_px: float = 40.0, track: bool = True,
                       timer: Callable[[], float] | None = None) -> dict[float, EvalStats]:
-    """Run ``detect(image, hint)`` over held-out sequences, one per orientation.
-
-    With ``track`` the detector gets what a tracker would give it: no hint on the first frame,
-    then a fresh :class:`~vistad.types.SearchHint` of ``hint_radius_px`` at the previous top-1
-    candidate (stale hints after a miss). ``timer`` (e.g. ``time.perf_counter``) times each call.
-    """
-    from vistad.types import SearchHint
-
-    out: dict[float, EvalStats] = {}
-    for tilt in orientations:
-        st = EvalStats()
-        prev: tuple[float, float] | None = None
-        fresh = False
-        for fr in render_sequence(float(tilt), n_frames, seed=seed):
-            hint = SearchHint(prev[0], prev[1], hint_radius_px, fresh=fresh) if (track and prev is not None) else None
-            t0 = timer() if timer else 0.0
-            dets = detect(fr.image, hint)
-            if timer:
-                st.latency_ms.append(1e3 * (timer() - t0))
-            st.frames += 1
-            top = dets[0] if dets else None
-            if fr.pixel is None:
-                st.false += int(top is not None)
-            else:
-                st.visible += 1
-                if top is None:
-                    st.missed += 1
-                else:
-                    err = math.hypot(top.u_px - fr.pixel[0], top.v_px - fr.pixel[1])
-                    if err <= match_px:
-                        st.detected += 1
-                        st.errors_px.append(err)
-                        st.extra += int(any(math.hypot(d.u_px - fr.pixel[0], d.v_px - fr.pixel[1]) > match_px for d in dets[1:]))
-                    else:
-                        st.false += 1
-            if top is not None:
-                prev, fresh = (top.u_px, top.v_px), True
-            else:
-                fresh = False
-        out[float(tilt)] = st
-    return out
+    """:func:`vistad.detector.evaluate.evaluate_detector` on the held-out sequences (:func:`render_sequence`)."""
+    return _evaluate(detect, lambda tilt: render_sequence(tilt, n_frames, seed=seed), orientations, match_px=match_px,
+                     hint_radius_px=hint_radius_px, track=track, timer=timer)

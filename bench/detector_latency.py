@@ -3,12 +3,16 @@
 Paths compared (all with 2 threads by default):
 
 * ``ort crop``  - onnxruntime on a ``crop_px`` crop around a fresh hint (the tracking path);
-* ``ort full``  - onnxruntime on the whole frame letterboxed to ``full_imgsz``;
+* ``ort full``  - onnxruntime on the whole frame letterboxed to ``full_imgsz`` (no twin, no ROI);
+* ``ort full band`` - the full search as the loop runs it without a hint (start-up, after a
+                  loss): the default ROI, the band around the twin's projected centerline, whose
+                  box is letterboxed to ``full_imgsz`` (issue 11: p99 <= 30 ms);
 * ``ul full``   - Ultralytics ``model.predict`` on the whole frame (imgsz ``full_imgsz``, torch),
                   the reference the crop path must beat by >= 2x;
 * ``ul crop``   - Ultralytics predict on the same crop (for completeness).
 
-Goal (issue 5): ort crop p99 <= 25 ms and >= 2x faster than Ultralytics full-frame predict.
+Goals: ort crop p99 <= 25 ms and >= 2x faster than Ultralytics full-frame predict (issue 5);
+ort full band p99 <= 30 ms (issue 11), its accuracy on the held-out sequences printed beside it.
 Each timing is the whole ``detect`` call (preprocess, network, decode, NMS). Frames are the
 held-out simulated sequences (so the robot is really there and NMS does real work).
 
@@ -34,8 +38,16 @@ from vistad.sim.dataset import render_sequence  # noqa: E402
 from vistad.types import SearchHint  # noqa: E402
 
 
-def _ctx() -> PluginContext:
-    return PluginContext(clock=ManualClock(), bus=Bus(), report_fault=lambda f: None)
+def _ctx(band: bool = False) -> PluginContext:
+    if not band:
+        return PluginContext(clock=ManualClock(), bus=Bus(), report_fault=lambda f: None)
+    # the held-out scene's twin (from its vessel) and the camera that renders it
+    from vistad.sim.dataset import carm_view, heldout_phantom
+    from vistad.sim.xray_variants import twin_from_phantom
+
+    ph = heldout_phantom()
+    proj, _ = carm_view(ph, None, 1024)
+    return PluginContext(clock=ManualClock(), bus=Bus(), report_fault=lambda f: None, twin=twin_from_phantom(ph), projection=proj)
 
 
 def _time(det: YoloDetector, frames, hinted: bool, warm: int = 10) -> np.ndarray:
@@ -95,6 +107,9 @@ def main() -> int:
     crop = YoloDetector(YoloDetector.Options(**opts), _ctx())
     rows.append((f"ort crop {a.crop_px}", _time(crop, frames, hinted=True)))
     rows.append((f"ort full ->{a.full_imgsz}", _time(crop, frames, hinted=False)))
+    band = YoloDetector(YoloDetector.Options(**opts), _ctx(band=True))
+    box = band._roi_box(1024, 1024)  # noqa: SLF001 - printed for the record
+    rows.append(("ort full band", _time(band, frames, hinted=False)))
     pt = a.model.with_suffix(".pt")
     if not a.no_ultralytics and pt.is_file():
         try:
@@ -122,6 +137,16 @@ def main() -> int:
         sp = np.median(ref) / np.median(c)
         line += f"; crop vs ultralytics full predict: {sp:.1f}x faster (p50){' (>= 2x: yes)' if sp >= 2 else ' (>= 2x: NO)'}"
     print(line)
+    fb = dict(rows)["ort full band"]
+    from vistad.sim.dataset import HELDOUT_SEED_BASE, ORIENTATIONS_DEG, evaluate_detector
+    from vistad.detector.evaluate import EvalStats
+
+    acc = EvalStats()
+    for st in evaluate_detector(band.detect, ORIENTATIONS_DEG, 30, seed=HELDOUT_SEED_BASE + 11).values():
+        acc.add(st)
+    print(f"goal: full band search (box {box[2] - box[0]}x{box[3] - box[1]} px) p99 {np.percentile(fb, 99):.1f} ms <= 30 ms: "
+          f"{'yes' if np.percentile(fb, 99) <= 30 else 'NO'}; held-out seed BASE+11 tracked with the band ROI: "
+          f"detection {100 * acc.detection_rate:.1f} %, false {100 * acc.false_rate:.2f} %, error {acc.mean_error_px:.2f} px")
     return 0
 
 

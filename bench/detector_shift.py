@@ -114,6 +114,74 @@ def run_sequence(detector: str, variant: str, phantom: str, seed: int, n_frames:
     return st
 
 
+def run_recording(detector: str, folder: Path, twin_path: Path, reg_path: Path, config: Path | None, explain_dir: Path | None,
+                  every: int = 1) -> dict:
+    """A `vistad sim render` folder (PNG frames + truth.jsonl) through the detector and localizer,
+    with no ROI, as ``vistad replay`` runs it; misses explained when ``explain_dir`` is given."""
+    import cv2
+
+    from vistad.config import read_toml
+    from vistad.options import build_options
+    from vistad.plugins.detectors.blob import BlobDetector
+    from vistad.plugins.detectors.yolo import YoloDetector
+    from vistad.plugins.localizers.milestone import MilestoneLocalizer
+    from vistad.twin.model import Twin
+    from vistad.twin.projection import load_registration
+
+    twin, proj = Twin.load(twin_path), load_registration(reg_path)
+    clock = ManualClock(0.0)
+    ctx = PluginContext(clock=clock, bus=Bus(), report_fault=lambda f: None, twin=twin, projection=proj)
+    raw = read_toml(config) if config else {}
+    cls = BlobDetector if detector == "blob" else YoloDetector
+    det = cls(build_options(cls.Options, (raw.get("detector") or {}).get(detector, {}), where=f"detector.{detector}", file=str(config)), ctx)
+    loc = MilestoneLocalizer(MilestoneLocalizer.Options(), ctx)
+    truth = [json.loads(l) for l in (folder / "truth.jsonl").read_text().splitlines() if l.strip()]
+    truth = [t for t in truth if not t.get("dropped")]
+    mmpp = proj.mm_per_px(np.mean(twin.milestones_mm, axis=0))
+    st = {"frames": 0, "visible": 0, "detected": 0, "false": 0, "streak": 0, "longest": 0, "errors": [], "lat": [], "stages": Counter()}
+    for k, tr in enumerate(truth):
+        img = cv2.imread(str(folder / "frames" / f"{int(tr['frame']):06d}.png"), cv2.IMREAD_GRAYSCALE)
+        t = float(tr["t"])
+        clock.advance(max(0.0, t - clock.now()))
+        hint = loc.hint(t)
+        t0 = time.perf_counter()
+        cands = det.detect(img, hint)
+        st["lat"].append(1e3 * (time.perf_counter() - t0))
+        state = loc.update(k, t, cands)
+        chosen = cands[0] if cands else None
+        if state is not None:
+            chosen = state.detection
+        st["frames"] += 1
+        px = tr.get("pixel") if tr.get("visible", True) else None
+        ok = False
+        if px is not None:
+            st["visible"] += 1
+            if chosen is not None:
+                e = math.hypot(chosen.u_px - px[0], chosen.v_px - px[1])
+                ok = e * mmpp <= MATCH_MM
+                st["detected" if ok else "false"] += 1
+                if ok:
+                    st["errors"].append(e)
+        elif chosen is not None:
+            st["false"] += 1
+        if px is not None and not ok:
+            st["streak"] += 1
+            st["longest"] = max(st["longest"], st["streak"])
+            rep = det.explain(img, hint, tuple(px))
+            stage = "localizer gate" if rep.stage in ("detected", "ranking") and chosen is None else rep.stage
+            if chosen is not None:
+                stage = f"false ({rep.stage})"
+            st["stages"][stage] += 1
+            if explain_dir is not None:
+                rep.write(explain_dir, f"{detector}_rec_f{int(tr['frame']):05d}", img,
+                          {"truth_px": list(px), "stage_in_loop": stage, "frame": int(tr["frame"]),
+                           "chosen": None if chosen is None else [chosen.u_px, chosen.v_px, chosen.confidence],
+                           "hint": None if hint is None else [hint.u_px, hint.v_px, hint.radius_px, hint.fresh]})
+        else:
+            st["streak"] = 0
+    return st
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--detectors", default="blob,yolo")
@@ -125,8 +193,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--explain-misses", type=Path, default=None, metavar="DIR", help="write each miss's explanation and crop here")
     ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="detector option override (JSON value)")
     ap.add_argument("--json", type=Path, default=None, help="write the table as JSON")
+    ap.add_argument("--recording", type=Path, default=None, metavar="DIR",
+                    help="instead of the variants: a `vistad sim render --png` folder, replayed with no ROI")
+    ap.add_argument("--twin", type=Path, default=Path("etc/phantoms/helix/twin.json"))
+    ap.add_argument("--registration", type=Path, default=Path("etc/phantoms/helix/registration.json"))
+    ap.add_argument("-c", "--config", type=Path, default=None, help="detector options from this config's [detector.NAME]")
     args = ap.parse_args(argv)
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    if args.recording is not None:
+        print(f"recording {args.recording} (no ROI: the twin's centerline band), twin {args.twin}, registration {args.registration}")
+        print(f"{'detector':<20} {'visible':>7} {'detected':>9} {'false':>7} {'streak':>6} {'err px':>7} {'p50 ms':>7} {'p99 ms':>7}  misses by stage")
+        for detector in args.detectors.split(","):
+            _print(detector, run_recording(detector, args.recording, args.twin, args.registration, args.config, args.explain_misses))
+        return 0
     variants = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
     overrides = {k: json.loads(v) for k, v in (o.split("=", 1) for o in args.option)}
     seeds = [int(s) for s in args.seeds.split(",")]

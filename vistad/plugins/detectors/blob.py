@@ -70,6 +70,8 @@ log = structlog.get_logger(__name__)
 
 _GROW = np.ones((3, 3), np.uint8)
 _MAX_COMPONENTS = 64  # components measured per search (largest first); bounds the time on junk frames
+_SPLIT_STAGES = ("length", "width", "elongation", "confidence")
+_SPLIT_LEVELS = (0.2, 0.35, 0.5)  # re-threshold levels between the threshold and the component's peak
 
 
 class BlobDetector:
@@ -295,8 +297,16 @@ class BlobDetector:
 
         # robust noise and background level from a subsample (~16k pixels)
         step = max(1, int(math.sqrt(flat.size / 16384.0)))
-        d = sm[sl][::step, ::step].astype(np.int16) - bg_in[::step, ::step]
-        sigma = max(0.5, 1.4826 * float(np.median(np.abs(d))))
+        bg_s = bg_in[::step, ::step]
+        d = (sm[sl][::step, ::step].astype(np.int16) - bg_s).ravel()
+        # the noise from the half of the pixels where the background is flattest: near a sharp
+        # exposure edge (a collimator blade) the box background lags the image and |d| there is
+        # structure, not noise (it inflated sigma 5x and hid the robot at the edge)
+        if bg_s.shape[0] > 2 and bg_s.shape[1] > 2:
+            gy, gx = np.gradient(bg_s.astype(np.float32))
+            g = (np.abs(gx) + np.abs(gy)).ravel()
+            d = d[g <= np.median(g)]
+        sigma = max(0.5, 1.4826 * float(np.median(np.abs(d - np.median(d))))) if d.size else 0.5
         bg_level = float(np.median(bg_in[::step, ::step]))
         thr = max(o.k_sigma * sigma, o.min_contrast * bg_level, 1.0)
         if o.method == "otsu":
@@ -322,6 +332,15 @@ class BlobDetector:
                 continue
             areas = stats[1:, cv2.CC_STAT_AREA]
             ok = (areas >= self._min_area_px) & (areas <= self._max_area_px)
+            view = (slice(r0, r1), slice(c0, c1))
+            for i in np.nonzero(areas > self._max_area_px)[0] + 1:
+                # too big: perhaps the robot touching something dark; try to split it off
+                for cand in self._split(int(i), labels, stats[i], flat[view], bg_in[view], sigma, thr, u0 + c0, v0 + r0, hint):
+                    if cand.stage == "accepted":
+                        out.append(cand.detection)
+                    if trace is not None:
+                        cand.box = box
+                        trace.append(cand)
             if trace is not None:
                 for i in np.nonzero(~ok)[0] + 1:
                     x, y, bw, bh = (int(a) for a in stats[i, :4])
@@ -332,18 +351,64 @@ class BlobDetector:
             if len(idx) > _MAX_COMPONENTS - measured:
                 idx = idx[np.argsort(areas[idx - 1])[::-1][: max(0, _MAX_COMPONENTS - measured)]]
             measured += len(idx)
-            view = (slice(r0, r1), slice(c0, c1))
             for i in idx:
                 cand = self._measure(int(i), labels, stats[i], flat[view], bg_in[view], sigma, u0 + c0, v0 + r0, hint)
                 if cand is None:
                     continue
-                if cand.stage == "accepted":
-                    out.append(cand.detection)
-                if trace is not None:
-                    cand.box = box
-                    trace.append(cand)
+                found = [cand]
+                if cand.stage in _SPLIT_STAGES or (cand.stage == "accepted" and cand.detection.confidence < o.min_confidence):
+                    # rejected for its shape or accepted only on the prior: the robot may touch
+                    # another dark object; a split that scores higher replaces the merged blob
+                    parts = self._split(int(i), labels, stats[i], flat[view], bg_in[view], sigma, thr, u0 + c0, v0 + r0, hint)
+                    best = max((c.detection.confidence for c in parts if c.stage == "accepted"), default=-1.0)
+                    if best > (cand.detection.confidence if cand.stage == "accepted" else -1.0):
+                        found = parts
+                        if trace is not None and cand.stage == "accepted":
+                            cand.stage = "ranking"
+                            trace.append(cand)
+                for c in found:
+                    if c.stage == "accepted":
+                        out.append(c.detection)
+                    if trace is not None:
+                        c.box = box
+                        trace.append(c)
         out.sort(key=lambda d: -d.confidence)
         return out[: o.max_candidates]
+
+    def _split(self, i: int, labels: np.ndarray, st: np.ndarray, flat: np.ndarray, bg: np.ndarray, sigma: float, thr: float,
+               u_off: int, v_off: int, hint: SearchHint | None) -> list[Candidate]:
+        """Re-threshold one component at rising levels (as MSER does) until it falls apart.
+
+        Why: a robot touching a dot, a marker or a second dark object makes one component that
+        fails the size and shape limits; the neck between two touching objects is fainter than
+        either (the PSF blurs the junction), so a higher level separates them. Returns the
+        candidates of the first level that yields an accepted one (else of the last level).
+        """
+        x, y, bw, bh = (int(a) for a in st[:4])
+        hh, ww = labels.shape
+        x0, y0, x1, y1 = max(0, x - 1), max(0, y - 1), min(ww, x + bw + 1), min(hh, y + bh + 1)
+        own = labels[y0:y1, x0:x1] == i
+        f = flat[y0:y1, x0:x1]
+        peak = float(f[own].max()) if own.any() else 0.0
+        last: list[Candidate] = []
+        for k in _SPLIT_LEVELS:
+            level = thr + k * (peak - thr)
+            sub = ((f > level) & own).astype(np.uint8)
+            n, lab, sst, _ = cv2.connectedComponentsWithStatsWithAlgorithm(sub, 8, cv2.CV_32S, cv2.CCL_GRANA)
+            if n <= 2 and k < _SPLIT_LEVELS[-1]:
+                continue  # still one piece: go higher
+            cands = []
+            for j in range(1, n):
+                if sst[j, cv2.CC_STAT_AREA] < self._min_area_px:
+                    continue
+                c = self._measure(j, lab, sst[j], f, bg[y0:y1, x0:x1], sigma, u_off + x0, v_off + y0, hint)
+                if c is not None:
+                    c.detail["split_level"] = round(k, 2)
+                    cands.append(c)
+            if any(c.stage == "accepted" for c in cands):
+                return cands
+            last = cands
+        return last
 
     def _measure(
         self, i: int, labels: np.ndarray, st: np.ndarray, flat: np.ndarray, bg: np.ndarray, sigma: float, u_off: int, v_off: int,

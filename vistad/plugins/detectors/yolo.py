@@ -18,8 +18,17 @@ Per frame (a plain blocking method; the daemon runs it on its detector executor)
   (``gate_to_hint``), and inside that gate the score threshold is ``hint_conf`` (lower than
   ``conf``: the tracker's prediction already confines the search, and end-on robots score low).
   When nothing is left, the full ROI is searched (``fallback_full``);
-* otherwise: the ROI (the whole image without one) is letterboxed to ``full_imgsz`` (long side,
-  padded to a multiple of 32; the model has dynamic input size) and searched at once.
+* with a **stale** hint (the robot was lost): the ``crop_px`` crop around it first, at ``conf``
+  and without the gate (the search widens from where the robot was), then the full ROI;
+* otherwise: the ROI is letterboxed to ``full_imgsz`` (long side, padded to a multiple of 32; the
+  model has dynamic input size) and searched at once.
+
+The ROI: the operator's box (``roi_px``) intersected with, by default, the band of
+``lumen_radius + roi_band_mm`` around the twin's projected centerline
+(:class:`~vistad.plugins.detectors.roi.CenterlineBand`): fiducials and markers off the vessel
+never become candidates, and the full search runs on the band's bounding box (on the helix
+bench 1024 x ~250 px instead of 1024 x 1024), which is what fits it in the frame budget.
+:meth:`YoloDetector.explain` says which stage dropped the best box of a missed frame.
 
 Decoding: the model outputs (1, 5, N) rows cx, cy, w, h, score in network-input pixels (pixel-edge
 coordinates, as Ultralytics labels); rows above ``conf`` go through ``cv2.dnn.NMSBoxes``

@@ -60,7 +60,7 @@ def build(detector: str, ctx: PluginContext, robot_length_mm: float, robot_diame
 
 
 def run_sequence(detector: str, variant: str, phantom: str, seed: int, n_frames: int, image_size: int,
-                 explain_dir: Path | None, overrides: dict, cache: dict) -> dict:
+                 explain_dir: Path | None, overrides: dict) -> dict:
     setup, frames = make_sequence(variant, phantom, seed, n_frames, image_size)
     p = setup.params
     clock = ManualClock(0.0)
@@ -97,18 +97,18 @@ def run_sequence(detector: str, variant: str, phantom: str, seed: int, n_frames:
         if fr.pixel is not None and not ok:
             st["streak"] += 1
             st["longest"] = max(st["longest"], st["streak"])
-            if True:  # the stage counts go in the table; the crops only with --explain-misses
-                rep = det.explain(fr.image, hint, fr.pixel)
-                stage = rep.stage
-                if stage in ("detected", "ranking") and chosen is None:
-                    stage = "localizer gate"  # the detector had it; the localizer's gate refused it
-                st["stages"][stage] += 1
-                if explain_dir is not None:
-                    name = f"{detector}_{variant}_{phantom}_s{seed}_f{fr.index:04d}"
-                    rep.write(explain_dir, name, fr.image, {"truth_px": list(fr.pixel), "stage_in_loop": stage, "variant": variant,
-                                                           "phantom": phantom, "seed": seed, "frame": fr.index,
-                                                           "hint": None if hint is None else [hint.u_px, hint.v_px, hint.radius_px, hint.fresh],
-                                                           "params": p.to_json()})
+            # every miss is explained (the stage counts go in the table); crops only with --explain-misses
+            rep = det.explain(fr.image, hint, fr.pixel)
+            stage = rep.stage
+            if stage in ("detected", "ranking") and chosen is None:
+                stage = "localizer gate"  # the detector had it; the localizer's gate refused it
+            st["stages"][stage] += 1
+            if explain_dir is not None:
+                name = f"{detector}_{variant}_{phantom}_s{seed}_f{fr.index:04d}"
+                rep.write(explain_dir, name, fr.image, {"truth_px": list(fr.pixel), "stage_in_loop": stage, "variant": variant,
+                                                       "phantom": phantom, "seed": seed, "frame": fr.index,
+                                                       "hint": None if hint is None else [hint.u_px, hint.v_px, hint.radius_px, hint.fresh],
+                                                       "params": p.to_json()})
         else:
             st["streak"] = 0
     return st
@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
             agg = {"visible": 0, "detected": 0, "false": 0, "frames": 0, "longest": 0, "lat": [], "errors": [], "stages": Counter()}
             for ph in args.phantoms.split(","):
                 for seed in seeds:
-                    st = run_sequence(detector, v, ph, seed, args.frames, args.image_size, args.explain_misses, overrides, {})
+                    st = run_sequence(detector, v, ph, seed, args.frames, args.image_size, args.explain_misses, overrides)
                     for k in ("visible", "detected", "false", "frames"):
                         agg[k] += st[k]
                     agg["longest"] = max(agg["longest"], st["longest"])

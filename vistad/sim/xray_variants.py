@@ -373,11 +373,11 @@ class VariantRenderer:
         # stays just below saturation, as an auto-exposure would keep it
         self.white = min(float(rng.uniform(170.0, 230.0)), 245.0 / max(1e-3, float(np.percentile(self.static_T[::4, ::4], 99.5))))
         self._row_offsets = np.zeros(h, np.float32)
+        brng = np.random.default_rng(rng.integers(0, 2**63))
+        self._bank = [brng.standard_normal((h + 64, w + 64), dtype=np.float32) for _ in range(3)]
 
     def _bank_view(self, rng: np.random.Generator) -> np.ndarray:
-        if not hasattr(self, "_bank"):
-            brng = np.random.default_rng(self.rng_scene.integers(0, 2**63))
-            self._bank = [brng.standard_normal((self.size + 64, self.size + 64), dtype=np.float32) for _ in range(3)]
+        """A random view of a precomputed white N(0, 1) field (no per-frame 1024^2 normal draw)."""
         f = self._bank[int(rng.integers(len(self._bank)))]
         oy, ox = (int(x) for x in rng.integers(0, 65, size=2))
         return f[oy : oy + self.size, ox : ox + self.size]

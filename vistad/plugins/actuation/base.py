@@ -292,7 +292,10 @@ class EventActuation:
                reason: str) -> MagnetCommand:
         moved = self._differs(target)
         if not moved and self._last is not None:
-            target = Target.of_command(self._last)   # hold the arm exactly where it is
+            # hold the arm exactly where it is; the declared field axis is the new target's (a
+            # fixed pose may serve a stretch along which the tangent at the robot turns)
+            held = Target.of_command(self._last)
+            target = Target(held.position_mm, held.spin_axis, np.asarray(target.field_axis), held.motor_sign, target.margin_mm)
         self._seq += 1
         milestone = self._milestone if self._milestone is not None else (self._last.milestone if self._last else 0)
         frame_seq = state.seq if state is not None else (self._state.seq if self._state is not None else -1)

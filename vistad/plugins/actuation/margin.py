@@ -137,7 +137,7 @@ class MarginActuation(RotationActuation):
     def _shift_magnet(self, state: NavState, now: float, progress_mm: float) -> MagnetCommand:
         i = self._milestone
         assert i is not None and self._leg_sense is not None
-        base = self._targets[i]
+        base = self._pose(i, state, self._leg_sense)   # the strategy's pose (planned: its stretch's)
         if self._episode_at is None:
             self._episode_at = i
             self.stalls += 1

@@ -1,8 +1,9 @@
 """``vistad twin build`` and ``vistad twin show``.
 
-    vistad twin build MESH -o TWIN.json [--spacing MM | --retention 0.95|0.90] [--pitch MM]
-                      [--inlet X,Y,Z] [--magnet-distance MM] [--approach X,Y,Z] [--lead MM]
+    vistad twin build MESH -o TWIN.json [--spacing MM|uniform|adaptive] [--retention 0.95|0.90]
+                      [--pitch MM] [--inlet X,Y,Z] [--magnet-distance MM] [--approach X,Y,Z] [--lead MM]
     vistad twin show TWIN.json [--registration REG.json] -o twin.png
+    vistad twin plan TWIN.json [-c CONFIG] -o PLAN.json [--png mismatch.png]
 
 Handlers return the exit code; user mistakes raise InputError (the CLI prints one line, exit 2).
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from pathlib import Path
 
 from vistad.errors import InputError
 
@@ -19,7 +21,7 @@ from vistad.errors import InputError
 def register(subparsers) -> None:
     twin = subparsers.add_parser("twin", help="build or show a digital twin of the vessel",
                                  description="Build a digital twin from a lumen mesh or centerline, or draw one.")
-    sub = twin.add_subparsers(dest="twin_command", metavar="{build,show}")
+    sub = twin.add_subparsers(dest="twin_command", metavar="{build,show,plan}")
     sub.required = True
 
     b = sub.add_parser("build", help="lumen mesh / points CSV / Slicer curve -> TWIN.json",
@@ -27,9 +29,10 @@ def register(subparsers) -> None:
                                    "or a 3D Slicer markups curve (.mrk.json, converted to LPS).")
     b.add_argument("mesh", metavar="MESH", help="STL/OBJ/PLY mesh, points CSV or .mrk.json curve (millimetres)")
     b.add_argument("-o", "--output", required=True, metavar="TWIN.json", help="twin file to write (atomically)")
-    g = b.add_mutually_exclusive_group()
-    g.add_argument("--spacing", type=_positive, metavar="MM", help="milestone spacing in mm (default: the VISTA rule)")
-    g.add_argument("--retention", type=float, choices=(0.95, 0.90), metavar="0.95|0.90",
+    b.add_argument("--spacing", type=_spacing, default="uniform", metavar="MM|uniform|adaptive",
+                   help="milestone spacing: a number of mm, 'uniform' (the VISTA rule: one spacing, set by the most "
+                        "curved part; default) or 'adaptive' (a milestone only where the held axis would leave the tolerance)")
+    b.add_argument("--retention", type=float, choices=(0.95, 0.90), metavar="0.95|0.90",
                    help="field retention the spacing rule keeps (default 0.95)")
     b.add_argument("--pitch", type=_positive, metavar="MM", help="voxel pitch in mm (default: lumen radius / 4)")
     b.add_argument("--inlet", type=_point, metavar="X,Y,Z", help="a point near the inlet end (mm); the path starts there")
@@ -47,29 +50,54 @@ def register(subparsers) -> None:
     s.add_argument("--panel", type=int, default=480, metavar="PX", help="panel size in pixels (default 480)")
     s.set_defaults(func=cmd_show)
 
+    p = sub.add_parser("plan", help="field-aware magnet placement: fewest arm poses for the path -> PLAN.json",
+                       description="Plan the fewest magnet poses that keep the field's rotation axis at the robot within "
+                                   "the retention tolerance of the vessel tangent (distance band, workspace and reach from "
+                                   "the config's [safety] and [output.fri]).")
+    p.add_argument("twin", metavar="TWIN.json")
+    p.add_argument("-c", "--config", metavar="CONFIG", help="vistad config: [safety] band/workspace/max_step_mm and the "
+                                                            "[output.fri] cell (base_from_twin, flange_to_magnet)")
+    p.add_argument("-o", "--output", required=True, metavar="PLAN.json", help="plan file to write (atomically)")
+    p.add_argument("--png", metavar="PNG", help="also draw mismatch(s) for uniform, adaptive and planned")
+    p.add_argument("--retention", type=float, default=0.95, metavar="R", help="field retention to keep (default 0.95)")
+    p.set_defaults(func=cmd_plan)
+
 
 def cmd_build(args: argparse.Namespace) -> int:
     from vistad.twin.build import build_twin
 
     t0 = time.perf_counter()
+    mode = args.spacing if isinstance(args.spacing, str) else "given"
+    if mode == "given" and args.retention is not None:
+        raise InputError(f"--spacing {args.spacing} and --retention {args.retention} both given; expected one of them "
+                         "(or --spacing uniform|adaptive with --retention)")
     twin = build_twin(
         args.mesh,
-        spacing_mm=args.spacing,
-        retention=args.retention,
+        spacing_mm=None if mode != "given" else args.spacing,
+        retention=args.retention if mode == "uniform" else None,
         pitch_mm=args.pitch,
         inlet_mm=args.inlet,
         magnet_distance_mm=args.magnet_distance,
         approach=args.approach,
         lead_mm=args.lead,
     )
+    if mode == "adaptive":
+        from vistad.twin.spacing import adaptive_twin
+
+        twin = adaptive_twin(twin, retention=0.95 if args.retention is None else args.retention)
     twin.save(args.output)
     elapsed = time.perf_counter() - t0
     prov = twin.provenance
     rule = prov.get("spacing", {})
-    how = "given" if rule.get("rule") == "given" else f"rule, {rule.get('retention', 0.95):.0%} retention, limited by {rule.get('limited_by')}"
+    if mode == "adaptive":
+        how = (f"adaptive, {rule.get('retention', 0.95):.0%} retention, gaps {rule['spacing_min_mm']:.2f}..{rule['spacing_max_mm']:.2f} mm")
+    elif rule.get("rule") == "given":
+        how = "given"
+    else:
+        how = f"rule, {rule.get('retention', 0.95):.0%} retention, limited by {rule.get('limited_by')}"
     print(f"twin: {args.output}")
     print(f"  length     {twin.length_mm:.2f} mm")
-    print(f"  spacing    {twin.spacing_mm:.2f} mm ({how})")
+    print(f"  spacing    {twin.spacing_mm:.2f} mm{' mean' if mode == 'adaptive' else ''} ({how})")
     print(f"  milestones {twin.n_milestones}")
     print(f"  worst      {prov['worst_mismatch_deg']:.2f} deg held-axis mismatch")
     if prov["centerline"].get("pitch_mm") is not None:
@@ -88,6 +116,51 @@ def cmd_show(args: argparse.Namespace) -> int:
     img = show_twin(args.twin, args.output, registration_path=args.registration, panel_px=args.panel)
     print(f"wrote {args.output} ({img.shape[1]}x{img.shape[0]} px)")
     return 0
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from vistad.twin.model import Twin
+    from vistad.twin.plan import PlanOptions, options_from_config, plan_twin
+
+    if not 0.5 <= args.retention < 1.0:
+        raise InputError(f"--retention {args.retention}: expected a fraction in [0.5, 1)")
+    twin = Twin.load(args.twin)
+    base = PlanOptions(retention=args.retention)
+    options = options_from_config(args.config, base) if args.config else base
+    if options.base_from_twin is None:
+        print("  note: no cell transform ([output.fri] anchor = 'base' with base_from_twin): reach is not checked")
+    plan = plan_twin(twin, options)
+    plan.save(args.output)
+    print(f"plan: {args.output} ({len(plan.poses)} poses for {plan.length_mm:.1f} mm, {plan.plan_s:.1f} s)")
+    for j, p in enumerate(plan.poses):
+        print(f"  pose {j}: s {p.s_from_mm:6.1f}..{p.s_to_mm:6.1f} mm  magnet {_xyz(p.position_mm)} mm  "
+              f"worst {p.worst_mismatch_deg:5.2f} deg  field >= {p.min_field_mT:5.1f} mT  "
+              f"distance {p.distance_mm[0]:.0f}..{p.distance_mm[1]:.0f} mm")
+    print(f"  worst mismatch {plan.worst_mismatch_deg:.2f} deg, lowest retention {plan.min_retention:.1%} "
+          f"(tolerance {options.tolerance_deg:.2f} deg)")
+    print(f"  arm movements: {len(plan.poses)} forward, {len(plan.poses) - 1} back (plus stall margins)")
+    if args.png:
+        from vistad.twin.plan import comparison_series
+        from vistad.twin.show import render_mismatch, write_image_atomic
+
+        series = comparison_series(twin, plan)
+        write_image_atomic(args.png, render_mismatch(series, options.tolerance_deg + options.margin_deg,
+                                                     title=f"held-axis mismatch along {Path(args.twin).name}"))
+        print(f"  wrote {args.png}")
+    return 0
+
+
+def _xyz(p) -> str:
+    return "(" + ", ".join(f"{float(x):.1f}" for x in p) + ")"
+
+
+def _spacing(text: str) -> float | str:
+    if text in ("uniform", "adaptive"):
+        return text
+    try:
+        return _positive(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive number of mm, 'uniform' or 'adaptive'") from None
 
 
 def _positive(text: str) -> float:

@@ -164,7 +164,7 @@ def _summary_panel(twin: Twin, size: int) -> np.ndarray:
         "vistad twin",
         f"source: {src.get('file', '?')}",
         f"length: {twin.length_mm:.2f} mm",
-        f"spacing: {twin.spacing_mm:.3g} mm",
+        _spacing_line(twin),
         f"milestones: {twin.n_milestones}",
         f"worst mismatch: {prov.get('worst_mismatch_deg', '?')} deg",
         f"lumen radius: {twin.lumen_radius_mm:.3g} mm" if twin.lumen_radius_mm else "lumen radius: -",
@@ -175,6 +175,61 @@ def _summary_panel(twin: Twin, size: int) -> np.ndarray:
     ]
     for k, text in enumerate(lines):
         cv2.putText(img, text, (20, 40 + 28 * k), FONT, 0.6 if k else 0.75, TEXT, 1, cv2.LINE_AA)
+    return img
+
+
+def _spacing_line(twin: Twin) -> str:
+    rule = (twin.provenance or {}).get("spacing") or {}
+    if isinstance(rule, dict) and str(rule.get("rule", "")).startswith("adaptive"):
+        return (f"spacing: adaptive {rule.get('spacing_min_mm', 0):.3g}..{rule.get('spacing_max_mm', 0):.3g} mm "
+                f"(mean {twin.spacing_mm:.3g})")
+    return f"spacing: {twin.spacing_mm:.3g} mm"
+
+
+# -- mismatch along s ---------------------------------------------------------------------------
+
+SERIES_COLORS = ((150, 90, 30), (40, 150, 40), (40, 40, 200), (160, 40, 160))
+
+
+def render_mismatch(series: dict[str, tuple[np.ndarray, np.ndarray]], tolerance_deg: float, title: str = "",
+                    size: tuple[int, int] = (960, 480)) -> np.ndarray:
+    """A plot of mismatch (deg) against s (mm), one line per named series, with the tolerance
+    as a dashed line; BGR uint8. The legend gives each series' worst value."""
+    w, h = size
+    img = np.full((h, w, 3), BG, np.uint8)
+    x0, y0, x1, y1 = 70, 40, w - 20, h - 50
+    smax = max(float(np.max(s)) for s, _ in series.values())
+    ymax = max(tolerance_deg * 1.5, max(float(np.max(m)) for _, m in series.values()) * 1.1, 1.0)
+    ymax = 5.0 * math.ceil(ymax / 5.0)
+
+    def px(s, m):
+        return np.stack([x0 + (x1 - x0) * np.asarray(s) / max(smax, 1e-9), y1 - (y1 - y0) * np.asarray(m) / ymax], axis=1)
+
+    cv2.rectangle(img, (x0, y0), (x1, y1), (120, 120, 120), 1)
+    for k in range(0, int(ymax) + 1, 5):
+        y = int(round(y1 - (y1 - y0) * k / ymax))
+        cv2.line(img, (x0 - 4, y), (x0, y), TEXT, 1)
+        cv2.putText(img, f"{k}", (x0 - 34, y + 5), FONT, 0.42, TEXT, 1, cv2.LINE_AA)
+    step = 10 ** math.floor(math.log10(max(smax, 1.0) / 2))
+    for f in (5, 2, 1):
+        if smax / (f * step) >= 4:
+            step *= f
+            break
+    for k in np.arange(0.0, smax + 1e-9, step):
+        x = int(round(x0 + (x1 - x0) * k / smax))
+        cv2.line(img, (x, y1), (x, y1 + 4), TEXT, 1)
+        cv2.putText(img, f"{k:g}", (x - 10, y1 + 20), FONT, 0.42, TEXT, 1, cv2.LINE_AA)
+    ty = int(round(y1 - (y1 - y0) * tolerance_deg / ymax))
+    for xa in range(x0, x1, 12):
+        cv2.line(img, (xa, ty), (min(xa + 6, x1), ty), (0, 0, 0), 1)
+    cv2.putText(img, f"tolerance {tolerance_deg:.2f} deg", (x1 - 190, ty - 6), FONT, 0.42, TEXT, 1, cv2.LINE_AA)
+    for k, (name, (s, m)) in enumerate(series.items()):
+        color = SERIES_COLORS[k % len(SERIES_COLORS)]
+        _polyline(img, px(s, m), color, 2)
+        cv2.putText(img, f"{name} (worst {float(np.max(m)):.2f} deg)", (x0 + 10, y0 + 20 + 20 * k), FONT, 0.5, color, 1, cv2.LINE_AA)
+    cv2.putText(img, title or "held-axis mismatch along the path", (x0, 26), FONT, 0.6, TEXT, 1, cv2.LINE_AA)
+    cv2.putText(img, "s (mm)", ((x0 + x1) // 2 - 20, h - 10), FONT, 0.5, TEXT, 1, cv2.LINE_AA)
+    cv2.putText(img, "deg", (8, (y0 + y1) // 2), FONT, 0.5, TEXT, 1, cv2.LINE_AA)
     return img
 
 

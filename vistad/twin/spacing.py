@@ -198,3 +198,245 @@ def choose_spacing(
         )
     return SpacingChoice(round(best, 6), tol, retention if tolerance_deg is None else None, model, best_w, limited,
                          table, tuple(warnings))
+
+
+# -- adaptive milestones ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class AdaptiveMilestones:
+    """The adaptive rule's answer: milestone arc lengths, their held axes and the audit numbers.
+
+    ``axes[i]`` is the axis held while the state is milestone i, CENTRED on that milestone's
+    midpoint cell (the minimax axis of the true tangents there), not VISTA's chord
+    (m_i - m_{i-1})/|.|: a chord is the tangent at the cell's START on a curve of constant
+    turning, so it wastes half of the tolerance.
+    """
+
+    s_mm: np.ndarray
+    axes: np.ndarray
+    worst_mismatch_deg: float
+    cell_worst_deg: np.ndarray
+    tolerance_deg: float
+    retention: float | None
+    model: str
+    floor_cells: int
+    warnings: tuple[str, ...] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        gaps = np.diff(self.s_mm)
+        return {
+            "rule": "adaptive: a new milestone only where holding the current axis would exceed the tolerance "
+                    "(greedy along s over midpoint cells), each held axis centred on its cell (minimax)",
+            "tolerance_deg": round(self.tolerance_deg, 4),
+            "retention": self.retention,
+            "model": self.model,
+            "worst_mismatch_deg": round(self.worst_mismatch_deg, 4),
+            "milestones": int(len(self.s_mm)),
+            "spacing_min_mm": round(float(gaps.min()), 4),
+            "spacing_max_mm": round(float(gaps.max()), 4),
+            "spacing_mean_mm": round(float(gaps.mean()), 4),
+            "floor_mm": RESOLUTION_FLOOR_MM,
+            "floor_cells": self.floor_cells,
+            "held_interval": "midpoint before m_i to midpoint after m_i",
+            "held_axis": "minimax centre of the true tangents over the cell (not the chord)",
+            "cell_worst_deg": [round(float(w), 3) for w in self.cell_worst_deg],
+        }
+
+
+def _dense(centerline_mm: np.ndarray, step_mm: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    s_c, t_c = true_tangents(centerline_mm)
+    n = max(2, int(math.ceil(s_c[-1] / step_mm)) + 1)
+    s = np.linspace(0.0, float(s_c[-1]), n)
+    t = np.stack([np.interp(s, s_c, t_c[:, k]) for k in range(3)], axis=1)
+    return s, t / np.linalg.norm(t, axis=1, keepdims=True)
+
+
+def minimax_axis(t: np.ndarray, iterations: int = 60) -> tuple[np.ndarray, float]:
+    """Unit axis minimising the largest angle to the unit rows of ``t`` (Badoiu-Clarkson
+    iterations on the sphere, started at the normalised endpoint bisector), and that angle (deg)."""
+    a = t[0] + t[-1]
+    if np.linalg.norm(a) < 1e-9:
+        a = t.mean(axis=0)
+    a = a / np.linalg.norm(a)
+    best_a, best = a, float(np.degrees(np.arccos(np.clip(t @ a, -1, 1))).max())
+    for k in range(1, iterations + 1):
+        far = t[int(np.argmin(t @ a))]
+        a = a + (far - a) / (k + 1)
+        a /= np.linalg.norm(a)
+        w = float(np.degrees(np.arccos(np.clip(t @ a, -1, 1))).max())
+        if w < best:
+            best_a, best = a.copy(), w
+    return best_a, best
+
+
+def _cone_deg(t: np.ndarray) -> float:
+    """Cheap upper bound of the minimax angle: the largest angle to the endpoint bisector."""
+    a = t[0] + t[-1]
+    n = np.linalg.norm(a)
+    if n < 1e-9:
+        return 180.0
+    return float(np.degrees(np.arccos(np.clip(t @ (a / n), -1.0, 1.0))).max())
+
+
+def adaptive_milestones(
+    centerline_mm: np.ndarray,
+    *,
+    retention: float = 0.95,
+    model: str = "comsol",
+    tolerance_deg: float | None = None,
+    floor_mm: float = RESOLUTION_FLOOR_MM,
+    max_spacing_mm: float = MAX_SPACING_MM,
+    step_mm: float = 0.1,
+) -> AdaptiveMilestones:
+    """Milestones placed only where the held axis would leave the tolerance.
+
+    Greedy along s: milestone i's cell runs from the midpoint with milestone i-1 to the midpoint
+    with milestone i+1, so choosing s_{i+1} sets where cell i ends (e = (s_i + s_{i+1})/2). The
+    greedy takes the largest e for which the tangents over the cell fit in a cone of half-angle
+    tolerance AND the next cell, from e to past s_{i+1} + floor, can still be held; gaps never fall
+    below ``floor_mm`` (where the vessel turns faster than that, e.g. a kink, the floor is used
+    and counted). Then each held axis is centred on its cell (:func:`minimax_axis`).
+    """
+    tol = float(tolerance_deg) if tolerance_deg is not None else tolerance_for_retention(retention, model)
+    s, t = _dense(centerline_mm, step_mm)
+    L = float(s[-1])
+    idx = lambda x: int(np.clip(round(x / step_mm), 0, len(s) - 1))  # noqa: E731
+
+    def ok(a: float, b: float) -> bool:
+        i, j = idx(a), idx(b)
+        return j <= i or _cone_deg(t[i:j + 1]) <= tol
+
+    ms = [0.0]
+    a = 0.0            # start of the current cell
+    floor_cells = 0
+    warnings: list[str] = []
+    while True:
+        si = ms[-1]
+        if ok(a, L):
+            break      # the current milestone holds to the end
+        # largest cell end e in (si, si + max_spacing/2] with the cell and the next cell's start holdable
+        lo_e, hi_e = si, min(L, si + 0.5 * max_spacing_mm)
+        if ok(a, hi_e):
+            e = hi_e
+        else:
+            while hi_e - lo_e > step_mm:
+                m = 0.5 * (lo_e + hi_e)
+                if ok(a, m):
+                    lo_e = m
+                else:
+                    hi_e = m
+            e = lo_e
+        while e > si and not ok(e, min(L, 2 * e - si + floor_mm)):
+            e -= step_mm
+        nxt = 2 * e - si
+        if nxt - si < floor_mm:
+            nxt = si + floor_mm
+            floor_cells += 1
+        if nxt >= L - 1e-9:
+            ms.append(L)
+            break
+        ms.append(nxt)
+        a = 0.5 * (si + nxt)
+    s_m = np.asarray(ms, dtype=float)
+    if len(s_m) < 2:
+        s_m = np.array([0.0, L])
+    if L - s_m[-1] > 1e-6:
+        s_m = np.append(s_m, L) if L - s_m[-1] >= floor_mm else np.append(s_m[:-1], L)
+    s_m = _even_out(s_m, t, step_mm, floor_mm, tol)
+    if floor_cells:
+        warnings.append(f"{floor_cells} milestone gap(s) at the {floor_mm} mm resolution floor: the vessel turns faster than "
+                        "milestones can follow there (a kink); the held axis mismatch exceeds the tolerance locally")
+    mids = 0.5 * (s_m[1:] + s_m[:-1])
+    bounds = np.concatenate([[0.0], mids, [L]])
+    axes = np.zeros((len(s_m), 3))
+    cell_worst = np.zeros(len(s_m))
+    for i in range(len(s_m)):
+        i0, i1 = idx(bounds[i]), idx(bounds[i + 1])
+        axes[i], cell_worst[i] = minimax_axis(t[i0:max(i1, i0) + 1])
+    return AdaptiveMilestones(s_m, axes, float(cell_worst.max()), cell_worst, tol,
+                              retention if tolerance_deg is None else None, model, floor_cells, tuple(warnings))
+
+
+def _even_out(s_m: np.ndarray, t: np.ndarray, step_mm: float, floor_mm: float, tol: float, sweeps: int = 4) -> np.ndarray:
+    """Refinement with the milestone count fixed: move each interior milestone toward the middle
+    of its neighbours as far as the cells around it stay within ``tol`` (or no worse than now).
+    The greedy leaves alternating short and long gaps (each cell end pushed as far as it goes,
+    and midpoint cells of a first half-cell force the alternation); this evens them out."""
+    s_m = s_m.copy()
+    n, L = len(s_m), float(s_m[-1])
+    last = len(t) - 1
+
+    def cell(i: int, sm: np.ndarray) -> float:
+        a = 0.0 if i == 0 else 0.5 * (sm[i - 1] + sm[i])
+        b = L if i == len(sm) - 1 else 0.5 * (sm[i] + sm[i + 1])
+        i0, i1 = int(min(last, round(a / step_mm))), int(min(last, round(b / step_mm)))
+        return _cone_deg(t[i0:max(i0, i1) + 1])
+
+    def local(i: int, x: float) -> float:
+        sm = s_m.copy()
+        sm[i] = x
+        return max(cell(j, sm) for j in (i - 1, i, i + 1) if 0 <= j < n)
+
+    # feasible-first, then as close to the middle of its neighbours as the tolerance allows
+    for _ in range(sweeps):
+        for i in range(1, n - 1):
+            lo, hi = s_m[i - 1] + floor_mm, s_m[i + 1] - floor_mm
+            if hi <= lo:
+                continue
+            here = local(i, s_m[i])
+            limit = max(tol, here)
+            mid = 0.5 * (s_m[i - 1] + s_m[i + 1])
+            xs = np.linspace(lo, hi, 41)
+            for x in xs[np.argsort(np.abs(xs - mid))]:
+                if abs(x - mid) >= abs(s_m[i] - mid):
+                    break
+                if local(i, float(x)) <= limit:
+                    s_m[i] = float(x)
+                    break
+    return s_m
+
+
+def held_mismatch_deg(centerline_mm: np.ndarray, milestone_s_mm: np.ndarray, axes: np.ndarray, s_mm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(s, mismatch deg) along the path when ``axes[i]`` is held over milestone i's midpoint cell."""
+    s, t = _dense(centerline_mm, 0.1) if s_mm is None else (s_mm, None)
+    if t is None:
+        s_c, t_c = true_tangents(centerline_mm)
+        t = np.stack([np.interp(s, s_c, t_c[:, k]) for k in range(3)], axis=1)
+        t /= np.linalg.norm(t, axis=1, keepdims=True)
+    ms = np.asarray(milestone_s_mm, dtype=float)
+    state = np.searchsorted(0.5 * (ms[1:] + ms[:-1]), s, side="left")
+    held = np.asarray(axes, dtype=float)[state]
+    return s, np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", t, held), -1.0, 1.0)))
+
+
+def adaptive_twin(twin, *, retention: float = 0.95, model: str = "comsol"):
+    """``twin`` with its milestones, held axes and actuator milestones replaced by the adaptive
+    rule's (:func:`adaptive_milestones`); ``spacing_mm`` becomes the mean gap and the provenance
+    records the rule, the milestones and the worst mismatch (``provenance["spacing"]``)."""
+    from dataclasses import replace as _replace
+
+    from vistad.twin.actuator import ActuatorOptions, actuator_milestones
+
+    a = adaptive_milestones(twin.centerline_mm, retention=retention, model=model)
+    m = twin.point_at(a.s_mm)
+    prov = dict(twin.provenance)
+    act_opts = ActuatorOptions()
+    raw_act = ((prov.get("parameters") or {}).get("actuator")) or {}
+    if isinstance(raw_act, dict):
+        keep = {k: raw_act[k] for k in ("distance_mm", "lead_mm", "approach_mode", "smoothing_mm", "max_turn_deg") if k in raw_act}
+        if "approach" in raw_act:
+            keep["approach"] = tuple(float(x) for x in raw_act["approach"])
+        act_opts = ActuatorOptions(**keep)
+    acts, act_summary = actuator_milestones(m, a.axes, a.s_mm, act_opts)
+    rule = a.to_json()
+    rule["milestone_s_mm"] = [round(float(x), 4) for x in a.s_mm]
+    prov["spacing"] = rule
+    prov["actuator"] = act_summary
+    prov["worst_mismatch_deg"] = round(a.worst_mismatch_deg, 4)
+    prov["warnings"] = list(prov.get("warnings") or []) + list(a.warnings)
+    params = dict(prov.get("parameters") or {})
+    params["spacing_mm"] = "adaptive"
+    params["retention"] = retention
+    prov["parameters"] = params
+    return _replace(twin, milestones_mm=m, milestone_s_mm=a.s_mm, tangents=a.axes,
+                    spacing_mm=float(np.diff(a.s_mm).mean()), actuator_milestones=acts, provenance=prov)

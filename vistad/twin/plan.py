@@ -1,0 +1,755 @@
+"""Field-aware magnet placement: the fewest magnet poses that keep the field's rotation axis AT
+THE ROBOT on the vessel tangent over the whole path (``vistad twin plan``).
+
+Why: the field of a spinning magnet rotates, at the robot, about omega_h ∝ (1.5 p̂p̂ᵀ - I) Omega
+(p = robot - magnet; :mod:`vistad.twin.fieldmodel`), which changes as the robot moves past a
+FIXED magnet. A well-chosen pose keeps omega_h within the retention tolerance of the local
+tangent over a long stretch of s, so the arm need not move at every milestone.
+
+For each pose the planner chooses the magnet centre P and the spin axis Omega (twin frame, mm)
+subject to, at every path sample of its stretch (planner's own dipole model):
+
+* mismatch(omega_h, sense * t) <= tolerance: acos(retention) (cos model: 18.19 deg at 95 %)
+  minus ``margin_deg``;
+* magnet-robot distance inside [min_distance_mm, max_distance_mm] shrunk by ``band_margin_mm``;
+* the weakest rotating field component in the robot's cross-section >= ``min_field_mT`` (the
+  step-out floor);
+* |axial pull| <= ``max_pull_mN`` (a magnet the robot must leave must not hold it back);
+* P inside the workspace box; consecutive poses at most ``max_move_mm`` apart (the command
+  validator's ``max_step_mm`` less the stall margin's shift, so a release from a shifted pose to
+  the next pose is never a rejected jump);
+* with a cell transform: reachable by the LBR Med 7 (damped-least-squares IK of
+  :mod:`vistad.io.kinematics`, the magnet's twist about its spin axis free, both spin-axis
+  signs) with every joint ``joint_margin_deg`` inside its limits.
+
+**Fewest poses.** Greedy over stretches along s: from the start of the uncovered path, the pose
+whose feasible stretch reaches farthest. For covering a line by intervals this greedy choice is
+optimal (any cover's k-th interval ends no later than the greedy k-th), so the count is the
+fewest given the per-stretch search. The search: a vectorised sweep over candidate positions
+(anchors ahead of the stretch start x distances x directions, Omega exact at the anchor), then
+the best few extended by SLSQP (minimise the largest normalised violation over the stretch,
+epigraph form) with bisection on the stretch end. Consecutive stretches overlap by
+``overlap_mm``; the switch point s_j is the middle of the overlap and the strategy changes pose
+only ``hysteresis_mm`` past it (forward at s_j + h, backward at s_j - h). Finally each pose is
+**centred**: re-optimised to minimise its worst violation over the stretch it actually holds.
+
+The plan reports per pose the stretch, switch points, worst mismatch, distances, field and
+joints, and along s (every ``step_mm``) the mismatch and retention cos(theta) of the pose that
+holds there (in the hysteresis band, the worse of the two). Written atomically as strict JSON.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import structlog
+from scipy.optimize import minimize
+
+from vistad.errors import InputError
+from vistad.twin.fieldmodel import evaluate, spin_axes_for, unit
+from vistad.twin.model import Twin, write_json_atomic
+from vistad.twin.spacing import true_tangents
+
+log = structlog.get_logger(__name__)
+
+PLAN_FORMAT = "vistad-plan"
+PLAN_FORMAT_VERSION = 1
+_Q_REST_DEG = (0.0, 30.0, 0.0, -90.0, 0.0, 60.0, 0.0)   # the arm's usual start posture
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """Planner settings (lengths mm, angles deg, fields mT, forces mN; twin frame)."""
+
+    retention: float = 0.95
+    margin_deg: float = 1.0
+    min_distance_mm: float = 60.0
+    max_distance_mm: float = 130.0
+    band_margin_mm: float = 5.0
+    workspace_min_mm: tuple[float, float, float] | None = None   # None: the twin's box +- 150 mm
+    workspace_max_mm: tuple[float, float, float] | None = None
+    min_field_mT: float = 8.0
+    max_pull_mN: float | None = 0.3
+    magnet_moment_Am2: float = 143.0     # 50 mm N52 cube (PHYSICS 2.1)
+    robot_moment_Am2: float = 6e-4       # PHYSICS 1.2 estimate
+    overlap_mm: float = 6.0
+    hysteresis_mm: float = 1.5
+    step_mm: float = 1.0
+    max_stretch_mm: float = 200.0
+    max_move_mm: float = 35.0            # safety max_step_mm 60 less the 25 mm stall shift
+    joint_margin_deg: float = 10.0
+    base_from_twin: tuple[tuple[float, ...], ...] | None = None     # 4x4 T_base_twin (mm)
+    flange_to_magnet: tuple[tuple[float, ...], ...] | None = None   # 4x4 T_flange_magnet (mm)
+    q_rest_deg: tuple[float, ...] = _Q_REST_DEG
+
+    @property
+    def tolerance_deg(self) -> float:
+        return math.degrees(math.acos(self.retention)) - self.margin_deg
+
+    def check(self) -> None:
+        if not 0.0 < self.retention < 1.0:
+            raise InputError(f"plan: retention {self.retention!r}: expected a fraction in (0, 1)")
+        if not 0.0 <= self.margin_deg < math.degrees(math.acos(self.retention)):
+            raise InputError(f"plan: margin_deg {self.margin_deg!r}: expected 0 <= margin < the tolerance")
+        lo, hi = self.min_distance_mm + self.band_margin_mm, self.max_distance_mm - self.band_margin_mm
+        if not (0.0 < lo < hi):
+            raise InputError(f"plan: distance band {self.min_distance_mm}..{self.max_distance_mm} mm less the "
+                             f"{self.band_margin_mm} mm margin is empty; expected min < max")
+        if not (self.step_mm > 0 and self.overlap_mm > 2 * self.hysteresis_mm >= 0):
+            raise InputError("plan: expected step_mm > 0 and overlap_mm > 2 * hysteresis_mm >= 0")
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["tolerance_deg"] = round(self.tolerance_deg, 4)
+        for k in ("base_from_twin", "flange_to_magnet"):
+            if d[k] is not None:
+                d[k] = [[round(float(x), 6) for x in row] for row in d[k]]
+        return d
+
+
+@dataclass(frozen=True)
+class PlannedPose:
+    """One magnet pose and the stretch of s it holds (twin frame)."""
+
+    position_mm: np.ndarray
+    spin_axis: np.ndarray
+    motor_sign: int           # +1: a positive motor spin turns the field at the robot about +t
+    s_from_mm: float          # the stretch it holds (between its switch points, hysteresis out)
+    s_to_mm: float
+    feasible_from_mm: float   # where all constraints hold (contains the stretch)
+    feasible_to_mm: float
+    worst_mismatch_deg: float
+    min_field_mT: float
+    distance_mm: tuple[float, float]
+    max_pull_mN: float
+    joints_deg: tuple[float, ...] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "position_mm": [round(float(x), 4) for x in self.position_mm],
+            "spin_axis": [round(float(x), 7) for x in self.spin_axis],
+            "motor_sign": int(self.motor_sign),
+            "stretch_mm": [round(self.s_from_mm, 3), round(self.s_to_mm, 3)],
+            "feasible_mm": [round(self.feasible_from_mm, 3), round(self.feasible_to_mm, 3)],
+            "worst_mismatch_deg": round(self.worst_mismatch_deg, 3),
+            "min_field_mT": round(self.min_field_mT, 3),
+            "distance_mm": [round(self.distance_mm[0], 2), round(self.distance_mm[1], 2)],
+            "max_pull_mN": round(self.max_pull_mN, 4),
+            "joints_deg": None if self.joints_deg is None else [round(float(q), 3) for q in self.joints_deg],
+        }
+
+
+@dataclass(frozen=True)
+class Plan:
+    poses: tuple[PlannedPose, ...]
+    switch_s_mm: tuple[float, ...]      # len(poses) - 1 switch points
+    hysteresis_mm: float
+    length_mm: float
+    twin_id: str
+    profile_s_mm: np.ndarray
+    profile_mismatch_deg: np.ndarray
+    options: dict[str, Any] = field(default_factory=dict)
+    plan_s: float = 0.0
+
+    @property
+    def worst_mismatch_deg(self) -> float:
+        return float(self.profile_mismatch_deg.max())
+
+    @property
+    def min_retention(self) -> float:
+        return float(np.cos(np.radians(self.worst_mismatch_deg)))
+
+    def pose_index(self, s_mm: float, current: int | None = None) -> int:
+        """The pose holding at ``s_mm``: from ``current``, change only past a switch point by
+        the hysteresis (forward at s_j + h, backward at s_j - h); None: the plain rule."""
+        sw = np.asarray(self.switch_s_mm, dtype=float)
+        if current is None or not 0 <= current < len(self.poses):
+            return int(np.searchsorted(sw, s_mm, side="left"))
+        h = self.hysteresis_mm
+        up = int(np.searchsorted(sw + h, s_mm, side="left"))
+        down = int(np.searchsorted(sw - h, s_mm, side="right"))
+        if up > current:
+            return up
+        if down < current:
+            return down
+        return int(current)
+
+    def to_json(self) -> dict[str, Any]:
+        ret = np.cos(np.radians(self.profile_mismatch_deg))
+        return {
+            "format": PLAN_FORMAT,
+            "format_version": PLAN_FORMAT_VERSION,
+            "twin_id": self.twin_id,
+            "length_mm": round(self.length_mm, 4),
+            "rule": "fewest fixed magnet poses keeping the field rotation axis at the robot within tolerance of the "
+                    "tangent (greedy farthest-reaching stretches, centred); switch at s_j +- hysteresis",
+            "poses": [p.to_json() for p in self.poses],
+            "switch_s_mm": [round(s, 3) for s in self.switch_s_mm],
+            "hysteresis_mm": self.hysteresis_mm,
+            "worst_mismatch_deg": round(self.worst_mismatch_deg, 4),
+            "min_retention": round(self.min_retention, 5),
+            "retention_along_s": {
+                "s_mm": [round(float(s), 3) for s in self.profile_s_mm],
+                "mismatch_deg": [round(float(x), 3) for x in self.profile_mismatch_deg],
+                "retention": [round(float(x), 5) for x in ret],
+                "model": "cos(theta)",
+            },
+            "options": self.options,
+            "plan_s": round(self.plan_s, 3),
+        }
+
+    def save(self, path: str | Path) -> None:
+        write_json_atomic(path, self.to_json())
+
+    @classmethod
+    def load(cls, path: str | Path, twin: Twin | None = None) -> "Plan":
+        import json
+
+        path = Path(path)
+        try:
+            raw = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{path}: plan file not found") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise InputError(f"{path}: cannot read plan file ({e})") from None
+        return cls.from_json(raw, source=str(path), twin=twin)
+
+    @classmethod
+    def from_json(cls, raw: Any, source: str = "<plan>", twin: Twin | None = None) -> "Plan":
+        if not isinstance(raw, dict) or raw.get("format") != PLAN_FORMAT:
+            raise InputError(f"{source}: not a vistad plan (expected \"format\": \"{PLAN_FORMAT}\")")
+        if twin is not None and raw.get("twin_id") != twin_id(twin):
+            raise InputError(f"{source}: key 'twin_id' = {raw.get('twin_id')!r} does not match the twin "
+                             f"({twin_id(twin)}); expected a plan made for this twin (vistad twin plan)")
+        try:
+            poses = []
+            for i, p in enumerate(raw["poses"]):
+                pos = np.asarray(p["position_mm"], dtype=float)
+                spin = np.asarray(p["spin_axis"], dtype=float)
+                if pos.shape != (3,) or spin.shape != (3,) or not (np.all(np.isfinite(pos)) and np.all(np.isfinite(spin))):
+                    raise ValueError(f"poses[{i}]: position_mm and spin_axis must be 3 finite numbers")
+                n = float(np.linalg.norm(spin))
+                if abs(n - 1.0) > 1e-3:
+                    raise ValueError(f"poses[{i}].spin_axis is not a unit vector (norm {n:.4f})")
+                if p["motor_sign"] not in (1, -1):
+                    raise ValueError(f"poses[{i}].motor_sign = {p['motor_sign']!r}, expected 1 or -1")
+                a, b = (float(x) for x in p["stretch_mm"])
+                fa, fb = (float(x) for x in p["feasible_mm"])
+                d0, d1 = (float(x) for x in p["distance_mm"])
+                poses.append(PlannedPose(pos, spin / n, int(p["motor_sign"]), a, b, fa, fb, float(p["worst_mismatch_deg"]),
+                                         float(p["min_field_mT"]), (d0, d1), float(p["max_pull_mN"]),
+                                         None if p.get("joints_deg") is None else tuple(float(q) for q in p["joints_deg"])))
+            sw = tuple(float(x) for x in raw["switch_s_mm"])
+            if not poses or len(sw) != len(poses) - 1 or any(b <= a for a, b in zip(sw, sw[1:])):
+                raise ValueError("switch_s_mm must hold len(poses) - 1 increasing values")
+            prof = raw["retention_along_s"]
+            ps = np.asarray(prof["s_mm"], dtype=float)
+            pm = np.asarray(prof["mismatch_deg"], dtype=float)
+            if ps.shape != pm.shape or ps.ndim != 1 or not np.all(np.isfinite(pm)):
+                raise ValueError("retention_along_s: s_mm and mismatch_deg must be equal-length lists of numbers")
+            h = float(raw["hysteresis_mm"])
+            if not (math.isfinite(h) and h >= 0):
+                raise ValueError(f"hysteresis_mm = {h!r}, expected >= 0")
+            return cls(tuple(poses), sw, h, float(raw["length_mm"]), str(raw.get("twin_id")), ps, pm,
+                       dict(raw.get("options") or {}), float(raw.get("plan_s", 0.0)))
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(f"{source}: malformed plan ({e}); expected the output of vistad twin plan") from None
+
+
+def twin_id(twin: Twin) -> str:
+    """A short fingerprint of the twin's geometry (the centerline at 0.1 um), so a plan is never
+    applied to another vessel."""
+    c = np.round(np.asarray(twin.centerline_mm, dtype=float), 4)
+    return "sha256:" + hashlib.sha256(c.tobytes()).hexdigest()[:16]
+
+
+# -- path samples -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Path:
+    s: np.ndarray      # (N,) mm
+    c: np.ndarray      # (N, 3)
+    t: np.ndarray      # (N, 3) unit dc/ds
+
+
+def _path(twin: Twin, step_mm: float) -> _Path:
+    s_c, t_c = true_tangents(twin.centerline_mm)
+    L = float(s_c[-1])
+    n = max(2, int(math.ceil(L / step_mm)) + 1)
+    s = np.linspace(0.0, L, n)
+    c = np.stack([np.interp(s, s_c, twin.centerline_mm[:, k]) for k in range(3)], axis=1)
+    t = unit(np.stack([np.interp(s, s_c, t_c[:, k]) for k in range(3)], axis=1))
+    return _Path(s, c, t)
+
+
+# -- constraint evaluation ----------------------------------------------------------------------
+
+class _Problem:
+    """Constraints of one plan, evaluated for K poses at once over a slice of the path."""
+
+    def __init__(self, path: _Path, o: PlanOptions, lo: np.ndarray, hi: np.ndarray) -> None:
+        self.path, self.o, self.lo, self.hi = path, o, lo, hi
+        self.tol = o.tolerance_deg
+        self.dmin = o.min_distance_mm + o.band_margin_mm
+        self.dmax = o.max_distance_mm - o.band_margin_mm
+
+    def violations(self, P: np.ndarray, W: np.ndarray, i0: int, i1: int, sense=None) -> tuple[np.ndarray, dict]:
+        """Normalised violation (K, n) over samples i0..i1 (<= 0 where every constraint holds)."""
+        o = self.o
+        ev = evaluate(P, W, self.path.c[i0:i1 + 1], self.path.t[i0:i1 + 1], magnet_moment_Am2=o.magnet_moment_Am2,
+                      robot_moment_Am2=o.robot_moment_Am2, sense=sense, with_pull=o.max_pull_mN is not None)
+        v = (ev["mismatch_deg"] - self.tol) / 1.0
+        r = ev["distance_mm"]
+        v = np.maximum(v, (self.dmin - r) / 2.0)
+        v = np.maximum(v, (r - self.dmax) / 2.0)
+        v = np.maximum(v, (o.min_field_mT - ev["field_mT"]) / 0.5)
+        if o.max_pull_mN is not None:
+            v = np.maximum(v, (np.abs(ev["pull_mN"]) - o.max_pull_mN) / 0.02)
+        return v, ev
+
+    def static(self, P: np.ndarray, prev: np.ndarray | None, robot: np.ndarray | None = None) -> np.ndarray:
+        """Normalised pose-only violation (K,): workspace box, the move from the previous pose,
+        and that move's straight path (the arm interpolates linearly) passing no nearer than
+        ``min_distance_mm`` to the robot where it switches (``robot``)."""
+        v = np.max(np.maximum(self.lo - P, P - self.hi), axis=-1) / 2.0
+        if prev is not None:
+            v = np.maximum(v, (np.linalg.norm(P - prev, axis=-1) - self.o.max_move_mm) / 2.0)
+            if robot is not None:
+                d = P - prev
+                u = np.clip(np.sum((robot - prev) * d, -1) / np.maximum(np.sum(d * d, -1), 1e-9), 0.0, 1.0)
+                near = np.linalg.norm(prev + u[..., None] * d - robot, axis=-1)
+                v = np.maximum(v, (self.o.min_distance_mm - near) / 2.0)
+        return v
+
+
+def _fib_sphere(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1.0 - 2.0 * i / n)
+    th = math.pi * (1.0 + math.sqrt(5.0)) * i
+    return np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], axis=1)
+
+
+_DIRECTIONS = _fib_sphere(320)
+
+
+def _reach(v: np.ndarray) -> np.ndarray:
+    """Per row: how many leading samples are feasible (v <= 0)."""
+    ok = v <= 0.0
+    n = np.argmin(ok, axis=1)
+    n[ok.all(axis=1)] = ok.shape[1]
+    return n
+
+
+def _angles(W: np.ndarray) -> np.ndarray:
+    return np.array([math.atan2(W[1], W[0]), math.acos(max(-1.0, min(1.0, W[2])))])
+
+
+def _axis(a: np.ndarray) -> np.ndarray:
+    return np.array([math.cos(a[0]) * math.sin(a[1]), math.sin(a[0]) * math.sin(a[1]), math.cos(a[1])])
+
+
+class _Planner:
+    def __init__(self, twin: Twin, o: PlanOptions) -> None:
+        o.check()
+        self.twin, self.o = twin, o
+        self.path = _path(twin, o.step_mm)
+        c = self.path.c
+        lo = np.asarray(o.workspace_min_mm if o.workspace_min_mm is not None else c.min(axis=0) - 150.0, dtype=float)
+        hi = np.asarray(o.workspace_max_mm if o.workspace_max_mm is not None else c.max(axis=0) + 150.0, dtype=float)
+        self.prob = _Problem(self.path, o, lo, hi)
+        self.n = len(self.path.s)
+        self.max_len = int(round(o.max_stretch_mm / o.step_mm))
+        self._reach_cache: dict = {}
+
+    # -- candidate sweep --------------------------------------------------------------------
+    def _candidates(self, i0: int, prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        o, p = self.o, self.path
+        step = o.step_mm
+        Ps, Ws = [], []
+        mid = 0.5 * (self.prob.dmin + self.prob.dmax)
+        dists = np.linspace(self.prob.dmin + 3.0, self.prob.dmax - 3.0, 5)
+        for ahead_mm in (0.0, 10.0, 20.0, 30.0, 45.0, 60.0):
+            ia = min(self.n - 1, i0 + int(round(ahead_mm / step)))
+            for d in dists:
+                P = p.c[ia] + d * _DIRECTIONS
+                Ps.append(P)
+                Ws.append(spin_axes_for(p.c[ia] - P, p.t[ia]))
+        del mid
+        P = np.concatenate(Ps)
+        W = np.concatenate(Ws)
+        robot = None if prev is None else p.c[min(self.n - 1, i0 + int(round(0.5 * o.overlap_mm / step)))]
+        keep = self.prob.static(P, prev, robot) <= 0.0
+        P, W = P[keep], W[keep]
+        if len(P) == 0:
+            return P, W, np.zeros(0, dtype=int)
+        i1 = min(self.n - 1, i0 + self.max_len)
+        # the sweep looks at every 2nd sample and skips the pull (checked in the refinement)
+        reach = np.zeros(len(P), dtype=int)
+        sub = slice(i0, i1 + 1, 2)
+        for a in range(0, len(P), 2000):   # bounded memory: 2000 poses x 100 samples x 3
+            ev = evaluate(P[a:a + 2000], W[a:a + 2000], p.c[sub], p.t[sub], magnet_moment_Am2=o.magnet_moment_Am2,
+                          robot_moment_Am2=o.robot_moment_Am2, with_pull=False)
+            r = ev["distance_mm"]
+            ok = (ev["mismatch_deg"] <= self.prob.tol) & (r >= self.prob.dmin) & (r <= self.prob.dmax) & (ev["field_mT"] >= o.min_field_mT)
+            reach[a:a + 2000] = np.minimum(2 * _reach(np.where(ok, -1.0, 1.0)), i1 + 1 - i0)
+        return P, W, reach
+
+    # -- refinement ---------------------------------------------------------------------------
+    def _worst(self, x: np.ndarray, i0: int, i1: int, prev, sense) -> float:
+        P = x[:3][None, :]
+        W = _axis(x[3:])[None, :]
+        v, _ = self.prob.violations(P, W, i0, i1, sense=np.array([sense]))
+        robot = None if prev is None else self.path.c[min(self.n - 1, i0 + int(round(0.5 * self.o.overlap_mm / self.o.step_mm)))]
+        return float(max(v.max(), self.prob.static(P, prev, robot)[0]))
+
+    def _cons_batch(self, Y: np.ndarray, idx: np.ndarray, prev, sense) -> np.ndarray:
+        """Epigraph constraints z - violation >= 0 for K stacked variable vectors (K, 6) -> (K, m)."""
+        prob, o = self.prob, self.o
+        P = Y[:, :3]
+        a = Y[:, 3:5]
+        W = np.stack([np.cos(a[:, 0]) * np.sin(a[:, 1]), np.sin(a[:, 0]) * np.sin(a[:, 1]), np.cos(a[:, 1])], axis=1)
+        ev = evaluate(P, W, self.path.c[idx], self.path.t[idx], magnet_moment_Am2=o.magnet_moment_Am2,
+                      robot_moment_Am2=o.robot_moment_Am2, sense=np.full(len(Y), float(sense)),
+                      with_pull=o.max_pull_mN is not None)
+        z = Y[:, 5:6]
+        r = ev["distance_mm"]
+        parts = [z - (ev["mismatch_deg"] - prob.tol), z - (prob.dmin - r) / 2.0, z - (r - prob.dmax) / 2.0,
+                 z - (o.min_field_mT - ev["field_mT"]) / 0.5]
+        if o.max_pull_mN is not None:
+            parts.append(z - (np.abs(ev["pull_mN"]) - o.max_pull_mN) / 0.02)
+        parts.append(z - (prob.lo - P) / 2.0)
+        parts.append(z - (P - prob.hi) / 2.0)
+        if prev is not None:
+            parts.append(z - (np.linalg.norm(P - prev, axis=1, keepdims=True) - o.max_move_mm) / 2.0)
+        return np.concatenate(parts, axis=1)
+
+    def _solve(self, x0: np.ndarray, i0: int, i1: int, prev, sense) -> tuple[np.ndarray, float]:
+        """Minimise the largest normalised violation over samples i0..i1 (SLSQP, epigraph form;
+        the finite-difference Jacobian is one batched model evaluation, not six)."""
+        idx = np.arange(i0, i1 + 1)
+        if len(idx) > 24:     # the constraints on ~24 samples keep SLSQP fast; _worst checks them all
+            idx = np.unique(np.linspace(i0, i1, 24).round().astype(int))
+        steps = np.array([1e-3, 1e-3, 1e-3, 1e-5, 1e-5, 1e-5])
+        cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+        def both(y):
+            key = y.tobytes()
+            if key not in cache:
+                Y = np.vstack([y, y + np.diag(steps)])
+                C = self._cons_batch(Y, idx, prev, sense)
+                cache.clear()
+                cache[key] = (C[0], ((C[1:] - C[0]) / steps[:, None]).T)
+            return cache[key]
+
+        z0 = self._worst(x0, i0, i1, prev, sense)
+        y0 = np.concatenate([x0, [z0]])
+        res = minimize(lambda y: y[5], y0, jac=lambda y: np.array([0, 0, 0, 0, 0, 1.0]), method="SLSQP",
+                       constraints=[{"type": "ineq", "fun": lambda y: both(y)[0], "jac": lambda y: both(y)[1]}],
+                       options={"maxiter": 40, "ftol": 1e-3})
+        x = np.array(res.x[:5], dtype=float) if np.all(np.isfinite(res.x)) else x0   # a copy: never a view into the solver
+        w = self._worst(x, i0, i1, prev, sense)
+        if w > z0:      # SLSQP may wander on a non-smooth max: keep the better point
+            return x0, z0
+        return x, w
+
+    def _extend(self, P: np.ndarray, W: np.ndarray, i0: int, reach: int, prev) -> tuple[np.ndarray, int, int]:
+        """Push the stretch end beyond the sweep's ``reach`` by re-optimising the pose; returns
+        (x = P + spin angles, last feasible sample index, sense)."""
+        _, ev = self.prob.violations(P[None], W[None], i0, i0)
+        sense = int(ev["sense"][0])
+        x = np.concatenate([P, _angles(W)])
+        good_end = i0 + reach - 1
+        hi_end = min(self.n - 1, i0 + self.max_len)
+        lo_end = good_end
+        step = max(2, int(round(16.0 / self.o.step_mm)))
+        # grow in steps, then bisect the last one
+        while lo_end < hi_end:
+            trial = min(hi_end, lo_end + step)
+            xt, w = self._solve(x, i0, trial, prev, sense)
+            if w <= 0.0:
+                x, lo_end = xt, trial
+                continue
+            a, b = lo_end, trial
+            while b - a > max(1, int(round(2.0 / self.o.step_mm))):
+                m = (a + b) // 2
+                xm, wm = self._solve(x, i0, m, prev, sense)
+                if wm <= 0.0:
+                    x, a = xm, m
+                else:
+                    b = m
+            lo_end = a
+            break
+        # the feasible end of the final pose, measured (not assumed)
+        v, _ = self.prob.violations(x[:3][None], _axis(x[3:])[None], i0, hi_end, sense=np.array([sense]))
+        return x, i0 + int(_reach(v)[0]) - 1, sense
+
+    # -- reachability ---------------------------------------------------------------------------
+    def _ik(self, P: np.ndarray, W: np.ndarray, seed: np.ndarray | None) -> np.ndarray | None:
+        o = self.o
+        if o.base_from_twin is None:
+            return np.zeros(0)   # no cell: reachability not checked (an empty joint vector)
+        from vistad.io import kinematics
+
+        M_bt = np.asarray(o.base_from_twin, dtype=float)
+        M_fm = np.asarray(o.flange_to_magnet, dtype=float) if o.flange_to_magnet is not None else _translation(0, 0, 80)
+        M_mf = np.linalg.inv(M_fm)
+        rest = np.radians(np.asarray(o.q_rest_deg, dtype=float))
+        seeds = [seed if seed is not None and len(seed) else rest]
+        margin = math.radians(o.joint_margin_deg)
+        for sign in (1.0, -1.0):
+            z = sign * unit(W)
+            x = unit(np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0]))
+            for twist in np.radians(np.arange(0.0, 360.0, 90.0)):
+                xr = math.cos(twist) * x + math.sin(twist) * np.cross(z, x)
+                R = np.stack([xr, np.cross(z, xr), z], axis=1)
+                M_tm = np.eye(4)
+                M_tm[:3, :3] = R
+                M_tm[:3, 3] = P
+                T = M_bt @ M_tm @ M_mf
+                for q0 in seeds:
+                    r = kinematics.ik(T, q0, rest, max_iter=40)
+                    if r.ok and kinematics.within_limits(r.q, margin):
+                        return r.q
+        return None
+
+    # -- the plan -----------------------------------------------------------------------------------
+    def best_from(self, i0: int, prev_P: np.ndarray | None, prev_q) -> tuple[np.ndarray, np.ndarray, int, int, Any]:
+        P, W, reach = self._candidates(i0, prev_P)
+        if len(P) == 0 or reach.max() == 0:
+            raise InputError(
+                f"plan: no magnet pose satisfies the constraints at s = {self.path.s[i0]:.1f} mm (distance band, "
+                f"workspace, field floor {self.o.min_field_mT} mT, tolerance {self.o.tolerance_deg:.2f} deg); "
+                "expected a wider band/workspace or a lower retention")
+        order = np.argsort(-reach, kind="stable")
+        # the farthest-reaching distinct candidates, re-measured with every constraint (the pull
+        # too) at full resolution, then the first few the arm can reach
+        distinct: list[int] = []
+        for k in order:
+            if reach[k] == 0 or len(distinct) >= 60:
+                break
+            if all(np.linalg.norm(P[k] - P[j]) >= 8.0 for j in distinct):
+                distinct.append(int(k))
+        if not distinct:
+            raise InputError(
+                f"plan: no magnet pose satisfies the constraints at s = {self.path.s[i0]:.1f} mm (distance band, "
+                f"workspace, field floor {self.o.min_field_mT} mT, tolerance {self.o.tolerance_deg:.2f} deg); "
+                "expected a wider band/workspace or a lower retention")
+        hi_end = min(self.n - 1, i0 + self.max_len)
+        D = np.array(distinct)
+        v, _ = self.prob.violations(P[D], W[D], i0, hi_end)
+        full = _reach(v)
+        picked: list[tuple[int, Any]] = []
+        for j in np.argsort(-full, kind="stable"):
+            if full[j] == 0 or len(picked) >= 3:
+                break
+            q = self._ik(P[D[j]], W[D[j]], prev_q)
+            if q is not None:
+                picked.append((int(D[j]), q))
+        if not picked:
+            raise InputError(f"plan: no reachable magnet pose (IK with {self.o.joint_margin_deg} deg joint margins) "
+                             f"covers s = {self.path.s[i0]:.1f} mm; expected a cell transform that puts the vessel in reach")
+        best = None
+        for k, q in picked:
+            hi_end = min(self.n - 1, i0 + self.max_len)
+            v, ev = self.prob.violations(P[k][None], W[k][None], i0, hi_end)
+            cand = (P[k].copy(), W[k].copy(), i0 + int(_reach(v)[0]) - 1, int(ev["sense"][0]), q)
+            x, end, sense = self._extend(P[k], W[k], i0, int(reach[k]), prev_P)
+            if end > cand[2]:
+                qx = self._ik(x[:3], _axis(x[3:]), q if len(q) else prev_q)
+                if qx is not None:
+                    cand = (x[:3].copy(), _axis(x[3:]), end, sense, qx)
+            if best is None or cand[2] > best[2]:
+                best = cand
+        return best
+
+    def run(self) -> Plan:
+        t0 = time.perf_counter()
+        o = self.o
+        ov = max(1, int(round(o.overlap_mm / o.step_mm)))
+        raw: list[tuple[np.ndarray, np.ndarray, int, int, int, Any]] = []   # P, W, i_start, i_end, sense, q
+        i0, prev_P, prev_q = 0, None, None
+        while True:
+            P, W, end, sense, q = self.best_from(i0, prev_P, prev_q)
+            if end <= i0 + ov + 1 and end < self.n - 1:
+                raise InputError(f"plan: the best pose at s = {self.path.s[i0]:.1f} mm holds only "
+                                 f"{self.path.s[end] - self.path.s[i0]:.1f} mm, not more than the {o.overlap_mm} mm overlap; "
+                                 "expected a lower retention or a smaller overlap_mm")
+            raw.append((P, W, i0, end, sense, q))
+            log.debug("plan_pose", n=len(raw), s_from=round(self.path.s[i0], 2), s_to=round(self.path.s[end], 2))
+            if end >= self.n - 1:
+                break
+            i0 = end - ov
+            prev_P, prev_q = P, (q if q is not None and len(q) else None)
+        # switch points: the middle of each overlap
+        switch_idx = [(raw[j + 1][2] + raw[j][3]) // 2 for j in range(len(raw) - 1)]
+        h = int(math.ceil(o.hysteresis_mm / o.step_mm))
+        poses: list[PlannedPose] = []
+        for j, (P, W, a, b, sense, q) in enumerate(raw):
+            lo = 0 if j == 0 else max(a, switch_idx[j - 1] - h - 1)
+            hi = self.n - 1 if j == len(raw) - 1 else min(b, switch_idx[j] + h + 1)
+            prev = poses[j - 1].position_mm if j else None
+            x, w = self._solve(np.concatenate([P, _angles(W)]), lo, hi, prev, sense)   # centring
+            Pc, Wc = x[:3], _axis(x[3:])
+            if w > 0.0 or (self.o.base_from_twin is not None and self._ik(Pc, Wc, q if q is not None and len(q) else None) is None):
+                Pc, Wc = P, W   # keep the feasible original
+            qc = self._ik(Pc, Wc, q if q is not None and len(q) else None) if o.base_from_twin is not None else None
+            poses.append(self._describe(Pc, Wc, sense, lo, hi, qc))
+        # a centred pose must still be within max_move of its neighbours
+        prof_s, prof_m = self._profile(poses, switch_idx, h)
+        plan = Plan(tuple(poses), tuple(float(self.path.s[i]) for i in switch_idx), float(o.hysteresis_mm),
+                    float(self.path.s[-1]), twin_id(self.twin), prof_s, prof_m, o.to_json(), time.perf_counter() - t0)
+        log.info("twin_planned", poses=len(poses), worst_mismatch_deg=round(plan.worst_mismatch_deg, 3),
+                 plan_s=round(plan.plan_s, 2))
+        return plan
+
+    def _describe(self, P, W, sense, lo, hi, q) -> PlannedPose:
+        v, ev = self.prob.violations(P[None], W[None], lo, hi, sense=np.array([float(sense)]))
+        # the feasible range around the held stretch
+        full_v, _ = self.prob.violations(P[None], W[None], 0, self.n - 1, sense=np.array([float(sense)]))
+        ok = full_v[0] <= 0.0
+        fa, fb = lo, hi
+        while fa > 0 and ok[fa - 1]:
+            fa -= 1
+        while fb < self.n - 1 and ok[fb + 1]:
+            fb += 1
+        pull = float(np.abs(ev["pull_mN"]).max()) if "pull_mN" in ev else 0.0
+        return PlannedPose(
+            position_mm=np.array(P, dtype=float), spin_axis=np.array(unit(W), dtype=float), motor_sign=int(sense),
+            s_from_mm=float(self.path.s[lo]), s_to_mm=float(self.path.s[hi]),
+            feasible_from_mm=float(self.path.s[fa]), feasible_to_mm=float(self.path.s[fb]),
+            worst_mismatch_deg=float(ev["mismatch_deg"].max()), min_field_mT=float(ev["field_mT"].min()),
+            distance_mm=(float(ev["distance_mm"].min()), float(ev["distance_mm"].max())), max_pull_mN=pull,
+            joints_deg=None if q is None or not len(q) else tuple(float(x) for x in np.degrees(q)),
+        )
+
+    def _profile(self, poses, switch_idx, h) -> tuple[np.ndarray, np.ndarray]:
+        """Mismatch along s of the pose that holds there; in a hysteresis band the worse one."""
+        n = self.n
+        P = np.array([p.position_mm for p in poses])
+        W = np.array([p.spin_axis for p in poses])
+        S = np.array([float(p.motor_sign) for p in poses])
+        ev = evaluate(P, W, self.path.c, self.path.t, magnet_moment_Am2=self.o.magnet_moment_Am2,
+                      robot_moment_Am2=self.o.robot_moment_Am2, sense=S, with_pull=False)
+        m = ev["mismatch_deg"]
+        out = np.zeros(n)
+        bounds = [0] + list(switch_idx) + [n - 1]
+        for j in range(len(poses)):
+            a = 0 if j == 0 else max(0, bounds[j] - h)
+            b = n - 1 if j == len(poses) - 1 else min(n - 1, bounds[j + 1] + h)
+            out[a:b + 1] = np.maximum(out[a:b + 1], m[j, a:b + 1])
+        return self.path.s.copy(), out
+
+
+def _translation(x: float, y: float, z: float) -> np.ndarray:
+    M = np.eye(4)
+    M[:3, 3] = (x, y, z)
+    return M
+
+
+def plan_twin(twin: Twin, options: PlanOptions = PlanOptions()) -> Plan:
+    """The fewest-pose placement plan for a twin (see the module docstring)."""
+    return _Planner(twin, options).run()
+
+
+# -- held-axis mismatch of milestone strategies (for the comparison plot) -------------------------
+
+def milestone_mismatch_profile(twin: Twin, s_mm: np.ndarray) -> np.ndarray:
+    """Mismatch (deg) along s when the twin's milestone tangent t_i is held over milestone i's
+    midpoint cell (VISTA's rule, as :mod:`vistad.twin.spacing`)."""
+    s_c, t_c = true_tangents(twin.centerline_mm)
+    t = unit(np.stack([np.interp(s_mm, s_c, t_c[:, k]) for k in range(3)], axis=1))
+    ms = np.asarray(twin.milestone_s_mm, dtype=float)
+    state = np.searchsorted(0.5 * (ms[1:] + ms[:-1]), s_mm, side="left")
+    held = np.asarray(twin.tangents, dtype=float)[state]
+    return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", t, held), -1.0, 1.0)))
+
+
+# -- inputs from a config file ----------------------------------------------------------------------
+
+def options_from_config(path: str | Path, base: PlanOptions = PlanOptions()) -> PlanOptions:
+    """Distance band and workspace from ``[safety]``, the cell from ``[output.fri]``
+    (``anchor = "base"``: ``base_from_twin`` is T_base_twin) of a vistad config file, and the
+    move limit from ``[safety] max_step_mm`` less ``[actuation.margin]``/``[actuation.planned]``
+    ``shift_mm``. Keys the file does not set keep ``base``'s values."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: config file not found") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise InputError(f"{path}: cannot read config ({e})") from None
+    return options_from_tables(raw, base, source=str(path))
+
+
+def options_from_tables(raw: dict[str, Any], base: PlanOptions = PlanOptions(), source: str = "config") -> PlanOptions:
+    safety = raw.get("safety") or {}
+    changes: dict[str, Any] = {}
+    for key in ("min_distance_mm", "max_distance_mm"):
+        if key in safety:
+            changes[key] = _number(safety[key], f"[safety] {key}", source)
+    for key in ("workspace_min_mm", "workspace_max_mm"):
+        if key in safety:
+            v = safety[key]
+            if not (isinstance(v, list) and len(v) == 3):
+                raise InputError(f"{source}: [safety] {key} = {v!r}: expected [x, y, z] in mm")
+            changes[key] = tuple(_number(x, f"[safety] {key}", source) for x in v)
+    act = raw.get("actuation") or {}
+    shift = None
+    for name in ("planned", "margin"):
+        t = act.get(name) or {}
+        if isinstance(t, dict) and "shift_mm" in t:
+            shift = _number(t["shift_mm"], f"[actuation.{name}] shift_mm", source)
+            break
+    step = _number(safety.get("max_step_mm", 60.0), "[safety] max_step_mm", source)
+    changes["max_move_mm"] = max(1.0, step - (25.0 if shift is None else shift))
+    fri = ((raw.get("output") or {}).get("fri")) or {}
+    if isinstance(fri, dict) and "base_from_twin" in fri:
+        if fri.get("anchor", "connection") == "base":
+            from vistad.io.transforms import pose_from_config
+
+            M = np.asarray(pose_from_config(fri["base_from_twin"], f"{source}: [output.fri] base_from_twin").matrix)
+            changes["base_from_twin"] = tuple(tuple(float(x) for x in row) for row in M)
+            if "flange_to_magnet" in fri:
+                F = np.asarray(pose_from_config(fri["flange_to_magnet"], f"{source}: [output.fri] flange_to_magnet").matrix)
+                changes["flange_to_magnet"] = tuple(tuple(float(x) for x in row) for row in F)
+        else:
+            log.warning("plan_no_cell", source=source,
+                        why="[output.fri] anchor is 'connection': the twin's place in the robot base is known only "
+                            "at run time; planning without the reachability check")
+    return replace(base, **changes)
+
+
+def _number(v: Any, key: str, source: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise InputError(f"{source}: {key} = {v!r}: expected a finite number")
+    return float(v)
+
+
+def comparison_series(twin: Twin, plan: Plan) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Mismatch along s for the uniform rule, the adaptive rule and the plan (same s samples):
+    what ``vistad twin plan --png`` draws. Milestone strategies hold an axis over each midpoint
+    cell (the uniform rule's chord tangent, the adaptive rule's centred axis); the plan's
+    mismatch is the field axis AT THE ROBOT from its fixed poses."""
+    from vistad.twin import spacing as rule
+
+    s = np.asarray(plan.profile_s_mm, dtype=float)
+    c = twin.centerline_mm
+    choice = rule.choose_spacing(c)
+    ms, m = rule.milestones_at(c, choice.spacing_mm)
+    from vistad.twin.model import milestone_tangents
+
+    _, uni = rule.held_mismatch_deg(c, ms, milestone_tangents(m), s)
+    a = rule.adaptive_milestones(c)
+    _, ada = rule.held_mismatch_deg(c, a.s_mm, a.axes, s)
+    return {
+        f"uniform {choice.spacing_mm:.2f} mm ({len(ms)} milestones)": (s, uni),
+        f"adaptive ({len(a.s_mm)} milestones)": (s, ada),
+        f"planned ({len(plan.poses)} poses)": (s, np.asarray(plan.profile_mismatch_deg, dtype=float)),
+    }

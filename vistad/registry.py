@@ -37,6 +37,7 @@ DEFAULT_PLUGINS: tuple[str, ...] = (
     "vistad.plugins.actuation.rotation",
     "vistad.plugins.actuation.margin",
     "vistad.plugins.actuation.continuous",
+    "vistad.plugins.actuation.planned",
     "vistad.plugins.outputs.null",
     "vistad.plugins.outputs.recording",
     "vistad.plugins.outputs.fri",

@@ -5,9 +5,11 @@
 2. fiducials seen by the TRUE simulated C-arm with 0.5 px of noise → ``vistad register``.
 
 The controller never sees the phantom's analytic curve or the true camera: only these files.
-``etc/phantoms/<name>/`` holds the shipped copies (small JSON; the mesh is not kept).
+``etc/phantoms/<name>/`` holds the shipped copies (small JSON; the mesh is not kept), plus
+``twin_adaptive.json`` (the same twin with adaptive milestones, ``--adaptive``) and ``plan.json``
+(a placement plan for the twin, ``--plan CONFIG``: the config's band, workspace and cell).
 
-    python -m vistad.sim.bench_files etc/phantoms [--phantom helix] [--phantom sinusoid]
+    python -m vistad.sim.bench_files etc/phantoms [--phantom helix] [--phantom sinusoid] [--adaptive-only] [--plan CONFIG]
 """
 
 from __future__ import annotations
@@ -54,14 +56,40 @@ def make_bench_files(phantom_name: str, out_dir: Path, *, seed: int = 0, spacing
     return {"twin": out_dir / "twin.json", "fiducials": out_dir / "fiducials.json", "registration": out_dir / "registration.json"}
 
 
+def make_adaptive_twin(out_dir: Path) -> Path:
+    """``twin_adaptive.json`` beside ``twin.json``: the same centerline, adaptive milestones."""
+    from vistad.twin.model import Twin
+    from vistad.twin.spacing import adaptive_twin
+
+    twin = adaptive_twin(Twin.load(out_dir / "twin.json"))
+    twin.save(out_dir / "twin_adaptive.json")
+    return out_dir / "twin_adaptive.json"
+
+
+def make_plan(out_dir: Path, config: Path) -> Path:
+    """``plan.json`` for ``out_dir/twin.json`` with ``config``'s band, workspace and cell."""
+    from vistad.twin.model import Twin
+    from vistad.twin.plan import options_from_config, plan_twin
+
+    plan = plan_twin(Twin.load(out_dir / "twin.json"), options_from_config(config))
+    plan.save(out_dir / "plan.json")
+    return out_dir / "plan.json"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
     ap.add_argument("--phantom", action="append", default=None)
+    ap.add_argument("--adaptive-only", action="store_true", help="keep twin.json; write only twin_adaptive.json")
+    ap.add_argument("--plan", type=Path, metavar="CONFIG", help="also write plan.json planned with this config")
     args = ap.parse_args(argv)
     for name in args.phantom or ["helix", "sinusoid"]:
-        paths = make_bench_files(name, args.out / name)
-        print(name, *[str(p) for p in paths.values()])
+        if not args.adaptive_only:
+            paths = make_bench_files(name, args.out / name)
+            print(name, *[str(p) for p in paths.values()])
+        print(name, make_adaptive_twin(args.out / name))
+        if args.plan is not None:
+            print(name, make_plan(args.out / name, args.plan))
     return 0
 
 

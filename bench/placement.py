@@ -1,0 +1,213 @@
+"""Fewer arm movements (issue #16), measured on the simulated bench, closed loop, in virtual time:
+helix, sinusoid and flow phantoms x {margin today, adaptive milestones, planned placement}.
+
+Per run: arm movements (forward, back), navigation time (forward, back), success, the lowest
+field retention cos(theta) AT THE ROBOT along the path (the simulator's field, sampled every
+0.1 s of virtual time while the field rotates and the arm is not between poses), and the total
+commanded magnet travel (mm, and degrees of spin-axis turn). The flow rows are printed beside
+the paper's 15 s / 9 movements forward and 29 s / 15 back.
+
+* margin: ``[actuation] use = "margin"`` on the shipped uniform twin (``twin.json``);
+* adaptive: the same strategy on ``twin_adaptive.json`` (``vistad twin build --spacing adaptive``);
+* planned: ``use = "planned"`` with ``plan.json`` (``vistad twin plan``).
+
+Every run gets ``[safety] max_step_mm = 150`` (the planned poses are far apart; the milestone
+strategies never step that far, so it changes nothing for them). The runs reuse the closed-loop
+bench's code path (tests/bench/test_closed_loop.py ``bench_config``, the Daemon with an inline
+executor under looptime).
+
+    nice -n 5 .venv/bin/python bench/placement.py --seeds 0-9 [--phantoms helix,sinusoid,flow]
+        [--strategies margin,adaptive,planned] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import looptime
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.bench.test_closed_loop import REPO, bench_config  # noqa: E402
+from vistad import logging as vlog  # noqa: E402
+from vistad.config import read_toml  # noqa: E402
+from vistad.loop.daemon import Daemon, InlineExecutor  # noqa: E402
+from vistad.plugins.actuation import base as actuation_base  # noqa: E402
+
+CONFIGS = {"helix": "etc/vistad.toml", "sinusoid": "etc/examples/sinusoid.toml", "flow": "etc/examples/flow.toml"}
+PAPER_FLOW = {"forward_s": 15.0, "forward_moves": 9, "back_s": 29.0, "back_moves": 15}
+SAMPLE_S = 0.1
+
+_commands: list = []
+_original_issue = actuation_base.EventActuation._issue
+
+
+def _recording_issue(self, *args, **kwargs):
+    cmd = _original_issue(self, *args, **kwargs)
+    _commands.append(cmd)
+    return cmd
+
+
+def _config(phantom: str, strategy: str, seed: int):
+    path = REPO / CONFIGS[phantom]
+    raw = read_toml(path)
+    folder = REPO / "etc" / "phantoms" / phantom
+    act = dict(raw.get("actuation") or {})
+    margin_table = dict(act.get("margin") or {})
+    nav = {}
+    if strategy == "margin":
+        act = {"use": "margin", "margin": margin_table}
+        nav = {"twin": str(folder / "twin.json")}
+    elif strategy == "adaptive":
+        act = {"use": "margin", "margin": margin_table}
+        nav = {"twin": str(folder / "twin_adaptive.json")}
+    elif strategy == "planned":
+        planned = {**margin_table, **dict(act.get("planned") or {}), "plan": str(folder / "plan.json")}
+        act = {"use": "planned", "planned": planned}
+        nav = {"twin": str(folder / "twin.json")}
+    else:
+        raise SystemExit(f"unknown strategy {strategy!r}; expected margin, adaptive or planned")
+    safety = {**dict(raw.get("safety") or {}), "max_step_mm": 150.0}
+    return bench_config(path, daemon={"max_run_s": 600.0, "log_level": "error"}, actuation=act, navigation=nav,
+                        sim={"seed": seed}, safety=safety)
+
+
+async def _run(cfg) -> tuple[dict, list, list]:
+    d = Daemon(cfg, executor=InlineExecutor())
+    samples: list[tuple[float, float, float]] = []   # (t, s, theta) while rotating
+    stop = asyncio.Event()
+
+    async def sample() -> None:
+        while not stop.is_set():
+            await asyncio.sleep(SAMPLE_S)
+            world = getattr(d, "ctx", None) and d.ctx.shared.get("sim.world")
+            if world is None or world.t is None:
+                continue
+            st = world.robot_state(asyncio.get_running_loop().time())
+            if st.rotating:
+                samples.append((st.t, st.s_mm, st.theta_deg))
+
+    task = asyncio.create_task(sample())
+    try:
+        s = await d.serve()
+    finally:
+        stop.set()
+        await task
+    return s, list(_commands), samples
+
+
+def measure(phantom: str, strategy: str, seed: int) -> dict:
+    _commands.clear()
+    cfg = _config(phantom, strategy, seed)
+    loop = looptime.new_event_loop(start=0.0)
+    w0 = time.perf_counter()
+    try:
+        summary, cmds, samples = loop.run_until_complete(_run(cfg))
+    finally:
+        loop.close()
+    moves_f = moves_b = 0
+    t_start = t_turn = t_end = None
+    travel_mm = travel_deg = 0.0
+    last_pose = None
+    arm_settle_until = -1.0
+    settle = []
+    for c in cmds:
+        if c.rotating and t_start is None:
+            t_start = c.t_issued
+        if c.rotating and int(c.sense) < 0 and t_turn is None:
+            t_turn = c.t_issued
+        if c.reason == "done":
+            t_end = c.t_issued
+        if c.arm_move:
+            if t_turn is None:
+                moves_f += 1
+            else:
+                moves_b += 1
+            p, a = np.asarray(c.position_mm), np.asarray(c.spin_axis)
+            if last_pose is not None:
+                step = float(np.linalg.norm(p - last_pose[0]))
+                travel_mm += step
+                travel_deg += math.degrees(math.acos(min(1.0, abs(float(a @ last_pose[1])))))
+                arm_settle_until = c.t_issued + 0.5 + step / 50.0   # skip the transit (arm between poses)
+                settle.append((c.t_issued, arm_settle_until))
+            last_pose = (p, a)
+    thetas = [th for (t, _, th) in samples if not any(a <= t <= b for a, b in settle)]
+    worst = max(thetas) if thetas else float("nan")
+    ok = summary.get("result") == "done" and summary.get("final_milestone") == 0
+    return {
+        "phantom": phantom, "strategy": strategy, "seed": seed, "result": summary.get("result"), "success": ok,
+        "nav_s": summary.get("navigation_time_s"),
+        "forward_s": None if t_start is None or t_turn is None else t_turn - t_start,
+        "back_s": None if t_turn is None or t_end is None else t_end - t_turn,
+        "moves": summary.get("arm_movements"), "moves_forward": moves_f, "moves_back": moves_b,
+        "min_retention": math.cos(math.radians(worst)) if thetas else None, "worst_theta_deg": worst if thetas else None,
+        "travel_mm": travel_mm, "travel_deg": travel_deg, "holds": summary.get("holds"),
+        "wall_s": time.perf_counter() - w0,
+    }
+
+
+def _seeds(text: str) -> list[int]:
+    if "-" in text:
+        a, b = text.split("-")
+        return list(range(int(a), int(b) + 1))
+    return [int(x) for x in text.split(",")]
+
+
+def _mean(rows, key):
+    vals = [r[key] for r in rows if r[key] is not None and not (isinstance(r[key], float) and math.isnan(r[key]))]
+    return statistics.fmean(vals) if vals else float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--phantoms", default="helix,sinusoid,flow")
+    ap.add_argument("--strategies", default="margin,adaptive,planned")
+    ap.add_argument("--seeds", default="0-9")
+    ap.add_argument("--json", type=Path, help="write every run's numbers here")
+    args = ap.parse_args()
+    vlog.configure("error", "console")
+    actuation_base.EventActuation._issue = _recording_issue
+    rows = []
+    print(f"{'phantom':<9} {'strategy':<9} {'seed':>4} {'result':<7} {'nav s':>6} {'fwd s':>6} {'back s':>6} {'moves':>5} "
+          f"{'f/b':>7} {'min ret':>7} {'arm mm':>7} {'arm deg':>7} {'wall s':>6}", flush=True)
+    for phantom in args.phantoms.split(","):
+        for strategy in args.strategies.split(","):
+            for seed in _seeds(args.seeds):
+                r = measure(phantom, strategy, seed)
+                rows.append(r)
+                ret = "-" if r["min_retention"] is None else f"{r['min_retention']:.3f}"
+                print(f"{phantom:<9} {strategy:<9} {seed:>4} {r['result']:<7} {r['nav_s'] or 0:>6.1f} {r['forward_s'] or 0:>6.1f} "
+                      f"{r['back_s'] or 0:>6.1f} {r['moves']:>5} {r['moves_forward']:>3}/{r['moves_back']:<3} {ret:>7} "
+                      f"{r['travel_mm']:>7.0f} {r['travel_deg']:>7.0f} {r['wall_s']:>6.1f}", flush=True)
+    print()
+    print(f"{'phantom':<9} {'strategy':<9} {'runs':>4} {'success':>7} {'nav s':>6} {'fwd s':>6} {'back s':>6} {'moves':>6} "
+          f"{'fwd':>5} {'back':>5} {'min ret':>7} {'arm mm':>7} {'arm deg':>7}")
+    for phantom in args.phantoms.split(","):
+        for strategy in args.strategies.split(","):
+            rs = [r for r in rows if r["phantom"] == phantom and r["strategy"] == strategy]
+            if not rs:
+                continue
+            rets = [r["min_retention"] for r in rs if r["min_retention"] is not None]
+            print(f"{phantom:<9} {strategy:<9} {len(rs):>4} {sum(r['success'] for r in rs) / len(rs):>7.0%} "
+                  f"{_mean(rs, 'nav_s'):>6.1f} {_mean(rs, 'forward_s'):>6.1f} {_mean(rs, 'back_s'):>6.1f} "
+                  f"{_mean(rs, 'moves'):>6.1f} {_mean(rs, 'moves_forward'):>5.1f} {_mean(rs, 'moves_back'):>5.1f} "
+                  f"{(min(rets) if rets else float('nan')):>7.3f} {_mean(rs, 'travel_mm'):>7.0f} {_mean(rs, 'travel_deg'):>7.0f}")
+            if phantom == "flow":
+                p = PAPER_FLOW
+                print(f"{'':<9} {'paper':<9} {'':>4} {'':>7} {p['forward_s'] + p['back_s']:>6.1f} {p['forward_s']:>6.1f} "
+                      f"{p['back_s']:>6.1f} {p['forward_moves'] + p['back_moves']:>6} {p['forward_moves']:>5} {p['back_moves']:>5}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1, allow_nan=False, default=lambda x: None))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

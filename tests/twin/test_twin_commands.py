@@ -55,13 +55,18 @@ def test_build_options(parser, csv_path, tmp_path):
 
 
 def test_spacing_and_retention_exclude_each_other(parser, csv_path, tmp_path, capsys):
-    with pytest.raises(SystemExit):
-        parser.parse_args(["twin", "build", str(csv_path), "-o", "x.json", "--spacing", "5", "--retention", "0.95"])
+    # a spacing in mm and a retention: refused before any geometry work (--retention goes with
+    # --spacing uniform|adaptive)
+    with pytest.raises(InputError, match="both given"):
+        _run(parser, ["twin", "build", str(csv_path), "-o", str(tmp_path / "x.json"), "--spacing", "5", "--retention", "0.95"])
+    assert not (tmp_path / "x.json").exists()
     with pytest.raises(SystemExit):
         parser.parse_args(["twin", "build", str(csv_path), "-o", "x.json", "--retention", "0.8"])
     with pytest.raises(SystemExit):
         parser.parse_args(["twin", "build", str(csv_path), "-o", "x.json", "--inlet", "1,2"])
-    assert "not allowed with argument" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parser.parse_args(["twin", "build", str(csv_path), "-o", "x.json", "--spacing", "sometimes"])
+    assert "expected a positive number of mm, 'uniform' or 'adaptive'" in capsys.readouterr().err
 
 
 def test_user_mistakes_raise_input_error(parser, tmp_path):

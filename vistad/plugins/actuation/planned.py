@@ -2,8 +2,10 @@
 
 A plan is a few fixed magnet poses, each holding the field's rotation axis AT THE ROBOT within
 the retention tolerance of the vessel tangent over a stretch of s. The arm moves only when the
-robot leaves its pose's stretch: from pose j to j+1 once s passes the switch point s_j by the
-plan's hysteresis (and back symmetrically), never on a milestone change alone. Milestone changes
+robot leaves its pose's stretch: ahead (in the leg's sense) once s passes the switch point by the
+plan's hysteresis, behind only once s leaves the pose's feasible range (a robot set back while
+the arm travels between two far-apart poses must not send the arm back: measured on the flow
+bench, that flip-flopped every 1.4 s). Never on a milestone change alone. Milestone changes
 still issue a command (no arm movement: the pose stays inside the deadband) so that legs, the
 goal and the declared field axis (the tangent at the robot) stay current.
 
@@ -46,6 +48,7 @@ class PlannedActuation(MarginActuation):
 
         plan: str | None = field(default=None, metadata={"help": "PLAN.json from `vistad twin plan` (relative to the config); unset: plan at start-up"})
         retention: float = field(default=0.95, metadata={"min": 0.5, "max": 0.999, "help": "field retention the start-up plan keeps"})
+        guard_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "going back, the pose changes this far inside its feasible range's end"})
 
     def __init__(self, options: "PlannedActuation.Options", ctx) -> None:
         super().__init__(options, ctx)
@@ -72,7 +75,7 @@ class PlannedActuation(MarginActuation):
 
     # -- hooks ------------------------------------------------------------------------------
     def _pose(self, milestone: int, state: NavState, sense: Sense) -> Target:
-        j = self.plan.pose_index(state.s_mm, self._pose_index)
+        j = self._track(state.s_mm)
         if self._pose_index is not None and j != self._pose_index:
             self.pose_changes += 1
         self._pose_index = j
@@ -83,9 +86,29 @@ class PlannedActuation(MarginActuation):
             spin, sign = -spin, -sign   # the same line: never ask the arm for a half turn
         return Target(np.asarray(p.position_mm, dtype=float), spin, self.twin.tangent_at(state.s_mm), sign)
 
+    def _track(self, s_mm: float) -> int:
+        """The pose for arc length ``s_mm``. Ahead (in the leg's sense) the pose changes once s
+        passes the switch point by the hysteresis; behind, only once s leaves the current pose's
+        feasible range (less ``guard_mm``). So a robot set back while the arm travels to the
+        next pose (the field is nobody's during the transit) does not send the arm back."""
+        plan, j = self.plan, self._pose_index
+        if j is None:
+            return plan.pose_index(s_mm, None)
+        ahead = int(self._leg_sense) if self._leg_sense is not None else 1
+        h, g, n = plan.hysteresis_mm, self.options.guard_mm, len(plan.poses)
+        for _ in range(n):
+            if j < n - 1 and ((s_mm > plan.switch_s_mm[j] + h) if ahead > 0 else (s_mm > plan.poses[j].feasible_to_mm - g)):
+                j += 1
+                continue
+            if j > 0 and ((s_mm < plan.switch_s_mm[j - 1] - h) if ahead < 0 else (s_mm < plan.poses[j].feasible_from_mm + g)):
+                j -= 1
+                continue
+            break
+        return j
+
     def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
         if self._milestone is not None and state.milestone == self._milestone:
-            j = self.plan.pose_index(state.s_mm, self._pose_index)
+            j = self._track(state.s_mm)
             if j != self._pose_index:
                 log.info("stretch_left", frm=self._pose_index, to=j, s_mm=round(state.s_mm, 3), frame_seq=state.seq)
                 self._record(state)

@@ -116,3 +116,26 @@ def test_plans_at_start_up_without_a_plan_file():
     act = PlannedActuation(PlannedActuation.Options(), ctx)
     # a fixed magnet sees the robot pass: distance band and axis tilt limit a stretch (~60 mm axial)
     assert 2 <= len(act.plan.poses) <= 3 and act.plan.min_retention >= 0.95
+
+
+def test_rotation_pauses_while_the_arm_travels_between_poses(arc, tmp_path):
+    twin, plan = arc
+    if len(plan.poses) < 2:
+        pytest.skip("one pose covers the arc")
+    act, _ = planned(twin, plan, tmp_path)
+    feed = Feed(twin)
+    sw, h = plan.switch_s_mm[0], plan.hysteresis_mm
+    act.request("start", feed.at(sw - 2 * h), feed.t)
+    move = act.on_state(feed.at(sw + 1.5 * h), feed.t)
+    assert move is not None and move.arm_move and not move.rotating and move.reason == "stretch"
+    d = float(np.linalg.norm(np.asarray(move.position_mm) - np.asarray(act.plan.poses[0].position_mm)))
+    t_move = feed.t
+    resumed = None
+    while feed.t < t_move + d / 50.0 + 10.0:
+        c = act.on_state(feed.at(sw + 1.5 * h), feed.t)
+        if c is not None:
+            resumed = c
+            break
+    assert resumed is not None and resumed.rotating and not resumed.arm_move and resumed.reason == "transit_done"
+    assert feed.t >= t_move + d / 50.0   # not before the arm can have arrived
+    assert act.transits == 1 and act.arm_movements == 2

@@ -49,6 +49,10 @@ class PlannedActuation(MarginActuation):
         plan: str | None = field(default=None, metadata={"help": "PLAN.json from `vistad twin plan` (relative to the config); unset: plan at start-up"})
         retention: float = field(default=0.95, metadata={"min": 0.5, "max": 0.999, "help": "field retention the start-up plan keeps"})
         guard_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "going back, the pose changes this far inside its feasible range's end"})
+        transit_pause: bool = field(default=True, metadata={"help": "stop the rotation while the arm travels between poses (the field is nobody's on the way)"})
+        transit_mm_s: float = field(default=50.0, metadata={"min": 1.0, "help": "magnet speed assumed for the transit time (the FRI output's v_max_mm_s)"})
+        transit_deg_s: float = field(default=30.0, metadata={"min": 1.0, "help": "spin-axis turn rate assumed for the transit time (the FRI output's w_max_deg_s)"})
+        transit_settle_s: float = field(default=0.5, metadata={"min": 0.0, "help": "added to the transit time (acceleration, settling)"})
 
     def __init__(self, options: "PlannedActuation.Options", ctx) -> None:
         super().__init__(options, ctx)
@@ -66,12 +70,18 @@ class PlannedActuation(MarginActuation):
             raise ConfigError(f"[actuation.planned]: {e}") from None
         self._pose_index: int | None = None
         self.pose_changes = 0
+        self.transits = 0
+        self._transit_until: float | None = None   # rotation resumes at this time (s, the states' clock)
         log.info("plan_ready", poses=len(self.plan.poses), worst_mismatch_deg=round(self.plan.worst_mismatch_deg, 3),
                  source=options.plan or "start-up", plan_s=round(self.plan.plan_s, 2))
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "poses": len(self.plan.poses), "pose_changes": self.pose_changes,
-                "pose": self._pose_index}
+                "pose": self._pose_index, "transits": self.transits}
+
+    def _reset_progress(self, state: NavState) -> None:
+        super()._reset_progress(state)
+        self._transit_until = None
 
     # -- hooks ------------------------------------------------------------------------------
     def _pose(self, milestone: int, state: NavState, sense: Sense) -> Target:
@@ -107,6 +117,17 @@ class PlannedActuation(MarginActuation):
         return j
 
     def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
+        if self._transit_until is not None:
+            if now < self._transit_until:
+                return None            # the arm is on its way; nothing else happens meanwhile
+            self._transit_until = None
+            self._history.clear()      # the stall window restarts with the rotation
+            self._history.append((state.t, state.s_mm))
+            assert self._milestone is not None and self._leg_sense is not None
+            if state.milestone == self._milestone:
+                return self._issue(self._pose(self._milestone, state, self._leg_sense), state, now, self._leg_sense,
+                                   True, "transit_done")
+            return super()._on_fresh_state(state, now)   # a milestone changed meanwhile: its event
         if self._milestone is not None and state.milestone == self._milestone:
             j = self._track(state.s_mm)
             if j != self._pose_index:
@@ -114,7 +135,21 @@ class PlannedActuation(MarginActuation):
                 self._record(state)
                 if self._episode_at is not None:
                     self._end_episode(state, "next stretch")
-                return self._release(state, now, "stretch")   # margin's release: the new pose, no shift
+                if not self.options.transit_pause:
+                    return self._release(state, now, "stretch")   # margin's release: the new pose, no shift
+                self._shift = None
+                assert self._leg_sense is not None
+                last = self._last
+                target = self._pose(self._milestone, state, self._leg_sense)
+                cmd = self._issue(target, state, now, self._leg_sense, False, "stretch")
+                if cmd.arm_move and last is not None:
+                    o = self.options
+                    d = float(np.linalg.norm(np.asarray(cmd.position_mm) - np.asarray(last.position_mm)))
+                    a = float(np.degrees(np.arccos(np.clip(abs(float(np.dot(cmd.spin_axis, last.spin_axis))), -1.0, 1.0))))
+                    self._transit_until = now + max(d / o.transit_mm_s, a / o.transit_deg_s) + o.transit_settle_s
+                    self.transits += 1
+                    return cmd
+                return self._issue(target, state, now, self._leg_sense, True, "stretch")
         return super()._on_fresh_state(state, now)
 
 

@@ -136,6 +136,7 @@ def test_rotation_pauses_while_the_arm_travels_between_poses(arc, tmp_path):
         if c is not None:
             resumed = c
             break
-    assert resumed is not None and resumed.rotating and not resumed.arm_move and resumed.reason == "transit_done"
+    assert resumed is not None and resumed.rotating and not resumed.arm_move
+    assert resumed.reason in ("transit_done", "milestone")   # a milestone passed meanwhile: its event
     assert feed.t >= t_move + d / 50.0   # not before the arm can have arrived
     assert act.transits == 1 and act.arm_movements == 2

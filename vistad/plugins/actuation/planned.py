@@ -128,7 +128,9 @@ class PlannedActuation(MarginActuation):
                 return self._issue(self._pose(self._milestone, state, self._leg_sense), state, now, self._leg_sense,
                                    True, "transit_done")
             return super()._on_fresh_state(state, now)   # a milestone changed meanwhile: its event
-        if self._milestone is not None and state.milestone == self._milestone:
+        if self._milestone is not None:
+            # a stretch change comes first, also when the milestone changed in the same frame:
+            # the milestone's event (legs, goal) follows once the arm is there
             j = self._track(state.s_mm)
             if j != self._pose_index:
                 log.info("stretch_left", frm=self._pose_index, to=j, s_mm=round(state.s_mm, 3), frame_seq=state.seq)

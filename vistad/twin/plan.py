@@ -88,6 +88,7 @@ class PlanOptions:
     base_from_twin: tuple[tuple[float, ...], ...] | None = None     # 4x4 T_base_twin (mm)
     flange_to_magnet: tuple[tuple[float, ...], ...] | None = None   # 4x4 T_flange_magnet (mm)
     q_rest_deg: tuple[float, ...] = _Q_REST_DEG
+    free_twist: bool = False             # the FRI output's free_twist (IK leaves the magnet's twist free)
 
     @property
     def tolerance_deg(self) -> float:
@@ -270,6 +271,73 @@ def twin_id(twin: Twin) -> str:
     return "sha256:" + hashlib.sha256(c.tobytes()).hexdigest()[:16]
 
 
+# -- reach the way the FRI output moves -----------------------------------------------------------
+
+class _Tracker:
+    """The arm as the FRI output drives it: a lerp/slerp interpolator under its speed limits
+    toward each pose (tool +z turned minimally onto the spin axis), a damped-least-squares IK
+    step per 10 ms cycle with the joint speed box, the nullspace pulled to the start posture and
+    the magnet's twist free. A pose that a one-shot IK reaches may still be unreachable along the
+    way (measured: the flow bench's arm stopped 40 mm short of a pose a full IK solved), so
+    candidate poses are checked by running this from the previous pose.
+
+    The defaults are the FRI output's (v 50 mm/s, a 250 mm/s^2, w 30 deg/s, alpha 150 deg/s^2,
+    joint speed margin 0.8, 3 IK iterations, 1 mm / 1 deg tracking tolerance)."""
+
+    DT_S = 0.01
+
+    def __init__(self, base_from_twin: np.ndarray, flange_to_magnet: np.ndarray, q_start: np.ndarray, margin_rad: float,
+                 free_twist: bool = True) -> None:
+        from vistad.io import kinematics
+        from vistad.io.transforms import Pose
+
+        self.k = kinematics
+        self.M_bt = np.asarray(base_from_twin, dtype=float)
+        self.M_fm = np.asarray(flange_to_magnet, dtype=float)
+        self.M_mf = np.linalg.inv(self.M_fm)
+        self.free_twist = free_twist
+        self.free = self.M_fm[:3, :3] @ np.array([0.0, 0.0, 1.0]) if free_twist else None
+        self.rest = np.asarray(q_start, dtype=float)
+        self.margin = margin_rad
+        self.q = self.rest.copy()
+        M = kinematics.fk(self.q) @ self.M_fm
+        self.pose = Pose.from_matrix(M)
+
+    def move(self, P_twin: np.ndarray, W_twin: np.ndarray, commit: bool = False, max_s: float = 20.0):
+        """Track to the magnet pose (twin frame); the final joints, or None if the IK stalls,
+        a joint comes within the margin of a limit, or it takes longer than ``max_s``."""
+        from vistad.io.motion import PoseInterpolator
+        from vistad.io.transforms import Pose, min_rotation_aligning
+
+        k = self.k
+        R_bt = self.M_bt[:3, :3]
+        p = R_bt @ np.asarray(P_twin, dtype=float) + self.M_bt[:3, 3]
+        a = R_bt @ unit(np.asarray(W_twin, dtype=float))
+        R_new, _ = min_rotation_aligning(self.pose.rotation, np.array([0.0, 0.0, 1.0]), a, allow_flip=True)
+        interp = PoseInterpolator()
+        interp.reset(self.pose)
+        interp.set_target(Pose(p, R_new))
+        q = self.q.copy()
+        for _ in range(int(max_s / self.DT_S)):
+            if interp.at_target:
+                break
+            pose = interp.step(self.DT_S)
+            step = k.ik_step(pose.matrix @ self.M_mf, q, self.rest, self.DT_S, 0.8, free_axis=self.free)
+            if not step.ok or not k.within_limits(step.q_next, self.margin):
+                return None
+            q = np.asarray(step.q_next, dtype=float)
+        if not interp.at_target:
+            return None
+        # where the magnet really is: with the twist free the IK tracks the FLANGE position, and a
+        # magnet mounted off the flange axis then lands elsewhere (measured: 40 mm on the flow cell)
+        M = np.linalg.inv(self.M_bt) @ k.fk(q) @ self.M_fm
+        if np.linalg.norm(M[:3, 3] - np.asarray(P_twin, dtype=float)) > 1.0 or abs(float(M[:3, 2] @ unit(np.asarray(W_twin, dtype=float)))) < math.cos(math.radians(1.0)):
+            return None
+        if commit:
+            self.q, self.pose = q, interp.pose
+        return q
+
+
 # -- path samples -----------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -366,7 +434,12 @@ class _Planner:
         self.prob = _Problem(self.path, o, lo, hi)
         self.n = len(self.path.s)
         self.max_len = int(round(o.max_stretch_mm / o.step_mm))
-        self._reach_cache: dict = {}
+        self.tracker = None
+        if o.base_from_twin is not None:
+            M_fm = np.asarray(o.flange_to_magnet, dtype=float) if o.flange_to_magnet is not None else _translation(0, 0, 80)
+            self.tracker = _Tracker(np.asarray(o.base_from_twin, dtype=float), M_fm,
+                                    np.radians(np.asarray(o.q_rest_deg, dtype=float)), math.radians(o.joint_margin_deg),
+                                    o.free_twist)
 
     # -- candidate sweep --------------------------------------------------------------------
     def _candidates(self, i0: int, prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -491,33 +564,12 @@ class _Planner:
         return x, i0 + int(_reach(v)[0]) - 1, sense
 
     # -- reachability ---------------------------------------------------------------------------
-    def _ik(self, P: np.ndarray, W: np.ndarray, seed: np.ndarray | None) -> np.ndarray | None:
-        o = self.o
-        if o.base_from_twin is None:
+    def _ik(self, P: np.ndarray, W: np.ndarray, seed: np.ndarray | None = None, commit: bool = False) -> np.ndarray | None:
+        """Joints at the pose as the arm gets there from the previous pose (:class:`_Tracker`);
+        None if it cannot; an empty vector when there is no cell (not checked)."""
+        if self.tracker is None:
             return np.zeros(0)   # no cell: reachability not checked (an empty joint vector)
-        from vistad.io import kinematics
-
-        M_bt = np.asarray(o.base_from_twin, dtype=float)
-        M_fm = np.asarray(o.flange_to_magnet, dtype=float) if o.flange_to_magnet is not None else _translation(0, 0, 80)
-        M_mf = np.linalg.inv(M_fm)
-        rest = np.radians(np.asarray(o.q_rest_deg, dtype=float))
-        seeds = [seed if seed is not None and len(seed) else rest]
-        margin = math.radians(o.joint_margin_deg)
-        for sign in (1.0, -1.0):
-            z = sign * unit(W)
-            x = unit(np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0]))
-            for twist in np.radians(np.arange(0.0, 360.0, 90.0)):
-                xr = math.cos(twist) * x + math.sin(twist) * np.cross(z, x)
-                R = np.stack([xr, np.cross(z, xr), z], axis=1)
-                M_tm = np.eye(4)
-                M_tm[:3, :3] = R
-                M_tm[:3, 3] = P
-                T = M_bt @ M_tm @ M_mf
-                for q0 in seeds:
-                    r = kinematics.ik(T, q0, rest, max_iter=40)
-                    if r.ok and kinematics.within_limits(r.q, margin):
-                        return r.q
-        return None
+        return self.tracker.move(P, W, commit=commit)
 
     # -- the plan -----------------------------------------------------------------------------------
     def best_from(self, i0: int, prev_P: np.ndarray | None, prev_q) -> tuple[np.ndarray, np.ndarray, int, int, Any]:
@@ -582,6 +634,8 @@ class _Planner:
                                  f"{self.path.s[end] - self.path.s[i0]:.1f} mm, not more than the {o.overlap_mm} mm overlap; "
                                  "expected a lower retention or a smaller overlap_mm")
             raw.append((P, W, i0, end, sense, q))
+            if self.tracker is not None:
+                self.tracker.move(P, W, commit=True)   # the arm is there now: the next pose starts from here
             log.debug("plan_pose", n=len(raw), s_from=round(self.path.s[i0], 2), s_to=round(self.path.s[end], 2))
             if end >= self.n - 1:
                 break
@@ -591,17 +645,25 @@ class _Planner:
         switch_idx = [(raw[j + 1][2] + raw[j][3]) // 2 for j in range(len(raw) - 1)]
         h = int(math.ceil(o.hysteresis_mm / o.step_mm))
         poses: list[PlannedPose] = []
+        if self.tracker is not None:   # centring changes the poses: the arm's path is re-run from the start
+            self.tracker = _Tracker(self.tracker.M_bt, self.tracker.M_fm, self.tracker.rest, self.tracker.margin,
+                                    self.tracker.free_twist)
         for j, (P, W, a, b, sense, q) in enumerate(raw):
             lo = 0 if j == 0 else max(a, switch_idx[j - 1] - h - 1)
             hi = self.n - 1 if j == len(raw) - 1 else min(b, switch_idx[j] + h + 1)
             prev = poses[j - 1].position_mm if j else None
             x, w = self._solve(np.concatenate([P, _angles(W)]), lo, hi, prev, sense)   # centring
             Pc, Wc = x[:3], _axis(x[3:])
-            if w > 0.0 or (self.o.base_from_twin is not None and self._ik(Pc, Wc, q if q is not None and len(q) else None) is None):
+            qc = None
+            if w <= 0.0 and self.tracker is not None:
+                qc = self.tracker.move(Pc, Wc, commit=True)
+            if w > 0.0 or (self.tracker is not None and qc is None):
                 Pc, Wc = P, W   # keep the feasible original
-            qc = self._ik(Pc, Wc, q if q is not None and len(q) else None) if o.base_from_twin is not None else None
+                if self.tracker is not None:
+                    qc = self.tracker.move(Pc, Wc, commit=True)
+                    if qc is None:
+                        log.warning("plan_reach_unverified", pose=j, why="the arm's path from the centred previous pose stalls")
             poses.append(self._describe(Pc, Wc, sense, lo, hi, qc))
-        # a centred pose must still be within max_move of its neighbours
         prof_s, prof_m = self._profile(poses, switch_idx, h)
         plan = Plan(tuple(poses), tuple(float(self.path.s[i]) for i in switch_idx), float(o.hysteresis_mm),
                     float(self.path.s[-1]), twin_id(self.twin), prof_s, prof_m, o.to_json(), time.perf_counter() - t0)
@@ -716,6 +778,7 @@ def options_from_tables(raw: dict[str, Any], base: PlanOptions = PlanOptions(), 
 
             M = np.asarray(pose_from_config(fri["base_from_twin"], f"{source}: [output.fri] base_from_twin").matrix)
             changes["base_from_twin"] = tuple(tuple(float(x) for x in row) for row in M)
+            changes["free_twist"] = bool(fri.get("free_twist", False))
             if "flange_to_magnet" in fri:
                 F = np.asarray(pose_from_config(fri["flange_to_magnet"], f"{source}: [output.fri] flange_to_magnet").matrix)
                 changes["flange_to_magnet"] = tuple(tuple(float(x) for x in row) for row in F)

@@ -58,6 +58,17 @@ def _recording_issue(self, *args, **kwargs):
 
 def _config(phantom: str, strategy: str, seed: int):
     path = REPO / CONFIGS[phantom]
+    if phantom == "sinusoid":
+        # The sinusoid example mounts the magnet across the flange with free_twist = true: the
+        # twist-free IK then tracks the flange, not the magnet, which lands tens of mm off a far
+        # pose (docs/placement.md). Every strategy runs it without free_twist here (as flow.toml).
+        import tempfile
+
+        text = path.read_text().replace("free_twist = true", "free_twist = false")
+        text = text.replace('"../phantoms/', f'"{REPO}/etc/phantoms/').replace('"../../out/', f'"{REPO}/out/')
+        tmp = Path(tempfile.mkdtemp(prefix="vistad-placement-")) / path.name
+        tmp.write_text(text)
+        path = tmp
     raw = read_toml(path)
     folder = REPO / "etc" / "phantoms" / phantom
     act = dict(raw.get("actuation") or {})

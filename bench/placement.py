@@ -3,7 +3,8 @@ helix, sinusoid and flow phantoms x {margin today, adaptive milestones, planned 
 
 Per run: arm movements (forward, back), navigation time (forward, back), success, the lowest
 field retention cos(theta) AT THE ROBOT along the path (the simulator's field, sampled every
-0.1 s of virtual time while the field rotates and the arm is not between poses), and the total
+0.1 s of virtual time while the field rotates and the measured magnet is within 2 mm of its
+commanded pose), and the total
 commanded magnet travel (mm, and degrees of spin-axis turn). The flow rows are printed beside
 the paper's 15 s / 9 movements forward and 29 s / 15 back.
 
@@ -12,7 +13,8 @@ the paper's 15 s / 9 movements forward and 29 s / 15 back.
 * planned: ``use = "planned"`` with ``plan.json`` (``vistad twin plan``).
 
 Every run gets ``[safety] max_step_mm = 150`` (the planned poses are far apart; the milestone
-strategies never step that far, so it changes nothing for them). The runs reuse the closed-loop
+strategies never step that far, so it changes nothing for them), the arm at 100 mm/s and
+60 deg/s, and on the sinusoid no free_twist (see ``_config``). The runs reuse the closed-loop
 bench's code path (tests/bench/test_closed_loop.py ``bench_config``, the Daemon with an inline
 executor under looptime).
 
@@ -45,6 +47,8 @@ from vistad.plugins.actuation import base as actuation_base  # noqa: E402
 CONFIGS = {"helix": "etc/vistad.toml", "sinusoid": "etc/examples/sinusoid.toml", "flow": "etc/examples/flow.toml"}
 PAPER_FLOW = {"forward_s": 15.0, "forward_moves": 9, "back_s": 29.0, "back_moves": 15}
 SAMPLE_S = 0.1
+ARM_MM_S = 100.0
+ARM_DEG_S = 60.0
 
 _commands: list = []
 _original_issue = actuation_base.EventActuation._issue
@@ -58,17 +62,25 @@ def _recording_issue(self, *args, **kwargs):
 
 def _config(phantom: str, strategy: str, seed: int):
     path = REPO / CONFIGS[phantom]
-    if phantom == "sinusoid":
-        # The sinusoid example mounts the magnet across the flange with free_twist = true: the
-        # twist-free IK then tracks the flange, not the magnet, which lands tens of mm off a far
-        # pose (docs/placement.md). Every strategy runs it without free_twist here (as flow.toml).
-        import tempfile
+    # A temp copy of the config for every run (paths made absolute): the arm at 100 mm/s and
+    # 60 deg/s (the FRI output's defaults are 50 and 30; the paper's arm made 10-30 cm moves),
+    # and, on the sinusoid, no free_twist (its magnet is mounted across the flange: the
+    # twist-free IK tracks the flange and lands the magnet tens of mm off a far pose,
+    # docs/placement.md). The same for every strategy.
+    import tempfile
 
-        text = path.read_text().replace("free_twist = true", "free_twist = false")
-        text = text.replace('"../phantoms/', f'"{REPO}/etc/phantoms/').replace('"../../out/', f'"{REPO}/out/')
-        tmp = Path(tempfile.mkdtemp(prefix="vistad-placement-")) / path.name
-        tmp.write_text(text)
-        path = tmp
+    text = path.read_text()
+    if phantom == "sinusoid":
+        text = text.replace("free_twist = true", "free_twist = false")
+    if "v_max_mm_s" not in text:
+        text = text.replace("[output.fri]\n", f"[output.fri]\nv_max_mm_s = {ARM_MM_S}\nw_max_deg_s = {ARM_DEG_S}\n", 1)
+    folder_rel = path.parent
+    text = text.replace('"../phantoms/', f'"{REPO}/etc/phantoms/').replace('"../../out/', f'"{REPO}/out/')
+    text = text.replace('"phantoms/', f'"{REPO}/etc/phantoms/').replace('"../out/', f'"{REPO}/out/')
+    del folder_rel
+    tmp = Path(tempfile.mkdtemp(prefix="vistad-placement-")) / path.name
+    tmp.write_text(text)
+    path = tmp
     raw = read_toml(path)
     folder = REPO / "etc" / "phantoms" / phantom
     act = dict(raw.get("actuation") or {})
@@ -81,7 +93,8 @@ def _config(phantom: str, strategy: str, seed: int):
         act = {"use": "margin", "margin": margin_table}
         nav = {"twin": str(folder / "twin_adaptive.json")}
     elif strategy == "planned":
-        planned = {**margin_table, **dict(act.get("planned") or {}), "plan": str(folder / "plan.json")}
+        planned = {**margin_table, **dict(act.get("planned") or {}), "plan": str(folder / "plan.json"),
+                   "transit_mm_s": ARM_MM_S, "transit_deg_s": ARM_DEG_S}
         act = {"use": "planned", "planned": planned}
         nav = {"twin": str(folder / "twin.json")}
     else:
@@ -103,7 +116,11 @@ async def _run(cfg) -> tuple[dict, list, list]:
             if world is None or world.t is None:
                 continue
             st = world.robot_state(asyncio.get_running_loop().time())
-            if st.rotating:
+            cmd = getattr(d, "actuation", None) and d.actuation.last_command
+            magnet = world._magnet_mm   # the measured magnet (arm telemetry), bench-only peek
+            # count only where the arm is at its commanded pose (not in transit)
+            if st.rotating and cmd is not None and magnet is not None and \
+                    float(np.linalg.norm(np.asarray(magnet) - np.asarray(cmd.position_mm))) <= 2.0:
                 samples.append((st.t, st.s_mm, st.theta_deg))
 
     task = asyncio.create_task(sample())
@@ -150,7 +167,7 @@ def measure(phantom: str, strategy: str, seed: int) -> dict:
                 arm_settle_until = c.t_issued + 0.5 + step / 50.0   # skip the transit (arm between poses)
                 settle.append((c.t_issued, arm_settle_until))
             last_pose = (p, a)
-    thetas = [th for (t, _, th) in samples if not any(a <= t <= b for a, b in settle)]
+    thetas = [th for (_, _, th) in samples]
     worst = max(thetas) if thetas else float("nan")
     ok = summary.get("result") == "done" and summary.get("final_milestone") == 0
     return {

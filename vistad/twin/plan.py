@@ -597,29 +597,52 @@ class _Planner:
         D = np.array(distinct)
         v, _ = self.prob.violations(P[D], W[D], i0, hi_end)
         full = _reach(v)
-        picked: list[tuple[int, Any]] = []
+        # cheap first: a one-shot IK on the candidates, in order of reach
+        picked: list[int] = []
         for j in np.argsort(-full, kind="stable"):
             if full[j] == 0 or len(picked) >= 3:
                 break
-            q = self._ik(P[D[j]], W[D[j]], prev_q)
-            if q is not None:
-                picked.append((int(D[j]), q))
-        if not picked:
-            raise InputError(f"plan: no reachable magnet pose (IK with {self.o.joint_margin_deg} deg joint margins) "
-                             f"covers s = {self.path.s[i0]:.1f} mm; expected a cell transform that puts the vessel in reach")
-        best = None
-        for k, q in picked:
-            hi_end = min(self.n - 1, i0 + self.max_len)
+            if self._ik_once(P[D[j]], W[D[j]]):
+                picked.append(int(D[j]))
+        cands = []
+        for k in picked:
             v, ev = self.prob.violations(P[k][None], W[k][None], i0, hi_end)
-            cand = (P[k].copy(), W[k].copy(), i0 + int(_reach(v)[0]) - 1, int(ev["sense"][0]), q)
+            cands.append((P[k].copy(), W[k].copy(), i0 + int(_reach(v)[0]) - 1, int(ev["sense"][0])))
             x, end, sense = self._extend(P[k], W[k], i0, int(reach[k]), prev_P)
-            if end > cand[2]:
-                qx = self._ik(x[:3], _axis(x[3:]), q if len(q) else prev_q)
-                if qx is not None:
-                    cand = (x[:3].copy(), _axis(x[3:]), end, sense, qx)
-            if best is None or cand[2] > best[2]:
-                best = cand
-        return best
+            if end > cands[-1][2] and self._ik_once(x[:3], _axis(x[3:])):
+                cands.append((x[:3].copy(), _axis(x[3:]), end, sense))
+        # then the arm's real path from the previous pose, best first (the expensive check)
+        for Pk, Wk, end, sense in sorted(cands, key=lambda c: -c[2]):
+            q = self._ik(Pk, Wk)
+            if q is not None:
+                return Pk, Wk, end, sense, q
+        raise InputError(f"plan: no reachable magnet pose (IK with {self.o.joint_margin_deg} deg joint margins, along the "
+                         f"arm's path from the previous pose) covers s = {self.path.s[i0]:.1f} mm; expected a cell "
+                         "transform that puts the vessel in reach")
+
+    def _ik_once(self, P: np.ndarray, W: np.ndarray) -> bool:
+        """A one-shot IK (magnet twist free, both spin signs) with the joint margins: the cheap
+        filter before the path check. True without a cell."""
+        o = self.o
+        if o.base_from_twin is None:
+            return True
+        from vistad.io import kinematics
+
+        tr = self.tracker
+        rest = tr.rest if tr is not None else np.radians(np.asarray(o.q_rest_deg, dtype=float))
+        seed = tr.q if tr is not None else rest
+        for sign in (1.0, -1.0):
+            z = sign * unit(W)
+            x = unit(np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0]))
+            for twist in np.radians(np.arange(0.0, 360.0, 90.0)):
+                xr = math.cos(twist) * x + math.sin(twist) * np.cross(z, x)
+                M_tm = np.eye(4)
+                M_tm[:3, :3] = np.stack([xr, np.cross(z, xr), z], axis=1)
+                M_tm[:3, 3] = P
+                r = kinematics.ik(tr.M_bt @ M_tm @ tr.M_mf, seed, rest, max_iter=40)
+                if r.ok and kinematics.within_limits(r.q, tr.margin):
+                    return True
+        return False
 
     def run(self) -> Plan:
         t0 = time.perf_counter()

@@ -13,8 +13,8 @@ the paper's 15 s / 9 movements forward and 29 s / 15 back.
 * planned: ``use = "planned"`` with ``plan.json`` (``vistad twin plan``).
 
 Every run gets ``[safety] max_step_mm = 150`` (the planned poses are far apart; the milestone
-strategies never step that far, so it changes nothing for them), the arm at 100 mm/s and
-60 deg/s, and on the sinusoid no free_twist (see ``_config``). The runs reuse the closed-loop
+strategies never step that far, so it changes nothing for them) and on the sinusoid no
+free_twist (see ``_config``). The runs reuse the closed-loop
 bench's code path (tests/bench/test_closed_loop.py ``bench_config``, the Daemon with an inline
 executor under looptime).
 
@@ -47,8 +47,6 @@ from vistad.plugins.actuation import base as actuation_base  # noqa: E402
 CONFIGS = {"helix": "etc/vistad.toml", "sinusoid": "etc/examples/sinusoid.toml", "flow": "etc/examples/flow.toml"}
 PAPER_FLOW = {"forward_s": 15.0, "forward_moves": 9, "back_s": 29.0, "back_moves": 15}
 SAMPLE_S = 0.1
-ARM_MM_S = 100.0
-ARM_DEG_S = 60.0
 
 _commands: list = []
 _original_issue = actuation_base.EventActuation._issue
@@ -62,18 +60,16 @@ def _recording_issue(self, *args, **kwargs):
 
 def _config(phantom: str, strategy: str, seed: int):
     path = REPO / CONFIGS[phantom]
-    # A temp copy of the config for every run (paths made absolute): the arm at 100 mm/s and
-    # 60 deg/s (the FRI output's defaults are 50 and 30; the paper's arm made 10-30 cm moves),
-    # and, on the sinusoid, no free_twist (its magnet is mounted across the flange: the
-    # twist-free IK tracks the flange and lands the magnet tens of mm off a far pose,
-    # docs/placement.md). The same for every strategy.
+    # A temp copy of the config for every run (paths made absolute) and, on the sinusoid, no
+    # free_twist (its magnet is mounted across the flange: the twist-free IK tracks the flange
+    # and lands the magnet tens of mm off a far pose, docs/placement.md). The same for every
+    # strategy. The arm speed is the config's (flow.toml: 100 mm/s, 60 deg/s; the others the FRI
+    # output's 50 mm/s, 30 deg/s: at 100 mm/s the helix's margin runs tripped the FRI IK).
     import tempfile
 
     text = path.read_text()
     if phantom == "sinusoid":
         text = text.replace("free_twist = true", "free_twist = false")
-    if "v_max_mm_s" not in text:
-        text = text.replace("[output.fri]\n", f"[output.fri]\nv_max_mm_s = {ARM_MM_S}\nw_max_deg_s = {ARM_DEG_S}\n", 1)
     folder_rel = path.parent
     text = text.replace('"../phantoms/', f'"{REPO}/etc/phantoms/').replace('"../../out/', f'"{REPO}/out/')
     text = text.replace('"phantoms/', f'"{REPO}/etc/phantoms/').replace('"../out/', f'"{REPO}/out/')
@@ -93,8 +89,9 @@ def _config(phantom: str, strategy: str, seed: int):
         act = {"use": "margin", "margin": margin_table}
         nav = {"twin": str(folder / "twin_adaptive.json")}
     elif strategy == "planned":
+        fri = (raw.get("output") or {}).get("fri") or {}
         planned = {**margin_table, **dict(act.get("planned") or {}), "plan": str(folder / "plan.json"),
-                   "transit_mm_s": ARM_MM_S, "transit_deg_s": ARM_DEG_S}
+                   "transit_mm_s": float(fri.get("v_max_mm_s", 50.0)), "transit_deg_s": float(fri.get("w_max_deg_s", 30.0))}
         act = {"use": "planned", "planned": planned}
         nav = {"twin": str(folder / "twin.json")}
     else:
@@ -145,8 +142,6 @@ def measure(phantom: str, strategy: str, seed: int) -> dict:
     t_start = t_turn = t_end = None
     travel_mm = travel_deg = 0.0
     last_pose = None
-    arm_settle_until = -1.0
-    settle = []
     for c in cmds:
         if c.rotating and t_start is None:
             t_start = c.t_issued
@@ -164,8 +159,6 @@ def measure(phantom: str, strategy: str, seed: int) -> dict:
                 step = float(np.linalg.norm(p - last_pose[0]))
                 travel_mm += step
                 travel_deg += math.degrees(math.acos(min(1.0, abs(float(a @ last_pose[1])))))
-                arm_settle_until = c.t_issued + 0.5 + step / 50.0   # skip the transit (arm between poses)
-                settle.append((c.t_issued, arm_settle_until))
             last_pose = (p, a)
     thetas = [th for (_, _, th) in samples]
     worst = max(thetas) if thetas else float("nan")

@@ -58,6 +58,9 @@ def _recording_issue(self, *args, **kwargs):
     return cmd
 
 
+PLANNED_EXTRA: dict = {}
+
+
 def _config(phantom: str, strategy: str, seed: int):
     path = REPO / CONFIGS[phantom]
     # A temp copy of the config for every run (paths made absolute) and, on the sinusoid, no
@@ -91,7 +94,8 @@ def _config(phantom: str, strategy: str, seed: int):
     elif strategy == "planned":
         fri = (raw.get("output") or {}).get("fri") or {}
         planned = {**margin_table, **dict(act.get("planned") or {}), "plan": str(folder / "plan.json"),
-                   "transit_mm_s": float(fri.get("v_max_mm_s", 50.0)), "transit_deg_s": float(fri.get("w_max_deg_s", 30.0))}
+                   "transit_mm_s": float(fri.get("v_max_mm_s", 50.0)), "transit_deg_s": float(fri.get("w_max_deg_s", 30.0)),
+                   **PLANNED_EXTRA}
         act = {"use": "planned", "planned": planned}
         nav = {"twin": str(folder / "twin.json")}
     else:
@@ -193,7 +197,10 @@ def main() -> int:
     ap.add_argument("--strategies", default="margin,adaptive,planned")
     ap.add_argument("--seeds", default="0-9")
     ap.add_argument("--json", type=Path, help="write every run's numbers here")
+    ap.add_argument("--no-transit-pause", action="store_true", help="planned: keep rotating while the arm travels")
     args = ap.parse_args()
+    if args.no_transit_pause:
+        PLANNED_EXTRA["transit_pause"] = False
     vlog.configure("error", "console")
     actuation_base.EventActuation._issue = _recording_issue
     rows = []

@@ -394,7 +394,26 @@ class _Problem:
                 u = np.clip(np.sum((robot - prev) * d, -1) / np.maximum(np.sum(d * d, -1), 1e-9), 0.0, 1.0)
                 near = np.linalg.norm(prev + u[..., None] * d - robot, axis=-1)
                 v = np.maximum(v, (self.o.min_distance_mm - near) / 2.0)
+                if self.o.max_pull_mN is not None:
+                    # the robot waits (rotation off) while the magnet passes: its pull there must
+                    # not drag the robot (measured on the sinusoid: 8 mm back during one transit)
+                    v = np.maximum(v, (self._transit_pull_mN(prev, P, robot) - self.o.max_pull_mN) / 0.02)
         return v
+
+    def _transit_pull_mN(self, prev: np.ndarray, P: np.ndarray, robot: np.ndarray) -> np.ndarray:
+        """Largest |axial pull| (mN) on a robot at ``robot`` from a magnet moving straight from
+        ``prev`` to each row of ``P`` (8 points along the way; the still magnet's field
+        magnitude taken as the rotating one's RMS, the same order)."""
+        P = np.atleast_2d(P)
+        i = int(np.argmin(np.linalg.norm(self.path.c - robot, axis=1)))
+        c, t = self.path.c[i:i + 1], self.path.t[i:i + 1]
+        worst = np.zeros(len(P))
+        for f in np.linspace(0.0, 1.0, 8):
+            Q = prev + f * (P - prev)
+            ev = evaluate(Q, np.tile(t, (len(P), 1)), c, t, magnet_moment_Am2=self.o.magnet_moment_Am2,
+                          robot_moment_Am2=self.o.robot_moment_Am2, with_pull=True)
+            worst = np.maximum(worst, np.abs(ev["pull_mN"][:, 0]))
+        return worst
 
 
 def _fib_sphere(n: int) -> np.ndarray:

@@ -9,7 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from vistad.cli import main as cli_main
+import argparse
+
+from vistad.twin import commands
+from vistad.errors import InputError
 from vistad.sim.phantoms import get_phantom
 from vistad.twin.build import twin_from_points
 from vistad.twin.model import Twin
@@ -24,6 +27,15 @@ from vistad.twin.spacing import (
 )
 
 TOL_95 = 18.26
+
+
+def cli_main(argv: list[str]) -> int:
+    """The twin commands through argparse (not vistad.cli.main, which configures logging on the
+    captured stdout for the rest of the session)."""
+    p = argparse.ArgumentParser(prog="vistad")
+    commands.register(p.add_subparsers(dest="command"))
+    args = p.parse_args(argv)
+    return args.func(args)
 
 
 @pytest.mark.parametrize("name", ["arc", "helix", "sinusoid", "flow"])
@@ -120,7 +132,6 @@ def test_cli_build_adaptive_and_show(tmp_path, capsys):
 def test_cli_rejects_mm_spacing_with_retention(tmp_path, capsys):
     pts = tmp_path / "arc.csv"
     np.savetxt(pts, get_phantom("arc").sample(0.5), delimiter=",", header="x,y,z", comments="")
-    rc = cli_main(["twin", "build", str(pts), "-o", str(tmp_path / "t.json"), "--spacing", "5", "--retention", "0.95"])
-    assert rc == 2
-    assert "vistad: error:" in capsys.readouterr().err
+    with pytest.raises(InputError, match="both given"):
+        cli_main(["twin", "build", str(pts), "-o", str(tmp_path / "t.json"), "--spacing", "5", "--retention", "0.95"])
     assert not (tmp_path / "t.json").exists()

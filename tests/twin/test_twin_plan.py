@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vistad.cli import main as cli_main
+import argparse
+
+from vistad.twin import commands
 from vistad.errors import InputError
 from vistad.io import kinematics
 from vistad.sim.field import field_at_robot
@@ -22,6 +24,15 @@ from vistad.twin.model import Twin
 from vistad.twin.plan import Plan, PlanOptions, options_from_config, plan_twin, twin_id
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def cli_main(argv: list[str]) -> int:
+    """The twin commands through argparse (not vistad.cli.main, which configures logging on the
+    captured stdout for the rest of the session)."""
+    p = argparse.ArgumentParser(prog="vistad")
+    commands.register(p.add_subparsers(dest="command"))
+    args = p.parse_args(argv)
+    return args.func(args)
 
 
 @pytest.fixture(scope="module")

@@ -382,7 +382,8 @@ class _Problem:
             v = np.maximum(v, (np.abs(ev["pull_mN"]) - o.max_pull_mN) / 0.02)
         return v, ev
 
-    def static(self, P: np.ndarray, prev: np.ndarray | None, robot: np.ndarray | None = None) -> np.ndarray:
+    def static(self, P: np.ndarray, prev: np.ndarray | None, robot: np.ndarray | None = None,
+               transit_pull: bool = True) -> np.ndarray:
         """Normalised pose-only violation (K,): workspace box, the move from the previous pose,
         and that move's straight path (the arm interpolates linearly) passing no nearer than
         ``min_distance_mm`` to the robot where it switches (``robot``)."""
@@ -394,7 +395,7 @@ class _Problem:
                 u = np.clip(np.sum((robot - prev) * d, -1) / np.maximum(np.sum(d * d, -1), 1e-9), 0.0, 1.0)
                 near = np.linalg.norm(prev + u[..., None] * d - robot, axis=-1)
                 v = np.maximum(v, (self.o.min_distance_mm - near) / 2.0)
-                if self.o.max_pull_mN is not None:
+                if self.o.max_pull_mN is not None and transit_pull:
                     # the robot waits (rotation off) while the magnet passes: its pull there must
                     # not drag the robot (measured on the sinusoid: 8 mm back during one transit)
                     v = np.maximum(v, (self._transit_pull_mN(prev, P, robot) - self.o.max_pull_mN) / 0.02)
@@ -478,6 +479,10 @@ class _Planner:
         W = np.concatenate(Ws)
         robot = None if prev is None else p.c[min(self.n - 1, i0 + int(round(0.5 * o.overlap_mm / step)))]
         keep = self.prob.static(P, prev, robot) <= 0.0
+        if not keep.any() and prev is not None:
+            # no move avoids pulling the waiting robot (a tight bend): accept the pull, say so
+            log.warning("plan_transit_pull", s_mm=round(float(p.s[i0]), 2), max_pull_mN=o.max_pull_mN)
+            keep = self.prob.static(P, prev, robot, transit_pull=False) <= 0.0
         P, W = P[keep], W[keep]
         if len(P) == 0:
             return P, W, np.zeros(0, dtype=int)

@@ -197,10 +197,10 @@ def main() -> int:
     ap.add_argument("--strategies", default="margin,adaptive,planned")
     ap.add_argument("--seeds", default="0-9")
     ap.add_argument("--json", type=Path, help="write every run's numbers here")
-    ap.add_argument("--no-transit-pause", action="store_true", help="planned: keep rotating while the arm travels")
+    ap.add_argument("--transit-pause", action="store_true", help="planned: stop the rotation while the arm travels")
     args = ap.parse_args()
-    if args.no_transit_pause:
-        PLANNED_EXTRA["transit_pause"] = False
+    if args.transit_pause:
+        PLANNED_EXTRA["transit_pause"] = True
     vlog.configure("error", "console")
     actuation_base.EventActuation._issue = _recording_issue
     rows = []
@@ -211,6 +211,8 @@ def main() -> int:
             for seed in _seeds(args.seeds):
                 r = measure(phantom, strategy, seed)
                 rows.append(r)
+                if args.json:   # after every run, so a cut-short table keeps what it measured
+                    args.json.write_text(json.dumps(rows, indent=1, allow_nan=False, default=lambda x: None))
                 ret = "-" if r["min_retention"] is None else f"{r['min_retention']:.3f}"
                 print(f"{phantom:<9} {strategy:<9} {seed:>4} {r['result']:<7} {r['nav_s'] or 0:>6.1f} {r['forward_s'] or 0:>6.1f} "
                       f"{r['back_s'] or 0:>6.1f} {r['moves']:>5} {r['moves_forward']:>3}/{r['moves_back']:<3} {ret:>7} "

@@ -122,7 +122,7 @@ def test_rotation_pauses_while_the_arm_travels_between_poses(arc, tmp_path):
     twin, plan = arc
     if len(plan.poses) < 2:
         pytest.skip("one pose covers the arc")
-    act, _ = planned(twin, plan, tmp_path)
+    act, _ = planned(twin, plan, tmp_path, transit_pause=True)
     feed = Feed(twin)
     sw, h = plan.switch_s_mm[0], plan.hysteresis_mm
     act.request("start", feed.at(sw - 2 * h), feed.t)

@@ -49,7 +49,7 @@ class PlannedActuation(MarginActuation):
         plan: str | None = field(default=None, metadata={"help": "PLAN.json from `vistad twin plan` (relative to the config); unset: plan at start-up"})
         retention: float = field(default=0.95, metadata={"min": 0.5, "max": 0.999, "help": "field retention the start-up plan keeps"})
         guard_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "going back, the pose changes this far inside its feasible range's end"})
-        transit_pause: bool = field(default=True, metadata={"help": "stop the rotation while the arm travels between poses (the field is nobody's on the way)"})
+        transit_pause: bool = field(default=False, metadata={"help": "stop the rotation while the arm travels between poses (measured: costs the helix ~12 s at 50 mm/s, 30 deg/s and saves no movement)"})
         transit_mm_s: float = field(default=50.0, metadata={"min": 1.0, "help": "magnet speed assumed for the transit time (the FRI output's v_max_mm_s)"})
         transit_deg_s: float = field(default=30.0, metadata={"min": 1.0, "help": "spin-axis turn rate assumed for the transit time (the FRI output's w_max_deg_s)"})
         transit_settle_s: float = field(default=0.5, metadata={"min": 0.0, "help": "added to the transit time (acceleration, settling)"})

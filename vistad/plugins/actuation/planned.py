@@ -1,0 +1,160 @@
+"""``planned``: the magnet follows a field-aware placement plan (:mod:`vistad.twin.plan`).
+
+A plan is a few fixed magnet poses, each holding the field's rotation axis AT THE ROBOT within
+the retention tolerance of the vessel tangent over a stretch of s. The arm moves only when the
+robot leaves its pose's stretch: ahead (in the leg's sense) once s passes the switch point by the
+plan's hysteresis, behind only once s leaves the pose's feasible range (a robot set back while
+the arm travels between two far-apart poses must not send the arm back: measured on the flow
+bench, that flip-flopped every 1.4 s). Never on a milestone change alone. Milestone changes
+still issue a command (no arm movement: the pose stays inside the deadband) so that legs, the
+goal and the declared field axis (the tangent at the robot) stay current.
+
+Everything else is ``margin``'s, reused by inheritance: the 25 mm stall shift along the
+direction of travel from the current pose (spin re-aimed at the robot), its release and retry,
+the HOLD after ``max_attempts``, pause/resume/reverse/goal and the return trip.
+
+The plan comes from ``plan`` (a PLAN.json made by ``vistad twin plan`` for this twin; its
+twin fingerprint must match) or, without it, is made at start-up from the twin, the config
+file's ``[safety]`` band, workspace and ``max_step_mm``, and its ``[output.fri]`` cell
+transform (``anchor = "base"``), which takes seconds (a helix: ~15 s on one core).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import structlog
+
+from vistad.errors import ConfigError, InputError
+from vistad.hookspecs import hookimpl
+from vistad.plugins.actuation.base import Target
+from vistad.plugins.actuation.margin import MarginActuation
+from vistad.types import MagnetCommand, NavState, Sense
+
+log = structlog.get_logger(__name__)
+
+
+class PlannedActuation(MarginActuation):
+    """Fixed magnet poses per stretch of s (a placement plan), with margin's stall handling."""
+
+    name = "planned"
+    kind = "actuation"
+
+    @dataclass(frozen=True)
+    class Options(MarginActuation.Options):
+        """The ``[actuation.planned]`` table: margin's options plus the plan."""
+
+        plan: str | None = field(default=None, metadata={"help": "PLAN.json from `vistad twin plan` (relative to the config); unset: plan at start-up"})
+        retention: float = field(default=0.95, metadata={"min": 0.5, "max": 0.999, "help": "field retention the start-up plan keeps"})
+        guard_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "going back, the pose changes this far inside its feasible range's end"})
+        transit_pause: bool = field(default=False, metadata={"help": "stop the rotation while the arm travels between poses (measured: costs the helix ~12 s at 50 mm/s, 30 deg/s and saves no movement)"})
+        transit_mm_s: float = field(default=50.0, metadata={"min": 1.0, "help": "magnet speed assumed for the transit time (the FRI output's v_max_mm_s)"})
+        transit_deg_s: float = field(default=30.0, metadata={"min": 1.0, "help": "spin-axis turn rate assumed for the transit time (the FRI output's w_max_deg_s)"})
+        transit_settle_s: float = field(default=0.5, metadata={"min": 0.0, "help": "added to the transit time (acceleration, settling)"})
+
+    def __init__(self, options: "PlannedActuation.Options", ctx) -> None:
+        super().__init__(options, ctx)
+        self.options: PlannedActuation.Options = options
+        from vistad.twin.plan import Plan, PlanOptions, options_from_config, plan_twin
+
+        try:
+            if options.plan is not None:
+                self.plan = Plan.load(ctx.resolve_path(options.plan), twin=self.twin)
+            else:
+                base = PlanOptions(retention=options.retention)
+                popts = options_from_config(ctx.config_path, base) if ctx.config_path is not None else base
+                self.plan = plan_twin(self.twin, popts)
+        except InputError as e:
+            raise ConfigError(f"[actuation.planned]: {e}") from None
+        self._pose_index: int | None = None
+        self.pose_changes = 0
+        self.transits = 0
+        self._transit_until: float | None = None   # rotation resumes at this time (s, the states' clock)
+        log.info("plan_ready", poses=len(self.plan.poses), worst_mismatch_deg=round(self.plan.worst_mismatch_deg, 3),
+                 source=options.plan or "start-up", plan_s=round(self.plan.plan_s, 2))
+
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), "poses": len(self.plan.poses), "pose_changes": self.pose_changes,
+                "pose": self._pose_index, "transits": self.transits}
+
+    def _reset_progress(self, state: NavState) -> None:
+        super()._reset_progress(state)
+        self._transit_until = None
+
+    # -- hooks ------------------------------------------------------------------------------
+    def _pose(self, milestone: int, state: NavState, sense: Sense) -> Target:
+        j = self._track(state.s_mm)
+        if self._pose_index is not None and j != self._pose_index:
+            self.pose_changes += 1
+        self._pose_index = j
+        p = self.plan.poses[j]
+        spin, sign = np.asarray(p.spin_axis, dtype=float), int(p.motor_sign)
+        last = self._last
+        if last is not None and float(np.dot(spin, last.spin_axis)) < 0.0:
+            spin, sign = -spin, -sign   # the same line: never ask the arm for a half turn
+        return Target(np.asarray(p.position_mm, dtype=float), spin, self.twin.tangent_at(state.s_mm), sign)
+
+    def _track(self, s_mm: float) -> int:
+        """The pose for arc length ``s_mm``. Ahead (in the leg's sense) the pose changes once s
+        passes the switch point by the hysteresis; behind, only once s leaves the current pose's
+        feasible range (less ``guard_mm``). So a robot set back while the arm travels to the
+        next pose (the field is nobody's during the transit) does not send the arm back."""
+        plan, j = self.plan, self._pose_index
+        if j is None:
+            return plan.pose_index(s_mm, None)
+        ahead = int(self._leg_sense) if self._leg_sense is not None else 1
+        h, g, n = plan.hysteresis_mm, self.options.guard_mm, len(plan.poses)
+        for _ in range(n):
+            if j < n - 1 and ((s_mm > plan.switch_s_mm[j] + h) if ahead > 0 else (s_mm > plan.poses[j].feasible_to_mm - g)):
+                j += 1
+                continue
+            if j > 0 and ((s_mm < plan.switch_s_mm[j - 1] - h) if ahead < 0 else (s_mm < plan.poses[j].feasible_from_mm + g)):
+                j -= 1
+                continue
+            break
+        return j
+
+    def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
+        if self._transit_until is not None:
+            if now < self._transit_until:
+                return None            # the arm is on its way; nothing else happens meanwhile
+            self._transit_until = None
+            self._history.clear()      # the stall window restarts with the rotation
+            self._history.append((state.t, state.s_mm))
+            assert self._milestone is not None and self._leg_sense is not None
+            if state.milestone == self._milestone:
+                return self._issue(self._pose(self._milestone, state, self._leg_sense), state, now, self._leg_sense,
+                                   True, "transit_done")
+            return super()._on_fresh_state(state, now)   # a milestone changed meanwhile: its event
+        if self._milestone is not None:
+            # a stretch change comes first, also when the milestone changed in the same frame:
+            # the milestone's event (legs, goal) follows once the arm is there
+            j = self._track(state.s_mm)
+            if j != self._pose_index:
+                log.info("stretch_left", frm=self._pose_index, to=j, s_mm=round(state.s_mm, 3), frame_seq=state.seq)
+                self._record(state)
+                if self._episode_at is not None:
+                    self._end_episode(state, "next stretch")
+                if not self.options.transit_pause:
+                    return self._release(state, now, "stretch")   # margin's release: the new pose, no shift
+                self._shift = None
+                assert self._leg_sense is not None
+                last = self._last
+                target = self._pose(self._milestone, state, self._leg_sense)
+                cmd = self._issue(target, state, now, self._leg_sense, False, "stretch")
+                if cmd.arm_move and last is not None:
+                    o = self.options
+                    d = float(np.linalg.norm(np.asarray(cmd.position_mm) - np.asarray(last.position_mm)))
+                    a = float(np.degrees(np.arccos(np.clip(abs(float(np.dot(cmd.spin_axis, last.spin_axis))), -1.0, 1.0))))
+                    self._transit_until = now + max(d / o.transit_mm_s, a / o.transit_deg_s) + o.transit_settle_s
+                    self.transits += 1
+                    return cmd
+                return self._issue(target, state, now, self._leg_sense, True, "stretch")
+        return super()._on_fresh_state(state, now)
+
+
+@hookimpl
+def vistad_register_actuations():
+    return [PlannedActuation]

@@ -158,3 +158,79 @@ async def test_api_reload_valid_invalid_refused_and_unauthorized(tmp_path):
 def test_reload_signal_handler_needs_the_notify_service():
     with pytest.raises(ValueError, match="SdNotifyService"):
         reload_signal_handler([object()])
+
+
+@pytest.mark.looptime
+async def test_a_layered_run_reloads_every_layer(tmp_path):
+    """`vistad run -c only-detector.toml` (the bench under one table) reloads the bench AND the
+    file, not the file alone (which would fail: "[source] use is required")."""
+    from vistad.config import load_layered
+    from vistad.loop.daemon import Daemon, InlineExecutor
+    from tests.install.test_install_clean_venv import free_fri_ports
+
+    only = tmp_path / "only.toml"
+    only.write_text('[detector]\nuse = "blob"\n[daemon]\nexit_when_done = false\nmax_run_s = 3.0\n[navigation]\nstart = "on-request"\n')
+    ports = free_fri_ports()
+    sets = [ports[i + 1] for i in range(0, len(ports), 2)] + ["api.enabled=false", "daemon.loop=asyncio", f"output.recording.path={tmp_path}/r.jsonl",
+                                                            "source.sim.render_thread=false"]
+    cfg = load_layered([only], sets)
+    d = Daemon(cfg, executor=InlineExecutor())
+    results = []
+
+    async def reload_when_ready():
+        import asyncio
+
+        while d.pipeline is None or d.supervisor.state.value != "IDLE":
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.2)
+        only.write_text(only.read_text().replace("max_run_s = 3.0", "max_run_s = 2.5"))
+        results.append(await d.reload())
+        d.stop("test done")
+
+    import asyncio
+
+    task = asyncio.get_running_loop().create_task(reload_when_ready())
+    await d.serve()
+    await task
+    assert results == ["reloaded"], results
+    assert d.config.daemon.max_run_s == 2.5 and d.config.selection("source").name == "sim"
+
+
+@pytest.mark.looptime
+async def test_a_reload_whose_restore_also_fails_safe_stops_and_ends_the_run(tmp_path, monkeypatch):
+    """Neither the new nor the running config can be started again (the pipeline refuses after
+    the first start): the daemon does not hang without a pipeline; it SAFE_STOPs and stops."""
+    from vistad.config import load_layered
+    from vistad.errors import InputError
+    from vistad.loop import pipeline as pl
+    from vistad.loop.daemon import Daemon, InlineExecutor
+    from tests.install.test_install_clean_venv import free_fri_ports
+
+    only = tmp_path / "only.toml"
+    only.write_text('[daemon]\nexit_when_done = false\nmax_run_s = 30.0\n[navigation]\nstart = "on-request"\n')
+    ports = free_fri_ports()
+    sets = [ports[i + 1] for i in range(0, len(ports), 2)] + ["api.enabled=false", "daemon.loop=asyncio", f"output.recording.path={tmp_path}/r.jsonl",
+                                                            "source.sim.render_thread=false"]
+    d = Daemon(load_layered([only], sets), executor=InlineExecutor())
+    started = {"n": 0}
+    real_start = pl.Pipeline.start
+
+    async def start_once(self):
+        started["n"] += 1
+        if started["n"] > 1:
+            raise InputError("the device is gone (test)")
+        await real_start(self)
+
+    monkeypatch.setattr(pl.Pipeline, "start", start_once)
+    results = []
+
+    async def reload_when_ready():
+        while d.pipeline is None or d.supervisor.state.value != "IDLE":
+            await asyncio.sleep(0.05)
+        results.append(await d.reload())
+
+    task = asyncio.get_running_loop().create_task(reload_when_ready())
+    s = await asyncio.wait_for(d.serve(), timeout=60)
+    await task
+    assert "restoring the running config failed too" in results[0], results
+    assert s["final_state"] == "SAFE_STOP" and s["result"] == "error"

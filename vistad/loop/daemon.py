@@ -362,8 +362,9 @@ class Daemon:
         Never mid-navigation: refused (and the running config kept) while NAVIGATING, PAUSED or
         HOLD. An invalid config is rejected with its one-line error; the old one keeps running.
         """
-        from vistad.config import load_config
+        from vistad.config import load_config, reload_config
 
+        explicit = path is not None
         path = Path(path) if path is not None else self.config.path
         if self.supervisor.state in (State.NAVIGATING, State.PAUSED, State.HOLD):
             msg = f"reload refused: navigation in progress ({self.supervisor.state.value}); stop or finish first"
@@ -372,7 +373,12 @@ class Daemon:
         self.bus.publish(topics.LIFECYCLE, "reloading")
         try:
             # parsing and plugin imports take milliseconds: off the loop (FRI answers meanwhile)
-            new = await asyncio.get_running_loop().run_in_executor(None, lambda: load_config(path, extra_plugins=self._extra_plugins))
+            # a layered run (-c base -c site --set k=v) reads the same layers again; a path given
+            # explicitly is loaded as one file
+            if explicit:
+                new = await asyncio.get_running_loop().run_in_executor(None, lambda: load_config(path, extra_plugins=self._extra_plugins))
+            else:
+                new = await asyncio.get_running_loop().run_in_executor(None, lambda: reload_config(self.config, extra_plugins=self._extra_plugins))
         except InputError as e:
             log.error("reload_rejected", error=str(e))
             self.bus.publish(topics.LIFECYCLE, "reloaded")
@@ -388,8 +394,16 @@ class Daemon:
             log.error("reload_failed_restoring", error=str(e))
             await self._teardown()
             self.config = old
-            self._build()
-            await self.pipeline.start()
+            try:
+                self._build()
+                await self.pipeline.start()
+            except Exception as e2:  # neither config runs: no pipeline, so nothing may navigate
+                log.error("reload_restore_failed", error=str(e2))
+                self.result = "error"
+                self.supervisor.safe_stop("reload", f"the running config could not be restored after a failed reload: {e2}")
+                self.bus.publish(topics.LIFECYCLE, "reloaded")
+                self.stop("reload: no runnable config")
+                return f"reload rejected: {e}; restoring the running config failed too ({e2}): stopping"
             result = f"reload rejected: {e}"
         await self._check_cell()
         self._start_tasks()

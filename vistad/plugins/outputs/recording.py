@@ -22,6 +22,7 @@ import asyncio
 import os
 import queue
 import threading
+from pathlib import Path
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -35,6 +36,9 @@ from vistad.hookspecs import hookimpl
 from vistad.types import Fault, FaultLevel, FrameRecord, MagnetCommand
 
 log = structlog.get_logger(__name__)
+
+# recordings this process created: a reload's new recording output appends to its own file
+_WRITTEN_BY_THIS_PROCESS: set[Path] = set()
 
 _STOP = None
 
@@ -74,8 +78,11 @@ class RecordingOutput:
             raise InputError(f"{self.path}: [output.recording] path is a directory; expected a file path such as {self.path / 'vistad-{session}.jsonl'}")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            # "x": an existing file is refused atomically (no check-then-open race)
-            self._file = open(self.path, "w" if self.options.overwrite else "x", encoding="utf-8")
+            # "x": an existing file is refused atomically (no check-then-open race); a file this
+            # process wrote itself (a reload swapping the pipeline) is continued, not refused
+            mode = "a" if self.path.resolve() in _WRITTEN_BY_THIS_PROCESS else ("w" if self.options.overwrite else "x")
+            self._file = open(self.path, mode, encoding="utf-8")
+            _WRITTEN_BY_THIS_PROCESS.add(self.path.resolve())
         except FileExistsError:
             raise InputError(f"{self.path}: recording file exists; choose another [output.recording] path or set [output.recording] overwrite = true") from None
         except OSError as e:

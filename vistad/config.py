@@ -256,7 +256,11 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
         settings[name] = build_options(cls, _table(sections.pop(name, {}), name, file), where=name, file=file)
     # what is left belongs to plugins that are installed but not selected: kept, not validated
     slots = {k: slots[k] for k in SINGLE_SLOTS}
-    cfg = Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue)
+    from vistad.faults.spec import parse_faults
+
+    faults = parse_faults(sections.pop("faults", None), file, source=slots["source"].info, outputs=[o.name for o in outputs] + [slots["rotor"].name],
+                          detector_executor=daemon.detector_executor)
+    cfg = Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue, faults=faults)
     _check_start(cfg, file)
     return cfg
 
@@ -557,11 +561,6 @@ def _check_base_source(cfg: Config, origins: dict[str, str], layers: list[str]) 
 def _bracket(name: str) -> str:
     """``[name]`` for a table name in a message; escaped when it holds a newline (one line)."""
     return f"[{name}]" if name.isprintable() else f"[{shown(name)}]"
-    from vistad.faults.spec import parse_faults
-
-    faults = parse_faults(sections.pop("faults", None), file, source=slots["source"].info, outputs=[o.name for o in outputs] + [slots["rotor"].name],
-                          detector_executor=daemon.detector_executor)
-    return Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue, faults)
 
 
 def _default_use(slot: str, catalogue: Catalogue) -> str | None:

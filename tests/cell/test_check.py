@@ -122,8 +122,8 @@ def test_reads_the_fri_outputs_cell_file_when_it_has_one(tmp_path):
     fri = next(s for s in cfg.outputs if s.name == "fri")
     far = {"base_from_twin": {"position_mm": [2546.4, -90.5, 190.358], "quaternion_wxyz": [0.707107, 0.0, 0.0, 0.707107]}}
     (tmp_path / "cell.json").write_text(json.dumps(far))
-    opts = types.SimpleNamespace(**{f.name: getattr(fri.options, f.name) for f in dataclasses.fields(fri.options)},
-                                 cell=str(tmp_path / "cell.json"))
+    opts = types.SimpleNamespace(**{**{f.name: getattr(fri.options, f.name) for f in dataclasses.fields(fri.options)},
+                                    "cell": str(tmp_path / "cell.json")})
     cfg.outputs = [Selection(fri.info, opts) if s is fri else s for s in cfg.outputs]
     report = check_cell(cfg)
     assert not report.ok and all("out of reach" in " ".join(f.reasons) for f in report.failures)

@@ -326,7 +326,7 @@ async def test_an_output_that_raises_holds_without_killing_the_loop(tmp_path):
 async def test_stop_mid_navigation_records_the_halt_and_the_real_final_state(tmp_path):
     """#12: after a stop (SIGTERM) the recording's last command has rotating = false and the
     summary's final_state is where the supervisor really ended (not NAVIGATING)."""
-    d = make(tmp_path, output={"use": ["null", "recording"], "recording": {"path": "rec.jsonl", "flush_every": 1}},
+    d = make(tmp_path, output={"use": ["null", "recording"], "recording": {"path": "rec.jsonl", "fsync_interval_s": 1.0}},
              source={"use": "synthetic", "synthetic": {"speed_mm_s": 2.0}})
 
     async def stopper():

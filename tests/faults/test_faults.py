@@ -22,7 +22,7 @@ def config_factory(tmp_path, **extra):
             tmp_path,
             daemon={"max_run_s": 60.0, "detector_executor": "process" if sc.executor == "process" else "thread"},
             source={"use": "synthetic", "synthetic": {"speed_mm_s": 6.0}},
-            output={"use": ["null", "recording"], "recording": {"path": "rec.jsonl", "flush_every": 1}},
+            output={"use": ["null", "recording"], "recording": {"path": "rec.jsonl", "fsync_interval_s": 1.0}},
             **extra,
         )
         raw = read_toml(path)
@@ -120,7 +120,7 @@ async def test_acceptance_detector_hang_holds_stops_rotor_and_resumes_to_done(tm
 
 def _slow_bench(tmp_path, faults):
     path = fakes.write_bench(tmp_path, daemon={"max_run_s": 120.0}, source={"use": "synthetic", "synthetic": {"speed_mm_s": 2.5}},
-                             output={"use": ["null", "recording"], "recording": {"path": "rec.jsonl", "flush_every": 1}})
+                             output={"use": ["null", "recording"], "recording": {"path": "rec.jsonl", "fsync_interval_s": 1.0}})
     raw = read_toml(path)
     raw["faults"] = faults
     return load_config(path, raw=raw, extra_plugins=(fakes,))

@@ -163,13 +163,15 @@ class Daemon:
         if what in ("start", "resume"):
             self._check_can_drive(what, now)
         if what == "acknowledge":
-            # devices that latch their own faults (a CiA 402 drive) reset them only on this request
-            for out in p.all_outputs:
-                kind = "rotor" if out is p.rotor else "output"
-                if capability(out, kind, "acknowledges_faults"):
+            # devices that latch their own faults (a CiA 402 drive) reset them only on this request;
+            # from HOLD that is all it does (a resume then continues); with no such device an
+            # acknowledge outside SAFE_STOP is refused as before
+            resettable = [o for o in p.all_outputs if capability(o, "rotor" if o is p.rotor else "output", "acknowledges_faults")]
+            if self.supervisor.state is State.SAFE_STOP or (self.supervisor.state is State.HOLD and resettable):
+                for out in resettable:
                     asyncio.get_running_loop().create_task(out.acknowledge(), name=f"acknowledge-{out.name}")
-            if self.supervisor.state is State.HOLD:
-                return self.supervisor.state.value  # the faults are reset; a resume continues
+            if self.supervisor.state is State.HOLD and resettable:
+                return self.supervisor.state.value
         self.supervisor.request(what)
         if what == "acknowledge":
             self.deadline.acknowledge()

@@ -26,8 +26,6 @@ import csv
 import hashlib
 import io
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -36,7 +34,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vistad import __version__
+from vistad import __version__, jsonio
 from vistad.errors import InputError
 
 COLUMNS: tuple[str, ...] = ("name", "x_twin", "y_twin", "z_twin", "x_base", "y_base", "z_base")
@@ -101,12 +99,7 @@ class Calibration:
 def read_pairs(path: str | Path) -> Pairs:
     """Read ``PAIRS.csv``; every problem is one InputError naming the file, the row and the column."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: points file not found") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read points file ({e.strerror})") from None
+    data = jsonio.read_bytes(path, "points file")
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError:
@@ -277,23 +270,7 @@ def cell_json(cal: Calibration, max_rms_mm: float, outlier_mm: float) -> dict[st
     }
 
 
-def write_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` so that ``path`` is either the old file or the complete new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+def write_atomic(path: str | Path, text: str, what: str = "output file") -> None:
+    """Write ``text`` so that ``path`` is either the old file or the complete new one
+    (:func:`vistad.jsonio.write_text`: temp file, fsync, rename)."""
+    jsonio.write_text(path, text, what)

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from vistad import jsonio
 from vistad.errors import InputError
 
 
@@ -24,7 +24,7 @@ def _vec3(text: str, what: str) -> np.ndarray:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from vistad.cell.calibrate import calibrate, cell_json, read_pairs, write_atomic
+    from vistad.cell.calibrate import calibrate, cell_json, read_pairs
 
     if not (math.isfinite(args.max_rms_mm) and args.max_rms_mm > 0):
         raise InputError(f"--max-rms-mm = {args.max_rms_mm}: expected a positive number (mm)")
@@ -47,7 +47,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise InputError(f"{args.points}: calibration RMS {cal.rms_mm:.3f} mm exceeds --max-rms-mm {args.max_rms_mm:g}; "
                          f"{args.output} not written (re-touch the worst points)")
     obj = cell_json(cal, args.max_rms_mm, args.outlier_mm)
-    write_atomic(args.output, json.dumps(obj, indent=1, allow_nan=False) + "\n")
+    jsonio.write_json(args.output, obj, what="cell file")
     print(f"wrote {args.output}")
     return 0
 
@@ -117,9 +117,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         write_plot(report, out, cell, cfg.safety)
         print(f"wrote {out}")
     if args.json:
-        from vistad.cell.calibrate import write_atomic
-
-        write_atomic(args.json, json.dumps(report.to_json(), indent=1, allow_nan=False) + "\n")
+        jsonio.write_json(args.json, report.to_json(), what="cell check report")
         print(f"wrote {args.json}")
     for w in report.warnings:
         print(f"warning: {w}")

@@ -4,6 +4,7 @@ NMT and heartbeat frames). Real time, kept short: the bus and the drive run on t
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import time
 
@@ -39,6 +40,20 @@ def _rotor(channel: str, faults: list, **kw) -> Cia402Rotor:
                                "acceleration_hz_s": 50.0, "quick_stop_hz_s": 200.0, "heartbeat_ms": 20, "heartbeat_timeout_s": 0.15,
                                "telemetry_ms": 10, "sdo_timeout_s": 0.2, **kw})
     return Cia402Rotor(o, PluginContext(clock=LoopClock(), bus=Bus(), report_fault=faults.append))
+
+
+@contextlib.asynccontextmanager
+async def _rig(channel: str, **kw):
+    """A simulated drive and a cia402 rotor on one virtual bus (the rotor is not started);
+    both are closed however the test ends."""
+    drive = SimDrive(channel, node_id=5)
+    faults: list = []
+    rotor = _rotor(channel, faults, **kw)
+    try:
+        yield drive, rotor, faults
+    finally:
+        await rotor.close()
+        drive.close()
 
 
 async def _until(pred, timeout=2.0):
@@ -82,9 +97,7 @@ async def test_enable_run_change_frequency_hold_close(channel):
 
 
 async def test_a_hold_during_re_enable_keeps_the_motor_stopped(channel):
-    drive = SimDrive(channel, node_id=5)
-    rotor = _rotor(channel, [])
-    try:
+    async with _rig(channel) as (drive, rotor, faults):
         await rotor.start()
         rotor.submit(_cmd(1, 5.0))
         await _until(lambda: drive.target == 1200)
@@ -97,16 +110,10 @@ async def test_a_hold_during_re_enable_keeps_the_motor_stopped(channel):
         assert not rotor.telemetry().on
         rotor.submit(_cmd(3, 2.0))       # only a new command after the HOLD runs again
         await _until(lambda: drive.state == "operation_enabled" and drive.target == 480)
-    finally:
-        await rotor.close()
-        drive.close()
 
 
 async def test_fault_holds_with_error_code_and_resets_only_on_acknowledge(channel):
-    drive = SimDrive(channel, node_id=5)
-    faults: list = []
-    rotor = _rotor(channel, faults)
-    try:
+    async with _rig(channel) as (drive, rotor, faults):
         await rotor.start()
         rotor.submit(_cmd(1, 5.0))
         await _until(lambda: drive.target == 1200)
@@ -124,16 +131,10 @@ async def test_fault_holds_with_error_code_and_resets_only_on_acknowledge(channe
         assert drive.state == "operation_enabled" and drive.target == 0 and rotor.ready()
         rotor.submit(_cmd(3, 1.0))
         await _until(lambda: drive.target == 240)
-    finally:
-        await rotor.close()
-        drive.close()
 
 
 async def test_heartbeat_loss_holds(channel):
-    drive = SimDrive(channel, node_id=5)
-    faults: list = []
-    rotor = _rotor(channel, faults)
-    try:
+    async with _rig(channel) as (drive, rotor, faults):
         await rotor.start()
         await _until(lambda: rotor.counts["heartbeats"] >= 3)
         assert rotor.ready() and faults == []
@@ -144,9 +145,6 @@ async def test_heartbeat_loss_holds(channel):
         n = len(drive.received)
         rotor.submit(_cmd(1, 5.0))
         assert len(drive.received) == n          # nothing sent to a silent drive
-    finally:
-        await rotor.close()
-        drive.close()
 
 
 async def test_drive_absent_at_start_up_is_one_clear_error(channel):
@@ -191,10 +189,7 @@ async def test_a_bad_eds_file_is_one_clear_error(channel, tmp_path):
 async def test_heartbeat_loss_quick_stops_a_drive_that_still_listens(channel):
     """A drive whose heartbeat stops may still hear the bus (its transmitter, the cable's TX pair,
     a bus-off on its side): the HOLD must still brake it, not leave it spinning at the last target."""
-    drive = SimDrive(channel, node_id=5)
-    faults: list = []
-    rotor = _rotor(channel, faults)
-    try:
+    async with _rig(channel) as (drive, rotor, faults):
         await rotor.start()
         rotor.submit(_cmd(1, 5.0))
         await _until(lambda: drive.target == 1200 and drive.velocity > 0)
@@ -205,15 +200,10 @@ async def test_heartbeat_loss_quick_stops_a_drive_that_still_listens(channel):
         rotor.hold(f"HOLD: {faults[0].source}: {faults[0].reason}")            # and the daemon's HOLD brakes too
         assert drive.received[-1] == (0x02, 0)
         await _until(lambda: drive.velocity == 0, timeout=1.0)
-    finally:
-        await rotor.close()
-        drive.close()
 
 
 async def test_hold_never_raises_on_a_dead_bus(channel):
-    drive = SimDrive(channel, node_id=5)
-    rotor = _rotor(channel, [])
-    try:
+    async with _rig(channel) as (drive, rotor, faults):
         await rotor.start()
         rotor.submit(_cmd(1, 5.0))
 
@@ -223,9 +213,6 @@ async def test_hold_never_raises_on_a_dead_bus(channel):
         rotor._network.send_message = broken     # e.g. socketcan in bus-off
         rotor.hold("HOLD: test")                 # must not raise into the daemon's hold path
         assert rotor.counts["holds"] == 1
-    finally:
-        await rotor.close()
-        drive.close()
 
 
 @pytest.mark.parametrize("nmt", ["PRE-OPERATIONAL", "INITIALISING"])
@@ -233,10 +220,7 @@ async def test_drive_leaving_nmt_operational_holds_and_brakes_by_sdo(channel, nm
     """A drive that drops out of NMT OPERATIONAL (its own comm-error reaction 0x1029, another
     master's NMT command, a reboot) still sends heartbeats but ignores every PDO: the rotor must
     see it in the heartbeat's state, HOLD, and brake it with the controlword by SDO."""
-    drive = SimDrive(channel, node_id=5)
-    faults: list = []
-    rotor = _rotor(channel, faults)
-    try:
+    async with _rig(channel) as (drive, rotor, faults):
         await rotor.start()
         rotor.submit(_cmd(1, 5.0))
         await _until(lambda: drive.target == 1200 and drive.velocity > 100)
@@ -255,9 +239,6 @@ async def test_drive_leaving_nmt_operational_holds_and_brakes_by_sdo(channel, nm
         rotor.submit(_cmd(2, 5.0))                 # not ready: nothing is sent, nothing re-enables
         await asyncio.sleep(0.2)
         assert len(drive.received) == n and not rotor.ready()
-    finally:
-        await rotor.close()
-        drive.close()
 
 
 async def test_fault_reset_waits_for_a_drive_that_clears_its_fault_a_few_cycles_later(channel):
@@ -372,9 +353,7 @@ async def test_the_drive_faults_by_itself_when_vistad_goes_silent(channel):
     """vistad killed or its loop hung: nothing sends the quick stop. The drive watches vistad's
     heartbeat (0x1016, sent from the loop) and faults by itself (0x6007 = 1); a clean close turns
     the watchdog off first so that the drive does not fault."""
-    drive = SimDrive(channel, node_id=5)
-    rotor = _rotor(channel, [], master_heartbeat_ms=20, drive_watchdog_ms=100)
-    try:
+    async with _rig(channel, master_heartbeat_ms=20, drive_watchdog_ms=100) as (drive, rotor, faults):
         await rotor.start()
         assert drive.node.sdo[0x1016][1].raw == (127 << 16) | 100 and drive.node.sdo[0x6007].raw == 1
         rotor.submit(_cmd(1, 5.0))
@@ -384,25 +363,17 @@ async def test_the_drive_faults_by_itself_when_vistad_goes_silent(channel):
         rotor._task.cancel()                           # the control loop stops (killed, hung)
         await _until(lambda: drive.state == "fault" and drive.velocity == 0, timeout=1.0)
         assert drive.error_code == 0x8130
-    finally:
-        await rotor.close()
-        drive.close()
 
 
 async def test_without_the_watchdog_a_silent_vistad_leaves_the_drive_spinning(channel):
     """The hazard the watchdog closes, shown on the same drive: drive_watchdog_ms = 0."""
-    drive = SimDrive(channel, node_id=5)
-    rotor = _rotor(channel, [], drive_watchdog_ms=0)
-    try:
+    async with _rig(channel, drive_watchdog_ms=0) as (drive, rotor, faults):
         await rotor.start()
         rotor.submit(_cmd(1, 5.0))
         await _until(lambda: drive.velocity == 1200)
         rotor._task.cancel()
         await asyncio.sleep(0.4)
         assert drive.state == "operation_enabled" and drive.velocity == 1200
-    finally:
-        await rotor.close()
-        drive.close()
 
 
 async def test_a_clean_close_turns_the_drive_watchdog_off(channel):

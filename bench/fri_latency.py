@@ -99,7 +99,28 @@ def _state_for(cycle: int) -> SessionState:
     return SessionState.COMMANDING_ACTIVE
 
 
-def peer_main(version: str, period_ms: int, duration_s: float, fri_addr, echo_addr, conn) -> None:
+def _peer_realtime(fifo: int, cpus: tuple[int, ...]) -> str:
+    """SCHED_FIFO (and CPUs) for the peer process (a real controller is a hard real-time system
+    on its own hardware); what it got, in words."""
+    where = ""
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+            where = f", CPUs {list(cpus)}"
+        except (OSError, AttributeError) as e:
+            where = f", CPUs {list(cpus)} refused: {getattr(e, 'strerror', None) or e}"
+    if fifo <= 0:
+        return "normal scheduling" + where
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+    except (OSError, AttributeError) as e:
+        return f"normal scheduling (SCHED_FIFO {fifo} refused: {getattr(e, 'strerror', None) or e})" + where
+    return f"SCHED_FIFO {fifo}" + where
+
+
+def peer_main(version: str, period_ms: int, duration_s: float, fri_addr, echo_addr, conn,
+              fifo: int = 0, spin_s: float = 0.0, cpus: tuple[int, ...] = ()) -> None:
+    sched = _peer_realtime(fifo, cpus)
     period = period_ms / 1000.0
     fri = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     fri.bind((LOCAL, 0))
@@ -112,6 +133,7 @@ def peer_main(version: str, period_ms: int, duration_s: float, fri_addr, echo_ad
     sent_echo: dict[int, float] = {}
     lat_fri: list[float] = []
     lat_echo: list[float] = []
+    send_late: list[float] = []   # the peer's own lateness: actual send - scheduled send (s)
     missed = late = echo_lost = 0
     last_client_seq = 0
     answered_seq = 0
@@ -163,17 +185,12 @@ def peer_main(version: str, period_ms: int, duration_s: float, fri_addr, echo_ad
                         lat_echo.append(t_rx - t_s)
 
     while t_next - t0 < duration_s:
-        # FRI message at t_next
-        now = time.perf_counter()
-        if now < t_next:
-            drain(t_next)
-        if seq and answered_seq != seq:
-            missed += 1
-        seq += 1
+        # the next FRI message is built and encoded BEFORE its send time (a controller's message
+        # is ready at its tick), from the last command received so far
         st = _state_for(cycle)
         commanding = st in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
         msg = MonitoringMessage(
-            header=Header(MONITOR_MESSAGE_ID, seq, last_client_seq),
+            header=Header(MONITOR_MESSAGE_ID, seq + 1, last_client_seq),
             monitor_data=MonitorData(measured_joint_position=setpoint, measured_torque=(0.0,) * 7,
                                      commanded_joint_position=setpoint if version == "1.15" else None,
                                      external_torque=(0.0,) * 7),
@@ -181,8 +198,20 @@ def peer_main(version: str, period_ms: int, duration_s: float, fri_addr, echo_ad
             ipo_data=IpoData(joint_position=setpoint if commanding else None,
                              client_command_mode=ClientCommandMode.JOINT_POSITION, overlay_type=OverlayType.JOINT))
         data = codec.encode_monitoring(msg, version)
-        sent_fri[seq] = time.perf_counter()
+        # FRI message at t_next: sleep in select until spin_s before it, then poll (busy-wait)
+        # the last spin_s so the datagram leaves on time, as a hard real-time controller sends
+        if time.perf_counter() < t_next - spin_s:
+            drain(t_next - spin_s)
+        while time.perf_counter() < t_next:
+            drain(0.0)
+        # missed: the reply to the previous message has not arrived before this one goes out
+        if seq and answered_seq != seq:
+            missed += 1
+        seq += 1
+        t_send = time.perf_counter()
+        sent_fri[seq] = t_send
         fri.sendto(data, fri_addr)
+        send_late.append(t_send - t_next)
         if st == SessionState.COMMANDING_ACTIVE:
             active_cycles += 1
         # echo ping half a period later, same size
@@ -200,7 +229,8 @@ def peer_main(version: str, period_ms: int, duration_s: float, fri_addr, echo_ad
             t_next = time.perf_counter()
     drain(time.perf_counter() + 0.05)
     conn.send({"lat_fri": lat_fri, "lat_echo": lat_echo, "missed": missed, "late": late, "sent": seq,
-               "active_cycles": active_cycles, "echo_lost": echo_lost, "addr": fri.getsockname()})
+               "active_cycles": active_cycles, "echo_lost": echo_lost, "addr": fri.getsockname(),
+               "send_late": send_late, "sched": sched})
     conn.close()
 
 
@@ -263,6 +293,51 @@ async def _mover(out) -> None:
                                      frequency_hz=5.0, rotating=True))
 
 
+class _Timed:
+    """A callable that records the duration (perf_counter, s) of every call of ``fn`` in ``sink``."""
+
+    def __init__(self, fn, sink: list) -> None:
+        self.fn = fn
+        self.sink = sink
+
+    def __call__(self, *a, **k):
+        t = time.perf_counter()
+        try:
+            return self.fn(*a, **k)
+        finally:
+            self.sink.append(time.perf_counter() - t)
+
+
+class _Proxy:
+    """``obj`` with its method ``name`` timed (for objects with __slots__ and C types)."""
+
+    def __init__(self, obj, name: str, sink: list) -> None:
+        self._obj = obj
+        setattr(self, name, _Timed(getattr(obj, name), sink))
+
+    def __getattr__(self, k):
+        return getattr(self._obj, k)
+
+
+STAGES = ("handler", "decode", "command_data", "app.command", "encode", "sendto", "on_cycle", "plan_knot", "telemetry")
+
+
+def _instrument(out) -> dict[str, list]:
+    """--stages: time each step of the reply (and the loop's other FRI work) per call."""
+    c = out.client
+    st: dict[str, list] = {k: [] for k in STAGES}
+    c.datagram_received = _Timed(c.datagram_received, st["handler"])   # the protocol calls the attribute
+    c._decoder = _Proxy(c._decoder, "decode", st["decode"])
+    c._command_data = _Timed(c._command_data, st["command_data"])
+    out.command = _Timed(out.command, st["app.command"])
+    c._encoder = _Proxy(c._encoder, "encode", st["encode"])
+    c._transport = _Proxy(c._transport, "sendto", st["sendto"])
+    out.on_cycle = _Timed(out.on_cycle, st["on_cycle"])
+    out._plan_guarded = _Timed(out._plan_guarded, st["plan_knot"])
+    out._publish_telemetry = _Timed(out._publish_telemetry, st["telemetry"])
+    return st
+
+
 async def run_config(version: str, period_ms: int, duration_s: float, perception: bool, fps: float, size: int) -> dict:
     from vistad.plugins.outputs.fri import FriOutput
     from vistad.protocols import PluginContext
@@ -272,19 +347,25 @@ async def run_config(version: str, period_ms: int, duration_s: float, perception
                         settings={"realtime": REALTIME} if REALTIME is not None else {})
     out = FriOutput(FriOutput.Options(version=version, controller_host=LOCAL, controller_port=0, local_host=LOCAL,
                                       local_port=0, timeout_s=1.0, close_grace_s=0.0, send_period_ms=period_ms), ctx)
-    await out.start()
     loop = asyncio.get_running_loop()
-    echo_tr, _ = await loop.create_datagram_endpoint(Echo, local_addr=(LOCAL, 0))
-    parent, child = mp.get_context("spawn").Pipe(duplex=False)
-    peer = mp.get_context("spawn").Process(
-        target=peer_main, args=(version, period_ms, duration_s, out.client.local_address,
-                                echo_tr.get_extra_info("sockname")[:2], child), daemon=True)
     if EXECUTOR_KIND == "process":  # the daemon's detector_executor = "process"
         from concurrent.futures import ProcessPoolExecutor
 
         executor = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
     else:
         executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
+    # the workers exist BEFORE [realtime] pins the loop thread (what the daemon does too): a thread
+    # or process started later from a pinned thread inherits its CPUs (docs/realtime.md)
+    await loop.run_in_executor(executor, int)
+    await loop.run_in_executor(None, int)
+    await out.start()
+    stages = _instrument(out) if STAGES_ON else None
+    echo_tr, _ = await loop.create_datagram_endpoint(Echo, local_addr=(LOCAL, 0))
+    parent, child = mp.get_context("spawn").Pipe(duplex=False)
+    peer = mp.get_context("spawn").Process(
+        target=peer_main, args=(version, period_ms, duration_s, out.client.local_address,
+                                echo_tr.get_extra_info("sockname")[:2], child,
+                                PEER_FIFO, PEER_SPIN_S, PEER_CPUS), daemon=True)
     pstats = {"frames": 0, "busy_s": 0.0}
     tasks = [loop.create_task(_mover(out))]
     if perception:
@@ -302,8 +383,151 @@ async def run_config(version: str, period_ms: int, duration_s: float, perception
     st = out.stats()
     await out.close()
     echo_tr.close()
-    return {"peer": result, "client_lat": client_lat, "faults": [f.reason for f in faults], "stats": st,
+    return {"peer": result, "client_lat": client_lat, "faults": [f.reason for f in faults], "stats": st, "stages": stages,
             "perception_fps": pstats["frames"] / elapsed, "perception_ms": 1e3 * pstats["busy_s"] / max(1, pstats["frames"])}
+
+
+class _StepClock:
+    """--profile-reply: virtual time, one send period per datagram (so the client's rate check
+    sees the configured period), sleeps only yield to the loop."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    async def sleep(self, delay_s: float) -> None:
+        await asyncio.sleep(0)
+
+    async def sleep_until(self, deadline_s: float) -> None:
+        await asyncio.sleep(0)
+
+
+class _SinkTransport:
+    def __init__(self) -> None:
+        self.last = b""
+
+    def sendto(self, data, addr) -> None:
+        self.last = data
+
+    def get_extra_info(self, key):
+        return (LOCAL, 0)
+
+    def close(self) -> None:
+        pass
+
+
+def _full_monitoring(version: str, seq: int, st: SessionState, q, period_ms: int, t_s: float) -> bytes:
+    """What a real controller sends every cycle (robotInfo, five JointValues, timestamp, ipoData)."""
+    from vistad.io.fri.messages import ControlMode, DriveState, OperationMode, RobotInfo, SafetyState, TimeStamp
+
+    commanding = st in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
+    tau = tuple(0.5 + 0.01 * ((seq * 7 + j) % 13) for j in range(7))   # torques change every cycle
+    msg = MonitoringMessage(
+        header=Header(MONITOR_MESSAGE_ID, seq, max(0, seq - 1)),
+        robot_info=RobotInfo(7, SafetyState.NORMAL_OPERATION, (DriveState.ACTIVE,) * 7, OperationMode.AUTOMATIC_MODE,
+                             ControlMode.POSITION_CONTROLMODE),
+        monitor_data=MonitorData(measured_joint_position=q, measured_torque=tau,
+                                 commanded_joint_position=q if version == "1.15" else None, commanded_torque=tau,
+                                 external_torque=tau, timestamp=TimeStamp(1_700_000_000 + int(t_s), int((t_s % 1.0) * 1e9))),
+        connection_info=ConnectionInfo(st, ConnectionQuality.EXCELLENT, period_ms, 1),
+        ipo_data=IpoData(joint_position=q if commanding else None, client_command_mode=ClientCommandMode.JOINT_POSITION,
+                         overlay_type=OverlayType.JOINT, tracking_performance=1.0 if st == SessionState.COMMANDING_ACTIVE else 0.0))
+    return codec.encode_monitoring(msg, version)
+
+
+async def profile_reply(version: str, period_ms: int, cycles: int, use_cprofile: bool) -> dict:
+    """The reply path in-process on a virtual clock and a sink transport, driven through the
+    session by the datagrams a real controller sends (the arm moving back and forth 40 mm):
+    the CPU time (time.thread_time, so other processes on a loaded machine do not count) of
+    each step per call, and optionally a cProfile of the handler."""
+    from vistad.plugins.outputs.fri import FriOutput
+    from vistad.protocols import PluginContext
+    from vistad.types import MagnetCommand, Sense
+
+    clock = _StepClock()
+    faults: list = []
+    ctx = PluginContext(clock=clock, bus=Bus(), report_fault=faults.append, settings={})
+    out = FriOutput(FriOutput.Options(version=version, controller_host=LOCAL, controller_port=0, local_host=LOCAL,
+                                      local_port=0, timeout_s=1.0, close_grace_s=0.0, send_period_ms=period_ms), ctx)
+    await out.start()
+    c = out.client
+    c._transport.close()
+    sink = c._transport = _SinkTransport()
+    stages = {k: [] for k in ("handler", "decode", "command_data", "app.command", "encode", "sendto", "on_cycle")}
+    global _Timed
+    plain = _Timed
+
+    class _CpuTimed(plain):
+        def __call__(self, *a, **k):
+            t = time.thread_time()
+            try:
+                return self.fn(*a, **k)
+            finally:
+                self.sink.append(time.thread_time() - t)
+
+    _Timed = _CpuTimed
+    try:
+        handler = _CpuTimed(c.datagram_received, stages["handler"])
+        if hasattr(c, "_decoder"):
+            c._decoder = _Proxy(c._decoder, "decode", stages["decode"])
+        else:   # before the per-link decoder (for a baseline run of an older tree)
+            import vistad.io.fri.client as client_mod
+
+            client_mod.decode_monitoring = _CpuTimed(client_mod.decode_monitoring, stages["decode"])
+        c._command_data = _CpuTimed(c._command_data, stages["command_data"])
+        out.command = _CpuTimed(out.command, stages["app.command"])
+        c._encoder = _Proxy(c._encoder, "encode", stages["encode"])
+        c._transport = _Proxy(sink, "sendto", stages["sendto"])
+        out.on_cycle = _CpuTimed(out.on_cycle, stages["on_cycle"])
+    finally:
+        _Timed = plain
+    addr = (LOCAL, 40000)
+    q = Q0
+    prof = None
+    if use_cprofile:
+        import cProfile
+
+        prof = cProfile.Profile()
+    k = 0
+    warm = 120
+    for i in range(warm + cycles):
+        clock.t += period_ms * 1e-3
+        st = _state_for(i)
+        data = _full_monitoring(version, i + 1, st, q, period_ms, clock.t)
+        if i == warm:
+            for v in stages.values():
+                v.clear()
+        if prof is not None and i >= warm:
+            prof.enable()
+        handler(data, addr)
+        if prof is not None and i >= warm:
+            prof.disable()
+        if st == SessionState.COMMANDING_ACTIVE:
+            reply = codec.decode_command(sink.last, version)
+            if reply.command_data is not None and reply.command_data.joint_position is not None:
+                q = reply.command_data.joint_position
+            if out.ready() and not out._moving:
+                k += 1
+                out.submit(MagnetCommand(seq=k, t_issued=0.0, frame_seq=0, milestone=0,
+                                         position_mm=(20.0 if k % 2 else -20.0, 0.0, 0.0), spin_axis=(0.0, 0.0, 1.0),
+                                         field_axis=(1.0, 0.0, 0.0), sense=Sense.FORWARD, frequency_hz=5.0, rotating=True))
+        for _ in range(3):   # the planner and telemetry tasks run between datagrams, as on the loop
+            await asyncio.sleep(0)
+    res = {"stages_us": {k2: {**_pct(np.asarray(v) * 1e3), "n": len(v)} for k2, v in stages.items() if v},
+           "moves": out.counts["movements_completed"], "underruns": out.counts["plan_underruns"],
+           "faults": sorted({f.reason for f in faults}), "bytes": len(data)}
+    c._transport = None
+    await out.close()
+    if prof is not None:
+        import io
+        import pstats
+
+        buf = io.StringIO()
+        pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(18)
+        res["cprofile"] = buf.getvalue()
+    return res
 
 
 def _pct(a: np.ndarray) -> dict[str, float]:
@@ -328,17 +552,49 @@ def main() -> int:
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--json", default=None, help="also write the numbers here")
     ap.add_argument("--executor", choices=("thread", "process"), default="thread", help="where perception runs (the daemon's detector_executor)")
+    ap.add_argument("--peer-fifo", type=int, default=60,
+                    help="SCHED_FIFO priority of the controller stand-in (a real KUKA controller is hard real-time); 0 = normal scheduling")
+    ap.add_argument("--peer-spin-us", type=float, default=100.0,
+                    help="the stand-in busy-waits this long before each send so it sends on its tick (0 = sleep in select only)")
+    ap.add_argument("--peer-cpus", default="", help="pin the controller stand-in to these CPUs, e.g. 1 (with --loop-cpus 0: "
+                    "the stand-in then never preempts vistad's loop, as a controller on its own hardware cannot)")
+    ap.add_argument("--stages", action="store_true", help="also time each step of the reply path (adds ~0.3 us per step)")
+    ap.add_argument("--profile-reply", type=int, default=0, metavar="CYCLES",
+                    help="instead: the reply path in-process (virtual clock, no sockets, a real controller's datagrams), "
+                         "CPU time per step over CYCLES commanding cycles, per version and period")
+    ap.add_argument("--cprofile", action="store_true", help="with --profile-reply: also print a cProfile of the handler")
     args = ap.parse_args()
-    global EXECUTOR_KIND
+    global EXECUTOR_KIND, PEER_FIFO, PEER_SPIN_S, STAGES_ON, PEER_CPUS
     EXECUTOR_KIND = args.executor
+    PEER_FIFO = args.peer_fifo
+    PEER_SPIN_S = max(0.0, args.peer_spin_us) * 1e-6
+    STAGES_ON = args.stages
+    # the stand-in is spawned from the loop thread: without --peer-cpus it gets the CPUs this
+    # process started with, never the loop's --loop-cpus
+    PEER_CPUS = tuple(int(c) for c in args.peer_cpus.split(",") if c.strip()) or tuple(sorted(os.sched_getaffinity(0)))
 
     import logging
 
-    import cv2
     import structlog
     import uvloop
 
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    if args.profile_reply:
+        print(f"FRI reply path, CPU time per call (us, time.thread_time), {args.profile_reply} commanding cycles, "
+              "in-process with a real controller's datagrams (robotInfo, 5 JointValues, timestamp, ipoData)")
+        print(f"{'ver':>4} {'period':>6} {'stage':>13} {'n':>7} {'p50':>8} {'p99':>8} {'max':>9}")
+        for version in args.versions.split(","):
+            for period in (int(p) for p in args.periods.split(",")):
+                r = uvloop.run(profile_reply(version, period, args.profile_reply, args.cprofile))
+                for k, v in r["stages_us"].items():
+                    print(f"{version:>4} {period:>6} {k:>13} {v['n']:>7} {v['p50']:>8.1f} {v['p99']:>8.1f} {v['max']:>9.1f}")
+                print(f"{version:>4} {period:>6} datagram {r['bytes']} B, moves {r['moves']}, plan underruns {r['underruns']}"
+                      + (f", faults {r['faults']}" if r["faults"] else ""))
+                if "cprofile" in r:
+                    print(r["cprofile"])
+        return 0
+    import cv2
+
     cv2.setNumThreads(1)   # perception gets one worker thread, not every core
     default_switch = sys.getswitchinterval()
     global REALTIME
@@ -363,6 +619,10 @@ def main() -> int:
 
 
 REALTIME = None
+PEER_FIFO = 60
+PEER_SPIN_S = 100e-6
+PEER_CPUS: tuple[int, ...] = ()
+STAGES_ON = False
 GOALS = {1: {"missed_pct": 0.5, "p50_ms": 0.1, "p99_ms": 0.3}, 5: {"missed_pct": 0.1}}
 
 
@@ -371,6 +631,10 @@ def _row(version: str, period: int, interval: float, r: dict) -> dict:
     fri = _pct(np.asarray(peer["lat_fri"]))
     echo = _pct(np.asarray(peer["lat_echo"]))
     c = _pct(r["client_lat"])
+    send_late = _pct(np.asarray(peer["send_late"]))
+    stages = None
+    if r.get("stages"):
+        stages = {k: {**_pct(np.asarray(v) * 1e3), "n": len(v)} for k, v in r["stages"].items() if v}  # in us
     missed_pct = 100.0 * peer["missed"] / max(1, peer["sent"])
     goal = GOALS.get(period, {})
     ok = (missed_pct <= goal.get("missed_pct", 100.0) and c["p50"] <= goal.get("p50_ms", 1e9)
@@ -379,6 +643,7 @@ def _row(version: str, period: int, interval: float, r: dict) -> dict:
         "version": version, "period_ms": period, "switch_ms": interval * 1e3, "cycles": peer["sent"],
         "active_cycles": peer["active_cycles"], "missed": peer["missed"], "missed_pct": missed_pct,
         "late": peer["late"], "fri_ms": fri, "echo_ms": echo, "echo_lost": peer["echo_lost"],
+        "peer_sched": peer["sched"], "peer_send_late_ms": send_late, "stages_us": stages,
         "client_rx_to_tx_ms": c, "perception_fps": r["perception_fps"], "perception_ms": r["perception_ms"],
         "faults": sorted(set(r["faults"])), "movements": r["stats"]["movements_completed"],
         "plan_underruns": r["stats"]["plan_underruns"], "goal": goal, "pass": ok if goal else None,
@@ -387,18 +652,32 @@ def _row(version: str, period: int, interval: float, r: dict) -> dict:
 
 def _print_table(rows: list, args) -> None:
     perc = "off" if args.no_perception else f"{args.fps:.0f} fps {args.size}x{args.size} ({args.executor})"
-    print(f"FRI reply latency, {args.duration:.0f} s per row, perception {perc}; times in ms")
+    rt = [f"fifo {args.fifo_priority}" if args.fifo_priority else "", f"cpus {args.loop_cpus}" if args.loop_cpus else "",
+          "gc-freeze" if args.gc_freeze else ""]
+    rt_s = ", ".join(x for x in rt if x) or "none"
+    scheds = sorted({r["peer_sched"] for r in rows})
+    print(f"FRI reply latency, {args.duration:.0f} s per row, perception {perc}; vistad [realtime]: {rt_s}; times in ms")
+    print(f"controller stand-in: {'; '.join(scheds)}, busy-waits the last {args.peer_spin_us:.0f} us before each send; "
+          f"'peer late' = its own send lateness")
     print(f"{'ver':>4} {'period':>6} {'cycles':>7} {'missed':>7} {'%':>6} | {'rx>tx p50':>9} {'p99':>6} {'max':>6} | "
-          f"{'peer p50':>8} {'p99':>6} | {'echo p50':>8} {'p99':>6} | {'moves':>5} {'fps':>4} | goal")
+          f"{'peer p50':>8} {'p99':>6} | {'echo p50':>8} {'p99':>6} | {'peer late p99':>13} {'max':>6} | {'moves':>5} {'fps':>4} | goal")
     for r in rows:
-        c, f, e = r["client_rx_to_tx_ms"], r["fri_ms"], r["echo_ms"]
+        c, f, e, pl = r["client_rx_to_tx_ms"], r["fri_ms"], r["echo_ms"], r["peer_send_late_ms"]
         g = r["goal"]
         goal = ("" if not g else ("PASS " if r["pass"] else "FAIL ") + ", ".join(
             f"{k.replace('_pct', ' %').replace('_ms', '')}<={v}" for k, v in g.items()))
         print(f"{r['version']:>4} {r['period_ms']:>6} {r['cycles']:>7} {r['missed']:>7} {r['missed_pct']:>6.2f} | "
               f"{c['p50']:>9.3f} {c['p99']:>6.3f} {c['max']:>6.2f} | {f['p50']:>8.3f} {f['p99']:>6.3f} | "
-              f"{e['p50']:>8.3f} {e['p99']:>6.3f} | {r['movements']:>5} {r['perception_fps']:>4.1f} | {goal}"
+              f"{e['p50']:>8.3f} {e['p99']:>6.3f} | {pl['p99']:>13.3f} {pl['max']:>6.2f} | "
+              f"{r['movements']:>5} {r['perception_fps']:>4.1f} | {goal}"
               + (f"  faults: {','.join(r['faults'])}" if r["faults"] else ""))
+    if any(r["stages_us"] for r in rows):
+        print("stages (us per call; the reply path is handler = decode + command_data (with app.command) + encode + "
+              "sendto + bookkeeping; on_cycle, plan_knot and telemetry run on the loop, off the reply)")
+        print(f"{'ver':>4} {'period':>6} {'stage':>13} {'n':>7} {'p50':>8} {'p99':>8} {'max':>9}")
+        for r in rows:
+            for k, v in (r["stages_us"] or {}).items():
+                print(f"{r['version']:>4} {r['period_ms']:>6} {k:>13} {v['n']:>7} {v['p50']:>8.1f} {v['p99']:>8.1f} {v['max']:>9.1f}")
 
 
 if __name__ == "__main__":

@@ -81,8 +81,8 @@ from vistad.io.fri.codec import (
     DecodeError,
     EncodeError,
     FriVersion,
+    MonitoringDecoder,
     ReplyEncoder,
-    decode_monitoring,
     encode_command,
     get_version,
 )
@@ -315,6 +315,7 @@ class FRIClient:
         self._cart_mirror: CartesianCommand | None = None    # last good IPO Cartesian mirror
         self._invalid_reported = False                      # fri_command_invalid once per session
         self._encoder = ReplyEncoder(self.version)   # the per-cycle reply, into one preallocated buffer
+        self._decoder = MonitoringDecoder(self.version)   # decode_monitoring, reusing unchanged submessages
         self._transport: asyncio.DatagramTransport | None = None
         self._watchdog: asyncio.Task | None = None
         self._controller_ip: str | None = None
@@ -383,7 +384,7 @@ class FRIClient:
             return
         self.stats.datagrams += 1
         try:
-            msg = decode_monitoring(data, self.version)
+            msg = self._decoder.decode(data)
         except DecodeError as e:
             self.stats.dropped += 1
             self.stats.decode_errors += 1
@@ -429,40 +430,48 @@ class FRIClient:
                 self._send_counter = 0
                 # the application steps once per SENT command (k send periods apart)
                 cd = self._command_data(new, state)
-                reply = CommandMessage(Header(COMMAND_MESSAGE_ID, self._seq, seq), cd)
+                my_seq = self._seq
                 try:
-                    if cd is None:
-                        out = self._encoder.encode(self._seq, seq, None)
-                    elif cd.joint_position is not None and cd.cartesian_pose is None and not cd.commanded_transformations and not cd.write_io_request and (
-                            cd.joint_torque is None or cd.joint_torque is _ZERO7) and (
-                            cd.cartesian_wrench_feed_forward is None or cd.cartesian_wrench_feed_forward is _ZERO6):
-                        extra = "torque" if cd.joint_torque is not None else (
-                            "wrench" if cd.cartesian_wrench_feed_forward is not None else None)
-                        out = self._encoder.encode(self._seq, seq, cd.joint_position, extra)
-                    else:
-                        out = encode_command(reply, self.version)
+                    out = self._encode(my_seq, seq, cd)
                 except EncodeError as e:
                     self.stats.encode_errors += 1
                     log.error("fri_encode_failed", reason=str(e))
-                    reply = None
                 else:
                     if self._transport is not None:
                         self._transport.sendto(out, addr)
-                    self._seq = (self._seq + 1) & _U32
+                    lat = self.clock.now() - t_rx   # receive -> send: nothing below is on the reply's path
+                    self.latencies_s.append(lat)
+                    self._seq = (my_seq + 1) & _U32
                     self.stats.replies += 1
                     if cd is not None and cd.joint_position is not None:
                         self.last_command_joints = cd.joint_position
-                    lat = self.clock.now() - t_rx
-                    self.latencies_s.append(lat)
                     period = cfg.send_period_ms * 0.001 if cfg.send_period_ms is not None else state.sample_time_s
                     if period is not None and lat > 0.5 * period:
                         self.stats.late += 1
+                    reply = CommandMessage(Header(COMMAND_MESSAGE_ID, my_seq, seq), cd)
             else:
                 self.stats.gated += 1
         try:
             self.app.on_cycle(state, reply)
         except Exception:  # telemetry must never break the link
             log.exception("fri_on_cycle_failed")
+
+    def _encode(self, my_seq: int, robot_seq: int, cd: CommandData | None) -> bytes:
+        """The reply datagram: the preallocated :class:`ReplyEncoder` for header-only and joint
+        (+ the zero torque / zero wrench of those modes) replies, the generic encoder otherwise."""
+        if cd is None:
+            return self._encoder.encode(my_seq, robot_seq, None)
+        jp = cd.joint_position
+        if jp is not None and cd.cartesian_pose is None and not cd.commanded_transformations and not cd.write_io_request:
+            jt = cd.joint_torque
+            wr = cd.cartesian_wrench_feed_forward
+            if jt is None and wr is None:
+                return self._encoder.encode(my_seq, robot_seq, jp)
+            if jt is _ZERO7 and wr is None:
+                return self._encoder.encode(my_seq, robot_seq, jp, "torque")
+            if wr is _ZERO6 and jt is None:
+                return self._encoder.encode(my_seq, robot_seq, jp, "wrench")
+        return encode_command(CommandMessage(Header(COMMAND_MESSAGE_ID, my_seq, robot_seq), cd), self.version)
 
     def _check_period(self, state: LBRState, st: SessionState, t_rx: float, count: int) -> None:
         """Refuse a session whose claimed or measured period is not the configured one."""
@@ -568,7 +577,7 @@ class FRIClient:
         if joints is None:
             return None   # no IPO in a commanding state: the SDK would throw; send header only
         self._hold_joints = joints if st == SessionState.COMMANDING_ACTIVE else self._hold_joints
-        return _with_mode_extras(CommandData(joint_position=joints), mode)
+        return _joint_data(joints, mode)
 
     def _active_joints(self, state: LBRState, ipo: tuple[float, ...] | None) -> tuple[float, ...] | None:
         fallback = self._hold_joints if self._hold_joints is not None else ipo
@@ -584,6 +593,10 @@ class FRIClient:
         if cmd is None:
             self.stats.held += 1
             return fallback
+        if type(cmd) is tuple:
+            joints = _plain7(cmd)    # the common case (7 plain floats) checked without copying
+            if joints is not None:
+                return joints
         if isinstance(cmd, CartesianCommand):
             self._invalid("Cartesian command while the robot is in joint mode")
             return fallback
@@ -692,12 +705,14 @@ class FRIClient:
         }
 
 
-def _with_mode_extras(cd: CommandData, mode: ClientCommandMode | None) -> CommandData:
+def _joint_data(joints: tuple[float, ...], mode: ClientCommandMode | None) -> CommandData:
+    """The joint command, with the zero torque (TORQUE) or zero wrench (WRENCH) the controller's
+    consistency checks want in every commanding step (positional: kwargs cost ~1 us per reply)."""
     if mode == ClientCommandMode.TORQUE:
-        return CommandData(joint_position=cd.joint_position, joint_torque=_ZERO7)
+        return CommandData(joints, None, _ZERO7)
     if mode == ClientCommandMode.WRENCH:
-        return CommandData(joint_position=cd.joint_position, cartesian_wrench_feed_forward=_ZERO6)
-    return cd
+        return CommandData(joints, _ZERO6)
+    return CommandData(joints)
 
 
 def _joint_counts_ok(msg: MonitoringMessage) -> bool:
@@ -777,10 +792,25 @@ def valid_cartesian(cmd: CartesianCommand) -> CartesianCommand | None:
     return CartesianCommand(pose, red)
 
 
+def _plain7(q: tuple) -> tuple | None:
+    """``q`` when it is a tuple of exactly 7 finite plain floats, else None (then the caller
+    checks it the slow way). x - x is 0.0 for a finite float and NaN for NaN and +-inf."""
+    if len(q) != NUM_JOINTS:
+        return None
+    a, b, c, d, e, f, g = q
+    if (type(a) is float and type(b) is float and type(c) is float and type(d) is float and type(e) is float
+            and type(f) is float and type(g) is float
+            and (a - a) + (b - b) + (c - c) + (d - d) + (e - e) + (f - f) + (g - g) == 0.0):
+        return q
+    return None
+
+
 def _finite_or_none(q):
     """``q`` when it is 7 finite numbers, else None: a mirror source must never carry NaN."""
     if q is None:
         return None
+    if type(q) is tuple and _plain7(q) is not None:
+        return q
     try:
         vals = tuple(float(x) for x in q)
     except (TypeError, ValueError):

@@ -1024,3 +1024,178 @@ def decode_command(data: bytes | bytearray | memoryview, version: str | FriVersi
 def all_finite(values) -> bool:
     """True when every value is a finite float (for checks before a command leaves)."""
     return all(math.isfinite(x) for x in values)
+
+
+# --------------------------------------------------------------------------------------------
+# the per-cycle decoder (issue #11: the 1 kHz reply path)
+
+_MON_NAMES = {2: "robotInfo", 3: "monitorData", 4: "connectionInfo", 5: "ipoData"}
+
+
+class MonitoringDecoder:
+    """:func:`decode_monitoring` for one link, several times faster on a controller's steady
+    stream, with the SAME result and the SAME errors for every input (tests/fri prove it by
+    comparing both on the codec corpus and on mutated datagrams):
+
+    * a submessage whose bytes equal those of the previous good datagram (robotInfo and
+      connectionInfo nearly always, ipoData and monitorData while the arm stands) is not decoded
+      again: the decoded value (immutable) is reused. Only a submessage that decoded without
+      error is remembered, so a memo never lets an unchecked value through;
+    * ``monitorData`` and ``ipoData`` in the SDK's own layout (each JointValues as 7 x tag 0x09 +
+      double, one-byte enums, the timestamp) are read inline with one fixed struct per
+      JointValues; any other layout (packed values, IO, Cartesian poses, an unknown field) goes
+      to the generic decoder for that submessage.
+
+    Every bound and finiteness check of the generic decoder applies to each decoded value. Why
+    by hand: the generic decoder builds a list of every field of every submessage (~60 per
+    datagram), about 40 us per datagram, the largest part of the reply (measured in
+    ``bench/fri_latency.py --stages``).
+    """
+
+    __slots__ = ("version", "_memo", "_schema1")
+
+    def __init__(self, version: str | FriVersion) -> None:
+        self.version = get_version(version)
+        self._schema1 = self.version.schema == 1
+        self._memo: dict[int, tuple[bytes, object]] = {}
+
+    def decode(self, data: bytes | bytearray | memoryview) -> MonitoringMessage:
+        v = self.version
+        try:
+            return self._decode(_payload_of(data, v))
+        except (struct.error, IndexError) as e:
+            raise DecodeError(f"malformed monitoring message: {e}") from None
+
+    def _decode(self, buf: bytes) -> MonitoringMessage:
+        v = self.version
+        memo = self._memo
+        header = robot = mon = conn = ipo = end = None
+        trafos: list = []
+        for fn, wt, val in _fields(buf, 0, len(buf)):
+            if fn == 1:
+                header = _header_fast(buf, *_len_field(wt, val, "header"))
+            elif 2 <= fn <= 5:
+                a, b = _len_field(wt, val, _MON_NAMES[fn])
+                raw = buf[a:b]
+                m = memo.get(fn)
+                if m is not None and m[0] == raw:
+                    obj = m[1]
+                else:
+                    if fn == 3:
+                        obj = self._monitor_data(raw)
+                    elif fn == 5:
+                        obj = self._ipo_data(raw)
+                    elif fn == 2:
+                        obj = _dec_robot_info(raw, 0, len(raw))
+                    else:
+                        obj = _dec_connection_info(raw, 0, len(raw))
+                    memo[fn] = (raw, obj)
+                if fn == 2:
+                    robot = obj
+                elif fn == 3:
+                    mon = obj
+                elif fn == 4:
+                    conn = obj
+                else:
+                    ipo = obj
+            elif fn == 6:
+                trafos.append(_dec_transformation(buf, *_len_field(wt, val, "requestedTransformations"), v,
+                                                  "requestedTransformations"))
+            elif fn == 15 and v.has_end_of_message:
+                end = _dec_end_of(buf, *_len_field(wt, val, "endOfMessageData"))
+        if header is None:
+            raise DecodeError("monitoring message: missing required header")
+        return MonitoringMessage(header, robot, mon, conn, ipo,  # type: ignore[arg-type]
+                                 _bounded(trafos, MAX_TRANSFORMATIONS, "requestedTransformations"), end)
+
+    def _monitor_data(self, buf: bytes) -> MonitorData:
+        """monitorData in the SDK layout (JointValues fields 1-5, timestamp 15), else generic."""
+        end = len(buf)
+        got: list = [None] * 6   # index = field number 1..5
+        ts = None
+        pos = 0
+        schema1 = self._schema1
+        while pos < end:
+            key = buf[pos]
+            fn = key >> 3
+            if key & 7 == 2 and 1 <= fn <= 5 and (fn != 3 or schema1) and pos + 65 <= end and buf[pos + 1] == 63:
+                vals = _jv_sdk(buf, pos + 2)
+                if vals is None:
+                    return _dec_monitor_data(buf, 0, end, self.version)
+                got[fn] = _finite_doubles(vals, _MD_NAMES[fn])
+                pos += 65
+            elif key == 0x7A and pos + 1 < end and buf[pos + 1] < 0x80:   # timestamp (field 15)
+                n = buf[pos + 1]
+                if pos + 2 + n > end:
+                    raise DecodeError("truncated length-delimited field")
+                ts = _timestamp_fast(buf, pos + 2, pos + 2 + n)
+                pos += 2 + n
+            else:
+                return _dec_monitor_data(buf, 0, end, self.version)
+        return MonitorData(got[1], got[2], got[3], got[4], got[5], None, (), None, None, ts)
+
+    def _ipo_data(self, buf: bytes) -> IpoData:
+        """ipoData in the joint layout (jointPosition, one-byte enums, trackingPerformance), else generic."""
+        end = len(buf)
+        jp = mode = overlay = perf = None
+        pos = 0
+        while pos < end:
+            key = buf[pos]
+            if key == 0x0A and pos + 65 <= end and buf[pos + 1] == 63:
+                vals = _jv_sdk(buf, pos + 2)
+                if vals is None:
+                    return _dec_ipo_data(buf, 0, end, self.version)
+                jp = _finite_doubles(vals, "ipoData.jointPosition")
+                pos += 65
+            elif (key == 0x50 or key == 0x58) and pos + 1 < end and buf[pos + 1] < 0x80:
+                if key == 0x50:
+                    mode = _enum(ClientCommandMode, buf[pos + 1], "ipoData.clientCommandMode")
+                    if mode == ClientCommandMode.CARTESIAN_POSE and self._schema1:
+                        raise DecodeError(f"ipoData.clientCommandMode: CARTESIAN_POSE does not exist in FRI {self.version.name}")
+                else:
+                    overlay = _enum(OverlayType, buf[pos + 1], "ipoData.overlayType")
+                pos += 2
+            elif key == 0x61 and pos + 9 <= end:
+                perf = _finite(_DOUBLE.unpack_from(buf, pos + 1)[0], "ipoData.trackingPerformance")
+                pos += 9
+            else:
+                return _dec_ipo_data(buf, 0, end, self.version)
+        return IpoData(jp, None, None, mode, overlay, perf)
+
+
+_KEY_BYTES7 = bytes(_KEYS7)
+_DOUBLES7_STRIDE9 = struct.Struct("<" + "xd" * NUM_JOINTS)   # the 7 doubles of the SDK layout, keys skipped
+
+
+def _jv_sdk(buf: bytes, pos: int) -> tuple | None:
+    """The 7 values of a JointValues payload at ``pos`` (63 bytes) in the SDK layout, else None."""
+    if buf[pos:pos + 63:9] != _KEY_BYTES7:
+        return None
+    return _DOUBLES7_STRIDE9.unpack_from(buf, pos)
+
+
+def _header_fast(buf: bytes, a: int, b: int) -> Header:
+    """The header in the SDK layout (fields 1, 2, 3 in order, each once), else the generic decoder."""
+    if b - a >= 6 and buf[a] == 0x08:
+        mid, pos = _read_varint(buf, a + 1, b)
+        if pos < b and buf[pos] == 0x10:
+            seq, pos = _read_varint(buf, pos + 1, b)
+            if pos < b and buf[pos] == 0x18:
+                refl, pos = _read_varint(buf, pos + 1, b)
+                if pos == b:
+                    return Header(mid & 0xFFFFFFFF, seq & 0xFFFFFFFF, refl & 0xFFFFFFFF)
+    return _dec_header(buf, a, b)
+
+
+def _timestamp_fast(buf: bytes, a: int, b: int) -> TimeStamp:
+    """The timestamp in the SDK layout (sec, then nanosec), else the generic decoder."""
+    if b - a >= 4 and buf[a] == 0x08:
+        sec, pos = _read_varint(buf, a + 1, b)
+        if pos < b and buf[pos] == 0x10:
+            nsec, pos = _read_varint(buf, pos + 1, b)
+            if pos == b:
+                return TimeStamp(sec & 0xFFFFFFFF, nsec & 0xFFFFFFFF)
+    return _dec_timestamp(buf, a, b, "monitorData.timestamp")
+
+
+_MD_NAMES = (None, "measuredJointPosition", "measuredTorque", "commandedJointPosition", "commandedTorque", "externalTorque")

@@ -378,11 +378,10 @@ class FriOutput(FRIApplication):
         i = seg.i = seg.i + 1
         q = tuple([a + d * i for a, d in zip(seg.q0, seg.dq)]) if i < seg.n else seg.end.q
         # belt and braces: never send a sample the controller would stop for
-        prev = self._q_sent
-        for j in range(7):
-            if not (_LO[j] <= q[j] <= _HI[j]) or abs(q[j] - prev[j]) > self._vstep_cycle[j]:
+        for j, (x, p, lo, hi, vs) in enumerate(zip(q, self._q_sent, _LO, _HI, self._vstep_cycle)):
+            if not (lo <= x <= hi) or abs(x - p) > vs:   # (a NaN fails lo <= x too)
                 self.counts["limit_violations"] += 1
-                self._stop_here("joint_limit", {"q_rad": [round(x, 5) for x in q], "joint": f"A{j + 1}"})
+                self._stop_here("joint_limit", {"q_rad": [round(v, 5) for v in q], "joint": f"A{j + 1}"})
                 return None
         self._q_sent = q
         out: Any = q

@@ -424,6 +424,7 @@ def ik_step(
     limit_gain_per_s: float = 2.0,
     keep_on_fail: bool = True,
     free_axis: Any = None,
+    tool_point_mm: Any = None,
 ) -> IKStep:
     """One FRI cycle's joint command toward the flange pose ``T_target`` (4x4 mm or Pose, base).
 
@@ -431,6 +432,14 @@ def ik_step(
     axis free: a 5-D task (position + the direction of that axis). The spinning magnet is
     axisymmetric about its spin axis, so its twist is irrelevant; leaving it to the redundancy
     keeps the wrist away from its limits on paths where the axis turns a lot.
+
+    ``tool_point_mm`` (a point in the FLANGE frame, e.g. the magnet centre ``T_flange_magnet``'s
+    translation) is the point whose position is tracked (default: the flange origin); the
+    free rotation then turns about the free axis THROUGH that point. With a magnet mounted off
+    the flange's axis (e.g. across the flange, 80 mm out) a twist about an axis through the
+    flange origin swings the magnet off its target (measured: 3-5 mm on small moves, 40 mm on a
+    far pose), so a free axis needs the tool point of the thing that is symmetric about it.
+    The residual (``residual_mm``) is then the tool point's position error.
 
     Warm-started at ``q_current`` (the last command), it runs up to ``iterations`` DLS steps
     (stopping at ``tol_mm``/``tol_deg``) inside the box ``|q_next - q_current| <=
@@ -467,9 +476,21 @@ def ik_step(
     if free_axis is not None:
         axis_f = np.asarray(free_axis, dtype=float).reshape(3)
         axis_f = axis_f / np.linalg.norm(axis_f)
+    tool = None
+    if tool_point_mm is not None:
+        tool = np.asarray(tool_point_mm, dtype=float).reshape(3)
+        if not np.all(np.isfinite(tool)):
+            raise ValueError(f"tool_point_mm is not finite: {tool!r}")
+        if not tool.any():
+            tool = None
+    p_target = None if tool is None else T[:3, :3] @ tool + T[:3, 3]
 
     def errors(T_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ep_, er_ = _pose_error(T, T_cur)
+        if tool is None:
+            ep_, er_ = _pose_error(T, T_cur)
+        else:   # the tool point's position error; the rotation error is the same for every point
+            ep_ = p_target - (T_cur[:3, :3] @ tool + T_cur[:3, 3])
+            er_ = _log_so3(T[:3, :3] @ T_cur[:3, :3].T)
         if axis_f is not None:
             # the direction error only: (current axis) x (target axis), in base
             a_cur = T_cur[:3, :3] @ axis_f
@@ -494,6 +515,13 @@ def ik_step(
             if rest is not None:
                 dq0 = dq0 + min(1.0, nullspace_gain_per_s * dt) * (rest - q)
         J = _jacobian_from_frames(frames)
+        if tool is not None:
+            # the tool point's linear velocity: v_p = v_flange + w x r, r = flange -> point (base)
+            r = frames[-1][:3, :3] @ tool
+            Jw_ = J[3:]
+            J[0] += Jw_[1] * r[2] - Jw_[2] * r[1]
+            J[1] += Jw_[2] * r[0] - Jw_[0] * r[2]
+            J[2] += Jw_[0] * r[1] - Jw_[1] * r[0]
         if axis_f is not None:
             a_cur = frames[-1][:3, :3] @ axis_f
             J = J.copy()

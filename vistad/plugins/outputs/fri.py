@@ -47,9 +47,10 @@ with the E1 redundancy (A3) of our own IK, so the joint limits and joint speeds 
 Cartesian target are verified through the IK exactly as in joint mode (the controller does its
 own IK; its Sunrise application must use the flange as TCP).
 
-With ``free_twist`` the IK tracks only the position and the spin-axis direction (the magnet
-is axisymmetric about it) and may turn the magnet about its axis to stay clear of limits;
-by default it tracks the full minimal-rotation orientation.
+With ``free_twist`` the IK tracks only the magnet centre's position and the spin-axis
+direction (the magnet is axisymmetric about it) and may turn the magnet about its own axis,
+through its centre, to stay clear of limits; also with the magnet mounted off the flange's
+axis the magnet stays on its target. By default it tracks the full minimal-rotation orientation.
 
 Every limit uses dt = the CONFIGURED ``send_period_ms`` x ``receive_multiplier``; a controller
 that reports another period (or sends faster than it) is refused by the client (HOLD fault
@@ -219,6 +220,9 @@ class FriOutput(FRIApplication):
         self._tel_interval_s = max(o.telemetry_interval_ms * 0.001, 0.0)
         # the spin axis in the flange frame: the one rotation the IK may leave free
         self._free_axis = self._M_flange_magnet[:3, :3] @ _Z if o.free_twist else None
+        # ... turning about the axis through the MAGNET centre: the IK tracks the magnet's position
+        # (an off-axis mount would otherwise swing the magnet off its target with the twist)
+        self._tool_point = self._M_flange_magnet[:3, 3].copy() if o.free_twist else None
         self._cartesian = o.command_mode == "cartesian"
         self._session = False          # a planning session is running (COMMANDING_ACTIVE)
         self._q_sent: tuple[float, ...] | None = None     # the last joint command handed to the client
@@ -465,7 +469,7 @@ class FriOutput(FRIApplication):
         step = kinematics.ik_step(M_flange, self._q_plan, self._q_rest, dt, o.joint_velocity_margin,
                                   iterations=o.ik_iterations, track_tol_mm=o.track_tol_mm,
                                   track_tol_deg=o.track_tol_deg, nullspace_gain_per_s=o.nullspace_gain_per_s,
-                                  free_axis=self._free_axis)
+                                  free_axis=self._free_axis, tool_point_mm=self._tool_point)
         if not step.ok:
             self.counts["ik_failures"] += 1
             self._stop_here("ik_failed", {"residual_mm": round(float(step.residual_mm), 4),
@@ -478,7 +482,9 @@ class FriOutput(FRIApplication):
             return False
         pose_el = None
         if self._cartesian:
-            pose_el = _pose_elements(M_flange)
+            # the flange pose of the VERIFIED joints (with free_twist the twist is the IK's own, not
+            # the target's), so the controller's IK lands on the joints checked here
+            pose_el = _pose_elements(kinematics.fk(q))
             prev = self._knots[-1].pose if self._knots else (self._last_knot.pose if self._last_knot else None)
             if prev is not None and sum(a * b for a, b in zip(prev[3:], pose_el[3:])) < 0.0:
                 pose_el = pose_el[:3] + tuple(-x for x in pose_el[3:])   # same hemisphere: nlerp stays short

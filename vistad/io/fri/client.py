@@ -45,7 +45,10 @@ over every span of about a second (counted in datagrams accepted here, never in 
 sequence counter, which a spoofer sets at will; lost datagrams only lengthen the measured
 interval, and loop stalls inside a span only lengthen the span) the datagrams may not
 arrive faster than ``1 / (min_interval_frac x period)``; faster is the same refusal, naming the
-measured interval. FRI 1.15 has no CRC and UDP sources can be spoofed, so the claim alone is
+measured interval. A span starts after the backlog that a stall leaves in the socket queue
+(datagrams read back to back right after the span's first one): their read times say nothing
+about the sender's rate, and counting them made a 0.3 s stall at 10 ms a false refusal; a span
+also starts afresh after a link timeout and after IDLE. FRI 1.15 has no CRC and UDP sources can be spoofed, so the claim alone is
 never trusted.
 
 Mirrors and Cartesian commands (defect #11.2): a Cartesian pose goes out only when it has 7
@@ -110,6 +113,9 @@ DEFAULT_PORT = 30200
 #: LBR Med 7 (reach 800 mm): it is refused like NaN.
 MAX_POSE_MM = 2000.0
 _QUAT_TOL = 1e-3
+#: Two datagrams read less than this fraction of a period apart at a rate window's start were
+#: queued, not sent that fast (see FRIClient._check_period).
+_BACKLOG_FRAC = 0.25
 _U32 = 0xFFFFFFFF
 _ZERO7 = (0.0,) * NUM_JOINTS
 _ZERO6 = (0.0,) * 6
@@ -311,6 +317,8 @@ class FRIClient:
         self._refused: dict[str, Any] | None = None   # the period-mismatch fault's detail, latched
         self._refused_kind: str | None = None         # "claim" or "rate" (a rate refusal needs a good window)
         self._rate_anchor: tuple[float, int] | None = None   # (t, _rx_count) of the rate window's start
+        self._rate_prev_t: float | None = None               # t_rx of the datagram before (the backlog skip)
+        self._rate_skips = 0                                 # backlog datagrams skipped at this window's start
         self._rx_count = 0                                   # datagrams accepted (the rate window's count)
         self._cart_mirror: CartesianCommand | None = None    # last good IPO Cartesian mirror
         self._invalid_reported = False                      # fri_command_invalid once per session
@@ -415,8 +423,11 @@ class FRIClient:
         new = msg.session_state
         old = self.session_state
         self.quality = state.quality
-        if cfg.send_period_ms is not None and new != SessionState.IDLE:
-            self._check_period(state, new, t_rx, self._rx_count)
+        if cfg.send_period_ms is not None:
+            if new != SessionState.IDLE:
+                self._check_period(state, new, t_rx, self._rx_count)
+            else:   # no session: the next one measures its rate afresh (a pause is not one long interval)
+                self._rate_anchor = None
         if new != old:
             self.session_state = new
             self.stats.state_changes += 1
@@ -488,15 +499,30 @@ class FRIClient:
         # the arrival rate over ~rate_window_s, counted in datagrams accepted here (lost ones only
         # lengthen the measured interval, extra ones - spoofed, whatever their counter - shorten it)
         period_s = cfg.send_period_ms * 0.001
+        window_n = max(1, math.ceil(cfg.rate_window_s / period_s - 1e-9))
         anchor = self._rate_anchor
+        prev_t, self._rate_prev_t = self._rate_prev_t, t_rx
         rate_ok: bool | None = None     # None: the window is not complete yet
         if anchor is None:
             self._rate_anchor = (t_rx, count)
+            self._rate_skips = 0
+        elif (count - anchor[1] == 1 and prev_t is not None and t_rx - prev_t < _BACKLOG_FRAC * period_s
+              and self._rate_skips < window_n):
+            # A datagram read right after the window's first one: both sat in the socket queue (a
+            # start-up or loop stall, the backlog read in one go after a link timeout), and the
+            # first one's read time is late by the stall. Start the window at the end of the
+            # backlog instead, else the queued datagrams look like a fast sender (a 0.3 s stall
+            # at 10 ms was a false refusal). Only consecutive datagrams from the window's start,
+            # at most one window's count of them: a burst-only sender is still measured, in the
+            # next window's count (a spoofer interleaving its datagrams costs one skip a window).
+            self._rate_anchor = (t_rx, count)
+            self._rate_skips += 1
         else:
             n = count - anchor[1]
-            if n * period_s >= cfg.rate_window_s:
+            if n >= window_n:
                 interval = (t_rx - anchor[0]) / n
                 self._rate_anchor = (t_rx, count)
+                self._rate_skips = 0   # this datagram may be the first of a backlog too
                 rate_ok = interval >= cfg.min_interval_frac * period_s
                 if not rate_ok:
                     self.stats.period_mismatches += 1

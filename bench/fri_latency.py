@@ -12,28 +12,60 @@ Two processes:
   request-send -> reply-receive for both with ``time.perf_counter`` and counts a FRI cycle as
   *missed* when its reply has not arrived before the next message goes out. It walks the
   session MONITORING_WAIT -> READY -> COMMANDING_WAIT -> COMMANDING_ACTIVE and applies the
-  joint commands, so vistad runs its full path (decode, interpolator, IK, encode, telemetry).
+  joint commands, so vistad runs its full path (decode, trajectory sample, encode; the planner
+  and telemetry tasks on the same loop).
+
+  **The stand-in models a hard real-time controller** (changed in this version; the "missed"
+  definition is unchanged): it runs SCHED_FIFO (``--peer-fifo``, default 60; 0 = normal
+  scheduling, the old stand-in), builds and encodes each message before its tick, sleeps in
+  ``select`` until ``--peer-spin-us`` (default 100) before the tick and busy-waits the rest, so
+  each datagram leaves on time; its own send lateness is a column ("peer late"). The old
+  stand-in, at normal priority and sleeping up to the tick, sent late whenever the scheduler
+  woke it late (a CFS wake-up behind the perception thread is milliseconds), and every late
+  send shortened vistad's window for that cycle: misses that a KUKA controller would not cause.
+  ``--peer-cpus`` pins it (default: the CPUs this script started with, never the loop's
+  ``--loop-cpus``): with ``--loop-cpus 0 --peer-cpus 1`` the stand-in's wake-ups never preempt
+  vistad's loop, as a controller on its own hardware cannot. The table header says what the
+  stand-in ran with.
 * **vistad side**: uvloop; the ``fri`` output plugin (measuring receive -> send itself) driven
   back and forth between two targets 40 mm apart; the bare echo; and a 30 fps perception
   stand-in on 1024x1024 frames (GaussianBlur + threshold + connectedComponentsWithStats) in a
-  ``ThreadPoolExecutor(1)``, as the daemon runs its detector.
+  ``ThreadPoolExecutor(1)``, as the daemon runs its detector. The workers are started before
+  ``[realtime]`` pins the loop thread (a thread started later from a pinned thread inherits its
+  CPUs). The ``[realtime]`` options are the deployment's: ``--fifo-priority``, ``--loop-cpus``,
+  ``--gc-freeze``, ``--lock-memory`` (docs/realtime.md).
 
 Each configuration (send period x ``sys.setswitchinterval``) runs ``--duration`` seconds.
 
 How perception is kept from delaying replies: the reply is computed and sent synchronously
-inside ``datagram_received`` (no await, ~0.3 ms of decode + interpolator + IK + encode); the
-detector runs on a worker thread, and OpenCV releases the GIL inside GaussianBlur/threshold/
-connectedComponents, so the loop thread only waits for the GIL while the worker runs Python
-bytecode (at most one switch interval); ``cv2.setNumThreads(1)`` keeps OpenCV from occupying
-every core. ``sys.setswitchinterval`` (the daemon's ``switch_interval_ms``) bounds that wait.
+inside ``datagram_received`` (no await: decode + one trajectory sample + encode; the IK runs
+in the planner task, a knot per 10 ms); the detector runs on a worker thread, and OpenCV
+releases the GIL inside GaussianBlur/threshold/connectedComponents, so the loop thread only
+waits for the GIL while the worker runs Python bytecode (at most one switch interval);
+``cv2.setNumThreads(1)`` keeps OpenCV from occupying every core. ``sys.setswitchinterval`` (the
+daemon's ``switch_interval_ms``) bounds that wait.
 
     .venv/bin/python bench/fri_latency.py [--duration 30] [--periods 1,5] [--versions 1.15,2.7]
         [--switch-ms default] [--no-perception] [--executor thread|process]
-        [--fifo-priority N] [--loop-cpus 3] [--gc-freeze] [--json OUT.json]
+        [--fifo-priority N] [--loop-cpus 0] [--gc-freeze] [--lock-memory]
+        [--peer-fifo 60] [--peer-spin-us 100] [--peer-cpus 1] [--stages] [--json OUT.json]
+    .venv/bin/python bench/fri_latency.py --profile-reply 3000 [--periods 1] [--cprofile]
 
-The full measurements (quiet machine): ``--duration 30`` and the 10-minute 1 ms run
-``--duration 600 --periods 1``.
+``--stages`` adds the wall time of each step of the reply (decode, command, encode, sendto) and
+of the loop's other FRI work (planner knot, telemetry). ``--profile-reply N`` runs the reply path
+in-process instead (virtual clock, no sockets, the datagrams a real controller sends: robotInfo,
+five JointValues, timestamp, ipoData) and prints the CPU time (``time.thread_time``) of each
+step, which other processes on a loaded machine barely disturb.
+
+The full measurements (quiet machine; the 1 kHz goal is measured with the deployment's
+``[realtime]`` options, docs/realtime.md):
+
+    .venv/bin/python bench/fri_latency.py --duration 30 --periods 1,5 --versions 1.15,2.7 \
+        --fifo-priority 50 --gc-freeze --loop-cpus 0 --peer-cpus 1
+    .venv/bin/python bench/fri_latency.py --duration 600 --periods 1 --versions 2.7 \
+        --fifo-priority 50 --gc-freeze --loop-cpus 0 --peer-cpus 1
 """
+
 
 from __future__ import annotations
 
@@ -547,6 +579,7 @@ def main() -> int:
     ap.add_argument("--fifo-priority", type=int, default=0, help="run the loop thread SCHED_FIFO at this priority ([realtime])")
     ap.add_argument("--loop-cpus", default="", help="pin the loop thread to these CPUs, e.g. 3 ([realtime])")
     ap.add_argument("--gc-freeze", action="store_true", help="gc.freeze() at start ([realtime] gc_freeze)")
+    ap.add_argument("--lock-memory", action="store_true", help="mlockall the process ([realtime] lock_memory)")
     ap.add_argument("--no-perception", action="store_true")
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--size", type=int, default=1024)
@@ -600,7 +633,7 @@ def main() -> int:
     global REALTIME
     from vistad.rt import RealtimeOptions
 
-    REALTIME = RealtimeOptions(fifo_priority=args.fifo_priority, gc_freeze=args.gc_freeze,
+    REALTIME = RealtimeOptions(fifo_priority=args.fifo_priority, gc_freeze=args.gc_freeze, lock_memory=args.lock_memory,
                                loop_cpus=tuple(int(c) for c in args.loop_cpus.split(",") if c.strip()))
     rows = []
     for version in args.versions.split(","):
@@ -653,7 +686,7 @@ def _row(version: str, period: int, interval: float, r: dict) -> dict:
 def _print_table(rows: list, args) -> None:
     perc = "off" if args.no_perception else f"{args.fps:.0f} fps {args.size}x{args.size} ({args.executor})"
     rt = [f"fifo {args.fifo_priority}" if args.fifo_priority else "", f"cpus {args.loop_cpus}" if args.loop_cpus else "",
-          "gc-freeze" if args.gc_freeze else ""]
+          "gc-freeze" if args.gc_freeze else "", "lock-memory" if args.lock_memory else ""]
     rt_s = ", ".join(x for x in rt if x) or "none"
     scheds = sorted({r["peer_sched"] for r in rows})
     print(f"FRI reply latency, {args.duration:.0f} s per row, perception {perc}; vistad [realtime]: {rt_s}; times in ms")

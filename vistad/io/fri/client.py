@@ -48,8 +48,8 @@ arrive faster than ``1 / (min_interval_frac x period)``; faster is the same refu
 measured interval. A span starts after the backlog that a stall leaves in the socket queue
 (datagrams read back to back right after the span's first one): their read times say nothing
 about the sender's rate, and counting them made a 0.3 s stall at 10 ms a false refusal; a span
-also starts afresh after a link timeout and after IDLE. FRI 1.15 has no CRC and UDP sources can be spoofed, so the claim alone is
-never trusted.
+also starts afresh after a link timeout and after IDLE. FRI 1.15 has no CRC and UDP sources
+can be spoofed, so the claim alone is never trusted.
 
 Mirrors and Cartesian commands (defect #11.2): a Cartesian pose goes out only when it has 7
 finite elements, a unit quaternion (within 1e-3), a translation inside ``MAX_POSE_MM`` and a
@@ -582,7 +582,6 @@ class FRIClient:
             log.exception("fri_on_fault_failed")
 
     def _command_data(self, st: SessionState, state: LBRState) -> CommandData | None:
-        msg = state.msg
         if st in (SessionState.MONITORING_WAIT, SessionState.MONITORING_READY):
             if self.version.schema == 1:
                 cmd = _finite_or_none(state.commanded_joint_position)

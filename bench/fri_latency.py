@@ -340,12 +340,23 @@ class _Timed:
             self.sink.append(time.perf_counter() - t)
 
 
+class _CpuTimed(_Timed):
+    """:class:`_Timed` in CPU time of the calling thread (``time.thread_time``)."""
+
+    def __call__(self, *a, **k):
+        t = time.thread_time()
+        try:
+            return self.fn(*a, **k)
+        finally:
+            self.sink.append(time.thread_time() - t)
+
+
 class _Proxy:
     """``obj`` with its method ``name`` timed (for objects with __slots__ and C types)."""
 
-    def __init__(self, obj, name: str, sink: list) -> None:
+    def __init__(self, obj, name: str, sink: list, timer: type = _Timed) -> None:
         self._obj = obj
-        setattr(self, name, _Timed(getattr(obj, name), sink))
+        setattr(self, name, timer(getattr(obj, name), sink))
 
     def __getattr__(self, k):
         return getattr(self._obj, k)
@@ -469,7 +480,7 @@ def _full_monitoring(version: str, seq: int, st: SessionState, q, period_ms: int
     return codec.encode_monitoring(msg, version)
 
 
-async def profile_reply(version: str, period_ms: int, cycles: int, use_cprofile: bool) -> dict:
+async def profile_reply(version: str, period_ms: int, cycles: int, use_cprofile: bool, inner: bool = True) -> dict:
     """The reply path in-process on a virtual clock and a sink transport, driven through the
     session by the datagrams a real controller sends (the arm moving back and forth 40 mm):
     the CPU time (time.thread_time, so other processes on a loaded machine do not count) of
@@ -487,34 +498,23 @@ async def profile_reply(version: str, period_ms: int, cycles: int, use_cprofile:
     c = out.client
     c._transport.close()
     sink = c._transport = _SinkTransport()
-    stages = {k: [] for k in ("handler", "decode", "command_data", "app.command", "encode", "sendto", "on_cycle")}
-    global _Timed
-    plain = _Timed
-
-    class _CpuTimed(plain):
-        def __call__(self, *a, **k):
-            t = time.thread_time()
-            try:
-                return self.fn(*a, **k)
-            finally:
-                self.sink.append(time.thread_time() - t)
-
-    _Timed = _CpuTimed
-    try:
+    if inner:
+        stages = {k: [] for k in ("handler", "decode", "command_data", "app.command", "encode", "sendto", "on_cycle")}
         handler = _CpuTimed(c.datagram_received, stages["handler"])
         if hasattr(c, "_decoder"):
-            c._decoder = _Proxy(c._decoder, "decode", stages["decode"])
+            c._decoder = _Proxy(c._decoder, "decode", stages["decode"], _CpuTimed)
         else:   # before the per-link decoder (for a baseline run of an older tree)
             import vistad.io.fri.client as client_mod
 
             client_mod.decode_monitoring = _CpuTimed(client_mod.decode_monitoring, stages["decode"])
         c._command_data = _CpuTimed(c._command_data, stages["command_data"])
         out.command = _CpuTimed(out.command, stages["app.command"])
-        c._encoder = _Proxy(c._encoder, "encode", stages["encode"])
-        c._transport = _Proxy(sink, "sendto", stages["sendto"])
+        c._encoder = _Proxy(c._encoder, "encode", stages["encode"], _CpuTimed)
+        c._transport = _Proxy(sink, "sendto", stages["sendto"], _CpuTimed)
         out.on_cycle = _CpuTimed(out.on_cycle, stages["on_cycle"])
-    finally:
-        _Timed = plain
+    else:   # the handler alone: no inner timers (each costs ~1 us of thread_time calls)
+        stages = {"handler (alone)": []}
+        handler = _CpuTimed(c.datagram_received, stages["handler (alone)"])
     addr = (LOCAL, 40000)
     q = Q0
     prof = None
@@ -618,8 +618,10 @@ def main() -> int:
         print(f"{'ver':>4} {'period':>6} {'stage':>13} {'n':>7} {'p50':>8} {'p99':>8} {'max':>9}")
         for version in args.versions.split(","):
             for period in (int(p) for p in args.periods.split(",")):
+                # the handler alone first (a baseline run of an older tree wraps a module function)
+                alone = uvloop.run(profile_reply(version, period, args.profile_reply, False, inner=False))
                 r = uvloop.run(profile_reply(version, period, args.profile_reply, args.cprofile))
-                for k, v in r["stages_us"].items():
+                for k, v in {**alone["stages_us"], **r["stages_us"]}.items():
                     print(f"{version:>4} {period:>6} {k:>13} {v['n']:>7} {v['p50']:>8.1f} {v['p99']:>8.1f} {v['max']:>9.1f}")
                 print(f"{version:>4} {period:>6} datagram {r['bytes']} B, moves {r['moves']}, plan underruns {r['underruns']}"
                       + (f", faults {r['faults']}" if r["faults"] else ""))

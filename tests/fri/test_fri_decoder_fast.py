@@ -174,3 +174,23 @@ def test_layouts_the_fast_path_does_not_read(version):
     got = dec.decode(_wire(bytes(out), version))
     assert got.monitor_data.measured_joint_position == msg.monitor_data.measured_joint_position
     assert got.ipo_data.joint_position == Q and got.ipo_data.client_command_mode == ClientCommandMode.JOINT_POSITION
+
+
+def test_fast_constructor_builds_the_same_frozen_object():
+    from vistad.io.fri import messages as m
+
+    cases = {
+        m.Header: (1, 2, 3), m.TimeStamp: (4, 5),
+        m.MonitorData: (Q, Q, None, Q, Q, None, (), None, None, m.TimeStamp(1, 2)),
+        m.IpoData: (Q, None, None, ClientCommandMode.TORQUE, OverlayType.JOINT, 0.5),
+        m.CommandData: (Q, None, (0.0,) * 7, (), (), None, None),
+        m.CommandMessage: (m.Header(1, 2, 3), m.CommandData(Q), None),
+        m.MonitoringMessage: (m.Header(1, 2, 3), None, None, None, None, (), None),
+    }
+    for cls, args in cases.items():
+        made = m.fast_constructor(cls)(*args)
+        assert type(made) is cls and made == cls(*args) and hash(made) == hash(cls(*args))
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(made, dataclasses.fields(cls)[0].name, None)
+    with pytest.raises(TypeError):   # every field, no defaults
+        m.fast_constructor(m.CommandData)(Q)

@@ -104,6 +104,7 @@ from vistad.io.fri.messages import (
     RedundancyInformation,
     RedundancyStrategy,
     SessionState,
+    fast_constructor,
 )
 
 log = structlog.get_logger(__name__)
@@ -459,7 +460,7 @@ class FRIClient:
                     period = cfg.send_period_ms * 0.001 if cfg.send_period_ms is not None else state.sample_time_s
                     if period is not None and lat > 0.5 * period:
                         self.stats.late += 1
-                    reply = CommandMessage(Header(COMMAND_MESSAGE_ID, my_seq, seq), cd)
+                    reply = _new_command_message(_new_header(COMMAND_MESSAGE_ID, my_seq, seq), cd, None)
             else:
                 self.stats.gated += 1
         try:
@@ -730,14 +731,19 @@ class FRIClient:
         }
 
 
+_new_command_data = fast_constructor(CommandData)
+_new_header = fast_constructor(Header)
+_new_command_message = fast_constructor(CommandMessage)
+
+
 def _joint_data(joints: tuple[float, ...], mode: ClientCommandMode | None) -> CommandData:
     """The joint command, with the zero torque (TORQUE) or zero wrench (WRENCH) the controller's
-    consistency checks want in every commanding step (positional: kwargs cost ~1 us per reply)."""
+    consistency checks want in every commanding step (the fast constructor: ~1.5 us less a reply)."""
     if mode == ClientCommandMode.TORQUE:
-        return CommandData(joints, None, _ZERO7)
+        return _new_command_data(joints, None, _ZERO7, (), (), None, None)
     if mode == ClientCommandMode.WRENCH:
-        return CommandData(joints, _ZERO6)
-    return CommandData(joints)
+        return _new_command_data(joints, _ZERO6, None, (), (), None, None)
+    return _new_command_data(joints, None, None, (), (), None, None)
 
 
 def _joint_counts_ok(msg: MonitoringMessage) -> bool:

@@ -60,6 +60,7 @@ from vistad.io.fri.messages import (
     SessionState,
     TimeStamp,
     Transformation,
+    fast_constructor,
 )
 
 # nanopb static bounds from FRIMessages.pb.h (FRI.md section 3)
@@ -1030,6 +1031,11 @@ def all_finite(values) -> bool:
 # the per-cycle decoder (issue #11: the 1 kHz reply path)
 
 _MON_NAMES = {2: "robotInfo", 3: "monitorData", 4: "connectionInfo", 5: "ipoData"}
+_new_header = fast_constructor(Header)
+_new_timestamp = fast_constructor(TimeStamp)
+_new_monitor_data = fast_constructor(MonitorData)
+_new_ipo_data = fast_constructor(IpoData)
+_new_monitoring = fast_constructor(MonitoringMessage)
 
 
 class MonitoringDecoder:
@@ -1105,8 +1111,8 @@ class MonitoringDecoder:
                 end = _dec_end_of(buf, *_len_field(wt, val, "endOfMessageData"))
         if header is None:
             raise DecodeError("monitoring message: missing required header")
-        return MonitoringMessage(header, robot, mon, conn, ipo,  # type: ignore[arg-type]
-                                 _bounded(trafos, MAX_TRANSFORMATIONS, "requestedTransformations"), end)
+        return _new_monitoring(header, robot, mon, conn, ipo,
+                               _bounded(trafos, MAX_TRANSFORMATIONS, "requestedTransformations"), end)
 
     def _monitor_data(self, buf: bytes) -> MonitorData:
         """monitorData in the SDK layout (JointValues fields 1-5, timestamp 15), else generic."""
@@ -1132,7 +1138,7 @@ class MonitoringDecoder:
                 pos += 2 + n
             else:
                 return _dec_monitor_data(buf, 0, end, self.version)
-        return MonitorData(got[1], got[2], got[3], got[4], got[5], None, (), None, None, ts)
+        return _new_monitor_data(got[1], got[2], got[3], got[4], got[5], None, (), None, None, ts)
 
     def _ipo_data(self, buf: bytes) -> IpoData:
         """ipoData in the joint layout (jointPosition, one-byte enums, trackingPerformance), else generic."""
@@ -1160,7 +1166,7 @@ class MonitoringDecoder:
                 pos += 9
             else:
                 return _dec_ipo_data(buf, 0, end, self.version)
-        return IpoData(jp, None, None, mode, overlay, perf)
+        return _new_ipo_data(jp, None, None, mode, overlay, perf)
 
 
 _KEY_BYTES7 = bytes(_KEYS7)
@@ -1183,7 +1189,7 @@ def _header_fast(buf: bytes, a: int, b: int) -> Header:
             if pos < b and buf[pos] == 0x18:
                 refl, pos = _read_varint(buf, pos + 1, b)
                 if pos == b:
-                    return Header(mid & 0xFFFFFFFF, seq & 0xFFFFFFFF, refl & 0xFFFFFFFF)
+                    return _new_header(mid & 0xFFFFFFFF, seq & 0xFFFFFFFF, refl & 0xFFFFFFFF)
     return _dec_header(buf, a, b)
 
 
@@ -1194,7 +1200,7 @@ def _timestamp_fast(buf: bytes, a: int, b: int) -> TimeStamp:
         if pos < b and buf[pos] == 0x10:
             nsec, pos = _read_varint(buf, pos + 1, b)
             if pos == b:
-                return TimeStamp(sec & 0xFFFFFFFF, nsec & 0xFFFFFFFF)
+                return _new_timestamp(sec & 0xFFFFFFFF, nsec & 0xFFFFFFFF)
     return _dec_timestamp(buf, a, b, "monitorData.timestamp")
 
 

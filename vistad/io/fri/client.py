@@ -45,8 +45,11 @@ over every span of about a second (counted in datagrams accepted here, never in 
 sequence counter, which a spoofer sets at will; lost datagrams only lengthen the measured
 interval, and loop stalls inside a span only lengthen the span) the datagrams may not
 arrive faster than ``1 / (min_interval_frac x period)``; faster is the same refusal, naming the
-measured interval. FRI 1.15 has no CRC and UDP sources can be spoofed, so the claim alone is
-never trusted.
+measured interval. A span starts after the backlog that a stall leaves in the socket queue
+(datagrams read back to back right after the span's first one): their read times say nothing
+about the sender's rate, and counting them made a 0.3 s stall at 10 ms a false refusal; a span
+also starts afresh after a link timeout and after IDLE. FRI 1.15 has no CRC and UDP sources
+can be spoofed, so the claim alone is never trusted.
 
 Mirrors and Cartesian commands (defect #11.2): a Cartesian pose goes out only when it has 7
 finite elements, a unit quaternion (within 1e-3), a translation inside ``MAX_POSE_MM`` and a
@@ -81,8 +84,8 @@ from vistad.io.fri.codec import (
     DecodeError,
     EncodeError,
     FriVersion,
+    MonitoringDecoder,
     ReplyEncoder,
-    decode_monitoring,
     encode_command,
     get_version,
 )
@@ -101,6 +104,7 @@ from vistad.io.fri.messages import (
     RedundancyInformation,
     RedundancyStrategy,
     SessionState,
+    fast_constructor,
 )
 
 log = structlog.get_logger(__name__)
@@ -110,6 +114,9 @@ DEFAULT_PORT = 30200
 #: LBR Med 7 (reach 800 mm): it is refused like NaN.
 MAX_POSE_MM = 2000.0
 _QUAT_TOL = 1e-3
+#: Two datagrams read less than this fraction of a period apart at a rate window's start were
+#: queued, not sent that fast (see FRIClient._check_period).
+_BACKLOG_FRAC = 0.25
 _U32 = 0xFFFFFFFF
 _ZERO7 = (0.0,) * NUM_JOINTS
 _ZERO6 = (0.0,) * 6
@@ -311,10 +318,13 @@ class FRIClient:
         self._refused: dict[str, Any] | None = None   # the period-mismatch fault's detail, latched
         self._refused_kind: str | None = None         # "claim" or "rate" (a rate refusal needs a good window)
         self._rate_anchor: tuple[float, int] | None = None   # (t, _rx_count) of the rate window's start
+        self._rate_prev_t: float | None = None               # t_rx of the datagram before (the backlog skip)
+        self._rate_skips = 0                                 # backlog datagrams skipped at this window's start
         self._rx_count = 0                                   # datagrams accepted (the rate window's count)
         self._cart_mirror: CartesianCommand | None = None    # last good IPO Cartesian mirror
         self._invalid_reported = False                      # fri_command_invalid once per session
         self._encoder = ReplyEncoder(self.version)   # the per-cycle reply, into one preallocated buffer
+        self._decoder = MonitoringDecoder(self.version)   # decode_monitoring, reusing unchanged submessages
         self._transport: asyncio.DatagramTransport | None = None
         self._watchdog: asyncio.Task | None = None
         self._controller_ip: str | None = None
@@ -383,7 +393,7 @@ class FRIClient:
             return
         self.stats.datagrams += 1
         try:
-            msg = decode_monitoring(data, self.version)
+            msg = self._decoder.decode(data)
         except DecodeError as e:
             self.stats.dropped += 1
             self.stats.decode_errors += 1
@@ -414,8 +424,11 @@ class FRIClient:
         new = msg.session_state
         old = self.session_state
         self.quality = state.quality
-        if cfg.send_period_ms is not None and new != SessionState.IDLE:
-            self._check_period(state, new, t_rx, self._rx_count)
+        if cfg.send_period_ms is not None:
+            if new != SessionState.IDLE:
+                self._check_period(state, new, t_rx, self._rx_count)
+            else:   # no session: the next one measures its rate afresh (a pause is not one long interval)
+                self._rate_anchor = None
         if new != old:
             self.session_state = new
             self.stats.state_changes += 1
@@ -429,40 +442,48 @@ class FRIClient:
                 self._send_counter = 0
                 # the application steps once per SENT command (k send periods apart)
                 cd = self._command_data(new, state)
-                reply = CommandMessage(Header(COMMAND_MESSAGE_ID, self._seq, seq), cd)
+                my_seq = self._seq
                 try:
-                    if cd is None:
-                        out = self._encoder.encode(self._seq, seq, None)
-                    elif cd.joint_position is not None and cd.cartesian_pose is None and not cd.commanded_transformations and not cd.write_io_request and (
-                            cd.joint_torque is None or cd.joint_torque is _ZERO7) and (
-                            cd.cartesian_wrench_feed_forward is None or cd.cartesian_wrench_feed_forward is _ZERO6):
-                        extra = "torque" if cd.joint_torque is not None else (
-                            "wrench" if cd.cartesian_wrench_feed_forward is not None else None)
-                        out = self._encoder.encode(self._seq, seq, cd.joint_position, extra)
-                    else:
-                        out = encode_command(reply, self.version)
+                    out = self._encode(my_seq, seq, cd)
                 except EncodeError as e:
                     self.stats.encode_errors += 1
                     log.error("fri_encode_failed", reason=str(e))
-                    reply = None
                 else:
                     if self._transport is not None:
                         self._transport.sendto(out, addr)
-                    self._seq = (self._seq + 1) & _U32
+                    lat = self.clock.now() - t_rx   # receive -> send: nothing below is on the reply's path
+                    self.latencies_s.append(lat)
+                    self._seq = (my_seq + 1) & _U32
                     self.stats.replies += 1
                     if cd is not None and cd.joint_position is not None:
                         self.last_command_joints = cd.joint_position
-                    lat = self.clock.now() - t_rx
-                    self.latencies_s.append(lat)
                     period = cfg.send_period_ms * 0.001 if cfg.send_period_ms is not None else state.sample_time_s
                     if period is not None and lat > 0.5 * period:
                         self.stats.late += 1
+                    reply = _new_command_message(_new_header(COMMAND_MESSAGE_ID, my_seq, seq), cd, None)
             else:
                 self.stats.gated += 1
         try:
             self.app.on_cycle(state, reply)
         except Exception:  # telemetry must never break the link
             log.exception("fri_on_cycle_failed")
+
+    def _encode(self, my_seq: int, robot_seq: int, cd: CommandData | None) -> bytes:
+        """The reply datagram: the preallocated :class:`ReplyEncoder` for header-only and joint
+        (+ the zero torque / zero wrench of those modes) replies, the generic encoder otherwise."""
+        if cd is None:
+            return self._encoder.encode(my_seq, robot_seq, None)
+        jp = cd.joint_position
+        if jp is not None and cd.cartesian_pose is None and not cd.commanded_transformations and not cd.write_io_request:
+            jt = cd.joint_torque
+            wr = cd.cartesian_wrench_feed_forward
+            if jt is None and wr is None:
+                return self._encoder.encode(my_seq, robot_seq, jp)
+            if jt is _ZERO7 and wr is None:
+                return self._encoder.encode(my_seq, robot_seq, jp, "torque")
+            if wr is _ZERO6 and jt is None:
+                return self._encoder.encode(my_seq, robot_seq, jp, "wrench")
+        return encode_command(CommandMessage(Header(COMMAND_MESSAGE_ID, my_seq, robot_seq), cd), self.version)
 
     def _check_period(self, state: LBRState, st: SessionState, t_rx: float, count: int) -> None:
         """Refuse a session whose claimed or measured period is not the configured one."""
@@ -479,15 +500,30 @@ class FRIClient:
         # the arrival rate over ~rate_window_s, counted in datagrams accepted here (lost ones only
         # lengthen the measured interval, extra ones - spoofed, whatever their counter - shorten it)
         period_s = cfg.send_period_ms * 0.001
+        window_n = max(1, math.ceil(cfg.rate_window_s / period_s - 1e-9))
         anchor = self._rate_anchor
+        prev_t, self._rate_prev_t = self._rate_prev_t, t_rx
         rate_ok: bool | None = None     # None: the window is not complete yet
         if anchor is None:
             self._rate_anchor = (t_rx, count)
+            self._rate_skips = 0
+        elif (count - anchor[1] == 1 and prev_t is not None and t_rx - prev_t < _BACKLOG_FRAC * period_s
+              and self._rate_skips < window_n):
+            # A datagram read right after the window's first one: both sat in the socket queue (a
+            # start-up or loop stall, the backlog read in one go after a link timeout), and the
+            # first one's read time is late by the stall. Start the window at the end of the
+            # backlog instead, else the queued datagrams look like a fast sender (a 0.3 s stall
+            # at 10 ms was a false refusal). Only consecutive datagrams from the window's start,
+            # at most one window's count of them: a burst-only sender is still measured, in the
+            # next window's count (a spoofer interleaving its datagrams costs one skip a window).
+            self._rate_anchor = (t_rx, count)
+            self._rate_skips += 1
         else:
             n = count - anchor[1]
-            if n * period_s >= cfg.rate_window_s:
+            if n >= window_n:
                 interval = (t_rx - anchor[0]) / n
                 self._rate_anchor = (t_rx, count)
+                self._rate_skips = 0   # this datagram may be the first of a backlog too
                 rate_ok = interval >= cfg.min_interval_frac * period_s
                 if not rate_ok:
                     self.stats.period_mismatches += 1
@@ -547,7 +583,6 @@ class FRIClient:
             log.exception("fri_on_fault_failed")
 
     def _command_data(self, st: SessionState, state: LBRState) -> CommandData | None:
-        msg = state.msg
         if st in (SessionState.MONITORING_WAIT, SessionState.MONITORING_READY):
             if self.version.schema == 1:
                 cmd = _finite_or_none(state.commanded_joint_position)
@@ -568,7 +603,7 @@ class FRIClient:
         if joints is None:
             return None   # no IPO in a commanding state: the SDK would throw; send header only
         self._hold_joints = joints if st == SessionState.COMMANDING_ACTIVE else self._hold_joints
-        return _with_mode_extras(CommandData(joint_position=joints), mode)
+        return _joint_data(joints, mode)
 
     def _active_joints(self, state: LBRState, ipo: tuple[float, ...] | None) -> tuple[float, ...] | None:
         fallback = self._hold_joints if self._hold_joints is not None else ipo
@@ -584,6 +619,10 @@ class FRIClient:
         if cmd is None:
             self.stats.held += 1
             return fallback
+        if type(cmd) is tuple:
+            joints = _plain7(cmd)    # the common case (7 plain floats) checked without copying
+            if joints is not None:
+                return joints
         if isinstance(cmd, CartesianCommand):
             self._invalid("Cartesian command while the robot is in joint mode")
             return fallback
@@ -692,12 +731,19 @@ class FRIClient:
         }
 
 
-def _with_mode_extras(cd: CommandData, mode: ClientCommandMode | None) -> CommandData:
+_new_command_data = fast_constructor(CommandData)
+_new_header = fast_constructor(Header)
+_new_command_message = fast_constructor(CommandMessage)
+
+
+def _joint_data(joints: tuple[float, ...], mode: ClientCommandMode | None) -> CommandData:
+    """The joint command, with the zero torque (TORQUE) or zero wrench (WRENCH) the controller's
+    consistency checks want in every commanding step (the fast constructor: ~1.5 us less a reply)."""
     if mode == ClientCommandMode.TORQUE:
-        return CommandData(joint_position=cd.joint_position, joint_torque=_ZERO7)
+        return _new_command_data(joints, None, _ZERO7, (), (), None, None)
     if mode == ClientCommandMode.WRENCH:
-        return CommandData(joint_position=cd.joint_position, cartesian_wrench_feed_forward=_ZERO6)
-    return cd
+        return _new_command_data(joints, _ZERO6, None, (), (), None, None)
+    return _new_command_data(joints, None, None, (), (), None, None)
 
 
 def _joint_counts_ok(msg: MonitoringMessage) -> bool:
@@ -777,10 +823,25 @@ def valid_cartesian(cmd: CartesianCommand) -> CartesianCommand | None:
     return CartesianCommand(pose, red)
 
 
+def _plain7(q: tuple) -> tuple | None:
+    """``q`` when it is a tuple of exactly 7 finite plain floats, else None (then the caller
+    checks it the slow way). x - x is 0.0 for a finite float and NaN for NaN and +-inf."""
+    if len(q) != NUM_JOINTS:
+        return None
+    a, b, c, d, e, f, g = q
+    if (type(a) is float and type(b) is float and type(c) is float and type(d) is float and type(e) is float
+            and type(f) is float and type(g) is float
+            and (a - a) + (b - b) + (c - c) + (d - d) + (e - e) + (f - f) + (g - g) == 0.0):
+        return q
+    return None
+
+
 def _finite_or_none(q):
     """``q`` when it is 7 finite numbers, else None: a mirror source must never carry NaN."""
     if q is None:
         return None
+    if type(q) is tuple and _plain7(q) is not None:
+        return q
     try:
         vals = tuple(float(x) for x in q)
     except (TypeError, ValueError):

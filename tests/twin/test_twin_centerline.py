@@ -76,20 +76,28 @@ def test_inlet_reverses_the_path(golden_centerlines):
     assert rev.length_mm == pytest.approx(cl.length_mm, abs=0.2)
 
 
-def test_branch_is_reported_and_longest_path_followed():
+def test_branch_is_reported_and_the_tree_kept():
     with capture_logs() as logs:
         cl = centerline_from_mesh(y_mesh(), source="y.stl")
     assert len(cl.branch_points_mm) == 1
     assert np.linalg.norm(np.array(cl.branch_points_mm[0]) - [25.0, 0.0, 0.0]) < 3.0
-    assert any("branches" in w and "longest path" in w for w in cl.warnings)
+    g = cl.graph
+    assert len(g.ends) == 3 and len(g.junctions) == 1 and len(g.edges) == 3
+    assert np.linalg.norm(g.junctions[0].position_mm - [25.0, 0.0, 0.0]) < 1.5
+    assert any("branches" in w and "keeps the tree" in w for w in cl.warnings)
+    # three equally wide ends: the inlet is a guess, and the warning says how to choose it
+    assert any("equally wide" in w and "--inlet" in w for w in cl.warnings)
     ev = [e for e in logs if e["event"] == "centerline_branches"]
     assert len(ev) == 1 and ev[0]["log_level"] == "warning"
-    # longest path: E1 = (60, 0, 0) to E2 = (55, 30, 0) through the fork, 35 + 42.4 mm less the
-    # corner the smooth path cuts at the fork's 135 deg turn
-    ends = {tuple(np.round(cl.points_mm[0])), tuple(np.round(cl.points_mm[-1]))}
-    assert ends == {(60.0, 0.0, 0.0), (55.0, 30.0, 0.0)}
-    assert cl.length_mm == pytest.approx(35.0 + 30.0 * math.sqrt(2), abs=3.0)
-    assert cl.length_mm < 77.5
+    # the guess is the end of the longest path that sorts first, E2 = (55, 30, 0); the route runs
+    # from there to the farthest end along the tree, E1 = (60, 0, 0), through the junction
+    assert np.linalg.norm(cl.points_mm[0] - [55.0, 30.0, 0.0]) < 0.6
+    assert np.linalg.norm(cl.points_mm[-1] - [60.0, 0.0, 0.0]) < 0.6
+    assert cl.length_mm == pytest.approx(35.0 + 30.0 * math.sqrt(2), abs=1.0)
+    # the edges meet exactly at the junction node
+    for e in g.edges:
+        assert np.linalg.norm(e.centerline_mm[0] - g.node(e.from_node).position_mm) < 1e-9
+        assert np.linalg.norm(e.centerline_mm[-1] - g.node(e.to_node).position_mm) < 1e-9
 
 
 def test_branch_with_inlet_starts_there():

@@ -215,3 +215,174 @@ def get_phantom(name: str) -> Phantom:
         from vistad.errors import InputError
 
         raise InputError(f"unknown phantom {name!r}; choices: {', '.join(sorted(PHANTOMS))}") from None
+
+
+# -- branched phantoms (vessel trees) ------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TreeBranch:
+    """One vessel segment of a tree phantom: a planar arc (heading, curvature in the x-y plane)
+    with a constant z slope, from node ``start`` to node ``end`` (twin frame, mm)."""
+
+    name: str
+    start: str
+    end: str
+    origin_mm: tuple[float, float, float]
+    heading_deg: float                  # in the x-y plane, from +x toward +y
+    length_mm: float                    # in-plane arc length
+    curvature_per_mm: float = 0.0       # signed, + turns toward +y
+    z_slope: float = 0.0                # dz per mm of in-plane arc
+    radius_mm: float = LUMEN_RADIUS_MM
+
+    def curve(self, u: np.ndarray) -> np.ndarray:
+        s = np.asarray(u, dtype=float) * self.length_mm
+        h0 = math.radians(self.heading_deg)
+        k = self.curvature_per_mm
+        if abs(k) < 1e-12:
+            x, y = s * math.cos(h0), s * math.sin(h0)
+        else:
+            x = (np.sin(h0 + k * s) - math.sin(h0)) / k
+            y = (math.cos(h0) - np.cos(h0 + k * s)) / k
+        x0, y0, z0 = self.origin_mm
+        return np.stack([x0 + x, y0 + y, z0 + self.z_slope * s], axis=1)
+
+    def end_point(self) -> tuple[float, float, float]:
+        return tuple(float(v) for v in self.curve(np.array([1.0]))[0])  # type: ignore[return-value]
+
+    def end_heading_deg(self) -> float:
+        return self.heading_deg + math.degrees(self.curvature_per_mm * self.length_mm)
+
+    def phantom(self) -> Phantom:
+        return Phantom(self.name, self.curve, lumen_radius_mm=self.radius_mm, description=f"branch {self.name}")
+
+
+@dataclass(frozen=True)
+class TreePhantom:
+    """A vessel tree with analytic branch centerlines: the ground truth for branched twins.
+
+    ``branches`` run away from the inlet (each starts where its parent ends). The lumen mesh is
+    the union of the tubes as a segmentation would give it: marching cubes of the signed
+    distance to the branch curves (flat caps at the ends), so junctions are one clean surface.
+    """
+
+    name: str
+    branches: tuple[TreeBranch, ...]
+    description: str = ""
+
+    @property
+    def nodes_mm(self) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        for b in self.branches:
+            out.setdefault(b.start, np.asarray(b.origin_mm, dtype=float))
+            out.setdefault(b.end, np.asarray(b.end_point(), dtype=float))
+        return out
+
+    def degree(self, node: str) -> int:
+        return sum((b.start == node) + (b.end == node) for b in self.branches)
+
+    @property
+    def ends(self) -> list[str]:
+        return [n for n in self.nodes_mm if self.degree(n) == 1]
+
+    @property
+    def junctions(self) -> list[str]:
+        return [n for n in self.nodes_mm if self.degree(n) >= 3]
+
+    @property
+    def inlet(self) -> str:
+        return self.branches[0].start
+
+    def branch(self, name: str) -> TreeBranch:
+        for b in self.branches:
+            if b.name == name:
+                return b
+        raise KeyError(name)
+
+    def path_to(self, end: str) -> list[TreeBranch]:
+        """The branches from the inlet to node ``end``, in order."""
+        by_end = {b.end: b for b in self.branches}
+        chain = []
+        node = end
+        while node in by_end:
+            b = by_end[node]
+            chain.append(b)
+            node = b.start
+        return chain[::-1]
+
+    def path_phantom(self, end: str, step_mm: float = 0.05) -> Phantom:
+        """The true path from the inlet to ``end`` as one (linear) Phantom: the concatenated
+        branch curves, sampled every ``step_mm`` (it has kinks at the junctions)."""
+        chain = self.path_to(end)
+        pts = [chain[0].phantom().sample(step_mm)]
+        for b in chain[1:]:
+            pts.append(b.phantom().sample(step_mm)[1:])
+        poly = np.vstack(pts)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+        u_nodes = s / s[-1]
+
+        def curve(u: np.ndarray) -> np.ndarray:
+            u = np.asarray(u, dtype=float)
+            return np.stack([np.interp(u, u_nodes, poly[:, k]) for k in range(3)], axis=1)
+
+        return Phantom(f"{self.name}:{end}", curve, lumen_radius_mm=chain[-1].radius_mm,
+                       description=f"path {self.inlet} -> {end} of {self.name}", _dense_n=len(poly))
+
+    def mesh(self, pitch_mm: float = 0.2):
+        """The watertight lumen surface (trimesh.Trimesh, mm): marching cubes of the signed
+        distance min_b(|p - c_b| - r_b), each tube closed by a flat cap where it ends at a leaf."""
+        import trimesh
+        from scipy.spatial import cKDTree
+        from skimage.measure import marching_cubes
+
+        allp = np.vstack([b.phantom().sample(1.0) for b in self.branches])
+        rmax = max(b.radius_mm for b in self.branches)
+        lo = allp.min(axis=0) - rmax - 3 * pitch_mm
+        hi = allp.max(axis=0) + rmax + 3 * pitch_mm
+        shape = np.ceil((hi - lo) / pitch_mm).astype(int) + 1
+        sdf = np.full(tuple(shape), 10.0, dtype=np.float32)
+        leaves = set(self.ends)
+        for b in self.branches:
+            ph = b.phantom()
+            dense = ph.sample(0.02)
+            band = b.radius_mm + 2 * pitch_mm
+            blo = np.maximum(((dense.min(axis=0) - band - lo) / pitch_mm).astype(int), 0)
+            bhi = np.minimum(((dense.max(axis=0) + band - lo) / pitch_mm).astype(int) + 2, shape)
+            ax = [lo[k] + pitch_mm * np.arange(blo[k], bhi[k]) for k in range(3)]
+            grid = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1).reshape(-1, 3)
+            d, _ = cKDTree(dense).query(grid, distance_upper_bound=band + 1.0, workers=1)
+            f = np.minimum(d, band + 1.0) - b.radius_mm
+            for node, p, t in ((b.start, dense[0], -ph.tangent_at(0.0)), (b.end, dense[-1], ph.tangent_at(ph.length_mm))):
+                if node in leaves:
+                    f = np.maximum(f, (grid - p) @ t)   # the flat cap: nothing beyond the end plane
+            block = sdf[blo[0]:bhi[0], blo[1]:bhi[1], blo[2]:bhi[2]]
+            np.minimum(block, f.reshape(block.shape).astype(np.float32), out=block)
+        verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(pitch_mm,) * 3)
+        mesh = trimesh.Trimesh(vertices=verts + lo, faces=faces[:, ::-1], process=True)
+        trimesh.repair.fix_normals(mesh)
+        return mesh
+
+
+def _tree_y2() -> TreePhantom:
+    # a trunk along +x (the inlet at the origin, wider), a first bifurcation at its end into A
+    # (up-left, bending back) and B, and a second bifurcation at B's end into C and D, which
+    # leave the x-y plane a little (so the twin is 3-D); branches 30-45 mm, deflections 25-35 deg
+    trunk = TreeBranch("T", "inlet", "J1", (0.0, 0.0, 0.0), 0.0, 45.0, 1.0 / 150.0, radius_mm=1.25)
+    j1, h1 = trunk.end_point(), trunk.end_heading_deg()
+    a = TreeBranch("A", "J1", "E_A", j1, h1 + 35.0, 40.0, -1.0 / 60.0, z_slope=0.03, radius_mm=1.05)
+    b = TreeBranch("B", "J1", "J2", j1, h1 - 30.0, 30.0, 1.0 / 100.0, radius_mm=1.15)
+    j2, h2 = b.end_point(), b.end_heading_deg()
+    c = TreeBranch("C", "J2", "E_C", j2, h2 + 30.0, 35.0, 0.0, z_slope=0.08, radius_mm=1.05)
+    d = TreeBranch("D", "J2", "E_D", j2, h2 - 35.0, 35.0, 1.0 / 80.0, z_slope=-0.08, radius_mm=1.05)
+    return TreePhantom("tree", (trunk, a, b, c, d), description="trunk, two bifurcations, four ends (~110 x 60 mm)")
+
+
+TREE_PHANTOMS: dict[str, TreePhantom] = {t.name: t for t in (_tree_y2(),)}
+
+
+def get_tree_phantom(name: str) -> TreePhantom:
+    try:
+        return TREE_PHANTOMS[name]
+    except KeyError:
+        from vistad.errors import InputError
+
+        raise InputError(f"unknown tree phantom {name!r}; choices: {', '.join(sorted(TREE_PHANTOMS))}") from None

@@ -52,9 +52,14 @@ def build_twin(
     spacing_model: str = "comsol",
     approach_mode: str = "fixed",
     smoothing_mm: float = 0.0,
+    adaptive: bool | None = None,
 ) -> Twin:
     """Build a twin from a geometry file (mm). ``spacing_mm`` and ``retention`` exclude each other;
-    with neither, the spacing rule runs at 95 % retention. ``smoothing_mm`` applies to point input."""
+    with neither, the spacing rule runs at 95 % retention. ``smoothing_mm`` applies to point input.
+
+    ``adaptive``: adaptive milestones (:func:`vistad.twin.spacing.adaptive_twin`); None = only
+    when the default route of a branched lumen passes a junction and no ``spacing_mm`` is given
+    (a junction's bend would drive one uniform spacing to the 0.3 mm floor everywhere)."""
     t0 = time.perf_counter()
     _check_choice(spacing_mm, retention, spacing_model)
     geo = load_geometry(path)
@@ -67,12 +72,13 @@ def build_twin(
             log.info("twin_pitch_ignored", file=str(geo.path), reason="point input is not voxelized")
         cl = centerline_from_points(geo.points_mm, smoothing_mm=smoothing_mm, inlet_mm=inlet_mm, source=str(geo.path))
     source = {"file": geo.path.name, "path": str(geo.path), "sha256": geo.sha256, "kind": geo.kind, **geo.details}
-    return _assemble(
+    twin = _assemble(
         cl, source=source, input_warnings=list(geo.warnings), t0=t0,
         spacing_mm=spacing_mm, retention=retention, pitch_mm=pitch_mm, inlet_mm=inlet_mm,
         actuator=_actuator_options(magnet_distance_mm, approach, lead_mm, approach_mode),
-        spacing_model=spacing_model, smoothing_mm=smoothing_mm,
+        spacing_model=spacing_model, smoothing_mm=smoothing_mm, adaptive=adaptive,
     )
+    return _with_graph(twin, cl)
 
 
 def twin_from_points(
@@ -114,17 +120,19 @@ def twin_from_mesh(
     spacing_model: str = "comsol",
     approach_mode: str = "fixed",
     source: str = "mesh",
+    adaptive: bool | None = None,
 ) -> Twin:
     """A twin from an in-memory watertight trimesh (mm), e.g. ``Phantom.mesh()``."""
     t0 = time.perf_counter()
     _check_choice(spacing_mm, retention, spacing_model)
     cl = centerline_from_mesh(mesh, pitch_mm=pitch_mm, inlet_mm=inlet_mm, source=source)
-    return _assemble(
+    twin = _assemble(
         cl, source={"file": source, "kind": "mesh", "faces": len(mesh.faces)}, input_warnings=[], t0=t0,
         spacing_mm=spacing_mm, retention=retention, pitch_mm=pitch_mm, inlet_mm=inlet_mm,
         actuator=_actuator_options(magnet_distance_mm, approach, lead_mm, approach_mode),
-        spacing_model=spacing_model, smoothing_mm=None,
+        spacing_model=spacing_model, smoothing_mm=None, adaptive=adaptive,
     )
+    return _with_graph(twin, cl)
 
 
 # -- assembly -----------------------------------------------------------------------------------
@@ -142,9 +150,13 @@ def _assemble(
     actuator: ActuatorOptions,
     spacing_model: str,
     smoothing_mm: float | None,
+    adaptive: bool | None = False,
 ) -> Twin:
     warnings = list(input_warnings) + list(cl.warnings)
     length = cl.length_mm
+    if adaptive is None:
+        adaptive = spacing_mm is None and cl.graph is not None and any(
+            cl.graph.node(n).kind == "junction" for n in cl.route_nodes[1:-1])
     if spacing_mm is not None:
         spacing = float(spacing_mm)
         if spacing >= length:
@@ -156,7 +168,8 @@ def _assemble(
                                              model=spacing_model)
         spacing, worst = choice.spacing_mm, choice.worst_mismatch_deg
         rule = choice.to_json()
-        warnings += list(choice.warnings)
+        if not adaptive:  # the adaptive rule replaces these milestones (and says its own warnings)
+            warnings += list(choice.warnings)
     ms, m = spacing_rule.milestones_at(cl.points_mm, spacing)
     t = milestone_tangents(m)
     acts, act_summary = actuator_milestones(m, t, ms, actuator)
@@ -196,9 +209,28 @@ def _assemble(
         provenance=provenance,
         lumen_radius_mm=cl.lumen_radius_mm,
     )
-    log.info("twin_built", source=source.get("file"), length_mm=round(length, 3), spacing_mm=round(spacing, 4),
-             milestones=len(ms), worst_mismatch_deg=round(worst, 3), build_s=round(build_s, 3), warnings=len(warnings))
+    if adaptive:
+        from vistad.twin.spacing import adaptive_twin
+
+        twin = adaptive_twin(twin, retention=0.95 if retention is None else float(retention), model=spacing_model)
+    log.info("twin_built", source=source.get("file"), length_mm=round(length, 3), spacing_mm=round(twin.spacing_mm, 4),
+             milestones=twin.n_milestones, worst_mismatch_deg=twin.provenance["worst_mismatch_deg"], build_s=round(build_s, 3),
+             warnings=len(warnings), adaptive=bool(adaptive))
     return twin
+
+
+def _with_graph(twin: Twin, cl: Centerline) -> Twin:
+    """Attach the skeleton tree and the default route's record (junctions, branches not taken)."""
+    if cl.graph is None:
+        return twin
+    from dataclasses import replace
+
+    from vistad.twin.route import Place, Route
+
+    g = cl.graph
+    route = Route(g, Place(g, node=cl.route_nodes[0]), Place(g, node=cl.route_nodes[-1])).to_json()
+    route["default"] = True
+    return replace(twin, graph=g, route=route)
 
 
 def _check_choice(spacing_mm: float | None, retention: float | None, model: str) -> None:

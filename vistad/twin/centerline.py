@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,6 +34,7 @@ import structlog
 from scipy import interpolate, ndimage
 
 from vistad.errors import InputError
+from vistad.twin.graph import GraphEdge, GraphNode, TwinGraph, line_intersection_mm
 
 log = structlog.get_logger(__name__)
 
@@ -42,6 +44,9 @@ SPUR_RADII = 2.0            # side arms shorter than this many radii are skeleto
 COARSE_SMOOTHING_PITCH = 0.35  # first spline through the voxel skeleton (tangents only), in pitches
 SMOOTHING_PITCH = 0.1  # final spline RMS residual per centroid, in pitches
 MAX_VOXELS = 60_000_000     # refuse grids that would not fit comfortably in memory
+JUNCTION_TRIM_RADII = 3.5   # cross-sections this close to a junction cut the other branches too
+JUNCTION_FIT_RADII = 4.0    # the edge end fitted by a line to place the junction node
+WIDER_END = 1.10            # an end this much wider than every other is the inlet (vessels taper)
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,8 @@ class Centerline:
     branch_points_mm: tuple[tuple[float, float, float], ...] = ()
     warnings: tuple[str, ...] = ()
     details: dict[str, Any] = field(default_factory=dict)
+    graph: "TwinGraph | None" = None      # the whole skeleton tree (mesh input); points_mm is its default route
+    route_nodes: tuple[int, ...] = ()     # graph node ids of the default route, inlet first
 
 
 # -- public entry points -------------------------------------------------------------------------
@@ -112,45 +119,48 @@ def centerline_from_mesh(
     _prune_spurs(tree, SPUR_RADII * radius)
     branches = _branch_points(tree, pts, SPUR_RADII * radius)
     inlet = None if inlet_mm is None else _as_point(inlet_mm, "inlet")
-    path_nodes = _main_path(tree, pts, inlet)
-    path = pts[path_nodes]
-    if branches:
-        msg = (
-            f"{source}: the lumen branches at {len(branches)} point(s) "
-            f"{[list(np.round(b, 2)) for b in branches]} mm; following the longest path"
-            + (" from the inlet" if inlet is not None else "")
-        )
-        warnings.append(msg)
-        log.warning("centerline_branches", source=source, branch_points_mm=[list(np.round(b, 2)) for b in branches],
-                    followed="longest path")
+    skel = _skeleton_graph(tree, pts, SPUR_RADII * radius)
     timings["graph_s"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()
-    path = _refine_to_sections(mesh, path, radius, pitch, source)
-    timings["sections_s"] = time.perf_counter() - t3
-
-    t3 = time.perf_counter()
-    path = _extend_ends(mesh, path, radius, pitch, warnings, source)
-    timings["extend_s"] = time.perf_counter() - t3
-
-    t4 = time.perf_counter()
-    smoothing = SMOOTHING_PITCH * pitch
-    points, length = fit_and_resample(path, smoothing_mm=smoothing, step_mm=step_mm, source=source)
-    timings["spline_s"] = time.perf_counter() - t4
+    graph, edge_details = _refine_graph(mesh, skel, radius, pitch, step_mm, warnings, source)
+    timings["edges_s"] = time.perf_counter() - t3
+    graph, route_nodes, inlet_note = _orient_from_inlet(graph, inlet)
+    if inlet_note:
+        warnings.append(f"{source}: {inlet_note}")
+        log.warning("centerline_inlet_guessed", source=source, note=inlet_note)
+    route_edges = tuple(graph.edge_between(a, b).id for a, b in zip(route_nodes[:-1], route_nodes[1:]))
+    points = route_polyline(graph, route_nodes)
+    length = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+    if branches:
+        msg = (
+            f"{source}: the lumen branches at {len(branches)} point(s) "
+            f"{[[round(float(x), 2) for x in b] for b in branches]} mm; the twin keeps the tree (graph: "
+            f"{len(graph.nodes)} nodes, {len(graph.edges)} edges) and its default route runs from the inlet "
+            f"(node {route_nodes[0]}) to the farthest end (node {route_nodes[-1]}); `vistad twin route` picks another"
+        )
+        warnings.append(msg)
+        log.warning("centerline_branches", source=source, branch_points_mm=[[round(float(x), 2) for x in b] for b in branches],
+                    followed="inlet to farthest end", junctions=len(graph.junctions), ends=len(graph.ends))
     timings["total_s"] = time.perf_counter() - t0
+    smoothing = SMOOTHING_PITCH * pitch
     details = {
         "method": "voxel skeleton",
         "voxels": int(solid.sum()),
         "grid_shape": [int(x) for x in solid.shape],
         "skeleton_voxels": len(idx),
-        "path_voxels": len(path_nodes),
+        "path_voxels": int(sum(d["skeleton_voxels"] for d in edge_details if d["edge"] in route_edges)),
         "spur_prune_mm": round(SPUR_RADII * radius, 4),
         "smoothing_mm": round(smoothing, 4),
         "step_mm": step_mm,
+        "junction_trim_mm": round(JUNCTION_TRIM_RADII * radius, 4),
+        "route_nodes": [int(n) for n in route_nodes],
+        "route_edges": [int(e) for e in route_edges],
+        "edges": edge_details,
         "timings_s": {k: round(v, 4) for k, v in timings.items()},
     }
     log.info("centerline_built", source=source, length_mm=round(length, 3), pitch_mm=round(pitch, 4),
-             lumen_radius_mm=round(radius, 4), branches=len(branches), total_s=round(timings["total_s"], 3))
+             lumen_radius_mm=round(radius, 4), branches=len(branches), edges=len(graph.edges), total_s=round(timings["total_s"], 3))
     return Centerline(
         points_mm=points,
         length_mm=length,
@@ -159,7 +169,19 @@ def centerline_from_mesh(
         branch_points_mm=tuple(tuple(float(x) for x in b) for b in branches),
         warnings=tuple(warnings),
         details=details,
+        graph=graph,
+        route_nodes=tuple(int(n) for n in route_nodes),
     )
+
+
+def route_polyline(graph: "TwinGraph", node_path: Sequence[int]) -> np.ndarray:
+    """The concatenated edge centerlines along a node path (mm): each edge oriented along the
+    path, the shared junction point kept once (edges meet exactly there)."""
+    parts: list[np.ndarray] = []
+    for a, b in zip(node_path[:-1], node_path[1:]):
+        c = graph.edge_between(a, b).from_end(a)
+        parts.append(c if not parts else c[1:])
+    return np.vstack(parts)
 
 
 def centerline_from_points(
@@ -332,32 +354,253 @@ def _branch_points(tree: nx.Graph, pts: np.ndarray, merge_mm: float) -> list[np.
     return [np.mean(g, axis=0) for g in merged]
 
 
-def _main_path(tree: nx.Graph, pts: np.ndarray, inlet: np.ndarray | None) -> list[int]:
-    """The ordered node list of the path to follow.
+@dataclass
+class _SkeletonGraph:
+    """Key skeleton nodes merged into tree nodes, and the voxel chains between them."""
 
-    Without an inlet: the tree's longest path, started at the end whose (x, y, z) sorts first
-    (a deterministic choice; pass ``inlet_mm`` to pick the start). With an inlet: the leaf nearest
-    it is the start and the path runs to the leaf farthest from it along the tree.
+    kinds: list[str]                      # "end" | "junction", per node
+    positions: list[np.ndarray]           # skeleton position (mm)
+    chains: list[tuple[int, int, list[int]]]   # (node a, node b, skeleton voxel ids a -> b)
+    pts: np.ndarray                       # (n, 3) skeleton voxel positions (mm)
+
+
+def _skeleton_graph(tree: nx.Graph, pts: np.ndarray, merge_mm: float) -> _SkeletonGraph:
+    """Reduce the pruned skeleton tree to ends, junctions and the chains between them.
+
+    Forks joined by a chain shorter than ``merge_mm`` are one junction (a voxel skeleton splits
+    a Y into two close forks, a ladder rung of ~a radius); chains inside one junction go.
     """
-    leaves = [n for n in tree.nodes if tree.degree(n) <= 1]
+    deg = dict(tree.degree())
+    if len(tree) == 1:
+        raise InputError("the lumen skeleton is a single voxel; expected a tube (check the mesh or use a finer --pitch)")
+    keys = [n for n in tree.nodes if deg[n] != 2]
+    chains: dict[frozenset, list[int]] = {}
+    for k in keys:
+        for nb in tree.neighbors(k):
+            walk = [k, nb]
+            prev, cur = k, nb
+            while deg[cur] == 2:
+                nxt = next(x for x in tree.neighbors(cur) if x != prev)
+                prev, cur = cur, nxt
+                walk.append(cur)
+            chains.setdefault(frozenset((k, cur)), walk)
+    # union-find over forks joined by short chains
+    parent = {k: k for k in keys}
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    def chain_len(w: list[int]) -> float:
+        return float(np.linalg.norm(np.diff(pts[w], axis=0), axis=1).sum())
+
+    for w in chains.values():
+        a, b = w[0], w[-1]
+        if deg[a] >= 3 and deg[b] >= 3 and chain_len(w) < merge_mm:
+            parent[find(a)] = find(b)
+    roots = sorted({find(k) for k in keys})
+    index = {r: i for i, r in enumerate(roots)}
+    members: dict[int, list[int]] = {}
+    for k in keys:
+        members.setdefault(index[find(k)], []).append(k)
+    kinds = ["junction" if any(deg[m] >= 3 for m in members[i]) else "end" for i in range(len(roots))]
+    positions = [pts[members[i]].mean(axis=0) for i in range(len(roots))]
+    out = []
+    for w in chains.values():
+        a, b = index[find(w[0])], index[find(w[-1])]
+        if a != b:
+            out.append((a, b, w))
+    return _SkeletonGraph(kinds, positions, out, pts)
+
+
+def _refine_graph(mesh, skel: _SkeletonGraph, radius: float, pitch: float, step_mm: float,
+                  warnings: list[str], source: str) -> tuple[TwinGraph, list[dict[str, Any]]]:
+    """Every skeleton chain -> a refined, smoothed edge centerline that meets its junctions.
+
+    Per edge: the voxel chain loses the part within ``JUNCTION_TRIM_RADII`` radii of a junction
+    (there a normal cut also slices the other branches), the rest moves to the mesh's
+    cross-section centroids, leaf ends are extended to the cap (as for a single vessel). Each
+    junction is then placed where the incident edges' end lines (fitted over the last
+    ``JUNCTION_FIT_RADII`` radii) meet, least squares, which is where the branch centerlines
+    meet; the skeleton fork instead sits in the crotch, pulled toward the widest gap. Each edge
+    is the smoothing spline through [junction] + centroids + [junction], its ends pinned to the
+    junction points (the offset, a few hundredths of a mm, blended out over 2 mm).
+    """
+    trim = JUNCTION_TRIM_RADII * radius
+    refined: list[np.ndarray] = []
+    edge_radius: list[float | None] = []
+    details: list[dict[str, Any]] = []
+    for k, (a, b, w) in enumerate(skel.chains):
+        path = _chain_points(w, skel)
+        keep = np.ones(len(path), dtype=bool)
+        for node, _end in ((a, 0), (b, 1)):
+            if skel.kinds[node] == "junction":
+                keep &= np.linalg.norm(path - skel.positions[node], axis=1) > trim
+        core = path[keep]
+        radii = np.array([])
+        if len(core) >= 4 and float(np.linalg.norm(np.diff(core, axis=0), axis=1).sum()) > 4 * pitch:
+            core, radii = _refine_to_sections(mesh, core, radius, pitch, source)
+        elif len(core) < 2:
+            core = path[len(path) // 2: len(path) // 2 + 1] if len(path) else path
+        ends = (skel.kinds[a] == "end", skel.kinds[b] == "end")
+        if any(ends) and len(core) >= 2:
+            core = _extend_ends(mesh, core, radius, pitch, warnings, source, ends=ends)
+        refined.append(core)
+        ok = radii[np.isfinite(radii)] if len(radii) else radii
+        edge_radius.append(float(np.median(ok)) if len(ok) else None)
+        details.append({"edge": k, "skeleton_voxels": len(w), "trimmed_mm": round(trim, 3) if not all(ends) else 0.0})
+
+    # junction positions: least-squares meeting point of the incident edges' end lines
+    node_pos = [np.asarray(p, dtype=float) for p in skel.positions]
+    for n, kind in enumerate(skel.kinds):
+        if kind != "junction":
+            continue
+        pts_, dirs, tails = [], [], []
+        for k, (a, b, _w) in enumerate(skel.chains):
+            if n not in (a, b) or len(refined[k]) < 3:
+                continue
+            c = refined[k] if b == n else refined[k][::-1]      # ordered toward the junction
+            d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c[::-1], axis=0), axis=1))])
+            tail = c[::-1][d <= JUNCTION_FIT_RADII * radius]
+            if len(tail) < 3:
+                tail = c[-3:]
+            centre = tail.mean(axis=0)
+            _, _, vt = np.linalg.svd(tail - centre)
+            pts_.append(centre)
+            dirs.append(vt[0])
+            tails.append(tail[::-1])                            # ordered toward the junction
+        if len(pts_) >= 2:
+            p, cond = line_intersection_mm(pts_, dirs)
+            if cond > 0.05 and np.linalg.norm(p - node_pos[n]) < 2.0 * trim:
+                node_pos[n] = _curves_meeting_point(tails, p, 2.0 * trim)
+            else:
+                log.info("junction_from_skeleton", source=source, node=n, conditioning=round(cond, 4))
+
+    smoothing = SMOOTHING_PITCH * pitch
+    edges = []
+    for k, (a, b, _w) in enumerate(skel.chains):
+        c = refined[k]
+        parts = []
+        if skel.kinds[a] == "junction":
+            parts.append(node_pos[a][None, :])
+        parts.append(c)
+        if skel.kinds[b] == "junction":
+            parts.append(node_pos[b][None, :])
+        full = np.vstack(parts)
+        pts, _ = fit_and_resample(full, smoothing_mm=smoothing, step_mm=step_mm, source=source)
+        if skel.kinds[a] == "junction":
+            pts = _pin(pts, node_pos[a])
+        if skel.kinds[b] == "junction":
+            pts = _pin(pts[::-1], node_pos[b])[::-1]
+        edges.append((a, b, pts, edge_radius[k]))
+    # ends sit where their edge ends
+    for a, b, pts, _r in edges:
+        if skel.kinds[a] == "end":
+            node_pos[a] = pts[0]
+        if skel.kinds[b] == "end":
+            node_pos[b] = pts[-1]
+    nodes = tuple(GraphNode(i, skel.kinds[i], node_pos[i]) for i in range(len(skel.kinds)))
+    graph = TwinGraph(nodes, tuple(GraphEdge(k, a, b, pts, r) for k, (a, b, pts, r) in enumerate(edges)), inlet=0)
+    return graph, details
+
+
+def _curves_meeting_point(tails: list[np.ndarray], start: np.ndarray, reach_mm: float, iterations: int = 30) -> np.ndarray:
+    """The point nearest (least squares) to every tail's quadratic extrapolation.
+
+    Each tail (points ordered toward the junction) is fitted by p(t) = a + b t + c t^2 over its
+    arc length t (t = 0 at its junction end); the curve is followed up to ``reach_mm`` past the
+    end. A straight-line extrapolation across the trimmed gap misses by kappa d^2 / 2 (0.3 mm
+    for a 60 mm bend radius over 6 mm); the quadratic follows the bend. Fixed-point iteration
+    from ``start`` (the lines' meeting point): x <- mean of each curve's nearest point to x.
+    """
+    curves = []
+    for tail in tails:
+        t = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tail, axis=0), axis=1))])
+        t = t - t[-1]
+        V = np.stack([np.ones_like(t), t, t * t], axis=1)
+        coef, *_ = np.linalg.lstsq(V, tail, rcond=None)
+        tt = np.arange(t[0], reach_mm, 0.02)
+        curves.append(np.stack([np.ones_like(tt), tt, tt * tt], axis=1) @ coef)
+    x = np.asarray(start, dtype=float)
+    for _ in range(iterations):
+        q = [c[int(np.argmin(np.linalg.norm(c - x, axis=1)))] for c in curves]
+        nx_ = np.mean(q, axis=0)
+        if np.linalg.norm(nx_ - x) < 1e-4:
+            x = nx_
+            break
+        x = nx_
+    return x
+
+
+def _chain_points(w: list[int], skel: _SkeletonGraph) -> np.ndarray:
+    return skel.pts[w]
+
+
+def _pin(pts: np.ndarray, target: np.ndarray, blend_mm: float = 2.0) -> np.ndarray:
+    """Move the first point onto ``target``, blending the offset out over ``blend_mm`` of s."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    w = np.clip(1.0 - s / blend_mm, 0.0, 1.0)
+    return pts + w[:, None] * (target - pts[0])[None, :]
+
+
+def _orient_from_inlet(graph: TwinGraph, inlet: np.ndarray | None) -> tuple[TwinGraph, list[int], str]:
+    """Renumber the tree outward from its inlet end and orient every edge away from it.
+
+    The inlet is the end nearest ``inlet`` when given; else the widest end when it is at least
+    ``WIDER_END`` times wider than every other end (vessels taper away from the heart's side);
+    else, on a tie, the end of the tree's longest path whose (x, y, z) sorts first (a
+    deterministic guess, noted for a tree with more than two ends). Returns the new graph, the
+    default route (inlet -> the farthest end along the tree) as node ids, and the note.
+    """
+    ends = graph.ends
+    note = ""
     if inlet is not None:
-        start = min(leaves, key=lambda n: float(np.linalg.norm(pts[n] - inlet)))
-        dist = nx.single_source_dijkstra_path_length(tree, start)
-        end = max(leaves, key=lambda n: dist.get(n, -1.0))
-        return nx.shortest_path(tree, start, end, weight="weight")
-    a0 = leaves[0]
-    da = nx.single_source_dijkstra_path_length(tree, a0)
-    a = max(da, key=da.get)
-    db = nx.single_source_dijkstra_path_length(tree, a)
-    b = max(db, key=db.get)
-    if tuple(pts[b]) < tuple(pts[a]):
-        a, b = b, a
-    return nx.shortest_path(tree, a, b, weight="weight")
+        start = min(ends, key=lambda n: float(np.linalg.norm(n.position_mm - inlet))).id
+    else:
+        width = {n.id: (graph.incident(n.id)[0].radius_mm or 0.0) for n in ends}
+        order = sorted(ends, key=lambda n: -width[n.id])
+        if len(order) >= 2 and width[order[0].id] >= WIDER_END * width[order[1].id] > 0:
+            start = order[0].id
+        else:
+            a = graph.farthest_end(ends[0].id)
+            b = graph.farthest_end(a)
+            pa, pb = graph.node(a).position_mm, graph.node(b).position_mm
+            start = b if tuple(pb) < tuple(pa) else a
+            if len(ends) > 2:
+                note = (f"the {len(ends)} ends are about equally wide; took the end at "
+                        f"{[round(float(x), 2) for x in graph.node(start).position_mm]} mm as the inlet; pass --inlet X,Y,Z to choose")
+    # breadth-first outward from the inlet, children by distance
+    dist = graph.distances_from(start)
+    order_ids = [start]
+    queue = [start]
+    seen = {start}
+    while queue:
+        cur = queue.pop(0)
+        kids = sorted((e.other(cur) for e in graph.incident(cur) if e.other(cur) not in seen), key=lambda n: (dist[n], n))
+        for kid in kids:
+            seen.add(kid)
+            order_ids.append(kid)
+            queue.append(kid)
+    new_id = {old: i for i, old in enumerate(order_ids)}
+    nodes = tuple(GraphNode(new_id[n.id], n.kind, n.position_mm) for n in sorted(graph.nodes, key=lambda n: new_id[n.id]))
+    edges = []
+    for e in graph.edges:
+        a, b = new_id[e.from_node], new_id[e.to_node]
+        c = e.centerline_mm
+        if a > b:
+            a, b, c = b, a, c[::-1]
+        edges.append((b, a, c, e.radius_mm))
+    edges.sort()
+    out = TwinGraph(nodes, tuple(GraphEdge(k, a, b, c, r) for k, (b, a, c, r) in enumerate(edges)), inlet=0)
+    route = out.node_path(0, out.farthest_end(0))
+    return out, route, note
 
 
 # -- cross-section centroids -----------------------------------------------------------------
 
-def _refine_to_sections(mesh, path: np.ndarray, radius: float, pitch: float, source: str) -> np.ndarray:
+def _refine_to_sections(mesh, path: np.ndarray, radius: float, pitch: float, source: str) -> tuple[np.ndarray, np.ndarray]:
     """Replace the voxel-quantized skeleton by centroids of the mesh's cross-sections.
 
     A first smoothing spline through the skeleton (generous smoothing: it only has to give
@@ -366,7 +609,8 @@ def _refine_to_sections(mesh, path: np.ndarray, radius: float, pitch: float, sou
     segments within two radii of p (the section outline of this lumen only). The cut is exact
     (no voxel aliasing, which leaves coherent ~0.1 mm wiggles in voxel centroids), and a normal
     cut through a tube or a bend is centred on the true centerline even when t is a little off
-    (an oblique cut of a tube is an ellipse about the axis).
+    (an oblique cut of a tube is an ellipse about the axis). Also returns each section's radius
+    (the length-weighted mean distance of the cut from its centroid; NaN where no cut was used).
     """
     from scipy.spatial import cKDTree
 
@@ -379,6 +623,7 @@ def _refine_to_sections(mesh, path: np.ndarray, radius: float, pitch: float, sou
     reach = 2.0 * radius
     kd = cKDTree(centres)
     out = coarse.copy()
+    radii = np.full(len(coarse), np.nan)
     for k, nbrs in enumerate(kd.query_ball_point(coarse, reach + longest, workers=1)):
         if len(nbrs) < 3:
             continue
@@ -405,12 +650,14 @@ def _refine_to_sections(mesh, path: np.ndarray, radius: float, pitch: float, sou
         if seg.sum() <= 0:
             continue
         out[k] = (mid[near] * seg[:, None]).sum(axis=0) / seg.sum()
-    return out
+        radii[k] = float((np.linalg.norm(mid[near] - out[k], axis=1) * seg).sum() / seg.sum())
+    return out, radii
 
 
 # -- ends ---------------------------------------------------------------------------------------
 
-def _extend_ends(mesh, path: np.ndarray, radius: float, pitch: float, warnings: list[str], source: str) -> np.ndarray:
+def _extend_ends(mesh, path: np.ndarray, radius: float, pitch: float, warnings: list[str], source: str,
+                 ends: tuple[bool, bool] = (True, True)) -> np.ndarray:
     """Extend the skeleton path at both ends to where its end tangent meets the mesh.
 
     The skeleton of a capped tube stops about one radius short of each cap (and spur pruning may
@@ -420,6 +667,8 @@ def _extend_ends(mesh, path: np.ndarray, radius: float, pitch: float, warnings: 
     """
     out = [path]
     for end in (0, 1):
+        if not ends[end]:
+            continue  # a junction end: the edge meets the junction node instead
         seg = path if end == 1 else path[::-1]
         d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(seg[::-1], axis=0), axis=1))])
         tail = seg[::-1][d <= 3.0 * radius][::-1]  # last ~3 radii, ordered toward the end

@@ -59,6 +59,8 @@ class Twin:
     provenance: dict[str, Any] = field(default_factory=dict)
     lumen_radius_mm: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    graph: "TwinGraph | None" = None     # the vessel tree (branched lumens); the fields above are one route of it
+    route: dict[str, Any] | None = None  # that route: edges, junctions with the branches not taken (twin/route.py)
 
     def __post_init__(self) -> None:
         c = np.asarray(self.centerline_mm, dtype=float)
@@ -121,6 +123,8 @@ class Twin:
             "actuator_milestones": [a.to_json() for a in self.actuator_milestones],
             "provenance": self.provenance,
             **({"extra": self.extra} if self.extra else {}),
+            **({"graph": self.graph.to_json()} if self.graph is not None else {}),
+            **({"route": self.route} if self.route is not None else {}),
         }
 
     def save(self, path: str | Path) -> None:
@@ -175,6 +179,14 @@ class Twin:
             sign = a.integer("motor_sign", 1, choices=(1, -1))
             acts.append(ActuatorMilestone(pos, spin, fax, sign))
         radius = n.number("lumen_radius_mm", None, allow_null=True, positive=True, unit="of millimetres")
+        graph = None
+        if n.has("graph") and raw.get("graph") is not None:
+            from vistad.twin.graph import TwinGraph
+
+            graph = TwinGraph.from_json(raw["graph"], source)
+        route = None
+        if n.has("route") and raw.get("route") is not None:
+            route = _check_route(n.child("route"), graph, float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum()))
         return cls(
             centerline_mm=c,
             milestones_mm=m,
@@ -185,7 +197,28 @@ class Twin:
             provenance=dict(n.mapping("provenance", {})),
             lumen_radius_mm=radius,
             extra=dict(n.mapping("extra", {})),
+            graph=graph,
+            route=route,
         )
+
+
+def _check_route(r: jsonio.Node, graph: Any, length_mm: float) -> dict[str, Any]:
+    """Validate a ``route`` object: edge ids (known to the graph when there is one), junctions
+    with s inside the route and the centerlines of the branches not taken."""
+    r.expect_object("an object with edges and junctions (a route twin)")
+    known = None if graph is None else {e.id for e in graph.edges}
+    for i, e in enumerate(r.sequence("edges")):
+        if not isinstance(e, int) or isinstance(e, bool) or (known is not None and e not in known):
+            raise InputError(f"{r.source}: key '{r.key_path('edges')}[{i}]' = {e!r}, expected an edge id of the graph"
+                             + ("" if known is None else f" ({sorted(known)})"))
+    for j in r.items("junctions", []):
+        j.number("s_mm", minimum=0.0, maximum=length_mm + 1e-3, unit="of millimetres along the route")
+        j.array("position_mm", (3,), expected="[x, y, z] (mm)")
+        j.integer("taken_edge", minimum=0)
+        for o in j.items("other_edges", []):
+            o.integer("edge", minimum=0)
+            o.array("centerline_mm", (None, 3), min_rows=2)
+    return dict(r.value)
 
 
 def milestone_tangents(milestones_mm: np.ndarray) -> np.ndarray:

@@ -8,7 +8,9 @@ Drawn with OpenCV onto a numpy canvas (no matplotlib). Panels, 2 x 2:
   milestones, when a registration is given; otherwise a text summary of the twin.
 
 The centerline is drawn as a line, milestones as dots numbered from 0 (every k-th label when
-crowded), the inlet (s = 0) in green and the outlet in red. The file is written atomically.
+crowded), the inlet (s = 0) in green and the outlet in red. A branched twin also draws its whole
+tree in grey behind the route, with node ids (squares: junctions, rings: ends) and edge ids
+(``e3``), the ids ``vistad twin route --to-node`` takes. The file is written atomically.
 """
 
 from __future__ import annotations
@@ -30,6 +32,9 @@ MILESTONE = (40, 40, 200)
 TEXT = (30, 30, 30)
 INLET = (40, 160, 40)
 OUTLET = (30, 30, 210)
+TREE = (200, 200, 200)     # the vessel tree's edges behind the route
+TREE_TEXT = (120, 120, 120)
+JUNCTION = (140, 40, 140)
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 MAX_LABELS = 30
@@ -116,15 +121,20 @@ def _ortho_panel(twin: Twin, view: tuple, size: int) -> np.ndarray:
     flip = np.array([sh, sv])
     c2 = twin.centerline_mm[:, [ih, iv]] * flip
     m2 = twin.milestones_mm[:, [ih, iv]] * flip
-    scale, centre, pc = _fit(np.vstack([c2, m2]), size)
+    tree = [] if twin.graph is None else [e.centerline_mm[:, [ih, iv]] * flip for e in twin.graph.edges]
+    scale, centre, pc = _fit(np.vstack([c2, m2, *tree]), size)
 
     def px(p: np.ndarray) -> np.ndarray:
         return (p - centre) * scale + pc
 
     radius_px = 2 if twin.lumen_radius_mm is None else int(round(twin.lumen_radius_mm * scale))
+    for e2 in tree:
+        _polyline(img, px(e2), TREE, max(2, min(radius_px, 6)))
     _polyline(img, px(c2), LINE, max(2, min(radius_px, 6)))
     _milestones(img, px(m2))
     _ends(img, px(c2))
+    if twin.graph is not None:
+        _graph_labels(img, twin.graph, lambda p: px(np.asarray(p)[[ih, iv]] * flip))
     axes = "xyz"
     cv2.putText(img, name, (10, 22), FONT, 0.6, TEXT, 1, cv2.LINE_AA)
     cv2.putText(img, f"{axes[ih]} ->", (size - 70, size - 12), FONT, 0.45, TEXT, 1, cv2.LINE_AA)
@@ -149,9 +159,14 @@ def _projection_panel(twin: Twin, projection, size: int) -> np.ndarray:
 
     c = project(twin.centerline_mm)
     m = project(twin.milestones_mm)
+    if twin.graph is not None:
+        for e in twin.graph.edges:
+            _polyline(img, project(e.centerline_mm), TREE, 2)
     _polyline(img, c, LINE, 2)
     _milestones(img, m)
     _ends(img, c)
+    if twin.graph is not None:
+        _graph_labels(img, twin.graph, lambda p: project(np.asarray(p, dtype=float)[None, :])[0])
     cv2.putText(img, f"projected ({projection.model}, {w}x{h} px)", (10, 22), FONT, 0.6, TEXT, 1, cv2.LINE_AA)
     return img
 
@@ -170,6 +185,8 @@ def _summary_panel(twin: Twin, size: int) -> np.ndarray:
         f"lumen radius: {twin.lumen_radius_mm:.3g} mm" if twin.lumen_radius_mm else "lumen radius: -",
         f"warnings: {len(prov.get('warnings', []) or [])}",
         "",
+        *([f"tree: {len(twin.graph.nodes)} nodes ({len(twin.graph.junctions)} junctions), {len(twin.graph.edges)} edges",
+           f"route: edges {(twin.route or {}).get('edges')}"] if twin.graph is not None else []),
         "green = inlet (s = 0), red = outlet",
         "no registration given",
     ]
@@ -265,6 +282,25 @@ def _milestones(img: np.ndarray, p: np.ndarray) -> None:
         cv2.circle(img, (x, y), 3, MILESTONE, -1, cv2.LINE_AA)
         if i % every == 0 or i == len(p) - 1:
             cv2.putText(img, str(i), (x + 4, y - 4), FONT, 0.38, MILESTONE, 1, cv2.LINE_AA)
+
+
+def _graph_labels(img: np.ndarray, graph, to_px) -> None:
+    """Node ids of a vessel tree: junctions as squares, ends as rings, the id beside each, and
+    each edge's id at its middle (``e3``); ``twin route --to-node`` takes the node ids."""
+    for e in graph.edges:
+        q = to_px(e.centerline_mm[len(e.centerline_mm) // 2])
+        if np.all(np.isfinite(q)) and np.all(np.abs(q) < 1e6):
+            cv2.putText(img, f"e{e.id}", (int(round(q[0])) + 5, int(round(q[1])) + 14), FONT, 0.4, TREE_TEXT, 1, cv2.LINE_AA)
+    for n in graph.nodes:
+        q = to_px(n.position_mm)
+        if not (np.all(np.isfinite(q)) and np.all(np.abs(q) < 1e6)):
+            continue
+        x, y = int(round(q[0])), int(round(q[1]))
+        if n.kind == "junction":
+            cv2.rectangle(img, (x - 5, y - 5), (x + 5, y + 5), JUNCTION, 2, cv2.LINE_AA)
+        else:
+            cv2.circle(img, (x, y), 5, JUNCTION, 1, cv2.LINE_AA)
+        cv2.putText(img, str(n.id), (x + 7, y - 7), FONT, 0.55, JUNCTION, 2, cv2.LINE_AA)
 
 
 def _ends(img: np.ndarray, p: np.ndarray) -> None:

@@ -157,7 +157,7 @@ def cmd_route(args: argparse.Namespace) -> int:
         else place_point(g, args.to, "--to", twin.lumen_radius_mm, str(args.twin))
     mode = None if args.spacing is None else (args.spacing if isinstance(args.spacing, str) else None)
     rt = route_twin(twin, start, goal, spacing_mm=None if isinstance(args.spacing, str) or args.spacing is None else args.spacing,
-                    spacing=mode, branch_mm=args.branch, source=Path(args.twin).name)
+                    spacing=mode, branch_mm=args.branch, source=str(args.twin))
     rt.save(args.output)
     r = rt.route
     print(f"route: {args.output}")

@@ -102,7 +102,7 @@ def place_node(graph: TwinGraph, node_id: int, source: str) -> Place:
 class Route:
     """A way along the tree: its polyline (mm), node path, edge ids and junction records."""
 
-    def __init__(self, graph: TwinGraph, start: Place, goal: Place, branch_mm: float = BRANCH_MM) -> None:
+    def __init__(self, graph: TwinGraph, start: Place, goal: Place, branch_mm: float = BRANCH_MM, source: str = "twin") -> None:
         self.graph, self.start, self.goal = graph, start, goal
         if start.edge is not None and goal.edge is not None and start.edge.id == goal.edge.id:
             # both inside one edge: no node on the way
@@ -131,7 +131,7 @@ class Route:
                 s_beg = 0.0 if b == goal.edge.from_node else goal.edge.length_mm
                 parts.append(_slice(goal.edge.centerline_mm, s_beg, goal.s_mm))
             if not parts:
-                raise InputError(f"the route starts and ends at node {a}; expected two different places on the tree")
+                raise InputError(f"{source}: the route starts and ends at node {a}; expected two different places on the tree")
             pts = [parts[0]] + [p[1:] for p in parts[1:]]
             self.points_mm = np.vstack(pts)
             self.edges = ([start.edge.id] if start.edge is not None else []) + \
@@ -142,7 +142,7 @@ class Route:
         self.points_mm = self.points_mm[keep]
         self.s_mm = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.points_mm, axis=0), axis=1))])
         if len(self.points_mm) < 2 or self.s_mm[-1] < 1.0:
-            raise InputError(f"the route from {_xyz(start.position_mm)} to {_xyz(goal.position_mm)} mm is "
+            raise InputError(f"{source}: the route from {_xyz(start.position_mm)} to {_xyz(goal.position_mm)} mm is "
                              f"{self.s_mm[-1]:.2f} mm long; expected two places at least 1 mm apart along the tree")
         self.branch_mm = float(branch_mm)
 
@@ -203,7 +203,7 @@ def route_twin(twin, start: Place, goal: Place, *, spacing_mm: float | None = No
     from vistad.twin.build import _actuator_options, _assemble
     from vistad.twin.centerline import Centerline
     graph = twin.graph
-    route = Route(graph, start, goal, branch_mm)
+    route = Route(graph, start, goal, branch_mm, source)
     info = route.to_json()
     mode = spacing or ("given" if spacing_mm is not None else ("adaptive" if info["junctions"] else "uniform"))
     prov0 = twin.provenance or {}

@@ -122,6 +122,12 @@ class NavState:
     ambiguous: bool = False
     s_predicted_mm: float | None = None
     t_predicted: float | None = None
+    # a route twin (#17): the robot is past route junction ``off_route_junction`` (index into
+    # route.junctions) in graph edge ``off_route_edge``, ``off_route_mm`` into it
+    off_route: bool = False
+    off_route_junction: int | None = None
+    off_route_edge: int | None = None
+    off_route_mm: float | None = None
 
     @property
     def initialized(self) -> bool:
@@ -141,6 +147,9 @@ class NavState:
             "speed_10s_mm_s": _r(self.speed_10s_mm_s),
             "uncertain": self.uncertain,
             "ambiguous": self.ambiguous,
+            "off_route": self.off_route,
+            **({"off_route_junction": self.off_route_junction, "off_route_edge": self.off_route_edge,
+                "off_route_mm": None if self.off_route_mm is None else _r(self.off_route_mm)} if self.off_route else {}),
         }
 
 

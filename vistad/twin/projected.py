@@ -11,7 +11,7 @@ the tests on the true s.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -79,6 +79,107 @@ class ProjectedCenterline:
         """The registration's scale at every vertex (mm per pixel)."""
         return np.array([float(self._projection.mm_per_px(p)) for p in self.xyz_mm])
 
+    def nearest_px(self, u: float, v: float, s_lo: float, s_hi: float) -> tuple[float, float]:
+        """(s mm, distance px) of the projected centerline point nearest to (u, v) with s in
+        [s_lo, s_hi] (clamped to [0, L])."""
+        n = len(self.seg_a)
+        j0 = max(0, int(np.searchsorted(self.s_mm, s_lo, side="right")) - 1)
+        j1 = min(n, int(np.searchsorted(self.s_mm, s_hi, side="left")) + 1)
+        if j1 <= j0:
+            j0, j1 = max(0, min(j0, n - 1)), max(1, min(j0, n - 1) + 1)
+        a, d = self.seg_a[j0:j1], self.seg_d[j0:j1]
+        pu, pv = u - a[:, 0], v - a[:, 1]
+        t = np.clip((pu * d[:, 0] + pv * d[:, 1]) / self.seg_dd[j0:j1], 0.0, 1.0)
+        du, dv = pu - t * d[:, 0], pv - t * d[:, 1]
+        d2 = du * du + dv * dv
+        k = int(np.argmin(d2))
+        j = j0 + k
+        return float(self.s_mm[j] + t[k] * (self.s_mm[j + 1] - self.s_mm[j])), math.sqrt(float(d2[k]))
+
     def at(self, s_mm: float) -> tuple[float, float]:
         """The projected point at arc length s (pixels), linear between vertices."""
         return (float(np.interp(s_mm, self.s_mm, self.uv_px[:, 0])), float(np.interp(s_mm, self.s_mm, self.uv_px[:, 1])))
+
+
+class BranchMatch(NamedTuple):
+    """A detection's nearest point on a branch not taken: route junction index ``junction``
+    (into ``route.junctions``), graph ``edge``, ``b_mm`` along the branch from the junction,
+    ``dist_px`` from the detection."""
+
+    junction: int
+    edge: int
+    b_mm: float
+    dist_px: float
+
+
+class ProjectedBranches:
+    """The branches a route twin does NOT take, projected once like the route (pixels).
+
+    A route twin (:mod:`vistad.twin.route`) lists, per junction k at route arc length s_k, the
+    first centimetres of every other branch there (twin mm, from the junction outward). Each is
+    resampled every ``step_mm`` and projected; :meth:`test` says whether a detection fits one of
+    them clearly better than the route (a wrong turn). Empty (falsy) for a twin without a route.
+    """
+
+    def __init__(self, twin: "Twin", projection: "Projection", step_mm: float) -> None:
+        self._items: list[tuple[int, int, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        route = getattr(twin, "route", None) or {}
+        for k, j in enumerate(route.get("junctions") or []):
+            for o in j.get("other_edges") or []:
+                c = np.asarray(o["centerline_mm"], dtype=float)
+                sc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
+                if sc[-1] <= 0:
+                    continue
+                n = max(2, int(math.ceil(sc[-1] / step_mm)) + 1)
+                b = np.linspace(0.0, sc[-1], n)
+                xyz = np.stack([np.interp(b, sc, c[:, i]) for i in range(3)], axis=1)
+                uv = np.asarray(projection.project(xyz), dtype=float)
+                if not np.all(np.isfinite(uv)):
+                    raise InputError("registration projects part of a branch of the route twin to non-finite pixels; check the registration file")
+                d = np.diff(uv, axis=0)
+                self._items.append((k, int(o["edge"]), float(j["s_mm"]), b, uv, uv[:-1], d, np.maximum((d**2).sum(axis=1), 1e-12)))
+
+    def __bool__(self) -> bool:
+        return bool(self._items)
+
+    def nearest(self, u: float, v: float, s_lo: float, s_hi: float, latched: tuple[int, int] | None = None) -> BranchMatch | None:
+        """The nearest point over the branches whose junction lies in [s_lo, s_hi] of route s
+        (the robot can only have turned into a branch at a junction it can have reached), plus
+        the ``latched`` (junction, edge) branch whatever s."""
+        best: BranchMatch | None = None
+        for k, edge, s_k, b, _uv, a, d, dd in self._items:
+            if not (s_lo <= s_k <= s_hi or latched == (k, edge)):
+                continue
+            pu, pv = u - a[:, 0], v - a[:, 1]
+            t = np.clip((pu * d[:, 0] + pv * d[:, 1]) / dd, 0.0, 1.0)
+            du, dv = pu - t * d[:, 0], pv - t * d[:, 1]
+            d2 = du * du + dv * dv
+            i = int(np.argmin(d2))
+            dist = math.sqrt(float(d2[i]))
+            if best is None or dist < best.dist_px:
+                best = BranchMatch(k, edge, float(b[i] + t[i] * (b[i + 1] - b[i])), dist)
+        return best
+
+    def junction_s_mm(self, k: int) -> float:
+        for kk, _e, s_k, *_ in self._items:
+            if kk == k:
+                return s_k
+        raise KeyError(k)
+
+    def test(self, u: float, v: float, route_dist_px: float, s_lo: float, s_hi: float, *, gate_px: float,
+             min_into_mm: float, margin_px: float, latched: tuple[int, int] | None = None) -> BranchMatch | None:
+        """The wrong turn a detection at (u, v) shows, or None.
+
+        Off route when the detection lies within ``gate_px`` of a branch not taken, at least
+        ``min_into_mm`` into it (near the junction the branch and the route overlap in the
+        image) and nearer to it than to the route by ``margin_px``. Once latched on a branch
+        the margin is dropped (hysteresis: the same evidence keeps the state off route)."""
+        m = self.nearest(u, v, s_lo, s_hi, latched)
+        if m is None or m.dist_px > gate_px:
+            return None
+        held = latched == (m.junction, m.edge)
+        if m.b_mm < (0.5 * min_into_mm if held else min_into_mm):
+            return None
+        if m.dist_px + (0.0 if held else margin_px) >= route_dist_px:
+            return None
+        return m

@@ -75,6 +75,12 @@ robot at 8 mm/s that stops unseen for 1 s is 8 mm off the prediction, ~2.4 sigma
 detection after the burst still passes the gate (and the maneuver retry covers the rest).
 (tests/kalman/test_kalman_rendered.py and test_kalman_filter.py check both sides.)
 
+**Wrong turns** (a route twin): as in the milestone localizer, each frame's candidates are
+first tested against the branches not taken at the junctions inside the gate's window; one
+that lies ``off_route_min_mm`` into a branch and nearer to it than to the route sets
+``off_route``, and the filter restarts at that junction's s with v = 0 (the robot has to come
+back there) until a detection fits the route again.
+
 **Output**: the milestone localizer's NavState: ``milestone`` by the midpoint rule with hysteresis
 on the filtered s, ``tangent`` = ``twin.tangents[milestone]``, ``position_mm`` = c(s), plus
 ``s_std_mm``, ``speed_mm_s`` (the filter's v; 1 s / 10 s averages from the accepted filtered s),
@@ -97,7 +103,7 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.twin.projected import ProjectedCenterline, milestone_with_hysteresis
+from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, milestone_with_hysteresis
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import PluginContext
 from vistad.types import Detection, NavState, SearchHint
@@ -170,6 +176,8 @@ class KalmanLocalizer:
         hint_min_radius_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "smallest hint radius"})
         adaptive_noise: bool = field(default=True, metadata={"help": "learn the detection noise from the cross-track residuals (meas_std_px is the floor)"})
         noise_window: int = field(default=30, metadata={"min": 2, "help": "detections averaged by the noise estimate (exponential window)"})
+        off_route_min_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "route twin: how far into a branch not taken a detection must be to be off route"})
+        off_route_margin_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "route twin: how much nearer to that branch than to the route it must be"})
 
     def __init__(self, options: KalmanLocalizer.Options, ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -216,6 +224,9 @@ class KalmanLocalizer:
             "ambiguous_inits": 0, "late_applied": 0, "too_late": 0, "milestone_changes": 0, "uncertain_changes": 0,
         }
         self._speed = SpeedTracker()
+        # a route twin's branches not taken (empty otherwise): the wrong-turn test
+        self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
+        self.stats.update({"off_route_frames": 0, "off_route_entries": 0})
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -233,6 +244,7 @@ class KalmanLocalizer:
         self._noise_px2 = self._r_floor           # its running estimate from the residuals
         self._noise_n = 0
         self._nearest: tuple[Detection, float] | None = None
+        self._off: BranchMatch | None = None
         self._speed.reset()
 
     @property
@@ -272,6 +284,10 @@ class KalmanLocalizer:
 
         self._t_head = max(self._t_head, t)
         accepted: Detection | None = None
+        if cands and self.branches:
+            wrong = self._wrong_turn(post, t, cands)
+            if wrong is not None:
+                return self._off_route(frame_seq, t, *wrong)
         if cands:
             res = self._gated(post, t, cands, frame_seq)
             if o.adaptive_noise and self._nearest is not None:
@@ -287,6 +303,9 @@ class KalmanLocalizer:
                 self.stats["accepted"] += 1
                 self._speed.add(t, new.s_mm)
                 accepted = det
+                if self._off is not None:
+                    log.info("back_on_route", seq=frame_seq, t=round(t, 4), junction=self._off.junction, edge=self._off.edge, s_mm=round(new.s_mm, 3))
+                    self._off = None
             else:
                 self.stats["rejected_frames"] += 1
                 self._reject_run += 1
@@ -476,6 +495,38 @@ class KalmanLocalizer:
         self._nearest = None if nearest is None else (nearest[1], nearest[2])
         return (None if best is None else (best[1], best[2], best[3])), failed
 
+    # -- wrong turns (route twins) ----------------------------------------------------------------
+    def _wrong_turn(self, post: Estimate, t: float, cands: list[Detection]) -> tuple[Detection, BranchMatch] | None:
+        """The most confident candidate that lies in a branch the route does not take, with its
+        match (ProjectedBranches.test), searched at the junctions within the gate's window
+        around the prediction (widened by ``off_route_min_mm``), or None."""
+        o = self.options
+        prior = self._predict(post, t)
+        half = max(o.window_min_mm, o.window_sigma * prior.s_std_mm)
+        lo, hi = prior.s_mm - half, prior.s_mm + half
+        mmpp = self._geom(prior.s_mm)[4]
+        wide = max(5.0, 2.0 * o.off_route_min_mm)
+        latched = None if self._off is None else (self._off.junction, self._off.edge)
+        for c in sorted(cands, key=lambda c: -c.confidence):
+            _, d_route = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
+            m = self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm,
+                                   gate_px=o.max_offset_mm / mmpp, min_into_mm=o.off_route_min_mm,
+                                   margin_px=o.off_route_margin_mm / mmpp, latched=latched)
+            if m is not None:
+                return c, m
+        return None
+
+    def _off_route(self, seq: int, t: float, det: Detection, wrong: BranchMatch) -> NavState:
+        """The robot is in a branch not taken: the filter restarts at that junction's s with
+        v = 0 (where the robot must come back to), and the state is flagged."""
+        if self._off is None or (self._off.junction, self._off.edge) != (wrong.junction, wrong.edge):
+            self.stats["off_route_entries"] += 1
+            log.warning("off_route", seq=seq, t=round(t, 4), junction=wrong.junction, edge=wrong.edge, into_mm=round(wrong.b_mm, 2))
+        self.stats["off_route_frames"] += 1
+        self._off = wrong
+        self._start(seq, t, det, _clip(self.branches.junction_s_mm(wrong.junction), 0.0, self._L))
+        return self._state(seq, t, det)
+
     # -- history: late frames --------------------------------------------------------------------
     def _push(self, item: _Applied) -> None:
         self._history.append(item)
@@ -649,6 +700,10 @@ class KalmanLocalizer:
             ambiguous=self._ambiguous,
             s_predicted_mm=_clip(ep.s_mm, 0.0, self._L),
             t_predicted=t_pred,
+            off_route=self._off is not None,
+            off_route_junction=None if self._off is None else self._off.junction,
+            off_route_edge=None if self._off is None else self._off.edge,
+            off_route_mm=None if self._off is None else self._off.b_mm,
         )
 
     def _geom(self, s: float) -> tuple[float, float, float, float, float]:

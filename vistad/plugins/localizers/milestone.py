@@ -36,6 +36,14 @@ the inlet, and flag the state ``ambiguous`` (logged) until a detection is unambi
 detection that later fits only another pass (and not the tracked one) moves the state there.
 Without ``start_near_inlet`` the localizer stays uninitialized until a detection is unambiguous.
 
+**Wrong turns** (a route twin from ``vistad twin route``, whose ``route.junctions`` list the
+first centimetres of every branch not taken): each candidate is also tested against those
+branches (at junctions within the reachable part of s). One that lies at least
+``off_route_min_mm`` into a branch and nearer to it than to the route by
+``off_route_margin_mm`` sets ``off_route`` (with the junction index, the edge and how far in);
+the state then holds s at that junction (the robot's way back to the route) until a detection
+fits the route again. The daemon holds on an off-route state and never commands from one.
+
 **No detection** keeps the state; ``stale_age_s`` tells its age, ``confidence`` is 0 and
 ``uncertain`` is set once the age exceeds ``fresh_age_s``. Speeds come from
 :mod:`vistad.plugins.localizers.speed` over the accepted (t, s) samples.
@@ -57,7 +65,7 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import PluginContext
-from vistad.twin.projected import ProjectedCenterline, milestone_with_hysteresis  # noqa: F401  (re-exported)
+from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, milestone_with_hysteresis  # noqa: F401  (re-exported)
 from vistad.types import Detection, NavState, SearchHint, as_vec3
 
 log = structlog.get_logger(__name__)
@@ -91,6 +99,8 @@ class MilestoneLocalizer:
         fresh_age_s: float = field(default=0.5, metadata={"min": 0.0, "help": "a state older than this is stale for hints and 'uncertain'"})
         hint_margin_mm: float = field(default=3.0, metadata={"min": 0.0, "help": "added to max_speed * age for the hint radius"})
         speed_window_s: float = field(default=0.25, metadata={"min": 0.01, "help": "fit window of the instantaneous speed"})
+        off_route_min_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "route twin: how far into a branch not taken a detection must be to be off route"})
+        off_route_margin_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "route twin: how much nearer to that branch than to the route it must be"})
 
     def __init__(self, options: "MilestoneLocalizer.Options", ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -114,6 +124,9 @@ class MilestoneLocalizer:
             "frames": 0, "accepted": 0, "no_candidates": 0, "rejected": 0, "clamped": 0, "ambiguous_inits": 0, "milestone_changes": 0,
         }
         self._speed = SpeedTracker(instant_window_s=o.speed_window_s)
+        # a route twin's branches not taken (empty otherwise): the wrong-turn test
+        self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
+        self.stats.update({"off_route_frames": 0, "off_route_entries": 0})
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -122,6 +135,7 @@ class MilestoneLocalizer:
         self._s_mm = 0.0
         self._t_last = 0.0
         self._ambiguous = False
+        self._off: BranchMatch | None = None
         self._speed.reset()
 
     @property
@@ -149,6 +163,10 @@ class MilestoneLocalizer:
         match: _Match | None = None
         for c in cands:
             m = self._nearest(c.u_px, c.v_px, lo, hi)
+            if self.branches:
+                wrong = self._wrong_turn(c, lo, hi, gate_px)
+                if wrong is not None:
+                    return self._off_route(frame_seq, t, c, wrong)
             if m.dist_px <= gate_px:
                 chosen, match = c, m
                 break
@@ -166,6 +184,9 @@ class MilestoneLocalizer:
                 log.info("localizer_ambiguity_resolved", seq=frame_seq, s_mm=round(hits[0].s_mm, 3), moved=jumped)
         if match is None or chosen is None:
             return self._state(frame_seq, t, None)
+        if self._off is not None:
+            log.info("back_on_route", seq=frame_seq, t=round(t, 4), junction=self._off.junction, edge=self._off.edge, s_mm=round(match.s_mm, 3))
+            self._off = None
 
         prev = self._milestone
         s_new = match.s_mm
@@ -204,6 +225,36 @@ class MilestoneLocalizer:
         return SearchHint(u_px=u, v_px=v, radius_px=radius_mm / self._mmpp[self._milestone], fresh=age <= o.fresh_age_s)
 
     # -- internals -------------------------------------------------------------------------------
+    def _wrong_turn(self, c: Detection, lo: float, hi: float, gate_px: float) -> BranchMatch | None:
+        """Does candidate c lie in a branch the route does not take (see ProjectedBranches.test)?
+        The route distance is taken over the reachable part widened by 5 mm, so a robot on the
+        route just outside the window never looks nearer to a branch than to the route."""
+        o = self.options
+        assert self._milestone is not None
+        mmpp = self._mmpp[self._milestone]
+        wide = max(5.0, 2.0 * o.off_route_min_mm)
+        _, d_route = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
+        latched = None if self._off is None else (self._off.junction, self._off.edge)
+        return self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm, gate_px=gate_px,
+                                  min_into_mm=o.off_route_min_mm, margin_px=o.off_route_margin_mm / mmpp, latched=latched)
+
+    def _off_route(self, seq: int, t: float, det: Detection, wrong: BranchMatch) -> NavState:
+        """The robot is in a branch not taken: the state holds at that junction's s, flagged."""
+        if self._off is None or (self._off.junction, self._off.edge) != (wrong.junction, wrong.edge):
+            self.stats["off_route_entries"] += 1
+            log.warning("off_route", seq=seq, t=round(t, 4), junction=wrong.junction, edge=wrong.edge, into_mm=round(wrong.b_mm, 2))
+        self.stats["off_route_frames"] += 1
+        self._off = wrong
+        s_k = self.branches.junction_s_mm(wrong.junction)
+        prev = self._milestone
+        self._milestone = milestone_with_hysteresis(self._ms, prev, s_k, self.options.hysteresis_mm)
+        if self._milestone != prev:
+            self.stats["milestone_changes"] += 1
+            log.info("milestone_changed", seq=seq, t=round(t, 4), milestone=self._milestone, previous=prev, s_mm=round(s_k, 3))
+        self._s_mm = s_k
+        self._t_last = t
+        return self._state(seq, t, det)
+
     def _state(self, seq: int, t: float, det: Detection | None) -> NavState:
         i = self._milestone
         assert i is not None
@@ -224,6 +275,10 @@ class MilestoneLocalizer:
             speed_10s_mm_s=sp.avg_10s_mm_s,
             uncertain=det is None and age > self.options.fresh_age_s,
             ambiguous=self._ambiguous,
+            off_route=self._off is not None,
+            off_route_junction=None if self._off is None else self._off.junction,
+            off_route_edge=None if self._off is None else self._off.edge,
+            off_route_mm=None if self._off is None else self._off.b_mm,
         )
 
     def _initialize(self, seq: int, t: float, cands: list[Detection]) -> NavState | None:

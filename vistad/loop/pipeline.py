@@ -38,6 +38,7 @@ from vistad.executors import InlineExecutor
 from vistad.loop import detect_process
 from vistad.loop.mailbox import LatestMailbox
 from vistad.protocols import PluginContext, capability
+from vistad.twin.route import off_route_reason
 from vistad.types import Detection, Fault, FaultLevel, Frame, FrameRecord, MagnetCommand, NavState, is_finite
 
 if TYPE_CHECKING:
@@ -531,7 +532,7 @@ class Pipeline:
                 self._check_state_health(state)
                 # commands come from MEASURED states only: a state without a detection in this
                 # frame (a prediction, a stale hold-over) never drives the actuation
-                if self.gate.navigating and state.initialized and state.detection is not None and self.actuation is not None:
+                if self.gate.navigating and state.initialized and state.detection is not None and not state.off_route and self.actuation is not None:
                     if self.deadline is not None and self.deadline.is_stale(frame.t_acquired, t2):
                         stale = True
                         self.counters.stale_results += 1
@@ -666,6 +667,9 @@ class Pipeline:
                 self.policy.report_fault(Fault("localizer", "navigation state uncertain", FaultLevel.HOLD, now, {"auto_clear": True}))
         else:
             self.policy.clear("localizer")
+        off = off_route_reason(state)  # a wrong turn at a junction (route twins, #17): hold, never command
+        if off is not None and self.gate.navigating:
+            self.policy.report_fault(Fault("route", off, FaultLevel.HOLD, now, {"auto_clear": False}))
 
     # -- commands -------------------------------------------------------------------------
     def dispatch(self, cmd: MagnetCommand, force: bool = False) -> bool:

@@ -39,7 +39,7 @@ import numpy as np
 from vistad.errors import InputError
 from vistad.progress import progress_bar
 from vistad.sim.carm import CArm, CArmRenderer, RenderOptions, default_carm_for, default_fiducials_mm, dose_per_frame_ugy
-from vistad.sim.phantoms import PHANTOMS, Phantom, get_phantom
+from vistad.sim.phantoms import PHANTOMS, TREE_PHANTOMS, Phantom, get_phantom
 from vistad.sim.trajectory import TRAJECTORIES, FrameDropper, make_trajectory
 from vistad.twin.model import Twin, write_json_atomic
 from vistad.twin.projection import load_registration
@@ -72,7 +72,7 @@ def register(sim_subparsers: Any) -> None:
     p.set_defaults(func=render_command)
 
     q = sim_subparsers.add_parser("phantom", help="write a phantom's lumen mesh")
-    q.add_argument("name", metavar="NAME", help=f"one of: {', '.join(sorted(PHANTOMS))}")
+    q.add_argument("name", metavar="NAME", help=f"one of: {', '.join(sorted(PHANTOMS) + sorted(TREE_PHANTOMS))}")
     q.add_argument("-o", "--output", required=True, metavar="MESH.stl")
     q.add_argument("--step", type=float, default=0.5, metavar="MM", help="ring spacing along the centreline")
     q.add_argument("--sides", type=int, default=24, help="vertices per ring")
@@ -82,11 +82,18 @@ def register(sim_subparsers: Any) -> None:
 # -- vistad sim phantom ------------------------------------------------------------------------
 
 def phantom_command(args: argparse.Namespace) -> int:
-    phantom = get_phantom(args.name)
     out = Path(args.output)
     kind = MESH_TYPES.get(out.suffix.lower())
     if kind is None:
         raise InputError(f"{out}: mesh file type {out.suffix!r} not supported; expected one of: {', '.join(MESH_TYPES)}")
+    if args.name in TREE_PHANTOMS:  # a vessel tree (#17): marching cubes of the branch tubes
+        tree = TREE_PHANTOMS[args.name]
+        mesh = tree.mesh()
+        _write_bytes_atomic(out, mesh.export(file_type=kind))
+        print(f"{out}: tree phantom {tree.name!r} ({tree.description}), {len(tree.junctions)} junctions, {len(tree.ends)} ends, "
+              f"{len(mesh.faces)} faces, watertight={mesh.is_watertight}")
+        return 0
+    phantom = get_phantom(args.name)
     if not (args.step > 0 and args.sides >= 6):
         raise InputError(f"--step {args.step} / --sides {args.sides}: expected a positive step (mm) and at least 6 sides")
     mesh = phantom.mesh(step_mm=args.step, sides=args.sides)

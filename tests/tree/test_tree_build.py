@@ -125,3 +125,15 @@ def test_show_draws_the_tree_with_node_ids(tree_twin_path, tmp_path):
     # the branches not on the route (grey) and the node markers/ids (purple) are drawn
     assert (np.all(img == TREE, axis=2)).sum() > 500
     assert (np.all(img == JUNCTION, axis=2)).sum() > 200
+
+
+def test_sim_phantom_writes_the_tree_mesh(tmp_path, capsys):
+    import trimesh
+
+    from vistad.cli import main
+
+    out = tmp_path / "tree.stl"
+    assert main(["sim", "phantom", "tree", "-o", str(out)]) == 0
+    assert "2 junctions, 4 ends" in capsys.readouterr().out
+    mesh = trimesh.load(out)
+    assert mesh.is_watertight and len(mesh.faces) > 10_000

@@ -373,7 +373,7 @@ def _tree_y2() -> TreePhantom:
     j2, h2 = b.end_point(), b.end_heading_deg()
     c = TreeBranch("C", "J2", "E_C", j2, h2 + 30.0, 35.0, 0.0, z_slope=0.08, radius_mm=1.05)
     d = TreeBranch("D", "J2", "E_D", j2, h2 - 35.0, 35.0, 1.0 / 80.0, z_slope=-0.08, radius_mm=1.05)
-    return TreePhantom("tree", (trunk, a, b, c, d), description="trunk, two bifurcations, four ends (~110 x 60 mm)")
+    return TreePhantom("tree", (trunk, a, b, c, d), description="trunk, two bifurcations, four ends (~110 x 35 x 6 mm)")
 
 
 TREE_PHANTOMS: dict[str, TreePhantom] = {t.name: t for t in (_tree_y2(),)}

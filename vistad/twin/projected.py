@@ -160,6 +160,13 @@ class ProjectedBranches:
                 best = BranchMatch(k, edge, float(b[i] + t[i] * (b[i + 1] - b[i])), dist)
         return best
 
+    def near(self, s_lo: float, s_hi: float, latched: tuple[int, int] | None = None) -> bool:
+        """Whether any branch is worth testing: a junction in [s_lo, s_hi], or a latched branch.
+        Plain Python over a few junctions, so a frame far from every junction costs ~1 us."""
+        if latched is not None:
+            return True
+        return any(s_lo <= item[2] <= s_hi for item in self._items)
+
     def junction_s_mm(self, k: int) -> float:
         for kk, _e, s_k, *_ in self._items:
             if kk == k:

@@ -158,8 +158,9 @@ class Route:
                 continue
             prev_edge = self._edge_at(k, -1)
             next_edge = self._edge_at(k, +1)
-            if prev_edge is None or next_edge is None:
-                continue  # the route starts or ends at this junction
+            if next_edge is None:
+                continue  # the route ends at this junction: nothing to take there
+            # (a route that starts at a junction lists every other edge there as not taken)
             pos = self.graph.node(node).position_mm
             s_here = float(self.s_mm[int(np.argmin(np.linalg.norm(self.points_mm - pos, axis=1)))])
             others = []

@@ -504,9 +504,11 @@ class KalmanLocalizer:
         prior = self._predict(post, t)
         half = max(o.window_min_mm, o.window_sigma * prior.s_std_mm)
         lo, hi = prior.s_mm - half, prior.s_mm + half
+        latched = None if self._off is None else (self._off.junction, self._off.edge)
+        if not self.branches.near(lo - o.off_route_min_mm, hi + o.off_route_min_mm, latched):
+            return None  # no junction within reach: nothing to test (most frames)
         mmpp = self._geom(prior.s_mm)[4]
         wide = max(5.0, 2.0 * o.off_route_min_mm)
-        latched = None if self._off is None else (self._off.junction, self._off.edge)
         for c in sorted(cands, key=lambda c: -c.confidence):
             _, d_route = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
             m = self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm,

@@ -231,10 +231,12 @@ class MilestoneLocalizer:
         route just outside the window never looks nearer to a branch than to the route."""
         o = self.options
         assert self._milestone is not None
+        latched = None if self._off is None else (self._off.junction, self._off.edge)
+        if not self.branches.near(lo - o.off_route_min_mm, hi + o.off_route_min_mm, latched):
+            return None  # no junction within reach: nothing to test (most frames)
         mmpp = self._mmpp[self._milestone]
         wide = max(5.0, 2.0 * o.off_route_min_mm)
         _, d_route = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
-        latched = None if self._off is None else (self._off.junction, self._off.edge)
         return self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm, gate_px=gate_px,
                                   min_into_mm=o.off_route_min_mm, margin_px=o.off_route_margin_mm / mmpp, latched=latched)
 

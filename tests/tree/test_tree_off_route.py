@@ -19,7 +19,6 @@ import pytest
 
 from vistad.cli import main
 from vistad.sim.carm import CArm
-from vistad.sim.phantoms import Phantom
 from vistad.sim.render_cmd import render_sequence
 from vistad.twin.model import Twin
 

@@ -8,6 +8,10 @@ Names: ``straight``, ``arc``, ``helix`` (the paper's helical phantom: about 183 
 243 mm of path), ``s_bend`` (tight 6 mm radius), ``sinusoid`` (the paper's sinusoidal test
 trajectory), ``flow`` (the 162 mm flow-phantom path) and ``loop`` (a curve whose projection
 along z crosses itself, with a 12 mm depth separation at the crossing).
+
+Vessel trees (#17): :class:`TreePhantom` (``tree``: a trunk, two bifurcations, four ends), with
+analytic branch curves, the true path to each end (:meth:`TreePhantom.path_phantom`, a linear
+Phantom the C-arm renderer can draw) and a union-of-tubes mesh by marching cubes.
 """
 
 from __future__ import annotations

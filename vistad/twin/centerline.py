@@ -4,18 +4,24 @@ The mesh pipeline (all in the twin frame, millimetres)::
 
     mesh --voxelize + fill (pitch)--> solid --skeletonize (3-D, Lee)--> skeleton voxels
          --26-neighbour graph, minimum spanning tree--> tree --prune spurs < 2 radii--> tree
-         --longest path (or from the end nearest ``inlet_mm``)--> ordered voxel centres
+         --ends, junctions and the chains between them--> tree; per chain (edge):
          --centroids of the mesh's normal cross-sections (every pitch)--> refined points
-         --extend both ends along the end tangent to the mesh (ray test)--> polyline
-         --smoothing spline (smoothing tied to the pitch)--> c(u) --resample by arc length--> points
+         --extend leaf ends along the end tangent to the mesh (ray test)--> polyline
+         --smoothing spline (smoothing tied to the pitch)--> c(u) --resample by arc length--> edge
+         --inlet -> farthest end along the tree--> route points
 
 The default pitch is a quarter of the lumen radius, estimated from the closed mesh as
 r = 2 V / A (exact for a long tube); it keeps the skeleton's quantization (~pitch/2) well under the
 accuracy target while the voxel grid stays small (the 243 mm helix is ~705 x 155 x 155).
 
-Branches: after pruning, a tree node with three or more long arms is a real branch. This twin
-navigates one path, so a branched lumen gives a warning (``centerline_branches`` with the branch
-points in mm) and the longest path is followed (from the inlet's end when ``inlet_mm`` is given).
+Branches: after pruning, the skeleton is kept as a tree (:func:`_skeleton_graph`: ends,
+junctions = forks merged within two radii, voxel chains between them) and every chain becomes
+a refined, smoothed edge that meets its junction nodes (:func:`_refine_graph`; the junction
+placed where the incident edges' extrapolated ends meet). ``Centerline.graph`` holds that tree
+(:class:`vistad.twin.graph.TwinGraph`, numbered outward from the inlet) and ``points_mm`` its
+default route: from the inlet (the end nearest ``inlet_mm``, else the widest end) to the end
+farthest along the tree, never leaf to leaf. A branched lumen also gets a warning
+(``centerline_branches``, with the branch points in mm). One vessel is the one-edge case.
 
 Ordered points (CSV, Slicer curve) skip voxelization: they are fitted with the spline directly.
 """

@@ -6,7 +6,10 @@ centerline from its first point (the inlet), in [0, length_mm].
 The file format (TWIN.json) is DESIGN.md's: ``centerline_mm``, ``length_mm``, ``spacing_mm``,
 ``milestones_mm``, ``milestone_s_mm``, ``tangents``, ``actuator_milestones`` (one
 ``{"position_mm", "spin_axis", "field_axis", "motor_sign"}`` per milestone), ``provenance``.
-Writing is atomic (temp file in the same folder, fsync, rename).
+A branched lumen adds ``graph`` (the vessel tree: :class:`vistad.twin.graph.TwinGraph`) and
+``route`` (the route these fields follow: edges, junctions with the branches not taken;
+:mod:`vistad.twin.route`); both are validated on load. Writing is atomic (temp file in the same
+folder, fsync, rename).
 """
 
 from __future__ import annotations
@@ -14,12 +17,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from vistad import jsonio
 from vistad.errors import InputError
+
+if TYPE_CHECKING:
+    from vistad.twin.graph import TwinGraph
 
 FORMAT_VERSION = 1
 

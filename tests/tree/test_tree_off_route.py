@@ -55,6 +55,7 @@ def _replay(scene, run: str, localizer: str, tmp_path) -> list[tuple[dict, dict]
     return [(s, t) for s, t in zip(states, truth) if s.get("milestone") is not None]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("localizer", ["milestone", "kalman"])
 def test_along_the_route_off_route_stays_false(scene, localizer, tmp_path):
     pairs = _replay(scene, "route", localizer, tmp_path)
@@ -64,6 +65,7 @@ def test_along_the_route_off_route_stays_false(scene, localizer, tmp_path):
     assert on >= 0.99, on
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("localizer", ["milestone", "kalman"])
 def test_wrong_turn_is_flagged(scene, localizer, tmp_path):
     pairs = _replay(scene, "wrong", localizer, tmp_path)

@@ -137,3 +137,28 @@ def test_sim_phantom_writes_the_tree_mesh(tmp_path, capsys):
     assert "2 junctions, 4 ends" in capsys.readouterr().out
     mesh = trimesh.load(out)
     assert mesh.is_watertight and len(mesh.faces) > 10_000
+
+
+def test_held_out_variant_tree():
+    """A deliberately different tree (not the one the build was developed on): narrower 20-25 deg
+    deflections, a symmetric second split, thinner vessels (0.9-1.4 mm), a trunk bending the
+    other way and branches climbing or diving up to 0.15 mm/mm."""
+    from vistad.sim.phantoms import TreeBranch, TreePhantom
+    from vistad.twin.centerline import centerline_from_mesh
+
+    t = TreeBranch("T", "inlet", "J1", (5.0, -3.0, 2.0), 10.0, 50.0, -1.0 / 90.0, z_slope=0.05, radius_mm=1.4)
+    j1, h1 = t.end_point(), t.end_heading_deg()
+    a = TreeBranch("A", "J1", "J2", j1, h1 + 20.0, 28.0, 1.0 / 120.0, z_slope=-0.1, radius_mm=1.1)
+    b = TreeBranch("B", "J1", "E_B", j1, h1 - 25.0, 45.0, -1.0 / 70.0, z_slope=0.12, radius_mm=1.0)
+    j2, h2 = a.end_point(), a.end_heading_deg()
+    c = TreeBranch("C", "J2", "E_C", j2, h2 + 22.0, 30.0, 0.0, radius_mm=0.9)
+    d = TreeBranch("D", "J2", "E_D", j2, h2 - 22.0, 32.0, 1.0 / 50.0, z_slope=-0.15, radius_mm=0.9)
+    tree = TreePhantom("variant", (t, a, b, c, d))
+    cl = centerline_from_mesh(tree.mesh(), source="variant")
+    g = cl.graph
+    assert len(g.ends) == 4 and len(g.junctions) == 2
+    for name in tree.junctions:
+        assert min(np.linalg.norm(n.position_mm - tree.nodes_mm[name]) for n in g.junctions) < 1.5
+    for br in tree.branches:
+        assert min(float(curve_distance_mm(br.phantom(), e.centerline_mm).mean()) for e in g.edges) < 0.3, br.name
+    assert np.linalg.norm(cl.points_mm[0] - tree.nodes_mm["inlet"]) < 0.6   # the widest end

@@ -49,7 +49,8 @@ from vistad.sim.field import (
     relate_to_tangent,
     sample_field,
 )
-from vistad.sim.phantoms import PHANTOMS, get_phantom
+from vistad.sim.branching import BranchedPath
+from vistad.sim.phantoms import PHANTOMS, TREE_PHANTOMS, get_phantom
 from vistad.types import ArmTelemetry, RotorTelemetry, is_finite
 
 log = structlog.get_logger(__name__)
@@ -70,7 +71,7 @@ class WorldOptions:
     paper's flow-phantom speeds at a 5 Hz drive with the field axis on the tangent.
     """
 
-    phantom: str = field(default="helix", metadata={"choices": tuple(sorted(PHANTOMS)), "help": "vessel phantom"})
+    phantom: str = field(default="helix", metadata={"choices": tuple(sorted(PHANTOMS) + sorted(TREE_PHANTOMS)), "help": "vessel phantom"})
     seed: int = field(default=0, metadata={"help": "seed of the noise and stall draws"})
     start_s_mm: float = field(default=0.0, metadata={"min": 0.0, "help": "robot's arc length at the start"})
     step_s: float = field(default=0.002, metadata={"min": 1e-4, "max": 0.05, "help": "integration grid"})
@@ -191,7 +192,9 @@ class World:
     def __init__(self, options: WorldOptions | None = None, bus: Bus | None = None, source: str | Path | None = None) -> None:
         o = options or WorldOptions()
         self.options = o
-        self.phantom = get_phantom(o.phantom)
+        # a tree phantom (#17): the current inlet-to-leaf path, switched at junctions (sim/branching.py)
+        self.branching = BranchedPath(TREE_PHANTOMS[o.phantom], o.seed) if o.phantom in TREE_PHANTOMS else None
+        self.phantom = self.branching.phantom if self.branching is not None else get_phantom(o.phantom)
         self.length_mm = self.phantom.length_mm
         if o.start_s_mm > self.length_mm:
             raise InputError(
@@ -200,14 +203,7 @@ class World:
             )
         self.flow_mm_s = self.phantom.flow_mm_s if o.flow_mm_s is None else o.flow_mm_s
 
-        n = max(2, math.ceil(self.length_mm / _TABLE_STEP_MM) + 1)
-        grid = np.linspace(0.0, self.length_mm, n)
-        self._ds = self.length_mm / (n - 1)
-        pts = self.phantom.point_at(grid)
-        tans = self.phantom.tangent_at(grid)
-        # Python lists: the per-step lookup is scalar, and list indexing beats numpy's there.
-        self._px, self._py, self._pz = (pts[:, i].tolist() for i in range(3))
-        self._tx, self._ty, self._tz = (tans[:, i].tolist() for i in range(3))
+        self._build_tables()
 
         noise_seq, stall_seq = np.random.SeedSequence(o.seed).spawn(2)
         self._noise_rng = np.random.default_rng(noise_seq)
@@ -255,6 +251,17 @@ class World:
             "sim_world_created", phantom=o.phantom, length_mm=round(self.length_mm, 3), seed=o.seed,
             start_s_mm=o.start_s_mm, flow_mm_s=self.flow_mm_s,
         )
+
+    def _build_tables(self) -> None:
+        self.length_mm = self.phantom.length_mm
+        n = max(2, math.ceil(self.length_mm / _TABLE_STEP_MM) + 1)
+        grid = np.linspace(0.0, self.length_mm, n)
+        self._ds = self.length_mm / (n - 1)
+        pts = self.phantom.point_at(grid)
+        tans = self.phantom.tangent_at(grid)
+        # Python lists: the per-step lookup is scalar, and list indexing beats numpy's there.
+        self._px, self._py, self._pz = (pts[:, i].tolist() for i in range(3))
+        self._tx, self._ty, self._tz = (tans[:, i].tolist() for i in range(3))
 
     # -- inputs -------------------------------------------------------------------------------
     def on_arm(self, tel: ArmTelemetry) -> None:
@@ -460,11 +467,23 @@ class World:
         if rotating:  # the noise is the screw's: frozen while the field is still
             bot.noise_mm_s = self._ou_a * bot.noise_mm_s + self._ou_c * self._normal()
         self._s_grid = s
+        if self.branching is not None and self.branching.cross(s_prev, s, self._push_direction(), self._tan):
+            self.phantom = self.branching.phantom  # same s up to the junction: only the way on changes
+            self._build_tables()
+            self._s_geometry = math.inf  # force the refresh below
         if abs(s - self._s_geometry) > _GEOMETRY_STEP_MM or bot.stalled != self._stalled_at_target:
             self._refresh_geometry()
             self._retarget()
         else:
             self._v_target = self._v_base + self._noise_gain * bot.noise_mm_s
+
+    def _push_direction(self) -> tuple[float, float, float] | None:
+        """Where the rotating field drives the robot (twin frame): chirality * sign(f) * omega_h."""
+        if self._field is None or abs(self._f_hz) < self.options.rotating_above_hz:
+            return None
+        k = self.options.chirality * (1.0 if self._f_hz > 0 else -1.0)
+        ax = self._field.sample.rotation_axis
+        return (k * ax[0], k * ax[1], k * ax[2])
 
     def _begin_stall(self, s: float, cause: str) -> None:
         bot = self.bot

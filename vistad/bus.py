@@ -56,3 +56,6 @@ RECORD = "record"      # FrameRecord
 SUPERVISOR = "supervisor"  # supervisor state name
 WIRE = "wire"          # (command seq, t_sent): the first datagram carrying a command's target left
 LIFECYCLE = "lifecycle"  # "ready", "reloading", "reloaded", "stopping"
+HOLD_WAITS = "hold_waits"  # True: the current HOLD has a cause that only an operator's resume clears
+RESUMING = "resuming"  # clock time of a resume waiting for a fresh image (the beam was off), or None
+SUMMARY = "summary"    # the run summary (dict), once at shutdown, before the outputs close

@@ -118,6 +118,10 @@ class Daemon:
         self.cell_report: Any = None
         self._cell_check_pending = False
         self.arm_checks.append(_cell_arm_check)
+        # a resume waiting for a fresh image (the C-arm was off while PAUSED or in a HOLD that
+        # waits for the operator): its clock time, or None; completed by _on_resume_state
+        self.resume_pending_since: float | None = None
+        self.bus.subscribe(topics.STATE, self._on_resume_state)
 
     # -- the pipeline's parts, for the API, the status and tests ---------------------------
     state = property(lambda self: self.pipeline.state if self.pipeline else None)
@@ -160,7 +164,12 @@ class Daemon:
                 why = check(self, what)
                 if why:
                     raise TransitionError(f"cannot {what}: {why}")
-        if what in ("start", "resume"):
+        if what == "start":
+            self._check_can_drive(what, now)
+        elif what == "resume" and self.supervisor.can("resume"):
+            self._check_can_drive(what, now, fresh=False)
+            if self._state_age_s(now) > self.config.navigation.max_stale_s and capability(p.source, "source", "accepts_pulse_requests"):
+                return self._resume_when_seen(now)  # the beam was off: image first, drive from what it shows
             self._check_can_drive(what, now)
         if what == "acknowledge":
             # devices that latch their own faults (a CiA 402 drive) reset them only on this request;
@@ -192,14 +201,46 @@ class Daemon:
             p.hold_outputs("stop requested")
         return self.supervisor.state.value
 
-    def _check_can_drive(self, what: str, now: float) -> None:
+    def _state_age_s(self, now: float) -> float:
+        st = self.pipeline.state
+        return now - st.t + st.stale_age_s
+
+    def _resume_when_seen(self, now: float) -> str:
+        """A resume after the C-arm was off: the imaging fires at once (topic RESUMING) and the
+        first fresh measured state completes the resume (_on_resume_state); none within
+        navigation.max_stale_s and it is given up (the watchdog). Returns the state (unchanged)."""
+        if self.resume_pending_since is None:
+            self.resume_pending_since = now
+            log.info("resume_pending", reason="the beam was off: imaging for a fresh state first")
+            self.bus.publish(topics.RESUMING, now)
+        return self.supervisor.state.value
+
+    def _end_resume_wait(self, failed: str | None = None) -> None:
+        if self.resume_pending_since is None:
+            return
+        self.resume_pending_since = None
+        self.bus.publish(topics.RESUMING, None)
+        if failed:
+            log.warning("resume_failed", reason=failed)
+
+    def _on_resume_state(self, st: Any) -> None:
+        since = self.resume_pending_since
+        if since is None or st.detection is None or not st.initialized or st.t < since:
+            return
+        self._end_resume_wait()
+        try:
+            self.request("resume")
+        except TransitionError as e:
+            log.warning("resume_failed", reason=str(e))
+
+    def _check_can_drive(self, what: str, now: float, fresh: bool = True) -> None:
         """Start and resume need a fresh, initialized state, a live pipeline and ready outputs."""
         p = self.pipeline
         st = p.state
         if st is None or not st.initialized:
             raise TransitionError(f"cannot {what}: the robot is not localized yet")
         age = now - st.t + st.stale_age_s
-        if age > self.config.navigation.max_stale_s:
+        if fresh and age > self.config.navigation.max_stale_s:
             raise TransitionError(f"cannot {what}: the last accepted detection is {age:.2f} s old (navigation.max_stale_s = {self.config.navigation.max_stale_s})")
         stuck = [g.name for g in p.guards.values() if g.busy]
         if stuck:
@@ -223,9 +264,12 @@ class Daemon:
         if tr is not None or self.supervisor.state is State.HOLD:
             if tr is not None:
                 self._hold_outputs(f"HOLD: {fault.source}: {fault.reason}")
-            if not fault.detail.get("auto_clear", fault.source in AUTO_CLEAR_SOURCES):
+            sticky = not fault.detail.get("auto_clear", fault.source in AUTO_CLEAR_SOURCES)
+            if sticky:
                 # needs an explicit resume: mark the cause as sticky
                 self.supervisor.hold_causes[fault.source] = fault.reason + " (resume to continue)"
+            if sticky or not self.config.navigation.hold_recovers:
+                self.bus.publish(topics.HOLD_WAITS, True)  # images cannot clear it: the C-arm may stop
 
     def clear(self, source: str) -> None:
         """A HOLD cause went away: leave HOLD (by policy) once nothing else holds."""
@@ -257,6 +301,8 @@ class Daemon:
             self.stop("navigation done")
 
     def _on_transition(self, tr: Transition) -> None:
+        if tr.new not in (State.PAUSED, State.HOLD):
+            self._end_resume_wait()
         self.bus.publish(topics.SUPERVISOR, tr.new.value)
 
     def _hold_outputs(self, reason: str) -> None:
@@ -306,7 +352,8 @@ class Daemon:
                     await svc.stop()
                 except Exception as e:
                     log.error("service_stop_failed", service=getattr(svc, "name", svc), error=repr(e))
-        self.summary = summaries.run_summary(self)
+        if self.summary is None:
+            self.summary = summaries.run_summary(self)
         return self.summary
 
     def _build(self) -> None:
@@ -527,6 +574,8 @@ class Daemon:
                 return
             if self.faults is not None:
                 self.faults.tick(now, p)
+            if self.resume_pending_since is not None and now - self.resume_pending_since > nav.max_stale_s:
+                self._end_resume_wait(f"no fresh navigation state within navigation.max_stale_s = {nav.max_stale_s} s of the beam coming on")
             st = self.supervisor.state
             if st is State.NAVIGATING:
                 age = p.processed_age_s(now, self.t_nav_start or now)
@@ -599,6 +648,9 @@ class Daemon:
             except TransitionError:
                 pass
         self._hold_outputs("shutdown")
+        # the summary, once: the outputs (the recording's last line) and the caller get the same
+        self.summary = summaries.run_summary(self)
+        self.bus.publish(topics.SUMMARY, self.summary)
         # 4. close outputs (the FRI client keeps mirroring until the robot leaves commanding), the source, executors
         if self.faults is not None:
             self.faults.release()  # a hung fault wrapper lets its thread go

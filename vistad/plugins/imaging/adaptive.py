@@ -8,8 +8,8 @@ when any of these holds, in this order (the first one names the pulse in the sta
 ``recovery``  within ``full_rate_after_resume_s`` of entering NAVIGATING (start, resume, a HOLD
               that cleared) or ``full_rate_after_reverse_s`` of a reversal;
 ``command``   one of the ``after_command_pulses`` opportunities after a command (its response);
-``floor``     ``1 / floor_hz`` since the last pulse (navigating) or ``1 / idle_hz`` (ARMED,
-              PAUSED, HOLD, SAFE_STOP: keeps a fresh state for a resume);
+``floor``     ``1 / floor_hz`` since the last pulse (navigating) or ``1 / idle_hz`` (IDLE, ARMED
+              and a HOLD that images can clear: keeps a fresh state for a start);
 ``uncertainty`` the predicted sigma_s at the opportunity exceeds ``sigma_mm``;
 ``event``     the predicted s, pushed ``event_sigma`` sigmas + ``event_lead_mm`` + one period
               of travel ahead, reaches the next milestone midpoint in the direction of travel:
@@ -18,7 +18,9 @@ when any of these holds, in this order (the first one names the pulse in the sta
 ``stall``     rotating but the measured speed has stayed under ``stall_speed_mm_s`` for
               ``stall_after_s``: pulses at ``stall_hz`` so the stall (and the margin's effect)
               are measured.
-After DONE nothing fires.
+Before all of these, the beam (:mod:`.beam`): nothing fires while PAUSED, in SAFE_STOP, after
+DONE or in a HOLD that waits for the operator's resume (counted as ``beam_off``); a resume after
+that fires every opportunity (``recovery``) until its first fresh state has come.
 
 Safety: this policy only chooses when to look. The localizer still updates only on images
 and the actuation acts only on measured states, so a pulse that does not come (dropped) leaves
@@ -42,12 +44,13 @@ import structlog
 from vistad import bus as topics
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
+from vistad.plugins.imaging.beam import Beam
 from vistad.protocols import PluginContext, Predictor
 from vistad.types import MagnetCommand, NavState
 
 log = structlog.get_logger(__name__)
 
-NOT_DRIVING = frozenset({"IDLE", "ARMED", "PAUSED", "HOLD", "SAFE_STOP"})
+NOT_DRIVING = frozenset({"IDLE", "ARMED", "HOLD"})  # with the beam on (PAUSED, SAFE_STOP: off)
 REASONS = ("acquire", "retry", "recovery", "command", "floor", "uncertainty", "event", "goal", "stall")
 
 
@@ -62,7 +65,7 @@ class AdaptiveImaging:
     @dataclass(frozen=True)
     class Options:
         floor_hz: float = field(default=2.5, metadata={"min": 0.2, "help": "pulses per second at least, while navigating (1/floor_hz must stay well under navigation.max_stale_s)"})
-        idle_hz: float = field(default=2.0, metadata={"min": 0.0, "help": "pulses per second while ARMED, PAUSED, HOLD or SAFE_STOP (a resume needs a fresh state)"})
+        idle_hz: float = field(default=2.0, metadata={"min": 0.0, "help": "pulses per second while IDLE, ARMED or in a HOLD that images can clear (none while PAUSED, SAFE_STOP or a HOLD that waits for resume)"})
         sigma_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "fire when the predicted sigma of s exceeds this (mm)"})
         event_sigma: float = field(default=1.0, metadata={"min": 0.0, "help": "an expected milestone change: sigmas of s added ahead of the prediction"})
         event_lead_mm: float = field(default=0.0, metadata={"min": 0.0, "help": "an expected milestone change: distance added ahead of the prediction (mm)"})
@@ -88,7 +91,6 @@ class AdaptiveImaging:
         self._mids = [float(x) for x in 0.5 * (ms[:-1] + ms[1:])]
         self._length_mm = float(ctx.twin.length_mm)
         self._predictor: Predictor | None = None
-        self._mode = "IDLE"
         self._state: NavState | None = None
         self._sense = 0                      # +1 / -1 from the last command, 0 before any
         self._rotating = False
@@ -102,11 +104,13 @@ class AdaptiveImaging:
         self._slow_since: float | None = None
         self.fired = 0
         self.skipped = 0
+        self.beam_off = 0
         self.by_reason = {r: 0 for r in REASONS}
+        self.beam = Beam(ctx.bus, self._on_mode)
         self._unsubscribe = [
             ctx.bus.subscribe(topics.STATE, self._on_state),
             ctx.bus.subscribe(topics.COMMAND, self._on_command),
-            ctx.bus.subscribe(topics.SUPERVISOR, self._on_mode),
+            self.beam.close,
         ]
 
     # -- wiring ------------------------------------------------------------------------------
@@ -141,8 +145,11 @@ class AdaptiveImaging:
         self._command_pulses = self.options.after_command_pulses
         self._slow_since = None  # a new command: judge the response afresh
 
-    def _on_mode(self, mode: str) -> None:
-        old, self._mode = self._mode, str(mode)
+    @property
+    def _mode(self) -> str:
+        return self.beam.mode
+
+    def _on_mode(self, old: str, mode: str) -> None:
         if self._mode == "NAVIGATING" and old != "NAVIGATING":
             self._full(self.ctx.clock.now() + self.options.full_rate_after_resume_s, "recovery")
             self._slow_since = None
@@ -159,6 +166,10 @@ class AdaptiveImaging:
         if self._t_prev_opportunity is not None and t > self._t_prev_opportunity:
             self._period_s = t - self._t_prev_opportunity
         self._t_prev_opportunity = t
+        if not self.beam.on():
+            self.skipped += 1
+            self.beam_off += 1
+            return False
         reason = self._reason(t)
         if reason is None:
             self.skipped += 1
@@ -176,6 +187,8 @@ class AdaptiveImaging:
         mode = self._mode
         if mode == "DONE":
             return None
+        if self.beam.resuming is not None:
+            return "recovery"  # the beam was off: the resume waits for this image
         st = self._state
         pred = self._predictor
         if st is None or not st.initialized or st.uncertain or st.ambiguous or pred is None:
@@ -217,7 +230,7 @@ class AdaptiveImaging:
         return 1.0 / self.options.floor_hz
 
     def stats(self) -> dict[str, Any]:
-        return {"pulses_fired": self.fired, "pulses_skipped": self.skipped, "by_reason": dict(self.by_reason)}
+        return {"pulses_fired": self.fired, "pulses_skipped": self.skipped, "beam_off": self.beam_off, "by_reason": dict(self.by_reason)}
 
 
 @hookimpl

@@ -42,5 +42,11 @@ def bind_session(session_id: str) -> None:
     structlog.contextvars.bind_contextvars(session=session_id)
 
 
+def current_session() -> str | None:
+    """The session id bound for this run (``bind_session``), or None outside a run."""
+    value = structlog.contextvars.get_contextvars().get("session")
+    return str(value) if value else None
+
+
 def bind_frame(seq: int) -> None:
     structlog.contextvars.bind_contextvars(frame=seq)

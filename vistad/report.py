@@ -14,7 +14,14 @@ fetched) with:
   (commands with reason ``stall_margin`` / ``margin_released``);
 * a latency histogram per stage;
 * dose over time when the recording carries it (``dose_mgy`` on a frame line or in its
-  truth), else beam-on frames over time (from the frames' sequence numbers).
+  truth), else beam-on frames over time (from the frames' sequence numbers);
+* the X-ray pulses: one tick per fired pulse and the pulse rate per second, over the supervisor
+  state bands (an imaging policy's skipped opportunities and the beam-off stretches show as
+  gaps); pulses fired and skipped in the summary table.
+
+The run summary (dose, beam-on, navigation time, pulses, hold reasons) is the recording's own
+last line (``{"event": "summary"}``, written by the daemon at shutdown); ``--summary FILE``
+gives it for an older recording without one.
 
 Times are seconds from the first frame (the daemon's monotonic clock). Written atomically.
 """
@@ -559,6 +566,59 @@ def chart_dose(a: dict[str, Any]) -> str:
     return p.svg()
 
 
+def pulse_times(a: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(times of the recorded pulses, times of the fired-but-lost ones), s from the first frame.
+
+    Every recorded frame is one fired pulse at its acquisition time; a gap in the sequence
+    numbers is pulses fired but never delivered, placed evenly between their neighbours."""
+    t, seq = a["t"], a["seq"]
+    lost: list[float] = []
+    for i in range(1, len(seq)):
+        gap = int(seq[i] - seq[i - 1]) - 1
+        if gap > 0:
+            lost.extend(np.linspace(t[i - 1], t[i], gap + 2)[1:-1].tolist())
+    return np.asarray(t, float), np.asarray(lost, float)
+
+
+def chart_pulses(a: dict[str, Any]) -> str:
+    """The pulse rate (1 s bins) over the supervisor state bands, with a tick per pulse."""
+    fired, lost = pulse_times(a)
+    dur = max(a["duration_s"], 1e-6)
+    edges = np.arange(0.0, math.ceil(dur) + 1.0, 1.0)
+    counts, _ = np.histogram(np.concatenate([fired, lost]), bins=edges)
+    top = max(1.0, float(counts.max()) * 1.25)
+    p = Plot(f"X-ray pulses: {fired.size + lost.size} fired ({lost.size} not delivered), per second and one tick each",
+             (0.0, dur), (0.0, top), "time (s)", "pulses / s", height=220)
+    for t0, t1, name in a["segments"]:
+        p.band(t0, t1, STATE_COLOURS.get(name, "#cccccc"), name)
+    x = edges[:-1] + 0.5
+    p.line(Series("pulses per second", x, counts.astype(float), PALETTE[4], step=True, width=1.6))
+    y0, y1 = p.py(top), p.py(top * 0.93)
+    for ts, colour in ((fired, PALETTE[0]), (lost, PALETTE[1])):
+        if ts.size:
+            path = " ".join(f"M{p.px(float(v)):.1f} {y0:.1f}V{y1:.1f}" for v in ts)
+            p.parts.append(f'<path d="{path}" stroke="{colour}" stroke-width="0.8" fill="none"/>')
+    legend = [("pulse", PALETTE[0]), ("pulses / s", PALETTE[4])] + ([("lost", PALETTE[1])] if lost.size else [])
+    return p.svg(legend)
+
+
+def _pulse_rows(summ: dict[str, Any]) -> list[str]:
+    """Pulses fired and skipped (the imaging policy's, from the run summary), when it has them."""
+    fired, skipped = summ.get("pulses_fired"), summ.get("pulses_skipped")
+    if not _is_number(fired):
+        return []
+    im = summ.get("imaging") if isinstance(summ.get("imaging"), dict) else {}
+    total = fired + (skipped if _is_number(skipped) else 0)
+    text = f"{int(fired)} fired, {int(skipped or 0)} skipped ({100.0 * fired / max(1, total):.0f} % of {int(total)} opportunities)"
+    if _is_number(im.get("beam_off")) and im["beam_off"]:
+        text += f"; {int(im['beam_off'])} with the beam off (paused, hold, safe stop)"
+    rows = [_row(f"X-ray pulses (imaging: {im.get('policy', '—')})", text)]
+    reasons = im.get("by_reason")
+    if isinstance(reasons, dict) and any(_is_number(v) and v for v in reasons.values()):
+        rows.append(_row("pulses by reason", ", ".join(f"{k} {int(v)}" for k, v in reasons.items() if _is_number(v) and v)))
+    return rows
+
+
 def chart_latency(a: dict[str, Any], stage: str, values: np.ndarray, budget_ms: float | None, colour: str) -> str:
     hi = float(np.percentile(values, 99.5)) if values.size > 10 else float(values.max())
     hi = max(hi, 1e-3)
@@ -604,6 +664,7 @@ def build_report(rec: Recording, *, title: str | None = None, budget_ms: float |
             _row("beam-on time", "—" if summ.get("xray_on_time_s") is None else f"{summ['xray_on_time_s']:.2f} s"),
             _row("dose", "not measured by this source" if summ.get("dose_mgy") is None else f"{summ['dose_mgy']:.4g} mGy"),
             _row("holds / safe stops", f"{summ.get('holds', '—')} / {summ.get('safe_stops', '—')}"),
+            *_pulse_rows(summ),
         ]
     else:
         src = "from the frames (no run summary: pass --summary FILE for the daemon's own numbers)"
@@ -679,8 +740,9 @@ def build_report(rec: Recording, *, title: str | None = None, budget_ms: float |
 <h2>Latency per stage</h2>
 <table><tr><th>stage</th><th>p50 (ms)</th><th>p99 (ms)</th><th>max (ms)</th><th>frames</th></tr>{lat_rows}</table>
 {lat_charts}
-<h2>Dose</h2>
+<h2>Dose and X-ray pulses</h2>
 <figure>{chart_dose(a)}</figure>
+<figure>{chart_pulses(a)}</figure>
 </body></html>
 """
     return body
@@ -702,7 +764,7 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", type=Path, default=None, help="report file (default: RECORDING with .html)")
     p.add_argument("--budget-ms", type=float, default=None, help="count and mark frames whose end-to-end latency exceeds this")
     p.add_argument("--title", default=None, help="the report's title")
-    p.add_argument("--summary", type=Path, default=None, help="the run summary (vistad run --summary): its dose, times and hold reasons are used")
+    p.add_argument("--summary", type=Path, default=None, help="the run summary (vistad run --summary), for a recording without its own summary line (older versions, a killed daemon)")
     p.set_defaults(func=cmd_report)
 
 

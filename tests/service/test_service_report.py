@@ -47,7 +47,7 @@ async def test_report_from_a_real_recording(tmp_path):
     assert "Arm movements (commands that move the magnet)" in titles
     stages = [t.split(":")[0] for t in titles if ": p50" in t]
     assert stages == ["queue", "detect", "localize", "actuate", "output", "end_to_end"]
-    assert titles[-1] == "Beam-on frames (no dose in the recording)"
+    assert titles[-2] == "Beam-on frames (no dose in the recording)" and titles[-1].startswith("X-ray pulses: ")
     # the numbers agree with the daemon's own summary
     assert f"<th>arm movements</th><td>{summary['arm_movements']}</td>" in text
     assert f"<th>commands</th><td>{summary['commands']}</td>" in text

@@ -1,7 +1,9 @@
 """``recording`` output: one JSON line per frame (state, detection, command, latencies, truth),
-plus one ``{"event": "command", ...}`` line per command handed to the outputs and one
+plus one ``{"event": "command", ...}`` line per command handed to the outputs, one
 ``{"event": "hold", "t", "reason"}`` line per hold the daemon sends its outputs (the shutdown
-hold included).
+hold included) and, last, one ``{"event": "summary", "t", "summary": {...}}`` line: the run
+summary the daemon hands its outputs at shutdown (bus topic ``SUMMARY``), the same object
+``vistad run --summary`` writes, so ``vistad report`` takes dose and times from one source.
 
 Lines are queued in memory and written by a background thread, so the loop never waits for
 the disk. Durability: the thread writes and flushes every line as soon as it is queued, so a
@@ -13,7 +15,7 @@ counted (``write_errors``) and reported once per failing stretch as a WARN fault
 
 The file is opened at start; an existing file is not overwritten unless ``overwrite = true`` (a
 session's record is never lost by a restart). ``{session}`` in the path is replaced by the
-session start time (UTC, from the wall clock, only for the file name).
+run's session id (the hex id of every log line and of the summary's ``session``).
 """
 
 from __future__ import annotations
@@ -25,12 +27,13 @@ import threading
 from pathlib import Path
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from typing import Any
 
 import structlog
 
+from vistad import bus as topics
 from vistad import jsonio
+from vistad import logging as vlog
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.types import Fault, FaultLevel, FrameRecord, MagnetCommand
@@ -52,13 +55,13 @@ class RecordingOutput:
 
     @dataclass(frozen=True)
     class Options:
-        path: str = field(default="vistad-{session}.jsonl", metadata={"help": "output file (relative to the config file); {session} = start time"})
+        path: str = field(default="vistad-{session}.jsonl", metadata={"help": "output file (relative to the config file); {session} = the session id"})
         overwrite: bool = False
         fsync_interval_s: float = field(default=1.0, metadata={"min": 0.0, "max": 60.0, "help": "longest time between fsyncs (0: after every write); each line is flushed at once"})
 
     def __init__(self, options: "RecordingOutput.Options", ctx) -> None:
-        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        self.path = ctx.resolve_path(options.path.replace("{session}", stamp))
+        session = vlog.current_session() or vlog.new_session_id()  # outside a run (tests): a fresh id
+        self.path = ctx.resolve_path(options.path.replace("{session}", session))
         self.options = options
         self.ctx = ctx
         self.lines = 0
@@ -72,6 +75,8 @@ class RecordingOutput:
         self._wall = time.monotonic
         self._loop: asyncio.AbstractEventLoop | None = None
         self._failing = False  # the last write failed (a fault was reported for this stretch)
+        bus = getattr(ctx, "bus", None)  # a bare test context has no bus (and no run to summarize)
+        self._unsubscribe = bus.subscribe(topics.SUMMARY, self._on_summary) if bus is not None else (lambda: None)
 
     async def start(self) -> None:
         if self.path.is_dir():
@@ -183,6 +188,12 @@ class RecordingOutput:
             return
         self._put({"event": "hold", "t": round(float(self.ctx.clock.now()), 6), "reason": str(reason)})
 
+    def _on_summary(self, summary: dict[str, Any]) -> None:
+        """The run summary, once, before the outputs close: the recording's last line."""
+        if self._thread is None:
+            return
+        self._put({"event": "summary", "t": round(float(self.ctx.clock.now()), 6), "summary": summary})
+
     def ready(self) -> bool:
         return True
 
@@ -190,6 +201,7 @@ class RecordingOutput:
         return {"path": str(self.path), "lines": self.lines, "write_errors": self.errors, "fsyncs": self.fsyncs}
 
     async def close(self) -> None:
+        self._unsubscribe()
         if self._thread is not None:
             self._q.put(_STOP)
             self._thread.join(timeout=5.0)

@@ -22,7 +22,8 @@ Every fired pulse counts toward the dose (``dose_mgy``, PHYSICS 3.3) and beam-on
 Gilbert-Elliott bursts) is fired but not delivered. ``Frame.seq`` numbers the fired pulses
 from 0, so lost pulses leave gaps. Rendering runs on a single-thread executor owned by this
 source, never on the event loop. ``Frame.truth`` carries the renderer's truth dict (s_mm,
-position_mm, pixel, visible, bbox_px, distractors) plus ``frame`` and ``t``.
+position_mm, pixel, visible, bbox_px, distractors) plus ``frame``, ``t`` and ``dose_mgy`` (the
+cumulative dose with this pulse).
 """
 
 from __future__ import annotations
@@ -192,6 +193,7 @@ class SimCArmSource:
             image, truth = await loop.run_in_executor(self._executor, renderer.render, s_mm, t_acq - t0, rng)
             truth["frame"] = this_seq
             truth["t"] = round(t_acq, 6)
+            truth["dose_mgy"] = round(self.dose_mgy, 6)  # cumulative, this pulse included (the report's dose chart)
             yield Frame(seq=this_seq, t_acquired=t_acq, image=image, source="sim", truth=truth)
         log.info("sim_source_ended", fired=self.frames_fired, dropped=self.frames_dropped, dose_mgy=round(self.dose_mgy, 5))
 

@@ -344,6 +344,26 @@ def builtin_bench() -> Path:
     return builtin_etc() / "vistad.toml"
 
 
+# what the bench WRITES: (table path, key). In a source checkout its `../out/...` is the repo's
+# out/; inside an installed package that would be site-packages (read-only on a system install)
+BENCH_WRITES = ((("output", "recording"), "path"), (("daemon",), "summary"))
+
+
+def bench_layer(bench: Path, written: dict[str, str] | None = None) -> dict[str, Any]:
+    """The built-in bench as a layer, paths resolved; run from an installed package (no
+    checkout), the files it writes go to ``out/`` in the working folder instead."""
+    layer = resolve_layer_paths(read_toml(bench), bench.parent, written)
+    if bench.parent != Path(__file__).resolve().parent / "etc":
+        return layer  # a source checkout: etc/../out is the repository's out/
+    for tables, key in BENCH_WRITES:
+        t: Any = layer
+        for name in tables:
+            t = t.get(name) if isinstance(t, dict) else None
+        if isinstance(t, dict) and isinstance(t.get(key), str) and t[key]:
+            t[key] = str(Path.cwd() / "out" / Path(t[key]).name)
+    return layer
+
+
 def merge_into(base: dict[str, Any], layer: dict[str, Any], origin: str, origins: dict[str, str], prefix: str = "") -> None:
     """Deep-merge ``layer`` into ``base``: tables merge key by key, everything else (values,
     lists, arrays of tables, the one-value tables of :data:`VALUE_TABLES`) replaces. ``origins``
@@ -425,7 +445,8 @@ def load_layers(files: list[Path] | tuple[Path, ...], sets: list[str] | tuple[st
     user: list[tuple[str, dict[str, Any]]] = []
     for f in files:
         f = Path(f)
-        user.append((str(f), resolve_layer_paths(read_toml(f), f.resolve().parent, written)))
+        is_bench = f.is_file() and f.resolve() == builtin_bench().resolve()
+        user.append((str(f), bench_layer(f.resolve(), written) if is_bench else resolve_layer_paths(read_toml(f), f.resolve().parent, written)))
     cwd = Path.cwd()
     for item in sets:
         user.append((SET_LAYER, resolve_layer_paths(parse_set(item), cwd, written)))
@@ -442,7 +463,7 @@ def load_layers(files: list[Path] | tuple[Path, ...], sets: list[str] | tuple[st
     if want_base:
         bench = builtin_bench()
         if not any(Path(n).resolve() == bench.resolve() for n, _ in user if n != SET_LAYER):
-            merge_into(raw, resolve_layer_paths(read_toml(bench), bench.parent), str(bench), origins)
+            merge_into(raw, bench_layer(bench), str(bench), origins)
             layers.append(str(bench))
     for name, layer in user:
         for t, v in layer.items():

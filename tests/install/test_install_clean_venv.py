@@ -1,7 +1,8 @@
 """The README's install, followed outside the repository: build the wheel, install it into a
 fresh venv (its dependencies seen through a .pth file pointing at the test venv's
-site-packages, so nothing is downloaded), `vistad init`, `check-config`, a short bench run.
-Runs in CI (about 20 s)."""
+site-packages, so nothing is downloaded), `vistad init`, `check-config`, a short bench run of
+the init tree, a bench run with no config at all from an empty folder, and its report. Runs in
+CI (about 30 s)."""
 
 from __future__ import annotations
 
@@ -70,10 +71,27 @@ def test_wheel_installs_outside_the_repo_and_runs_the_bench(tmp_path):
     assert "Traceback" not in r.stderr, r.stderr[-3000:]
     assert r.returncode != 2, r.stderr[-2000:]
     s = json.loads(summary.read_text())
-    assert s["frames"] >= 30, s
+    assert s["frames"] >= 1, s  # it ran (how many frames a loaded machine renders in 6 s is not the point)
     assert s["result"] in ("time_limit", "done"), s
     recordings = list((moved / "out").glob("vistad-*.jsonl"))
-    assert recordings and recordings[0].stat().st_size > 0
+    assert [p.name for p in recordings] == [f"vistad-{s['session']}.jsonl"]  # named by the session id of the logs
+    assert recordings[0].stat().st_size > 0
+
+    # the report takes its numbers from the recording's own summary line (no --summary)
+    r = run([vistad, "report", recordings[0], "-o", tmp_path / "report.html"], tmp_path, env)
+    assert r.returncode == 0, r.stderr
+    assert "summary line" in (tmp_path / "report.html").read_text()
+
+    # no -c at all: the packaged bench; what it writes lands in ./out of the working folder, not
+    # in site-packages
+    work = tmp_path / "work"
+    work.mkdir()
+    r = run([vistad, "run", "--log-format", "json", "--set", "daemon.max_run_s=3", "--set", "daemon.exit_when_done=false",
+             "--set", "api.enabled=false", *free_fri_ports()], work, env, 120)
+    assert "Traceback" not in r.stderr and r.returncode != 2, r.stderr[-3000:]
+    (rec,) = (work / "out").glob("vistad-*.jsonl")
+    assert json.loads(rec.read_text().splitlines()[-1])["event"] == "summary"
+    assert not list(purelib.glob("vistad/out")) and not list(purelib.glob("out"))
 
 
 def test_packaged_bench_is_found_from_the_package():

@@ -775,6 +775,8 @@ class ApiServer:
         d = self.daemon
         try:
             new = d.request(what, goal=goal)
+            if what == "resume" and d.resume_pending_since is not None:
+                new = await await_resume(d)
         except TransitionError as e:
             self.counts["refused"] += 1
             log.info("api_request_refused", request=what, reason=str(e), peer=request.remote)
@@ -807,3 +809,18 @@ class ApiServer:
         status = 200 if result == "reloaded" else 409 if result.startswith("reload refused") else 422
         log.info("api_reload", result=result, peer=request.remote)
         return _json_response({"result": result, "state": self.daemon.supervisor.state.value}, status)
+
+
+async def await_resume(d: Any) -> str:
+    """A resume after the C-arm was off completes on the first fresh image (the daemon images
+    first); wait for it, at most ``navigation.max_stale_s`` and a little, so that the reply says
+    how it ended: the new state, or TransitionError naming why not."""
+    limit_s = d.config.navigation.max_stale_s + 0.5
+    t0 = d.clock.now()
+    while d.resume_pending_since is not None and d.clock.now() - t0 < limit_s:
+        await d.clock.sleep(0.02)
+    state = d.supervisor.state.value
+    if state in ("PAUSED", "HOLD"):
+        raise TransitionError(f"cannot resume: no fresh navigation state within navigation.max_stale_s = "
+                              f"{d.config.navigation.max_stale_s} s of the beam coming on (is the robot in view?)")
+    return state

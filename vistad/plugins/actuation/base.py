@@ -159,6 +159,7 @@ class EventActuation:
         self._milestone: int | None = None       # the milestone the current pose was chosen for
         self._state: NavState | None = None      # the last fresh state seen
         self._legs: list[int] = []
+        self._legs_planned = 0                   # legs in the plan of the last start, reverse or goal
         self._leg_sense: Sense | None = None
         self._pending_legs: list[int] | None = None
 
@@ -167,6 +168,12 @@ class EventActuation:
     def goal(self) -> int | None:
         """The current leg's goal milestone (None when no leg remains)."""
         return self._legs[0] if self._legs else None
+
+    @property
+    def leg(self) -> tuple[int, int] | None:
+        """(index from 0, count) of the current leg in the plan of the last start, reverse or
+        goal, for the operator's "leg 1 of 2"; None when no leg remains."""
+        return (self._legs_planned - len(self._legs), self._legs_planned) if self._legs else None
 
     @property
     def sense(self) -> Sense | None:
@@ -342,6 +349,7 @@ class EventActuation:
 
     def _set_legs(self, legs: list[int]) -> None:
         self._legs = list(legs)
+        self._legs_planned = len(self._legs)
         self._leg_sense = None
 
     def _start(self, now: float) -> MagnetCommand | None:

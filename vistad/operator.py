@@ -22,6 +22,15 @@ def milestone_label(index: int | None, n_milestones: int | None) -> str:
     return f"{int(index)}/{int(n_milestones) - 1}"
 
 
+def leg_label(leg: dict[str, Any] | None) -> str:
+    """``"forward leg 1 of 2 → goal 19"`` (legs counted from 1 of the plan; the goal is a
+    milestone index); ``"-"`` when no leg is under way. The panel and the dashboard show this."""
+    if not leg or leg.get("goal") is None:
+        return "-"
+    count = f" {leg['index'] + 1} of {leg['count']}" if isinstance(leg.get("index"), int) and leg.get("count") else ""
+    return f"{leg.get('sense') or ''} leg{count} → goal {leg['goal']}".strip()
+
+
 def headline(status: dict[str, Any]) -> str:
     """One line: the state, and for HOLD/SAFE_STOP the cause in plain words with the action.
 
@@ -46,6 +55,7 @@ def operator_fields(status: dict[str, Any]) -> dict[str, Any]:
     twin = status.get("twin") or {}
     return {
         "milestone_label": milestone_label(nav.get("milestone"), twin.get("n_milestones")),
+        "leg_label": leg_label(status.get("leg")),
         "headline": headline(status),
         "causes": [c.to_json() for c in explain_status(status)],
     }
@@ -66,6 +76,9 @@ def enrich_status(daemon: Any) -> dict[str, Any]:
         sense = getattr(act, "sense", None)
         if goal is not None:
             s["leg"] = {"goal": int(goal), "sense": None if sense is None else ("forward" if int(sense) > 0 else "backward")}
+            at = getattr(act, "leg", None)  # (index, count) of the plan; actuations without legs have none
+            if isinstance(at, tuple) and len(at) == 2:
+                s["leg"].update(index=int(at[0]), count=int(at[1]))
     if "state_since_s" not in s:
         sup = getattr(daemon, "supervisor", None)
         hist = getattr(sup, "history", None)

@@ -41,7 +41,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
-from vistad.operator import enrich_status, headline, milestone_label
+from vistad.operator import enrich_status, headline, leg_label, milestone_label
 
 STATE_STYLE = {
     "IDLE": "bold white", "ARMED": "bold cyan", "NAVIGATING": "bold green", "PAUSED": "bold yellow",
@@ -63,10 +63,7 @@ def render(snapshot: dict[str, Any], width: int | None = None) -> Group:
     twin = s.get("twin") or {}
     leg = s.get("leg") or {}
     k, n = nav.get("milestone"), twin.get("n_milestones")
-    leg_txt = "-"
-    if leg.get("goal") is not None:
-        count = f" {leg['index'] + 1} of {leg['count']}" if isinstance(leg.get("index"), int) and leg.get("count") else ""
-        leg_txt = f"{leg.get('sense') or ''} leg{count} → goal {leg['goal']}".strip()
+    leg_txt = leg_label(leg)
     row = Table.grid(padding=(0, 2))
     row.add_column(no_wrap=True)
     row.add_column(no_wrap=True)

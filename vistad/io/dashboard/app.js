@@ -51,6 +51,7 @@ function render(snap) {
   setText("x", fmt(pos[0], 2)); setText("y", fmt(pos[1], 2)); setText("z", fmt(pos[2], 2));
   // one numbering everywhere: the index over the last index ("7/19"), made by the server
   setText("milestone", op.milestone_label || "—");
+  setText("leg", op.leg_label && op.leg_label !== "-" ? op.leg_label : "—");
   setText("s_mm", fmt(nav.s_mm, 1));
   setText("confidence", fmt(nav.confidence, 3));
   setText("elapsed", fmt(st.elapsed_s, 1));

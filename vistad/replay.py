@@ -184,11 +184,15 @@ async def _replay(video: Path, twin_path: Path, registration: Path, *, detector:
     ctx = PluginContext(clock=clock, bus=Bus(), report_fault=policy.report_fault, twin=twin, projection=projection, roi_px=roi, config_path=config_path)
     pipeline = Pipeline(config, ctx, policy=policy, executor=InlineExecutor(), outputs=False,
                         slots={"source": None, "actuation": None, "rotor": None}, timer=_time.perf_counter)
-    total = len(reader._files) if reader._files is not None else None  # noqa: SLF001 - progress only
+    total = _frame_count(reader, Path(video))
     result = ReplayResult()
     lat_detect: list[float] = []
     lat_loc: list[float] = []
     want_w, want_h = (int(x) for x in projection.image_size)
+    from vistad.progress import progress_bar
+
+    bar_cm = progress_bar(total, "replay", unit="frames", force=bool(progress))
+    bar = bar_cm.__enter__()
     try:
         while True:
             item = reader.read()
@@ -221,13 +225,11 @@ async def _replay(video: Path, twin_path: Path, registration: Path, *, detector:
                     line["milestone"] = state.milestone
                     line.pop("confidence", None)
             result.lines.append(line)
-            if progress:
-                _progress(len(result.lines), total)
+            bar.advance()
     finally:
+        bar_cm.__exit__(None, None, None)
         reader.close()
         await pipeline.close(1.0)
-        if progress:
-            sys.stderr.write("\n")
     hyst = float(getattr(getattr(pipeline.localizer, "options", None), "hysteresis_mm", 0.25))
     result.summary = summarize(result.lines, truth_lines, twin, projection, hysteresis_mm=hyst)
     result.summary["latency_ms"] = {"detect": _pcts(lat_detect), "localize": _pcts(lat_loc)}
@@ -306,14 +308,19 @@ def _pcts(a: list[float]) -> dict[str, float] | None:
     return {"p50": round(float(np.percentile(x, 50)), 4), "p99": round(float(np.percentile(x, 99)), 4), "max": round(float(x.max()), 4)}
 
 
-def _progress(i: int, total: int | None) -> None:
-    if total:
-        w = 30
-        k = int(w * i / total)
-        sys.stderr.write(f"\rreplay [{'#' * k}{'.' * (w - k)}] {i}/{total}")
-    elif i % 10 == 0:
-        sys.stderr.write(f"\rreplay {i} frames")
-    sys.stderr.flush()
+def _frame_count(reader: Any, video: Path) -> int | None:
+    """How many frames the input has, for the progress bar's total and ETA (None: unknown)."""
+    files = reader._files  # noqa: SLF001 - an image folder: its listing
+    if files is not None:
+        return len(files)
+    import cv2
+
+    cap = cv2.VideoCapture(str(video))
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    finally:
+        cap.release()
+    return n if n > 0 else None
 
 
 def write_jsonl_atomic(path: Path, lines: list[dict[str, Any]]) -> None:

@@ -9,7 +9,6 @@ simulator lazily (it is the simulator's own tool, like ``vistad sim ...``).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 
@@ -64,13 +63,11 @@ def cmd_dataset(args: argparse.Namespace) -> int:
                        val_fraction=args.val_fraction, image_size=args.image_size, crop_min=args.crop_min,
                        crop_max=args.crop_max or args.image_size, max_side=args.max_side, variant_fraction=args.variant_fraction)
     spec.check()
-    step = max(1, args.images // 20)
+    from vistad.progress import progress_bar
 
-    def progress(done: int, total: int) -> None:
-        if done % step == 0 or done == total:
-            print(f"\rrendered {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
-
-    m = write_dataset(args.out, spec, SimFrames(spec), progress=progress)
+    # a bar on a terminal only: no \r sequences in a log or a pipe
+    with progress_bar(spec.images, "detector dataset", unit="images") as bar:
+        m = write_dataset(args.out, spec, SimFrames(spec), progress=lambda done, total: bar.update(done, total))
     c = m["counts"]
     print(f"{args.out.resolve()}: {c['train']} train ({c['train_robot']} with the robot), "
           f"{c['val']} val ({c['val_robot']}) from {m['scenes_total']} scenes in {m['render_s']} s")

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import structlog
 
 from vistad.bus import Bus
 from vistad.clock import MonotonicClock
@@ -20,6 +21,8 @@ from vistad.config import Config
 from vistad.errors import InputError
 from vistad.protocols import PluginContext
 from vistad.types import Fault
+
+log = structlog.get_logger("vistad.checks")
 
 DETECT_SAMPLES = 5
 
@@ -114,18 +117,43 @@ def measure_detector(detector: Any, ctx: PluginContext, samples: int = DETECT_SA
     return float(statistics.median(times))
 
 
-def detector_latency_warning(cfg: Config, detect_ms: float) -> str | None:
+def detector_latency_warning(cfg: Config, detect_ms: float, measured: str = f"median of {DETECT_SAMPLES}") -> str | None:
     """A warning when the detector alone takes more than the frame budget on this machine."""
     budget = cfg.deadline.budget_ms
     if detect_ms <= budget:
         return None
     name = cfg.selection("detector").name
     return (
-        f"[detector] use = {name!r} took {detect_ms:.1f} ms per frame here (median of {DETECT_SAMPLES}), more than "
+        f"[detector] use = {name!r} took {detect_ms:.1f} ms per frame here ({measured}), more than "
         f"[deadline] budget_ms = {budget:g}: navigation would HOLD then SAFE_STOP on deadline misses; "
         f"raise [deadline] budget_ms, choose a faster detector ([detector] use = \"blob\"), or lower its cost "
         f"(e.g. [detector.{name}] options, [daemon] detector_executor = \"process\")"
     )
 
 
-__all__ = ["Built", "build_plugins", "make_context", "config_warnings", "measure_detector", "detector_latency_warning"]
+class DetectorLatencyWatch:
+    """Start-up's half of the detector check (``vistad run``): a status hook that, once this
+    run's detector has answered ``samples`` frames, logs :func:`detector_latency_warning` once
+    with their median (the real frames on this machine, after the warm-up), before the deadline
+    monitor's HOLD and SAFE_STOP say it less plainly."""
+
+    def __init__(self, daemon: Any, samples: int = DETECT_SAMPLES) -> None:
+        self.daemon = daemon
+        self.samples = samples
+        self.warning: str | None = None
+        self.done = False
+
+    def __call__(self, _snapshot: dict[str, Any]) -> None:
+        if self.done:
+            return
+        stats = self.daemon.deadline.stats.get("detect")
+        if stats is None or stats.count < self.samples:
+            return
+        self.done = True
+        p50 = stats.run_summary()["p50"]
+        self.warning = detector_latency_warning(self.daemon.config, p50, f"median of this run's first {stats.count} frames")
+        if self.warning:
+            log.warning("detector_too_slow", warning=self.warning)
+
+
+__all__ = ["Built", "DetectorLatencyWatch", "build_plugins", "make_context", "config_warnings", "measure_detector", "detector_latency_warning"]

@@ -151,7 +151,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     log = structlog.get_logger("vistad.cli")
     for w in config_warnings(cfg):
         log.warning("config_warning", warning=w)
-    return run(cfg, summary_path=args.summary, panel=panel)
+    from vistad.checks import DetectorLatencyWatch
+    from vistad.loop.run import SETUP_HOOKS
+
+    def watch_detector(d) -> None:  # the measured latency of this run's detector, once, as a warning
+        d.status_hooks.append(DetectorLatencyWatch(d))
+
+    SETUP_HOOKS.append(watch_detector)
+    try:
+        return run(cfg, summary_path=args.summary, panel=panel)
+    finally:
+        SETUP_HOOKS.remove(watch_detector)
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:

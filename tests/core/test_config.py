@@ -181,6 +181,30 @@ def test_on_request_without_the_api_is_warned_about(tmp_path):
     assert detector_latency_warning(load_layered([]), 5.0) is None
 
 
+def test_start_up_warns_once_when_this_runs_detector_misses_the_budget():
+    from types import SimpleNamespace
+
+    from structlog.testing import capture_logs
+
+    from vistad.checks import DetectorLatencyWatch
+    from vistad.loop.deadline import LatencyStats
+
+    detect = LatencyStats()
+    d = SimpleNamespace(config=load_layered([]), deadline=SimpleNamespace(stats={"detect": detect}))
+    watch = DetectorLatencyWatch(d, samples=10)
+    with capture_logs() as logs:
+        for k in range(30):
+            detect.add(85.0)
+            watch({})
+    (w,) = [e for e in logs if e["event"] == "detector_too_slow"]
+    assert "took 85.0 ms per frame here (median of this run's first 10 frames)" in w["warning"] and "budget_ms = 33" in w["warning"]
+    fast = DetectorLatencyWatch(SimpleNamespace(config=d.config, deadline=SimpleNamespace(stats={"detect": LatencyStats()})), samples=3)
+    for _ in range(5):
+        fast.daemon.deadline.stats["detect"].add(4.0)
+        fast({})
+    assert fast.done and fast.warning is None
+
+
 def run_cli(*argv, cwd=None):
     return subprocess.run([sys.executable, "-m", "vistad.cli", *argv], capture_output=True, text=True, cwd=cwd, timeout=120)
 

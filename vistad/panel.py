@@ -4,7 +4,7 @@ A few lines, redrawn a few times a second from the daemon's status snapshot (a p
 the same one ``/api/state`` serves), never from the hot loop::
 
     HOLD — robot link lost (no FRI datagram within the timeout) at 12.3 s. Resume when fixed: ...
-    forward leg → goal 19   milestone 7/19  ━━━━━━━━━━━━━━━━╺━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━
+    forward leg 1 of 2 → goal 19   milestone 7/19  ━━━━━━━━━━━━━━━━╺━━━━━━━━━━━━━━━━━━━━━━━━━━━
     s 41.2 / 112.9 mm   speed 1.9 mm/s (10 s: 1.7)   navigating 21.4 s
     arm movements 7   beam-on 21.1 s   dose 0.114 mGy
     latency p50/p99 6.1/11.8 ms   deadline misses 0   frames 322 (dropped 4)

@@ -584,15 +584,17 @@ def chart_pulses(a: dict[str, Any]) -> str:
     """The pulse rate (1 s bins) over the supervisor state bands, with a tick per pulse."""
     fired, lost = pulse_times(a)
     dur = max(a["duration_s"], 1e-6)
-    edges = np.arange(0.0, math.ceil(dur) + 1.0, 1.0)
+    edges = np.append(np.arange(0.0, dur, 1.0), dur)  # 1 s bins; the last one may be shorter
+    if len(edges) > 2 and edges[-1] - edges[-2] < 0.25:
+        edges = np.delete(edges, -2)  # too short a last bin would make a noisy rate
     counts, _ = np.histogram(np.concatenate([fired, lost]), bins=edges)
-    top = max(1.0, float(counts.max()) * 1.25)
+    rate = counts / np.diff(edges)
+    top = max(1.0, float(rate.max()) * 1.25)
     p = Plot(f"X-ray pulses: {fired.size + lost.size} fired ({lost.size} not delivered), per second and one tick each",
              (0.0, dur), (0.0, top), "time (s)", "pulses / s", height=220)
     for t0, t1, name in a["segments"]:
         p.band(t0, t1, STATE_COLOURS.get(name, "#cccccc"), name)
-    x = edges[:-1] + 0.5
-    p.line(Series("pulses per second", x, counts.astype(float), PALETTE[4], step=True, width=1.6))
+    p.line(Series("pulses per second", edges, np.append(rate, rate[-1]), PALETTE[4], step=True, width=1.6))
     y0, y1 = p.py(top), p.py(top * 0.93)
     for ts, colour in ((fired, PALETTE[0]), (lost, PALETTE[1])):
         if ts.size:

@@ -210,5 +210,5 @@ def test_close_unsubscribes_so_a_reload_does_not_leave_a_listener(rig):
 def test_fixed_fires_every_opportunity():
     ctx = make_ctx(straight_twin(50.0, 10.0), drop_z_projection())
     pol = FixedImaging(FixedImaging.Options(), ctx)
-    assert all(pol.fire(k * PERIOD) for k in range(30)) and pol.stats() == {"pulses_fired": 30, "pulses_skipped": 0}
+    assert all(pol.fire(k * PERIOD) for k in range(30)) and pol.stats() == {"pulses_fired": 30, "pulses_skipped": 0, "beam_off": 0}
     assert pol.max_interval_s() == 0.0

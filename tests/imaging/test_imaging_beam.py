@@ -52,7 +52,7 @@ def _drive(d: Daemon, script) -> None:
 
 
 @pytest.mark.looptime
-@pytest.mark.parametrize("imaging", ["fixed", "adaptive"])
+@pytest.mark.parametrize("imaging", ["fixed", pytest.param("adaptive", marks=pytest.mark.slow)])
 async def test_paused_and_a_waiting_hold_fire_nothing_and_resume_continues_to_done(imaging):
     over = {"daemon": {"max_run_s": 400.0}, "imaging": {"use": imaging}}
     if imaging == "adaptive":

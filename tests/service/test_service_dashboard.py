@@ -50,8 +50,9 @@ def _browser(profile: str):
 
 
 def _drive_page(url: str, token: str, artifacts, result: dict, *, width: int = 256, advance_mm: float = 3.0,
-                name: str = "dashboard", settle_s: float = 0.5) -> None:
-    """Blocking Selenium session (runs in a thread while the daemon serves on the loop)."""
+                name: str = "dashboard", settle_s: float = 0.5, beam_gated: bool = False) -> None:
+    """Blocking Selenium session (runs in a thread while the daemon serves on the loop).
+    ``beam_gated``: the source is a C-arm whose beam is off while paused (no frames, no dose)."""
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
@@ -98,8 +99,12 @@ def _drive_page(url: str, token: str, artifacts, result: dict, *, width: int = 2
             wait.until(lambda _: text("msg") == "pause: PAUSED")
             time.sleep(settle_s)  # let the last in-flight frame land (and a real robot coast to rest)
             p0, pm0, pe0, pa0 = float(text("s_mm")), int(text("milestone").split("/")[0]), float(text("elapsed")), int(text("arm-moves"))
-            f0 = int(text("frames"))
-            wait.until(lambda _: int(text("frames")) >= f0 + 20)  # >1 s of frames while paused
+            f0, d0 = int(text("frames")), text("dose")
+            if beam_gated:  # the C-arm is off while paused: the counts stand still for 1.5 s
+                time.sleep(1.5)
+                result["paused_beam"] = ((f0, d0), (int(text("frames")), text("dose")))
+            else:
+                wait.until(lambda _: int(text("frames")) >= f0 + 20)  # >1 s of frames while paused
             result["paused"] = (p0, float(text("s_mm")), text("state"), pm0, int(text("milestone").split("/")[0]))
             result["paused_rate"] = abs(float(text("s_mm")) - p0) / max(1e-3, float(text("elapsed")) - pe0)
             result["paused_arm_moves"] = (pa0, int(text("arm-moves")))
@@ -176,7 +181,7 @@ async def test_dashboard_on_the_simulated_bench(tmp_path, artifacts_dir):
     async def client():
         await wait_for(lambda: svc.server is not None and svc.server.port, timeout_s=60.0)
         await asyncio.to_thread(_drive_page, svc.url, svc.token, artifacts_dir, result, width=1024, advance_mm=2.0,
-                                name="dashboard-sim-bench", settle_s=0.5)
+                                name="dashboard-sim-bench", settle_s=0.5, beam_gated=True)
 
     summary = await serve_with(d, client)
     s0, s1, m0, m1, e0, e1 = result["moving"]
@@ -189,6 +194,8 @@ async def test_dashboard_on_the_simulated_bench(tmp_path, artifacts_dir):
     assert result["paused_arm_moves"][0] == result["paused_arm_moves"][1] and result["paused_rotor"] == "off"
     moving_rate = abs(s1 - s0) / (e1 - e0)
     assert result["paused_rate"] < 0.5 * moving_rate, (result["paused_rate"], moving_rate)
+    before, after = result["paused_beam"]
+    assert before == after, result["paused_beam"]  # no frame and no dose with the beam off
     r0, r1 = result["resumed"]
     assert abs(r1 - r0) >= 2.0
     assert result["console"] == []

@@ -37,6 +37,8 @@ def headline(status: dict[str, Any]) -> str:
     ``HOLD — robot link lost (...) at 12.3 s. Resume when fixed: `vistad ctl resume` or ...``
     """
     state = status.get("state") or "?"
+    if status.get("resume_pending"):
+        return f"{state} — resuming: the C-arm is imaging for a fresh state first"
     causes = explain_status(status)
     if not causes:
         return state
@@ -79,6 +81,8 @@ def enrich_status(daemon: Any) -> dict[str, Any]:
             at = getattr(act, "leg", None)  # (index, count) of the plan; actuations without legs have none
             if isinstance(at, tuple) and len(at) == 2:
                 s["leg"].update(index=int(at[0]), count=int(at[1]))
+    if "resume_pending" not in s:
+        s["resume_pending"] = getattr(daemon, "resume_pending_since", None) is not None
     if "state_since_s" not in s:
         sup = getattr(daemon, "supervisor", None)
         hist = getattr(sup, "history", None)

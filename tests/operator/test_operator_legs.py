@@ -44,3 +44,13 @@ def test_the_leg_counts_the_plan_and_the_milestone_its_index():
     assert act.leg == (0, 1) and act.goal == last
     assert operator_fields(enrich_status(_daemon(act, twin, st)))["leg_label"] == f"forward leg 1 of 1 → goal {last}"
     assert leg_label(None) == "-" and milestone_label(None, 20) == "-"
+
+
+def test_a_resume_waiting_for_its_image_reads_as_such():
+    from vistad.operator import headline
+
+    st = {"state": "PAUSED", "reason": "pause", "hold_causes": {}, "resume_pending": True}
+    assert headline(st) == "PAUSED — resuming: the C-arm is imaging for a fresh state first"
+    assert headline({**st, "resume_pending": False}) == "PAUSED"
+    d = SimpleNamespace(status=lambda: {"state": "PAUSED"}, resume_pending_since=12.0, supervisor=SimpleNamespace(history=[]), t_started=0.0)
+    assert enrich_status(d)["resume_pending"] is True

@@ -46,7 +46,7 @@ function render(snap) {
   setText("state", st.state);
   const op = snap.operator || {};
   // the cause in plain words with the action (vistad/reasons.py), not the machine code
-  setText("reason", st.state === "HOLD" || st.state === "SAFE_STOP" ? (op.headline || st.reason || "").replace(/^\S+ — /, "") : "");
+  setText("reason", st.state === "HOLD" || st.state === "SAFE_STOP" || st.resume_pending ? (op.headline || st.reason || "").replace(/^\S+ — /, "") : "");
   setText("session", st.session || "—");
   setText("x", fmt(pos[0], 2)); setText("y", fmt(pos[1], 2)); setText("z", fmt(pos[2], 2));
   // one numbering everywhere: the index over the last index ("7/19"), made by the server

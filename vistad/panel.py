@@ -4,7 +4,7 @@ A few lines, redrawn a few times a second from the daemon's status snapshot (a p
 the same one ``/api/state`` serves), never from the hot loop::
 
     HOLD — robot link lost (no FRI datagram within the timeout) at 12.3 s. Resume when fixed: ...
-    forward leg → goal 19   milestone 7/19  ━━━━━━━━━━━━━━━━╺━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━
+    forward leg 1 of 2 → goal 19   milestone 7/19  ━━━━━━━━━━━━━━━━╺━━━━━━━━━━━━━━━━━━━━━━━━━━━
     s 41.2 / 112.9 mm   speed 1.9 mm/s (10 s: 1.7)   navigating 21.4 s
     arm movements 7   beam-on 21.1 s   dose 0.114 mGy
     latency p50/p99 6.1/11.8 ms   deadline misses 0   frames 322 (dropped 4)
@@ -41,7 +41,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
-from vistad.operator import enrich_status, headline, milestone_label
+from vistad.operator import enrich_status, headline, leg_label, milestone_label
 
 STATE_STYLE = {
     "IDLE": "bold white", "ARMED": "bold cyan", "NAVIGATING": "bold green", "PAUSED": "bold yellow",
@@ -63,10 +63,7 @@ def render(snapshot: dict[str, Any], width: int | None = None) -> Group:
     twin = s.get("twin") or {}
     leg = s.get("leg") or {}
     k, n = nav.get("milestone"), twin.get("n_milestones")
-    leg_txt = "-"
-    if leg.get("goal") is not None:
-        count = f" {leg['index'] + 1} of {leg['count']}" if isinstance(leg.get("index"), int) and leg.get("count") else ""
-        leg_txt = f"{leg.get('sense') or ''} leg{count} → goal {leg['goal']}".strip()
+    leg_txt = leg_label(leg)
     row = Table.grid(padding=(0, 2))
     row.add_column(no_wrap=True)
     row.add_column(no_wrap=True)

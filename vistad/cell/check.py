@@ -252,6 +252,9 @@ class _Arm:
         self.M_mf = np.linalg.inv(M_flange_magnet)
         self.q_rest = cell.start_q_rad
         self.free_axis = (M_flange_magnet[:3, :3] @ _Z) if getattr(fri, "free_twist", False) else None
+        # with a free twist the IK turns about the magnet's own axis (as the fri output does), so an
+        # off-axis magnet stays on target while the wrist twists
+        self.tool_point_mm = M_flange_magnet[:3, 3].copy() if self.free_axis is not None else None
         self.vscale = float(fri.joint_velocity_margin)
         self.v_mm_s = float(fri.v_max_mm_s)
         self.w_rad_s = math.radians(float(fri.w_max_deg_s))
@@ -370,7 +373,7 @@ class _Arm:
             step = kinematics.ik_step(M @ self.M_mf, q, self.q_rest, dt, self.vscale, iterations=5,
                                       track_tol_mm=float(self.fri.track_tol_mm), track_tol_deg=float(self.fri.track_tol_deg),
                                       nullspace_gain_per_s=float(self.fri.nullspace_gain_per_s),
-                                      free_axis=self.free_axis, keep_on_fail=False)
+                                      free_axis=self.free_axis, tool_point_mm=self.tool_point_mm, keep_on_fail=False)
             qn = np.asarray(step.q_next, dtype=float)
             t_total += max(dt, float(np.max(np.abs(qn - q) / vmax)))
             q = qn

@@ -87,7 +87,9 @@ class BlobDetector:
         min_contrast: float = field(default=0.08, metadata={"min": 0.0, "max": 1.0, "help": "threshold floor as a fraction of the local background"})
         smooth_px: float = field(default=1.0, metadata={"min": 0.0, "help": "Gaussian pre-smoothing sigma (px); 0 = none"})
         psf_sigma_px: float = field(default=0.7, metadata={"min": 0.0, "help": "imaging blur sigma removed from the measured size (px)"})
-        background_mm: float = field(default=16.0, metadata={"min": 1.0, "help": "box size of the background estimate (mm); >> robot length"})
+        background: str = field(default="closing", metadata={"choices": ("closing", "box"), "help": "background estimate: a grey closing (keeps exposure edges) or a box mean"})
+        closing_mm: float | None = field(default=None, metadata={"min": 0.0, "help": "side of the closing's square (mm); default 1.25 x robot_length_mm + 6 blur sigmas"})
+        background_mm: float = field(default=16.0, metadata={"min": 1.0, "help": "box size of the box background estimate (mm); >> robot length"})
         mm_per_px: float | None = field(default=None, metadata={"min": 0.0, "help": "image scale; default: the registration's at the twin centre"})
         dark_robot: bool = field(default=True, metadata={"help": "robot darker than the background (radiopaque, the X-ray convention)"})
         robot_length_mm: float = field(default=5.0, metadata={"min": 0.1, "help": "expected robot length"})
@@ -150,6 +152,16 @@ class BlobDetector:
         px = 1.0 / self.mm_per_px
         k = int(round(o.background_mm * px)) | 1
         self._bg_kernel_px = max(k, 3)
+        # the closing's square must not fit inside the robot (then the closing fills the robot
+        # in and it is background-free in ``flat``), nor inside the robot joined to a darker
+        # region it touches lengthwise (a robot lying along a collimator edge): longer than the
+        # blurred robot
+        blur_px = math.sqrt(o.smooth_px**2 + o.psf_sigma_px**2)
+        kc = o.closing_mm * px if o.closing_mm is not None else 1.25 * o.robot_length_mm * px + 6.0 * blur_px
+        self._close_px = max(5, int(math.ceil(kc)) | 1)
+        self._close = cv2.getStructuringElement(cv2.MORPH_RECT, (self._close_px, self._close_px))
+        # pixels outside the search box the background estimate needs (never detections there)
+        self._bg_margin_px = (self._close_px if o.background == "closing" else self._bg_kernel_px // 2) + 2
         self._min_area_px = lim["min_area_mm2"] * px * px
         self._max_area_px = lim["max_length_mm"] * lim["max_width_mm"] * px * px
         self._blur_var_px2 = o.smooth_px**2 + o.psf_sigma_px**2
@@ -276,15 +288,25 @@ class BlobDetector:
         h, w = img.shape
         # the background estimate may use pixels outside the search box (never detections there),
         # so a small window sees the same background as the full frame
-        m = self._bg_kernel_px // 2 + 2
+        m = self._bg_margin_px
         eu0, ev0, eu1, ev1 = max(0, u0 - m), max(0, v0 - m), min(w, u1 + m), min(h, v1 + m)
         crop = img[ev0:ev1, eu0:eu1]
         if not o.dark_robot:
             crop = cv2.bitwise_not(crop)
         sm = cv2.GaussianBlur(crop, (self._smooth_k, self._smooth_k), o.smooth_px, borderType=cv2.BORDER_REFLECT) if o.smooth_px > 0 else crop
-        side = min(sm.shape)
-        k = max(1, min(self._bg_kernel_px, side if side % 2 else side - 1))
-        bg = cv2.blur(sm, (k, k), borderType=cv2.BORDER_REFLECT)
+        if o.background == "closing":
+            # grey closing (max then min over a square wider than the robot): the upper envelope
+            # of the image with every dark object narrower than the square filled in. A step in
+            # exposure (a collimator blade, a wedge filter) survives a closing exactly, so the
+            # background stays on the right side of the edge; a box mean smears the step over
+            # its whole width, swamping the robot on the bright side and making a dark false
+            # band on the other (measured: collimator_vignette 96.4 %, streak 46, with the box).
+            # The envelope sits above the noise mean by about a noise sigma: subtracted below.
+            bg = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, self._close)
+        else:
+            side = min(sm.shape)
+            k = max(1, min(self._bg_kernel_px, side if side % 2 else side - 1))
+            bg = cv2.blur(sm, (k, k), borderType=cv2.BORDER_REFLECT)
         flat_full = cv2.subtract(bg, sm)  # dark object -> positive, saturating at 0
         if self._open is not None:
             # grey opening: structures narrower than the disc (wires) vanish, so a wire crossing
@@ -306,7 +328,13 @@ class BlobDetector:
             gy, gx = np.gradient(bg_s.astype(np.float32))
             g = (np.abs(gx) + np.abs(gy)).ravel()
             d = d[g <= np.median(g)]
-        sigma = max(0.5, 1.4826 * float(np.median(np.abs(d - np.median(d))))) if d.size else 0.5
+        med = float(np.median(d)) if d.size else 0.0
+        sigma = max(0.5, 1.4826 * float(np.median(np.abs(d - med)))) if d.size else 0.5
+        bias = int(round(-med))
+        if bias > 0:
+            # the closing's envelope bias: the noise floor of ``flat`` back to zero (in place on
+            # the crop's own buffer)
+            cv2.subtract(flat_full, bias, dst=flat_full)
         bg_level = float(np.median(bg_in[::step, ::step]))
         thr = max(o.k_sigma * sigma, o.min_contrast * bg_level, 1.0)
         if o.method == "otsu":

@@ -104,11 +104,7 @@ def _track(det, setup, frames):
     return ok, visible, false
 
 
-@pytest.mark.parametrize("variant", [
-    pytest.param("ellipse_faint", marks=pytest.mark.xfail(strict=True, reason=(
-        "known limit (issue 19, not met): seed 77 draws contrast 0.18 at a Rose SNR of 5-6; the blob "
-        "threshold floor min_contrast * background (0.08) sits above its peak, 17 of 30 frames"))),
-    "coil_large", "touching", "collimator_vignette"])
+@pytest.mark.parametrize("variant", ["ellipse_faint", "coil_large", "touching", "collimator_vignette"])
 def test_blob_on_variants(variant):
     setup, frames = make_sequence(variant, "helix", 77, 30)
     p = setup.params

@@ -93,6 +93,8 @@ class YoloDetector:
         refine: bool = field(default=False, metadata={"help": "move each centre to the background-subtracted darkness centroid in its box (off: a wire beside the robot biases it)"})
         warmup: bool = field(default=True, metadata={"help": "run warm-up inferences at start-up"})
         roi_band_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "default ROI: the twin's projected centerline +- (lumen radius + this); 0 = off"})
+        exposure: str = field(default="retry", metadata={"choices": ("raw", "retry", "flatten"), "help": "exposure flattening of the network input: never, on a search that found nothing, always"})
+        flatten_mm: float = field(default=8.0, metadata={"min": 0.5, "help": "side of the flattening closing's square (mm; 40 px without a registration); > robot length"})
 
         def __post_init__(self) -> None:
             for key in ("crop_px", "full_imgsz"):
@@ -107,8 +109,10 @@ class YoloDetector:
         lumen_mm = float(getattr(ctx.twin, "lumen_radius_mm", None) or 1.0) if ctx.twin is not None else 1.0
         self.band = CenterlineBand.from_context(ctx, lumen_mm + o.roi_band_mm) if o.roi_band_mm > 0 else None
         self._frame = np.zeros((1, 1), np.uint8)
+        self._flatten_px = _flatten_side_px(o.flatten_mm, ctx)
         self.model_path = self._model_path(o, ctx)
-        self.stats: dict[str, int] = {"frames": 0, "crop_searches": 0, "line_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0}
+        self.stats: dict[str, int] = {"frames": 0, "crop_searches": 0, "line_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0,
+                                      "flattened_retries": 0}
         if o.backend == "onnxruntime":
             self._engine: _Engine = _OrtEngine(self.model_path, o.threads)
         else:
@@ -143,7 +147,9 @@ class YoloDetector:
         self._search_full(img, roi)
         if o.use_hint:
             self._search_crop(img, roi, SearchHint(0.5 * (roi[0] + roi[2]), 0.5 * (roi[1] + roi[3]), 0.25 * o.crop_px))
-        self.stats.update(frames=0, crop_searches=0, line_searches=0, full_searches=0, fallbacks=0, detections=0)
+        if o.exposure != "raw":
+            _flatten(img, self._flatten_px)
+        self.stats.update(frames=0, crop_searches=0, line_searches=0, full_searches=0, fallbacks=0, detections=0, flattened_retries=0)
 
     # -- the hot path (runs on the detector executor) -----------------------------------------
     def detect(self, image: np.ndarray, hint: SearchHint | None) -> list[Detection]:
@@ -259,6 +265,23 @@ class YoloDetector:
         """
         o = self.options
         conf = o.conf if conf is None else conf
+        if o.exposure == "flatten":
+            return self._decode(_flatten(patch, self._flatten_px * _min_scale(scale)), scale, origin, shape, roi, conf, trace, gate)
+        out = self._decode(patch, scale, origin, shape, roi, conf, trace, gate)
+        if not out and o.exposure == "retry":
+            # nothing above the floor: the robot may sit at an exposure step (a collimator edge,
+            # a wedge) or in a dark corner that the training scenes never had; the same patch with
+            # the exposure flattened (divided by its grey-closing envelope) is one more inference
+            # only on such frames (measured: a robot at a collimator edge scores 0.001-0.02 raw,
+            # 0.6-0.8 flattened)
+            self.stats["flattened_retries"] += 1
+            out = self._decode(_flatten(patch, self._flatten_px * _min_scale(scale)), scale, origin, shape, roi, conf, trace, gate)
+        return out
+
+    def _decode(self, patch: np.ndarray, scale: float | tuple[float, float], origin: tuple[int, int], shape: tuple[int, int],
+                roi: tuple[int, int, int, int], conf: float, trace: list[Candidate] | None,
+                gate: tuple[float, float, float] | None) -> list[Detection]:
+        o = self.options
         floor = min(conf, 1e-3) if trace is not None else conf
         rows = self._engine.infer(patch, shape, floor)  # (K, 5): cx, cy, w, h, score (network px)
         if len(rows) == 0:
@@ -434,6 +457,39 @@ def _refine_centre(img: np.ndarray, u: float, v: float, w_px: float, h_px: float
     if abs(cu - u) > 0.25 * w_px + 1.0 or abs(cv - v) > 0.25 * h_px + 1.0:
         return u, v
     return cu, cv
+
+
+def _flatten_side_px(flatten_mm: float, ctx: PluginContext) -> float:
+    """The flattening closing's side in image px: ``flatten_mm`` at the registration's scale."""
+    if ctx.projection is None:
+        return 40.0
+    centre = None if ctx.twin is None else np.asarray(ctx.twin.centerline_mm, float).mean(axis=0)
+    try:
+        s = float(ctx.projection.mm_per_px(centre))
+    except Exception:  # a registration without a usable scale here: the bench's size
+        return 40.0
+    return flatten_mm / s if math.isfinite(s) and s > 0 else 40.0
+
+
+def _min_scale(scale: float | tuple[float, float]) -> float:
+    return float(scale) if isinstance(scale, float) else float(min(scale))
+
+
+def _flatten(patch: np.ndarray, side_px: float) -> np.ndarray:
+    """``patch`` (uint8, dark robot) divided by its exposure envelope, at its median level.
+
+    The envelope is a grey closing (max then min over a square wider than the robot: every
+    dark object narrower than it is filled in) of the lightly smoothed patch, smoothed 5x5: a
+    step in exposure (a collimator blade) survives a closing exactly, so dividing by it levels
+    both sides of the edge while the robot keeps its relative contrast.
+    """
+    k = max(5, int(math.ceil(side_px)) | 1)
+    sm = cv2.GaussianBlur(patch, (5, 5), 1.0)
+    env = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
+    env = cv2.blur(env, (5, 5)).astype(np.float32)
+    level = float(np.median(env[:: 4, :: 4]))
+    out = patch.astype(np.float32) * (np.float32(level) / np.maximum(env, np.float32(1.0)))
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
 def _ceil_to(x: float, k: int) -> int:

@@ -40,6 +40,8 @@ class Scene:
     offset: float = 0.0
     psf_sigma_px: float = 0.7
     noise_sigma: float = 0.0
+    # a collimator edge: (u, v) on the edge, the edge normal's angle (deg), exposure gain beyond it
+    edge: tuple[float, float, float, float] | None = None
 
 
 def ellipse_coverage(shape: tuple[int, int], r: Robot, ss: int = 8) -> np.ndarray:
@@ -72,6 +74,10 @@ def render(scene: Scene, seed: int = 0) -> np.ndarray:
     if scene.vignette:
         rr = ((uu - w / 2) ** 2 + (vv - h / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
         img = img * (1.0 - scene.vignette * rr)
+    if scene.edge is not None:
+        eu, ev, ang, gain = scene.edge
+        sd = (uu - eu) * math.cos(math.radians(ang)) + (vv - ev) * math.sin(math.radians(ang))
+        img = img * (1.0 + gain * np.clip(sd + 0.5, 0.0, 1.0))
     trans = np.ones((h, w), np.float32)
     for r in scene.robots:
         trans *= 1.0 - r.contrast * ellipse_coverage((h, w), r)

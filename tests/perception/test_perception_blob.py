@@ -228,3 +228,25 @@ def test_after_a_loss_the_search_widens_along_the_centerline_first():
     found = det.detect(img, SearchHint(230.0, 60.0, 20.0, fresh=False))  # stale: the robot was lost
     assert len(found) == 1 and err_px(found[0], a) < 0.5
     assert det.stats["line_searches"] == 1
+
+
+def test_robot_along_a_collimator_edge_is_found_and_the_edge_is_not():
+    """A bright collimator edge (exposure x1.8 beyond it) with the robot lying along it, on either
+    side: the closing background keeps the step, so the robot is found where it is and the
+    edge makes no candidate. The box mean (the former default) smears the step over its 16 mm
+    and fails on some of these (checked, so this test can fail)."""
+    edge = (256.0, 256.0, 80.0, 0.8)  # edge through the centre, normal ~ +v: bright below
+    n = (math.cos(math.radians(80.0)), math.sin(math.radians(80.0)))
+    closing_ok = box_ok = 0
+    sides = (-6.5, -3.0, 3.0, 6.5, 9.0)
+    for k, side_px in enumerate(sides):
+        r = Robot(256.0 + side_px * n[0], 256.0 + side_px * n[1], angle_deg=80.0 - 90.0, contrast=0.45)
+        img = render(Scene(robots=[r], edge=edge, background=110.0, noise_sigma=3.0), seed=3 + k)
+        found = blob().detect(img, None)
+        # < 3 px (0.6 mm): a robot straddling the edge is less dark on its dark-side half
+        closing_ok += len(found) == 1 and err_px(found[0], r) < 3.0
+        box = blob(background="box").detect(img, None)
+        box_ok += len(box) == 1 and err_px(box[0], r) < 3.0
+    assert closing_ok == len(sides)
+    assert box_ok < len(sides)
+    assert blob().detect(render(Scene(edge=edge, background=110.0, noise_sigma=3.0), seed=4), None) == []

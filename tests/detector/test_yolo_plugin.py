@@ -188,3 +188,28 @@ def test_hint_gate_has_its_own_threshold(frames):
     out = d.detect(fr.image, SearchHint(fr.pixel[0], fr.pixel[1], 30.0))
     assert out and math.hypot(out[0].u_px - fr.pixel[0], out[0].v_px - fr.pixel[1]) < 3.0
     assert all(math.hypot(c.u_px - fr.pixel[0], c.v_px - fr.pixel[1]) <= 30.0 + d.options.hint_margin_px for c in out)
+
+
+def test_exposure_flattened_retry_finds_a_robot_at_a_collimator_edge():
+    """A robot on the bright side of a collimator edge, straddling it: the raw crop scores
+    nothing above the floor; the default retries the crop with the exposure flattened and finds
+    it within a pixel or so; ``exposure = "raw"`` (the former behaviour) does not."""
+    from tests.perception.synth import Robot, Scene, render
+
+    ctx = PluginContext(clock=ManualClock(), bus=Bus(), report_fault=lambda f: None)
+    ang = 80.0
+    n = (math.cos(math.radians(ang)), math.sin(math.radians(ang)))
+    r = Robot(256 + 3.0 * n[0], 256 + 3.0 * n[1], angle_deg=ang - 90, contrast=0.45)
+    img = render(Scene(size=(512, 512), robots=[r], edge=(256.0, 256.0, ang, 0.8), background=100.0, noise_sigma=3.0), seed=1)
+    hint = SearchHint(r.u + 3.0, r.v - 2.0, 20.0)
+    raw = YoloDetector(YoloDetector.Options(exposure="raw", warmup=False), ctx)
+    assert raw.detect(img, hint) == []
+    det = YoloDetector(YoloDetector.Options(warmup=False), ctx)
+    found = det.detect(img, hint)
+    assert found and math.hypot(found[0].u_px - r.u, found[0].v_px - r.v) < 2.0
+    assert det.stats["flattened_retries"] >= 1
+    # a frame the raw network handles is not retried (one inference per search)
+    plain = render(Scene(size=(512, 512), robots=[Robot(200.0, 300.0, 20.0)], background=150.0, noise_sigma=3.0), seed=2)
+    det2 = YoloDetector(YoloDetector.Options(warmup=False), ctx)
+    assert det2.detect(plain, SearchHint(201.0, 299.0, 20.0))
+    assert det2.stats["flattened_retries"] == 0

@@ -5,12 +5,20 @@ elongated blob with ~0.6 contrast (PHYSICS.md section 3). Per frame, inside the 
 
 1. **Smooth** with a small Gaussian (``smooth_px``): a matched-filter-like gain for a 9 px wide
    object against per-pixel quantum noise.
-2. **Flatten the background**: ``flat = boxblur(img, background_mm) - img`` (dark objects become
-   positive). A box mean reproduces any linear intensity ramp exactly, so slow gradients,
-   vignetting and additive exposure offsets vanish; multiplicative exposure flicker scales
-   ``flat`` and the noise together, and the threshold below scales with them. A grey opening with
-   a disc of ``open_mm`` then removes structures thinner than the robot (a wire touching or
-   crossing it would otherwise merge with it and pull its centroid).
+2. **Flatten the background**: ``flat = background(img) - img`` (dark objects become positive).
+   The default background is a grey **closing** (``background = "closing"``: max then min over a
+   square of ``closing_mm``, default 1.25 x robot length + 6 blur sigmas), the image's upper
+   envelope with every dark object smaller than the square filled in. A closing keeps a step in
+   exposure exactly (a collimator blade, a wedge), so a robot beside a bright collimator edge is
+   measured against its own side of the edge and the dark side makes no false band; ramps,
+   vignetting and additive offsets vanish as with a mean. Its bias above the noise mean (about a
+   noise sigma) is measured in the frame and subtracted. ``background = "box"`` is the former
+   box mean of ``background_mm`` (it smears an exposure step over its whole width: 96.4 % detected
+   and a 46-frame miss streak on the collimator variant, ``bench/detector_shift.py``).
+   Multiplicative exposure flicker scales ``flat`` and the noise together, and the threshold
+   below scales with them. A grey opening with a disc of ``open_mm`` then removes structures
+   thinner than the robot (a wire touching or crossing it would otherwise merge with it and pull
+   its centroid).
 3. **Threshold** (``method``): ``adaptive`` = ``max(k_sigma * sigma, min_contrast * background)``
    with ``sigma`` the robust (MAD) noise of ``flat`` in this frame; ``otsu`` = Otsu's threshold on
    ``flat``, never below that same floor (Otsu alone always splits pure noise).

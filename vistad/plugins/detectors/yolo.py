@@ -30,6 +30,12 @@ never become candidates, and the full search runs on the band's bounding box (on
 bench 1024 x ~250 px instead of 1024 x 1024), which is what fits it in the frame budget.
 :meth:`YoloDetector.explain` says which stage dropped the best box of a missed frame.
 
+Exposure (``exposure``, default ``retry``): a search that finds nothing above its floor runs
+once more on the same patch with the exposure flattened (divided by its grey-closing envelope of
+``flatten_mm``, at the patch's median level). The training scenes never had an exposure step: a
+robot at a bright collimator edge scores 0.001-0.02 raw and 0.6-0.8 flattened. Frames the raw
+network handles cost nothing extra; ``flatten`` applies it to every search, ``raw`` never.
+
 Decoding: the model outputs (1, 5, N) rows cx, cy, w, h, score in network-input pixels (pixel-edge
 coordinates, as Ultralytics labels); rows above ``conf`` go through ``cv2.dnn.NMSBoxes``
 (``iou``), are mapped back to image pixels (pixel centres at integers, as vistad's image frame)
@@ -261,7 +267,8 @@ class YoloDetector:
 
         Candidates outside the ROI box or the twin's band, or beyond ``gate`` (u, v, radius px),
         are dropped; with ``trace`` every box down to a score of 0.001 is recorded with the stage
-        that dropped it.
+        that dropped it. ``exposure`` decides whether the patch is flattened first, or on a
+        search that found nothing.
         """
         o = self.options
         conf = o.conf if conf is None else conf

@@ -79,7 +79,7 @@ log = structlog.get_logger(__name__)
 _GROW = np.ones((3, 3), np.uint8)
 _MAX_COMPONENTS = 64  # components measured per search (largest first); bounds the time on junk frames
 _SPLIT_STAGES = ("length", "width", "elongation", "confidence")
-_SPLIT_LEVELS = (0.2, 0.35, 0.5)  # re-threshold levels between the threshold and the component's peak
+_SPLIT_LEVELS = (0.2, 0.35, 0.5, 0.65, 0.8)  # re-threshold levels between the threshold and the component's peak
 
 
 class BlobDetector:
@@ -115,6 +115,7 @@ class BlobDetector:
         open_mm: float = field(default=1.4, metadata={"min": 0.0, "help": "grey opening disc (mm): removes thinner structures (wires); 0 = off"})
         contrast_ref: float = field(default=0.1, metadata={"min": 0.01, "max": 1.0, "help": "mean relative contrast that earns full signal confidence"})
         min_confidence: float = field(default=0.25, metadata={"min": 0.0, "max": 1.0})
+        split_below: float = field(default=0.6, metadata={"min": 0.0, "max": 1.0, "help": "an accepted candidate below this confidence is also tried split (it may be the robot merged with a soft blob)"})
         max_candidates: int = field(default=8, metadata={"min": 1})
         use_hint: bool = field(default=True, metadata={"help": "search a window around a fresh hint first"})
         hint_margin_mm: float = field(default=4.0, metadata={"min": 0.0, "help": "added to the hint radius for the search window"})
@@ -392,9 +393,11 @@ class BlobDetector:
                 if cand is None:
                     continue
                 found = [cand]
-                if cand.stage in _SPLIT_STAGES or (cand.stage == "accepted" and cand.detection.confidence < o.min_confidence):
-                    # rejected for its shape or accepted only on the prior: the robot may touch
-                    # another dark object; a split that scores higher replaces the merged blob
+                if cand.stage in _SPLIT_STAGES or (cand.stage == "accepted" and cand.detection.confidence < max(o.min_confidence, o.split_below)):
+                    # rejected for its shape, or accepted only on the prior or with a mediocre
+                    # score: the robot may touch another dark object (a dot, or a soft blob
+                    # smaller than the closing's square, which the background leaves in ``flat``);
+                    # a split that scores higher replaces the merged blob
                     parts = self._split(int(i), labels, stats[i], flat[view], bg_in[view], sigma, thr, u0 + c0, v0 + r0, hint)
                     best = max((c.detection.confidence for c in parts if c.stage == "accepted"), default=-1.0)
                     if best > (cand.detection.confidence if cand.stage == "accepted" else -1.0):

@@ -37,6 +37,17 @@ class FaultPlan:
         self._offset = 0.0
         self._n = 0
 
+    @classmethod
+    def for_config(cls, cfg: Any, clock: Any, nav_started_at: float | None) -> "FaultPlan | None":
+        """The plan of ``cfg``'s ``[[faults]]`` (None without any), already armed when navigation
+        started before (a reload keeps the faults' times)."""
+        if not cfg.faults:
+            return None
+        plan = cls(cfg.faults, clock, budget_s=cfg.deadline.budget_ms / 1000.0)
+        if nav_started_at is not None:
+            plan.navigation_started(nav_started_at)
+        return plan
+
     # -- timing -----------------------------------------------------------------------------
     def now(self) -> float:
         """The injected clock's time, from the loop or from a stage's worker thread."""
@@ -107,15 +118,14 @@ class FaultPlan:
         return None
 
     def tick(self, now: float, pipeline: Any) -> None:
-        """Instantaneous faults (kill the detector worker) when their time comes."""
+        """Instantaneous faults (kill the detector worker) when their time comes; ``pipeline`` is
+        the running :class:`vistad.loop.pipeline.Pipeline` (passed in: faults/ imports no loop)."""
         if self.t0 is None:
             return
         for i, s in enumerate(self.specs):
             if s.kind == "kill" and i not in self._killed and now - self.t0 >= s.at_s:
                 self._killed.add(i)
-                from vistad.loop import detect_process
-
-                pids = detect_process.kill_workers(pipeline.executor) if pipeline.in_process else []
+                pids = pipeline.kill_worker()
                 self.mark(i)
                 log.warning("fault_worker_killed", pids=pids)
 

@@ -5,15 +5,16 @@
 :class:`~vistad.loop.pipeline.Pipeline`: one object per config, swapped whole on reload.
 
 Tasks:
-  acquisition   source.frames() -> latest-frame mailbox (stale frames dropped, counted); a source
-                silent for its deadline holds; a source that raises holds and is restarted
-  perception    mailbox -> pipeline.step (detector, localizer, actuation, outputs)
+  acquisition   source -> the pipeline's latest-frame mailbox (:mod:`vistad.loop.acquisition`)
+  perception    mailbox -> pipeline.step (detector, localizer, actuation, outputs) -> record
   watchdog      processed-frame age (a stage that never returns), output readiness, auto-start,
                 run limits, scheduled faults (10 Hz)
   status        one info line per interval; the ``status_hooks`` see each snapshot
   loop-lag      event-loop lag monitor
 Shutdown order: stop intake, drain perception (grace), command the actuator to a safe state
 (rotation off, arm held, the halt recorded), close outputs, close the source, the executors.
+Start-up checks (the cell check) are in :mod:`vistad.loop.startup`, the status and the run
+summary in :mod:`vistad.loop.summary`.
 """
 
 from __future__ import annotations
@@ -33,36 +34,20 @@ from vistad.clock import Clock, LoopClock
 from vistad.config import Config
 from vistad.errors import InputError, TransitionError
 from vistad.executors import InlineExecutor  # noqa: F401  (re-exported for tests)
+from vistad.faults import FaultPlan
 from vistad.loop import summary as summaries
+from vistad.loop.acquisition import acquire
 from vistad.loop.deadline import DeadlineMonitor, DeadlinePolicy, LoopLagMonitor
 from vistad.loop.pipeline import Pipeline, RunCounters, make_context
+from vistad.loop.run import run  # noqa: F401  (re-exported: vistad.cli, tests)
+from vistad.loop.startup import CellCheck
 from vistad.loop.supervisor import State, Supervisor, Transition
-from vistad.protocols import PluginContext, capability
+from vistad.protocols import PluginContext
 from vistad.types import Fault, FaultLevel
 
 log = structlog.get_logger("vistad.daemon")
 
 AUTO_CLEAR_SOURCES = {"deadline", "stale", "localizer", "source"}
-SOURCE_RESTARTS = 3  # a source that raises this many times in a row: SAFE_STOP
-
-
-class _Gate:
-    """What the pipeline may do now, from the supervisor's state."""
-
-    def __init__(self, supervisor: Supervisor) -> None:
-        self._sup = supervisor
-
-    @property
-    def navigating(self) -> bool:
-        return self._sup.state is State.NAVIGATING
-
-    @property
-    def driving(self) -> bool:
-        return self._sup.state in (State.NAVIGATING, State.PAUSED)
-
-    @property
-    def state_name(self) -> str:
-        return self._sup.state.value
 
 
 class Daemon:
@@ -101,23 +86,18 @@ class Daemon:
         self.t_started: float | None = None
         self.t_nav_start: float | None = None
         self.t_done: float | None = None
-        self.t_last_frame: float | None = None
-        self._source_ended = False
         self.ctx: PluginContext | None = None
         self.pipeline: Pipeline | None = None
         self.summary: dict[str, Any] | None = None
         self.lag: LoopLagMonitor | None = None
-        self.faults = None  # vistad.faults.FaultPlan on the simulated bench with [[faults]]
+        self.faults: FaultPlan | None = None  # on the simulated bench with [[faults]]
         # Hook points for other subsystems (called on the loop, must be quick):
         # arm_checks: before arm/start/resume, each returns None (ok) or a reason to refuse
         self.arm_checks: list[Callable[["Daemon", str], str | None]] = []
         # status_hooks: each status snapshot (every daemon.status_interval_s), e.g. a terminal panel
         self.status_hooks: list[Callable[[dict[str, Any]], None]] = []
-        # `vistad cell check` of this config (run off the loop at start-up and reload, by the
-        # [cell] check_before_arm policy); None while not run or not required
-        self.cell_report: Any = None
-        self._cell_check_pending = False
-        self.arm_checks.append(_cell_arm_check)
+        self.cell = CellCheck()  # `vistad cell check` of this config, at start-up and reload
+        self.arm_checks.append(self.cell.refusal)
 
     # -- the pipeline's parts, for the API, the status and tests ---------------------------
     state = property(lambda self: self.pipeline.state if self.pipeline else None)
@@ -130,6 +110,7 @@ class Daemon:
     imaging = property(lambda self: self.pipeline.imaging)
     outputs = property(lambda self: self.pipeline.outputs)
     all_outputs = property(lambda self: self.pipeline.all_outputs if self.pipeline else [])
+    cell_report = property(lambda self: self.cell.report)
 
     # -- public control ----------------------------------------------------------------------
     def stop(self, reason: str = "stop requested") -> None:
@@ -148,64 +129,41 @@ class Daemon:
         p = self.pipeline
         if p is None:
             raise TransitionError(f"cannot {what}: the daemon is not running")
+        sup = self.supervisor
         if what in ("reverse", "goal"):
-            if self.supervisor.state not in (State.NAVIGATING, State.PAUSED, State.ARMED):
-                raise TransitionError(f"cannot {what} while {self.supervisor.state.value}")
-            cmd = p.actuation.request(what, p.state, now, goal=goal)
-            if cmd is not None and self.supervisor.state is State.NAVIGATING:
-                p.dispatch(cmd)
-            return self.supervisor.state.value
+            if sup.state not in (State.NAVIGATING, State.PAUSED, State.ARMED):
+                raise TransitionError(f"cannot {what} while {sup.state.value}")
+            p.on_request(what, now, goal=goal)
+            return sup.state.value
         if what in ("arm", "start", "resume"):
             for check in self.arm_checks:
                 why = check(self, what)
                 if why:
                     raise TransitionError(f"cannot {what}: {why}")
         if what in ("start", "resume"):
-            self._check_can_drive(what, now)
+            why = p.drive_refusal(now)
+            if why:
+                raise TransitionError(f"cannot {what}: {why}")
         if what == "acknowledge":
             # devices that latch their own faults (a CiA 402 drive) reset them only on this request;
             # from HOLD that is all it does (a resume then continues); with no such device an
             # acknowledge outside SAFE_STOP is refused as before
-            resettable = [o for o in p.all_outputs if capability(o, "rotor" if o is p.rotor else "output", "acknowledges_faults")]
-            if self.supervisor.state is State.SAFE_STOP or (self.supervisor.state is State.HOLD and resettable):
+            resettable = p.resettable_outputs()
+            if sup.state is State.SAFE_STOP or (sup.state is State.HOLD and resettable):
                 for out in resettable:
                     asyncio.get_running_loop().create_task(out.acknowledge(), name=f"acknowledge-{out.name}")
-            if self.supervisor.state is State.HOLD and resettable:
-                return self.supervisor.state.value
-        self.supervisor.request(what)
+            if sup.state is State.HOLD and resettable:
+                return sup.state.value
+        sup.request(what)
         if what == "acknowledge":
             self.deadline.acknowledge()
-        if what in ("start", "resume"):
-            if self.t_nav_start is None:
-                self.t_nav_start = now
-                if self.faults is not None:
-                    self.faults.navigation_started(now)
-            cmd = p.actuation.request("resume" if what == "resume" else "start", p.state, now)
-            if cmd is not None:
-                p.dispatch(cmd)
-        elif what == "pause":
-            cmd = p.actuation.request("pause", p.state, now)
-            if cmd is not None:
-                p.dispatch(cmd, force=True)
-        elif what == "stop":
-            p.actuation.request("stop", p.state, now)
-            p.hold_outputs("stop requested")
-        return self.supervisor.state.value
-
-    def _check_can_drive(self, what: str, now: float) -> None:
-        """Start and resume need a fresh, initialized state, a live pipeline and ready outputs."""
-        p = self.pipeline
-        st = p.state
-        if st is None or not st.initialized:
-            raise TransitionError(f"cannot {what}: the robot is not localized yet")
-        age = now - st.t + st.stale_age_s
-        if age > self.config.navigation.max_stale_s:
-            raise TransitionError(f"cannot {what}: the last accepted detection is {age:.2f} s old (navigation.max_stale_s = {self.config.navigation.max_stale_s})")
-        stuck = [g.name for g in p.guards.values() if g.busy]
-        if stuck:
-            raise TransitionError(f"cannot {what}: the {', '.join(stuck)} has not returned yet")
-        if not p.outputs_ready():
-            raise TransitionError(f"cannot {what}: outputs not ready ({', '.join(p.not_ready())})")
+        if what in ("start", "resume") and self.t_nav_start is None:
+            self.t_nav_start = now
+            if self.faults is not None:
+                self.faults.navigation_started(now)
+        if what in ("start", "resume", "pause", "stop"):
+            p.on_request(what, now)
+        return sup.state.value
 
     # -- fault policy (LoopPolicy for the pipeline) -----------------------------------------------
     def report_fault(self, fault: Fault) -> None:
@@ -232,21 +190,16 @@ class Daemon:
         causes = self.supervisor.hold_causes
         if source not in causes or not self.config.navigation.hold_recovers or "(resume to continue)" in causes[source]:
             return
+        p = self.pipeline
         if len(causes) == 1 and self.supervisor.state is State.HOLD:
             # leaving HOLD re-drives the robot: only with a fresh state and ready outputs
-            try:
-                self._check_can_drive("resume", self.clock.now())
-            except TransitionError as e:
-                log.debug("hold_kept", cause=source, reason=str(e))
+            why = p.drive_refusal(self.clock.now())
+            if why:
+                log.debug("hold_kept", cause=source, reason=why)
                 return
         tr = self.supervisor.clear(source)
         if tr is not None and tr.new is State.NAVIGATING:
-            p = self.pipeline
-            cmd = p.actuation.request("resume", p.state, self.clock.now())
-            if cmd is not None:
-                p.dispatch(cmd)
-
-    _clear = clear  # the old name
+            p.on_request("resume", self.clock.now())
 
     def finished(self, now: float) -> None:
         """The actuation reached its final goal."""
@@ -278,7 +231,7 @@ class Daemon:
         try:
             self._build()
             await self.pipeline.start()
-            await self._check_cell()
+            await self.cell.run(cfg)
             self.lag = LoopLagMonitor(self.clock, cfg.deadline.loop_lag_interval_ms / 1000.0)
             self.lag.start()
             self._start_tasks()
@@ -290,7 +243,8 @@ class Daemon:
             while not self._stop.is_set():
                 self._swapped.clear()
                 swap_wait = loop.create_task(self._swapped.wait(), name="swap-wait")
-                done, _ = await asyncio.wait([stop_wait, swap_wait, *self._tasks], return_when=asyncio.FIRST_COMPLETED)
+                running = [t for t in self._tasks if not t.done()]  # a task that ended is not waited on again
+                done, _ = await asyncio.wait([stop_wait, swap_wait, *running], return_when=asyncio.FIRST_COMPLETED)
                 swap_wait.cancel()
                 for t in done:
                     if t in self._tasks and not t.cancelled() and t.exception() is not None:
@@ -305,7 +259,7 @@ class Daemon:
                 try:
                     await svc.stop()
                 except Exception as e:
-                    log.error("service_stop_failed", service=getattr(svc, "name", svc), error=repr(e))
+                    log.error("service_stop_failed", service=type(svc).__name__, error=repr(e))
         self.summary = summaries.run_summary(self)
         return self.summary
 
@@ -314,49 +268,20 @@ class Daemon:
         cfg = self.config
         self.ctx = make_context(cfg, self.clock, self.bus, self.report_fault, self._shared)
         log.info("daemon_starting", version=__version__, config=str(cfg.path), plugins=cfg.plugin_versions())
-        self.faults = None
-        if cfg.faults:
-            from vistad.faults import FaultPlan
-
-            self.faults = FaultPlan(cfg.faults, self.clock, budget_s=cfg.deadline.budget_ms / 1000.0)
-            if self.t_nav_start is not None:
-                self.faults.navigation_started(self.t_nav_start)
+        self.faults = FaultPlan.for_config(cfg, self.clock, self.t_nav_start)
         self.pipeline = Pipeline(
-            cfg, self.ctx, policy=self, gate=_Gate(self.supervisor), deadline=self.deadline, counters=self.counters,
+            cfg, self.ctx, policy=self, gate=self.supervisor, deadline=self.deadline, counters=self.counters,
             executor=self._executor_override, faults=self.faults,
         )
 
     def _start_tasks(self) -> None:
         loop = asyncio.get_running_loop()
-        self._source_ended = False
         self._tasks = [
-            loop.create_task(self._acquire(), name="acquisition"),
+            loop.create_task(acquire(self.pipeline, self._stop), name="acquisition"),
             loop.create_task(self._perceive(), name="perception"),
             loop.create_task(self._watchdog(), name="watchdog"),
-            loop.create_task(self._status(), name="status"),
+            loop.create_task(summaries.status_loop(self), name="status"),
         ]
-
-    async def _check_cell(self) -> None:
-        """Every pose the plan can ask for, reachable and clear (vistad.cell.check), when the
-        config's [cell] check_before_arm policy asks for it; ~5 s of CPU, so off the loop."""
-        from vistad.cell.check import check_cell
-        from vistad.cell.options import CellOptions
-        from vistad.config import real_hardware
-
-        cfg = self.config
-        policy = (cfg.settings.get("cell") or CellOptions()).check_before_arm
-        self.cell_report = None
-        if policy == "never" or (policy == "real" and not real_hardware(cfg)):
-            return
-        self._cell_check_pending = True
-        try:
-            self.cell_report = await asyncio.get_running_loop().run_in_executor(None, check_cell, cfg)
-        finally:
-            self._cell_check_pending = False
-        if not self.cell_report.ok:
-            log.error("cell_check_failed", failures=[str(f) for f in self.cell_report.failures][:10])
-        else:
-            log.info("cell_check_passed", poses=len(getattr(self.cell_report, "rows", []) or []))
 
     async def reload(self, path: str | Path | None = None) -> str:
         """Re-read and validate the config; swap the pipeline if allowed. Returns what happened.
@@ -385,20 +310,13 @@ class Daemon:
             log.error("reload_rejected", error=str(e))
             self.bus.publish(topics.LIFECYCLE, "reloaded")
             return f"reload rejected: {e}"
-        old = self.config
-        await self._teardown()
-        self.config = new
-        result = "reloaded"
+        old, result = self.config, "reloaded"
         try:
-            self._build()
-            await self.pipeline.start()
+            await self._swap(new)
         except InputError as e:
             log.error("reload_failed_restoring", error=str(e))
-            await self._teardown()
-            self.config = old
             try:
-                self._build()
-                await self.pipeline.start()
+                await self._swap(old)
             except Exception as e2:  # neither config runs: no pipeline, so nothing may navigate
                 log.error("reload_restore_failed", error=str(e2))
                 self.result = "error"
@@ -407,7 +325,7 @@ class Daemon:
                 self.stop("reload: no runnable config")
                 return f"reload rejected: {e}; restoring the running config failed too ({e2}): stopping"
             result = f"reload rejected: {e}"
-        await self._check_cell()
+        await self.cell.run(self.config)
         self._start_tasks()
         self._swapped.set()
         if result == "reloaded":
@@ -415,14 +333,17 @@ class Daemon:
         self.bus.publish(topics.LIFECYCLE, "reloaded")
         return result
 
-    async def _teardown(self) -> None:
-        """Stop the tasks, hold and close the pipeline (for a reload)."""
+    async def _swap(self, cfg: Config) -> None:
+        """Stop the tasks, hold and close the pipeline, then build and start ``cfg``'s."""
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks = []
         self._hold_outputs("reload")
         await self.pipeline.close(self.config.daemon.shutdown_grace_s)
+        self.config = cfg
+        self._build()
+        await self.pipeline.start()
 
     def healthy(self) -> bool:
         """For the service watchdog: the loop is responsive, every task is alive, and while
@@ -443,65 +364,6 @@ class Daemon:
         return summaries.status_snapshot(self)
 
     # -- tasks -----------------------------------------------------------------------------------
-    async def _acquire(self) -> None:
-        p = self.pipeline
-        limit_s = p.timeouts.source_s
-        failures = 0
-        try:
-            while not self._stop.is_set():
-                try:
-                    async for frame in self._frames_with_deadline(p, limit_s):
-                        failures = 0
-                        if not p.paced:
-                            await p.mailbox.wait_empty()
-                        self.counters.frames += 1
-                        self.t_last_frame = frame.t_acquired if isinstance(frame.t_acquired, float) else self.clock.now()
-                        self.bus.publish(topics.FRAME, frame)
-                        p.mailbox.put(frame)
-                        if self._stop.is_set():
-                            break
-                    return  # the source ended
-                except Exception as e:  # a source bug: hold, restart it, and give up after a few
-                    failures += 1
-                    level = FaultLevel.SAFE_STOP if failures >= SOURCE_RESTARTS else FaultLevel.HOLD
-                    log.error("plugin_failed", plugin=f"source.{p.source.name}", error=repr(e), restarts=failures)
-                    self.report_fault(Fault(f"source.{p.source.name}", f"frames() raised {type(e).__name__}: {e}", level, self.clock.now(), {"auto_clear": False}))
-                    if level is FaultLevel.SAFE_STOP:
-                        return
-                    await self.clock.sleep(0.5)
-        finally:
-            self._source_ended = True
-            p.mailbox.close()
-            log.info("source_ended", frames=self.counters.frames)
-
-    async def _frames_with_deadline(self, p: Pipeline, limit_s: float):
-        """The source's frames; a source silent for ``limit_s`` is reported (HOLD) and waited on."""
-        it = p.source.frames().__aiter__()
-        loop = asyncio.get_running_loop()
-        silent_since: float | None = None
-        while True:
-            nxt = loop.create_task(it.__anext__(), name="source-next")
-            try:
-                while True:
-                    done, _ = await asyncio.wait({nxt}, timeout=limit_s)
-                    if done:
-                        break
-                    now = self.clock.now()
-                    silent_since = silent_since or (now - limit_s)
-                    if self.supervisor.state is State.NAVIGATING:
-                        self.report_fault(Fault("source", f"source has not delivered a frame for {now - silent_since:.2f} s", FaultLevel.HOLD, now, {"auto_clear": True}))
-            except BaseException:
-                nxt.cancel()
-                raise
-            try:
-                frame = nxt.result()
-            except StopAsyncIteration:
-                return
-            if silent_since is not None:
-                silent_since = None
-                self.clear("source")
-            yield frame
-
     async def _perceive(self) -> None:
         p = self.pipeline
         while True:
@@ -509,7 +371,7 @@ class Daemon:
             if frame is None:
                 break
             await p.step(frame)
-        if self._source_ended and not self._stop.is_set():
+        if not self._stop.is_set():  # the mailbox closed by itself: the source ended
             if self.result == "running":
                 self.result = "done" if self.supervisor.state is State.DONE else "source_ended"
             self._stop.set()
@@ -527,15 +389,10 @@ class Daemon:
                 return
             if self.faults is not None:
                 self.faults.tick(now, p)
-            st = self.supervisor.state
-            if st is State.NAVIGATING:
-                age = p.processed_age_s(now, self.t_nav_start or now)
-                if age > nav.max_stale_s:
-                    stuck = p.stuck_stage(now)
-                    if stuck is not None and stuck[0] in p.guards:
-                        self.report_fault(Fault(stuck[0], f"{stuck[0]} has not returned for {stuck[1]:.2f} s", FaultLevel.HOLD, now, {"auto_clear": False}))
-                    else:  # frames do not arrive, or none gets through validation
-                        self.report_fault(Fault("stale", f"no frame processed for {age:.2f} s ({self.counters.frames} acquired, {self.counters.frames_rejected} rejected)", FaultLevel.HOLD, now, {"auto_clear": True}))
+            if self.supervisor.state is State.NAVIGATING:
+                stall = p.stall(now, self.t_nav_start or now)  # a stage that never returns, no frames
+                if stall is not None:
+                    self.report_fault(stall)
                 if not p.outputs_ready():
                     self.report_fault(Fault("output", f"output not ready ({', '.join(p.not_ready())})", FaultLevel.HOLD, now, {"auto_clear": False}))
             if nav.start == "auto":
@@ -552,23 +409,6 @@ class Daemon:
                 self.request("start")
         except TransitionError as e:
             log.debug("auto_start_waiting", reason=str(e))
-
-    async def _status(self) -> None:
-        interval = self.config.daemon.status_interval_s
-        t0, frames0 = self.clock.now(), self.counters.frames
-        while True:
-            await self.clock.sleep(interval)
-            now, frames = self.clock.now(), self.counters.frames
-            fps = (frames - frames0) / max(1e-9, now - t0)
-            t0, frames0 = now, frames
-            log.info("status", **summaries.status_line_fields(self, fps))
-            if self.status_hooks:
-                snap = self.status()
-                for hook in self.status_hooks:
-                    try:
-                        hook(snap)
-                    except Exception:
-                        log.exception("status_hook_failed")
 
     async def _shutdown(self) -> None:
         tasks = self._tasks
@@ -607,26 +447,3 @@ class Daemon:
         if self.lag is not None:
             await self.lag.stop()
         log.info("daemon_stopped", result=self.result, final_state=self.supervisor.state.value)
-
-
-# Re-exports: the loop factory, run() and the summary line moved to their own modules.
-def __getattr__(name: str) -> Any:
-    if name in ("run", "loop_factory"):
-        from vistad.loop import run as _run
-
-        return getattr(_run, name)
-    if name == "summary_line":
-        return summaries.summary_line
-    raise AttributeError(name)
-
-
-def _cell_arm_check(d: "Daemon", what: str) -> str | None:
-    """Refuse to arm (or start/resume) while the cell check of this config has failed."""
-    if d._cell_check_pending:
-        return "the cell check (vistad cell check) is still running"
-    rep = d.cell_report
-    if rep is None or rep.ok:
-        return None
-    names = "; ".join(str(f) for f in rep.failures[:5])
-    more = f" (+{len(rep.failures) - 5} more)" if len(rep.failures) > 5 else ""
-    return f"the cell check failed: {names}{more}; run `vistad cell check -c CONFIG` for the table"

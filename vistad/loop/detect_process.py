@@ -40,8 +40,8 @@ def detect(image: Any, hint: Any, directive: Any = None) -> Any:
     return _DETECTOR.detect(image, hint)
 
 
-def warm_up() -> None:
-    """A no-op round trip (the worker warmed up in its initializer)."""
+def ping() -> None:
+    """A no-op round trip: the worker is up (the detector was built, and warmed up, in its initializer)."""
     return None
 
 

@@ -24,11 +24,9 @@ import asyncio
 import concurrent.futures
 import concurrent.futures.process
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, Protocol
 
-import numpy as np
 import structlog
 
 from vistad import bus as topics
@@ -37,8 +35,9 @@ from vistad.errors import ConfigError, SafetyError, StageTimeout
 from vistad.executors import InlineExecutor
 from vistad.loop import detect_process
 from vistad.loop.mailbox import LatestMailbox
+from vistad.loop.validate import FrameValidator, state_problem, usable_detections
 from vistad.protocols import PluginContext, capability
-from vistad.types import Detection, Fault, FaultLevel, Frame, FrameRecord, MagnetCommand, NavState, is_finite
+from vistad.types import Fault, FaultLevel, Frame, FrameRecord, MagnetCommand, NavState
 
 if TYPE_CHECKING:
     from vistad.config import Config
@@ -71,87 +70,6 @@ def make_context(config: "Config", clock: Any, bus: Any, report_fault: Callable[
     roi = tuple(nav.roi_px) if nav.roi_px else None
     return PluginContext(clock=clock, bus=bus, report_fault=report_fault, twin=twin, projection=projection,
                          roi_px=roi, config_path=config.path, settings=dict(config.settings), shared=shared)  # type: ignore[arg-type]
-
-
-# -- validation -------------------------------------------------------------------------------
-class FrameValidator:
-    """Checks each frame: a 2-D uint8 image of the registration's size that is not uniform, a
-    finite acquisition time that never goes back, a sequence number that always grows."""
-
-    def __init__(self, image_size: tuple[int, int] | None) -> None:
-        self.image_size = image_size  # (width, height) or None to accept any size
-        self.rejected: dict[str, int] = {}
-        self._warned: set[str] = set()
-        self._last_seq: int | None = None
-        self._last_t: float | None = None
-
-    def check(self, frame: Frame) -> str | None:
-        """None if the frame is usable, else the reason (counted, logged once per reason)."""
-        img = frame.image
-        reason = None
-        if not isinstance(img, np.ndarray):
-            reason = f"frame is {type(img).__name__}, expected a numpy image"
-        elif img.size == 0:
-            reason = "frame is empty"
-        elif img.ndim != 2:
-            reason = f"frame has shape {list(img.shape)}, expected a 2-D grayscale image"
-        elif img.dtype != np.uint8:
-            reason = f"frame dtype is {img.dtype}, expected uint8"
-        elif self.image_size is not None and (img.shape[1], img.shape[0]) != tuple(self.image_size):
-            reason = f"frame is {img.shape[1]}x{img.shape[0]} px, the registration expects {self.image_size[0]}x{self.image_size[1]}"
-        elif img.min() == img.max():
-            reason = f"frame is uniform (every pixel {int(img.flat[0])}), no image content"
-        elif not (isinstance(frame.t_acquired, (int, float)) and math.isfinite(frame.t_acquired)):
-            reason = f"frame time {frame.t_acquired!r} is not a finite number"
-        elif self._last_t is not None and frame.t_acquired < self._last_t:
-            reason = f"frame time goes back, {frame.t_acquired:.3f} s after {self._last_t:.3f} s"
-        elif not isinstance(frame.seq, int) or (self._last_seq is not None and frame.seq <= self._last_seq):
-            reason = f"frame sequence number {frame.seq} repeats or goes back (after {self._last_seq})"
-        if isinstance(frame.seq, int) and (self._last_seq is None or frame.seq > self._last_seq):
-            self._last_seq = frame.seq  # every delivered number counts: a repeat of a rejected one is a repeat
-        if reason is not None:
-            key = reason.split(",")[0].split(" (")[0]
-            self.rejected[key] = self.rejected.get(key, 0) + 1
-            if key not in self._warned:
-                self._warned.add(key)
-                log.warning("frame_rejected", seq=frame.seq, reason=reason, source=frame.source)
-            return reason
-        self._last_t = float(frame.t_acquired)
-        return None
-
-    @property
-    def total_rejected(self) -> int:
-        return sum(self.rejected.values())
-
-
-def usable_detections(cands: Any, image_shape: tuple[int, ...]) -> tuple[list[Detection], int]:
-    """The detector's candidates that are Detections with finite numbers, a confidence in
-    [0, 1] and a centre inside the image; and how many were dropped."""
-    if not isinstance(cands, (list, tuple)):
-        raise TypeError(f"detector returned {type(cands).__name__}, expected a list of Detection")
-    h, w = image_shape[:2]
-    out = [
-        c for c in cands
-        if isinstance(c, Detection) and is_finite(c.u_px, c.v_px, c.confidence)
-        and 0.0 <= c.confidence <= 1.0 and -0.5 <= c.u_px <= w - 0.5 and -0.5 <= c.v_px <= h - 0.5
-    ]
-    return out, len(cands) - len(out)
-
-
-def state_problem(state: Any, twin: Any) -> str | None:
-    """None when ``state`` is a usable NavState on ``twin``, else what is wrong with it."""
-    if not isinstance(state, NavState):
-        return f"returned {type(state).__name__}, expected a NavState"
-    if not is_finite(state.s_mm, state.position_mm, state.tangent, state.stale_age_s):
-        return f"returned non-finite numbers (s = {state.s_mm}, position = {list(state.position_mm)})"
-    if twin is not None:
-        if not -1.0 <= state.s_mm <= twin.length_mm + 1.0:
-            return f"returned s = {state.s_mm:.1f} mm outside the twin (0..{twin.length_mm:.1f} mm)"
-        if state.milestone is not None and not 0 <= state.milestone < twin.n_milestones:
-            return f"returned milestone {state.milestone} outside 0..{twin.n_milestones - 1}"
-        if float(np.linalg.norm(np.subtract(state.position_mm, twin.point_at(state.s_mm)))) > 50.0:
-            return f"returned a position {list(state.position_mm)} mm far off the twin centerline"
-    return None
 
 
 @dataclass
@@ -401,7 +319,7 @@ class Pipeline:
     async def start(self) -> None:
         """Spawn the detector worker (process executor) and start the outputs."""
         if self.in_process:
-            await asyncio.get_running_loop().run_in_executor(self.executor, detect_process.warm_up)
+            await asyncio.get_running_loop().run_in_executor(self.executor, detect_process.ping)
         for out in self.all_outputs:
             await out.start()
 
@@ -456,10 +374,39 @@ class Pipeline:
     def not_ready(self) -> list[str]:
         return [o.name for o in [*self.arm_outputs, *([self.rotor] if self.rotor is not None else [])] if not o.ready()]
 
+    def drive_refusal(self, now: float) -> str | None:
+        """Why navigation may not (re)start now, or None: starting and resuming need a fresh,
+        initialized state, no stage still stuck on an older frame and ready outputs."""
+        st, max_stale_s = self.state, self.config.navigation.max_stale_s
+        if st is None or not st.initialized:
+            return "the robot is not localized yet"
+        age = now - st.t + st.stale_age_s
+        if age > max_stale_s:
+            return f"the last accepted detection is {age:.2f} s old (navigation.max_stale_s = {max_stale_s})"
+        stuck = [g.name for g in self.guards.values() if g.busy]
+        if stuck:
+            return f"the {', '.join(stuck)} has not returned yet"
+        if not self.outputs_ready():
+            return f"outputs not ready ({', '.join(self.not_ready())})"
+        return None
+
     def processed_age_s(self, now: float, since: float) -> float:
         """Seconds since the last processed frame (or since ``since`` when none yet)."""
         ref = self.t_last_processed if self.t_last_processed is not None else since
         return now - ref
+
+    def stall(self, now: float, since: float) -> Fault | None:
+        """A HOLD when no frame was processed for ``navigation.max_stale_s`` (counted from
+        ``since`` while none was yet): the stage a frame is stuck in, else "no frame processed"
+        (frames do not arrive, or none gets through validation). None while frames get through."""
+        age = self.processed_age_s(now, since)
+        if age <= self.config.navigation.max_stale_s:
+            return None
+        stuck = self.stuck_stage(now)
+        if stuck is not None and stuck[0] in self.guards:
+            return Fault(stuck[0], f"{stuck[0]} has not returned for {stuck[1]:.2f} s", FaultLevel.HOLD, now, {"auto_clear": False})
+        c = self.counters
+        return Fault("stale", f"no frame processed for {age:.2f} s ({c.frames} acquired, {c.frames_rejected} rejected)", FaultLevel.HOLD, now, {"auto_clear": True})
 
     def stuck_stage(self, now: float) -> tuple[str, float] | None:
         """The stage a frame has been waiting on, and for how long (None when none)."""
@@ -478,7 +425,7 @@ class Pipeline:
         now = self._timer
         vlog.bind_frame(frame.seq)
         t0 = now()
-        if self.validator.check(frame) is not None or self._too_old(frame):
+        if self.validator.check(frame) is not None or self.validator.too_old(frame, self.ctx.clock.now(), self.config.navigation.max_stale_s):
             self.counters.frames_rejected += 1
             return None
         if any(g.busy for g in self.guards.values()):
@@ -569,17 +516,6 @@ class Pipeline:
         log.debug("frame", candidates=len(cands), milestone=state.milestone if state else None, e2e_ms=round(stages["end_to_end"], 3))
         return record
 
-    def _too_old(self, frame: Frame) -> bool:
-        """A frame stamped more than max_stale_s before now (or in the future): a source clock
-        that went back or a stalled transport; never a basis for a command."""
-        age = self.ctx.clock.now() - frame.t_acquired
-        if -0.5 <= age <= self.config.navigation.max_stale_s:
-            return False
-        key = "frame time far from now"
-        self.validator.rejected[key] = self.validator.rejected.get(key, 0) + 1
-        log.warning("frame_rejected", seq=frame.seq, reason=f"frame is {age:.2f} s old on arrival (navigation.max_stale_s = {self.config.navigation.max_stale_s})")
-        return True
-
     async def _call(self, guard: StageGuard, executor: concurrent.futures.Executor, fn: Callable[..., Any], *args: Any) -> Any:
         """``fn(*args)`` on ``executor`` within ``guard.timeout_s``; StageTimeout (call abandoned)."""
         if isinstance(executor, InlineExecutor):
@@ -625,13 +561,18 @@ class Pipeline:
             guard.abandoned.add_done_callback(lambda _f: self.localizer.reset())  # its state is suspect
         self.policy.report_fault(Fault(guard.name, reason, level, now, {"auto_clear": False, "stage": guard.name}))
 
+    def kill_worker(self) -> list[int]:
+        """SIGKILL the detector worker process (an injected fault); the next detect call finds
+        the pool broken and respawns it. The pids killed (none without a worker process)."""
+        return detect_process.kill_workers(self.executor) if self.in_process else []
+
     def respawn_worker(self) -> None:
         """Kill the detector worker process and start a fresh one (frames skip until it is up)."""
         old = self.executor
         detect_process.kill_workers(old)
         old.shutdown(wait=False, cancel_futures=True)
         self.executor = self._make_detector_executor()
-        fut = asyncio.get_running_loop().run_in_executor(self.executor, detect_process.warm_up)
+        fut = asyncio.get_running_loop().run_in_executor(self.executor, detect_process.ping)
         g = self.guards["detector"]
         g.abandoned = fut  # busy until the new worker answers
         self._abandoned_at["detector"] = self.ctx.clock.now()
@@ -668,6 +609,26 @@ class Pipeline:
             self.policy.clear("localizer")
 
     # -- commands -------------------------------------------------------------------------
+    def on_request(self, what: str, now: float, goal: int | None = None) -> None:
+        """The actuation's answer to an operator request the supervisor allowed: start and
+        resume commands go out; reverse and goal ones only while navigating (else the actuation
+        just remembers them); pause stops the spin at once; stop holds every output."""
+        if what == "stop":
+            self.actuation.request("stop", self.state, now)
+            self.hold_outputs("stop requested")
+            return
+        cmd = self.actuation.request(what, self.state, now, goal=goal)
+        if cmd is None:
+            return
+        if what == "pause":
+            self.dispatch(cmd, force=True)
+        elif what in ("start", "resume") or self.gate.navigating:
+            self.dispatch(cmd)
+
+    def resettable_outputs(self) -> list[Any]:
+        """Outputs that latch their own faults (a CiA 402 drive): an acknowledge resets them."""
+        return [o for o in self.all_outputs if capability(o, "rotor" if o is self.rotor else "output", "acknowledges_faults")]
+
     def dispatch(self, cmd: MagnetCommand, force: bool = False) -> bool:
         """Validate and hand a command to every output. False if it was refused."""
         clock = self.ctx.clock

@@ -6,11 +6,15 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+import structlog
+
 from vistad import __version__
 from vistad.protocols import capability
 
 if TYPE_CHECKING:
     from vistad.loop.daemon import Daemon
+
+log = structlog.get_logger("vistad.daemon")  # the status line is the daemon's
 
 
 def _round(x: Any, nd: int = 3) -> Any:
@@ -51,6 +55,26 @@ def status_snapshot(d: "Daemon") -> dict[str, Any]:
         "last_command": None if cmd is None else cmd.to_json(),
         "plugins": {k: v.name for k, v in d.config.slots.items()} | {"output": [o.name for o in d.config.outputs]},
     }
+
+
+async def status_loop(d: "Daemon") -> None:
+    """The daemon's status task: one ``status`` info line every ``daemon.status_interval_s``,
+    and each snapshot to the ``status_hooks`` (a hook that fails is logged, never fatal)."""
+    interval = d.config.daemon.status_interval_s
+    t0, frames0 = d.clock.now(), d.counters.frames
+    while True:
+        await d.clock.sleep(interval)
+        now, frames = d.clock.now(), d.counters.frames
+        fps = (frames - frames0) / max(1e-9, now - t0)
+        t0, frames0 = now, frames
+        log.info("status", **status_line_fields(d, fps))
+        if d.status_hooks:
+            snap = status_snapshot(d)
+            for hook in d.status_hooks:
+                try:
+                    hook(snap)
+                except Exception:
+                    log.exception("status_hook_failed")
 
 
 def status_line_fields(d: "Daemon", fps: float) -> dict[str, Any]:
@@ -115,7 +139,7 @@ def run_summary(d: "Daemon") -> dict[str, Any]:
 
 def _imaging(p: Any) -> dict[str, Any]:
     """Pulses fired and skipped by the imaging policy (fixed: every opportunity fires)."""
-    im = getattr(p, "imaging", None) if p is not None else None
+    im = p.imaging if p is not None else None
     if im is None:
         return {"pulses_fired": None, "pulses_skipped": None, "imaging": None}
     st = im.stats()

@@ -62,6 +62,7 @@ class Supervisor:
         self._on_change = on_change
         self.holds = 0
         self.safe_stops = 0
+        self._resume_to = State.NAVIGATING  # where leaving HOLD goes: the state the HOLD came from
 
     # -- requests from the operator / auto-start ---------------------------------------------
     def request(self, what: str, reason: str = "") -> Transition:
@@ -72,7 +73,7 @@ class Supervisor:
             raise TransitionError(f"cannot {what} while {self.state.value}")
         if what == "resume" and self.state is State.HOLD:
             self.hold_causes.clear()
-            target = getattr(self, "_resume_to", State.NAVIGATING)  # back to where the HOLD came from
+            target = self._resume_to  # back to where the HOLD came from
         if what in ("acknowledge", "stop", "arm", "start"):
             self.hold_causes.clear()
         return self._go(target, reason or what)
@@ -98,7 +99,7 @@ class Supervisor:
         if self.hold_causes.pop(source, None) is None:
             return None
         if self.state is State.HOLD and not self.hold_causes:
-            return self._go(getattr(self, "_resume_to", State.NAVIGATING), f"{source} recovered")
+            return self._go(self._resume_to, f"{source} recovered")
         return None
 
     def safe_stop(self, source: str, reason: str) -> Transition | None:
@@ -112,11 +113,20 @@ class Supervisor:
             return self._go(State.DONE, reason)
         return None
 
-    # -- queries ---------------------------------------------------------------------------------
+    # -- queries (also the pipeline's gate: what it may do now) --------------------------------
+    @property
+    def navigating(self) -> bool:
+        """True when fresh states make commands."""
+        return self.state is State.NAVIGATING
+
     @property
     def driving(self) -> bool:
         """True when commands may go to the actuator."""
         return self.state in (State.NAVIGATING, State.PAUSED)
+
+    @property
+    def state_name(self) -> str:
+        return self.state.value
 
     def _go(self, new: State, reason: str) -> Transition:
         tr = Transition(self.state, new, reason, self._now())

@@ -17,13 +17,24 @@ there. The loop reads them only through :func:`capability`, so each is declared 
 its meaning and default, and a misspelled name is an error rather than a silent default.
 :func:`missing_members` is what registration checks: every required method of the kind's
 Protocol must exist on the class.
+
+**Stats, one shape.** Every ``stats()`` (required of actuations, outputs, rotors and imaging
+policies; optional for sources, detectors and localizers) returns :data:`Stats`: counters and
+figures by name. Plugins that bump counters in their hot path keep them in a :class:`Counters`
+(``self.stats = Counters(frames=0, ...)``; ``self.stats["frames"] += 1``), which is itself the
+``stats()`` callable. The loop reads them only through :func:`plugin_stats`.
+
+There is no warm-up hook: heavy start-up work (imports, a model session, a warm-up inference)
+belongs in the plugin's ``__init__``, which runs before the daemon is ready (and in the worker
+process when ``daemon.detector_executor = "process"``).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, AsyncIterator, Callable, ClassVar, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, AsyncIterator, Callable, ClassVar, Mapping, Protocol, Union, runtime_checkable
 
 import numpy as np
 
@@ -36,6 +47,24 @@ if TYPE_CHECKING:
     from vistad.twin.projection import Projection
 
 KINDS: tuple[str, ...] = ("source", "detector", "localizer", "actuation", "output", "rotor", "imaging")
+
+StatValue = Union[int, float, str, bool, None, Mapping[str, "StatValue"], list]
+Stats = Mapping[str, StatValue]
+"""What every ``stats()`` returns: names (snake_case, units in the name) to JSON values: a
+finite number, a string, a bool, None, a list, or a nested mapping (e.g. a latency summary)."""
+
+
+class Counters(dict[str, int]):
+    """A plugin's named counters, bumped in its hot path (``self.stats["fallbacks"] += 1``).
+    Calling it returns the :data:`Stats` snapshot, so a plugin that keeps its counters as
+    ``self.stats = Counters(...)`` has the same ``stats()`` as every other plugin."""
+
+    def __call__(self) -> dict[str, int]:
+        return dict(self)
+
+
+def _no_stats() -> dict[str, Any]:
+    return {}
 
 
 @dataclass
@@ -133,7 +162,7 @@ class Actuation(Protocol):
 
     def request(self, what: str, state: NavState | None, now: float, goal: int | None = None) -> MagnetCommand | None: ...
 
-    def stats(self) -> dict[str, Any]: ...
+    def stats(self) -> Stats: ...
 
 
 @runtime_checkable
@@ -158,7 +187,7 @@ class Output(Protocol):
 
     def ready(self) -> bool: ...
 
-    def stats(self) -> dict[str, Any]: ...
+    def stats(self) -> Stats: ...
 
     async def close(self) -> None: ...
 
@@ -200,7 +229,7 @@ class Imaging(Protocol):
         """The longest gap the policy leaves between pulses while navigating (0: every one)."""
         ...
 
-    def stats(self) -> dict[str, Any]: ...
+    def stats(self) -> Stats: ...
 
     def close(self) -> None: ...
 
@@ -226,10 +255,11 @@ OPTIONAL: dict[str, dict[str, Any]] = {
         "simulated": False,
         # True: the source asks an imaging policy before each X-ray pulse (set_pulse_gate)
         "accepts_pulse_requests": False,
+        "stats": _no_stats,  # stats() -> Stats (see Counters)
     },
-    "detector": {**_COMMON},
+    "detector": {**_COMMON, "stats": _no_stats},
     # True: predict(t) -> (s_mm, std_mm) exists (a Predictor), for imaging policies
-    "localizer": {**_COMMON, "predicts": False},
+    "localizer": {**_COMMON, "predicts": False, "stats": _no_stats},
     "actuation": {**_COMMON},
     # True for an output that moves the arm: navigation needs it ready() to start or resume
     "output": {**_COMMON, "controls_arm": False, "acknowledges_faults": False},
@@ -262,6 +292,31 @@ def capability(plugin: Any, kind: str, name: str) -> Any:
     """The plugin's value of a declared optional capability, or its documented default."""
     default = OPTIONAL[kind][name]  # KeyError: not a declared capability of this kind
     return getattr(plugin, name, default)
+
+
+def plugin_stats(plugin: Any, kind: str) -> dict[str, Any]:
+    """``plugin.stats()`` (declared or required for ``kind``) as a plain JSON-able dict: a
+    mapping is required (TypeError otherwise: a plugin bug, not silently dropped), non-finite
+    numbers become None (a summary never holds NaN)."""
+    stats = capability(plugin, kind, "stats") if "stats" in OPTIONAL[kind] else plugin.stats
+    value = stats()
+    if not isinstance(value, Mapping):
+        raise TypeError(f"{kind} '{plugin.name}': stats() returned {type(value).__name__}, expected a mapping (vistad.protocols.Stats)")
+    return {str(k): _json_value(v) for k, v in value.items()}
+
+
+def _json_value(v: Any) -> Any:
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return v
+    if isinstance(v, (int, float)):
+        return v if math.isfinite(v) else None
+    if isinstance(v, Mapping):
+        return {str(k): _json_value(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_value(x) for x in v]
+    if isinstance(v, np.generic):  # a numpy scalar
+        return _json_value(v.item())
+    return str(v)
 
 
 def missing_members(kind: str, cls: type) -> list[str]:

@@ -126,3 +126,111 @@ def test_plugins_command_lists_kind_name_origin_version():
     for col in ("KIND", "NAME", "ORIGIN", "VERSION"):
         assert col in header
     assert any(line.split()[:3] == ["source", "video", "builtin"] for line in r.stdout.splitlines()[1:])
+
+
+# -- registration checks, declared capabilities, one stats shape -------------------------------
+
+
+def _detector_class(**members):
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class Options:
+        pass
+
+    return type("Det", (), {"name": "det", "kind": "detector", "Options": Options, "__init__": lambda self, o, c: None, **members})
+
+
+def test_a_misspelled_hookimpl_is_an_error_not_ignored():
+    import types
+
+    from vistad.hookspecs import hookimpl
+
+    mod = types.ModuleType("typo_plugin")
+    mod.vistad_register_detectrs = hookimpl(lambda: [])  # one letter off vistad_register_detectors
+    with pytest.raises(ConfigError, match="vistad_register_detectrs") as e:
+        make_plugin_manager(autoload=False, extra=(mod,))
+    assert "vistad_register_detectors" in str(e.value)  # names the hooks there are
+
+
+def test_a_class_missing_its_kinds_protocol_fails_at_registration():
+    import types
+
+    from vistad.hookspecs import hookimpl
+
+    mod = types.ModuleType("no_detect_plugin")
+    mod.vistad_register_detectors = hookimpl(lambda: [_detector_class()])  # no detect()
+    with pytest.raises(ConfigError, match=r"does not implement the detector protocol: missing detect"):
+        Catalogue(make_plugin_manager(autoload=False, extra=(mod,)))
+    ok = types.ModuleType("detect_plugin")
+    ok.vistad_register_detectors = hookimpl(lambda: [_detector_class(detect=lambda self, image, hint: [])])
+    assert Catalogue(make_plugin_manager(autoload=False, extra=(ok,))).get("detector", "det") is not None
+
+
+def test_capabilities_are_declared_once_and_a_misspelled_one_is_an_error():
+    from vistad.protocols import OPTIONAL, capability
+
+    class Source:
+        paced = False
+
+    assert capability(Source(), "source", "paced") is False
+    assert capability(object(), "source", "paced") is OPTIONAL["source"]["paced"] is True  # the declared default
+    with pytest.raises(KeyError):
+        capability(Source(), "source", "pacd")
+    with pytest.raises(KeyError):  # a capability of another kind
+        capability(Source(), "detector", "paced")
+
+
+def test_stats_have_one_shape():
+    import math
+
+    from vistad.protocols import Counters, plugin_stats
+
+    class Det:
+        name = "det"
+
+        def __init__(self):
+            self.stats = Counters(frames=0, fallbacks=0)
+
+    d = Det()
+    d.stats["frames"] += 2  # the hot path bumps counters like a dict ...
+    assert plugin_stats(d, "detector") == {"frames": 2, "fallbacks": 0}  # ... and stats() is the snapshot
+    snap = d.stats()
+    d.stats["frames"] += 1
+    assert snap == {"frames": 2, "fallbacks": 0} and type(snap) is dict  # a copy, not a live view
+    assert plugin_stats(object(), "localizer") == {}  # optional for detectors, localizers, sources
+
+    class Out:
+        name = "o"
+
+        def stats(self):
+            import numpy as np
+
+            return {"lat_ms": {"p50": float("nan"), "max": np.float64(2.5)}, "n": np.int64(3), "ok": True, "path": None}
+
+    assert plugin_stats(Out(), "output") == {"lat_ms": {"p50": None, "max": 2.5}, "n": 3, "ok": True, "path": None}
+    assert not any(isinstance(v, float) and math.isnan(v) for v in plugin_stats(Out(), "output")["lat_ms"].values())
+
+    class Bad:
+        name = "bad"
+
+        def stats(self):
+            return [1, 2]
+
+    with pytest.raises(TypeError, match="expected a mapping"):
+        plugin_stats(Bad(), "actuation")
+
+
+def test_every_builtin_plugin_with_stats_has_the_one_shape():
+    """By reading the classes: a plugin's stats is a method, or a Counters set in __init__."""
+    import inspect
+
+    from vistad.protocols import OPTIONAL
+
+    cat = Catalogue(make_plugin_manager(autoload=False))
+    for info in cat.all():
+        src = inspect.getsource(info.cls)
+        if "stats" not in OPTIONAL.get(info.kind, {}) or callable(getattr(info.cls, "stats", None)):
+            continue  # required of the kind (checked at registration) or a method
+        if "self.stats" in src:
+            assert "self.stats = Counters(" in src, f"{info.kind} '{info.name}': self.stats must be a vistad.protocols.Counters"

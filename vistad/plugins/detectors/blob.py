@@ -63,7 +63,7 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.detectors.explain import Candidate, MissReport, explain_from_trace
 from vistad.plugins.detectors.roi import CenterlineBand, check_roi, roi_box
-from vistad.protocols import PluginContext
+from vistad.protocols import Counters, PluginContext
 from vistad.types import Detection, SearchHint
 
 log = structlog.get_logger(__name__)
@@ -166,8 +166,8 @@ class BlobDetector:
         lumen_mm = float(getattr(ctx.twin, "lumen_radius_mm", None) or 1.0) if ctx.twin is not None else 1.0
         self.band = CenterlineBand.from_context(ctx, lumen_mm + o.roi_band_mm) if o.roi_band_mm > 0 else None
         self._on_line_px = (lumen_mm + o.prior_offset_mm) * px
-        self.stats: dict[str, int] = {"frames": 0, "window_searches": 0, "line_searches": 0, "fallbacks": 0, "detections": 0,
-                                      "prior_accepts": 0}
+        self.stats = Counters({"frames": 0, "window_searches": 0, "line_searches": 0, "fallbacks": 0, "detections": 0,
+                                      "prior_accepts": 0})
 
     # -- construction helpers ------------------------------------------------------------------
     @staticmethod

@@ -57,7 +57,7 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.detectors.explain import Candidate, MissReport, explain_from_trace
 from vistad.plugins.detectors.roi import CenterlineBand, check_roi as _check_roi, roi_box as _roi_box
-from vistad.protocols import PluginContext
+from vistad.protocols import Counters, PluginContext
 from vistad.types import Detection, SearchHint
 
 log = structlog.get_logger(__name__)
@@ -108,7 +108,7 @@ class YoloDetector:
         self.band = CenterlineBand.from_context(ctx, lumen_mm + o.roi_band_mm) if o.roi_band_mm > 0 else None
         self._frame = np.zeros((1, 1), np.uint8)
         self.model_path = self._model_path(o, ctx)
-        self.stats: dict[str, int] = {"frames": 0, "crop_searches": 0, "line_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0}
+        self.stats = Counters({"frames": 0, "crop_searches": 0, "line_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0})
         if o.backend == "onnxruntime":
             self._engine: _Engine = _OrtEngine(self.model_path, o.threads)
         else:

@@ -99,7 +99,7 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.twin.projected import ProjectedCenterline, milestone_with_hysteresis
 from vistad.plugins.localizers.speed import SpeedTracker
-from vistad.protocols import PluginContext
+from vistad.protocols import Counters, PluginContext
 from vistad.types import Detection, NavState, SearchHint
 
 log = structlog.get_logger(__name__)
@@ -211,10 +211,10 @@ class KalmanLocalizer:
         # segment geometry for the global search
         self._a, self._d, self._dd = pc.seg_a, pc.seg_d, pc.seg_dd
 
-        self.stats: dict[str, int] = {
+        self.stats = Counters({
             "frames": 0, "accepted": 0, "no_candidates": 0, "rejected": 0, "rejected_frames": 0, "maneuvers": 0, "reinits": 0,
             "ambiguous_inits": 0, "late_applied": 0, "too_late": 0, "milestone_changes": 0, "uncertain_changes": 0,
-        }
+        })
         self._speed = SpeedTracker()
         self.reset()
 

@@ -56,7 +56,7 @@ import structlog
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.localizers.speed import SpeedTracker
-from vistad.protocols import PluginContext
+from vistad.protocols import Counters, PluginContext
 from vistad.twin.projected import ProjectedCenterline, milestone_with_hysteresis  # noqa: F401  (re-exported)
 from vistad.types import Detection, NavState, SearchHint, as_vec3
 
@@ -110,9 +110,9 @@ class MilestoneLocalizer:
         self._s, self.centerline_px = pc.s_mm, pc.uv_px
         self._a, self._d, self._dd = pc.seg_a, pc.seg_d, pc.seg_dd
         self._mmpp = np.array([float(proj.mm_per_px(m)) for m in twin.milestones_mm])
-        self.stats: dict[str, int] = {
+        self.stats = Counters({
             "frames": 0, "accepted": 0, "no_candidates": 0, "rejected": 0, "clamped": 0, "ambiguous_inits": 0, "milestone_changes": 0,
-        }
+        })
         self._speed = SpeedTracker(instant_window_s=o.speed_window_s)
         self.reset()
 

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 import structlog
 
 from vistad import __version__
-from vistad.protocols import capability
+from vistad.protocols import capability, plugin_stats
 
 if TYPE_CHECKING:
     from vistad.loop.daemon import Daemon
@@ -129,8 +129,11 @@ def run_summary(d: "Daemon") -> dict[str, Any]:
         "final_state": d.supervisor.state.value,
         "final_milestone": d.state.milestone if d.state else None,
         "transitions": [{"t": round(t.t - (d.t_started or 0), 3), "from": t.old.value, "to": t.new.value, "reason": t.reason} for t in history],
-        "actuation": p.actuation.stats() if p is not None and p.actuation is not None else {},
-        "outputs": {o.name: o.stats() for o in d.all_outputs},
+        "actuation": plugin_stats(p.actuation, "actuation") if p is not None and p.actuation is not None else {},
+        # the detector's counters live in the worker process when it runs in one (not fetched)
+        "detector": plugin_stats(p.detector, "detector") if p is not None and not p.in_process else None,
+        "localizer": plugin_stats(p.localizer, "localizer") if p is not None else None,
+        "outputs": {o.name: plugin_stats(o, "rotor" if o is p.rotor else "output") for o in d.all_outputs},
         "plugins": d.config.plugin_versions(),
         "session": d.session_id,
         "vistad_version": __version__,
@@ -142,7 +145,7 @@ def _imaging(p: Any) -> dict[str, Any]:
     im = p.imaging if p is not None else None
     if im is None:
         return {"pulses_fired": None, "pulses_skipped": None, "imaging": None}
-    st = im.stats()
+    st = plugin_stats(im, "imaging")
     return {"pulses_fired": int(st.get("pulses_fired", 0)), "pulses_skipped": int(st.get("pulses_skipped", 0)),
             "imaging": {"policy": im.name, **st}}
 

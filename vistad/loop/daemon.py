@@ -37,7 +37,7 @@ from vistad.executors import InlineExecutor  # noqa: F401  (re-exported for test
 from vistad.faults import FaultPlan
 from vistad.loop import summary as summaries
 from vistad.loop.acquisition import acquire
-from vistad.loop.deadline import DeadlineMonitor, DeadlinePolicy, LoopLagMonitor
+from vistad.loop.deadline import DeadlineMonitor, LoopLagMonitor
 from vistad.loop.pipeline import Pipeline, RunCounters, make_context
 from vistad.loop.run import run  # noqa: F401  (re-exported: vistad.cli, tests)
 from vistad.loop.startup import CellCheck
@@ -73,11 +73,7 @@ class Daemon:
         self.counters = RunCounters()
         self.faults_seen: dict[str, int] = {}
         self.supervisor = Supervisor(self.clock.now, self._on_transition)
-        self.deadline = DeadlineMonitor(
-            DeadlinePolicy(config.deadline.budget_ms, config.deadline.tolerance_ms, config.deadline.hold_after_misses, config.deadline.safe_stop_after_misses),
-            self.report_fault,
-            window=config.deadline.window,
-        )
+        self.deadline = DeadlineMonitor.from_config(config.deadline, self.report_fault)
         self._shared = shared if shared is not None else {}
         self._stop = asyncio.Event()
         self._swapped = asyncio.Event()
@@ -298,14 +294,12 @@ class Daemon:
             log.warning("reload_refused", reason=msg)
             return msg
         self.bus.publish(topics.LIFECYCLE, "reloading")
+        # parsing and plugin imports take milliseconds: off the loop (FRI answers meanwhile); a
+        # layered run (-c base -c site --set k=v) reads the same layers again, a path given is one file
+        extra = self._extra_plugins
+        load = (lambda: load_config(path, extra_plugins=extra)) if explicit else (lambda: reload_config(self.config, extra_plugins=extra))
         try:
-            # parsing and plugin imports take milliseconds: off the loop (FRI answers meanwhile)
-            # a layered run (-c base -c site --set k=v) reads the same layers again; a path given
-            # explicitly is loaded as one file
-            if explicit:
-                new = await asyncio.get_running_loop().run_in_executor(None, lambda: load_config(path, extra_plugins=self._extra_plugins))
-            else:
-                new = await asyncio.get_running_loop().run_in_executor(None, lambda: reload_config(self.config, extra_plugins=self._extra_plugins))
+            new = await asyncio.get_running_loop().run_in_executor(None, load)
         except InputError as e:
             log.error("reload_rejected", error=str(e))
             self.bus.publish(topics.LIFECYCLE, "reloaded")

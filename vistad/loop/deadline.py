@@ -13,7 +13,7 @@ from __future__ import annotations
 import asyncio
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import structlog
@@ -85,6 +85,11 @@ class DeadlineMonitor:
         self.consecutive_misses = 0
         self.stale = 0
         self._escalated: FaultLevel | None = None
+
+    @classmethod
+    def from_config(cls, d: "Any", report_fault: Callable[[Fault], None]) -> "DeadlineMonitor":
+        """The monitor of a config's ``[deadline]`` table (``vistad.config.DeadlineOptions``)."""
+        return cls(DeadlinePolicy(d.budget_ms, d.tolerance_ms, d.hold_after_misses, d.safe_stop_after_misses), report_fault, window=d.window)
 
     def is_stale(self, t_acquired: float, now: float) -> bool:
         """True when a result from a frame acquired at ``t_acquired`` is too late to act on."""

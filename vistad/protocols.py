@@ -261,11 +261,13 @@ OPTIONAL: dict[str, dict[str, Any]] = {
     # True: predict(t) -> (s_mm, std_mm) exists (a Predictor), for imaging policies
     "localizer": {**_COMMON, "predicts": False, "stats": _no_stats},
     "actuation": {**_COMMON},
-    # True for an output that moves the arm: navigation needs it ready() to start or resume
-    "output": {**_COMMON, "controls_arm": False, "acknowledges_faults": False},
-    # True: ``async acknowledge()`` resets the device's own latched fault (a drive fault); the
-    # operator's acknowledge calls it (from HOLD or SAFE_STOP)
-    "rotor": {**_COMMON, "controls_arm": False, "acknowledges_faults": False},
+    # controls_arm, True for an output that moves the arm: navigation needs it ready() to start
+    # or resume; simulated, True for an arm output or rotor that moves nothing real (the bench's
+    # emulators): a config with any other one is real hardware (vistad.config.real_hardware)
+    "output": {**_COMMON, "controls_arm": False, "acknowledges_faults": False, "simulated": False},
+    # acknowledges_faults, True: ``async acknowledge()`` resets the device's own latched fault (a
+    # drive fault); the operator's acknowledge calls it (from HOLD or SAFE_STOP)
+    "rotor": {**_COMMON, "controls_arm": False, "acknowledges_faults": False, "simulated": False},
     "imaging": {**_COMMON},
 }
 

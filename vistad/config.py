@@ -40,6 +40,7 @@ from typing import Any
 
 from vistad.errors import ConfigError
 from vistad.options import build_options, option_fields, options_to_dict, shown
+from vistad.protocols import capability
 from vistad.registry import Catalogue, PluginInfo, make_plugin_manager
 
 DEFAULT_CONFIG_PATHS = (Path("/etc/vistad/vistad.toml"),)
@@ -199,7 +200,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     catalogue = Catalogue(pm)
     everywhere: set[str] = set()
     for info in catalogue.all():
-        everywhere |= set(getattr(info.cls, "settings_sections", None) or {})
+        everywhere |= set(capability(info.cls, info.kind, "settings_sections") or {})
     valid_tables = set(CORE_SECTIONS) | {"safety", "api", "output", "cell", "faults", *SINGLE_SLOTS} | everywhere
     for name in sections:
         if name not in valid_tables:
@@ -246,7 +247,7 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     # tables that the selected plugins declare (e.g. the simulated bench's [sim])
     declared: dict[str, type] = {}
     for sel in list(slots.values()) + outputs:
-        for name, cls in (getattr(sel.info.cls, "settings_sections", None) or {}).items():
+        for name, cls in (capability(sel.info.cls, sel.info.kind, "settings_sections") or {}).items():
             declared[name] = cls
     settings: dict[str, Any] = {}
     from vistad.cell.options import CellOptions  # [cell]: the physical cell (vistad cell check / touch)
@@ -283,7 +284,7 @@ def real_arm(cfg: Config) -> list[str]:
     names = [o.name for o in cfg.outputs]
     out: list[str] = []
     for sel in cfg.outputs:
-        if not getattr(sel.info.cls, "controls_arm", False):
+        if not capability(sel.info.cls, "output", "controls_arm"):
             continue
         if sel.name == "fri":
             host = str(sel.options.controller_host)
@@ -291,7 +292,7 @@ def real_arm(cfg: Config) -> list[str]:
                 out.append(f"[output] use = {names!r} has 'fri' without 'sim_robot': a real controller at [output.fri] controller_host = {host!r}")
             elif not _is_loopback(host):
                 out.append(f"[output.fri] controller_host = {host!r} is not the loopback 'sim_robot'")
-        elif not getattr(sel.info.cls, "simulated", False):
+        elif not capability(sel.info.cls, "output", "simulated"):
             out.append(f"[output] use has {sel.name!r}, an arm output not declared simulated")
     return out
 
@@ -301,7 +302,7 @@ def real_hardware(cfg: Config) -> list[str]:
     declare ``simulated = True`` (a motor spinning the magnet)."""
     out = real_arm(cfg)
     rotor = cfg.slots.get("rotor")
-    if rotor is not None and not getattr(rotor.info.cls, "simulated", False):
+    if rotor is not None and not capability(rotor.info.cls, "rotor", "simulated"):
         out.append(f"[rotor] use = {rotor.name!r} drives a real motor")
     return out
 

@@ -97,14 +97,11 @@ def config_warnings(cfg: Config) -> list[str]:
 
 
 def measure_detector(detector: Any, ctx: PluginContext, samples: int = DETECT_SAMPLES) -> float:
-    """Median ms of ``detect`` on a blank frame of the registration's size, after warm-up."""
+    """Median ms of ``detect`` on a blank frame of the registration's size (a built detector is warm)."""
     w, h = 1024, 1024
     if ctx.projection is not None and getattr(ctx.projection, "image_size", None):
         w, h = (int(x) for x in ctx.projection.image_size)
-    img = np.full((h, w), 128, np.uint8)
-    warm = getattr(detector, "warm_up", None)
-    if callable(warm):
-        warm()
+    img = np.full((h, w), 128, np.uint8)  # detectors warm up in __init__ (there is no warm-up hook)
     clock = ctx.clock
     times = []
     for _ in range(samples):

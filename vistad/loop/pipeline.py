@@ -654,7 +654,7 @@ class Pipeline:
 
     def _submit(self, out: Any, cmd: MagnetCommand) -> None:
         clock = self.ctx.clock
-        name = f"{getattr(out, 'kind', 'output')}.{out.name}"
+        name = self._label(out)
         t0 = clock.now()
         try:
             out.submit(cmd)
@@ -674,9 +674,13 @@ class Pipeline:
             try:
                 out.record(record)
             except Exception as e:  # a recorder's failure must not stop the loop, nor pass unseen
-                name = f"{getattr(out, 'kind', 'output')}.{out.name}"
+                name = self._label(out)
                 log.error("plugin_failed", plugin=name, seq=record.seq, error=repr(e))
                 self.policy.report_fault(Fault(name, f"record raised {type(e).__name__}: {e}", FaultLevel.HOLD, self.ctx.clock.now(), {"auto_clear": False}))
+
+    def _label(self, out: Any) -> str:
+        """"rotor.sim", "output.fri": how faults and logs name an output."""
+        return f"{'rotor' if out is self.rotor else 'output'}.{out.name}"
 
     def _frame_time(self, frame_seq: int) -> float:
         st = self.state

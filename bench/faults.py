@@ -5,11 +5,13 @@ last line ``faults: N injected, N survived, 0 commands from bad data, 0 lines lo
 
     .venv/bin/python bench/faults.py [--only "detector hang,worker kill"] [--at 10]
     .venv/bin/python bench/faults.py --acceptance     # #10's acceptance: a real `vistad run`
+    .venv/bin/python bench/faults.py --acceptance --loaded   # the same on an overloaded shared machine
 
 ``--acceptance`` runs ``vistad run`` (a subprocess, real time, uvloop) on the bench with
 ``[[faults]] {at_s = 15, stage = "detector", kind = "hang", duration_s = 6}`` and the API on,
-watches /api/stream, resumes through POST /api/resume once the hang is over, and reports when
-HOLD came, when the rotor reached 0 Hz and the arm stopped, and how the run ended.
+watches /api/stream, resumes through POST /api/resume once the hang has been over for 0.5 s
+(and any other HOLD at once: on a loaded machine the FRI link drops), and reports when HOLD
+came, when the rotor reached 0 Hz and the arm stopped, and how the run ended.
 """
 
 from __future__ import annotations
@@ -85,9 +87,13 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=None, help="override every scenario's duration_s")
     ap.add_argument("--acceptance", action="store_true")
     ap.add_argument("--budget-ms", type=float, default=None, help="--acceptance: override [deadline] budget_ms (a loaded machine)")
+    ap.add_argument("--max-run-s", type=float, default=400.0, help="--acceptance: daemon.max_run_s of the run")
+    ap.add_argument("--loaded", action="store_true",
+                    help="--acceptance on an overloaded shared machine: budget_ms 400 (unless given), the FRI emulator's quality "
+                         "thresholds 0.5/0.8 missed, fri timeout_s 1.0 (say so with the figures)")
     args = ap.parse_args()
     if args.acceptance:
-        return acceptance(budget_ms=args.budget_ms)
+        return acceptance(budget_ms=args.budget_ms, max_run_s=args.max_run_s, loaded=args.loaded)
     vlog.configure("error", "console")
     scenarios = [*SCENARIOS, *WORKER_SCENARIOS]
     if args.only:
@@ -114,7 +120,14 @@ def main() -> int:
 
 
 # -- the acceptance run -------------------------------------------------------------------------
-def acceptance(at_s: float = 15.0, duration_s: float = 6.0, budget_ms: float | None = None) -> int:
+def acceptance(at_s: float = 15.0, duration_s: float = 6.0, budget_ms: float | None = None, max_run_s: float = 400.0,
+               loaded: bool = False) -> int:
+    """#10's acceptance on a real ``vistad run``. The operator (this script, through the API)
+    resumes the hang's HOLD once the hang has been over for 0.5 s, and any other HOLD at once
+    (on a loaded machine the FRI link's quality drops and the arm output holds: a correct
+    reaction, counted and named in the result, not the fault under test). Every time is on the
+    daemon's clock: the stream's snapshots carry it, the summary's transitions are relative to
+    its start."""
     import aiohttp
 
     tmp = Path(tempfile.mkdtemp(prefix="vistad-accept-"))
@@ -126,27 +139,35 @@ def acceptance(at_s: float = 15.0, duration_s: float = 6.0, budget_ms: float | N
     raw["navigation"]["registration"] = str(BENCH.parent / raw["navigation"]["registration"])
     raw["output"]["recording"]["path"] = str(tmp / "rec.jsonl")
     raw["api"] = {"enabled": True, "port": port, "token_file": str(tmp / "api.token")}
+    raw["daemon"]["max_run_s"] = max_run_s
+    if loaded:  # a shared, overloaded machine (reported as such): stalls of 100s of ms are normal
+        budget_ms = budget_ms or 400.0
+        raw["output"]["sim_robot"].update(good_miss_frac=0.5, fair_miss_frac=0.8)  # the emulator keeps commanding
+        raw["output"]["fri"]["timeout_s"] = 1.0
     if budget_ms is not None:  # a loaded machine: the deadline policy would trip before the fault
         raw["deadline"]["budget_ms"] = budget_ms
-    raw["faults"] = [{"at_s": at_s, "stage": "detector", "kind": "hang", "duration_s": duration_s}]
+    faults = [{"at_s": at_s, "stage": "detector", "kind": "hang", "duration_s": duration_s}]
     cfg_path = tmp / "vistad.toml"
     from vistad.config import dump_toml
 
-    faults = raw.pop("faults")
     text = dump_toml(raw) + "\n" + "\n".join(
         "[[faults]]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in f.items()) for f in faults) + "\n"
     cfg_path.write_text(text)
     summary_path = tmp / "summary.json"
     log_path = tmp / "vistad.log"  # a file, not a pipe: a full pipe would block the daemon's logging
+    cmd = [sys.executable, "-m", "vistad.cli", "run", "-c", str(cfg_path), "--summary", str(summary_path)]
+    print("config:", cfg_path, "\ncommand:", " ".join(cmd), flush=True)
     with open(log_path, "w") as logf:
-        proc = subprocess.Popen([sys.executable, "-m", "vistad.cli", "run", "-c", str(cfg_path), "--summary", str(summary_path)],
-                                stdout=logf, stderr=subprocess.STDOUT, cwd=REPO)
-    events: dict[str, float] = {}
+        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, cwd=REPO)
+    snaps: list[tuple[float, str, str, float | None, bool | None]] = []  # daemon t, state, reason, rotor Hz, arm moving
+    ops = {"resumes": 0, "refusals": 0, "refusal_reasons": {}, "nav_start": None, "end_state": None}
     url = f"http://127.0.0.1:{port}"
 
     async def watch() -> None:
         async with aiohttp.ClientSession() as http:
-            for _ in range(600):
+            for _ in range(1200):
+                if proc.poll() is not None:
+                    return
                 try:
                     async with http.get(url + "/api/state") as r:
                         if r.status == 200:
@@ -155,59 +176,84 @@ def acceptance(at_s: float = 15.0, duration_s: float = 6.0, budget_ms: float | N
                     pass
                 await asyncio.sleep(0.1)
             token = (tmp / "api.token").read_text().strip()
+            last_try = -1.0
             async with http.ws_connect(url + "/api/stream") as ws:
                 async for msg in ws:
                     snap = json.loads(msg.data)
-                    st = snap["status"]
-                    t = time.monotonic()
-                    el = st.get("elapsed_s")
-                    if el is not None and "nav_start" not in events:
-                        events["nav_start"] = t - el
-                    if "nav_start" in events and "hang" not in events and t - events["nav_start"] >= at_s:
-                        events["hang"] = events["nav_start"] + at_s
-                    if st["state"] == "HOLD" and "hold" not in events and "hang" in events:
-                        events["hold"] = t
-                        events["hold_reason"] = st["reason"]
-                    rotor = snap.get("rotor") or {}
-                    if "hold" in events and "rotor_zero" not in events and rotor.get("frequency_hz", 1.0) == 0.0:
-                        events["rotor_zero"] = t
-                    magnet = snap.get("magnet") or {}
-                    if "hold" in events and "arm_still" not in events and not magnet.get("moving", True):
-                        events["arm_still"] = t
-                    if st["state"] == "HOLD" and "hang" in events and t >= events["hang"] + duration_s + 0.5 and "resumed" not in events:
-                        async with http.post(url + "/api/resume", headers={"Authorization": f"Bearer {token}"}) as r:
-                            body = await r.json()
-                        if r.status == 200:
-                            events["resumed"] = t
-                        else:
-                            events.setdefault("resume_refusals", 0)
-                            events["resume_refusals"] += 1
+                    st, t = snap["status"], float(snap["t"])
+                    rotor, magnet = snap.get("rotor") or {}, snap.get("magnet") or {}
+                    snaps.append((t, st["state"], st.get("reason") or "", rotor.get("frequency_hz"), magnet.get("moving")))
+                    if st.get("elapsed_s") is not None and ops["nav_start"] is None:
+                        ops["nav_start"] = t - st["elapsed_s"]
                     if st["state"] in ("DONE", "SAFE_STOP"):
-                        events["end_state"] = st["state"]
+                        ops["end_state"] = st["state"]
                         break
+                    if st["state"] != "HOLD" or ops["nav_start"] is None or t - last_try < 0.3:
+                        continue
+                    hang0 = ops["nav_start"] + at_s
+                    if hang0 - 0.5 <= t < hang0 + duration_s + 0.5:
+                        continue  # the operator waits until the hang has been over for 0.5 s
+                    last_try = t
+                    async with http.post(url + "/api/resume", headers={"Authorization": f"Bearer {token}"}) as r:
+                        body = await r.json()
+                    if r.status == 200:
+                        ops["resumes"] += 1
+                    else:
+                        ops["refusals"] += 1
+                        why = str(body.get("error", body))[:80]
+                        ops["refusal_reasons"][why] = ops["refusal_reasons"].get(why, 0) + 1
 
     try:
         asyncio.run(watch())
     except (aiohttp.ClientError, ConnectionError) as e:
         print("stream ended:", repr(e))
-    if events.get("end_state") == "SAFE_STOP":
+    if ops["end_state"] == "SAFE_STOP":
         proc.terminate()  # a SAFE_STOP never ends by itself; the exit code must then say so (4)
-    rc = proc.wait(timeout=600)
-    err = log_path.read_text()
+    rc = proc.wait(timeout=max_run_s + 120)
     s = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    rel = lambda k: None if k not in events or "hang" not in events else round(events[k] - events["hang"], 3)  # noqa: E731
-    print(json.dumps({
-        "exit_code": rc, "result": s.get("result"), "final_state": s.get("final_state"),
-        "hold_after_hang_s": rel("hold"), "hold_reason": events.get("hold_reason"),
-        "rotor_0hz_after_hang_s": rel("rotor_zero"), "arm_still_after_hang_s": rel("arm_still"),
-        "resumed_after_hang_s": rel("resumed"), "resume_refusals": events.get("resume_refusals", 0),
-        "holds": s.get("holds"), "hold_reasons": s.get("hold_reasons"), "safe_stops": s.get("safe_stops"),
-        "navigation_time_s": s.get("navigation_time_s"), "faults_injected": s.get("faults_injected"),
-        "stages": s.get("stages"),
-    }, indent=1))
-    print(err.strip().splitlines()[-1] if err.strip() else "")
-    ok = rc == 0 and s.get("result") == "done" and rel("hold") is not None and rel("hold") <= 1.0 + 0.5
+    out = acceptance_figures(s, snaps, ops, at_s, duration_s)
+    print(json.dumps({"exit_code": rc, **out, "operator": ops, "holds": s.get("holds"), "hold_reasons": s.get("hold_reasons"),
+                      "safe_stops": s.get("safe_stops"), "navigation_time_s": s.get("navigation_time_s"),
+                      "faults_injected": s.get("faults_injected"), "stages": s.get("stages")}, indent=1))
+    err = log_path.read_text().strip().splitlines()
+    print(err[-1] if err else "")
+    bound = 1.0 + 0.5  # navigation.max_stale_s + 0.5 s
+    ok = (rc == 0 and s.get("result") == "done" and out["hold_after_hang_s"] is not None and out["hold_after_hang_s"] <= bound
+          and out["rotor_0hz_after_hold_s"] is not None and out["rotor_0hz_after_hold_s"] <= 1.0
+          and out["arm_still_after_hold_s"] is not None and out["arm_still_after_hold_s"] <= 1.0)
+    print("acceptance:", "PASS" if ok else "FAIL", f"(bound: HOLD within {bound} s of the hang, rotor 0 Hz and arm still within 1 s more, DONE)")
     return 0 if ok else 1
+
+
+def acceptance_figures(s: dict, snaps: list, ops: dict, at_s: float, duration_s: float) -> dict:
+    """The hang's HOLD, rotor stop and arm stop on the daemon's clock, from the summary's
+    transitions (relative to the daemon's start) and the stream's snapshots (absolute)."""
+    out: dict = {"result": s.get("result"), "final_state": s.get("final_state"), "state_at_hang": None,
+                 "hold_after_hang_s": None, "hold_reason": None, "rotor_0hz_after_hold_s": None, "arm_still_after_hold_s": None,
+                 "resumed_after_hang_end_s": None, "other_holds": []}
+    trans = s.get("transitions") or []
+    inj = ((s.get("faults_injected") or [{}])[0] or {}).get("injected_at_s")
+    nav = next((tr for tr in trans if tr["to"] == "NAVIGATING" and tr["reason"] == "start"), None)
+    if nav is None or ops.get("nav_start") is None:
+        return out
+    t_start_abs = ops["nav_start"] - nav["t"]  # the daemon's t_started on its own clock
+    hang_rel = nav["t"] + (inj if inj is not None else at_s)
+    out["hang_injected_at_s"] = inj
+    before = [tr for tr in trans if tr["t"] <= hang_rel]
+    out["state_at_hang"] = before[-1]["to"] if before else None
+    hold = next((tr for tr in trans if tr["t"] >= hang_rel - 1e-6 and tr["to"] == "HOLD" and tr["reason"].startswith("detector")), None)
+    out["other_holds"] = [tr["reason"] for tr in trans if tr["to"] == "HOLD" and tr is not hold]
+    if hold is None:
+        return out
+    out["hold_after_hang_s"], out["hold_reason"] = round(hold["t"] - hang_rel, 3), hold["reason"]
+    hold_abs = t_start_abs + hold["t"]
+    r0 = next((t for t, _, _, hz, _ in snaps if t >= hold_abs and hz == 0.0), None)
+    a0 = next((t for t, _, _, _, mv in snaps if t >= hold_abs and mv is False), None)
+    out["rotor_0hz_after_hold_s"] = None if r0 is None else round(r0 - hold_abs, 3)
+    out["arm_still_after_hold_s"] = None if a0 is None else round(a0 - hold_abs, 3)
+    res = next((tr for tr in trans if tr["t"] > hold["t"] and tr["from"] == "HOLD" and tr["to"] == "NAVIGATING"), None)
+    out["resumed_after_hang_end_s"] = None if res is None else round(res["t"] - (hang_rel + duration_s), 3)
+    return out
 
 
 if __name__ == "__main__":

@@ -65,6 +65,9 @@ async def test_bench_navigates_forward_and_back_to_done(config):
     assert 2 * (n - 1) - 4 <= s["arm_movements"] <= 4 * n
     assert 20.0 < s["navigation_time_s"] < 300.0
     assert s["dose_mgy"] > 0 and s["xray_on_time_s"] > 0
+    # every plugin's stats in the one shape (protocols.Stats), the detector's and localizer's too
+    assert s["detector"]["frames"] > 0 and s["localizer"]["frames"] > 0
+    assert s["localizer"]["accepted"] > 0 and s["actuation"]["arm_movements"] == s["arm_movements"]
 
 
 @pytest.mark.looptime

@@ -48,6 +48,7 @@ async def test_navigates_to_done_in_virtual_time(tmp_path):
     commands = [e for e in logs if e["event"] == "command"]
     assert len(commands) == summary["commands"]
     assert summary["deadline_misses"] == 0 and summary["frames_dropped"] == 0
+    assert summary["detector"] == {} and summary["localizer"] == {}  # the test plugins declare no stats: the default
     assert set(summary["latency_ms"]) >= {"queue", "detect", "localize", "actuate", "output", "end_to_end"}
     states = [e["new"] for e in logs if e["event"] == "supervisor_state"]
     assert states == ["ARMED", "NAVIGATING", "DONE"]

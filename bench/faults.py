@@ -39,7 +39,7 @@ BENCH = REPO / "etc" / "vistad.toml"
 OUTPUT_FOR = {"ROTOR": "sim", "null": "fri"}  # the fake bench's outputs -> the simulated bench's
 
 
-def config_for(tmp: Path):
+def config_for(tmp: Path, forward_only: bool = False):
     def make(sc: Scenario, faults):
         faults = [dict(f, output=OUTPUT_FOR.get(f.get("output"), f.get("output"))) if "output" in f else f for f in faults]
         cfg = bench_config(BENCH, inline=not (sc.executor == "process" or sc.realtime_only),
@@ -49,6 +49,8 @@ def config_for(tmp: Path):
         raw = _raw_of(cfg, raw)
         raw["output"]["recording"] = {"path": str(tmp / f"rec-{sc.name.replace(' ', '_')}.jsonl"), "overwrite": True}
         raw["faults"] = faults
+        if forward_only:  # DONE at the far end: about half the navigation (a loaded machine)
+            raw["actuation"][raw["actuation"]["use"]]["return_to_start"] = False
         return load_config(BENCH, raw=raw)
     return make
 
@@ -63,19 +65,19 @@ def _raw_of(cfg, raw):
     return raw
 
 
-def run_one(sc: Scenario, at_s: float, tmp: Path):
+def run_one(sc: Scenario, at_s: float, tmp: Path, forward_only: bool = False):
     rec = tmp / f"rec-{sc.name.replace(' ', '_')}.jsonl"
     if sc.executor == "process" or sc.realtime_only:
         import uvloop
 
-        return uvloop.run(run_scenario(config_for(tmp), sc, at_s=at_s, recording=rec))
+        return uvloop.run(run_scenario(config_for(tmp, forward_only), sc, at_s=at_s, recording=rec))
     if sc.clock_jump_s:
         return None  # the simulated world follows the loop clock: a jump is a test-bench scenario only
     import looptime
 
     loop = looptime.new_event_loop(start=0.0)
     try:
-        return loop.run_until_complete(run_scenario(config_for(tmp), sc, at_s=at_s, recording=rec))
+        return loop.run_until_complete(run_scenario(config_for(tmp, forward_only), sc, at_s=at_s, recording=rec))
     finally:
         loop.close()
 
@@ -86,11 +88,12 @@ def main() -> int:
     ap.add_argument("--at", type=float, default=10.0, help="seconds after navigation start")
     ap.add_argument("--duration", type=float, default=None, help="override every scenario's duration_s")
     ap.add_argument("--acceptance", action="store_true")
+    ap.add_argument("--forward-only", action="store_true", help="navigate to the far end only (return_to_start = false): half the time")
     ap.add_argument("--budget-ms", type=float, default=None, help="--acceptance: override [deadline] budget_ms (a loaded machine)")
     ap.add_argument("--max-run-s", type=float, default=400.0, help="--acceptance: daemon.max_run_s of the run")
     ap.add_argument("--loaded", action="store_true",
-                    help="--acceptance on an overloaded shared machine: budget_ms 400 (unless given), the FRI emulator's quality "
-                         "thresholds 0.5/0.8 missed, fri timeout_s 1.0 (say so with the figures)")
+                    help="--acceptance on an overloaded shared machine: budget_ms 400 (unless given), the FRI emulator on the "
+                         "daemon's loop with quality thresholds 0.5/0.8 missed, fri timeout_s 1.0 (say so with the figures)")
     args = ap.parse_args()
     if args.acceptance:
         return acceptance(budget_ms=args.budget_ms, max_run_s=args.max_run_s, loaded=args.loaded)
@@ -107,7 +110,7 @@ def main() -> int:
             sc = dataclasses.replace(sc, duration_s=args.duration)
         sc = dataclasses.replace(sc, bound_s=sc.bound_s + 0.5)  # the bench's stages are slower than the fakes'
         w0 = time.perf_counter()
-        out = run_one(sc, args.at, tmp)
+        out = run_one(sc, args.at, tmp, args.forward_only)
         if out is None:
             continue
         injected += 1
@@ -142,7 +145,8 @@ def acceptance(at_s: float = 15.0, duration_s: float = 6.0, budget_ms: float | N
     raw["daemon"]["max_run_s"] = max_run_s
     if loaded:  # a shared, overloaded machine (reported as such): stalls of 100s of ms are normal
         budget_ms = budget_ms or 400.0
-        raw["output"]["sim_robot"].update(good_miss_frac=0.5, fair_miss_frac=0.8)  # the emulator keeps commanding
+        # the emulator on the daemon's loop (a stall then delays both ends alike) and tolerant of late replies
+        raw["output"]["sim_robot"].update(run_in="inline", good_miss_frac=0.5, fair_miss_frac=0.8)
         raw["output"]["fri"]["timeout_s"] = 1.0
     if budget_ms is not None:  # a loaded machine: the deadline policy would trip before the fault
         raw["deadline"]["budget_ms"] = budget_ms

@@ -31,10 +31,10 @@ def config_factory(tmp_path, **extra):
     return config_for
 
 
-async def _run(tmp_path, sc: Scenario) -> Outcome:
+async def _run(tmp_path, sc: Scenario, **tables) -> Outcome:
     clock = fakes.SkewClock() if sc.clock_jump_s else None
     shared = {"skew_clock": clock} if clock else {}
-    out = await run_scenario(config_factory(tmp_path), sc, clock=clock, shared=shared, recording=tmp_path / "rec.jsonl")
+    out = await run_scenario(config_factory(tmp_path, **tables), sc, clock=clock, shared=shared, recording=tmp_path / "rec.jsonl")
     print(out.row(), out.reasons)
     return out
 
@@ -60,14 +60,23 @@ async def test_fault_scenario_virtual_time(tmp_path, sc):
 
 # the real-time path: uvloop, real threads, wall-clock deadlines
 REALTIME = [next(sc for sc in SCENARIOS if sc.name == n) for n in ("detector hang", "output slow", "localizer hang")]
+# A loaded CI machine misses a 33 ms frame budget now and then; the deadline policy (tested in
+# virtual time) would then HOLD before the fault under test and hide its reaction. The wall-clock
+# runs use a wider budget; a "slow" fault is a factor of the budget, so its bound grows with it.
+RT_BUDGET_MS = 250.0
+
+
+def _realtime(sc: Scenario) -> Scenario:
+    slow_s = sc.fault.get("factor", 0.0) * (RT_BUDGET_MS - 33.0) / 1000.0 if sc.fault.get("kind") == "slow" else 0.0
+    return dataclasses.replace(sc, bound_s=sc.bound_s + 0.3 + slow_s)  # + scheduling slack
 
 
 @pytest.mark.parametrize("sc", REALTIME, ids=[sc.name for sc in REALTIME])
 def test_fault_scenario_real_time_uvloop(tmp_path, sc):
     import uvloop
 
-    sc = dataclasses.replace(sc, bound_s=sc.bound_s + 0.3)  # a loaded CI machine: scheduling slack
-    out = uvloop.run(_run(tmp_path, sc))
+    sc = _realtime(sc)
+    out = uvloop.run(_run(tmp_path, sc, deadline={"budget_ms": RT_BUDGET_MS}))
     _check(out, sc)
 
 
@@ -75,8 +84,8 @@ def test_fault_scenario_real_time_uvloop(tmp_path, sc):
 @pytest.mark.parametrize("sc", WORKER_SCENARIOS, ids=[sc.name for sc in WORKER_SCENARIOS])
 def test_worker_process_faults_real_time(tmp_path, sc):
     """A killed / stuck detector worker process is respawned (real processes, real time)."""
-    sc = dataclasses.replace(sc, bound_s=sc.bound_s + 0.3)
-    out = asyncio.run(_run(tmp_path, sc))
+    sc = _realtime(sc)
+    out = asyncio.run(_run(tmp_path, sc, deadline={"budget_ms": RT_BUDGET_MS}))
     _check(out, sc)
 
 

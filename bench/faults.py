@@ -39,7 +39,7 @@ BENCH = REPO / "etc" / "vistad.toml"
 OUTPUT_FOR = {"ROTOR": "sim", "null": "fri"}  # the fake bench's outputs -> the simulated bench's
 
 
-def config_for(tmp: Path, forward_only: bool = False):
+def config_for(tmp: Path, forward_only: bool = False, rt_budget_ms: float | None = None):
     def make(sc: Scenario, faults):
         faults = [dict(f, output=OUTPUT_FOR.get(f.get("output"), f.get("output"))) if "output" in f else f for f in faults]
         cfg = bench_config(BENCH, inline=not (sc.executor == "process" or sc.realtime_only),
@@ -49,6 +49,8 @@ def config_for(tmp: Path, forward_only: bool = False):
         raw = _raw_of(cfg, raw)
         raw["output"]["recording"] = {"path": str(tmp / f"rec-{sc.name.replace(' ', '_')}.jsonl"), "overwrite": True}
         raw["faults"] = faults
+        if rt_budget_ms is not None and (sc.executor == "process" or sc.realtime_only):
+            raw["deadline"]["budget_ms"] = rt_budget_ms  # wall-clock runs on a loaded machine
         if forward_only:  # DONE at the far end: about half the navigation (a loaded machine)
             raw["actuation"][raw["actuation"]["use"]]["return_to_start"] = False
         return load_config(BENCH, raw=raw)
@@ -65,12 +67,12 @@ def _raw_of(cfg, raw):
     return raw
 
 
-def run_one(sc: Scenario, at_s: float, tmp: Path, forward_only: bool = False):
+def run_one(sc: Scenario, at_s: float, tmp: Path, forward_only: bool = False, rt_budget_ms: float | None = None):
     rec = tmp / f"rec-{sc.name.replace(' ', '_')}.jsonl"
     if sc.executor == "process" or sc.realtime_only:
         import uvloop
 
-        return uvloop.run(run_scenario(config_for(tmp, forward_only), sc, at_s=at_s, recording=rec))
+        return uvloop.run(run_scenario(config_for(tmp, forward_only, rt_budget_ms), sc, at_s=at_s, recording=rec))
     if sc.clock_jump_s:
         return None  # the simulated world follows the loop clock: a jump is a test-bench scenario only
     import looptime
@@ -89,7 +91,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=None, help="override every scenario's duration_s")
     ap.add_argument("--acceptance", action="store_true")
     ap.add_argument("--forward-only", action="store_true", help="navigate to the far end only (return_to_start = false): half the time")
-    ap.add_argument("--budget-ms", type=float, default=None, help="--acceptance: override [deadline] budget_ms (a loaded machine)")
+    ap.add_argument("--budget-ms", type=float, default=None, help="override [deadline] budget_ms of the wall-clock runs (--acceptance, worker and output-slow scenarios) on a loaded machine")
     ap.add_argument("--max-run-s", type=float, default=400.0, help="--acceptance: daemon.max_run_s of the run")
     ap.add_argument("--loaded", action="store_true",
                     help="--acceptance on an overloaded shared machine: budget_ms 400 (unless given), the FRI emulator on the "
@@ -109,8 +111,10 @@ def main() -> int:
         if args.duration is not None and sc.duration_s:
             sc = dataclasses.replace(sc, duration_s=args.duration)
         sc = dataclasses.replace(sc, bound_s=sc.bound_s + 0.5)  # the bench's stages are slower than the fakes'
+        if args.budget_ms is not None and (sc.executor == "process" or sc.realtime_only) and sc.fault.get("kind") == "slow":
+            sc = dataclasses.replace(sc, bound_s=sc.bound_s + sc.fault.get("factor", 0.0) * (args.budget_ms - 33.0) / 1000.0)
         w0 = time.perf_counter()
-        out = run_one(sc, args.at, tmp, args.forward_only)
+        out = run_one(sc, args.at, tmp, args.forward_only, args.budget_ms)
         if out is None:
             continue
         injected += 1

@@ -6,11 +6,15 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+import structlog
+
 from vistad import __version__
-from vistad.protocols import capability
+from vistad.protocols import capability, plugin_stats
 
 if TYPE_CHECKING:
     from vistad.loop.daemon import Daemon
+
+log = structlog.get_logger("vistad.daemon")  # the status line is the daemon's
 
 
 def _round(x: Any, nd: int = 3) -> Any:
@@ -51,6 +55,26 @@ def status_snapshot(d: "Daemon") -> dict[str, Any]:
         "last_command": None if cmd is None else cmd.to_json(),
         "plugins": {k: v.name for k, v in d.config.slots.items()} | {"output": [o.name for o in d.config.outputs]},
     }
+
+
+async def status_loop(d: "Daemon") -> None:
+    """The daemon's status task: one ``status`` info line every ``daemon.status_interval_s``,
+    and each snapshot to the ``status_hooks`` (a hook that fails is logged, never fatal)."""
+    interval = d.config.daemon.status_interval_s
+    t0, frames0 = d.clock.now(), d.counters.frames
+    while True:
+        await d.clock.sleep(interval)
+        now, frames = d.clock.now(), d.counters.frames
+        fps = (frames - frames0) / max(1e-9, now - t0)
+        t0, frames0 = now, frames
+        log.info("status", **status_line_fields(d, fps))
+        if d.status_hooks:
+            snap = status_snapshot(d)
+            for hook in d.status_hooks:
+                try:
+                    hook(snap)
+                except Exception:
+                    log.exception("status_hook_failed")
 
 
 def status_line_fields(d: "Daemon", fps: float) -> dict[str, Any]:
@@ -105,8 +129,11 @@ def run_summary(d: "Daemon") -> dict[str, Any]:
         "final_state": d.supervisor.state.value,
         "final_milestone": d.state.milestone if d.state else None,
         "transitions": [{"t": round(t.t - (d.t_started or 0), 3), "from": t.old.value, "to": t.new.value, "reason": t.reason} for t in history],
-        "actuation": p.actuation.stats() if p is not None and p.actuation is not None else {},
-        "outputs": {o.name: o.stats() for o in d.all_outputs},
+        "actuation": plugin_stats(p.actuation, "actuation") if p is not None and p.actuation is not None else {},
+        # the detector's counters live in the worker process when it runs in one (not fetched)
+        "detector": plugin_stats(p.detector, "detector") if p is not None and not p.in_process else None,
+        "localizer": plugin_stats(p.localizer, "localizer") if p is not None else None,
+        "outputs": {o.name: plugin_stats(o, "rotor" if o is p.rotor else "output") for o in d.all_outputs},
         "plugins": d.config.plugin_versions(),
         "session": d.session_id,
         "vistad_version": __version__,
@@ -115,10 +142,10 @@ def run_summary(d: "Daemon") -> dict[str, Any]:
 
 def _imaging(p: Any) -> dict[str, Any]:
     """Pulses fired and skipped by the imaging policy (fixed: every opportunity fires)."""
-    im = getattr(p, "imaging", None) if p is not None else None
+    im = p.imaging if p is not None else None
     if im is None:
         return {"pulses_fired": None, "pulses_skipped": None, "imaging": None}
-    st = im.stats()
+    st = plugin_stats(im, "imaging")
     return {"pulses_fired": int(st.get("pulses_fired", 0)), "pulses_skipped": int(st.get("pulses_skipped", 0)),
             "imaging": {"policy": im.name, **st}}
 

@@ -50,6 +50,7 @@ class Bus:
 ARM = "arm"            # ArmTelemetry
 ROTOR = "rotor"        # RotorTelemetry
 COMMAND = "command"    # MagnetCommand, as handed to the outputs
+GOAL = "goal"          # the current leg's goal milestone (int) or None, published before each COMMAND
 STATE = "state"        # NavState
 FRAME = "frame"        # Frame (latest acquired)
 RECORD = "record"      # FrameRecord

@@ -230,7 +230,8 @@ OPTIONAL: dict[str, dict[str, Any]] = {
     "detector": {**_COMMON},
     # True: predict(t) -> (s_mm, std_mm) exists (a Predictor), for imaging policies
     "localizer": {**_COMMON, "predicts": False},
-    "actuation": {**_COMMON},
+    # the current leg's goal milestone index (None: none under way, or not known)
+    "actuation": {**_COMMON, "goal": None},
     # True for an output that moves the arm: navigation needs it ready() to start or resume
     "output": {**_COMMON, "controls_arm": False, "acknowledges_faults": False},
     # True: ``async acknowledge()`` resets the device's own latched fault (a drive fault); the

@@ -100,7 +100,8 @@ def test_an_expected_milestone_change_is_confirmed_by_images(rig):
 
 def test_uncertainty_above_the_threshold_fires(rig):
     ctx, pol, pred = rig
-    _navigate(ctx, pol, pred, 10.0, 6.0, 1, speed=0.0)
+    # at rest mid-cell (both midpoints 5 mm away: a robot at rest may cross either one next)
+    _navigate(ctx, pol, pred, 10.0, 10.0, 1, speed=0.0)
     pred.growth = 3.0  # sigma reaches 0.5 mm after ~0.16 s
     fired = _fires(pol, 10.0, 3)
     assert fired[-1] and pol.by_reason["uncertainty"] >= 1
@@ -212,3 +213,126 @@ def test_fixed_fires_every_opportunity():
     pol = FixedImaging(FixedImaging.Options(), ctx)
     assert all(pol.fire(k * PERIOD) for k in range(30)) and pol.stats() == {"pulses_fired": 30, "pulses_skipped": 0, "beam_off": 0}
     assert pol.max_interval_s() == 0.0
+
+
+# -- the safety review of #15 (rev15, items 6, 8-11): each failed before its fix ---------------
+
+def _driving(ctx, pol, pred, t: float, s: float, milestone: int, speed: float, sense: Sense = Sense.FORWARD) -> None:
+    """NAVIGATING under a command in ``sense``; no recovery/command window; measured at (t, s)."""
+    ctx.bus.publish(topics.SUPERVISOR, "NAVIGATING")
+    ctx.bus.publish(topics.COMMAND, _cmd(t - 5.0, milestone, sense))
+    pol._full_until = -math.inf
+    pol._command_pulses = 0
+    pol._period_s = PERIOD
+    pred.s0, pred.v, pred.t0 = s, speed, t
+    pol._t_last_fire = t
+    ctx.bus.publish(topics.STATE, _state(t, s, milestone, speed))
+
+
+def test_a_backward_midpoint_crossing_against_the_commanded_sense_is_imaged(rig):
+    """Commanded forward, but the flow pushes the robot back at 3 mm/s, 0.1 mm above the 15 mm
+    midpoint (milestone 2): the predicted backward milestone change must be seen."""
+    ctx, pol, pred = rig
+    _driving(ctx, pol, pred, 5.0, 15.1, 2, speed=-3.0)
+    assert pol.fire(5.0 + PERIOD)
+    assert pol.by_reason["event"] == 1
+
+
+def test_only_the_midpoint_the_robot_moves_toward_is_watched(rig):
+    """Just past the 5 mm midpoint and moving forward at 5 mm/s (away from it): no event pulse
+    for the midpoint behind (the dose stays where the direction says it is needed)."""
+    ctx, pol, pred = rig
+    _driving(ctx, pol, pred, 5.0, 5.6, 1, speed=5.0)
+    assert not pol.fire(5.0 + PERIOD)
+
+
+def test_being_pushed_back_while_driving_forward_is_a_suspected_stall(rig):
+    """Progress is signed: -3 mm/s under a forward command is no progress at all (|speed| = 3
+    mm/s would have looked like driving)."""
+    ctx, pol, pred = rig
+    _driving(ctx, pol, pred, 10.0, 8.0, 1, speed=-3.0)
+    ctx.bus.publish(topics.STATE, _state(10.6, 8.0 - 1.8, 1, -3.0))   # slow for 0.6 s while rotating
+    pred.s0, pred.t0 = 6.2, 10.6
+    pol._t_last_fire = 10.6
+    assert pol.fire(10.6 + 2 * PERIOD) and pol.by_reason["stall"] == 1
+
+
+class _NanPredictor(FakePredictor):
+    def predict(self, t):
+        return float("nan"), 0.1
+
+
+@pytest.mark.parametrize("bad", ["speed_nan", "speed_inf", "s_std_nan", "predict_nan", "s_nan"])
+def test_any_non_finite_input_to_the_decision_fires(bad):
+    """A NaN compares False everywhere: unguarded it silently disabled the event rule. Any
+    non-finite number in the decision now means look (uncertainty)."""
+    ctx = make_ctx(straight_twin(100.0, spacing_mm=10.0), drop_z_projection())
+    pol = AdaptiveImaging(AdaptiveImaging.Options(floor_hz=3.0, sigma_mm=0.5, event_sigma=2.0, event_lead_mm=0.3,
+                                                  after_command_pulses=0, full_rate_after_resume_s=0.0), ctx)
+    pred = _NanPredictor() if bad == "predict_nan" else FakePredictor()
+    pol.bind(pred)
+    _driving(ctx, pol, pred, 5.0, 8.0, 1, speed=1.0)   # mid-stretch: nothing else would fire
+    kw = {"speed_nan": {"speed": float("nan")}, "speed_inf": {"speed": float("inf")}}.get(bad, {})
+    st = _state(5.0, float("nan") if bad == "s_nan" else 8.0, 1, **({"speed": 1.0} | kw))
+    if bad == "s_std_nan":
+        st = NavState(**{**{f: getattr(st, f) for f in st.__dataclass_fields__}, "s_std_mm": float("nan")})
+    ctx.bus.publish(topics.STATE, st)
+    assert pol.fire(5.0 + PERIOD), "a non-finite number in the decision must mean fire, not skip"
+    assert pol.by_reason["uncertainty"] == 1
+
+
+def test_near_the_goal_is_the_actuations_goal_milestone_not_only_the_vessel_end(rig):
+    ctx, pol, pred = rig
+    _driving(ctx, pol, pred, 5.0, 50.0, 5, speed=0.2)
+    assert not pol.fire(5.0 + PERIOD)         # no goal declared: the far end (100 mm) is the goal
+    ctx.bus.publish(topics.GOAL, 5)           # the operator's goal: milestone 5, at s = 50 mm
+    pol._t_last_fire = 5.0 + PERIOD
+    assert pol.fire(5.0 + 2 * PERIOD) and pol.by_reason["goal"] == 1
+    for bad in (None, -1, 99, True, 2.5):     # no goal, or a malformed one: back to the vessel end
+        ctx.bus.publish(topics.GOAL, bad)
+        ctx.bus.publish(topics.STATE, _state(6.0, 50.0, 5, 0.2))  # the last pulse answered
+        pred.t0 = pol._t_last_fire = 6.0
+        assert not pol.fire(6.0 + PERIOD), bad
+
+
+class _Exploding(FakePredictor):
+    def predict(self, t):
+        raise ValueError("solver diverged")
+
+
+class _NoPredict:
+    """Declares predicts but has no predict(): the binding is refused (check_imaging); if it
+    got through anyway the decision's AttributeError fires, it does not reach the source."""
+
+
+@pytest.mark.parametrize("pred", [_Exploding(), _NoPredict()], ids=["predict_raises", "no_predict"])
+def test_an_exception_in_the_decision_fires_and_reports_one_imaging_fault(pred):
+    from vistad.types import FaultLevel
+
+    ctx = make_ctx(straight_twin(100.0, spacing_mm=10.0), drop_z_projection())
+    pol = AdaptiveImaging(AdaptiveImaging.Options(floor_hz=3.0, after_command_pulses=0, full_rate_after_resume_s=0.0), ctx)
+    pol.bind(pred)
+    ctx.bus.publish(topics.SUPERVISOR, "NAVIGATING")
+    ctx.bus.publish(topics.COMMAND, _cmd(0.0, 1))
+    pol._full_until = -math.inf
+    fired = []
+    for k in range(1, 6):
+        t = 5.0 + k * PERIOD
+        ctx.bus.publish(topics.STATE, _state(t - 0.01, 8.0, 1, 1.0))
+        pol._t_last_fire = t - 0.01
+        fired.append(pol.fire(t))
+    assert all(fired) and pol.by_reason["fault"] == 5 and pol.stats()["errors"] == 5
+    faults = ctx.shared["faults"]
+    assert len(faults) == 1 and faults[0].source == "imaging" and faults[0].level is FaultLevel.WARN, faults
+
+
+def test_idle_hz_must_be_positive_and_counts_in_the_longest_gap():
+    """idle_hz = 0 left ARMED/HOLD without images: the state went stale and start or resume was
+    refused for good. It must be > 0, and its interval is part of the gap the binding checks."""
+    ctx = make_ctx(straight_twin(100.0, spacing_mm=10.0), drop_z_projection())
+    with pytest.raises(InputError, match=r"idle_hz = 0.0, expected a positive number"):
+        AdaptiveImaging(AdaptiveImaging.Options(idle_hz=0.0), ctx)
+    assert AdaptiveImaging(AdaptiveImaging.Options(floor_hz=3.0, idle_hz=0.5), ctx).max_interval_s() == pytest.approx(2.0)
+    assert AdaptiveImaging(AdaptiveImaging.Options(floor_hz=3.0, idle_hz=4.0), ctx).max_interval_s() == pytest.approx(1 / 3)
+    meta = {f.name: f.metadata for f in AdaptiveImaging.Options.__dataclass_fields__.values()}
+    assert meta["idle_hz"]["min"] > 0

@@ -12,12 +12,20 @@ when any of these holds, in this order (the first one names the pulse in the sta
               and a HOLD that images can clear: keeps a fresh state for a start);
 ``uncertainty`` the predicted sigma_s at the opportunity exceeds ``sigma_mm``;
 ``event``     the predicted s, pushed ``event_sigma`` sigmas + ``event_lead_mm`` + one period
-              of travel ahead, reaches the next milestone midpoint in the direction of travel:
-              the milestone change (an actuation event) is about to happen and must be SEEN;
-``goal``      the predicted s is within ``near_goal_mm`` of the end of the vessel being driven to;
-``stall``     rotating but the measured speed has stayed under ``stall_speed_mm_s`` for
-              ``stall_after_s``: pulses at ``stall_hz`` so the stall (and the margin's effect)
-              are measured.
+              of travel ahead, reaches a neighbouring milestone midpoint in the direction of the
+              PREDICTED motion (both midpoints while the robot barely moves): the milestone
+              change (an actuation event) is about to happen and must be SEEN, also when the
+              flow pushes the robot back against the commanded sense;
+``goal``      the predicted s is within ``near_goal_mm`` of the goal milestone of the current leg
+              (topic ``goal``, the actuation's declared ``goal``; the end of the vessel in the
+              commanded sense when the actuation declares none);
+``stall``     rotating but the measured progress in the commanded sense (signed speed x sense)
+              has stayed under ``stall_speed_mm_s`` for ``stall_after_s``: pulses at ``stall_hz``
+              so the stall (and the margin's effect) are measured.
+
+Any doubt fires: a non-finite number in the decision (prediction, sigma, speed) is
+``uncertainty``, and an exception anywhere in the decision fires too (``fault``) and is reported
+once as an ``imaging`` fault (WARN), never left to reach the source's frame loop.
 Before all of these, the beam (:mod:`.beam`): nothing fires while PAUSED, in SAFE_STOP, after
 DONE or in a HOLD that waits for the operator's resume (counted as ``beam_off``); a resume after
 that fires every opportunity (``recovery``) until its first fresh state has come.
@@ -46,12 +54,12 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.imaging.beam import Beam
 from vistad.protocols import PluginContext, Predictor
-from vistad.types import MagnetCommand, NavState
+from vistad.types import Fault, FaultLevel, MagnetCommand, NavState
 
 log = structlog.get_logger(__name__)
 
 NOT_DRIVING = frozenset({"IDLE", "ARMED", "HOLD"})  # with the beam on (PAUSED, SAFE_STOP: off)
-REASONS = ("acquire", "retry", "recovery", "command", "floor", "uncertainty", "event", "goal", "stall")
+REASONS = ("acquire", "retry", "recovery", "command", "floor", "uncertainty", "event", "goal", "stall", "fault")
 
 
 class AdaptiveImaging:
@@ -65,7 +73,7 @@ class AdaptiveImaging:
     @dataclass(frozen=True)
     class Options:
         floor_hz: float = field(default=2.5, metadata={"min": 0.2, "help": "pulses per second at least, while navigating (1/floor_hz must stay well under navigation.max_stale_s)"})
-        idle_hz: float = field(default=2.0, metadata={"min": 0.0, "help": "pulses per second while IDLE, ARMED or in a HOLD that images can clear (none while PAUSED, SAFE_STOP or a HOLD that waits for resume)"})
+        idle_hz: float = field(default=2.0, metadata={"min": 0.2, "help": "pulses per second while IDLE, ARMED or in a HOLD that images can clear, to keep the state fresh for a start or resume (1/idle_hz must stay well under navigation.max_stale_s; none while PAUSED, SAFE_STOP or a HOLD that waits for resume)"})
         sigma_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "fire when the predicted sigma of s exceeds this (mm)"})
         event_sigma: float = field(default=1.0, metadata={"min": 0.0, "help": "an expected milestone change: sigmas of s added ahead of the prediction"})
         event_lead_mm: float = field(default=0.0, metadata={"min": 0.0, "help": "an expected milestone change: distance added ahead of the prediction (mm)"})
@@ -81,7 +89,7 @@ class AdaptiveImaging:
         if ctx.twin is None:
             raise InputError('[imaging] use = "adaptive" needs a twin (navigation.twin): it predicts milestone changes on it')
         o = options
-        for key in ("floor_hz", "stall_hz"):
+        for key in ("floor_hz", "idle_hz", "stall_hz"):
             v = getattr(o, key)
             if not (math.isfinite(v) and v > 0):
                 raise InputError(f"[imaging.adaptive] {key} = {v!r}, expected a positive number")
@@ -90,6 +98,8 @@ class AdaptiveImaging:
         ms = np.asarray(ctx.twin.milestone_s_mm, dtype=float)
         self._mids = [float(x) for x in 0.5 * (ms[:-1] + ms[1:])]
         self._length_mm = float(ctx.twin.length_mm)
+        self._milestone_s = [float(x) for x in ms]
+        self._goal_s: float | None = None    # s of the current leg's goal milestone (topic GOAL)
         self._predictor: Predictor | None = None
         self._state: NavState | None = None
         self._sense = 0                      # +1 / -1 from the last command, 0 before any
@@ -106,10 +116,12 @@ class AdaptiveImaging:
         self.skipped = 0
         self.beam_off = 0
         self.by_reason = {r: 0 for r in REASONS}
+        self.errors = 0                      # decisions that raised (each fired, the first reported)
         self.beam = Beam(ctx.bus, self._on_mode)
         self._unsubscribe = [
             ctx.bus.subscribe(topics.STATE, self._on_state),
             ctx.bus.subscribe(topics.COMMAND, self._on_command),
+            ctx.bus.subscribe(topics.GOAL, self._on_goal),
             self.beam.close,
         ]
 
@@ -129,7 +141,9 @@ class AdaptiveImaging:
         self._state = state
         if state.detection is not None and self._awaiting is not None and state.t >= self._awaiting - 1e-9:
             self._awaiting = None
-        if abs(state.speed_mm_s) < self.options.stall_speed_mm_s and state.detection is not None:
+        # progress in the commanded sense: a robot pushed backwards by the flow is stalled too
+        progress = state.speed_mm_s * self._sense if self._sense else abs(state.speed_mm_s)
+        if not progress >= self.options.stall_speed_mm_s and state.detection is not None:  # NaN: slow
             if self._slow_since is None:
                 self._slow_since = state.t
         elif state.detection is not None:
@@ -144,6 +158,10 @@ class AdaptiveImaging:
         self._rotating = bool(cmd.rotating)
         self._command_pulses = self.options.after_command_pulses
         self._slow_since = None  # a new command: judge the response afresh
+
+    def _on_goal(self, goal: Any) -> None:
+        ok = isinstance(goal, (int, np.integer)) and not isinstance(goal, bool) and 0 <= goal < len(self._milestone_s)
+        self._goal_s = self._milestone_s[int(goal)] if ok else None
 
     @property
     def _mode(self) -> str:
@@ -170,7 +188,15 @@ class AdaptiveImaging:
             self.skipped += 1
             self.beam_off += 1
             return False
-        reason = self._reason(t)
+        try:
+            reason = self._reason(t)
+        except Exception as e:  # a bug or a bad predictor must not reach the source: look instead
+            reason = "fault"
+            self.errors += 1
+            if self.errors == 1:
+                log.error("imaging_decision_failed", error=f"{type(e).__name__}: {e}")
+                self.ctx.report_fault(Fault("imaging", f"adaptive imaging's decision raised {type(e).__name__}: {e}; "
+                                            "firing every opportunity it fails", FaultLevel.WARN, t))
         if reason is None:
             self.skipped += 1
             return False
@@ -197,7 +223,7 @@ class AdaptiveImaging:
         if self._awaiting is not None:
             return "retry"
         if mode in NOT_DRIVING:
-            return "floor" if o.idle_hz > 0 and since >= 1.0 / o.idle_hz - 1e-9 else None
+            return "floor" if since >= 1.0 / o.idle_hz - 1e-9 else None
         if t < self._full_until:
             return self._full_reason
         if self._command_pulses > 0:
@@ -208,17 +234,27 @@ class AdaptiveImaging:
             s_p, std = pred.predict(t)
         except RuntimeError:
             return "acquire"
-        if not (math.isfinite(s_p) and math.isfinite(std)) or std > o.sigma_mm:
+        s_p, std, v = float(s_p), float(std), float(st.speed_mm_s)
+        if not all(math.isfinite(x) for x in (s_p, std, v, st.s_mm, st.t)) or std > o.sigma_mm:
+            return "uncertainty"  # NaN compares False everywhere below: doubt means look
+        if st.s_std_mm is not None and not math.isfinite(st.s_std_mm):
             return "uncertainty"
-        sense = self._sense or (1 if st.speed_mm_s >= 0 else -1)
-        reach = o.event_sigma * std + o.event_lead_mm + abs(st.speed_mm_s) * self._period_s
         i = st.milestone
-        assert i is not None
-        if sense > 0 and i < len(self._mids) and s_p + reach >= self._mids[i]:
+        if not isinstance(i, (int, np.integer)) or not 0 <= i <= len(self._mids):
+            return "uncertainty"
+        # the direction of the predicted motion, not the commanded sense (the flow may push the
+        # robot back); barely moving: either neighbouring midpoint may be crossed next
+        moved = s_p - st.s_mm
+        slow = abs(v) < o.stall_speed_mm_s
+        up = slow or (moved > 0 if moved != 0 else v > 0)
+        down = slow or not up
+        margin = o.event_sigma * std + o.event_lead_mm
+        if up and i < len(self._mids) and s_p + margin + max(v, 0.0) * self._period_s >= self._mids[i]:
             return "event"
-        if sense < 0 and i > 0 and s_p - reach <= self._mids[i - 1]:
+        if down and i > 0 and s_p - margin - max(-v, 0.0) * self._period_s <= self._mids[i - 1]:
             return "event"
-        goal_s = self._length_mm if sense > 0 else 0.0
+        sense = self._sense or (1 if v >= 0 else -1)
+        goal_s = self._goal_s if self._goal_s is not None else (self._length_mm if sense > 0 else 0.0)
         if abs(goal_s - s_p) <= o.near_goal_mm:
             return "goal"
         if self._rotating and self._slow_since is not None and st.t - self._slow_since >= o.stall_after_s:
@@ -227,10 +263,13 @@ class AdaptiveImaging:
         return None
 
     def max_interval_s(self) -> float:
-        return 1.0 / self.options.floor_hz
+        """The longest gap while the beam is on: 1/floor_hz navigating, 1/idle_hz waiting for a
+        start or resume (a state that goes stale there makes the start impossible)."""
+        return max(1.0 / self.options.floor_hz, 1.0 / self.options.idle_hz)
 
     def stats(self) -> dict[str, Any]:
-        return {"pulses_fired": self.fired, "pulses_skipped": self.skipped, "beam_off": self.beam_off, "by_reason": dict(self.by_reason)}
+        return {"pulses_fired": self.fired, "pulses_skipped": self.skipped, "beam_off": self.beam_off,
+                "by_reason": dict(self.by_reason), "errors": self.errors}
 
 
 @hookimpl

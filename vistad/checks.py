@@ -3,7 +3,8 @@ would (files opened, models loaded, no hardware started: no socket bound, no cap
 no arm moved) and warn about combinations that validate but cannot work.
 
 The same functions serve start-up: :func:`config_warnings` before the daemon starts,
-:func:`detector_latency_warning` after the detector's warm-up.
+:func:`detector_latency_warning` after the detector's warm-up, :func:`check_imaging` when the
+pipeline binds the imaging policy (so check-config refuses exactly what ``run`` refuses).
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ import structlog
 from vistad.bus import Bus
 from vistad.clock import MonotonicClock
 from vistad.config import Config
-from vistad.errors import InputError
-from vistad.protocols import PluginContext
+from vistad.errors import ConfigError, InputError
+from vistad.protocols import PluginContext, Predictor, capability
 from vistad.types import Fault
 
 log = structlog.get_logger("vistad.checks")
@@ -69,12 +70,66 @@ def build_plugins(cfg: Config) -> Built:
     would print; constructors never start hardware (that is ``start()``)."""
     ctx = make_context(cfg)
     built = Built(ctx)
-    for slot in ("source", "detector", "localizer", "actuation", "rotor"):
+    made: dict[str, Any] = {}
+    for slot in ("source", "detector", "localizer", "actuation", "rotor", "imaging"):
+        if slot not in cfg.slots:
+            continue
         sel = cfg.selection(slot)
-        built.plugins[f"{slot}.{sel.name}"] = _create(sel, ctx, slot)
+        made[slot] = built.plugins[f"{slot}.{sel.name}"] = _create(sel, ctx, slot)
     for sel in cfg.outputs:
         built.plugins[f"output.{sel.name}"] = _create(sel, ctx, "output")
+    if made.get("imaging") is not None and made.get("source") is not None:
+        check_imaging(cfg, made["imaging"], made["source"], made["localizer"])
     return built
+
+
+def key_origin(cfg: Config, dotted: str) -> str:
+    """Where ``dotted`` (e.g. ``imaging.adaptive.floor_hz``) was set, for an error: the file,
+    ``--set``, the built-in default; ``the config`` when the config kept no origins (one file
+    loaded directly)."""
+    origins = getattr(cfg, "origins", None) or {}
+    if not origins:
+        return "from the config"
+    who = origins.get(dotted)
+    if who is None:
+        return "the default"
+    base = cfg.layers[0] if len(cfg.layers) > 1 else None
+    return "from the built-in bench" if who == base else f"from {who}"
+
+
+def check_imaging(cfg: Config, imaging: Any, source: Any, localizer: Any) -> None:
+    """Refuse an imaging policy the rest of the config cannot serve (a ConfigError naming each
+    key and where it came from). The one check of ``check-config`` (:func:`build_plugins`) and
+    of ``run`` (the pipeline, before it hands the policy's gate to the source)."""
+    im_name = imaging.name
+    im_use = f'[imaging] use = "{im_name}" ({key_origin(cfg, "imaging.use")})'
+    predicts = bool(capability(localizer, "localizer", "predicts"))
+    if imaging.requires_prediction:
+        if not predicts:
+            raise ConfigError(f'{im_use} needs a localizer that predicts (kalman); [localizer] use = "{localizer.name}" '
+                              f'({key_origin(cfg, "localizer.use")}) does not')
+        if not isinstance(localizer, Predictor):
+            raise ConfigError(f'{im_use}: [localizer] use = "{localizer.name}" declares predicts = True but has no predict(t) '
+                              "(a plugin bug: report it to the plugin's author)")
+    if imaging.requires_pulse_requests and not capability(source, "source", "accepts_pulse_requests"):
+        raise ConfigError(
+            f'{im_use} needs a source that accepts pulse requests (sim, or a C-arm on an external exposure trigger: '
+            f'docs/imaging.md); [source] use = "{source.name}" ({key_origin(cfg, "source.use")}) does not'
+        )
+    gap = float(imaging.max_interval_s())
+    stale = cfg.navigation.max_stale_s
+    if not gap <= stale / 2.0:
+        # name the rates that leave the gap (adaptive: floor_hz navigating, idle_hz waiting)
+        opts = getattr(imaging, "options", None)
+        rates = [(k, float(getattr(opts, k))) for k in ("floor_hz", "idle_hz") if isinstance(getattr(opts, k, None), (int, float))]
+        slow = [(k, v) for k, v in rates if not (v > 0 and 1.0 / v <= stale / 2.0)]
+        named = ", ".join(f"{k} = {v:g} ({key_origin(cfg, f'imaging.{im_name}.{k}')})" for k, v in slow)
+        raise ConfigError(
+            f"[imaging.{im_name}] {named + ' ' if named else ''}leaves up to {gap:.2f} s between pulses while the beam is on; "
+            f"expected at most half of navigation.max_stale_s = {stale:g} s ({key_origin(cfg, 'navigation.max_stale_s')}), "
+            f"or the state goes stale and start, resume or navigation cannot go on: raise "
+            f"{' and '.join(k for k, _ in slow) or 'its pulse rates'} to at least {2.0 / stale:g} Hz"
+        )
 
 
 def _create(sel: Any, ctx: PluginContext, slot: str) -> Any:
@@ -156,4 +211,4 @@ class DetectorLatencyWatch:
             log.warning("detector_too_slow", warning=self.warning)
 
 
-__all__ = ["Built", "DetectorLatencyWatch", "build_plugins", "make_context", "config_warnings", "measure_detector", "detector_latency_warning"]
+__all__ = ["Built", "DetectorLatencyWatch", "build_plugins", "check_imaging", "key_origin", "make_context", "config_warnings", "measure_detector", "detector_latency_warning"]

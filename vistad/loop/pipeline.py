@@ -33,7 +33,8 @@ import structlog
 
 from vistad import bus as topics
 from vistad import logging as vlog
-from vistad.errors import ConfigError, SafetyError, StageTimeout
+from vistad.checks import check_imaging
+from vistad.errors import SafetyError, StageTimeout
 from vistad.executors import InlineExecutor
 from vistad.loop import detect_process
 from vistad.loop.mailbox import LatestMailbox
@@ -367,26 +368,12 @@ class Pipeline:
         self._unsubscribe = ctx.bus.subscribe(topics.WIRE, self.on_wire)
 
     def _bind_imaging(self) -> None:
-        """Refuse an imaging policy the rest of the config cannot serve; hand its gate to the source."""
-        cfg, im = self.config, self.imaging
-        predicts = bool(capability(self.localizer, "localizer", "predicts"))
-        accepts = bool(capability(self.source, "source", "accepts_pulse_requests"))
-        where = f"{cfg.path}: " if cfg.path else ""
-        if im.requires_prediction and not predicts:
-            raise ConfigError(f'{where}[imaging] use = "{im.name}" needs a localizer that predicts (kalman); [localizer] use = "{self.localizer.name}" does not')
-        if im.requires_pulse_requests and not accepts:
-            raise ConfigError(
-                f'{where}[imaging] use = "{im.name}" needs a source that accepts pulse requests (sim, or a C-arm on an external exposure '
-                f'trigger: docs/imaging.md); [source] use = "{self.source.name}" does not'
-            )
-        gap = float(im.max_interval_s())
-        if gap > cfg.navigation.max_stale_s / 2.0:
-            raise ConfigError(
-                f"{where}[imaging.{im.name}] leaves up to {gap:.2f} s between pulses while navigating; expected at most half of "
-                f"navigation.max_stale_s = {cfg.navigation.max_stale_s} (raise floor_hz)"
-            )
-        im.bind(self.localizer if predicts else None)
-        if accepts:
+        """Refuse an imaging policy the rest of the config cannot serve (check-config's own
+        check); hand its gate to the source."""
+        im = self.imaging
+        check_imaging(self.config, im, self.source, self.localizer)
+        im.bind(self.localizer if capability(self.localizer, "localizer", "predicts") else None)
+        if capability(self.source, "source", "accepts_pulse_requests"):
             self.source.set_pulse_gate(im.fire)
 
     def _make_detector_executor(self) -> concurrent.futures.Executor:
@@ -683,6 +670,9 @@ class Pipeline:
         self.counters.commands += 1
         self.last_command = cmd
         log.info("command", **cmd.to_json())
+        # the leg's goal first, so that a subscriber (adaptive imaging's "near the goal") sees
+        # the goal this command drives toward when the command arrives
+        self.ctx.bus.publish(topics.GOAL, capability(self.actuation, "actuation", "goal") if self.actuation is not None else None)
         self.ctx.bus.publish(topics.COMMAND, cmd)
         for out in self.all_outputs:
             self._submit(out, cmd)

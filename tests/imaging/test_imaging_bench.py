@@ -25,7 +25,7 @@ def _adaptive(**over):
 @pytest.mark.looptime
 async def test_adaptive_is_refused_with_a_localizer_that_does_not_predict():
     cfg = bench_config(SINUSOID, **_adaptive(localizer={"use": "milestone"}))
-    with pytest.raises(ConfigError, match=r'\[imaging\] use = "adaptive" needs a localizer that predicts \(kalman\); \[localizer\] use = "milestone"'):
+    with pytest.raises(ConfigError, match=r'\[imaging\] use = "adaptive" \(from the config\) needs a localizer that predicts \(kalman\); \[localizer\] use = "milestone"'):
         await Daemon(cfg, executor=InlineExecutor()).serve()
 
 
@@ -34,14 +34,14 @@ async def test_adaptive_is_refused_with_a_source_that_takes_no_pulse_requests(tm
     for k in range(3):
         cv2.imwrite(str(tmp_path / f"f{k:03d}.png"), np.full((1024, 1024), 128, np.uint8))
     cfg = bench_config(SINUSOID, **_adaptive(source={"use": "video", "video": {"path": str(tmp_path)}}))
-    with pytest.raises(ConfigError, match=r'needs a source that accepts pulse requests.*\[source\] use = "video" does not'):
+    with pytest.raises(ConfigError, match=r'needs a source that accepts pulse requests.*\[source\] use = "video" \(from the config\) does not'):
         await Daemon(cfg, executor=InlineExecutor()).serve()
 
 
 @pytest.mark.looptime
 async def test_a_floor_rate_that_would_let_the_state_go_stale_is_refused():
     cfg = bench_config(SINUSOID, **_adaptive(imaging={"use": "adaptive", "adaptive": {"floor_hz": 1.0}}))
-    with pytest.raises(ConfigError, match=r"leaves up to 1.00 s between pulses.*navigation.max_stale_s = 1.0 \(raise floor_hz\)"):
+    with pytest.raises(ConfigError, match=r"floor_hz = 1 \(from the config\) leaves up to 1.00 s between pulses.*navigation.max_stale_s = 1 s.*raise floor_hz to at least 2 Hz"):
         await Daemon(cfg, executor=InlineExecutor()).serve()
 
 

@@ -114,3 +114,42 @@ async def test_a_dropped_confirming_pulse_leads_to_hold_not_to_a_predicted_comma
     assert all(not c.rotating or c.reason != "milestone" for c in seen["commands_after"])
     # caught as a silent source (its deadline) or a stale state, whichever comes first
     assert d.summary["faults"].get("stale", 0) + d.summary["faults"].get("source", 0) >= 1, d.summary["faults"]
+
+
+@pytest.mark.looptime
+async def test_armed_for_a_while_the_idle_pulses_keep_the_state_fresh_for_a_start():
+    """rev15 6: with idle_hz = 0 (accepted then) nothing fired in ARMED after the first image and
+    a start 1.5 s later was refused for good (a stale state). idle_hz must now be >= 0.2 and
+    1/idle_hz within max_stale_s / 2 (tests/imaging/test_imaging_config.py); at the default the
+    operator who looks at the screen for 1.5 s before pressing start gets NAVIGATING."""
+    import asyncio
+
+    cfg = bench_config(SINUSOID, navigation={"start": "on-request"}, daemon={"max_run_s": 20.0, "exit_when_done": False},
+                       **_adaptive())
+    d = Daemon(cfg, executor=InlineExecutor())
+    out: dict = {}
+
+    async def operator():
+        for _ in range(150):
+            if d.pipeline is not None and d.state is not None and d.pipeline.outputs_ready():
+                break
+            await asyncio.sleep(0.1)
+        d.request("arm")
+        await asyncio.sleep(1.5)
+        fired_armed = d.imaging.stats()["by_reason"]["floor"]
+        seen = out["bus"] = []
+        d.bus.subscribe(topics.GOAL, lambda g: seen.append(("goal", g)))
+        d.bus.subscribe(topics.COMMAND, lambda c: seen.append(("command", c.seq)))
+        out["start"] = d.request("start")
+        out["floor_in_armed"] = fired_armed
+        d.stop("test done")
+
+    task = asyncio.ensure_future(operator())
+    await d.serve()
+    if not task.done():
+        task.cancel()
+    assert out.get("start") == "NAVIGATING", out
+    assert out["floor_in_armed"] >= 2, out   # idle_hz = 2 over 1.5 s
+    # rev15 10: each command is preceded by the actuation's goal (the first leg: the far end)
+    n = d.pipeline.ctx.twin.n_milestones
+    assert out["bus"][:2] == [("goal", n - 1), ("command", 1)], out["bus"]

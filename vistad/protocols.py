@@ -260,7 +260,8 @@ OPTIONAL: dict[str, dict[str, Any]] = {
     "detector": {**_COMMON, "stats": _no_stats},
     # True: predict(t) -> (s_mm, std_mm) exists (a Predictor), for imaging policies
     "localizer": {**_COMMON, "predicts": False, "stats": _no_stats},
-    "actuation": {**_COMMON},
+    # the current leg's goal milestone index (None: none under way, or not known)
+    "actuation": {**_COMMON, "goal": None},
     # controls_arm, True for an output that moves the arm: navigation needs it ready() to start
     # or resume; simulated, True for an arm output or rotor that moves nothing real (the bench's
     # emulators): a config with any other one is real hardware (vistad.config.real_hardware)

@@ -88,6 +88,8 @@ DEFAULT_Q0_DEG = (0.0, 30.0, 0.0, -90.0, 0.0, 60.0, 0.0)
 SEND_PERIODS_MS = (1, 2, 5, 10)
 _COMMANDING = (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
 _ZERO7 = (0.0,) * NUM_JOINTS
+_ZERO6 = (0.0,) * 6
+_ROBOT_INFO: dict[SafetyState, RobotInfo] = {}   # immutable messages, one per safety state
 
 
 @dataclass(frozen=True)
@@ -181,6 +183,11 @@ class RobotEmulator:
         self.max_step_ratio = np.zeros(NUM_JOINTS)
         self._window: deque[tuple[bool, float]] = deque(maxlen=config.quality_window)
         self._window_filled = False
+        # running tallies of the window (see _push_window): misses, on-time count, latency sum
+        self._w_misses = 0
+        self._w_ok = 0
+        self._w_lat_sum = 0.0
+        self._w_pushes = 0
         self._seq = 0
         self._sent_t: dict[int, float] = {}
         self._last_seq_replied: int | None = None
@@ -199,6 +206,7 @@ class RobotEmulator:
         self.link_up = True
         #: (session state when received, decoded reply) for the last ``record_replies`` replies
         self.replies: deque[tuple[SessionState, CommandMessage]] = deque(maxlen=max(0, config.record_replies))
+        self._conn_info: dict[tuple, ConnectionInfo] = {}
 
     # -- views -------------------------------------------------------------------------------
     @property
@@ -317,11 +325,38 @@ class RobotEmulator:
         self._unanswered_run += 1
         if self._unanswered_run >= k:
             self._unanswered_run = 0
-            self._window.append((False, math.nan))
+            self._push_window(False, math.nan)
             self.stats.missing += 1
         # forget send times older than a few periods: a reply to them is late anyway
         for s in [s for s in self._sent_t if s < self._seq - 50]:
             del self._sent_t[s]
+
+    def _push_window(self, ok: bool, latency_s: float) -> None:
+        """Append to the quality window, keeping its tallies: the quality is re-judged every
+        tick, and recounting a 500-reply window each time was 5-10 % of a bench run."""
+        w = self._window
+        if w.maxlen and len(w) == w.maxlen:
+            old_ok, old_lat = w[0]
+            if old_ok:
+                self._w_ok -= 1
+                self._w_lat_sum -= old_lat
+            else:
+                self._w_misses -= 1
+        w.append((ok, latency_s))
+        if ok:
+            self._w_ok += 1
+            self._w_lat_sum += latency_s
+        else:
+            self._w_misses += 1
+        self._w_pushes += 1
+        if self._w_pushes >= len(w):
+            # re-anchor the running sum once per window length (amortised O(1)): its rounding
+            # error stays within a few window lengths of additions
+            self._w_pushes = 0
+            self._w_lat_sum = self._exact_lat_sum()
+
+    def _exact_lat_sum(self) -> float:
+        return sum([lat for ok, lat in self._window if ok])
 
     def _update_quality(self) -> None:
         cfg = self.config
@@ -331,20 +366,32 @@ class RobotEmulator:
         if not self._window_filled:
             self.quality = ConnectionQuality.POOR
             return
-        misses = sum(1 for ok, _ in w if not ok)
-        lats = [lat for ok, lat in w if ok]
-        mean_lat = (sum(lats) / len(lats)) if lats else math.inf
-        frac = misses / len(w)
+        misses = self._w_misses
+        n_ok = self._w_ok
         P = self.period_s
-        if misses == 0 and mean_lat <= cfg.excellent_latency_frac * P:
+        thresholds = (cfg.excellent_latency_frac * P, cfg.good_latency_frac * P)
+        if n_ok:
+            mean_lat = self._w_lat_sum / n_ok
+            # The running sum differs from the sequential sum over the window by rounding only
+            # (~1e-13 relative); where that could flip a threshold, use the sequential sum, so
+            # that the quality is exactly what recounting the window gives.
+            tol = 1e-9 * (abs(mean_lat) + max(thresholds))
+            if any(abs(mean_lat - thr) <= tol for thr in thresholds):
+                mean_lat = self._exact_lat_sum() / n_ok
+        else:
+            mean_lat = math.inf
+        frac = misses / len(w)
+        if misses == 0 and mean_lat <= thresholds[0]:
             q = ConnectionQuality.EXCELLENT
-        elif frac <= cfg.good_miss_frac and mean_lat <= cfg.good_latency_frac * P:
+        elif frac <= cfg.good_miss_frac and mean_lat <= thresholds[1]:
             q = ConnectionQuality.GOOD
         elif frac <= cfg.fair_miss_frac:
             q = ConnectionQuality.FAIR
         else:
             q = ConnectionQuality.POOR
         if q != self.quality:
+            if n_ok:
+                mean_lat = self._exact_lat_sum() / n_ok
             log.info("fri_emulator_quality", old=self.quality.name, new=q.name, misses=misses, mean_latency_ms=round(mean_lat * 1e3, 3))
         self.quality = q
 
@@ -407,8 +454,8 @@ class RobotEmulator:
         t = self.clock.now()
         sec = int(t)
         ts = TimeStamp(sec & 0xFFFFFFFF, int((t - sec) * 1e9) & 0xFFFFFFFF)
-        q_meas = tuple(float(x) for x in self._q_meas)
-        setpoint = tuple(float(x) for x in self._setpoint)
+        q_meas = tuple(self._q_meas.tolist())
+        setpoint = tuple(self._setpoint.tolist())
         cart = None
         red = None
         if v2 and self.config.cartesian_pose_in_monitoring:
@@ -420,7 +467,7 @@ class RobotEmulator:
             commanded_joint_position=None if v2 else setpoint,
             commanded_torque=_ZERO7,
             external_torque=_ZERO7,
-            external_force=(0.0,) * 6 if v2 else None,
+            external_force=_ZERO6 if v2 else None,
             measured_cartesian_pose=cart,
             measured_redundancy_information=red,
             timestamp=ts,
@@ -439,15 +486,22 @@ class RobotEmulator:
             overlay_type=self._overlay,
             tracking_performance=1.0 if st == SessionState.COMMANDING_ACTIVE else 0.0,
         )
-        ri = RobotInfo(
-            number_of_joints=NUM_JOINTS,
-            safety_state=self.safety_state,
-            drive_state=(DriveState.ACTIVE,) * NUM_JOINTS,
-            operation_mode=OperationMode.AUTOMATIC_MODE,
-            control_mode=ControlMode.POSITION_CONTROLMODE,
-        )
-        claimed = self.config.period_ms if self.config.claimed_period_ms is None else self.config.claimed_period_ms
-        ci = ConnectionInfo(st, self.quality, claimed, self.config.receive_multiplier)
+        # robotInfo and connectionInfo change only with the states: built once per value
+        ri = _ROBOT_INFO.get(self.safety_state)
+        if ri is None:
+            ri = _ROBOT_INFO[self.safety_state] = RobotInfo(
+                number_of_joints=NUM_JOINTS,
+                safety_state=self.safety_state,
+                drive_state=(DriveState.ACTIVE,) * NUM_JOINTS,
+                operation_mode=OperationMode.AUTOMATIC_MODE,
+                control_mode=ControlMode.POSITION_CONTROLMODE,
+            )
+        cfg = self.config   # read every time: tests replace it mid-session (a spoofed period)
+        claimed = cfg.period_ms if cfg.claimed_period_ms is None else cfg.claimed_period_ms
+        ci_key = (st, self.quality, claimed, cfg.receive_multiplier)
+        ci = self._conn_info.get(ci_key)
+        if ci is None:
+            ci = self._conn_info[ci_key] = ConnectionInfo(st, self.quality, claimed, cfg.receive_multiplier)
         return MonitoringMessage(
             header=Header(MONITOR_MESSAGE_ID, self._seq & 0xFFFFFFFF, self._last_client_seq & 0xFFFFFFFF),
             robot_info=ri, monitor_data=md, connection_info=ci, ipo_data=ipo)
@@ -483,7 +537,7 @@ class RobotEmulator:
         on_time = refl == self._seq   # the next message has not gone out yet
         if on_time:
             self.stats.on_time += 1
-            self._window.append((True, latency))
+            self._push_window(True, latency)
             self._last_seq_replied = refl
         else:
             self.stats.late += 1
@@ -557,8 +611,32 @@ class RobotEmulator:
 def _pose_elements(q: np.ndarray) -> tuple[float, ...]:
     """(tx, ty, tz mm, qw, qx, qy, qz) of the flange in the base."""
     T = kinematics.fk(q)
-    w_x_y_z = Rotation.from_matrix(T[:3, :3]).as_quat(canonical=True, scalar_first=True)
-    return (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), *(float(x) for x in w_x_y_z))
+    (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = T.tolist()
+    return (tx, ty, tz, *_quat_wxyz(r00, r01, r02, r10, r11, r12, r20, r21, r22))
+
+
+def _quat_wxyz(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
+               r20: float, r21: float, r22: float) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (row-major elements).
+
+    Markley's method (the one scipy's ``Rotation.from_matrix`` uses): build the quaternion from
+    the largest of the trace and the diagonal, so that no small number is divided by. In plain
+    floats because it runs every send period: scipy's call (with its SVD re-orthogonalisation,
+    needless for a forward-kinematics product) cost ~6 % of a bench run. Agrees with scipy to
+    1e-15 on orthonormal input (tests/sim_world/test_sim_robot_speed.py)."""
+    tr = r00 + r11 + r22
+    if tr >= r00 and tr >= r11 and tr >= r22:
+        w, x, y, z = 1.0 + tr, r21 - r12, r02 - r20, r10 - r01
+    elif r00 >= r11 and r00 >= r22:
+        w, x, y, z = r21 - r12, 1.0 - tr + 2.0 * r00, r10 + r01, r20 + r02
+    elif r11 >= r22:
+        w, x, y, z = r02 - r20, r01 + r10, 1.0 - tr + 2.0 * r11, r21 + r12
+    else:
+        w, x, y, z = r10 - r01, r02 + r20, r12 + r21, 1.0 - tr + 2.0 * r22
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0 or (w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0))))):
+        n = -n
+    return (w / n, x / n, y / n, z / n)
 
 
 def _ik_joints(elements: np.ndarray, seed: np.ndarray, a3_rad: float | None = None) -> np.ndarray:

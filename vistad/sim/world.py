@@ -292,8 +292,10 @@ class World:
         if pos == self._magnet_mm and axis == self._spin_axis:
             return
         self._magnet_mm, self._spin_axis = pos, axis
-        self._refresh_field()
-        self._retarget()
+        # the tangent is the one the current field was related to: within the tolerance the
+        # field, and so the target speed, stay exactly as they are (no work per FRI cycle)
+        if self._refresh_field(same_tangent=True):
+            self._retarget()
 
     def set_rotor(self, t: float, frequency_hz: float, sign: int, on: bool = True) -> None:
         """Motor spin from time ``t`` on: ``frequency_hz`` >= 0, ``sign`` +1/-1 about the spin axis."""
@@ -506,13 +508,15 @@ class World:
         self._pos, self._tan = self._geometry(self._s_grid)
         self._refresh_field()
 
-    def _refresh_field(self) -> None:
+    def _refresh_field(self, same_tangent: bool = False) -> bool:
         """Re-sample the field when the robot or the magnet moved more than the tolerance;
-        otherwise only re-measure the cached sample against the current tangent."""
+        otherwise only re-measure the cached sample against the current tangent (nothing to do
+        when ``same_tangent``: the cached field was related to it). Returns whether the field
+        may have changed."""
         if self._magnet_mm is None or self._spin_axis is None:
             self._field = None
             self._field_key = None
-            return
+            return True
         px, py, pz = self._pos
         mx, my, mz = self._magnet_mm
         ax, ay, az = self._spin_axis
@@ -526,21 +530,23 @@ class World:
             reach = self._field.sample.distance_mm
             d_axis = ((ax - old[6]) ** 2 + (ay - old[7]) ** 2 + (az - old[8]) ** 2) * reach * reach
             if max(d_robot, d_magnet, d_axis) <= tol * tol:
-                self._field = relate_to_tangent(self._field.sample, self._tan)
-                return
+                if not same_tangent:
+                    self._field = relate_to_tangent(self._field.sample, self._tan)
+                return not same_tangent
         o = self.options
         rel = np.array([px - mx, py - my, pz - mz])
         dist = float(np.linalg.norm(rel))
         if dist < 1e-9:
             self._field = None
             self._field_key = None
-            return
+            return True
         if dist < _MIN_DISTANCE_MM:
             # the magnet body cannot be nearer; keep the direction, cap the field
             rel *= _MIN_DISTANCE_MM / dist
         sample = sample_field(rel, self._spin_axis, o.magnet_moment_Am2, o.robot_moment_Am2, o.field_phases)
         self._field = relate_to_tangent(sample, self._tan)
         self._field_key = key
+        return True
 
     def _retarget(self) -> None:
         """The speed the robot relaxes toward under the current inputs (mm/s): a part fixed

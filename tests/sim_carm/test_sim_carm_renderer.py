@@ -210,3 +210,18 @@ def test_dose_per_frame_matches_physics_sheet():
     assert dose_per_frame_ugy(3.75) == pytest.approx(1.103, abs=0.002)
     # 0.70 mGy/min at 15 pps
     assert dose_per_frame_ugy(15) * 15 * 60 / 1000 == pytest.approx(0.70, abs=0.005)
+
+
+def test_one_pass_display_conversion_equals_the_two_pass_one():
+    """The renderer's 8-bit conversion at gain 1 (one saturating add) gives exactly what
+    max(out, 0) + convertScaleAbs give: rounding to nearest (halves to even), clipping both ends."""
+    from vistad.sim.carm import _to_display
+
+    r = rng(5)
+    x = r.normal(60.0, 90.0, (300, 301)).astype(np.float32)
+    edge = [-1e10, -300.0, -0.5, -0.49999997, -0.0, 0.0, 0.49999997, 0.5, 1.5, 2.5, 3.4999998, 127.5, 128.5,
+            254.5, 254.50002, 255.0, 255.5, 300.0, 1e10, np.inf, -np.inf]
+    x[0, : len(edge)] = edge
+    ref = cv2.convertScaleAbs(cv2.max(x.copy(), 0.0))
+    assert np.array_equal(_to_display(x.copy(), 1.0), ref)
+    assert np.array_equal(_to_display(x.copy(), 0.8), cv2.convertScaleAbs(cv2.max(x.copy(), 0.0), alpha=0.8))

@@ -386,9 +386,7 @@ class CArmRenderer:
             ph = 2 * math.pi * t / opt.slow_gradient_period_s
             g = cv2.addWeighted(self._ramp_u, opt.slow_gradient * math.sin(ph), self._ramp_v, opt.slow_gradient * math.cos(0.7 * ph), 1.0)
             cv2.multiply(out, g, dst=out)
-        cv2.max(out, 0.0, dst=out)  # convertScaleAbs would fold negative values up
-        image = cv2.convertScaleAbs(out, alpha=gain)
-        return image, truth
+        return _to_display(out, gain), truth
 
     def _buffer(self) -> np.ndarray:
         # one float32 frame buffer per thread: no 4 MB allocation (and page faults) per frame
@@ -457,6 +455,17 @@ class CArmRenderer:
                 sd = opt.white_level * np.sqrt(e * N + opt.electronic_noise_quanta**2) / N
                 out[win] += (k * sd) * noise[win]
         return boxes
+
+
+def _to_display(out: np.ndarray, gain: float) -> np.ndarray:
+    """uint8 display frame of the float frame ``out`` times ``gain``: rounded to nearest,
+    negative values to 0, above 255 to 255 (``out`` may be overwritten)."""
+    if gain == 1.0:
+        # one pass: the 8-bit add saturates and rounds exactly as the two passes below do
+        # (tests/sim_carm/test_sim_carm_renderer.py), a full-frame pass less per frame
+        return cv2.add(out, 0.0, dtype=cv2.CV_8U)
+    cv2.max(out, 0.0, dst=out)  # convertScaleAbs would fold negative values up
+    return cv2.convertScaleAbs(out, alpha=gain)
 
 
 def _distance_to_polyline_px(pts_px: np.ndarray, w: int, h: int) -> np.ndarray:

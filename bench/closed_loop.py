@@ -12,7 +12,10 @@ and CPU time each run took (goal: <= 7 s wall per helix run on a quiet 2-core ma
 Each run is the bench config of tests/bench (free UDP ports, inline rendering) on a virtual-time
 loop. ``--noop-cycles`` is looptime's count of empty loop iterations before each jump of
 virtual time (looptime's default is 42; 1 is what `vistad sweep` uses, and gives the same
-summaries: tests/sweep/test_sweep_identity.py). ``--no-recording`` leaves out the per-frame
+summaries: tests/sweep/test_sweep_identity.py); ``--loop-lag-ms`` the loop-lag monitor's
+interval (1000 as in `vistad sweep`; 5 is the config's default: in virtual time every lag is 0,
+only the sample count differs, and that count is left out of the comparison). ``--no-recording``
+leaves out the per-frame
 recording output (as `vistad sweep` does). ``--record`` / ``--check`` write / compare every
 run's summary (everything but the session id, the plugin list and the recording's own stats),
 so that a speed change can be shown to change no result; ``--check`` exits 1 on a difference.
@@ -41,6 +44,9 @@ def comparable(s: dict) -> dict:
     versions, the recording's own file stats)."""
     out = {k: v for k, v in s.items() if k not in ("session", "outputs", "plugins")}
     out["outputs"] = {k: v for k, v in s.get("outputs", {}).items() if k != "recording"}
+    for k in ("loop_lag_ms", "timer_lag_ms"):   # virtual time: every lag is 0; the count follows --loop-lag-ms
+        if isinstance(out.get(k), dict):
+            out[k] = {q: v for q, v in out[k].items() if q != "n"}
     return json.loads(json.dumps(out, sort_keys=True, default=str))
 
 
@@ -64,6 +70,8 @@ def main() -> int:
     ap.add_argument("--max-run-s", type=float, default=600.0, help="virtual seconds before a run ends as a failure")
     ap.add_argument("--noop-cycles", type=int, default=1, help="looptime's empty loop iterations per time jump (its default: 42)")
     ap.add_argument("--no-recording", action="store_true", help="leave out the recording output (as vistad sweep does)")
+    ap.add_argument("--loop-lag-ms", type=float, default=1000.0,
+                    help="the loop-lag monitor's sampling interval (the config's default: 5; in virtual time every lag is 0)")
     ap.add_argument("--record", type=Path, default=None, help="write every run's summary here (JSON)")
     ap.add_argument("--check", type=Path, default=None, help="compare every run's summary with this --record file; exit 1 on a difference")
     args = ap.parse_args()
@@ -78,9 +86,10 @@ def main() -> int:
         for strategy in args.strategies.split(","):
             for seed in (int(x) for x in args.seeds.split(",")):
                 if args.no_recording:
-                    cfg = _without_recording(cfgname, strategy, seed, args.max_run_s)
+                    cfg = _without_recording(cfgname, strategy, seed, args.max_run_s, args.loop_lag_ms)
                 else:
-                    cfg = bench_config(REPO / cfgname, daemon={"max_run_s": args.max_run_s}, actuation={"use": strategy}, sim={"seed": seed})
+                    cfg = bench_config(REPO / cfgname, daemon={"max_run_s": args.max_run_s}, actuation={"use": strategy}, sim={"seed": seed},
+                                       deadline={"loop_lag_interval_ms": args.loop_lag_ms})
                 loop = looptime.new_event_loop(start=0.0, noop_cycles=args.noop_cycles)
                 w0, c0 = time.perf_counter(), time.process_time()
                 try:
@@ -106,7 +115,7 @@ def main() -> int:
                 print(f"{cfgname:<28} {strategy:<11} {seed:>4} {s['result']:<8} {s['navigation_time_s'] or 0:>7.1f} {s['arm_movements']:>6} "
                       f"{s['xray_on_time_s'] or 0:>7.1f} {s['dose_mgy'] or 0:>6.3f} {s['holds']:>5} {wall:>6.1f} {cpu:>6.1f}{same}", flush=True)
     print(f"mean wall {sum(walls) / len(walls):.2f} s, mean cpu {sum(cpus) / len(cpus):.2f} s per run; "
-          f"noop_cycles {args.noop_cycles}, recording {'off' if args.no_recording else 'on'}; "
+          f"noop_cycles {args.noop_cycles}, loop lag every {args.loop_lag_ms:g} ms, recording {'off' if args.no_recording else 'on'}; "
           f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     if args.record:
         args.record.write_text(json.dumps(recorded, indent=1, sort_keys=True))
@@ -116,7 +125,7 @@ def main() -> int:
     return 0
 
 
-def _without_recording(cfgname: str, strategy: str, seed: int, max_run_s: float):
+def _without_recording(cfgname: str, strategy: str, seed: int, max_run_s: float, loop_lag_ms: float):
     from tests.bench.test_closed_loop import free_udp_ports
     from vistad.config import load_config, read_toml
 
@@ -129,6 +138,7 @@ def _without_recording(cfgname: str, strategy: str, seed: int, max_run_s: float)
     raw["output"].pop("recording", None)
     raw["daemon"].update(loop="asyncio", max_run_s=max_run_s)
     raw["source"]["sim"]["render_thread"] = False
+    raw.setdefault("deadline", {})["loop_lag_interval_ms"] = loop_lag_ms
     raw.setdefault("actuation", {})["use"] = strategy
     raw.setdefault("sim", {})["seed"] = seed
     return load_config(path, raw=raw)

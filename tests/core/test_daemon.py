@@ -53,14 +53,18 @@ async def test_navigates_to_done_in_virtual_time(tmp_path):
     assert states == ["ARMED", "NAVIGATING", "DONE"]
 
 
-@pytest.mark.looptime
+# 1 no-op cycle per time jump (looptime's default 42 was ~3/4 of this test) and the loop-lag
+# monitor once a virtual second (every 5 ms it was 2/3 of the rest; in virtual time every lag
+# is 0): the same frames and commands, ~10x sooner (see vistad/sweep/runner.py)
+@pytest.mark.looptime(noop_cycles=1)
 async def test_ten_virtual_minutes_deterministic(tmp_path):
     """10 simulated minutes at 15 fps (9,000 frames) in seconds, twice, identically."""
     results = []
     for k in range(2):
         sub = tmp_path / str(k)
         sub.mkdir()
-        d = make(sub, daemon={"max_run_s": 600.0, "exit_when_done": False}, source={"use": "synthetic", "synthetic": {"speed_mm_s": 0.1}})
+        d = make(sub, daemon={"max_run_s": 600.0, "exit_when_done": False}, source={"use": "synthetic", "synthetic": {"speed_mm_s": 0.1}},
+                 deadline={"loop_lag_interval_ms": 1000.0})
         w0 = time.perf_counter()
         s = await d.serve()
         results.append((s["frames"], s["commands"], s["arm_movements"], s["final_milestone"]))

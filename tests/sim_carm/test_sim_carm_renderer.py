@@ -225,3 +225,26 @@ def test_one_pass_display_conversion_equals_the_two_pass_one():
     ref = cv2.convertScaleAbs(cv2.max(x.copy(), 0.0))
     assert np.array_equal(_to_display(x.copy(), 1.0), ref)
     assert np.array_equal(_to_display(x.copy(), 0.8), cv2.convertScaleAbs(cv2.max(x.copy(), 0.0), alpha=0.8))
+
+
+def test_a_scene_is_built_once_per_process_and_renders_the_same():
+    """Renderers of one scene share its static arrays (read-only), and frames are the same as
+    from a freshly built scene; another seed is another scene."""
+    from vistad.sim import carm
+
+    ph = get_phantom("helix")
+    P = default_carm_for(ph, (256, 256))
+    opts = RenderOptions(seed=11, fiducials_mm=tuple(map(tuple, default_fiducials_mm(ph))), wire=True, blob_distractor=True)
+    a = CArmRenderer(P, ph, opts)
+    b = CArmRenderer(P, ph, opts)
+    assert b._base is a._base and b._bank[0] is a._bank[0] and not a._base.flags.writeable
+    carm._SCENES.clear()
+    fresh = CArmRenderer(P, ph, opts)
+    assert fresh._base is not a._base
+    for t in (0.0, 0.5, 3.0):   # with and without the blob distractor
+        ia, ta = a.render(40.0 + t, t, rng(3))
+        ia2, _ = a.render(40.0 + t, t, rng(3))                         # the ray windows now cached
+        ib, tb = fresh.render(40.0 + t, t, rng(3))
+        assert np.array_equal(ia, ib) and np.array_equal(ia, ia2) and ta == tb
+    other = CArmRenderer(P, ph, RenderOptions(seed=12))
+    assert other._base is not a._base

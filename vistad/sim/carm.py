@@ -129,6 +129,10 @@ def default_fiducials_mm(phantom: Phantom) -> np.ndarray:
 
 # -- renderer ----------------------------------------------------------------------------------
 
+# static scenes by (projection, options), with the phantom they were built for; a few kept
+_SCENES: dict[tuple, tuple[Phantom, dict[str, Any]]] = {}
+_SCENES_KEPT = 2
+
 @dataclass(frozen=True)
 class RenderOptions:
     """Scene and detector parameters. Lengths in mm unless ``_px``; contrasts are 1 - T."""
@@ -187,9 +191,26 @@ class CArmRenderer:
         k_det = opt.dose_ugy_per_frame * opt.detector_fraction
         self.quanta_per_px = opt.q0_per_mm2_ugy * k_det * self.pixel_pitch_mm**2 * opt.dqe
         self.robot_mu_per_mm = -math.log(max(1e-6, 1.0 - opt.robot_contrast)) / opt.robot_diameter_mm
-        self._build_static()
-        self._build_noise_bank()
-        self._build_distractors()
+        self._rays_cache: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+        # The static scene depends only on these: a process that renders run after run (a sweep
+        # worker, the closed-loop bench) builds it once (~2 % of a bench run each time).
+        key = (projection.K.tobytes(), projection.R.tobytes(), np.asarray(projection.t, dtype=float).tobytes(),
+               tuple(projection.image_size), projection.model, opt)
+        cached = _SCENES.get(key)
+        if cached is not None and cached[0] is phantom:
+            vars(self).update(cached[1])
+        else:
+            before = set(vars(self))
+            self._build_static()
+            self._build_noise_bank()
+            self._build_distractors()
+            scene = {k: v for k, v in vars(self).items() if k not in before}
+            for v in [*scene.values(), *scene.get("_bank", ())]:
+                if isinstance(v, np.ndarray):
+                    v.setflags(write=False)   # shared by every renderer of this scene
+            _SCENES[key] = (phantom, scene)
+            while len(_SCENES) > _SCENES_KEPT:
+                _SCENES.pop(next(iter(_SCENES)))
         self._tls = threading.local()
 
     # -- static scene ------------------------------------------------------------------------
@@ -282,7 +303,21 @@ class CArmRenderer:
         T[v0 : v1 + 1, u0 : u1 + 1] *= t.astype(np.float32)
 
     def _rays(self, u0: int, v0: int, u1: int, v1: int, ss: int) -> tuple[np.ndarray, np.ndarray]:
-        """Unit ray directions (twin frame) through ss x ss sub-pixel centres of a pixel window."""
+        """Unit ray directions (twin frame) through ss x ss sub-pixel centres of a pixel window
+        (kept for the last few windows: the robot's moves by a pixel every few frames, the
+        distractor's not at all). Read-only arrays."""
+        key = (u0, v0, u1, v1, ss)
+        hit = self._rays_cache.get(key)
+        if hit is not None:
+            return hit
+        o, d = self._trace_rays(u0, v0, u1, v1, ss)
+        d.setflags(write=False)
+        if len(self._rays_cache) >= 8:
+            self._rays_cache.pop(next(iter(self._rays_cache)))
+        self._rays_cache[key] = (o, d)
+        return o, d
+
+    def _trace_rays(self, u0: int, v0: int, u1: int, v1: int, ss: int) -> tuple[np.ndarray, np.ndarray]:
         off = (np.arange(ss) + 0.5) / ss - 0.5
         us = (np.arange(u0, u1 + 1)[:, None] + off[None, :]).ravel()
         vs = (np.arange(v0, v1 + 1)[:, None] + off[None, :]).ravel()

@@ -13,9 +13,10 @@ Each run is the bench config of tests/bench (free UDP ports, inline rendering) o
 loop. ``--noop-cycles`` is looptime's count of empty loop iterations before each jump of
 virtual time (looptime's default is 42; 1 is what `vistad sweep` uses, and gives the same
 summaries: tests/sweep/test_sweep_identity.py); ``--loop-lag-ms`` the loop-lag monitor's
-interval (1000 as in `vistad sweep`; 5 is the config's default: in virtual time every lag is 0,
-only the sample count differs, and that count is left out of the comparison). ``--no-recording``
-leaves out the per-frame
+interval (5, the config's default, as `vistad sweep` keeps it; in virtual time every lag is 0
+and the sample count is left out of the comparison, but another interval changes how asyncio
+breaks ties between timers due at the same virtual instant: a run ending at max_run_s may then
+count one FRI cycle more or less). ``--no-recording`` leaves out the per-frame
 recording output (as `vistad sweep` does). ``--record`` / ``--check`` write / compare every
 run's summary (everything but the session id, the plugin list and the recording's own stats),
 so that a speed change can be shown to change no result; ``--check`` exits 1 on a difference.
@@ -41,7 +42,7 @@ from vistad.loop.daemon import Daemon, InlineExecutor  # noqa: E402
 
 def comparable(s: dict) -> dict:
     """The summary less what legitimately differs between identical runs (session id, plugin
-    versions, the recording's own file stats)."""
+    versions, the recording's own file stats, the loop-lag sample counts); idempotent."""
     out = {k: v for k, v in s.items() if k not in ("session", "outputs", "plugins")}
     out["outputs"] = {k: v for k, v in s.get("outputs", {}).items() if k != "recording"}
     for k in ("loop_lag_ms", "timer_lag_ms"):   # virtual time: every lag is 0; the count follows --loop-lag-ms
@@ -70,8 +71,8 @@ def main() -> int:
     ap.add_argument("--max-run-s", type=float, default=600.0, help="virtual seconds before a run ends as a failure")
     ap.add_argument("--noop-cycles", type=int, default=1, help="looptime's empty loop iterations per time jump (its default: 42)")
     ap.add_argument("--no-recording", action="store_true", help="leave out the recording output (as vistad sweep does)")
-    ap.add_argument("--loop-lag-ms", type=float, default=1000.0,
-                    help="the loop-lag monitor's sampling interval (the config's default: 5; in virtual time every lag is 0)")
+    ap.add_argument("--loop-lag-ms", type=float, default=5.0,
+                    help="the loop-lag monitor's sampling interval (5: the config's default; in virtual time every lag is 0)")
     ap.add_argument("--record", type=Path, default=None, help="write every run's summary here (JSON)")
     ap.add_argument("--check", type=Path, default=None, help="compare every run's summary with this --record file; exit 1 on a difference")
     args = ap.parse_args()
@@ -106,7 +107,7 @@ def main() -> int:
                     if key not in before:
                         same = "  (not in --check file)"
                     else:
-                        d = diff(before[key], recorded[key])
+                        d = diff(comparable(before[key]), recorded[key])
                         same = "  yes" if not d else f"  NO: {len(d)} differences"
                         if d:
                             differ += 1

@@ -1,7 +1,6 @@
 """A sweep run gives the same results as the bench run it stands for: looptime's no-op cycles
-cut from 42 to 1, the loop-lag monitor sampled once a virtual second instead of every 5 ms and
-the recording output left out change no summary value but the lag monitor's sample counts (same
-seed -> same summary), and the same run twice is identical."""
+cut from 42 to 1 and the recording output left out change no summary value (same seed -> same
+summary), and the same run twice is identical."""
 
 from __future__ import annotations
 
@@ -18,8 +17,6 @@ OVERRIDES = {"daemon.max_run_s": 10.0, "actuation.use": "margin"}  # ~5 s of nav
 def comparable(s: dict) -> dict:
     out = {k: v for k, v in s.items() if k not in ("session", "outputs", "plugins")}
     out["outputs"] = {k: v for k, v in s["outputs"].items() if k != "recording"}
-    for k in ("loop_lag_ms", "timer_lag_ms"):   # virtual time: every lag 0, only the counts differ
-        out[k] = {q: v for q, v in out[k].items() if q != "n"}
     return out
 
 
@@ -27,7 +24,6 @@ def test_fewer_noop_cycles_and_no_recording_change_nothing(tmp_path, monkeypatch
     fast = runner.execute(BASE, OVERRIDES, 3, ("sim.seed", "source.sim.seed"))
     again = runner.execute(BASE, OVERRIDES, 3, ("sim.seed", "source.sim.seed"))
     monkeypatch.setattr(runner, "NOOP_CYCLES", 42)  # looptime's default, as tests/bench runs it
-    monkeypatch.setattr(runner, "LOOP_LAG_INTERVAL_MS", 0.0)  # the config's (5 ms)
     slow = runner.execute(BASE, OVERRIDES, 3, ("sim.seed", "source.sim.seed"), recording=str(tmp_path / "rec.jsonl"))
     for rec in (fast, again, slow):
         assert rec["status"] == "ok", rec.get("traceback")
@@ -35,6 +31,4 @@ def test_fewer_noop_cycles_and_no_recording_change_nothing(tmp_path, monkeypatch
     assert fast["summary"]["commands"] > 0 and fast["summary"]["arm_movements"] > 0
     assert comparable(fast["summary"]) == comparable(again["summary"])
     assert comparable(fast["summary"]) == comparable(slow["summary"])
-    assert fast["summary"]["loop_lag_ms"]["n"] * 100 < slow["summary"]["loop_lag_ms"]["n"]
-    assert fast["summary"]["loop_lag_ms"]["max"] == slow["summary"]["loop_lag_ms"]["max"] == 0.0
     assert summary_scalars(fast["summary"]) == {k: v for k, v in summary_scalars(slow["summary"]).items()}

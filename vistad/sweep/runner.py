@@ -10,8 +10,6 @@ What differs from ``vistad run`` and why (everything else is the config as writt
 * the detector runs inline on the loop (an inline executor, no render thread) for the same reason;
 * the FRI link and the controller emulator use free UDP ports on loopback, so that runs in
   parallel never share a port;
-* the event-loop lag monitor samples once a virtual second instead of every 5 ms (in virtual time
-  every lag is 0; only the sample counts ``loop_lag_ms.n`` / ``timer_lag_ms.n`` differ);
 * the recording output (a per-frame JSONL sink; it changes no decision and no summary scalar) is
   left out unless the sweep keeps recordings, then it writes ``RESULTS/recordings/<run key>.jsonl``.
   It is ~10 % of a bench run's time, and a sweep keeps summaries.
@@ -37,11 +35,14 @@ from vistad.sweep.spec import Scalar
 # third of a run's wall time. Results with the smaller count are identical (tests/sweep).
 NOOP_CYCLES = 1
 
-# The daemon's event-loop lag monitor wakes every 5 ms by default. On a virtual-time loop every
-# lag it measures is 0 by construction, and its 200 wake-ups per virtual second were ~1/3 of a
-# bench run (~2/3 of a synthetic-source run). A sweep samples it once a virtual second: only
-# loop_lag_ms.n / timer_lag_ms.n of the summary change (tests/sweep/test_sweep_identity.py).
-LOOP_LAG_INTERVAL_MS = 1000.0
+# The daemon's event-loop lag monitor wakes every 5 ms by default; on a virtual-time loop every
+# lag it measures is 0 by construction. Sampling it less often (e.g. 1000 ms) saves ~2/3 of a
+# synthetic-source run but only a few % of a bench run, and it is not free of effects there:
+# its timers change how asyncio's timer heap breaks ties between callbacks due at the same
+# virtual instant, and a run that ends at daemon.max_run_s then counts one FRI cycle more or
+# less in its shutdown tail. A sweep keeps the config's interval (None), so that its summaries
+# are exactly the bench's.
+LOOP_LAG_INTERVAL_MS: float | None = None
 
 
 def free_udp_ports(n: int) -> list[int]:
@@ -98,9 +99,10 @@ def bench_raw(base: Path, overrides: dict[str, Scalar], seed: int, seed_keys: tu
         if seed_keys_explicit or has_table(raw, key):
             set_dotted(raw, key, seed, where=where)
     raw.setdefault("daemon", {})["loop"] = "asyncio"
-    deadline = raw.setdefault("deadline", {})
-    if isinstance(deadline, dict) and LOOP_LAG_INTERVAL_MS and "deadline.loop_lag_interval_ms" not in overrides:
-        deadline["loop_lag_interval_ms"] = LOOP_LAG_INTERVAL_MS
+    if LOOP_LAG_INTERVAL_MS and "deadline.loop_lag_interval_ms" not in overrides:
+        deadline = raw.setdefault("deadline", {})
+        if isinstance(deadline, dict):
+            deadline["loop_lag_interval_ms"] = LOOP_LAG_INTERVAL_MS
     raw["daemon"]["exit_when_done"] = True
     raw["daemon"].pop("summary", None)
     out = raw.get("output", {})

@@ -299,7 +299,7 @@ class World:
 
     def set_rotor(self, t: float, frequency_hz: float, sign: int, on: bool = True) -> None:
         """Motor spin from time ``t`` on: ``frequency_hz`` >= 0, ``sign`` +1/-1 about the spin axis."""
-        if not is_finite(t, frequency_hz) or frequency_hz < 0.0 or sign not in (1, -1):
+        if not (_finite(t) and _finite(frequency_hz)) or frequency_hz < 0.0 or sign not in (1, -1):
             log.warning("sim_world_input_rejected", input="rotor", frequency_hz=frequency_hz, sign=sign)
             return
         f = float(frequency_hz) * sign if on else 0.0
@@ -575,6 +575,15 @@ class World:
             self._v_base = endobot.held_speed_mm_s(b * f_par_mN + flow, b * o.static_friction * normal_mN)
             self._noise_gain = 0.0
         self._v_target = self._v_base + self._noise_gain * self.bot.noise_mm_s
+
+
+def _finite(v: Any) -> bool:
+    """``types.is_finite`` for one value, without its array conversion for a plain number (the
+    rotor reports every few ms; the conversion was ~1 % of a bench run)."""
+    try:
+        return math.isfinite(v)
+    except TypeError:
+        return is_finite(v)
 
 
 def get_world(ctx: Any) -> World:

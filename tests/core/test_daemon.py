@@ -55,7 +55,7 @@ async def test_navigates_to_done_in_virtual_time(tmp_path):
 
 # 1 no-op cycle per time jump (looptime's default 42 was ~3/4 of this test) and the loop-lag
 # monitor once a virtual second (every 5 ms it was 2/3 of the rest; in virtual time every lag
-# is 0): the same frames and commands, ~10x sooner (see vistad/sweep/runner.py)
+# is 0): the same frames and commands, ~10x sooner (why a sweep keeps 5 ms: vistad/sweep/runner.py)
 @pytest.mark.looptime(noop_cycles=1)
 async def test_ten_virtual_minutes_deterministic(tmp_path):
     """10 simulated minutes at 15 fps (9,000 frames) in seconds, twice, identically."""

@@ -129,6 +129,10 @@ def default_fiducials_mm(phantom: Phantom) -> np.ndarray:
 
 # -- renderer ----------------------------------------------------------------------------------
 
+# static scenes by (projection, options), with the phantom they were built for; a few kept
+_SCENES: dict[tuple, tuple[Phantom, dict[str, Any]]] = {}
+_SCENES_KEPT = 2
+
 @dataclass(frozen=True)
 class RenderOptions:
     """Scene and detector parameters. Lengths in mm unless ``_px``; contrasts are 1 - T."""
@@ -187,9 +191,26 @@ class CArmRenderer:
         k_det = opt.dose_ugy_per_frame * opt.detector_fraction
         self.quanta_per_px = opt.q0_per_mm2_ugy * k_det * self.pixel_pitch_mm**2 * opt.dqe
         self.robot_mu_per_mm = -math.log(max(1e-6, 1.0 - opt.robot_contrast)) / opt.robot_diameter_mm
-        self._build_static()
-        self._build_noise_bank()
-        self._build_distractors()
+        self._rays_cache: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+        # The static scene depends only on these: a process that renders run after run (a sweep
+        # worker, the closed-loop bench) builds it once (~2 % of a bench run each time).
+        key = (projection.K.tobytes(), projection.R.tobytes(), np.asarray(projection.t, dtype=float).tobytes(),
+               tuple(projection.image_size), projection.model, opt)
+        cached = _SCENES.get(key)
+        if cached is not None and cached[0] is phantom:
+            vars(self).update(cached[1])
+        else:
+            before = set(vars(self))
+            self._build_static()
+            self._build_noise_bank()
+            self._build_distractors()
+            scene = {k: v for k, v in vars(self).items() if k not in before}
+            for v in [*scene.values(), *scene.get("_bank", ())]:
+                if isinstance(v, np.ndarray):
+                    v.setflags(write=False)   # shared by every renderer of this scene
+            _SCENES[key] = (phantom, scene)
+            while len(_SCENES) > _SCENES_KEPT:
+                _SCENES.pop(next(iter(_SCENES)))
         self._tls = threading.local()
 
     # -- static scene ------------------------------------------------------------------------
@@ -282,7 +303,21 @@ class CArmRenderer:
         T[v0 : v1 + 1, u0 : u1 + 1] *= t.astype(np.float32)
 
     def _rays(self, u0: int, v0: int, u1: int, v1: int, ss: int) -> tuple[np.ndarray, np.ndarray]:
-        """Unit ray directions (twin frame) through ss x ss sub-pixel centres of a pixel window."""
+        """Unit ray directions (twin frame) through ss x ss sub-pixel centres of a pixel window
+        (kept for the last few windows: the robot's moves by a pixel every few frames, the
+        distractor's not at all). Read-only arrays."""
+        key = (u0, v0, u1, v1, ss)
+        hit = self._rays_cache.get(key)
+        if hit is not None:
+            return hit
+        o, d = self._trace_rays(u0, v0, u1, v1, ss)
+        d.setflags(write=False)
+        if len(self._rays_cache) >= 8:
+            self._rays_cache.pop(next(iter(self._rays_cache)))
+        self._rays_cache[key] = (o, d)
+        return o, d
+
+    def _trace_rays(self, u0: int, v0: int, u1: int, v1: int, ss: int) -> tuple[np.ndarray, np.ndarray]:
         off = (np.arange(ss) + 0.5) / ss - 0.5
         us = (np.arange(u0, u1 + 1)[:, None] + off[None, :]).ravel()
         vs = (np.arange(v0, v1 + 1)[:, None] + off[None, :]).ravel()
@@ -386,9 +421,7 @@ class CArmRenderer:
             ph = 2 * math.pi * t / opt.slow_gradient_period_s
             g = cv2.addWeighted(self._ramp_u, opt.slow_gradient * math.sin(ph), self._ramp_v, opt.slow_gradient * math.cos(0.7 * ph), 1.0)
             cv2.multiply(out, g, dst=out)
-        cv2.max(out, 0.0, dst=out)  # convertScaleAbs would fold negative values up
-        image = cv2.convertScaleAbs(out, alpha=gain)
-        return image, truth
+        return _to_display(out, gain), truth
 
     def _buffer(self) -> np.ndarray:
         # one float32 frame buffer per thread: no 4 MB allocation (and page faults) per frame
@@ -457,6 +490,17 @@ class CArmRenderer:
                 sd = opt.white_level * np.sqrt(e * N + opt.electronic_noise_quanta**2) / N
                 out[win] += (k * sd) * noise[win]
         return boxes
+
+
+def _to_display(out: np.ndarray, gain: float) -> np.ndarray:
+    """uint8 display frame of the float frame ``out`` times ``gain``: rounded to nearest,
+    negative values to 0, above 255 to 255 (``out`` may be overwritten)."""
+    if gain == 1.0:
+        # one pass: the 8-bit add saturates and rounds exactly as the two passes below do
+        # (tests/sim_carm/test_sim_carm_renderer.py), a full-frame pass less per frame
+        return cv2.add(out, 0.0, dtype=cv2.CV_8U)
+    cv2.max(out, 0.0, dst=out)  # convertScaleAbs would fold negative values up
+    return cv2.convertScaleAbs(out, alpha=gain)
 
 
 def _distance_to_polyline_px(pts_px: np.ndarray, w: int, h: int) -> np.ndarray:

@@ -35,6 +35,15 @@ from vistad.sweep.spec import Scalar
 # third of a run's wall time. Results with the smaller count are identical (tests/sweep).
 NOOP_CYCLES = 1
 
+# The daemon's event-loop lag monitor wakes every 5 ms by default; on a virtual-time loop every
+# lag it measures is 0 by construction. Sampling it less often (e.g. 1000 ms) saves ~2/3 of a
+# synthetic-source run but only a few % of a bench run, and it is not free of effects there:
+# its timers change how asyncio's timer heap breaks ties between callbacks due at the same
+# virtual instant, and a run that ends at daemon.max_run_s then counts one FRI cycle more or
+# less in its shutdown tail. A sweep keeps the config's interval (None), so that its summaries
+# are exactly the bench's.
+LOOP_LAG_INTERVAL_MS: float | None = None
+
 
 def free_udp_ports(n: int) -> list[int]:
     """``n`` distinct UDP ports on 127.0.0.1 that were free a moment ago."""
@@ -90,6 +99,10 @@ def bench_raw(base: Path, overrides: dict[str, Scalar], seed: int, seed_keys: tu
         if seed_keys_explicit or has_table(raw, key):
             set_dotted(raw, key, seed, where=where)
     raw.setdefault("daemon", {})["loop"] = "asyncio"
+    if LOOP_LAG_INTERVAL_MS and "deadline.loop_lag_interval_ms" not in overrides:
+        deadline = raw.setdefault("deadline", {})
+        if isinstance(deadline, dict):
+            deadline["loop_lag_interval_ms"] = LOOP_LAG_INTERVAL_MS
     raw["daemon"]["exit_when_done"] = True
     raw["daemon"].pop("summary", None)
     out = raw.get("output", {})

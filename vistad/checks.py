@@ -61,6 +61,7 @@ def make_context(cfg: Config, shared: dict[str, Any] | None = None) -> PluginCon
         clock=MonotonicClock(), bus=Bus(), report_fault=faults.append, twin=twin, projection=projection,
         roi_px=tuple(nav.roi_px) if nav.roi_px else None,  # type: ignore[arg-type]
         config_path=cfg.path, settings=dict(cfg.settings), shared=shared if shared is not None else {},
+        effective_config=cfg.effective(),
     )
 
 

@@ -76,6 +76,9 @@ class PluginContext:
     ``shared`` lets cooperating plugins (e.g. the simulated bench's source, rotor and arm
     emulator) find one object by key without importing each other's modules.
     ``config_path`` is the file the options came from, for resolving relative paths.
+    ``effective_config`` is the whole effective config (every layer and ``--set`` merged, defaults
+    filled in; :meth:`vistad.config.Config.effective`), for a plugin that plans from the cell and
+    the safety limits (the planned actuation); None where no Config exists (replay, tests).
     """
 
     clock: Clock
@@ -87,6 +90,7 @@ class PluginContext:
     config_path: Path | None = None
     settings: dict[str, Any] = field(default_factory=dict)
     shared: dict[str, Any] = field(default_factory=dict)
+    effective_config: dict[str, Any] | None = None
 
     def resolve_path(self, p: str | Path) -> Path:
         """A path from config: absolute as given, relative to the config file's folder otherwise."""

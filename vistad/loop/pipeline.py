@@ -71,7 +71,8 @@ def make_context(config: "Config", clock: Any, bus: Any, report_fault: Callable[
             )
     roi = tuple(nav.roi_px) if nav.roi_px else None
     return PluginContext(clock=clock, bus=bus, report_fault=report_fault, twin=twin, projection=projection,
-                         roi_px=roi, config_path=config.path, settings=dict(config.settings), shared=shared)  # type: ignore[arg-type]
+                         roi_px=roi, config_path=config.path, settings=dict(config.settings), shared=shared,  # type: ignore[arg-type]
+                         effective_config=config.effective())
 
 
 @dataclass

@@ -19,7 +19,10 @@ bench's code path (tests/bench/test_closed_loop.py ``bench_config``, the Daemon 
 executor under looptime).
 
     nice -n 5 .venv/bin/python bench/placement.py --seeds 0-9 [--phantoms helix,sinusoid,flow]
-        [--strategies margin,adaptive,planned] [--json out.json]
+        [--strategies margin,adaptive,planned] [--json out.json] [--jobs 2]
+
+``--jobs N`` runs the (phantom, strategy, seed) cells in N worker processes (each run is its own
+event loop in virtual time, so the numbers do not depend on N; only the wall time does).
 """
 
 from __future__ import annotations
@@ -191,37 +194,30 @@ def _mean(rows, key):
     return statistics.fmean(vals) if vals else float("nan")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--phantoms", default="helix,sinusoid,flow")
-    ap.add_argument("--strategies", default="margin,adaptive,planned")
-    ap.add_argument("--seeds", default="0-9")
-    ap.add_argument("--json", type=Path, help="write every run's numbers here")
-    ap.add_argument("--transit-pause", action="store_true", help="planned: stop the rotation while the arm travels")
-    args = ap.parse_args()
-    if args.transit_pause:
-        PLANNED_EXTRA["transit_pause"] = True
+def _worker_init(planned_extra: dict) -> None:
+    PLANNED_EXTRA.update(planned_extra)
     vlog.configure("error", "console")
     actuation_base.EventActuation._issue = _recording_issue
-    rows = []
-    print(f"{'phantom':<9} {'strategy':<9} {'seed':>4} {'result':<7} {'nav s':>6} {'fwd s':>6} {'back s':>6} {'moves':>5} "
-          f"{'f/b':>7} {'min ret':>7} {'arm mm':>7} {'arm deg':>7} {'wall s':>6}", flush=True)
-    for phantom in args.phantoms.split(","):
-        for strategy in args.strategies.split(","):
-            for seed in _seeds(args.seeds):
-                r = measure(phantom, strategy, seed)
-                rows.append(r)
-                if args.json:   # after every run, so a cut-short table keeps what it measured
-                    args.json.write_text(json.dumps(rows, indent=1, allow_nan=False, default=lambda x: None))
-                ret = "-" if r["min_retention"] is None else f"{r['min_retention']:.3f}"
-                print(f"{phantom:<9} {strategy:<9} {seed:>4} {r['result']:<7} {r['nav_s'] or 0:>6.1f} {r['forward_s'] or 0:>6.1f} "
-                      f"{r['back_s'] or 0:>6.1f} {r['moves']:>5} {r['moves_forward']:>3}/{r['moves_back']:<3} {ret:>7} "
-                      f"{r['travel_mm']:>7.0f} {r['travel_deg']:>7.0f} {r['wall_s']:>6.1f}", flush=True)
+
+
+def _measure_cell(cell: tuple[str, str, int]) -> dict:
+    return measure(*cell)
+
+
+def _print_row(r: dict) -> None:
+    ret = "-" if r["min_retention"] is None else f"{r['min_retention']:.3f}"
+    print(f"{r['phantom']:<9} {r['strategy']:<9} {r['seed']:>4} {r['result']:<7} {r['nav_s'] or 0:>6.1f} {r['forward_s'] or 0:>6.1f} "
+          f"{r['back_s'] or 0:>6.1f} {r['moves']:>5} {r['moves_forward']:>3}/{r['moves_back']:<3} {ret:>7} "
+          f"{r['travel_mm']:>7.0f} {r['travel_deg']:>7.0f} {r['wall_s']:>6.1f}", flush=True)
+
+
+def _table(rows: list[dict], phantoms: list[str], strategies: list[str]) -> None:
+    """The per (phantom, strategy) means over the seeds, the flow rows beside the paper's."""
     print()
     print(f"{'phantom':<9} {'strategy':<9} {'runs':>4} {'success':>7} {'nav s':>6} {'fwd s':>6} {'back s':>6} {'moves':>6} "
           f"{'fwd':>5} {'back':>5} {'min ret':>7} {'arm mm':>7} {'arm deg':>7}")
-    for phantom in args.phantoms.split(","):
-        for strategy in args.strategies.split(","):
+    for phantom in phantoms:
+        for strategy in strategies:
             rs = [r for r in rows if r["phantom"] == phantom and r["strategy"] == strategy]
             if not rs:
                 continue
@@ -234,6 +230,52 @@ def main() -> int:
                 p = PAPER_FLOW
                 print(f"{'':<9} {'paper':<9} {'':>4} {'':>7} {p['forward_s'] + p['back_s']:>6.1f} {p['forward_s']:>6.1f} "
                       f"{p['back_s']:>6.1f} {p['forward_moves'] + p['back_moves']:>6} {p['forward_moves']:>5} {p['back_moves']:>5}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--phantoms", default="helix,sinusoid,flow")
+    ap.add_argument("--strategies", default="margin,adaptive,planned")
+    ap.add_argument("--seeds", default="0-9")
+    ap.add_argument("--json", type=Path, help="write every run's numbers here")
+    ap.add_argument("--transit-pause", action="store_true", help="planned: stop the rotation while the arm travels")
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes (cells in parallel; default 1)")
+    ap.add_argument("--table-from", type=Path, nargs="+", metavar="JSON",
+                    help="run nothing: print the table from these --json files (runs split over several invocations)")
+    args = ap.parse_args()
+    if args.transit_pause:
+        PLANNED_EXTRA["transit_pause"] = True
+    if args.table_from:
+        rows = [r for f in args.table_from for r in json.loads(f.read_text())]
+        _table(rows, args.phantoms.split(","), args.strategies.split(","))
+        return 0
+    print(f"{'phantom':<9} {'strategy':<9} {'seed':>4} {'result':<7} {'nav s':>6} {'fwd s':>6} {'back s':>6} {'moves':>5} "
+          f"{'f/b':>7} {'min ret':>7} {'arm mm':>7} {'arm deg':>7} {'wall s':>6}", flush=True)
+    cells = [(phantom, strategy, seed) for phantom in args.phantoms.split(",")
+             for strategy in args.strategies.split(",") for seed in _seeds(args.seeds)]
+    rows: list[dict] = []
+
+    def keep(r: dict) -> None:
+        rows.append(r)
+        if args.json:   # after every run, so a cut-short table keeps what it measured
+            ordered = sorted(rows, key=lambda x: cells.index((x["phantom"], x["strategy"], x["seed"])))
+            args.json.write_text(json.dumps(ordered, indent=1, allow_nan=False, default=lambda x: None))
+        _print_row(r)
+
+    if args.jobs <= 1:
+        _worker_init(dict(PLANNED_EXTRA))
+        for cell in cells:
+            keep(measure(*cell))
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn"),
+                                    initializer=_worker_init, initargs=(dict(PLANNED_EXTRA),)) as pool:
+            for r in pool.map(_measure_cell, cells):
+                keep(r)
+    rows.sort(key=lambda x: cells.index((x["phantom"], x["strategy"], x["seed"])))
+    _table(rows, args.phantoms.split(","), args.strategies.split(","))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1, allow_nan=False, default=lambda x: None))
     return 0

@@ -149,6 +149,7 @@ def measure(phantom: str, strategy: str, seed: int) -> dict:
     t_start = t_turn = t_end = None
     travel_mm = travel_deg = 0.0
     last_pose = None
+    move_reasons: dict[str, int] = {}
     for c in cmds:
         if c.rotating and t_start is None:
             t_start = c.t_issued
@@ -157,6 +158,7 @@ def measure(phantom: str, strategy: str, seed: int) -> dict:
         if c.reason == "done":
             t_end = c.t_issued
         if c.arm_move:
+            move_reasons[c.reason] = move_reasons.get(c.reason, 0) + 1
             if t_turn is None:
                 moves_f += 1
             else:
@@ -178,7 +180,7 @@ def measure(phantom: str, strategy: str, seed: int) -> dict:
         "moves": summary.get("arm_movements"), "moves_forward": moves_f, "moves_back": moves_b,
         "min_retention": math.cos(math.radians(worst)) if thetas else None, "worst_theta_deg": worst if thetas else None,
         "travel_mm": travel_mm, "travel_deg": travel_deg, "holds": summary.get("holds"),
-        "wall_s": time.perf_counter() - w0,
+        "move_reasons": move_reasons, "wall_s": time.perf_counter() - w0,
     }
 
 

@@ -140,3 +140,36 @@ def test_rotation_pauses_while_the_arm_travels_between_poses(arc, tmp_path):
     assert resumed.reason in ("transit_done", "milestone")   # a milestone passed meanwhile: its event
     assert feed.t >= t_move + d / 50.0   # not before the arm can have arrived
     assert act.transits == 1 and act.arm_movements == 2
+
+
+def test_no_stall_is_declared_while_the_arm_travels_between_poses(arc, tmp_path):
+    """The robot makes no progress while the arm travels to the next pose (the field on the way
+    is nobody's): the stall window starts only once the arm can have arrived, then runs as usual."""
+    twin, plan = arc
+    if len(plan.poses) < 2:
+        pytest.skip("one pose covers the arc")
+    act, faults = planned(twin, plan, tmp_path, stall_window_s=1.0, transit_mm_s=10.0, transit_settle_s=0.0)
+    feed = Feed(twin)
+    sw, h = plan.switch_s_mm[0], plan.hysteresis_mm
+    s = sw - 8.0
+    act.request("start", feed.at(s), feed.t)
+    for _ in range(int(0.9 * feed.fps)):   # driving toward the switch point (8 mm/s): progress
+        s += 8.0 / feed.fps
+        assert act.on_state(feed.at(s), feed.t) is None or act.last_command.reason != "stall_margin"
+    s = sw + 1.5 * h
+    move = act.on_state(feed.at(s), feed.t)
+    assert move is not None and move.reason == "stretch" and move.arm_move and move.rotating
+    t_move = feed.t
+    d = float(np.linalg.norm(np.asarray(move.position_mm) - np.asarray(plan.poses[0].position_mm)))
+    transit = d / 10.0
+    assert transit > 2.0   # much longer than the stall window
+    stall_t = None
+    while feed.t < t_move + transit + 3.0:   # the robot stays put: in transit, then stuck
+        c = act.on_state(feed.at(s), feed.t)
+        if c is not None and c.reason == "stall_margin":
+            stall_t = feed.t
+            break
+    assert stall_t is not None, "a robot stuck after the arm arrived is a stall"
+    assert stall_t >= t_move + transit + 1.0 - 1e-9   # arrival + one full window, not during the transit
+    assert stall_t <= t_move + transit + 1.0 + 3.0 / feed.fps
+    assert act.transits == 1 and not faults

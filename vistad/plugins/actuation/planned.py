@@ -9,6 +9,12 @@ bench, that flip-flopped every 1.4 s). Never on a milestone change alone. Milest
 still issue a command (no arm movement: the pose stays inside the deadband) so that legs, the
 goal and the declared field axis (the tangent at the robot) stay current.
 
+While the arm travels between two poses (the transit time from ``transit_mm_s`` /
+``transit_deg_s``) the stall window does not run: the field on the way is nobody's, the robot
+makes no progress, and a stall declared then shifts the magnet from a pose it has not reached
+(measured on the helix: 100-115 mm moves take 2.3-2.9 s, longer than the 2 s window, and cost a
+shift and a release, two arm movements, per transit). The window restarts when the arm arrives.
+
 Everything else is ``margin``'s, reused by inheritance: the 25 mm stall shift along the
 direction of travel from the current pose (spin re-aimed at the robot), its release and retry,
 the HOLD after ``max_attempts``, pause/resume/reverse/goal and the return trip.
@@ -72,6 +78,7 @@ class PlannedActuation(MarginActuation):
         self.pose_changes = 0
         self.transits = 0
         self._transit_until: float | None = None   # rotation resumes at this time (s, the states' clock)
+        self._window_from: float | None = None     # no stall window before the arm arrives (s, the states' clock)
         log.info("plan_ready", poses=len(self.plan.poses), worst_mismatch_deg=round(self.plan.worst_mismatch_deg, 3),
                  source=options.plan or "start-up", plan_s=round(self.plan.plan_s, 2))
 
@@ -82,6 +89,16 @@ class PlannedActuation(MarginActuation):
     def _reset_progress(self, state: NavState) -> None:
         super()._reset_progress(state)
         self._transit_until = None
+        self._window_from = None
+
+    def _transit_s(self, cmd: MagnetCommand, last: MagnetCommand | None) -> float:
+        """How long the arm takes from ``last``'s pose to ``cmd``'s at the transit speeds (s)."""
+        if last is None or not cmd.arm_move:
+            return 0.0
+        o = self.options
+        d = float(np.linalg.norm(np.asarray(cmd.position_mm) - np.asarray(last.position_mm)))
+        a = float(np.degrees(np.arccos(np.clip(abs(float(np.dot(cmd.spin_axis, last.spin_axis))), -1.0, 1.0))))
+        return max(d / o.transit_mm_s, a / o.transit_deg_s) + o.transit_settle_s
 
     # -- hooks ------------------------------------------------------------------------------
     def _pose(self, milestone: int, state: NavState, sense: Sense) -> Target:
@@ -128,6 +145,11 @@ class PlannedActuation(MarginActuation):
                 return self._issue(self._pose(self._milestone, state, self._leg_sense), state, now, self._leg_sense,
                                    True, "transit_done")
             return super()._on_fresh_state(state, now)   # a milestone changed meanwhile: its event
+        if self._window_from is not None:
+            if now < self._window_from:
+                self._history.clear()      # the stall window starts once the arm is at the pose
+            else:
+                self._window_from = None
         if self._milestone is not None:
             # a stretch change comes first, also when the milestone changed in the same frame:
             # the milestone's event (legs, goal) follows once the arm is there
@@ -138,17 +160,21 @@ class PlannedActuation(MarginActuation):
                 if self._episode_at is not None:
                     self._end_episode(state, "next stretch")
                 if not self.options.transit_pause:
-                    return self._release(state, now, "stretch")   # margin's release: the new pose, no shift
+                    last = self._last
+                    cmd = self._release(state, now, "stretch")   # margin's release: the new pose, no shift
+                    transit = self._transit_s(cmd, last)
+                    if transit > 0.0:
+                        self._window_from = now + transit
+                        self.transits += 1
+                    return cmd
                 self._shift = None
                 assert self._leg_sense is not None
                 last = self._last
                 target = self._pose(self._milestone, state, self._leg_sense)
                 cmd = self._issue(target, state, now, self._leg_sense, False, "stretch")
-                if cmd.arm_move and last is not None:
-                    o = self.options
-                    d = float(np.linalg.norm(np.asarray(cmd.position_mm) - np.asarray(last.position_mm)))
-                    a = float(np.degrees(np.arccos(np.clip(abs(float(np.dot(cmd.spin_axis, last.spin_axis))), -1.0, 1.0))))
-                    self._transit_until = now + max(d / o.transit_mm_s, a / o.transit_deg_s) + o.transit_settle_s
+                transit = self._transit_s(cmd, last)
+                if transit > 0.0:
+                    self._transit_until = now + transit
                     self.transits += 1
                     return cmd
                 return self._issue(target, state, now, self._leg_sense, True, "stretch")

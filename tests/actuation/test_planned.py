@@ -173,3 +173,32 @@ def test_no_stall_is_declared_while_the_arm_travels_between_poses(arc, tmp_path)
     assert stall_t >= t_move + transit + 1.0 - 1e-9   # arrival + one full window, not during the transit
     assert stall_t <= t_move + transit + 1.0 + 3.0 / feed.fps
     assert act.transits == 1 and not faults
+
+
+def test_a_robot_set_back_during_the_transit_does_not_send_the_arm_back(arc, tmp_path):
+    """The field on the way is nobody's: a robot set back out of the new pose's range while the
+    arm travels keeps the new pose until keep_after_transit_s after the arrival; a robot still
+    behind after that sends the arm back (the rule that catches a robot really pushed back)."""
+    twin, plan = arc
+    if len(plan.poses) < 2:
+        pytest.skip("one pose covers the arc")
+    act, _ = planned(twin, plan, tmp_path, transit_mm_s=20.0, transit_settle_s=0.0, keep_after_transit_s=1.0)
+    feed = Feed(twin)
+    sw, h = plan.switch_s_mm[0], plan.hysteresis_mm
+    act.request("start", feed.at(sw - 2 * h), feed.t)
+    move = act.on_state(feed.at(sw + 1.5 * h), feed.t)
+    assert move is not None and move.reason == "stretch" and act.stats()["pose"] == 1
+    t_move = feed.t
+    d = float(np.linalg.norm(np.asarray(move.position_mm) - np.asarray(plan.poses[0].position_mm)))
+    a = float(np.degrees(np.arccos(min(1.0, abs(float(np.dot(move.spin_axis, plan.poses[0].spin_axis)))))))
+    keep_until = t_move + max(d / 20.0, a / 30.0) + 1.0
+    behind = plan.poses[1].feasible_from_mm - 1.0          # out of the new pose's range
+    back = None
+    while feed.t < keep_until + 1.0:
+        c = act.on_state(feed.at(behind), feed.t)
+        if c is not None and c.reason == "stretch":
+            back = (feed.t, c)
+            break
+    assert back is not None, "a robot still behind after the arrival sends the arm back"
+    assert back[0] >= keep_until - 1e-9 and act.stats()["pose"] == 0
+    assert act.arm_movements == 3   # start, forward, back: nothing in between

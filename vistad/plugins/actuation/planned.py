@@ -59,6 +59,7 @@ class PlannedActuation(MarginActuation):
         transit_mm_s: float = field(default=50.0, metadata={"min": 1.0, "help": "magnet speed assumed for the transit time (the FRI output's v_max_mm_s)"})
         transit_deg_s: float = field(default=30.0, metadata={"min": 1.0, "help": "spin-axis turn rate assumed for the transit time (the FRI output's w_max_deg_s)"})
         transit_settle_s: float = field(default=0.5, metadata={"min": 0.0, "help": "added to the transit time (acceleration, settling)"})
+        keep_after_transit_s: float = field(default=1.0, metadata={"min": 0.0, "help": "after a pose change the pose is kept, even for a robot set back out of its range, until this long after the arm's arrival"})
 
     def __init__(self, options: "PlannedActuation.Options", ctx) -> None:
         super().__init__(options, ctx)
@@ -79,6 +80,7 @@ class PlannedActuation(MarginActuation):
         self.transits = 0
         self._transit_until: float | None = None   # rotation resumes at this time (s, the states' clock)
         self._window_from: float | None = None     # no stall window before the arm arrives (s, the states' clock)
+        self._keep_until: float | None = None      # no switch back to the pose behind before this (s, the states' clock)
         log.info("plan_ready", poses=len(self.plan.poses), worst_mismatch_deg=round(self.plan.worst_mismatch_deg, 3),
                  source=options.plan or "start-up", plan_s=round(self.plan.plan_s, 2))
 
@@ -90,6 +92,7 @@ class PlannedActuation(MarginActuation):
         super()._reset_progress(state)
         self._transit_until = None
         self._window_from = None
+        self._keep_until = None
 
     def _transit_s(self, cmd: MagnetCommand, last: MagnetCommand | None) -> float:
         """How long the arm takes from ``last``'s pose to ``cmd``'s at the transit speeds (s)."""
@@ -102,7 +105,7 @@ class PlannedActuation(MarginActuation):
 
     # -- hooks ------------------------------------------------------------------------------
     def _pose(self, milestone: int, state: NavState, sense: Sense) -> Target:
-        j = self._track(state.s_mm)
+        j = self._track(state.s_mm, state.t)
         if self._pose_index is not None and j != self._pose_index:
             self.pose_changes += 1
         self._pose_index = j
@@ -113,23 +116,36 @@ class PlannedActuation(MarginActuation):
             spin, sign = -spin, -sign   # the same line: never ask the arm for a half turn
         return Target(np.asarray(p.position_mm, dtype=float), spin, self.twin.tangent_at(state.s_mm), sign)
 
-    def _track(self, s_mm: float) -> int:
-        """The pose for arc length ``s_mm``. Ahead (in the leg's sense) the pose changes once s
-        passes the switch point by the hysteresis; behind, only once s leaves the current pose's
-        feasible range (less ``guard_mm``). So a robot set back while the arm travels to the
-        next pose (the field is nobody's during the transit) does not send the arm back."""
+    def _track(self, s_mm: float, t: float | None = None) -> int:
+        """The pose for arc length ``s_mm`` at time ``t`` (the states' clock). Ahead (in the leg's
+        sense) the pose changes once s passes the switch point by the hysteresis; behind, only
+        once s leaves the current pose's feasible range (less ``guard_mm``), and not before
+        ``keep_after_transit_s`` after the arm arrived at the pose. So a robot set back while the
+        arm travels to the next pose (the field is nobody's during the transit) does not send
+        the arm back (measured on the helix: set back 5 mm into the 1 mm that the last pose's
+        range reaches behind its stretch, the arm went back and forth between the last two
+        poses three times)."""
         plan, j = self.plan, self._pose_index
         if j is None:
             return plan.pose_index(s_mm, None)
         ahead = int(self._leg_sense) if self._leg_sense is not None else 1
+        keep = t is not None and self._keep_until is not None and t < self._keep_until
         h, g, n = plan.hysteresis_mm, self.options.guard_mm, len(plan.poses)
         for _ in range(n):
-            if j < n - 1 and ((s_mm > plan.switch_s_mm[j] + h) if ahead > 0 else (s_mm > plan.poses[j].feasible_to_mm - g)):
-                j += 1
-                continue
-            if j > 0 and ((s_mm < plan.switch_s_mm[j - 1] - h) if ahead < 0 else (s_mm < plan.poses[j].feasible_from_mm + g)):
-                j -= 1
-                continue
+            if ahead > 0:
+                if j < n - 1 and s_mm > plan.switch_s_mm[j] + h:
+                    j += 1
+                    continue
+                if not keep and j > 0 and s_mm < plan.poses[j].feasible_from_mm + g:
+                    j -= 1
+                    continue
+            else:
+                if j > 0 and s_mm < plan.switch_s_mm[j - 1] - h:
+                    j -= 1
+                    continue
+                if not keep and j < n - 1 and s_mm > plan.poses[j].feasible_to_mm - g:
+                    j += 1
+                    continue
             break
         return j
 
@@ -153,7 +169,7 @@ class PlannedActuation(MarginActuation):
         if self._milestone is not None:
             # a stretch change comes first, also when the milestone changed in the same frame:
             # the milestone's event (legs, goal) follows once the arm is there
-            j = self._track(state.s_mm)
+            j = self._track(state.s_mm, state.t)
             if j != self._pose_index:
                 log.info("stretch_left", frm=self._pose_index, to=j, s_mm=round(state.s_mm, 3), frame_seq=state.seq)
                 self._record(state)
@@ -165,6 +181,7 @@ class PlannedActuation(MarginActuation):
                     transit = self._transit_s(cmd, last)
                     if transit > 0.0:
                         self._window_from = now + transit
+                        self._keep_until = state.t + transit + self.options.keep_after_transit_s
                         self.transits += 1
                     return cmd
                 self._shift = None
@@ -175,6 +192,7 @@ class PlannedActuation(MarginActuation):
                 transit = self._transit_s(cmd, last)
                 if transit > 0.0:
                     self._transit_until = now + transit
+                    self._keep_until = state.t + transit + self.options.keep_after_transit_s
                     self.transits += 1
                     return cmd
                 return self._issue(target, state, now, self._leg_sense, True, "stretch")

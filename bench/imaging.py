@@ -13,6 +13,12 @@ simulator's truth in every frame record:
 * *past midpoint* = (true s at the commanded frame - the midpoint crossed) x sense, mm.
 
     .venv/bin/python bench/imaging.py --seeds 20 [--seed-list 3,4] [--workers 2] [--configs helix,sinusoid]
+        [--no-free-twist]
+
+``--no-free-twist`` runs the configs with ``[output.fri] free_twist = false`` (issue #15: on the
+sinusoid cell, whose magnet is mounted across the flange, the twist-free IK put joint A4 on its
+limit at a stall shift near the inlet and the run ended in an ik_failed HOLD; see
+docs/imaging.md).
 
 Prints one row per run (with ``--runs``) and a table per config x policy, then the ratios.
 """
@@ -33,18 +39,34 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 CONFIGS = {"helix": "etc/vistad.toml", "sinusoid": "etc/examples/sinusoid.toml"}
 
 
-def run_one(args: tuple[str, str, str, int, float, dict]) -> dict:
-    name, policy, localizer, seed, tol, adaptive_opts = args
+def _config_path(name: str, free_twist: bool) -> Path:
+    """The bench config; without free_twist a temp copy with ``free_twist = false`` (paths made absolute)."""
+    root = Path(__file__).resolve().parents[1]
+    path = root / CONFIGS[name]
+    if free_twist:
+        return path
+    import tempfile
+
+    text = path.read_text().replace("free_twist = true", "free_twist = false")
+    for rel, folder in (('"../phantoms/', "etc/phantoms/"), ('"phantoms/', "etc/phantoms/"), ('"../../out/', "out/"), ('"../out/', "out/")):
+        text = text.replace(rel, f'"{root}/{folder}')
+    tmp = Path(tempfile.mkdtemp(prefix="vistad-imaging-")) / path.name
+    tmp.write_text(text)
+    return tmp
+
+
+def run_one(args: tuple) -> dict:
+    name, policy, localizer, seed, tol, adaptive_opts, free_twist = args
     import looptime
     import numpy as np
 
-    from tests.bench.test_closed_loop import REPO, bench_config
+    from tests.bench.test_closed_loop import bench_config
     from vistad import bus as topics
     from vistad import logging as vlog
     from vistad.loop.daemon import Daemon, InlineExecutor
 
     vlog.configure("error", "console")
-    cfg = bench_config(REPO / CONFIGS[name], daemon={"max_run_s": 600.0}, sim={"seed": seed},
+    cfg = bench_config(_config_path(name, free_twist), daemon={"max_run_s": 600.0}, sim={"seed": seed},
                        localizer={"use": localizer},
                        imaging={"use": policy, **({"adaptive": adaptive_opts} if policy == "adaptive" and adaptive_opts else {})})
     d = Daemon(cfg, executor=InlineExecutor())
@@ -74,7 +96,7 @@ def run_one(args: tuple[str, str, str, int, float, dict]) -> dict:
             past.append((s_true - crossed) * (1 if i > prev else -1))
         prev = i
     return {
-        "config": name, "policy": policy, "localizer": localizer, "seed": seed,
+        "config": name, "free_twist": free_twist, "policy": policy, "localizer": localizer, "seed": seed,
         "result": s["result"], "navigation_time_s": s["navigation_time_s"], "xray_on_time_s": s["xray_on_time_s"],
         "dose_mgy": s["dose_mgy"], "pulses_fired": s["pulses_fired"], "pulses_skipped": s["pulses_skipped"],
         "arm_movements": s["arm_movements"], "holds": s["holds"], "safe_stops": s["safe_stops"],
@@ -96,13 +118,14 @@ def main() -> int:
     ap.add_argument("--only", default="", help="run only these policies (fixed,adaptive)")
     ap.add_argument("--adaptive", default="", help="adaptive options, e.g. sigma_mm=1.0,floor_hz=3")
     ap.add_argument("--json", type=Path, default=None, help="write every run as JSON lines here")
+    ap.add_argument("--no-free-twist", action="store_true", help="run with [output.fri] free_twist = false")
     args = ap.parse_args()
     seeds = [int(x) for x in args.seed_list.split(",")] if args.seed_list else list(range(args.seeds))
     variants = [("fixed", "kalman"), ("adaptive", "kalman")] + ([("fixed", "milestone")] if args.baseline else [])
     if args.only:
         variants = [v for v in variants if v[0] in args.only.split(",")]
     opts = {k: float(v) if "." in v else int(v) for k, v in (kv.split("=") for kv in args.adaptive.split(",") if kv)}
-    jobs = [(c, p, loc, seed, args.tolerance_mm, opts) for c in args.configs.split(",") for p, loc in variants for seed in seeds]
+    jobs = [(c, p, loc, seed, args.tolerance_mm, opts, not args.no_free_twist) for c in args.configs.split(",") for p, loc in variants for seed in seeds]
     w0 = time.perf_counter()
     with mp.get_context("spawn").Pool(args.workers) as pool:
         results = []

@@ -40,6 +40,7 @@ from vistad.loop.acquisition import acquire
 from vistad.loop.deadline import DeadlineMonitor, LoopLagMonitor
 from vistad.loop.pipeline import Pipeline, RunCounters, make_context
 from vistad.loop.run import run  # noqa: F401  (re-exported: vistad.cli, tests)
+from vistad.loop.resume import ResumeWait
 from vistad.loop.startup import CellCheck
 from vistad.loop.supervisor import State, Supervisor, Transition
 from vistad.protocols import PluginContext, capability
@@ -95,9 +96,8 @@ class Daemon:
         self.cell = CellCheck()  # `vistad cell check` of this config, at start-up and reload
         self.arm_checks.append(self.cell.refusal)
         # a resume waiting for a fresh image (the C-arm was off while PAUSED or in a HOLD that
-        # waits for the operator): its clock time, or None; completed by _on_resume_state
-        self.resume_pending_since: float | None = None
-        self.bus.subscribe(topics.STATE, self._on_resume_state)
+        # waits for the operator): loop/resume.py
+        self.resume_wait = ResumeWait(self.bus, self.request)
 
     # -- the pipeline's parts, for the API, the status and tests ---------------------------
     state = property(lambda self: self.pipeline.state if self.pipeline else None)
@@ -144,8 +144,10 @@ class Daemon:
             why = p.drive_refusal(now, fresh=False)
             if why:
                 raise TransitionError(f"cannot {what}: {why}")
-            if self._state_age_s(now) > self.config.navigation.max_stale_s and capability(p.source, "source", "accepts_pulse_requests"):
-                return self._resume_when_seen(now)  # the beam was off: image first, drive from what it shows
+            st = p.state
+            if now - st.t + st.stale_age_s > self.config.navigation.max_stale_s and capability(p.source, "source", "accepts_pulse_requests"):
+                self.resume_wait.begin(now)  # the beam was off: image first, drive from what it shows
+                return sup.state.value
         if what in ("start", "resume"):
             why = p.drive_refusal(now)
             if why:
@@ -171,37 +173,10 @@ class Daemon:
             p.on_request(what, now)
         return sup.state.value
 
-    def _state_age_s(self, now: float) -> float:
-        st = self.pipeline.state
-        return now - st.t + st.stale_age_s
-
-    def _resume_when_seen(self, now: float) -> str:
-        """A resume after the C-arm was off: the imaging fires at once (topic RESUMING) and the
-        first fresh measured state completes the resume (_on_resume_state); none within
-        navigation.max_stale_s and it is given up (the watchdog). Returns the state (unchanged)."""
-        if self.resume_pending_since is None:
-            self.resume_pending_since = now
-            log.info("resume_pending", reason="the beam was off: imaging for a fresh state first")
-            self.bus.publish(topics.RESUMING, now)
-        return self.supervisor.state.value
-
-    def _end_resume_wait(self, failed: str | None = None) -> None:
-        if self.resume_pending_since is None:
-            return
-        self.resume_pending_since = None
-        self.bus.publish(topics.RESUMING, None)
-        if failed:
-            log.warning("resume_failed", reason=failed)
-
-    def _on_resume_state(self, st: Any) -> None:
-        since = self.resume_pending_since
-        if since is None or st.detection is None or not st.initialized or st.t < since:
-            return
-        self._end_resume_wait()
-        try:
-            self.request("resume")
-        except TransitionError as e:
-            log.warning("resume_failed", reason=str(e))
+    @property
+    def resume_pending_since(self) -> float | None:
+        """Clock time of a resume waiting for its first image (the beam was off), or None."""
+        return self.resume_wait.since
 
     # -- fault policy (LoopPolicy for the pipeline) -----------------------------------------------
     def report_fault(self, fault: Fault) -> None:
@@ -252,7 +227,7 @@ class Daemon:
 
     def _on_transition(self, tr: Transition) -> None:
         if tr.new not in (State.PAUSED, State.HOLD):
-            self._end_resume_wait()
+            self.resume_wait.end()
         self.bus.publish(topics.SUPERVISOR, tr.new.value)
 
     def _hold_outputs(self, reason: str) -> None:
@@ -431,8 +406,7 @@ class Daemon:
                 return
             if self.faults is not None:
                 self.faults.tick(now, p)
-            if self.resume_pending_since is not None and now - self.resume_pending_since > nav.max_stale_s:
-                self._end_resume_wait(f"no fresh navigation state within navigation.max_stale_s = {nav.max_stale_s} s of the beam coming on")
+            self.resume_wait.tick(now, nav.max_stale_s)
             if self.supervisor.state is State.NAVIGATING:
                 stall = p.stall(now, self.t_nav_start or now)  # a stage that never returns, no frames
                 if stall is not None:

@@ -64,17 +64,26 @@ class PlannedActuation(MarginActuation):
     def __init__(self, options: "PlannedActuation.Options", ctx) -> None:
         super().__init__(options, ctx)
         self.options: PlannedActuation.Options = options
-        from vistad.twin.plan import Plan, PlanOptions, options_from_config, plan_twin
+        from vistad.twin.plan import Plan, PlanOptions, options_from_config, options_from_tables, plan_twin
 
         try:
             if options.plan is not None:
                 self.plan = Plan.load(ctx.resolve_path(options.plan), twin=self.twin)
             else:
                 base = PlanOptions(retention=options.retention)
-                popts = options_from_config(ctx.config_path, base) if ctx.config_path is not None else base
+                if ctx.effective_config is not None:
+                    # every layer and --set, defaults filled in: the same band, workspace and cell
+                    # that the validator and the fri output use (not just the last file)
+                    popts = options_from_tables(ctx.effective_config, base, source="the effective config")
+                elif ctx.config_path is not None:
+                    popts = options_from_config(ctx.config_path, base)
+                else:
+                    popts = base
                 self.plan = plan_twin(self.twin, popts)
         except InputError as e:
             raise ConfigError(f"[actuation.planned]: {e}") from None
+        self._check_switching(options.guard_mm)
+        self._check_limits(ctx.effective_config, options.plan or "the start-up plan")
         self._pose_index: int | None = None
         self.pose_changes = 0
         self.transits = 0
@@ -131,23 +140,60 @@ class PlannedActuation(MarginActuation):
         ahead = int(self._leg_sense) if self._leg_sense is not None else 1
         keep = t is not None and self._keep_until is not None and t < self._keep_until
         h, g, n = plan.hysteresis_mm, self.options.guard_mm, len(plan.poses)
-        for _ in range(n):
-            if ahead > 0:
-                if j < n - 1 and s_mm > plan.switch_s_mm[j] + h:
-                    j += 1
-                    continue
-                if not keep and j > 0 and s_mm < plan.poses[j].feasible_from_mm + g:
+        # one direction per call, never undoing a move made in the same call; with the switching
+        # checked at start-up (_check_switching) a move ahead also never undoes on the next frame
+        if ahead > 0:
+            j0 = j
+            while j < n - 1 and s_mm > plan.switch_s_mm[j] + h:
+                j += 1
+            if j == j0 and not keep:
+                while j > 0 and s_mm < plan.poses[j].feasible_from_mm + g:
                     j -= 1
-                    continue
-            else:
-                if j > 0 and s_mm < plan.switch_s_mm[j - 1] - h:
-                    j -= 1
-                    continue
-                if not keep and j < n - 1 and s_mm > plan.poses[j].feasible_to_mm - g:
+        else:
+            j0 = j
+            while j > 0 and s_mm < plan.switch_s_mm[j - 1] - h:
+                j -= 1
+            if j == j0 and not keep:
+                while j < n - 1 and s_mm > plan.poses[j].feasible_to_mm - g:
                     j += 1
-                    continue
-            break
         return j
+
+    def _check_limits(self, effective: dict[str, Any] | None, source: str) -> None:
+        """Refuse, at start-up, a plan whose poses the command validator would refuse mid-run:
+        a magnet-robot distance outside the effective [safety] band, a pose outside the
+        workspace (a PLAN.json made with another config, or edited)."""
+        safety = (effective or {}).get("safety")
+        if not isinstance(safety, dict):
+            return
+        lo, hi = float(safety["min_distance_mm"]), float(safety["max_distance_mm"])
+        wmin, wmax = np.asarray(safety["workspace_min_mm"], float), np.asarray(safety["workspace_max_mm"], float)
+        for j, p in enumerate(self.plan.poses):
+            d0, d1 = (float(x) for x in p.distance_mm)
+            if not (lo - 1e-6 <= d0 and d1 <= hi + 1e-6):
+                raise ConfigError(f"[actuation.planned] {source}: pose {j} keeps the magnet {d0:.1f}..{d1:.1f} mm from the robot, "
+                                  f"outside [safety] min_distance_mm..max_distance_mm = {lo:g}..{hi:g} mm; re-plan with this config "
+                                  f"(`vistad twin plan TWIN.json -c CONFIG -o PLAN.json`)")
+            P = np.asarray(p.position_mm, float)
+            if not (np.all(np.isfinite(P)) and np.all(P >= wmin - 1e-6) and np.all(P <= wmax + 1e-6)):
+                raise ConfigError(f"[actuation.planned] {source}: pose {j} at {np.round(P, 1).tolist()} mm is outside the "
+                                  f"[safety] workspace {wmin.tolist()}..{wmax.tolist()} mm; re-plan with this config")
+
+    def _check_switching(self, guard_mm: float) -> None:
+        """Refuse a plan (or a guard_mm) under which the pose would flip back and forth: past a
+        switch point by the hysteresis, s must already be inside the next pose's range by more
+        than the guard (and likewise going back), else the 'ahead' and 'behind' rules undo each
+        other on every frame at a fixed s."""
+        plan, h, g = self.plan, self.plan.hysteresis_mm, guard_mm
+        for j, sw in enumerate(plan.switch_s_mm):
+            nxt, cur = plan.poses[j + 1], plan.poses[j]
+            if not nxt.feasible_from_mm + g < sw + h:
+                raise ConfigError(f"[actuation.planned]: pose {j + 1} is feasible only from s = {nxt.feasible_from_mm:.2f} mm, "
+                                  f"but the switch to it is at {sw:.2f} + {h:g} mm (hysteresis) and guard_mm = {g:g}: "
+                                  f"the pose would flip back and forth; lower guard_mm or re-plan")
+            if not cur.feasible_to_mm - g > sw - h:
+                raise ConfigError(f"[actuation.planned]: pose {j} is feasible only up to s = {cur.feasible_to_mm:.2f} mm, "
+                                  f"but the switch back to it is at {sw:.2f} - {h:g} mm (hysteresis) and guard_mm = {g:g}: "
+                                  f"the pose would flip back and forth; lower guard_mm or re-plan")
 
     def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
         if self._transit_until is not None:

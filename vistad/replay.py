@@ -13,9 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +22,7 @@ import numpy as np
 
 from vistad.bus import Bus
 from vistad.clock import ManualClock
+from vistad import jsonio
 from vistad.errors import InputError
 from vistad.protocols import PluginContext
 from vistad.types import Fault, Frame
@@ -323,14 +322,6 @@ def _frame_count(reader: Any, video: Path) -> int | None:
     return n if n > 0 else None
 
 
-def write_jsonl_atomic(path: Path, lines: list[dict[str, Any]]) -> None:
-    """All lines or nothing (temp file + fsync + rename); strict JSON (a NaN is refused, naming the line)."""
-    from vistad import jsonio
-
-    jsonio.check_output_path(path, "states file")
-    jsonio.write_jsonl(path, lines, what="states file")
-
-
 def cmd_replay(args: argparse.Namespace) -> int:
     if args.output.is_dir():  # before the work, not after it
         raise InputError(f"-o {args.output}: is a directory; expected a file name for the JSON lines (e.g. {args.output / 'states.jsonl'})")
@@ -339,7 +330,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         roi=parse_roi(args.roi), fps=args.fps, truth=args.truth, config_path=args.config,
         progress=not args.quiet and sys.stderr.isatty(),
     )
-    write_jsonl_atomic(args.output, res.lines)
+    jsonio.write_jsonl(args.output, res.lines, what="states file")  # all or nothing, strict JSON
     s = res.summary
     if args.summary:
         print(json.dumps(s, indent=1, allow_nan=False))

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from vistad import __version__
+from vistad import __version__, jsonio
 from vistad.errors import InputError
 
 STAGES = ("queue", "detect", "localize", "actuate", "output", "end_to_end", "wire")
@@ -750,14 +750,6 @@ def build_report(rec: Recording, *, title: str | None = None, budget_ms: float |
     return body
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Temp file in the same folder, fsync, rename: never a half-written report; a folder or an
-    unwritable place is one line (:func:`vistad.jsonio.write_text`)."""
-    from vistad import jsonio
-
-    jsonio.write_text(path, text, what="report")
-
-
 # -- command ---------------------------------------------------------------------------------------
 def register(subparsers) -> None:
     p = subparsers.add_parser("report", help="an HTML session report from a recording (JSONL)",
@@ -780,6 +772,6 @@ def cmd_report(args: argparse.Namespace) -> int:
     out = args.output or args.recording.with_suffix(".html")
     if out.resolve() == args.recording.resolve():
         raise InputError(f"-o {out}: is the recording itself; choose another output file")
-    write_atomic(out, build_report(rec, title=args.title, budget_ms=args.budget_ms))
+    jsonio.write_text(out, build_report(rec, title=args.title, budget_ms=args.budget_ms), what="report")  # atomic
     print(f"{out}: {len(rec.frames)} frames, {len(rec.commands)} commands")
     return 0

@@ -16,13 +16,12 @@ tree in grey behind the route, with node ids (squares: junctions, rings: ends) a
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from vistad import jsonio
 from vistad.errors import InputError
 from vistad.twin.model import Twin
 
@@ -70,23 +69,8 @@ def write_image_atomic(path: str | Path, img: np.ndarray) -> None:
     ok, buf = cv2.imencode(suffix, img)
     if not ok:
         raise InputError(f"{path}: OpenCV could not encode the image as {suffix}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as e:
-        raise InputError(f"{path}: cannot write there ({e.strerror or e})") from None
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.tobytes())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with jsonio.atomic_open(path, "image", mode="wb") as f:   # temp file, fsync, rename
+        f.write(buf.tobytes())
 
 
 def show_twin(twin_path: str | Path, out_path: str | Path, registration_path: str | Path | None = None,

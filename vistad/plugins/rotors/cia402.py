@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -51,6 +50,7 @@ import structlog
 from vistad import bus as topics
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
+from vistad.plugins.rotors.null import spin_command_ok
 from vistad.protocols import PluginContext
 from vistad.types import Fault, FaultLevel, FrameRecord, MagnetCommand, RotorTelemetry
 
@@ -365,7 +365,7 @@ class Cia402Rotor:
         self.counts["commands"] += 1
         f = command.frequency_hz
         sense = int(command.sense)
-        if not (isinstance(f, (int, float)) and math.isfinite(f) and f >= 0.0) or sense not in (1, -1) or command.motor_sign not in (1, -1):
+        if not spin_command_ok(command):
             self.counts["rejected"] += 1
             log.warning("rotor_command_rejected", rotor=self.name, seq=command.seq, frequency_hz=f, sense=sense)
             self.ctx.report_fault(Fault(f"rotor.{self.name}", "bad_command", FaultLevel.WARN, self.ctx.clock.now(),

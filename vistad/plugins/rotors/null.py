@@ -36,6 +36,14 @@ from vistad.types import Fault, FaultLevel, FrameRecord, MagnetCommand, RotorTel
 log = structlog.get_logger(__name__)
 
 
+def spin_command_ok(command: MagnetCommand) -> bool:
+    """What every rotor checks before it spins: a finite, non-negative frequency and a sense and
+    motor sign of +-1 (a command that fails is counted as rejected and not applied)."""
+    f = command.frequency_hz
+    return (isinstance(f, (int, float)) and math.isfinite(f) and f >= 0.0
+            and int(command.sense) in (1, -1) and command.motor_sign in (1, -1))
+
+
 class SpinProfile:
     """The motor's signed frequency (Hz, + = positive about the spin axis) as a function of
     time: a straight ramp from the value at the last change toward the target at ``rate``
@@ -144,7 +152,7 @@ class NullRotor:
         self._counts["commands"] += 1
         f = command.frequency_hz
         sense = int(command.sense)
-        if not (isinstance(f, (int, float)) and math.isfinite(f) and f >= 0.0) or sense not in (1, -1) or command.motor_sign not in (1, -1):
+        if not spin_command_ok(command):
             self._counts["rejected"] += 1
             log.warning(
                 "rotor_command_rejected", rotor=self.name, seq=command.seq, frequency_hz=f, sense=sense,

@@ -20,6 +20,7 @@ from vistad.bus import Bus
 from vistad.clock import MonotonicClock
 from vistad.config import Config
 from vistad.errors import ConfigError, InputError
+from vistad.options import options_to_dict
 from vistad.protocols import PluginContext, Predictor, capability
 from vistad.types import Fault
 
@@ -121,8 +122,8 @@ def check_imaging(cfg: Config, imaging: Any, source: Any, localizer: Any) -> Non
     stale = cfg.navigation.max_stale_s
     if not gap <= stale / 2.0:
         # name the rates that leave the gap (adaptive: floor_hz navigating, idle_hz waiting)
-        opts = getattr(imaging, "options", None)
-        rates = [(k, float(getattr(opts, k))) for k in ("floor_hz", "idle_hz") if isinstance(getattr(opts, k, None), (int, float))]
+        opts = options_to_dict(cfg.selection("imaging").options)  # the validated [imaging.<name>] table
+        rates = [(k, float(opts[k])) for k in ("floor_hz", "idle_hz") if isinstance(opts.get(k), (int, float))]
         slow = [(k, v) for k, v in rates if not (v > 0 and 1.0 / v <= stale / 2.0)]
         named = ", ".join(f"{k} = {v:g} ({key_origin(cfg, f'imaging.{im_name}.{k}')})" for k, v in slow)
         raise ConfigError(

@@ -63,35 +63,6 @@ def operator_fields(status: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def enrich_status(daemon: Any) -> dict[str, Any]:
-    """``daemon.status()`` plus what the operator's views show that today's snapshot lacks (``twin``,
-    ``leg``, ``state_since_s``), read from the daemon's public attributes. Once the status
-    snapshot carries these fields itself this is ``daemon.status()``."""
-    s = dict(daemon.status())
-    if "twin" not in s:
-        twin = getattr(getattr(daemon, "ctx", None), "twin", None)
-        if twin is not None:
-            s["twin"] = {"n_milestones": int(twin.n_milestones), "length_mm": round(float(twin.length_mm), 3)}
-    if "leg" not in s:
-        act = getattr(daemon, "actuation", None)
-        goal = getattr(act, "goal", None)
-        sense = getattr(act, "sense", None)
-        if goal is not None:
-            s["leg"] = {"goal": int(goal), "sense": None if sense is None else ("forward" if int(sense) > 0 else "backward")}
-            at = getattr(act, "leg", None)  # (index, count) of the plan; actuations without legs have none
-            if isinstance(at, tuple) and len(at) == 2:
-                s["leg"].update(index=int(at[0]), count=int(at[1]))
-    if "resume_pending" not in s:
-        s["resume_pending"] = getattr(daemon, "resume_pending_since", None) is not None
-    if "state_since_s" not in s:
-        sup = getattr(daemon, "supervisor", None)
-        hist = getattr(sup, "history", None)
-        t0 = getattr(daemon, "t_started", None)
-        if hist and t0 is not None:
-            s["state_since_s"] = round(hist[-1].t - t0, 3)
-    return s
-
-
 def final_line(summary: dict[str, Any]) -> str:
     """The one line ``vistad run`` ends with: the result, the numbers, every HOLD and SAFE_STOP
     with its cause in plain words, the recording and the report command for it."""

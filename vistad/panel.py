@@ -41,7 +41,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
-from vistad.operator import enrich_status, headline, leg_label, milestone_label
+from vistad.operator import headline, leg_label, milestone_label
 
 STATE_STYLE = {
     "IDLE": "bold white", "ARMED": "bold cyan", "NAVIGATING": "bold green", "PAUSED": "bold yellow",
@@ -207,8 +207,9 @@ def panel_logging(panel: TerminalPanel, *, level: str = "info", verbose: bool = 
 
 
 def status_for_panel(daemon: Any) -> dict[str, Any]:
-    """``daemon.status()`` with the fields the panel shows (see :func:`vistad.operator.enrich_status`)."""
-    return enrich_status(daemon)
+    """``daemon.status()``: the snapshot carries every field the panel shows (twin, leg,
+    resume_pending, state_since_s; vistad.loop.summary.status_snapshot)."""
+    return daemon.status()
 
 
 def wants_panel(log_format: str, stream: Any) -> bool:

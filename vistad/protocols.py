@@ -263,9 +263,13 @@ OPTIONAL: dict[str, dict[str, Any]] = {
     },
     "detector": {**_COMMON, "stats": _no_stats},
     # True: predict(t) -> (s_mm, std_mm) exists (a Predictor), for imaging policies
-    "localizer": {**_COMMON, "predicts": False, "stats": _no_stats},
-    # the current leg's goal milestone index (None: none under way, or not known)
-    "actuation": {**_COMMON, "goal": None},
+    # hysteresis_mm: how far past a midpoint s must go before the milestone changes (replay
+    # scores the truth's milestone with the same band)
+    "localizer": {**_COMMON, "predicts": False, "hysteresis_mm": 0.0, "stats": _no_stats},
+    # goal: the current leg's goal milestone index (None: none under way, or not known);
+    # sense: its travel sense (+1 forward, -1 backward, None); leg: (index from 0, count) of the
+    # current leg in the plan of the last start, reverse or goal (None: no legs, or not known)
+    "actuation": {**_COMMON, "goal": None, "sense": None, "leg": None},
     # controls_arm, True for an output that moves the arm: navigation needs it ready() to start
     # or resume; simulated, True for an arm output or rotor that moves nothing real (the bench's
     # emulators): a config with any other one is real hardware (vistad.config.real_hardware)

@@ -24,7 +24,7 @@ from vistad.bus import Bus
 from vistad.clock import ManualClock
 from vistad import jsonio
 from vistad.errors import InputError
-from vistad.protocols import PluginContext
+from vistad.protocols import PluginContext, capability
 from vistad.types import Fault, Frame
 
 
@@ -229,7 +229,7 @@ async def _replay(video: Path, twin_path: Path, registration: Path, *, detector:
         bar_cm.__exit__(None, None, None)
         reader.close()
         await pipeline.close(1.0)
-    hyst = float(getattr(getattr(pipeline.localizer, "options", None), "hysteresis_mm", 0.25))
+    hyst = float(capability(pipeline.localizer, "localizer", "hysteresis_mm"))
     result.summary = summarize(result.lines, truth_lines, twin, projection, hysteresis_mm=hyst)
     result.summary["latency_ms"] = {"detect": _pcts(lat_detect), "localize": _pcts(lat_loc)}
     result.summary["detector"], result.summary["localizer"] = detector, localizer

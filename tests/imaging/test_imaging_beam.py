@@ -72,6 +72,10 @@ async def test_paused_and_a_waiting_hold_fire_nothing_and_resume_continues_to_do
         assert not [st for t, st in seen["states"] if t > t_quiet + 0.2], "frames processed with the beam off"
         t_resume = d.clock.now()
         assert d.request("resume") == d.supervisor.state.value  # pending: the state is 3 s old
+        snap = d.status()  # what the panel and the dashboard read, straight from the snapshot
+        assert snap["resume_pending"] is True and snap["state_since_s"] is not None
+        assert snap["twin"]["n_milestones"] == d.pipeline.ctx.twin.n_milestones
+        assert snap["leg"]["goal"] == d.pipeline.actuation.goal and snap["leg"]["count"] == 2
         await _until(d, lambda: d.supervisor.state.value == "NAVIGATING", limit_s=1.0)
         # the resume was driven from a fresh image: the newest state is measured after the request
         t, st = seen["states"][-1]

@@ -7,14 +7,17 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 from tests.actuation.helpers import Feed, make_ctx, make_twin
-from vistad.operator import enrich_status, leg_label, milestone_label, operator_fields
+from vistad.loop.summary import _leg_status
+from vistad.operator import leg_label, milestone_label, operator_fields
 from vistad.plugins.actuation.rotation import RotationActuation
 
 
-def _daemon(act, twin, st):
-    status = {"state": "NAVIGATING", "reason": "start", "hold_causes": {}, "navigation": {"milestone": st.milestone, "s_mm": st.s_mm}}
-    return SimpleNamespace(status=lambda: dict(status), ctx=SimpleNamespace(twin=twin), actuation=act,
-                           supervisor=SimpleNamespace(history=[]), t_started=0.0)
+def _status(act, twin, st):
+    """The fields of the daemon's status snapshot that the operator views read, from the same
+    functions (vistad.loop.summary) over a stand-in pipeline."""
+    p = SimpleNamespace(actuation=act, ctx=SimpleNamespace(twin=twin))
+    return {"state": "NAVIGATING", "reason": "start", "hold_causes": {}, "navigation": {"milestone": st.milestone, "s_mm": st.s_mm},
+            "twin": {"n_milestones": twin.n_milestones}, "leg": _leg_status(p)}
 
 
 def test_the_leg_counts_the_plan_and_the_milestone_its_index():
@@ -27,14 +30,14 @@ def test_the_leg_counts_the_plan_and_the_milestone_its_index():
     st = feed.at(feed.s_of(3))
     act.request("start", st, st.t)
     assert act.leg == (0, 2) and act.goal == last
-    ops = operator_fields(enrich_status(_daemon(act, twin, st)))
+    ops = operator_fields(_status(act, twin, st))
     assert ops["leg_label"] == f"forward leg 1 of 2 → goal {last}"
     assert ops["milestone_label"] == f"3/{last}" == milestone_label(3, twin.n_milestones)
     # the far end reached: the second leg, back to milestone 0
     st = feed.at(feed.s_of(last))
     act.on_state(st, st.t)
     assert act.leg == (1, 2) and act.goal == 0
-    ops = operator_fields(enrich_status(_daemon(act, twin, st)))
+    ops = operator_fields(_status(act, twin, st))
     assert ops["leg_label"] == "backward leg 2 of 2 → goal 0"
     assert ops["milestone_label"] == f"{last}/{last}"
     # on the way back, a reverse is a new plan of one leg (to the far end again)
@@ -42,7 +45,7 @@ def test_the_leg_counts_the_plan_and_the_milestone_its_index():
     act.on_state(st, st.t)
     act.request("reverse", st, st.t)
     assert act.leg == (0, 1) and act.goal == last
-    assert operator_fields(enrich_status(_daemon(act, twin, st)))["leg_label"] == f"forward leg 1 of 1 → goal {last}"
+    assert operator_fields(_status(act, twin, st))["leg_label"] == f"forward leg 1 of 1 → goal {last}"
     assert leg_label(None) == "-" and milestone_label(None, 20) == "-"
 
 
@@ -52,5 +55,4 @@ def test_a_resume_waiting_for_its_image_reads_as_such():
     st = {"state": "PAUSED", "reason": "pause", "hold_causes": {}, "resume_pending": True}
     assert headline(st) == "PAUSED — resuming: the C-arm is imaging for a fresh state first"
     assert headline({**st, "resume_pending": False}) == "PAUSED"
-    d = SimpleNamespace(status=lambda: {"state": "PAUSED"}, resume_pending_since=12.0, supervisor=SimpleNamespace(history=[]), t_started=0.0)
-    assert enrich_status(d)["resume_pending"] is True
+

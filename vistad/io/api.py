@@ -54,7 +54,7 @@ from aiohttp import WSMsgType, web
 from vistad import bus as topics
 from vistad.errors import InputError
 from vistad.errors import TransitionError
-from vistad.operator import enrich_status, operator_fields
+from vistad.operator import operator_fields
 from vistad.types import FrameRecord
 
 log = structlog.get_logger(__name__)
@@ -631,7 +631,7 @@ class ApiServer:
     def snapshot(self) -> dict[str, Any]:
         """What the dashboard shows: the status plus latency history, magnet and rotor."""
         d = self.daemon
-        status = enrich_status(d)
+        status = d.status()
         arm = d.bus.latest(topics.ARM)
         magnet = None
         if arm is not None and getattr(arm, "magnet_position_mm", None) is not None:

@@ -26,6 +26,28 @@ def _source_value(d: "Daemon", name: str) -> Any:
     return None if p is None or p.source is None else capability(p.source, "source", name)
 
 
+def _twin_status(p: Any) -> dict[str, Any] | None:
+    twin = None if p is None else p.ctx.twin
+    return None if twin is None else {"n_milestones": int(twin.n_milestones), "length_mm": round(float(twin.length_mm), 3)}
+
+
+def _leg_status(p: Any) -> dict[str, Any] | None:
+    """The current leg for the operator's "forward leg 1 of 2 → goal 19" (None: no leg under way
+    or an actuation that does not declare one), from the actuation's declared capabilities."""
+    act = None if p is None else p.actuation
+    if act is None:
+        return None
+    goal = capability(act, "actuation", "goal")
+    if goal is None:
+        return None
+    sense = capability(act, "actuation", "sense")
+    leg: dict[str, Any] = {"goal": int(goal), "sense": None if sense is None else ("forward" if int(sense) > 0 else "backward")}
+    at = capability(act, "actuation", "leg")
+    if at is not None:
+        leg.update(index=int(at[0]), count=int(at[1]))
+    return leg
+
+
 def status_snapshot(d: "Daemon") -> dict[str, Any]:
     """A snapshot for the status API and dashboard (cheap; no percentiles over the run)."""
     p = d.pipeline
@@ -53,6 +75,11 @@ def status_snapshot(d: "Daemon") -> dict[str, Any]:
         "deadline_misses": d.deadline.misses,
         "latency_ms": e2e,
         "last_command": None if cmd is None else cmd.to_json(),
+        "twin": _twin_status(p),
+        "leg": _leg_status(p),
+        "resume_pending": d.resume_pending_since is not None,
+        "state_since_s": (round(d.supervisor.history[-1].t - d.t_started, 3)
+                          if d.supervisor.history and d.t_started is not None else None),
         "plugins": {k: v.name for k, v in d.config.slots.items()} | {"output": [o.name for o in d.config.outputs]},
     }
 

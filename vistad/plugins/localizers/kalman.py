@@ -230,6 +230,11 @@ class KalmanLocalizer:
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
+    @property
+    def hysteresis_mm(self) -> float:
+        """Declared capability: the band past a midpoint before the milestone changes."""
+        return float(self.options.hysteresis_mm)
+
     def reset(self) -> None:
         self._post: Estimate | None = None        # posterior at the last accepted measurement
         self._anchor: Estimate | None = None      # posterior before the oldest entry of _history

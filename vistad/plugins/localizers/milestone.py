@@ -130,6 +130,11 @@ class MilestoneLocalizer:
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
+    @property
+    def hysteresis_mm(self) -> float:
+        """Declared capability: the band past a midpoint before the milestone changes."""
+        return float(self.options.hysteresis_mm)
+
     def reset(self) -> None:
         self._milestone: int | None = None
         self._s_mm = 0.0

@@ -8,7 +8,7 @@ Tasks:
   acquisition   source -> the pipeline's latest-frame mailbox (:mod:`vistad.loop.acquisition`)
   perception    mailbox -> pipeline.step (detector, localizer, actuation, outputs) -> record
   watchdog      processed-frame age (a stage that never returns), output readiness, auto-start,
-                run limits, scheduled faults (10 Hz)
+                run limits, scheduled faults (10 Hz; :mod:`vistad.loop.watchdog`)
   status        one info line per interval; the ``status_hooks`` see each snapshot
   loop-lag      event-loop lag monitor
 Shutdown order: stop intake, drain perception (grace), command the actuator to a safe state
@@ -43,6 +43,7 @@ from vistad.loop.run import run  # noqa: F401  (re-exported: vistad.cli, tests)
 from vistad.loop.resume import ResumeWait
 from vistad.loop.startup import CellCheck
 from vistad.loop.supervisor import State, Supervisor, Transition
+from vistad.loop.watchdog import watchdog
 from vistad.protocols import PluginContext, capability
 from vistad.types import Fault, FaultLevel
 
@@ -234,9 +235,6 @@ class Daemon:
         if self.pipeline is not None:
             self.pipeline.hold_outputs(reason)
 
-    def _outputs_ready(self) -> bool:
-        return self.pipeline is not None and self.pipeline.outputs_ready()
-
     # -- serve ----------------------------------------------------------------------------------
     async def serve(self) -> dict[str, Any]:
         """Run until done, stopped, or the source ends; returns the run summary."""
@@ -298,7 +296,7 @@ class Daemon:
         self._tasks = [
             loop.create_task(acquire(self.pipeline, self._stop), name="acquisition"),
             loop.create_task(self._perceive(), name="perception"),
-            loop.create_task(self._watchdog(), name="watchdog"),
+            loop.create_task(watchdog(self), name="watchdog"),
             loop.create_task(summaries.status_loop(self), name="status"),
         ]
 
@@ -392,41 +390,6 @@ class Daemon:
             if self.result == "running":
                 self.result = "done" if self.supervisor.state is State.DONE else "source_ended"
             self._stop.set()
-
-    async def _watchdog(self) -> None:
-        nav = self.config.navigation
-        limit = self.config.daemon.max_run_s
-        p = self.pipeline
-        while True:
-            await self.clock.sleep(0.1)
-            now = self.clock.now()
-            if limit is not None and now - self.t_started >= limit:
-                self.result = "time_limit" if self.result == "running" else self.result
-                self.stop(f"daemon.max_run_s = {limit} reached")
-                return
-            if self.faults is not None:
-                self.faults.tick(now, p)
-            self.resume_wait.tick(now, nav.max_stale_s)
-            if self.supervisor.state is State.NAVIGATING:
-                stall = p.stall(now, self.t_nav_start or now)  # a stage that never returns, no frames
-                if stall is not None:
-                    self.report_fault(stall)
-                if not p.outputs_ready():
-                    self.report_fault(Fault("output", f"output not ready ({', '.join(p.not_ready())})", FaultLevel.HOLD, now, {"auto_clear": False}))
-            if nav.start == "auto":
-                self._auto_start()
-
-    def _auto_start(self) -> None:
-        st = self.supervisor.state
-        state = self.state
-        try:
-            if st is State.IDLE and self.t_nav_start is None and self._outputs_ready():
-                self.request("arm")
-            elif st is State.ARMED and state is not None and state.initialized and state.stale_age_s < 0.5 and self._outputs_ready():
-                log.info("auto_start", milestone=state.milestone)
-                self.request("start")
-        except TransitionError as e:
-            log.debug("auto_start_waiting", reason=str(e))
 
     async def _shutdown(self) -> None:
         tasks = self._tasks

@@ -262,6 +262,9 @@ def load_config(path: str | Path | None, *, extra_plugins: tuple[Any, ...] = (),
     faults = parse_faults(sections.pop("faults", None), file, source=slots["source"].info, outputs=[o.name for o in outputs] + [slots["rotor"].name],
                           detector_executor=daemon.detector_executor)
     cfg = Config(p, daemon, navigation, deadline, safety, api, slots, outputs, settings, catalogue, faults=faults)
+    if faults and real_hardware(cfg):  # a simulated C-arm in front of a real arm or motor: no faults
+        raise ConfigError(f"{file}: [[faults]] refused: this config moves real hardware ({real_hardware(cfg)[0]}); "
+                          "faults are injected only on the simulated bench; remove the [[faults]] tables")
     _check_start(cfg, file)
     return cfg
 

@@ -149,6 +149,9 @@ class _Faults:
     def finished(self, now: float) -> None:
         return None
 
+    def recheck(self) -> None:
+        return None
+
 
 def replay(video: Path, twin_path: Path, registration: Path, *, detector: str = "blob", localizer: str = "milestone",
            roi: tuple[float, float, float, float] | None = None, fps: float | None = None, truth: Path | None = None,

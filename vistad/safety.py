@@ -87,12 +87,39 @@ class CommandValidator:
     def validate(self, cmd: MagnetCommand, state: NavState | None) -> None:
         """Raise SafetyError naming the first violated check; accept the command otherwise."""
         try:
+            self._shape(cmd)
             self._check(cmd, state)
         except SafetyError:
             self.rejected += 1
             raise
+        except Exception as e:  # a malformed command the checks could not even evaluate: refused
+            self.rejected += 1
+            raise SafetyError(f"command {getattr(cmd, 'seq', '?')}: cannot be checked ({type(e).__name__}: {e})") from None
         self._previous = cmd
         self.accepted += 1
+
+    @staticmethod
+    def _shape(cmd: MagnetCommand) -> None:
+        """The vectors are 3 real numbers, the flags booleans, sense and motor_sign integers: the
+        checks below do numpy arithmetic on them, which a 2-vector or a string would defeat."""
+        what = f"command {getattr(cmd, 'seq', '?')}"
+        if not isinstance(cmd, MagnetCommand):
+            raise SafetyError(f"{what}: is a {type(cmd).__name__}, expected a MagnetCommand")
+        for name in ("position_mm", "spin_axis", "field_axis"):
+            v = getattr(cmd, name)
+            if not (isinstance(v, (tuple, list, np.ndarray)) and len(v) == 3 and all(isinstance(x, (int, float, np.floating, np.integer)) and not isinstance(x, bool) for x in v)):
+                raise SafetyError(f"{what}: {name} = {v!r} is not 3 numbers")
+        for name in ("frequency_hz", "margin_mm", "t_issued"):
+            v = getattr(cmd, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise SafetyError(f"{what}: {name} = {v!r} is not a number")
+        for name in ("sense", "motor_sign"):
+            v = getattr(cmd, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise SafetyError(f"{what}: {name} = {v!r} is not an integer +1 or -1")
+        for name in ("rotating", "arm_move"):
+            if not isinstance(getattr(cmd, name), (bool, np.bool_)):
+                raise SafetyError(f"{what}: {name} = {getattr(cmd, name)!r} is not a boolean")
 
     def _check(self, cmd: MagnetCommand, state: NavState | None) -> None:
         o = self.options

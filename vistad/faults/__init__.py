@@ -15,6 +15,8 @@ from vistad.types import MagnetCommand
 
 log = structlog.get_logger("vistad.faults")
 
+BAD_DATA_KINDS = ("nan", "garbage")  # faults whose results are bad data (not merely late or missing)
+
 
 class FaultPlan:
     """The configured faults of one run, timed on the injected clock from navigation start."""
@@ -36,6 +38,9 @@ class FaultPlan:
         self._loop_thread = 0
         self._offset = 0.0
         self._n = 0
+        # the frame the pipeline is detecting on (set on the loop before each detect call; one
+        # frame at a time is in the detector): a detector fault that returns bad data taints it
+        self.current_frame: int | None = None
 
     @classmethod
     def for_config(cls, cfg: Any, clock: Any, nav_started_at: float | None) -> "FaultPlan | None":
@@ -105,13 +110,14 @@ class FaultPlan:
             return plugin
         return WRAPPERS[stage](plugin, self)
 
-    def worker_directive(self, now: float) -> tuple[str, float, int] | None:
-        """A detector/worker fault to apply inside the worker process for this call."""
+    def worker_directive(self, now: float, frame_seq: int | None = None) -> tuple[str, float, int] | None:
+        """A detector/worker fault to apply inside the worker process for this call (frame
+        ``frame_seq``, tainted when the fault returns bad data)."""
         for stage in ("worker", "detector"):
             hit = self.active(stage)
             if hit is not None:
                 i, spec = hit
-                self.mark(i)
+                self.mark(i, frame_seq if spec.kind in BAD_DATA_KINDS else None)
                 self._n += 1
                 seconds = self.end_of(i) - now if spec.kind == "hang" else spec.factor * self.budget_s
                 return spec.kind, max(0.0, seconds), self._n

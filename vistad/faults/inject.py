@@ -156,7 +156,9 @@ class FaultyDetector(_Wrapper):
         hit = self._active()
         if hit is None:
             return self._inner.detect(image, hint)
-        self._plan.mark(hit[0])
+        # bad data taints the frame being detected on, so that the suite's "commands from bad
+        # data" can see a command made from it (late or missing results are not bad data)
+        self._plan.mark(hit[0], self._plan.current_frame if hit[1].kind in ("nan", "garbage") else None)
         return _detector_fault(hit[1].kind, lambda: self._timing(hit), self._inner.detect, image, hint, self._next())
 
     def _next(self) -> int:

@@ -98,7 +98,8 @@ class Daemon:
         self.arm_checks.append(self.cell.refusal)
         # a resume waiting for a fresh image (the C-arm was off while PAUSED or in a HOLD that
         # waits for the operator): loop/resume.py
-        self.resume_wait = ResumeWait(self.bus, self.request)
+        self.resume_wait = ResumeWait(self.bus, self.request, lambda: self.pipeline.drive_problem(self.clock.now()) is None)
+        self._pending_clear: str | None = None  # a HOLD cause gone, waiting for a drivable state
 
     # -- the pipeline's parts, for the API, the status and tests ---------------------------
     state = property(lambda self: self.pipeline.state if self.pipeline else None)
@@ -134,6 +135,10 @@ class Daemon:
         if what in ("reverse", "goal"):
             if sup.state not in (State.NAVIGATING, State.PAUSED, State.ARMED):
                 raise TransitionError(f"cannot {what} while {sup.state.value}")
+            if sup.state is State.NAVIGATING:  # it commands at once: from a drivable state only
+                why = p.drive_problem(now, allow_off_route=what == "reverse")  # reversing is the way back
+                if why:
+                    raise TransitionError(f"cannot {what}: {why}")
             p.on_request(what, now, goal=goal)
             return sup.state.value
         if what in ("arm", "start", "resume"):
@@ -141,13 +146,17 @@ class Daemon:
                 why = check(self, what)
                 if why:
                     raise TransitionError(f"cannot {what}: {why}")
-        if what == "resume" and sup.can("resume"):
+        if what == "resume" and sup.can("resume") and self.resume_wait.since is None:
             why = p.drive_refusal(now, fresh=False)
             if why:
                 raise TransitionError(f"cannot {what}: {why}")
             st = p.state
-            if now - st.t + st.stale_age_s > self.config.navigation.max_stale_s and capability(p.source, "source", "accepts_pulse_requests"):
-                self.resume_wait.begin(now)  # the beam was off: image first, drive from what it shows
+            stale = not now - st.t + st.stale_age_s <= self.config.navigation.max_stale_s
+            problem = p.drive_problem(now)
+            if problem is not None and (not stale or capability(p.source, "source", "accepts_pulse_requests")):
+                # the beam was off (the state is old), or the newest state is a prediction or
+                # uncertain: image first and drive from the first state that may drive
+                self.resume_wait.begin(now, problem)
                 return sup.state.value
         if what in ("start", "resume"):
             why = p.drive_refusal(now)
@@ -166,11 +175,13 @@ class Daemon:
         sup.request(what)
         if what == "acknowledge":
             self.deadline.acknowledge()
-        if what in ("start", "resume") and self.t_nav_start is None:
+        navigating = sup.state is State.NAVIGATING
+        if what in ("start", "resume") and self.t_nav_start is None and navigating:
             self.t_nav_start = now
             if self.faults is not None:
                 self.faults.navigation_started(now)
-        if what in ("start", "resume", "pause", "stop"):
+        # a resume from a HOLD that came while PAUSED goes back to PAUSED: nothing is commanded
+        if what in ("pause", "stop") or (what in ("start", "resume") and navigating):
             p.on_request(what, now)
         return sup.state.value
 
@@ -209,14 +220,22 @@ class Daemon:
             return
         p = self.pipeline
         if len(causes) == 1 and self.supervisor.state is State.HOLD:
-            # leaving HOLD re-drives the robot: only with a fresh state and ready outputs
+            # leaving HOLD re-drives the robot: only with a fresh state and ready outputs; until
+            # then the cause is tried again on every processed frame (recheck)
             why = p.drive_refusal(self.clock.now())
             if why:
+                self._pending_clear = source
                 log.debug("hold_kept", cause=source, reason=why)
                 return
+        self._pending_clear = None
         tr = self.supervisor.clear(source)
         if tr is not None and tr.new is State.NAVIGATING:
             p.on_request("resume", self.clock.now())
+
+    def recheck(self) -> None:
+        """A frame was processed: a cause whose clearing waited for a drivable state is tried again."""
+        if self._pending_clear is not None:
+            self.clear(self._pending_clear)
 
     def finished(self, now: float) -> None:
         """The actuation reached its final goal."""
@@ -328,7 +347,7 @@ class Daemon:
         old, result = self.config, "reloaded"
         try:
             await self._swap(new)
-        except InputError as e:
+        except Exception as e:  # a bad config, or an output that cannot start (a port in use)
             log.error("reload_failed_restoring", error=str(e))
             try:
                 await self._swap(old)
@@ -363,8 +382,8 @@ class Daemon:
     def healthy(self) -> bool:
         """For the service watchdog: the loop is responsive, every task is alive, and while
         navigating a frame was processed within ``navigation.max_stale_s`` (a wedged pipeline)."""
-        if any(t.done() for t in self._tasks):
-            return False
+        if not self._tasks or any(t.done() for t in self._tasks):
+            return False  # no tasks: a reload or start-up that did not finish
         if self.lag is not None:
             w = self.lag.stats.window_summary()
             if w["n"] and w["max"] > 1000.0:
@@ -385,7 +404,11 @@ class Daemon:
             frame = await p.mailbox.get()
             if frame is None:
                 break
-            await p.step(frame)
+            try:
+                await p.step(frame)
+            except Exception as e:  # a bug the pipeline's own guards missed: HOLD, keep serving
+                log.exception("frame_failed", seq=frame.seq)
+                self.report_fault(Fault("pipeline", f"frame {frame.seq} failed: {type(e).__name__}: {e}", FaultLevel.HOLD, self.clock.now(), {"auto_clear": False}))
         if not self._stop.is_set():  # the mailbox closed by itself: the source ended
             if self.result == "running":
                 self.result = "done" if self.supervisor.state is State.DONE else "source_ended"
@@ -420,14 +443,20 @@ class Daemon:
             except TransitionError:
                 pass
         self._hold_outputs("shutdown")
-        # the summary, once: the outputs (the recording's last line) and the caller get the same
-        self.summary = summaries.run_summary(self)
-        self.bus.publish(topics.SUMMARY, self.summary)
-        # 4. close outputs (the FRI client keeps mirroring until the robot leaves commanding), the source, executors
-        if self.faults is not None:
-            self.faults.release()  # a hung fault wrapper lets its thread go
-        if p is not None:
-            await p.close(grace)
-        if self.lag is not None:
-            await self.lag.stop()
+        try:
+            # the summary, once: the outputs (the recording's last line) and the caller get the same
+            self.summary = summaries.run_summary(self)
+            self.bus.publish(topics.SUMMARY, self.summary)
+        except Exception as e:  # a plugin's stats() bug: reported, and the closing goes on
+            log.exception("summary_failed")
+            self.result = "error"
+            self.summary = {"result": "error", "error": f"the run summary failed: {type(e).__name__}: {e}", "final_state": self.supervisor.state.value}
+        finally:
+            # 4. close outputs (the FRI client keeps mirroring until the robot leaves commanding), the source, executors
+            if self.faults is not None:
+                self.faults.release()  # a hung fault wrapper lets its thread go
+            if p is not None:
+                await p.close(grace)
+            if self.lag is not None:
+                await self.lag.stop()
         log.info("daemon_stopped", result=self.result, final_state=self.supervisor.state.value)

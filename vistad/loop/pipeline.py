@@ -33,7 +33,7 @@ from vistad import bus as topics
 from vistad import logging as vlog
 from vistad.checks import check_imaging
 from vistad.errors import SafetyError, StageTimeout
-from vistad.executors import InlineExecutor
+from vistad.executors import DaemonThreadExecutor, InlineExecutor
 from vistad.loop import detect_process
 from vistad.loop.mailbox import LatestMailbox
 from vistad.loop.validate import FrameValidator, state_problem, usable_detections
@@ -168,6 +168,8 @@ class LoopPolicy(Protocol):
 
     def finished(self, now: float) -> None: ...
 
+    def recheck(self) -> None: ...
+
 
 class _Gate(Protocol):
     @property
@@ -265,6 +267,8 @@ class Pipeline:
         self.mailbox: LatestMailbox[Frame] = LatestMailbox()
         self.detector_health = PluginHealth(f"detector.{self.detector.name}")
         self.localizer_health = PluginHealth(f"localizer.{self.localizer.name}")
+        self.hint_health = PluginHealth(f"localizer.{self.localizer.name}.hint")
+        self._hysteresis_mm = float(capability(self.localizer, "localizer", "hysteresis_mm"))
         self.timeouts = t = Timeouts.from_config(config)
         self.guards = {
             "detector": StageGuard("detector", self.detector_health.name, t.detect_s),
@@ -276,7 +280,7 @@ class Pipeline:
         self.executor = self._make_detector_executor()
         # localizer + actuation: one thread, so a stage that never returns cannot wedge the loop
         self.stage_executor: concurrent.futures.Executor = (
-            executor if executor is not None else concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="vistad-stage")
+            executor if executor is not None else DaemonThreadExecutor(max_workers=1, thread_name_prefix="vistad-stage")
         )
         self.state: NavState | None = None
         self.last_command: MagnetCommand | None = None
@@ -285,6 +289,14 @@ class Pipeline:
         self.output_slow: dict[str, int] = {}
         self._frames_wire: dict[int, float] = {}
         self._abandoned_at: dict[str, float] = {}
+        # operator requests that came while the actuation was busy on its thread (an on_state in
+        # flight, or one abandoned and still running): the actuation is never called from two
+        # threads at once, so they wait for it; the epoch discards the in-flight call's command
+        self._epoch = 0
+        self._pending_requests: list[tuple[str, int | None]] = []
+        self._holding = False   # hold_outputs is running (a SAFE_STOP it raises holds again)
+        self._worker_deaths = 0  # detector worker deaths in a row (reset by a detection)
+        self._respawn_not_before = 0.0
         self._unsubscribe = ctx.bus.subscribe(topics.WIRE, self.on_wire)
 
     def _bind_imaging(self) -> None:
@@ -302,7 +314,7 @@ class Pipeline:
         if self.in_process:
             sel = self.config.selection("detector")
             return detect_process.make_executor(sel.info.cls, sel.options, self.ctx)
-        return concurrent.futures.ThreadPoolExecutor(max_workers=self.config.daemon.detector_threads, thread_name_prefix="vistad-detect")
+        return DaemonThreadExecutor(max_workers=self.config.daemon.detector_threads, thread_name_prefix="vistad-detect")
 
     # -- lifecycle ------------------------------------------------------------------------
     async def start(self) -> None:
@@ -334,15 +346,33 @@ class Pipeline:
             self.executor.shutdown(wait=False, cancel_futures=True)
             self.stage_executor.shutdown(wait=False, cancel_futures=True)
 
+    def stuck_calls(self) -> int:
+        """Stage calls abandoned at their deadline that still have not returned (their threads)."""
+        return sum(1 for g in self.guards.values() if g.busy)
+
     def hold_outputs(self, reason: str) -> None:
         """Every output holds (arm still, rotor off); if the last command was spinning, its
         halted copy (rotating false, same pose) goes to the outputs that do not move the arm
         (recordings, streams), so the record shows the rotation stop."""
-        for out in self.all_outputs:
-            try:
-                out.hold(reason)
-            except Exception:
-                log.exception("hold_failed", output=out.name)
+        if self._holding:
+            return
+        self._holding = True
+        failed: list[str] = []
+        try:
+            for out in self.all_outputs:
+                try:
+                    out.hold(reason)
+                except Exception as e:
+                    log.exception("hold_failed", output=out.name)
+                    failed.append(f"{self._label(out)}: hold failed ({type(e).__name__}: {e})")
+            self._halt_record(reason)
+            # the hold itself is the safety reaction: an output that cannot hold is a SAFE_STOP
+            for why in failed:
+                self.policy.report_fault(Fault(why.split(":")[0], why, FaultLevel.SAFE_STOP, self.ctx.clock.now(), {"auto_clear": False}))
+        finally:
+            self._holding = False
+
+    def _halt_record(self, reason: str) -> None:
         last = self.last_command
         if last is None or not last.rotating:
             return
@@ -367,17 +397,37 @@ class Pipeline:
         """Why navigation may not (re)start now, or None: starting and resuming need a fresh,
         initialized state, no stage still stuck on an older frame and ready outputs
         (``fresh=False``: all but the state's age, for a resume that images first)."""
-        st, max_stale_s = self.state, self.config.navigation.max_stale_s
+        st = self.state
         if st is None or not st.initialized:
             return "the robot is not localized yet"
-        age = now - st.t + st.stale_age_s
-        if fresh and age > max_stale_s:
-            return f"the last accepted detection is {age:.2f} s old (navigation.max_stale_s = {max_stale_s})"
+        if fresh:
+            problem = self.drive_problem(now)
+            if problem is not None:
+                return problem
         stuck = [g.name for g in self.guards.values() if g.busy]
         if stuck:
             return f"the {', '.join(stuck)} has not returned yet"
         if not self.outputs_ready():
             return f"outputs not ready ({', '.join(self.not_ready())})"
+        return None
+
+    def drive_problem(self, now: float, allow_off_route: bool = False) -> str | None:
+        """Why the newest navigation state may not drive the robot, or None. The same rule as
+        the per-frame path: a MEASURED state (a detection in its frame, not a prediction), not
+        uncertain, on the route, younger than ``navigation.max_stale_s`` (written so that a NaN
+        age fails closed)."""
+        st, max_stale_s = self.state, self.config.navigation.max_stale_s
+        if st is None or not st.initialized:
+            return "the robot is not localized yet"
+        age = now - st.t + st.stale_age_s
+        if not age <= max_stale_s:
+            return f"the last accepted detection is {age:.2f} s old (navigation.max_stale_s = {max_stale_s})"
+        if st.detection is None:
+            return "the newest navigation state is a prediction (no detection in its frame)"
+        if st.uncertain:
+            return "the navigation state is uncertain"
+        if st.off_route and not allow_off_route:
+            return "the robot is off the route (a branch the route does not take)"
         return None
 
     def processed_age_s(self, now: float, since: float) -> float:
@@ -390,7 +440,7 @@ class Pipeline:
         ``since`` while none was yet): the stage a frame is stuck in, else "no frame processed"
         (frames do not arrive, or none gets through validation). None while frames get through."""
         age = self.processed_age_s(now, since)
-        if age <= self.config.navigation.max_stale_s:
+        if age < self.config.navigation.max_stale_s - 1e-9:  # the watchdog wakes at exactly max_stale_s
             return None
         stuck = self.stuck_stage(now)
         if stuck is not None and stuck[0] in self.guards:
@@ -415,18 +465,30 @@ class Pipeline:
         now = self._timer
         vlog.bind_frame(frame.seq)
         t0 = now()
-        if self.validator.check(frame) is not None or self.validator.too_old(frame, self.ctx.clock.now(), self.config.navigation.max_stale_s):
+        if self.validator.check(frame, self.ctx.clock.now(), self.config.navigation.max_stale_s) is not None:
             self.counters.frames_rejected += 1
             return None
         if any(g.busy for g in self.guards.values()):
             self.counters.frames_skipped += 1  # a stage is still stuck on an older frame
             return None
+        if self._pending_requests:
+            self._apply_pending(self.ctx.clock.now())
+        if self.in_process and self.guards["detector"].abandoned is None and self.ctx.clock.now() < self._respawn_not_before:
+            self.counters.frames_skipped += 1  # the detector worker keeps dying: respawns back off
+            return None
         try:
             self.in_flight = ("detector", t0)
-            hint = self.localizer.hint(frame.t_acquired)
+            try:
+                hint = self.localizer.hint(frame.t_acquired)
+                self.hint_health.ok()
+            except Exception as e:  # a localizer bug: detect without a hint (a full search); repeated: HOLD
+                self._plugin_failed(self.hint_health, e, frame)
+                hint = None
+            if self.faults is not None:
+                self.faults.current_frame = frame.seq
             try:
                 if self.in_process:  # an injected detector/worker fault travels with the frame
-                    directive = None if self.faults is None else self.faults.worker_directive(t0)
+                    directive = None if self.faults is None else self.faults.worker_directive(t0, frame.seq)
                     raw = await self._call(self.guards["detector"], self.executor, detect_process.detect, frame.image, hint, directive)
                 else:
                     raw = await self._call(self.guards["detector"], self.executor, self.detector.detect, frame.image, hint)
@@ -438,6 +500,7 @@ class Pipeline:
                 self._detector_failed(frame, e)
                 return None
             self.detector_health.ok()
+            self._worker_deaths = 0
             if dropped:
                 self.counters.detections_rejected += dropped
                 log.warning("detections_rejected", seq=frame.seq, count=dropped, reason="non-finite, outside the image or not a Detection")
@@ -445,7 +508,7 @@ class Pipeline:
             self.in_flight = ("localizer", t1)
             try:
                 state = await self._call(self.guards["localizer"], self.stage_executor, self.localizer.update, frame.seq, frame.t_acquired, cands)
-                problem = None if state is None else state_problem(state, self.ctx.twin)
+                problem = None if state is None else state_problem(state, self.ctx.twin, frame, self._hysteresis_mm)
             except StageTimeout as e:
                 self._stage_timed_out(self.guards["localizer"], e)
                 return None
@@ -466,6 +529,7 @@ class Pipeline:
                 self.state = state
                 self.ctx.bus.publish(topics.STATE, state)
                 self._check_state_health(state)
+                self.policy.recheck()  # a HOLD cause whose clearing waited for a drivable state
                 # commands come from MEASURED states only: a state without a detection in this
                 # frame (a prediction, a stale hold-over) never drives the actuation
                 if self.gate.navigating and state.initialized and state.detection is not None and not state.off_route and self.actuation is not None:
@@ -475,7 +539,9 @@ class Pipeline:
                         log.debug("result_stale", seq=frame.seq, age_ms=round((t2 - frame.t_acquired) * 1000, 2))
                     else:
                         self.in_flight = ("actuation", t2)
+                        epoch = self._epoch
                         command = await self._actuate(state, t2)
+                        command, stale = self._after_actuation(command, epoch, frame, now())
             t3 = now()
             self.in_flight = ("output", t3)
             if command is not None and not self.dispatch(command):
@@ -483,6 +549,8 @@ class Pipeline:
             t4 = now()
         finally:
             self.in_flight = None
+        if self._pending_requests:
+            self._apply_pending(self.ctx.clock.now())
         stages = {
             "queue": (t0 - frame.t_acquired) * 1000.0,
             "detect": (t1 - t0) * 1000.0,
@@ -520,6 +588,26 @@ class Pipeline:
             raise StageTimeout(f"{guard.name} has not returned for {guard.timeout_s:.2f} s")
         guard.consecutive = 0
         return fut.result()
+
+    def _after_actuation(self, command: MagnetCommand | None, epoch: int, frame: Frame, now: float) -> tuple[MagnetCommand | None, bool]:
+        """The actuation's command if it may still go out, and whether it was too late. While
+        the actuation ran on its thread the operator may have paused, stopped, reversed (a
+        request: ``epoch`` moved on) or a fault held: then the command is dropped, as is one from
+        a frame older than the budget (the actuation believes it went out, so the run HOLDs and
+        the automatic recovery re-plans from a fresh frame)."""
+        if command is None:
+            return None, False
+        if epoch != self._epoch or not self.gate.navigating:
+            log.info("command_superseded", seq=command.seq, reason="a request or a fault came while the actuation ran")
+            return None, False
+        if self.deadline is not None and self.deadline.is_stale(frame.t_acquired, now):
+            self.counters.stale_results += 1
+            age_ms = (now - frame.t_acquired) * 1000.0
+            log.warning("command_stale", seq=command.seq, age_ms=round(age_ms, 2))
+            self.policy.report_fault(Fault("deadline", f"command {command.seq} from a frame {age_ms:.0f} ms old not sent (budget {self.deadline.policy.budget_ms:g} ms)",
+                                           FaultLevel.HOLD, now, {"auto_clear": True}))
+            return None, True
+        return command, False
 
     async def _actuate(self, state: NavState, now: float) -> MagnetCommand | None:
         name = f"actuation.{self.actuation.name}"
@@ -571,8 +659,16 @@ class Pipeline:
     def _detector_failed(self, frame: Frame, e: BaseException) -> None:
         if isinstance(e, concurrent.futures.process.BrokenProcessPool):
             self.detector_health.failed("worker process died")
-            log.error("detector_worker_died", seq=frame.seq)
-            self.policy.report_fault(Fault("detector", "detector worker process died; respawned", FaultLevel.HOLD, self.ctx.clock.now(), {"auto_clear": False}))
+            self._worker_deaths += 1
+            n, now = self._worker_deaths, self.ctx.clock.now()
+            log.error("detector_worker_died", seq=frame.seq, in_a_row=n)
+            if n >= self.timeouts.safe_stop_after:
+                self.policy.report_fault(Fault("detector", f"detector worker process died {n} times in a row; not respawned", FaultLevel.SAFE_STOP, now, {"auto_clear": False}))
+                self._respawn_not_before = float("inf")
+                return
+            self.policy.report_fault(Fault("detector", f"detector worker process died ({n} in a row); respawned", FaultLevel.HOLD, now, {"auto_clear": False}))
+            # a worker that dies on every call would otherwise load a model per frame, for ever
+            self._respawn_not_before = now + min(8.0, 0.5 * 2 ** (n - 1))
             self.respawn_worker()
             return
         self._plugin_failed(self.detector_health, e, frame)
@@ -604,18 +700,60 @@ class Pipeline:
     # -- commands -------------------------------------------------------------------------
     def on_request(self, what: str, now: float, goal: int | None = None) -> None:
         """The actuation's answer to an operator request the supervisor allowed: start and
-        resume commands go out; reverse and goal ones only while navigating (else the actuation
-        just remembers them); pause stops the spin at once; stop holds every output."""
-        if what == "stop":
-            self.actuation.request("stop", self.state, now)
-            self.hold_outputs("stop requested")
+        resume commands go out only when the supervisor navigates (a resume back into PAUSED
+        sends nothing); reverse and goal ones only while navigating (else the actuation just
+        remembers them); pause stops the spin at once; stop holds every output. While the
+        actuation is busy on its thread the request waits for it (pause and stop hold the
+        outputs at once) and the busy call's command is dropped."""
+        if self.actuation is None:
+            if what in ("stop", "pause"):
+                self.hold_outputs(f"{what} requested")
             return
-        cmd = self.actuation.request(what, self.state, now, goal=goal)
+        self._epoch += 1
+        if self._actuation_busy():
+            self._pending_requests.append((what, goal))
+            if what in ("stop", "pause"):
+                self.hold_outputs(f"{what} requested")
+            log.info("request_deferred", request=what, reason="the actuation is still computing")
+            return
+        self._request(what, now, goal)
+
+    def _actuation_busy(self) -> bool:
+        return self.guards["actuation"].busy or (self.in_flight is not None and self.in_flight[0] == "actuation")
+
+    def _apply_pending(self, now: float) -> None:
+        if self._actuation_busy():
+            return
+        pending, self._pending_requests = self._pending_requests, []
+        for what, goal in pending:
+            self._request(what, now, goal)
+
+    def _request(self, what: str, now: float, goal: int | None) -> None:
+        name = f"actuation.{self.actuation.name}"
+        try:
+            if what == "stop":
+                try:
+                    self.actuation.request("stop", self.state, now)
+                finally:
+                    self.hold_outputs("stop requested")
+                return
+            cmd = self.actuation.request(what, self.state, now, goal=goal)
+        except Exception as e:  # a plugin bug: nothing may keep moving on it
+            log.error("plugin_failed", plugin=name, request=what, error=repr(e))
+            self.hold_outputs(f"{what}: the actuation failed")
+            self.policy.report_fault(Fault(name, f"request({what}) raised {type(e).__name__}: {e}", FaultLevel.HOLD, now, {"auto_clear": False}))
+            return
         if cmd is None:
+            if what == "pause":
+                self.hold_outputs("pause requested")  # no halt command: hold instead
             return
         if what == "pause":
+            if cmd.rotating:  # a pause that keeps spinning is a plugin bug
+                self.hold_outputs("pause requested")
+                self.policy.report_fault(Fault(name, f"request(pause) returned a rotating command {cmd.seq}", FaultLevel.HOLD, now, {"auto_clear": False}))
+                return
             self.dispatch(cmd, force=True)
-        elif what in ("start", "resume") or self.gate.navigating:
+        elif self.gate.navigating:
             self.dispatch(cmd)
 
     def resettable_outputs(self) -> list[Any]:
@@ -625,7 +763,12 @@ class Pipeline:
     def dispatch(self, cmd: MagnetCommand, force: bool = False) -> bool:
         """Validate and hand a command to every output. False if it was refused."""
         clock = self.ctx.clock
-        if not force and not self.gate.driving:
+        if not force and not self.gate.navigating:
+            return False
+        last = self.last_command
+        if last is not None and isinstance(cmd.seq, int) and cmd.seq <= last.seq:
+            # made before a newer command went out (a request raced a frame): out of order
+            log.warning("command_out_of_order", seq=cmd.seq, after=last.seq)
             return False
         try:
             self.safety.validate(cmd, self.state)
@@ -642,13 +785,18 @@ class Pipeline:
         self.ctx.bus.publish(topics.GOAL, capability(self.actuation, "actuation", "goal") if self.actuation is not None else None)
         self.ctx.bus.publish(topics.COMMAND, cmd)
         for out in self.all_outputs:
-            self._submit(out, cmd)
+            if not self._submit(out, cmd):
+                # that output is suspect and the run holds: the outputs after it (the rotor is
+                # last) must not get the command that the hold just stopped
+                self.hold_outputs(f"{self._label(out)} failed")
+                break
         self._frames_wire[cmd.seq] = self._frame_time(cmd.frame_seq)
         if len(self._frames_wire) > 64:  # outputs that never report the wire (null, pose stream)
             self._frames_wire.pop(next(iter(self._frames_wire)))
         return True
 
-    def _submit(self, out: Any, cmd: MagnetCommand) -> None:
+    def _submit(self, out: Any, cmd: MagnetCommand) -> bool:
+        """``out.submit(cmd)``; False (and a HOLD) when it raised or took longer than its deadline."""
         clock = self.ctx.clock
         name = self._label(out)
         t0 = clock.now()
@@ -657,11 +805,13 @@ class Pipeline:
         except Exception as e:  # an output bug: that output is suspect, hold everything
             log.error("plugin_failed", plugin=name, seq=cmd.seq, error=repr(e))
             self.policy.report_fault(Fault(name, f"submit raised {type(e).__name__}: {e}", FaultLevel.HOLD, clock.now(), {"auto_clear": False}))
-            return
+            return False
         took = clock.now() - t0
         if took > self.timeouts.output_s:
             self.output_slow[name] = self.output_slow.get(name, 0) + 1
             self.policy.report_fault(Fault(name, f"submit took {took * 1000:.0f} ms (deadline {self.timeouts.output_s * 1000:.0f} ms)", FaultLevel.HOLD, clock.now(), {"auto_clear": False}))
+            return False
+        return True
 
     def record(self, record: FrameRecord) -> None:
         """The record to the bus and every output's ``record`` (a recorder that fails holds)."""

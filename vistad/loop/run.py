@@ -81,13 +81,14 @@ def run(config: Config, summary_path: Path | None = None, *, panel: Any = None) 
     from vistad.twin.model import write_json_atomic
 
     interrupts = {"n": 0}
+    box: dict[str, Any] = {}
 
     async def main() -> dict[str, Any]:
         loop = asyncio.get_running_loop()
         services = make_services(config)  # InputError (e.g. a token file others can read) stops here
         if panel is not None:
             services = [*services, panel]
-        d = Daemon(config, clock=MonotonicClock(), services=services)
+        d = box["daemon"] = Daemon(config, clock=MonotonicClock(), services=services)
         for hook in SETUP_HOOKS:
             hook(d)
 
@@ -121,4 +122,15 @@ def run(config: Config, summary_path: Path | None = None, *, panel: Any = None) 
         print(final_line(summary), file=sys.stderr)
     else:
         print(summary_line(summary), file=sys.stderr)
-    return int(exit_code(summary, exit_when_done=config.daemon.exit_when_done))
+    code = int(exit_code(summary, exit_when_done=config.daemon.exit_when_done))
+    d = box.get("daemon")
+    stuck = d.pipeline.stuck_calls() if d is not None and d.pipeline is not None else 0
+    if stuck:
+        # a stage call that never returned (a C call, a socket without timeout) holds a pool
+        # thread that the interpreter would join at exit, for ever: the arm is held and
+        # everything is closed and written, so leave without waiting for it
+        log.warning("abandoning_stuck_threads", count=stuck)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code

@@ -18,7 +18,19 @@ log = structlog.get_logger("vistad.pipeline")
 
 class FrameValidator:
     """Checks each frame: a 2-D uint8 image of the registration's size that is not uniform, a
-    finite acquisition time that never goes back, a sequence number that always grows."""
+    finite acquisition time near the daemon's clock that never goes back, a sequence number that
+    always grows. Times in seconds on the daemon's clock.
+
+    Only an ACCEPTED frame moves the time reference, and a rejected one moves the number
+    reference only by a plausible step (:data:`MAX_SEQ_JUMP`), so one bad frame (a future stamp,
+    a number of 2**62) cannot make every good frame after it look like it goes back, while a
+    repeat of a rejected frame's number is still a repeat. A source that really restarted its numbering or its clock (a reconnect) would then be
+    rejected for ever: after :data:`REBASELINE_AFTER` consecutive "goes back" rejections of frames
+    that are themselves fresh on the daemon's clock, the references restart from the next such
+    frame (a warning says so)."""
+
+    REBASELINE_AFTER = 15  # frames (1 s at 15 fps)
+    MAX_SEQ_JUMP = 1000    # a rejected frame's number this far ahead still counts (about a minute)
 
     def __init__(self, image_size: tuple[int, int] | None) -> None:
         self.image_size = image_size  # (width, height) or None to accept any size
@@ -26,51 +38,69 @@ class FrameValidator:
         self._warned: set[str] = set()
         self._last_seq: int | None = None
         self._last_t: float | None = None
+        self._backwards_in_a_row = 0
+        self._backwards_run: tuple[int, float] | None = None  # (seq, t) of the last frame that went back
 
-    def check(self, frame: Frame) -> str | None:
-        """None if the frame is usable, else the reason (counted, logged once per reason)."""
+    def check(self, frame: Frame, now: float | None = None, max_stale_s: float | None = None) -> str | None:
+        """None if the frame is usable, else the reason (counted by kind, logged once per kind).
+        With ``now`` and ``max_stale_s``: also a frame stamped more than ``max_stale_s`` before
+        ``now`` or more than 0.5 s after it (a source clock that went back, a stalled transport)."""
         img = frame.image
-        reason = None
+        key = reason = None
         if not isinstance(img, np.ndarray):
-            reason = f"frame is {type(img).__name__}, expected a numpy image"
+            key, reason = "not an image", f"frame is {type(img).__name__}, expected a numpy image"
         elif img.size == 0:
-            reason = "frame is empty"
+            key, reason = "empty frame", "frame is empty"
         elif img.ndim != 2:
-            reason = f"frame has shape {list(img.shape)}, expected a 2-D grayscale image"
+            key, reason = "wrong shape", f"frame has shape {list(img.shape)}, expected a 2-D grayscale image"
         elif img.dtype != np.uint8:
-            reason = f"frame dtype is {img.dtype}, expected uint8"
+            key, reason = "wrong dtype", f"frame dtype is {img.dtype}, expected uint8"
         elif self.image_size is not None and (img.shape[1], img.shape[0]) != tuple(self.image_size):
-            reason = f"frame is {img.shape[1]}x{img.shape[0]} px, the registration expects {self.image_size[0]}x{self.image_size[1]}"
+            key, reason = "wrong size", f"frame is {img.shape[1]}x{img.shape[0]} px, the registration expects {self.image_size[0]}x{self.image_size[1]}"
         elif img.min() == img.max():
-            reason = f"frame is uniform (every pixel {int(img.flat[0])}), no image content"
-        elif not (isinstance(frame.t_acquired, (int, float)) and math.isfinite(frame.t_acquired)):
-            reason = f"frame time {frame.t_acquired!r} is not a finite number"
-        elif self._last_t is not None and frame.t_acquired < self._last_t:
-            reason = f"frame time goes back, {frame.t_acquired:.3f} s after {self._last_t:.3f} s"
-        elif not isinstance(frame.seq, int) or (self._last_seq is not None and frame.seq <= self._last_seq):
-            reason = f"frame sequence number {frame.seq} repeats or goes back (after {self._last_seq})"
-        if isinstance(frame.seq, int) and (self._last_seq is None or frame.seq > self._last_seq):
-            self._last_seq = frame.seq  # every delivered number counts: a repeat of a rejected one is a repeat
+            key, reason = "uniform frame", f"frame is uniform (every pixel {int(img.flat[0])}), no image content"
+        elif isinstance(frame.t_acquired, bool) or not (isinstance(frame.t_acquired, (int, float)) and math.isfinite(frame.t_acquired)):
+            key, reason = "time not finite", f"frame time {frame.t_acquired!r} is not a finite number"
+        elif now is not None and max_stale_s is not None and not (-0.5 <= now - frame.t_acquired <= max_stale_s):
+            key = "frame time far from now"
+            reason = f"frame is {now - frame.t_acquired:.2f} s old on arrival (navigation.max_stale_s = {max_stale_s})"
+        elif isinstance(frame.seq, bool) or not isinstance(frame.seq, int):
+            key, reason = "sequence number not an integer", f"frame sequence number {frame.seq!r} is not an integer"
+        else:
+            back_t = self._last_t is not None and frame.t_acquired < self._last_t
+            back_seq = self._last_seq is not None and frame.seq <= self._last_seq
+            if back_t or back_seq:
+                # a restart shows as a run of frames that go back against the old references but
+                # forward among themselves; a repeated number (a stuck source re-sending one
+                # frame) never forms such a run
+                run = self._backwards_run
+                if run is not None and frame.seq > run[0] and frame.t_acquired >= run[1]:
+                    self._backwards_in_a_row += 1
+                else:
+                    self._backwards_in_a_row = 1
+                self._backwards_run = (frame.seq, float(frame.t_acquired))
+                if now is not None and self._backwards_in_a_row > self.REBASELINE_AFTER:
+                    log.warning("frame_references_restarted", seq=frame.seq, after_seq=self._last_seq,
+                                reason=f"{self._backwards_in_a_row - 1} frames in a row went back: the source restarted its numbering or clock")
+                elif back_t:
+                    key, reason = "time goes back", f"frame time goes back, {frame.t_acquired:.3f} s after {self._last_t:.3f} s"
+                else:
+                    key, reason = "sequence number repeats or goes back", f"frame sequence number {frame.seq} repeats or goes back (after {self._last_seq})"
         if reason is not None:
-            key = reason.split(",")[0].split(" (")[0]
+            seq = frame.seq
+            if isinstance(seq, int) and not isinstance(seq, bool) and (self._last_seq is None or self._last_seq < seq <= self._last_seq + self.MAX_SEQ_JUMP):
+                # a plausible number counts even on a rejected frame: a repeat of it is a repeat
+                # (one absurd number, a corrupt 2**62, does not move the reference)
+                self._last_seq = seq
             self.rejected[key] = self.rejected.get(key, 0) + 1
             if key not in self._warned:
                 self._warned.add(key)
                 log.warning("frame_rejected", seq=frame.seq, reason=reason, source=frame.source)
             return reason
+        self._backwards_in_a_row, self._backwards_run = 0, None
         self._last_t = float(frame.t_acquired)
+        self._last_seq = frame.seq
         return None
-
-    def too_old(self, frame: Frame, now: float, max_stale_s: float) -> bool:
-        """A frame stamped more than ``max_stale_s`` before ``now`` (or in the future): a source
-        clock that went back or a stalled transport; never a basis for a command (counted)."""
-        age = now - frame.t_acquired
-        if -0.5 <= age <= max_stale_s:
-            return False
-        key = "frame time far from now"
-        self.rejected[key] = self.rejected.get(key, 0) + 1
-        log.warning("frame_rejected", seq=frame.seq, reason=f"frame is {age:.2f} s old on arrival (navigation.max_stale_s = {max_stale_s})")
-        return True
 
     @property
     def total_rejected(self) -> int:
@@ -91,17 +121,36 @@ def usable_detections(cands: Any, image_shape: tuple[int, ...]) -> tuple[list[De
     return out, len(cands) - len(out)
 
 
-def state_problem(state: Any, twin: Any) -> str | None:
-    """None when ``state`` is a usable NavState on ``twin``, else what is wrong with it."""
+def state_problem(state: Any, twin: Any, frame: Frame | None = None, hysteresis_mm: float = 0.0) -> str | None:
+    """None when ``state`` is a usable NavState on ``twin`` for ``frame`` (the frame it was made
+    from), else what is wrong with it: finite numbers (its time too: every freshness test
+    subtracts it), a stale age >= 0, a confidence in [0, 1], the frame's number and time, an s on
+    the twin, a milestone that agrees with s (within the localizer's hysteresis and 1 mm), a
+    position near the centerline."""
     if not isinstance(state, NavState):
         return f"returned {type(state).__name__}, expected a NavState"
-    if not is_finite(state.s_mm, state.position_mm, state.tangent, state.stale_age_s):
-        return f"returned non-finite numbers (s = {state.s_mm}, position = {list(state.position_mm)})"
+    if not is_finite(state.s_mm, state.position_mm, state.tangent, state.stale_age_s, state.t, state.confidence):
+        return f"returned non-finite numbers (s = {state.s_mm}, position = {list(state.position_mm)}, t = {state.t}, stale age = {state.stale_age_s})"
+    if state.stale_age_s < 0.0:
+        return f"returned a negative stale age ({state.stale_age_s} s)"
+    if not 0.0 <= state.confidence <= 1.0:
+        return f"returned confidence {state.confidence} outside 0..1"
+    if frame is not None:
+        if state.seq != frame.seq:
+            return f"returned a state of frame {state.seq} for frame {frame.seq}"
+        if abs(state.t - frame.t_acquired) > 1e-6:
+            return f"returned a state at t = {state.t:.6f} s for a frame acquired at {frame.t_acquired:.6f} s"
     if twin is not None:
         if not -1.0 <= state.s_mm <= twin.length_mm + 1.0:
             return f"returned s = {state.s_mm:.1f} mm outside the twin (0..{twin.length_mm:.1f} mm)"
-        if state.milestone is not None and not 0 <= state.milestone < twin.n_milestones:
-            return f"returned milestone {state.milestone} outside 0..{twin.n_milestones - 1}"
+        if state.milestone is not None:
+            if isinstance(state.milestone, bool) or not isinstance(state.milestone, (int, np.integer)) or not 0 <= state.milestone < twin.n_milestones:
+                return f"returned milestone {state.milestone} outside 0..{twin.n_milestones - 1}"
+            ms, m, slack = twin.milestone_s_mm, int(state.milestone), hysteresis_mm + 1.0
+            lo = -math.inf if m == 0 else 0.5 * (ms[m - 1] + ms[m]) - slack
+            hi = math.inf if m == len(ms) - 1 else 0.5 * (ms[m] + ms[m + 1]) + slack
+            if not lo <= state.s_mm <= hi:
+                return f"returned milestone {m} (s = {ms[m]:.1f} mm) for a robot at s = {state.s_mm:.1f} mm"
         if float(np.linalg.norm(np.subtract(state.position_mm, twin.point_at(state.s_mm)))) > 50.0:
             return f"returned a position {list(state.position_mm)} mm far off the twin centerline"
     return None

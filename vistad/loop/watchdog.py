@@ -31,7 +31,16 @@ async def watchdog(d: "Daemon") -> None:
     limit = d.config.daemon.max_run_s
     p = d.pipeline
     while True:
-        await d.clock.sleep(INTERVAL_S)
+        # wake at the tick, or exactly when the last processed frame turns max_stale_s old (a
+        # stage that never returns then holds within max_stale_s, not up to a tick later)
+        delay = INTERVAL_S
+        if d.supervisor.state is State.NAVIGATING:
+            ref = p.t_last_processed if p.t_last_processed is not None else d.t_nav_start
+            if ref is not None:
+                due = ref + nav.max_stale_s - d.clock.now()
+                if 0.0 < due < delay:
+                    delay = due
+        await d.clock.sleep(delay)
         now = d.clock.now()
         if limit is not None and now - d.t_started >= limit:
             d.result = "time_limit" if d.result == "running" else d.result

@@ -40,6 +40,20 @@ def detect(image: Any, hint: Any, directive: Any = None) -> Any:
     return _DETECTOR.detect(image, hint)
 
 
+def stats() -> dict[str, Any]:
+    """The worker's detector's ``stats()`` (its counters live in the worker, not in the daemon)."""
+    from vistad.protocols import plugin_stats
+
+    return plugin_stats(_DETECTOR, "detector")
+
+
+def describe() -> dict[str, Any]:
+    """Which process holds the detector, and which plugin with which options (a config check)."""
+    import os
+
+    return {"pid": os.getpid(), "plugin": _DETECTOR.name, "options": _DETECTOR.options}
+
+
 def ping() -> None:
     """A no-op round trip: the worker is up (the detector was built, and warmed up, in its initializer)."""
     return None

@@ -5,7 +5,10 @@ Backends:
 * ``onnxruntime`` (default): runs the exported ONNX model; imports only onnxruntime, OpenCV and
   numpy (no torch in the daemon). ``SessionOptions`` get a fixed ``intra_op_num_threads``
   (``threads``, default 2) and ``inter_op_num_threads`` = 1 so the detector never fights the
-  loop for more cores than it was given.
+  loop for more cores than it was given, and by default no spin-waiting (``spin``): measured
+  with ``bench/detector_cpu.py``, onnxruntime's spinning pool threads doubled the CPU per call
+  (320 crop, 2 threads: 42 vs 22 ms) without making a call faster on a busy 2-core machine.
+  ``stats()["engine"]`` reads the threads and spinning back from the live session.
 * ``ultralytics``: loads a ``.pt`` (or ``.onnx``) through Ultralytics' ``predict`` (needs the
   ``train`` extra; imported at construction, offline, see :mod:`vistad.detector.offline`).
 
@@ -91,6 +94,7 @@ class YoloDetector:
         crop_px: int = field(default=320, metadata={"min": 64, "help": "side of the crop searched around a fresh hint (px, multiple of 32)"})
         full_imgsz: int = field(default=640, metadata={"min": 64, "help": "network size of a full-ROI search (long side, px, multiple of 32)"})
         threads: int = field(default=2, metadata={"min": 1, "help": "onnxruntime intra-op threads (torch threads for ultralytics)"})
+        spin: bool = field(default=False, metadata={"help": "onnxruntime worker threads spin-wait for work (off: an idle worker sleeps and leaves its core to the loop and the renderer)"})
         max_candidates: int = field(default=8, metadata={"min": 1, "help": "most candidates returned per frame"})
         use_hint: bool = field(default=True, metadata={"help": "search a crop around a fresh hint"})
         gate_to_hint: bool = field(default=True, metadata={"help": "with a fresh hint, drop candidates beyond its radius plus the margin"})
@@ -117,15 +121,15 @@ class YoloDetector:
         self._frame = np.zeros((1, 1), np.uint8)
         self._flatten_px = _flatten_side_px(o.flatten_mm, ctx)
         self.model_path = self._model_path(o, ctx)
-        self.stats = Counters({"frames": 0, "crop_searches": 0, "line_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0,
-                               "flattened_retries": 0})
         if o.backend == "onnxruntime":
-            self._engine: _Engine = _OrtEngine(self.model_path, o.threads)
+            self._engine: _Engine = _OrtEngine(self.model_path, o.threads, o.spin)
         else:
             self._engine = _UltralyticsEngine(self.model_path, o.threads)
+        self.stats = _Stats({"frames": 0, "crop_searches": 0, "line_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0,
+                             "flattened_retries": 0}, self._engine.settings())
         if o.warmup:
             self._warmup()
-        log.info("yolo_ready", model=str(self.model_path), backend=o.backend, threads=o.threads)
+        log.info("yolo_ready", model=str(self.model_path), **self._engine.settings())
 
     @staticmethod
     def _model_path(o: "YoloDetector.Options", ctx: PluginContext) -> Path:
@@ -341,7 +345,23 @@ class YoloDetector:
 
 # -- engines ------------------------------------------------------------------------------------
 
+class _Stats(Counters):
+    """The counters plus the engine's settings as the engine reports them (``engine``: what the
+    inference really runs with, e.g. in the detector's worker process)."""
+
+    def __init__(self, counts: dict[str, int], engine: dict[str, Any]) -> None:
+        super().__init__(counts)
+        self.engine = engine
+
+    def __call__(self) -> dict[str, Any]:  # type: ignore[override]
+        return {**self, "engine": dict(self.engine)}
+
+
 class _Engine:
+    def settings(self) -> dict[str, Any]:
+        """backend, threads, spinning: read back from the live engine, not from the options."""
+        raise NotImplementedError
+
     def infer(self, patch: np.ndarray, shape: tuple[int, int], conf: float) -> np.ndarray:
         """Rows (cx, cy, w, h, score) above ``conf``, network-input pixels of a (w, h) input."""
         raise NotImplementedError
@@ -350,7 +370,7 @@ class _Engine:
 class _OrtEngine(_Engine):
     """onnxruntime session with fixed threads; one reusable input buffer per input shape."""
 
-    def __init__(self, path: Path, threads: int) -> None:
+    def __init__(self, path: Path, threads: int, spin: bool = False) -> None:
         try:
             import onnxruntime as ort
         except ImportError:
@@ -361,6 +381,12 @@ class _OrtEngine(_Engine):
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
+        # onnxruntime's pool threads spin-wait for the next op by default: on a 2-core bench that
+        # burns the core the renderer, the world physics and the loop need between and after
+        # inferences; without spinning a worker sleeps when idle (costs a wake-up per op)
+        spin_flag = "1" if spin else "0"
+        so.add_session_config_entry("session.intra_op.allow_spinning", spin_flag)
+        so.add_session_config_entry("session.inter_op.allow_spinning", spin_flag)
         try:
             self.session = ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for bad files
@@ -374,6 +400,11 @@ class _OrtEngine(_Engine):
         if len(out.shape) != 3 or (isinstance(out.shape[1], int) and out.shape[1] < 5):
             raise InputError(f"[detector.yolo] model = {str(path)!r} has output shape {out.shape}; expected (1, 4 + classes, N) of a YOLO detector")
         self._buffers: dict[tuple[int, int], np.ndarray] = {}
+
+    def settings(self) -> dict[str, Any]:
+        so = self.session.get_session_options()
+        return {"backend": "onnxruntime", "threads": int(so.intra_op_num_threads),
+                "spinning": so.get_session_config_entry("session.intra_op.allow_spinning") != "0"}
 
     def infer(self, patch: np.ndarray, shape: tuple[int, int], conf: float) -> np.ndarray:
         if self.fixed_size is not None:
@@ -409,6 +440,11 @@ class _UltralyticsEngine(_Engine):
 
         # load_ultralytics pinned the thread count every new predictor sets to ``threads``
         self.model = YOLO(str(path), task="detect")
+
+    def settings(self) -> dict[str, Any]:
+        import torch
+
+        return {"backend": "ultralytics", "threads": int(torch.get_num_threads()), "spinning": False}
 
     def infer(self, patch: np.ndarray, shape: tuple[int, int], conf: float) -> np.ndarray:
         w, h = shape

@@ -96,7 +96,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--model", type=Path, default=PACKAGED_MODEL)
-    ap.add_argument("--crop-px", type=int, default=320)
+    ap.add_argument("--crop-px", type=int, default=YoloDetector.Options.crop_px)
     ap.add_argument("--full-imgsz", type=int, default=640)
     ap.add_argument("--no-ultralytics", action="store_true")
     a = ap.parse_args()

@@ -14,7 +14,7 @@ Backends:
 
 Per frame (a plain blocking method; the daemon runs it on its detector executor):
 
-* with a **fresh** :class:`~vistad.types.SearchHint`: a ``crop_px`` square (default 320, grown
+* with a **fresh** :class:`~vistad.types.SearchHint`: a ``crop_px`` square (default 160, grown
   to cover the hint radius) around the predicted position, clipped to the ROI, goes through the
   network at native scale (1 network px = 1 image px: the most accurate and fastest path);
   candidates farther than ``radius_px + hint_margin_px`` from the hint are dropped
@@ -91,7 +91,7 @@ class YoloDetector:
         conf: float = field(default=0.02, metadata={"min": 0.0, "max": 1.0, "help": "minimum network score of a candidate (small-object scores run low: IoU-aware)"})
         hint_conf: float = field(default=0.005, metadata={"min": 0.0, "max": 1.0, "help": "minimum score inside the gate of a fresh hint (the tracker's prior already confines the search)"})
         iou: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "NMS IoU threshold"})
-        crop_px: int = field(default=320, metadata={"min": 64, "help": "side of the crop searched around a fresh hint (px, multiple of 32)"})
+        crop_px: int = field(default=160, metadata={"min": 64, "help": "side of the crop searched around a fresh hint (px, multiple of 32; grown to cover the hint radius)"})
         full_imgsz: int = field(default=640, metadata={"min": 64, "help": "network size of a full-ROI search (long side, px, multiple of 32)"})
         threads: int = field(default=2, metadata={"min": 1, "help": "onnxruntime intra-op threads (torch threads for ultralytics)"})
         spin: bool = field(default=False, metadata={"help": "onnxruntime worker threads spin-wait for work (off: an idle worker sleeps and leaves its core to the loop and the renderer)"})

@@ -98,11 +98,13 @@ def main() -> int:
     ap.add_argument("--model", type=Path, default=PACKAGED_MODEL)
     ap.add_argument("--crop-px", type=int, default=YoloDetector.Options.crop_px)
     ap.add_argument("--full-imgsz", type=int, default=640)
+    ap.add_argument("--spin", type=int, choices=(0, 1), default=int(YoloDetector.Options.spin),
+                    help="onnxruntime threads spin-wait (1) or sleep when idle (0, the plugin default)")
     ap.add_argument("--no-ultralytics", action="store_true")
     a = ap.parse_args()
     per = max(1, a.frames // 7)
     frames = [f for tilt in (0, 15, 30, 45, 60, 75, 90) for f in render_sequence(float(tilt), per)]
-    opts = dict(model=str(a.model), threads=a.threads, crop_px=a.crop_px, full_imgsz=a.full_imgsz)
+    opts = dict(model=str(a.model), threads=a.threads, spin=bool(a.spin), crop_px=a.crop_px, full_imgsz=a.full_imgsz)
     rows: list[tuple[str, np.ndarray]] = []
     crop = YoloDetector(YoloDetector.Options(**opts), _ctx())
     rows.append((f"ort crop {a.crop_px}", _time(crop, frames, hinted=True)))
@@ -119,7 +121,8 @@ def main() -> int:
             rows.append((f"ul crop {a.crop_px}", _time(ul, frames, hinted=True)))
         except ImportError as e:
             print(f"(ultralytics not available: {e})")
-    print(f"yolo detector latency: {len(frames)} frames 1024x1024, batch 1, {a.threads} threads, model {a.model.name}")
+    print(f"yolo detector latency: {len(frames)} frames 1024x1024, batch 1, {a.threads} threads, spin {a.spin}, "
+          f"crop {a.crop_px}, model {a.model.name}")
     print(f"{'path':<26}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'mean ms':>9}")
     for name, t in rows:
         print(f"{name:<26}{np.median(t):9.2f}{np.percentile(t, 90):9.2f}{np.percentile(t, 99):9.2f}{t.mean():9.2f}")

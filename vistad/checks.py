@@ -181,7 +181,7 @@ def detector_latency_warning(cfg: Config, detect_ms: float, measured: str = f"me
         f"[detector] use = {name!r} took {detect_ms:.1f} ms per frame here ({measured}), more than "
         f"[deadline] budget_ms = {budget:g}: navigation would HOLD then SAFE_STOP on deadline misses; "
         f"raise [deadline] budget_ms, choose a faster detector ([detector] use = \"blob\"), or lower its cost "
-        f"(e.g. [detector.{name}] options, [daemon] detector_executor = \"process\")"
+        f"with its [detector.{name}] options (for yolo: a smaller crop_px, spin = false; docs/detection.md)"
     )
 
 

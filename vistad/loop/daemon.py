@@ -13,8 +13,8 @@ Tasks:
   loop-lag      event-loop lag monitor
 Shutdown order: stop intake, drain perception (grace), command the actuator to a safe state
 (rotation off, arm held, the halt recorded), close outputs, close the source, the executors.
-Start-up checks (the cell check) are in :mod:`vistad.loop.startup`, the status and the run
-summary in :mod:`vistad.loop.summary`.
+Start-up checks (the cell check) are in :mod:`vistad.loop.startup`, the operator's requests in
+:mod:`vistad.loop.requests`, the status and the run summary in :mod:`vistad.loop.summary`.
 """
 
 from __future__ import annotations
@@ -40,11 +40,12 @@ from vistad.loop.acquisition import acquire
 from vistad.loop.deadline import DeadlineMonitor, LoopLagMonitor
 from vistad.loop.pipeline import Pipeline, RunCounters, make_context
 from vistad.loop.run import run  # noqa: F401  (re-exported: vistad.cli, tests)
+from vistad.loop import requests
 from vistad.loop.resume import ResumeWait
 from vistad.loop.startup import CellCheck
 from vistad.loop.supervisor import State, Supervisor, Transition
 from vistad.loop.watchdog import watchdog
-from vistad.protocols import PluginContext, capability
+from vistad.protocols import PluginContext
 from vistad.types import Fault, FaultLevel
 
 log = structlog.get_logger("vistad.daemon")
@@ -123,67 +124,10 @@ class Daemon:
             self._stop.set()
 
     def request(self, what: str, goal: int | None = None) -> str:
-        """An operator request (arm/start/pause/resume/reverse/stop/acknowledge/goal).
-
-        Returns the resulting supervisor state; raises TransitionError when not allowed.
-        """
-        now = self.clock.now()
-        p = self.pipeline
-        if p is None:
-            raise TransitionError(f"cannot {what}: the daemon is not running")
-        sup = self.supervisor
-        if what in ("reverse", "goal"):
-            if sup.state not in (State.NAVIGATING, State.PAUSED, State.ARMED):
-                raise TransitionError(f"cannot {what} while {sup.state.value}")
-            if sup.state is State.NAVIGATING:  # it commands at once: from a drivable state only
-                why = p.drive_problem(now, allow_off_route=what == "reverse")  # reversing is the way back
-                if why:
-                    raise TransitionError(f"cannot {what}: {why}")
-            p.on_request(what, now, goal=goal)
-            return sup.state.value
-        if what in ("arm", "start", "resume"):
-            for check in self.arm_checks:
-                why = check(self, what)
-                if why:
-                    raise TransitionError(f"cannot {what}: {why}")
-        if what == "resume" and sup.can("resume") and self.resume_wait.since is None:
-            why = p.drive_refusal(now, fresh=False)
-            if why:
-                raise TransitionError(f"cannot {what}: {why}")
-            st = p.state
-            stale = not now - st.t + st.stale_age_s <= self.config.navigation.max_stale_s
-            problem = p.drive_problem(now)
-            if problem is not None and (not stale or capability(p.source, "source", "accepts_pulse_requests")):
-                # the beam was off (the state is old), or the newest state is a prediction or
-                # uncertain: image first and drive from the first state that may drive
-                self.resume_wait.begin(now, problem)
-                return sup.state.value
-        if what in ("start", "resume"):
-            why = p.drive_refusal(now)
-            if why:
-                raise TransitionError(f"cannot {what}: {why}")
-        if what == "acknowledge":
-            # devices that latch their own faults (a CiA 402 drive) reset them only on this request;
-            # from HOLD that is all it does (a resume then continues); with no such device an
-            # acknowledge outside SAFE_STOP is refused as before
-            resettable = p.resettable_outputs()
-            if sup.state is State.SAFE_STOP or (sup.state is State.HOLD and resettable):
-                for out in resettable:
-                    asyncio.get_running_loop().create_task(out.acknowledge(), name=f"acknowledge-{out.name}")
-            if sup.state is State.HOLD and resettable:
-                return sup.state.value
-        sup.request(what)
-        if what == "acknowledge":
-            self.deadline.acknowledge()
-        navigating = sup.state is State.NAVIGATING
-        if what in ("start", "resume") and self.t_nav_start is None and navigating:
-            self.t_nav_start = now
-            if self.faults is not None:
-                self.faults.navigation_started(now)
-        # a resume from a HOLD that came while PAUSED goes back to PAUSED: nothing is commanded
-        if what in ("pause", "stop") or (what in ("start", "resume") and navigating):
-            p.on_request(what, now)
-        return sup.state.value
+        """An operator request (arm/start/pause/resume/reverse/stop/acknowledge/goal), checked
+        and carried out by :func:`vistad.loop.requests.handle`. Returns the resulting supervisor
+        state; raises TransitionError when not allowed."""
+        return requests.handle(self, what, goal)
 
     @property
     def resume_pending_since(self) -> float | None:

@@ -73,8 +73,21 @@ class NavigationOptions:
     start: str = field(default="on-request", metadata={"choices": ("on-request", "auto"), "help": "start navigating only on an explicit request, or as soon as localized and the outputs are ready"})
     max_stale_s: float = field(default=1.0, metadata={"min": 0.0, "help": "no accepted detection for this long while navigating -> HOLD"})
     hold_recovers: bool = field(default=True, metadata={"help": "resume after a HOLD once its cause clears (else wait for a request)"})
+    # vessel trees (#17, docs/trees.md): with a branched twin, the route to navigate
+    target: int | str | None = field(default=None, metadata={"help": 'route target in a branched twin: a node id or "X,Y,Z" (twin mm); the route from the inlet is built at start-up'})
+    junction_aim_mm: float = field(default=5.0, metadata={"min": 0.0, "max": 50.0, "help": "on a route: aim the field along the taken branch over this stretch before each junction (0: off)"})
+    off_route: str = field(default="hold", metadata={"choices": ("hold", "reverse"), "help": "a wrong turn at a junction: HOLD, or back the robot to the junction and retry"})
+    off_route_retries: int = field(default=3, metadata={"min": 0, "max": 20, "help": "with off_route = reverse: wrong turns recovered at most this often, then SAFE_STOP"})
 
     def __post_init__(self) -> None:
+        if self.target is not None:
+            from vistad.errors import InputError
+            from vistad.twin.route import parse_target
+
+            try:
+                parse_target(self.target, "", "target")
+            except InputError as e:
+                raise ValueError(str(e).removeprefix(": ")) from None
         if self.roi_px is not None:
             if len(self.roi_px) != 4 or not (self.roi_px[0] < self.roi_px[2] and self.roi_px[1] < self.roi_px[3]):
                 raise ValueError(f"roi_px = {list(self.roi_px)}: expected [u0, v0, u1, v1] with u0 < u1 and v0 < v1")

@@ -9,7 +9,7 @@ The controller never sees the phantom's analytic curve or the true camera: only 
 ``twin_adaptive.json`` (the same twin with adaptive milestones, ``--adaptive``) and ``plan.json``
 (a placement plan for the twin, ``--plan CONFIG``: the config's band, workspace and cell).
 
-    python -m vistad.sim.bench_files etc/phantoms [--phantom helix] [--phantom sinusoid] [--adaptive-only] [--plan CONFIG]
+    python -m vistad.sim.bench_files etc/phantoms [--phantom helix] [--phantom sinusoid] [--phantom tree] [--adaptive-only] [--plan CONFIG]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from vistad.sim.carm import CArm, default_carm_for, default_fiducials_mm
-from vistad.sim.phantoms import get_phantom
+from vistad.sim.phantoms import TREE_PHANTOMS, get_phantom
 from vistad.twin.build import build_twin
 from vistad.twin.registration import fiducials_from_json, fiducials_json, register_fiducials, write_registration
 
@@ -30,14 +30,17 @@ FIDUCIAL_NOISE_PX = 0.5
 
 
 def make_bench_files(phantom_name: str, out_dir: Path, *, seed: int = 0, spacing_mm: float | None = None) -> dict[str, Path]:
-    """Write ``twin.json``, ``fiducials.json`` and ``registration.json`` for a phantom."""
-    phantom = get_phantom(phantom_name)
+    """Write ``twin.json``, ``fiducials.json`` and ``registration.json`` for a phantom (a tree
+    phantom: the branched twin of its mesh, and the C-arm framing the whole tree, as the sim
+    source images it)."""
+    tree = TREE_PHANTOMS.get(phantom_name)
+    phantom = tree.scene_phantom() if tree is not None else get_phantom(phantom_name)
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
-        mesh_path = Path(tmp) / f"{phantom.name}.stl"
-        phantom.mesh().export(mesh_path)
+        mesh_path = Path(tmp) / f"{phantom_name}.stl"
+        (tree if tree is not None else phantom).mesh().export(mesh_path)
         twin = build_twin(mesh_path, spacing_mm=spacing_mm)
-    twin.provenance["phantom"] = phantom.name
+    twin.provenance["phantom"] = phantom_name
     twin.provenance.setdefault("source", {})
     if isinstance(twin.provenance["source"], dict):
         twin.provenance["source"].pop("path", None)  # a temp path means nothing to a reader
@@ -52,7 +55,7 @@ def make_bench_files(phantom_name: str, out_dir: Path, *, seed: int = 0, spacing
 
     write_json_atomic(out_dir / "fiducials.json", raw)
     reg = register_fiducials(fiducials_from_json(raw, source=str(out_dir / "fiducials.json")))
-    write_registration(out_dir / "registration.json", reg, {"fiducials": "fiducials.json", "phantom": phantom.name, "noise_px": FIDUCIAL_NOISE_PX})
+    write_registration(out_dir / "registration.json", reg, {"fiducials": "fiducials.json", "phantom": phantom_name, "noise_px": FIDUCIAL_NOISE_PX})
     return {"twin": out_dir / "twin.json", "fiducials": out_dir / "fiducials.json", "registration": out_dir / "registration.json"}
 
 
@@ -87,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.adaptive_only:
             paths = make_bench_files(name, args.out / name)
             print(name, *[str(p) for p in paths.values()])
+        if name in TREE_PHANTOMS:
+            continue   # a branched twin: routes are made at start-up ([navigation] target)
         print(name, make_adaptive_twin(args.out / name))
         if args.plan is not None:
             print(name, make_plan(args.out / name, args.plan))

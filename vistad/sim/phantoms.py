@@ -331,6 +331,39 @@ class TreePhantom:
         return Phantom(f"{self.name}:{end}", curve, lumen_radius_mm=chain[-1].radius_mm,
                        description=f"path {self.inlet} -> {end} of {self.name}", _dense_n=len(poly))
 
+    def scene_phantom(self, step_mm: float = 0.05) -> Phantom:
+        """The whole tree as ONE polyline for what images it (the C-arm's lumen and framing):
+        a depth-first walk from the inlet that runs out along every branch and back along it,
+        so the retraced halves lie exactly on the branches and every point of the polyline is
+        on the tree (a distance map to it is the distance to the tree). Its arc length is NOT
+        a path's: the robot's position comes from :meth:`path_phantom`. Radius: the widest
+        branch's (the lumen is nearly invisible; framing only needs the extent)."""
+        kids: dict[str, list[TreeBranch]] = {}
+        for b in self.branches:
+            kids.setdefault(b.start, []).append(b)
+        pts: list[np.ndarray] = []
+
+        def walk(node: str) -> None:
+            for b in kids.get(node, []):
+                c = b.phantom().sample(step_mm)
+                pts.append(c)
+                walk(b.end)
+                pts.append(c[::-1])
+
+        walk(self.inlet)
+        poly = np.vstack(pts)
+        seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+        poly = poly[np.concatenate([[True], seg > 1e-9])]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+        u_nodes = s / s[-1]
+
+        def curve(u: np.ndarray) -> np.ndarray:
+            u = np.asarray(u, dtype=float)
+            return np.stack([np.interp(u, u_nodes, poly[:, k]) for k in range(3)], axis=1)
+
+        return Phantom(f"{self.name}:scene", curve, lumen_radius_mm=max(b.radius_mm for b in self.branches),
+                       description=f"every branch of {self.name} (out and back)", _dense_n=len(poly))
+
     def mesh(self, pitch_mm: float = 0.2):
         """The watertight lumen surface (trimesh.Trimesh, mm): marching cubes of the signed
         distance min_b(|p - c_b| - r_b), each tube closed by a flat cap where it ends at a leaf."""

@@ -32,6 +32,9 @@ from vistad.errors import InputError
 from vistad.twin.graph import GraphEdge, TwinGraph
 
 BRANCH_MM = 30.0     # how much of each branch not taken a route twin keeps
+AIM_MM = 5.0         # actuator milestones this far before a junction aim the field along the taken branch
+AIM_CHORD_MM = (0.5, 3.0)   # the taken branch's direction: the chord over this stretch past the junction
+MILESTONE_MERGE_MM = 1.0    # a junction milestone is not added this close to an existing one
 SNAP_MM = 1.0        # a point this close (along the edge) to a node is that node
 FAR_RADII = 4.0      # a point farther from the tree than this many lumen radii (at least FAR_MIN_MM) is refused
 FAR_MIN_MM = 5.0
@@ -89,10 +92,10 @@ def place_point(graph: TwinGraph, point_mm: Sequence[float], what: str, radius_m
     return Place(graph, edge=edge, s_mm=s, query_mm=p, distance_mm=dist)
 
 
-def place_node(graph: TwinGraph, node_id: int, source: str) -> Place:
+def place_node(graph: TwinGraph, node_id: int, source: str, what: str = "--to-node") -> Place:
     ids = sorted(n.id for n in graph.nodes)
     if node_id not in ids:
-        raise InputError(f"{source}: --to-node {node_id} is not a node of the tree; expected one of {ids} "
+        raise InputError(f"{source}: {what} {node_id} is not a node of the tree; expected one of {ids} "
                          "(`vistad twin show` draws them)")
     return Place(graph, node=node_id)
 
@@ -194,11 +197,13 @@ class Route:
 # -- the route twin ----------------------------------------------------------------------------
 
 def route_twin(twin, start: Place, goal: Place, *, spacing_mm: float | None = None, spacing: str | None = None,
-               retention: float = 0.95, branch_mm: float = BRANCH_MM, source: str = "twin"):
+               retention: float = 0.95, branch_mm: float = BRANCH_MM, aim_mm: float = AIM_MM, source: str = "twin"):
     """A linear twin along the route start -> goal through ``twin``'s graph (see the module doc).
 
     ``spacing``: "adaptive" (default when the route passes a junction), "uniform" (the VISTA
-    rule) or None with ``spacing_mm`` given."""
+    rule) or None with ``spacing_mm`` given. ``aim_mm``: the actuator milestones within this
+    distance before each junction aim the field along the taken branch (:func:`aim_at_junctions`;
+    0: along the route's own tangent, as on a single vessel)."""
     from dataclasses import replace
 
     from vistad.twin.build import _actuator_options, _assemble
@@ -221,9 +226,132 @@ def route_twin(twin, start: Place, goal: Place, *, spacing_mm: float | None = No
                     pitch_mm=None, inlet_mm=None, actuator=actuator, spacing_model="comsol", smoothing_mm=None,
                     adaptive=mode == "adaptive")
     prov = dict(out.provenance)
-    prov["route"] = {"of": source, "spacing": mode, "junctions": len(info["junctions"])}
+    aimed: list[int] = []
+    fields: dict[str, Any] = {}
+    if aim_mm > 0 and info["junctions"]:
+        m, ms, t = junction_milestones(out, info["junctions"], aim_mm)
+        acts, aimed = aim_at_junctions(m, t, ms, route, info["junctions"], actuator, aim_mm)
+        fields = {"milestones_mm": m, "milestone_s_mm": ms, "tangents": t, "actuator_milestones": acts}
+    prov["route"] = {"of": source, "spacing": mode, "junctions": len(info["junctions"]), "aim_mm": float(aim_mm),
+                     "aimed_milestones": aimed}
     prov.pop("build_s", None)
-    return replace(out, graph=graph, route=info, provenance=prov)
+    return replace(out, graph=graph, route=info, provenance=prov, **fields)
+
+
+def junction_milestones(twin, junctions: list[dict[str, Any]], aim_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The twin's milestones plus one ``aim_mm`` before and one ``AIM_CHORD_MM[1]`` after each
+    junction (unless one lies within ``MILESTONE_MERGE_MM``): whatever the spacing rule gave,
+    the pose changes just before the fork and again just past it, so the steering stretch is
+    exactly that (a 30 mm adaptive cell would otherwise carry the trunk's axis across the
+    fork). Tangents by the VISTA rule (chords, :func:`vistad.twin.model.milestone_tangents`)."""
+    from vistad.twin.model import milestone_tangents
+
+    ms = [float(x) for x in twin.milestone_s_mm]
+    for j in junctions:
+        sj = float(j["s_mm"])
+        for s_new in (sj - aim_mm, sj + AIM_CHORD_MM[1]):
+            if 0.0 < s_new < twin.length_mm and min(abs(s_new - x) for x in ms) > MILESTONE_MERGE_MM:
+                ms.append(s_new)
+    ms_arr = np.array(sorted(ms))
+    m = np.asarray(twin.point_at(ms_arr), dtype=float)
+    return m, ms_arr, milestone_tangents(m)
+
+
+def taken_direction(route: "Route", s_junction_mm: float) -> np.ndarray:
+    """The taken branch's direction leaving a junction at route arc length ``s_junction_mm``:
+    the unit chord of the route over ``AIM_CHORD_MM`` past it (twin frame)."""
+    a = _point_at(route.points_mm, min(route.length_mm, s_junction_mm + AIM_CHORD_MM[0]))
+    b = _point_at(route.points_mm, min(route.length_mm, s_junction_mm + AIM_CHORD_MM[1]))
+    d = b - a
+    n = float(np.linalg.norm(d))
+    return d / n if n > 1e-9 else _point_at(route.points_mm, route.length_mm) - a
+
+
+def aim_at_junctions(milestones_mm, tangents, milestone_s_mm, route: "Route", junctions: list[dict[str, Any]],
+                     actuator, aim_mm: float) -> tuple[tuple, list[int]]:
+    """Actuator milestones whose field, for the milestones from ``aim_mm`` before a junction to
+    ``AIM_CHORD_MM[1]`` past it, rotates about the TAKEN branch's direction instead of the route's tangent
+    there: at a bifurcation the robot follows the field's axis more than its own heading
+    (PHYSICS 1.3, sim/branching.py), so the strategy steers into the branch by driving the
+    robot's last stretch before the fork with the axis already on it. The milestone geometry
+    (positions, tangents) is unchanged: only the magnet poses (and their declared field axis)
+    differ, so every strategy that drives from the actuator milestones (rotation, margin, its
+    shifts along the field axis) follows the taken branch. Returns (actuator milestones, indices aimed)."""
+    from vistad.twin.actuator import actuator_milestones
+
+    t = np.array(tangents, dtype=float, copy=True)
+    s = np.asarray(milestone_s_mm, dtype=float)
+    aimed: list[int] = []
+    for j in junctions:
+        sj = float(j["s_mm"])
+        d = taken_direction(route, sj)
+        # (a milestone that stood in for an added one, within MILESTONE_MERGE_MM, counts)
+        idx = np.nonzero((s >= sj - aim_mm - MILESTONE_MERGE_MM) & (s <= sj + AIM_CHORD_MM[1] + MILESTONE_MERGE_MM))[0]
+        for i in idx:
+            t[i] = d
+            aimed.append(int(i))
+    acts, _ = actuator_milestones(np.asarray(milestones_mm, dtype=float), t, s, actuator)
+    return acts, sorted(set(aimed))
+
+
+def parse_target(value: Any, source: str, key: str = "[navigation] target") -> int | tuple[float, float, float]:
+    """A route target as written in a config: a node id (an integer >= 0, or its digits as a
+    string) or "X,Y,Z" (twin mm). InputError naming ``key``, the value and what was expected."""
+    expected = 'expected a node id of the vessel tree (an integer >= 0) or "X,Y,Z" (a point in twin mm)'
+    if isinstance(value, bool):
+        raise InputError(f"{source}: {key} = {value!r}: {expected}")
+    if isinstance(value, int):
+        if value < 0:
+            raise InputError(f"{source}: {key} = {value!r}: {expected}")
+        return int(value)
+    if isinstance(value, str):
+        text = value.strip()
+        if text.isdigit():
+            return int(text)
+        try:
+            return parse_xyz(text, f"{source}: {key} =")
+        except InputError:
+            raise InputError(f"{source}: {key} = {value!r}: {expected}") from None
+    raise InputError(f"{source}: {key} = {value!r}: {expected}")
+
+
+def navigation_twin(twin, target: Any, *, source: str, aim_mm: float = AIM_MM, key: str = "[navigation] target"):
+    """The twin the daemon navigates: ``twin`` itself without a target, else the route twin from
+    the tree's inlet to ``target`` (node id or X,Y,Z, :func:`parse_target`) — built at start-up
+    from the branched twin, as `vistad twin route` would write it."""
+    if target is None:
+        return twin
+    goal_spec = parse_target(target, source, key)
+    graph = twin.graph
+    if graph is None:
+        raise InputError(f"{source}: {key} = {target!r}: the twin has no vessel tree (no \"graph\"); expected a branched twin "
+                         "(`vistad twin build` of a branched lumen) or no target")
+    what = f"{key} ="
+    if isinstance(goal_spec, int):
+        goal = place_node(graph, goal_spec, source, what)
+    else:
+        goal = place_point(graph, goal_spec, what, twin.lumen_radius_mm, source)
+    start = Place(graph, node=graph.inlet)
+    if goal.node is not None and goal.node == graph.inlet:
+        raise InputError(f"{source}: {key} = {target!r} is the inlet (node {graph.inlet}), where navigation starts; "
+                         "expected another node or point of the tree")
+    return route_twin(twin, start, goal, aim_mm=aim_mm, source=source)
+
+
+def milestone_of_node(twin, node: Any) -> int | str:
+    """The milestone index at route node ``node`` of a route twin, or why not (a sentence)."""
+    route = twin.route
+    if isinstance(node, bool) or not isinstance(node, int):
+        return f"node = {node!r}: expected an integer node id"
+    if route is None or twin.graph is None:
+        return f"node = {node}: this twin has no route through a vessel tree; give a milestone index"
+    nodes = [int(n) for n in route.get("nodes", [])]
+    if node not in nodes:
+        return f"node = {node}: not on the route (its nodes: {nodes})"
+    p = twin.graph.node(node).position_mm
+    c = twin.centerline_mm
+    k = int(np.argmin(np.linalg.norm(c - p, axis=1)))
+    return int(twin.milestone_of_s(float(twin.centerline_s_mm[k])))
 
 
 def off_route_reason(state) -> str | None:

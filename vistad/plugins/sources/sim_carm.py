@@ -6,6 +6,12 @@ from either a scripted trajectory (``trajectory = "forward-back"``) or the close
 physics (``trajectory = "bench"``: ``vistad.sim.world.get_world(ctx).advance_to(t)``, whose
 ``phantom`` then replaces the ``phantom`` option).
 
+On a vessel tree (``[sim] phantom = "tree"``, #17) the world's ``phantom`` is the robot's current
+inlet-to-leaf path and changes when the robot passes a junction. The C-arm is fixed: the scene
+(lumen, framing, fiducials) is the whole tree (:meth:`~vistad.sim.phantoms.TreePhantom.scene_phantom`),
+built once, and the robot is drawn on the path the world had when it was advanced to the pulse
+(:class:`RobotOnPath`), so a wrong turn is imaged in the branch the robot took.
+
 Pulses are scheduled every 1/fps s on the injected clock from the first frame. ``pace =
 "realtime"`` sleeps on ``ctx.clock`` until each pulse (``t_acquired = ctx.clock.now()``);
 ``pace = "fast"`` does not wait and stamps each frame with its scheduled pulse time (for
@@ -41,13 +47,39 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.protocols import PluginContext, PulseGate
 from vistad.sim.carm import CArmRenderer, RenderOptions, default_carm_for, default_fiducials_mm, dose_per_frame_ugy
-from vistad.sim.phantoms import PHANTOMS, Phantom, get_phantom
+from vistad.sim.phantoms import PHANTOMS, Phantom, TreePhantom, get_phantom
 from vistad.sim.trajectory import FrameDropper, Trajectory, make_trajectory
 from vistad.types import Frame
 
 log = structlog.get_logger(__name__)
 
 WORLD_KEY = "sim.world"
+
+
+class RobotOnPath:
+    """The renderer's phantom on a vessel tree: the static scene (``sample``, the lumen radius:
+    what the renderer images and frames once) is the whole tree; the robot's geometry
+    (``length_mm``, ``point_at``, ``tangent_at``) is on ``path``, the world's current path,
+    which the source sets on the loop after each ``advance_to`` (before the render it serves)."""
+
+    def __init__(self, tree: TreePhantom, path: Phantom) -> None:
+        self.scene = tree.scene_phantom()
+        self.name = self.scene.name
+        self.lumen_radius_mm = self.scene.lumen_radius_mm
+        self.path = path
+
+    def sample(self, step_mm: float = 0.25) -> np.ndarray:
+        return self.scene.sample(step_mm)
+
+    @property
+    def length_mm(self) -> float:
+        return self.path.length_mm
+
+    def point_at(self, s_mm: Any) -> np.ndarray:
+        return self.path.point_at(s_mm)
+
+    def tangent_at(self, s_mm: Any) -> np.ndarray:
+        return self.path.tangent_at(s_mm)
 
 
 class SimCArmSource:
@@ -121,10 +153,11 @@ class SimCArmSource:
             world = get_world(self.ctx)
         return world
 
-    def _make_renderer(self, phantom: Phantom) -> CArmRenderer:
+    def _make_renderer(self, phantom: Any) -> CArmRenderer:
         opt = self.options
-        projection = default_carm_for(phantom, self.image_size)
-        fid = tuple(map(tuple, default_fiducials_mm(phantom))) if opt.fiducials else ()
+        scene = phantom.scene if isinstance(phantom, RobotOnPath) else phantom   # the whole tree frames a tree
+        projection = default_carm_for(scene, self.image_size)
+        fid = tuple(map(tuple, default_fiducials_mm(scene))) if opt.fiducials else ()
         return CArmRenderer(projection, phantom, RenderOptions(
             seed=opt.seed,
             dose_ugy_per_frame=self.dose_per_frame_ugy,
@@ -146,9 +179,13 @@ class SimCArmSource:
         loop = asyncio.get_running_loop()
         world = None
         trajectory: Trajectory | None = None
+        view: RobotOnPath | None = None
         if opt.trajectory == "bench":
             world = self._world()
             phantom = world.phantom
+            branching = getattr(world, "branching", None)   # a tree world (sim.world.World) has one
+            if branching is not None:
+                phantom = view = RobotOnPath(branching.tree, world.phantom)
         else:
             phantom = get_phantom(opt.phantom)
             trajectory = make_trajectory(opt.trajectory, phantom.length_mm, seed=opt.seed, speed_mm_s=opt.speed_mm_s)
@@ -183,6 +220,8 @@ class SimCArmSource:
                 self.pulses_skipped += 1
                 continue
             s_mm = float(world.advance_to(t_acq)) if world is not None else float(trajectory.s_at(t_acq - t0))
+            if view is not None:
+                view.path = world.phantom   # the path s_mm is on (it switches at junctions)
             self._fire()
             this_seq = seq
             seq += 1

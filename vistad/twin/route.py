@@ -35,6 +35,7 @@ BRANCH_MM = 30.0     # how much of each branch not taken a route twin keeps
 AIM_MM = 5.0         # actuator milestones this far before a junction aim the field along the taken branch
 AIM_CHORD_MM = (0.5, 3.0)   # the taken branch's direction: the chord over this stretch past the junction
 MILESTONE_MERGE_MM = 1.0    # a junction milestone is not added this close to an existing one
+MAX_GAP_MM = 10.0           # route twins: milestones at most this far apart
 SNAP_MM = 1.0        # a point this close (along the edge) to a node is that node
 FAR_RADII = 4.0      # a point farther from the tree than this many lumen radii (at least FAR_MIN_MM) is refused
 FAR_MIN_MM = 5.0
@@ -227,23 +228,30 @@ def route_twin(twin, start: Place, goal: Place, *, spacing_mm: float | None = No
                     adaptive=mode == "adaptive")
     prov = dict(out.provenance)
     aimed: list[int] = []
-    fields: dict[str, Any] = {}
+    m, ms, t = route_milestones(out, info["junctions"] if aim_mm > 0 else [], aim_mm)
     if aim_mm > 0 and info["junctions"]:
-        m, ms, t = junction_milestones(out, info["junctions"], aim_mm)
         acts, aimed = aim_at_junctions(m, t, ms, route, info["junctions"], actuator, aim_mm)
-        fields = {"milestones_mm": m, "milestone_s_mm": ms, "tangents": t, "actuator_milestones": acts}
+    else:
+        from vistad.twin.actuator import actuator_milestones
+
+        acts, _ = actuator_milestones(m, t, ms, actuator)
+    fields = {"milestones_mm": m, "milestone_s_mm": ms, "tangents": t, "actuator_milestones": acts}
     prov["route"] = {"of": source, "spacing": mode, "junctions": len(info["junctions"]), "aim_mm": float(aim_mm),
                      "aimed_milestones": aimed}
     prov.pop("build_s", None)
     return replace(out, graph=graph, route=info, provenance=prov, **fields)
 
 
-def junction_milestones(twin, junctions: list[dict[str, Any]], aim_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def route_milestones(twin, junctions: list[dict[str, Any]], aim_mm: float,
+                     max_gap_mm: float = MAX_GAP_MM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The twin's milestones plus one ``aim_mm`` before and one ``AIM_CHORD_MM[1]`` after each
-    junction (unless one lies within ``MILESTONE_MERGE_MM``): whatever the spacing rule gave,
-    the pose changes just before the fork and again just past it, so the steering stretch is
-    exactly that (a 30 mm adaptive cell would otherwise carry the trunk's axis across the
-    fork). Tangents by the VISTA rule (chords, :func:`vistad.twin.model.milestone_tangents`)."""
+    of ``junctions`` (unless one lies within ``MILESTONE_MERGE_MM``): whatever the spacing rule
+    gave, the pose changes just before the fork and again just past it, so the steering stretch
+    is exactly that (a 30 mm adaptive cell would otherwise carry the trunk's axis across the
+    fork). Gaps wider than ``max_gap_mm`` are split evenly: the adaptive rule spaces a gentle
+    branch 30+ mm apart, and a goal is "reached" when the robot enters the last milestone's
+    cell, which must not begin 15 mm before the leaf. Tangents by the VISTA rule (chords,
+    :func:`vistad.twin.model.milestone_tangents`)."""
     from vistad.twin.model import milestone_tangents
 
     ms = [float(x) for x in twin.milestone_s_mm]
@@ -252,6 +260,12 @@ def junction_milestones(twin, junctions: list[dict[str, Any]], aim_mm: float) ->
         for s_new in (sj - aim_mm, sj + AIM_CHORD_MM[1]):
             if 0.0 < s_new < twin.length_mm and min(abs(s_new - x) for x in ms) > MILESTONE_MERGE_MM:
                 ms.append(s_new)
+    ms = sorted(ms)
+    dense = [ms[0]]
+    for a, b in zip(ms[:-1], ms[1:]):
+        k = int(math.ceil((b - a) / max_gap_mm - 1e-9))
+        dense.extend(a + (b - a) * q / k for q in range(1, k + 1))
+    ms = dense
     ms_arr = np.array(sorted(ms))
     m = np.asarray(twin.point_at(ms_arr), dtype=float)
     return m, ms_arr, milestone_tangents(m)

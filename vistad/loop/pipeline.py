@@ -38,7 +38,7 @@ from vistad.loop import detect_process
 from vistad.loop.mailbox import LatestMailbox
 from vistad.loop.validate import FrameValidator, state_problem, usable_detections
 from vistad.protocols import PluginContext, capability
-from vistad.twin.route import off_route_reason
+from vistad.loop.offroute import OffRoutePolicy
 from vistad.types import Fault, FaultLevel, Frame, FrameRecord, MagnetCommand, NavState
 
 if TYPE_CHECKING:
@@ -57,7 +57,9 @@ def make_context(config: "Config", clock: Any, bus: Any, report_fault: Callable[
     if nav.twin:
         from vistad.twin.model import Twin
 
-        twin = Twin.load(config.resolve(nav.twin))
+        from vistad.twin.route import navigation_twin  # [navigation] target: the route twin, built here (#17)
+
+        twin = navigation_twin(Twin.load(config.resolve(nav.twin)), nav.target, source=str(config.path), aim_mm=nav.junction_aim_mm)
     if nav.registration:
         from vistad.twin.projection import load_registration, registration_meta
 
@@ -244,6 +246,7 @@ class Pipeline:
         self.detector = made["detector"]
         self.localizer = made["localizer"]
         self.actuation = made.get("actuation")
+        self.off_route = OffRoutePolicy(config.navigation.off_route, config.navigation.off_route_retries, ctx.twin)  # #17
         self.rotor = made.get("rotor")
         self.outputs = [s.create(ctx) for s in config.outputs] if outputs else []
         if faults is not None:
@@ -468,14 +471,15 @@ class Pipeline:
                 self._check_state_health(state)
                 # commands come from MEASURED states only: a state without a detection in this
                 # frame (a prediction, a stale hold-over) never drives the actuation
-                if self.gate.navigating and state.initialized and state.detection is not None and not state.off_route and self.actuation is not None:
+                if self.gate.navigating and state.initialized and state.detection is not None and self.actuation is not None:
                     if self.deadline is not None and self.deadline.is_stale(frame.t_acquired, t2):
                         stale = True
                         self.counters.stale_results += 1
                         log.debug("result_stale", seq=frame.seq, age_ms=round((t2 - frame.t_acquired) * 1000, 2))
                     else:
                         self.in_flight = ("actuation", t2)
-                        command = await self._actuate(state, t2)
+                        # the actuation's command; never one from an off-route state but the policy's reverse (loop/offroute.py)
+                        command = await self.off_route.command(state, t2, self._actuate, self.actuation)
             t3 = now()
             self.in_flight = ("output", t3)
             if command is not None and not self.dispatch(command):
@@ -597,9 +601,9 @@ class Pipeline:
                 self.policy.report_fault(Fault("localizer", "navigation state uncertain", FaultLevel.HOLD, now, {"auto_clear": True}))
         else:
             self.policy.clear("localizer")
-        off = off_route_reason(state)  # a wrong turn at a junction (route twins, #17): hold, never command
+        off = self.off_route.fault(state, now)  # a wrong turn at a junction (route twins, #17): HOLD, or SAFE_STOP once reversing failed
         if off is not None and self.gate.navigating:
-            self.policy.report_fault(Fault("route", off, FaultLevel.HOLD, now, {"auto_clear": False}))
+            self.policy.report_fault(off)
 
     # -- commands -------------------------------------------------------------------------
     def on_request(self, what: str, now: float, goal: int | None = None) -> None:
@@ -610,7 +614,7 @@ class Pipeline:
             self.actuation.request("stop", self.state, now)
             self.hold_outputs("stop requested")
             return
-        cmd = self.actuation.request(what, self.state, now, goal=goal)
+        cmd = self.off_route.numbered(self.actuation.request(what, self.state, now, goal=goal))
         if cmd is None:
             return
         if what == "pause":

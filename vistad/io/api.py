@@ -11,7 +11,7 @@ Routes::
                                 centerline, milestones with the current one highlighted)
     GET  /api/twin              centerline, milestones, tangents, actuator milestones (twin mm)
                                 and their projections (image px), for the 3-D view
-    POST /api/{arm,start,pause,resume,reverse,stop,acknowledge,goal}   (goal: {"milestone": k})
+    POST /api/{arm,start,pause,resume,reverse,stop,acknowledge,goal}   (goal: {"milestone": k} or, on a route twin, {"node": id})
     POST /api/reload            re-read and validate the config; swap plugins between navigations
 
 Every POST needs ``Authorization: Bearer <token>``; the token lives in ``token_file`` (created
@@ -793,11 +793,19 @@ class ApiServer:
         try:
             body = await request.json()
         except (ValueError, UnicodeDecodeError):
-            return _json_response({"error": 'goal: body must be JSON {"milestone": k}'}, 400)
+            return _json_response({"error": 'goal: body must be JSON {"milestone": k} or {"node": id}'}, 400)
+        twin = getattr(self.daemon.ctx, "twin", None)
+        if isinstance(body, dict) and "node" in body and "milestone" not in body:
+            # a route twin (#17): a node of the vessel tree on the route, as `vistad twin show` numbers them
+            from vistad.twin.route import milestone_of_node
+
+            k = milestone_of_node(twin, body["node"]) if twin is not None else "no twin loaded"
+            if isinstance(k, str):
+                return _json_response({"error": f"goal: {k}"}, 400)
+            return k
         k = body.get("milestone") if isinstance(body, dict) else None
         if isinstance(k, bool) or not isinstance(k, int):
-            return _json_response({"error": f'goal: "milestone" = {k!r}: expected an integer milestone index'}, 400)
-        twin = getattr(self.daemon.ctx, "twin", None)
+            return _json_response({"error": f'goal: "milestone" = {k!r}: expected an integer milestone index (or {{"node": id}} on a route twin)'}, 400)
         if twin is not None and not 0 <= k < twin.n_milestones:
             return _json_response({"error": f'goal: "milestone" = {k}: expected 0..{twin.n_milestones - 1}'}, 400)
         return k

@@ -90,3 +90,24 @@ def test_goal_by_node_id(tree_graph_twin):
     assert "not on the route" in milestone_of_node(r, 3)
     assert "expected an integer node id" in milestone_of_node(r, "2")
     assert "no route" in milestone_of_node(Twin.load(REPO / "etc/phantoms/helix/twin.json"), 1)
+
+
+def test_search_polyline_covers_the_route_and_every_branch_not_taken(tree_graph_twin):
+    from scipy.spatial import cKDTree
+
+    from vistad.twin.route import search_polyline
+
+    r = navigation_twin(tree_graph_twin, 3, source="t")    # inlet -> A: B (edge 1) not taken at J1
+    pts, s = search_polyline(r)
+    assert len(pts) == len(s) and np.all(np.isfinite(pts))
+    # every route point and every kept branch point is on it
+    near = cKDTree(pts)
+    assert float(near.query(r.centerline_mm)[0].max()) < 1e-9
+    b = np.asarray(r.route["junctions"][0]["other_edges"][0]["centerline_mm"])
+    assert float(near.query(b)[0].max()) < 1e-9
+    # and no segment jumps across the tree: consecutive points are neighbours on it
+    assert float(np.linalg.norm(np.diff(pts, axis=0), axis=1).max()) < 2.0
+    # without a route, the centerline itself
+    helix = Twin.load(REPO / "etc/phantoms/helix/twin.json")
+    p2, s2 = search_polyline(helix)
+    assert np.array_equal(p2, helix.centerline_mm) and np.array_equal(s2, helix.centerline_s_mm)

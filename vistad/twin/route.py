@@ -404,3 +404,41 @@ def parse_xyz(text: str, what: str) -> tuple[float, float, float]:
     if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
         raise InputError(f"{what} {text!r}: expected X,Y,Z (three finite numbers in mm, separated by commas)")
     return vals  # type: ignore[return-value]
+
+
+def search_polyline(twin) -> tuple[np.ndarray, np.ndarray]:
+    """Where a detector should look on a route twin: the route's centerline with, at each
+    junction, an excursion out along every branch not taken (its kept ``centerline_mm``) and
+    back, so that one polyline covers the route AND the first ``branch_mm`` of every wrong turn
+    (a robot that took one must still be detected, or the localizer cannot flag it and the
+    reverse manoeuvre has nothing to steer by). Returns (points (N, 3) mm, s (N,) mm): a branch
+    point carries its junction's s. Consecutive points are always neighbours on the tree (the
+    excursions retrace themselves), so a distance to this polyline is a distance to route +
+    branches. Without a route: the twin's centerline."""
+    c = np.asarray(twin.centerline_mm, dtype=float)
+    s = np.asarray(twin.centerline_s_mm, dtype=float)
+    route = twin.route or {}
+    junctions = sorted(route.get("junctions", []), key=lambda j: float(j["s_mm"]))
+    if not junctions:
+        return c, s
+    pts: list[np.ndarray] = []
+    ss: list[np.ndarray] = []
+    prev = 0.0
+    for j in junctions:
+        sj = float(j["s_mm"])
+        keep = (s >= prev) & (s < sj)
+        pts.append(c[keep])
+        ss.append(s[keep])
+        pj = np.asarray(twin.point_at(sj), dtype=float)[None, :]
+        pts.append(pj)
+        ss.append(np.array([sj]))
+        for o in j.get("other_edges", []):
+            b = np.asarray(o["centerline_mm"], dtype=float)
+            loop = np.vstack([pj, b, b[::-1], pj])
+            pts.append(loop)
+            ss.append(np.full(len(loop), sj))
+        prev = sj
+    keep = s >= prev
+    pts.append(c[keep])
+    ss.append(s[keep])
+    return np.vstack(pts), np.concatenate(ss)

@@ -17,7 +17,12 @@ fetched) with:
   truth), else beam-on frames over time (from the frames' sequence numbers);
 * the X-ray pulses: one tick per fired pulse and the pulse rate per second, over the supervisor
   state bands (an imaging policy's skipped opportunities and the beam-off stretches show as
-  gaps); pulses fired and skipped in the summary table.
+  gaps); pulses fired and skipped in the summary table;
+* vessel trees (#17): wrong turns — the frames whose state is ``off_route`` (marked on the
+  trajectory, one row per episode with its junction, edge and depth), the reverse manoeuvres and
+  retries (commands ``off_route_reverse`` / ``off_route_retry``) and, with ``--twin`` (the route
+  or branched twin), a top view of the tree (grey, node and edge ids), the route (blue) and the
+  robot's estimated path, red where it was off the route.
 
 The run summary (dose, beam-on, navigation time, pulses, hold reasons) is the recording's own
 last line (``{"event": "summary"}``, written by the daemon at shutdown); ``--summary FILE``
@@ -288,9 +293,35 @@ def analyse(rec: Recording, budget_ms: float | None = None) -> dict[str, Any]:
         "truncated": rec.truncated_last_line,
         "pos": pos, "pos_truth": pos_truth, "uv": uv, "uv_truth": uv_truth, "err_mm": err_mm, "err_px": err_px,
         "nav_span_s": _nav_span(t, sup),
+        "off_route": np.array([bool(x.get("off_route")) if x else False for x in st]),
+        "off_episodes": _off_episodes(t, st),
+        "reverses": [c for c in cmds if c["command"].get("reason") == "off_route_reverse"],
+        "retries": [c for c in cmds if c["command"].get("reason") == "off_route_retry"],
     }
     if budget_ms is not None and "end_to_end" in lat:
         out["deadline_misses"] = int((lat["end_to_end"] > budget_ms).sum())
+    return out
+
+
+def _off_episodes(t: np.ndarray, st: list[dict[str, Any] | None]) -> list[dict[str, Any]]:
+    """Consecutive off-route states (frames without a state do not end an episode)."""
+    out: list[dict[str, Any]] = []
+    cur: dict[str, Any] | None = None
+    for ti, x in zip(t, st):
+        if x is None:
+            continue
+        if x.get("off_route"):
+            key = (x.get("off_route_junction"), x.get("off_route_edge"))
+            if cur is None or cur["key"] != key:
+                cur = {"key": key, "t0": float(ti), "t1": float(ti), "junction": key[0], "edge": key[1], "frames": 0, "max_mm": 0.0}
+                out.append(cur)
+            cur["t1"] = float(ti)
+            cur["frames"] += 1
+            cur["max_mm"] = max(cur["max_mm"], _num(x.get("off_route_mm")) if _is_number(x.get("off_route_mm")) else 0.0)
+        else:
+            cur = None
+    for e in out:
+        e.pop("key")
     return out
 
 
@@ -466,6 +497,12 @@ def chart_trajectory(a: dict[str, Any]) -> str:
         p.vline(c["t"] - a["t0"], PALETTE[1], f"stall margin at milestone {c['command'].get('milestone')}")
     for c in a["released"]:
         p.vline(c["t"] - a["t0"], PALETTE[2], f"margin released at milestone {c['command'].get('milestone')}")
+    for e in a.get("off_episodes", []):
+        p.band(e["t0"], e["t1"] + 1e-3, "#d62728", f"off route after junction {e['junction']} (entered edge {e['edge']})")
+    for c in a.get("reverses", []):
+        p.vline(c["t"] - a["t0"], "#8b1e24", "off-route reverse")
+    if a.get("off_episodes"):
+        legend.append(("off route", "#d62728"))
     if a["stalls"]:
         legend.append(("stall margin", PALETTE[1]))
     if a["released"]:
@@ -483,6 +520,44 @@ def chart_xyz(a: dict[str, Any]) -> str:
             p.line(Series(f"{name} truth", a["t"], a["pos_truth"][:, k], col, dash="4 3", width=1.0))
         p.line(Series(f"{name} estimate", a["t"], a["pos"][:, k], col, width=1.6))
         legend.append((name, col))
+    return p.svg(legend)
+
+
+def chart_tree(a: dict[str, Any], twin: Any) -> str:
+    """Top view (twin x, y) of the vessel tree (grey, ids), the route (blue), the robot's
+    estimated path (dots; red where off the route) and the truth (dashed)."""
+    graph = twin.graph
+    parts = [np.asarray(twin.centerline_mm, float)]
+    if graph is not None:
+        parts += [np.asarray(e.centerline_mm, float) for e in graph.edges]
+    allp = np.vstack(parts + [a["pos"][np.isfinite(a["pos"][:, 0])]])
+    (x0, y0), (x1, y1) = allp[:, :2].min(axis=0) - 3.0, allp[:, :2].max(axis=0) + 3.0
+    height = int(min(520, max(220, (Plot.W - Plot.L - Plot.R) * (y1 - y0) / max(1e-6, x1 - x0) + Plot.T + Plot.B)))
+    p = Plot("The tree, the route and the robot (top view, twin frame)", (float(x0), float(x1)), (float(y0), float(y1)), "x (mm)", "y (mm)",
+             height=height)
+    if graph is not None:
+        for e in graph.edges:
+            c = np.asarray(e.centerline_mm, float)
+            p.line(Series(f"edge e{e.id}", c[:, 0], c[:, 1], "#c3c8cf", width=5.0))
+            m = c[len(c) // 2]
+            p.parts.append(f'<text x="{p.px(m[0]) + 4:.1f}" y="{p.py(m[1]) - 4:.1f}" fill="#777">e{e.id}</text>')
+        for n in graph.nodes:
+            X, Y = p.px(float(n.position_mm[0])), p.py(float(n.position_mm[1]))
+            shape = (f'<rect x="{X - 4:.1f}" y="{Y - 4:.1f}" width="8" height="8" fill="#555"/>' if n.kind == "junction"
+                     else f'<circle cx="{X:.1f}" cy="{Y:.1f}" r="4.5" fill="none" stroke="#555" stroke-width="1.5"/>')
+            p.parts.append(f'{shape}<text x="{X + 6:.1f}" y="{Y + 12:.1f}" fill="#333">{n.id}</text>')
+    c = np.asarray(twin.centerline_mm, float)
+    p.line(Series("route", c[:, 0], c[:, 1], PALETTE[0], width=2.2))
+    legend = [("tree", "#c3c8cf"), ("route", PALETTE[0])]
+    pt = a["pos_truth"]
+    if np.isfinite(pt).any():
+        p.line(Series("truth", pt[:, 0], pt[:, 1], "#999999", dash="4 3", width=1.0))
+        legend.append(("truth", "#999999"))
+    pos, off = a["pos"], a["off_route"]
+    for (x, y, _), o in zip(pos[::3], off[::3]):
+        if math.isfinite(x) and math.isfinite(y):
+            p.parts.append(f'<circle cx="{p.px(x):.1f}" cy="{p.py(y):.1f}" r="1.6" fill="{"#d62728" if o else PALETTE[2]}"/>')
+    legend += [("estimate", PALETTE[2]), ("off route", "#d62728")]
     return p.svg(legend)
 
 
@@ -652,7 +727,8 @@ def _row(k: str, v: Any) -> str:
     return f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>"
 
 
-def build_report(rec: Recording, *, title: str | None = None, budget_ms: float | None = None) -> str:
+def build_report(rec: Recording, *, title: str | None = None, budget_ms: float | None = None, twin: Any = None) -> str:
+    """The report's HTML; ``twin`` (optional, a route or branched twin) adds the tree map."""
     a = analyse(rec, budget_ms)
     title = title or f"vistad session report — {rec.path.name}"
     summ = rec.summary
@@ -684,6 +760,8 @@ def build_report(rec: Recording, *, title: str | None = None, budget_ms: float |
         _row("stall margins applied / released", f"{len(a['stalls'])} / {len(a['released'])}"),
         _row("final milestone", "—" if a["final_milestone"] is None else a["final_milestone"]),
         _row("supervisor states", " → ".join(a["states"])),
+        _row("off-route frames / wrong turns / reverses / retries",
+             f"{int(a['off_route'].sum())} / {len(a['off_episodes'])} / {len(a['reverses'])} / {len(a['retries'])}"),
     ]
     if "deadline_misses" in a:
         rows.append(_row(f"deadline misses (end to end > {budget_ms} ms)", a["deadline_misses"]))
@@ -734,6 +812,8 @@ def build_report(rec: Recording, *, title: str | None = None, budget_ms: float |
 <figure>{chart_speed(a)}</figure>
 <figure>{chart_xyz(a)}</figure>
 <figure>{chart_image_plane(a)}</figure>
+<h2>Route and wrong turns</h2>
+{_route_html(a, twin)}
 <h2>Estimate vs truth</h2>
 {truth_html}
 <h2>Arm movements, stalls and margins</h2>
@@ -750,6 +830,22 @@ def build_report(rec: Recording, *, title: str | None = None, budget_ms: float |
     return body
 
 
+def _route_html(a: dict[str, Any], twin: Any) -> str:
+    rows = "".join(
+        f"<tr><td>{e['t0']:.2f}</td><td>{e['t1'] - e['t0']:.2f}</td><td>{e['junction']}</td><td>e{e['edge']}</td>"
+        f"<td>{e['max_mm']:.1f}</td><td>{e['frames']}</td></tr>" for e in a["off_episodes"])
+    table = (f"<table><tr><th>t (s)</th><th>duration (s)</th><th>junction</th><th>entered edge</th><th>deepest (mm)</th><th>frames</th></tr>{rows}</table>"
+             if rows else "<p>No wrong turn in this session (no off-route state).</p>")
+    acts = "".join(f"<li>{c['t'] - a['t0']:.2f} s: {html.escape(str(c['command'].get('reason')))} (command {c['command'].get('seq')})</li>"
+                   for c in sorted(a["reverses"] + a["retries"], key=lambda c: c["t"]))
+    out = table + (f"<ul>{acts}</ul>" if acts else "")
+    if twin is not None:
+        out += f"<figure>{chart_tree(a, twin)}</figure>"
+    else:
+        out += '<p class="meta">pass --twin ROUTE.json for the map of the tree and the route</p>'
+    return out
+
+
 # -- command ---------------------------------------------------------------------------------------
 def register(subparsers) -> None:
     p = subparsers.add_parser("report", help="an HTML session report from a recording (JSONL)",
@@ -758,6 +854,7 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", type=Path, default=None, help="report file (default: RECORDING with .html)")
     p.add_argument("--budget-ms", type=float, default=None, help="count and mark frames whose end-to-end latency exceeds this")
     p.add_argument("--title", default=None, help="the report's title")
+    p.add_argument("--twin", type=Path, default=None, help="the route or branched twin (TWIN.json): draws the tree, the route and the wrong turns")
     p.add_argument("--summary", type=Path, default=None, help="the run summary (vistad run --summary), for a recording without its own summary line (older versions, a killed daemon)")
     p.set_defaults(func=cmd_report)
 
@@ -772,6 +869,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     out = args.output or args.recording.with_suffix(".html")
     if out.resolve() == args.recording.resolve():
         raise InputError(f"-o {out}: is the recording itself; choose another output file")
-    jsonio.write_text(out, build_report(rec, title=args.title, budget_ms=args.budget_ms), what="report")  # atomic
+    twin_path = getattr(args, "twin", None)  # tests build the Namespace by hand
+    twin = None
+    if twin_path is not None:
+        from vistad.twin.model import Twin
+
+        twin = Twin.load(twin_path)
+    jsonio.write_text(out, build_report(rec, title=args.title, budget_ms=args.budget_ms, twin=twin), what="report")  # atomic
     print(f"{out}: {len(rec.frames)} frames, {len(rec.commands)} commands")
     return 0

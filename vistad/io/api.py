@@ -9,7 +9,8 @@ Routes::
                                 never a backlog
     GET  /api/frame.jpg         the latest frame with overlays (ROI, detection box, projected
                                 centerline, milestones with the current one highlighted)
-    GET  /api/twin              centerline, milestones, tangents, actuator milestones (twin mm)
+    GET  /api/twin              centerline, milestones, tangents, actuator milestones (twin mm);
+                                a branched twin adds "graph" (nodes, edges) and "route" (junctions)
                                 and their projections (image px), for the 3-D view
     POST /api/{arm,start,pause,resume,reverse,stop,acknowledge,goal}   (goal: {"milestone": k} or, on a route twin, {"node": id})
     POST /api/reload            re-read and validate the config; swap plugins between navigations
@@ -410,6 +411,21 @@ def twin_json(ctx: Any) -> dict[str, Any] | None:
         "centerline_px": None,
         "milestones_px": None,
     }
+    graph = getattr(twin, "graph", None)
+    if graph is not None:   # a vessel tree (#17): every edge and node, for the dashboard's tree
+        out["graph"] = {
+            "inlet": int(graph.inlet),
+            "nodes": [{"id": int(n.id), "kind": n.kind, "position_mm": np.round(np.asarray(n.position_mm, float), 3).tolist()}
+                      for n in graph.nodes],
+            "edges": [{"id": int(e.id), "from": int(e.from_node), "to": int(e.to_node),
+                       "centerline_mm": np.round(_downsample(e.centerline_mm, 200), 3).tolist()} for e in graph.edges],
+        }
+    route = getattr(twin, "route", None)
+    if route is not None:
+        out["route"] = {"edges": list(route.get("edges", [])), "nodes": list(route.get("nodes", [])),
+                        "junctions": [{"s_mm": j["s_mm"], "node": j.get("node"), "position_mm": j["position_mm"],
+                                       "taken_edge": j.get("taken_edge"), "other_edges": [o["edge"] for o in j.get("other_edges", [])]}
+                                      for j in route.get("junctions", [])]}
     if proj is not None:
         out["image_size"] = [int(x) for x in proj.image_size]
         out["centerline_px"] = np.round(np.asarray(proj.project(c), float).reshape(-1, 2), 2).tolist()

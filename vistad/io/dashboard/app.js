@@ -130,7 +130,8 @@ async function loadTwin(version) {
     const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
     // the magnet's poses too: the view shows where the arm will carry it
     const magnets = twin.actuator_milestones.map((a) => a.position_mm);
-    for (const p of pts.concat(twin.milestones_mm, magnets)) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[k]); hi[k] = Math.max(hi[k], p[k]); }
+    const treePts = twin.graph ? twin.graph.edges.flatMap((e) => e.centerline_mm) : [];
+    for (const p of pts.concat(twin.milestones_mm, magnets, treePts)) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[k]); hi[k] = Math.max(hi[k], p[k]); }
     twin.center = lo.map((v, k) => (v + hi[k]) / 2);
     twin.lo = lo; twin.hi = hi;
     twin.radius = Math.max(1, Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) / 2);
@@ -163,6 +164,7 @@ function projector(canvas) {
 const COL = {
   lumen: "#1d5a80", ring: "#3b8fc4", centerline: "#00c8ff", milestone: "#ffd700", current: "#3ce63c",
   robot: "#ff4040", magnet: "#ff9f1c", field: "#b07cff", arm: "#a9b4bf", grid: "#26313b", text: "#c9d3dc",
+  tree: "#4a5560", offRoute: "#ff2d55",
 };
 const show = { lumen: true };
 
@@ -238,6 +240,24 @@ function draw3d() {
   const bx = canvas.width - 20 - sx, by = canvas.height - 18;
   g.beginPath(); g.moveTo(bx, by); g.lineTo(bx + sx, by); g.moveTo(bx, by - 4); g.lineTo(bx, by + 4); g.moveTo(bx + sx, by - 4); g.lineTo(bx + sx, by + 4); g.stroke();
   g.fillText(`${step} mm (grid)`, bx, by - 8);
+  // a vessel tree (#17): every branch in grey with its edge id, nodes with their ids (squares:
+  // junctions, rings: ends), as `vistad twin show` draws them; the route is drawn over it
+  if (twin.graph) {
+    g.strokeStyle = COL.tree; g.lineWidth = 4; g.lineCap = "round"; g.font = "11px sans-serif";
+    for (const e of twin.graph.edges) {
+      g.beginPath(); e.centerline_mm.forEach((p, i) => { const q = P(p); if (i) g.lineTo(q[0], q[1]); else g.moveTo(q[0], q[1]); }); g.stroke();
+      const m = P(e.centerline_mm[Math.floor(e.centerline_mm.length / 2)]);
+      g.fillStyle = COL.tree; g.fillText(`e${e.id}`, m[0] + 6, m[1] + 12);
+    }
+    g.lineCap = "butt";
+    for (const n of twin.graph.nodes) {
+      const q = P(n.position_mm);
+      g.strokeStyle = COL.text; g.fillStyle = COL.text; g.lineWidth = 1.5;
+      if (n.kind === "junction") g.fillRect(q[0] - 4, q[1] - 4, 8, 8);
+      else { g.beginPath(); g.arc(q[0], q[1], 5, 0, 2 * Math.PI); g.stroke(); }
+      g.fillText(String(n.id), q[0] + 7, q[1] - 7);
+    }
+  }
   // the lumen: a filled tube (wide stroke of the projected diameter) with rings over it
   if (show.lumen) {
     const q0 = P(c), q1 = P(along(c, [0, 0, 1], r));
@@ -303,7 +323,14 @@ function draw3d() {
     if (act && act.field_axis) arrow(g, P, robot, unit(act.field_axis), 0.7 * L, COL.field, "field axis");
     const q = P(robot);
     g.beginPath(); g.fillStyle = COL.robot; g.arc(q[0], q[1], 7, 0, 2 * Math.PI); g.fill();
-    g.strokeStyle = "#ffffff"; g.lineWidth = 1.5; g.stroke();
+    g.strokeStyle = nav.off_route ? COL.offRoute : "#ffffff"; g.lineWidth = nav.off_route ? 3 : 1.5; g.stroke();
+  }
+  // a wrong turn: where, in words (the robot's position is held at that junction meanwhile)
+  if (nav && nav.off_route) {
+    g.fillStyle = COL.offRoute; g.font = "bold 14px sans-serif";
+    g.fillText(`off route after junction ${nav.off_route_junction} (entered edge e${nav.off_route_edge}, ${nav.off_route_mm} mm in)`, 16, 28);
+    const j = twin.route && twin.route.junctions[nav.off_route_junction];
+    if (j) { const q = P(j.position_mm); g.strokeStyle = COL.offRoute; g.lineWidth = 2; g.beginPath(); g.arc(q[0], q[1], 11, 0, 2 * Math.PI); g.stroke(); }
   }
   drawAxes(g, canvas);
 }

@@ -134,3 +134,19 @@ def test_retries_spent_and_reverse_timeout_are_safe_stops(route):
 def test_unknown_mode_is_refused(route):
     with pytest.raises(ValueError, match="expected 'hold' or 'reverse'"):
         OffRoutePolicy("ignore", 1, route)
+
+
+def test_a_resume_during_the_reverse_reissues_the_reverse_not_the_forward_drive(route):
+    p, act = OffRoutePolicy("reverse", 3, route), FakeActuation(route)
+    s_j = route.route["junctions"][0]["s_mm"]
+    _run(p.command(_state(route, 1, 30.0), 0.1, act.actuate, act))
+    off = _state(route, 2, s_j, True, 1, 2.5)
+    rev = _run(p.command(off, 0.2, act.actuate, act))
+    again = p.request(act, "resume", _state(route, 3, s_j, True, 1, 3.0), 0.5)   # e.g. after a stale HOLD cleared
+    assert act.requests == ["resume"]                       # the actuation saw it (its phase follows)
+    assert again.reason == "off_route_reverse" and again.sense is Sense.BACKWARD and again.seq == rev.seq + 1
+    assert again.position_mm == rev.position_mm and again.field_axis == rev.field_axis
+    # outside a reverse, requests pass through, numbered past the policy's commands
+    _run(p.command(_state(route, 4, s_j - BACK_MM - 1.0), 1.0, act.actuate, act))
+    pause = p.request(act, "pause", _state(route, 5, s_j - 4.0), 1.1)
+    assert pause.reason == "pause" and pause.seq > again.seq

@@ -18,7 +18,8 @@ route does not take (docs/trees.md). ``[navigation] off_route`` says what follow
   has not brought the robot back within ``REVERSE_TIMEOUT_S``.
 
 No command is ever derived from an off-route state except that one reverse command: while the
-robot is off the route (and until the retry) the actuation is not called.
+robot is off the route (and until the retry) the actuation is not called, and a ``resume``
+meanwhile (after a HOLD held the outputs) re-issues the reverse (:meth:`OffRoutePolicy.request`).
 
 Sequence numbers: the policy's own command takes the next number after the last command it
 saw, and every later actuation command is shifted past it (:meth:`OffRoutePolicy.numbered`), so
@@ -123,6 +124,23 @@ class OffRoutePolicy:
             return None
         return self.numbered(dataclasses.replace(cmd, reason="off_route_retry"))
 
+    def request(self, actuation: Any, what: str, state: NavState | None, now: float, goal: int | None = None) -> MagnetCommand | None:
+        """An operator or supervisor request through the actuation, numbered. While a reverse
+        is under way a ``resume`` (the daemon's after a HOLD that held the outputs) re-issues the
+        REVERSE, not the actuation's forward drive: the robot is still in the wrong branch, and
+        driving it forward from there is exactly the command an off-route state must not give.
+        The actuation still sees the request (its phase follows)."""
+        cmd = actuation.request(what, state, now, goal=goal)
+        rev = self._reversing
+        if rev is not None and what == "resume" and cmd is not None:
+            self._offset += 1
+            self._last_seq += 1
+            again = dataclasses.replace(rev["command"], seq=self._last_seq, t_issued=float(now),
+                                        frame_seq=int(state.seq) if state is not None else rev["command"].frame_seq)
+            log.info("off_route_reverse_reissued", junction=rev["junction"], edge=rev["edge"], request=what)
+            return again
+        return self.numbered(cmd)
+
     def numbered(self, cmd: MagnetCommand | None) -> MagnetCommand | None:
         """An actuation command with its seq shifted past the policy's own commands."""
         if cmd is None:
@@ -161,7 +179,7 @@ class OffRoutePolicy:
                             position_mm=as_vec3(magnet), spin_axis=as_vec3(spin), field_axis=as_vec3(d), sense=Sense.BACKWARD,
                             frequency_hz=freq, rotating=True, motor_sign=sign, margin_mm=0.0, arm_move=True,
                             reason="off_route_reverse")
-        self._reversing = {"t": float(now), "junction": int(k), "edge": int(edge), "s_j_mm": float(j["s_mm"])}
+        self._reversing = {"t": float(now), "junction": int(k), "edge": int(edge), "s_j_mm": float(j["s_mm"]), "command": cmd}
         self.reverses += 1
         self.events.append({"event": "reverse", "t": round(now, 4), "junction": int(k), "edge": int(edge), "frame": state.seq,
                             "into_mm": None if state.off_route_mm is None else round(float(state.off_route_mm), 3)})

@@ -614,7 +614,7 @@ class Pipeline:
             self.actuation.request("stop", self.state, now)
             self.hold_outputs("stop requested")
             return
-        cmd = self.off_route.numbered(self.actuation.request(what, self.state, now, goal=goal))
+        cmd = self.off_route.request(self.actuation, what, self.state, now, goal=goal)   # loop/offroute.py: numbered; no forward resume mid-reverse
         if cmd is None:
             return
         if what == "pause":

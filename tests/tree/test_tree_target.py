@@ -111,3 +111,11 @@ def test_search_polyline_covers_the_route_and_every_branch_not_taken(tree_graph_
     helix = Twin.load(REPO / "etc/phantoms/helix/twin.json")
     p2, s2 = search_polyline(helix)
     assert np.array_equal(p2, helix.centerline_mm) and np.array_equal(s2, helix.centerline_s_mm)
+
+
+def test_check_config_builds_the_route_as_the_daemon_does(capsys):
+    cfg = str(REPO / "etc/examples/tree.toml")
+    assert main(["check-config", "-c", cfg, "--set", "navigation.target=9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"vistad: error: {cfg}: [navigation] target = 9 is not a node of the tree; expected one of [0, 1, 2, 3, 4, 5] "
+                   "(`vistad twin show` draws them)"]

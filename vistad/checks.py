@@ -44,7 +44,9 @@ def make_context(cfg: Config, shared: dict[str, Any] | None = None) -> PluginCon
     if nav.twin:
         from vistad.twin.model import Twin
 
-        twin = Twin.load(cfg.resolve(nav.twin))
+        from vistad.twin.route import navigation_twin  # [navigation] target: the route twin, as the daemon builds it (#17)
+
+        twin = navigation_twin(Twin.load(cfg.resolve(nav.twin)), nav.target, source=str(cfg.path), aim_mm=nav.junction_aim_mm)
     if nav.registration:
         from vistad.twin.projection import load_registration, registration_meta
 

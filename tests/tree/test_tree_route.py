@@ -53,9 +53,12 @@ def test_junction_bend_does_not_collapse_the_spacing(tree, tree_twin, tree_twin_
     uniform = _route(tree_twin_path, tmp_path, "--to-node", str(node), "--spacing", "uniform")
     assert adaptive.provenance["route"]["spacing"] == "adaptive"
     assert adaptive.provenance["worst_mismatch_deg"] <= 18.26 + 1e-6
-    # one uniform spacing is set by the 35 deg turn at the junction; adaptive keeps long gaps elsewhere
+    # one uniform spacing is set by the 35 deg turn at the junction; adaptive keeps long gaps
+    # elsewhere (route twins cap them at MAX_GAP_MM, so that a goal's cell ends near the goal)
+    from vistad.twin.route import MAX_GAP_MM
+
     assert uniform.spacing_mm < 2.0
-    assert float(np.max(np.diff(adaptive.milestone_s_mm))) > 10.0
+    assert float(np.max(np.diff(adaptive.milestone_s_mm))) > 0.9 * MAX_GAP_MM
     assert adaptive.n_milestones * 5 < uniform.n_milestones
 
 

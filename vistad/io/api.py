@@ -9,9 +9,10 @@ Routes::
                                 never a backlog
     GET  /api/frame.jpg         the latest frame with overlays (ROI, detection box, projected
                                 centerline, milestones with the current one highlighted)
-    GET  /api/twin              centerline, milestones, tangents, actuator milestones (twin mm)
+    GET  /api/twin              centerline, milestones, tangents, actuator milestones (twin mm);
+                                a branched twin adds "graph" (nodes, edges) and "route" (junctions)
                                 and their projections (image px), for the 3-D view
-    POST /api/{arm,start,pause,resume,reverse,stop,acknowledge,goal}   (goal: {"milestone": k})
+    POST /api/{arm,start,pause,resume,reverse,stop,acknowledge,goal}   (goal: {"milestone": k} or, on a route twin, {"node": id})
     POST /api/reload            re-read and validate the config; swap plugins between navigations
 
 Every POST needs ``Authorization: Bearer <token>``; the token lives in ``token_file`` (created
@@ -410,6 +411,21 @@ def twin_json(ctx: Any) -> dict[str, Any] | None:
         "centerline_px": None,
         "milestones_px": None,
     }
+    graph = getattr(twin, "graph", None)
+    if graph is not None:   # a vessel tree (#17): every edge and node, for the dashboard's tree
+        out["graph"] = {
+            "inlet": int(graph.inlet),
+            "nodes": [{"id": int(n.id), "kind": n.kind, "position_mm": np.round(np.asarray(n.position_mm, float), 3).tolist()}
+                      for n in graph.nodes],
+            "edges": [{"id": int(e.id), "from": int(e.from_node), "to": int(e.to_node),
+                       "centerline_mm": np.round(_downsample(e.centerline_mm, 200), 3).tolist()} for e in graph.edges],
+        }
+    route = getattr(twin, "route", None)
+    if route is not None:
+        out["route"] = {"edges": list(route.get("edges", [])), "nodes": list(route.get("nodes", [])),
+                        "junctions": [{"s_mm": j["s_mm"], "node": j.get("node"), "position_mm": j["position_mm"],
+                                       "taken_edge": j.get("taken_edge"), "other_edges": [o["edge"] for o in j.get("other_edges", [])]}
+                                      for j in route.get("junctions", [])]}
     if proj is not None:
         out["image_size"] = [int(x) for x in proj.image_size]
         out["centerline_px"] = np.round(np.asarray(proj.project(c), float).reshape(-1, 2), 2).tolist()
@@ -793,11 +809,19 @@ class ApiServer:
         try:
             body = await request.json()
         except (ValueError, UnicodeDecodeError):
-            return _json_response({"error": 'goal: body must be JSON {"milestone": k}'}, 400)
+            return _json_response({"error": 'goal: body must be JSON {"milestone": k} or {"node": id}'}, 400)
+        twin = getattr(self.daemon.ctx, "twin", None)
+        if isinstance(body, dict) and "node" in body and "milestone" not in body:
+            # a route twin (#17): a node of the vessel tree on the route, as `vistad twin show` numbers them
+            from vistad.twin.route import milestone_of_node
+
+            k = milestone_of_node(twin, body["node"]) if twin is not None else "no twin loaded"
+            if isinstance(k, str):
+                return _json_response({"error": f"goal: {k}"}, 400)
+            return k
         k = body.get("milestone") if isinstance(body, dict) else None
         if isinstance(k, bool) or not isinstance(k, int):
-            return _json_response({"error": f'goal: "milestone" = {k!r}: expected an integer milestone index'}, 400)
-        twin = getattr(self.daemon.ctx, "twin", None)
+            return _json_response({"error": f'goal: "milestone" = {k!r}: expected an integer milestone index (or {{"node": id}} on a route twin)'}, 400)
         if twin is not None and not 0 <= k < twin.n_milestones:
             return _json_response({"error": f'goal: "milestone" = {k}: expected 0..{twin.n_milestones - 1}'}, 400)
         return k

@@ -233,4 +233,11 @@ def test_every_builtin_plugin_with_stats_has_the_one_shape():
         if "stats" not in OPTIONAL.get(info.kind, {}) or callable(getattr(info.cls, "stats", None)):
             continue  # required of the kind (checked at registration) or a method
         if "self.stats" in src:
-            assert "self.stats = Counters(" in src, f"{info.kind} '{info.name}': self.stats must be a vistad.protocols.Counters"
+            import re
+            import sys
+
+            from vistad.protocols import Counters
+
+            made = re.search(r"self\.stats = (\w+)\(", src)
+            cls = made and getattr(sys.modules[info.cls.__module__], made.group(1), None)
+            assert isinstance(cls, type) and issubclass(cls, Counters), f"{info.kind} '{info.name}': self.stats must be a vistad.protocols.Counters"

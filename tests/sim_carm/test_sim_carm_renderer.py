@@ -248,3 +248,94 @@ def test_a_scene_is_built_once_per_process_and_renders_the_same():
         assert np.array_equal(ia, ib) and np.array_equal(ia, ia2) and ta == tb
     other = CArmRenderer(P, ph, RenderOptions(seed=12))
     assert other._base is not a._base
+
+
+def _reference_chord(o, d, A, B, r):
+    """The capsule chord as first written (3-vector matrix products): the reference of the fast one."""
+    L = float(np.linalg.norm(B - A))
+    a = (B - A) / L
+    w = o - A
+    da = d @ a
+    wa = float(w @ a)
+    dperp = d - da[..., None] * a
+    wperp = w - wa * a
+    qa = np.einsum("...k,...k->...", dperp, dperp)
+    qb = 2.0 * (dperp @ wperp)
+    qc = float(wperp @ wperp) - r * r
+    disc = qb * qb - 4.0 * qa * qc
+    enter = np.full(d.shape[:-1], np.inf)
+    exit_ = np.full(d.shape[:-1], -np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = (disc > 0) & (qa > 1e-12)
+        sq = np.sqrt(np.where(ok, disc, 0.0))
+        l1, l2 = (-qb - sq) / (2.0 * qa), (-qb + sq) / (2.0 * qa)
+        s1, s2 = (0.0 - wa) / da, (L - wa) / da
+        lo = np.where(np.abs(da) > 1e-12, np.minimum(s1, s2), -np.inf)
+        hi = np.where(np.abs(da) > 1e-12, np.maximum(s1, s2), np.inf)
+        c_lo, c_hi = np.maximum(l1, lo), np.minimum(l2, hi)
+        hit = ok & (c_hi > c_lo)
+        enter, exit_ = np.where(hit, c_lo, enter), np.where(hit, c_hi, exit_)
+    for c in (A, B):
+        wc = o - c
+        b = d @ wc
+        disc_s = b * b - (float(wc @ wc) - r * r)
+        hit = disc_s > 0
+        sq = np.sqrt(np.where(hit, disc_s, 0.0))
+        enter = np.where(hit, np.minimum(enter, -b - sq), enter)
+        exit_ = np.where(hit, np.maximum(exit_, -b + sq), exit_)
+    return np.maximum(0.0, np.where(np.isfinite(enter), exit_ - enter, 0.0))
+
+
+@pytest.mark.parametrize("name", ["helix", "sinusoid", "loop"])
+def test_fast_capsule_rays_and_chord_match_the_reference(name):
+    """The cached ray tiles equal a fresh trace exactly; the capsule chord agrees with the 3-vector
+    reference to rounding; no ray outside the traced inner block meets the capsule."""
+    from vistad.sim.carm import _capsule_chord
+
+    ph = get_phantom(name)
+    r = CArmRenderer(default_carm_for(ph), ph, RenderOptions(noise=False, lumen_contrast=0.0))
+    rad = 0.5 * r.options.robot_diameter_mm
+    hits = 0
+    for s in np.linspace(0.5, ph.length_mm - 0.5, 40):
+        c, tau = ph.point_at(s), ph.tangent_at(s)
+        A, B = c - 2.5 * tau, c + 2.5 * tau
+        (u0, v0, u1, v1), inner = r._capsule_window(A, B, rad)
+        o, d = r._trace_rays(u0, v0, u1, v1, 2)
+        dx, dy, dz = r._ray_block(u0, v0, u1, v1, 2)
+        assert np.array_equal(np.stack([dx, dy, dz], axis=-1), d)
+        ref = _reference_chord(o, d, A, B, rad)
+        assert np.allclose(_capsule_chord(o, dx, dy, dz, A, B, rad), ref, rtol=0.0, atol=1e-6)
+        iu0, iv0, iu1, iv1 = inner
+        outside = np.ones(ref.shape, bool)
+        outside[(iv0 - v0) * 2 : (iv1 - v0 + 1) * 2, (iu0 - u0) * 2 : (iu1 - u0 + 1) * 2] = False
+        assert not ref[outside].any()
+        hits += int((ref > 0).sum())
+    assert hits > 1000 and 2 * rad * 0.9 < ref.max() < 5.0 + 2 * rad   # through the body, at most along it
+
+
+def test_direct_8bit_frames_equal_the_float_path():
+    """At gain 1 the frame goes to 8 bits in the pass that adds the static signal and the capsule
+    windows are converted on their own: bit-identical to building the whole float frame first."""
+    from vistad.sim.carm import _to_display
+
+    ph = get_phantom("helix")
+    P = default_carm_for(ph, (256, 256))
+    r = CArmRenderer(P, ph, RenderOptions(seed=2, fiducials_mm=tuple(map(tuple, default_fiducials_mm(ph))), wire=True, blob_distractor=True))
+    period, on = r.options.blob_period_s, r.options.blob_on_s
+    t_blob = (-r.blob_phase_s) % period + 0.5 * on
+    for k, (s, t) in enumerate([(40.0, 0.0), (41.3, t_blob), (None, t_blob), (0.0, 0.2), (ph.length_mm, t_blob + 0.1)]):
+        got, truth = r.render(s, t, rng(k))
+        g = rng(k)
+        field_ = r._bank[int(g.integers(len(r._bank)))]
+        oy, ox = (int(x) for x in g.integers(0, r.options.noise_pad_px + 1, size=2))
+        noise = field_[oy : oy + r.height, ox : ox + r.width]
+        sign = 1.0 if g.random() < 0.5 else -1.0
+        out = cv2.add(cv2.multiply(r._sd, noise, scale=sign), r._base)
+        caps = []
+        if s is not None:
+            caps.append((ph.point_at(s), ph.tangent_at(s)))
+        if r.blob_visible(t):
+            caps.append((r.blob_centre_mm, r.blob_axis))
+        r._paste_capsules(out, noise, sign, caps)
+        assert np.array_equal(got, _to_display(out, 1.0)), k
+    assert len(caps) == 2 and truth["bbox_px"] is not None

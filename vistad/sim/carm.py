@@ -130,6 +130,7 @@ def default_fiducials_mm(phantom: Phantom) -> np.ndarray:
 # -- renderer ----------------------------------------------------------------------------------
 
 # static scenes by (projection, options), with the phantom they were built for; a few kept
+_RAY_TILE_PX = 32     # capsule rays are traced in blocks of whole tiles (CArmRenderer._ray_block)
 _SCENES: dict[tuple, tuple[Phantom, dict[str, Any]]] = {}
 _SCENES_KEPT = 2
 
@@ -191,7 +192,7 @@ class CArmRenderer:
         k_det = opt.dose_ugy_per_frame * opt.detector_fraction
         self.quanta_per_px = opt.q0_per_mm2_ugy * k_det * self.pixel_pitch_mm**2 * opt.dqe
         self.robot_mu_per_mm = -math.log(max(1e-6, 1.0 - opt.robot_contrast)) / opt.robot_diameter_mm
-        self._rays_cache: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._ray_tiles: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         # The static scene depends only on these: a process that renders run after run (a sweep
         # worker, the closed-loop bench) builds it once (~2 % of a bench run each time).
         key = (projection.K.tobytes(), projection.R.tobytes(), np.asarray(projection.t, dtype=float).tobytes(),
@@ -269,6 +270,7 @@ class CArmRenderer:
         N = self.quanta_per_px
         self._base = (opt.white_level * self.exposure).astype(np.float32)
         self._sd = (opt.white_level * np.sqrt(self.exposure * N + opt.electronic_noise_quanta**2) / N).astype(np.float32)
+        self._base_u8 = _to_display(self._base.copy(), 1.0)   # the frame without noise and robot
 
     def _wire_polyline(self, rng: np.random.Generator) -> np.ndarray:
         w, h = self.width, self.height
@@ -292,7 +294,7 @@ class CArmRenderer:
         if u1 < u0 or v1 < v0:
             return
         ss = 4
-        o, d = self._rays(u0, v0, u1, v1, ss)
+        o, d = self._trace_rays(u0, v0, u1, v1, ss)
         w_ = o - centre_mm  # the rays share the source as origin
         b = d @ w_
         cc = float(w_ @ w_) - radius_mm**2
@@ -302,20 +304,46 @@ class CArmRenderer:
         t = t.reshape(v1 - v0 + 1, ss, u1 - u0 + 1, ss).mean(axis=(1, 3))
         T[v0 : v1 + 1, u0 : u1 + 1] *= t.astype(np.float32)
 
-    def _rays(self, u0: int, v0: int, u1: int, v1: int, ss: int) -> tuple[np.ndarray, np.ndarray]:
-        """Unit ray directions (twin frame) through ss x ss sub-pixel centres of a pixel window
-        (kept for the last few windows: the robot's moves by a pixel every few frames, the
-        distractor's not at all). Read-only arrays."""
-        key = (u0, v0, u1, v1, ss)
-        hit = self._rays_cache.get(key)
-        if hit is not None:
-            return hit
-        o, d = self._trace_rays(u0, v0, u1, v1, ss)
-        d.setflags(write=False)
-        if len(self._rays_cache) >= 8:
-            self._rays_cache.pop(next(iter(self._rays_cache)))
-        self._rays_cache[key] = (o, d)
-        return o, d
+    def _ray_block(self, u0: int, v0: int, u1: int, v1: int, ss: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unit ray directions (twin frame x, y, z components; rows along v) through the ss x ss
+        sub-pixel centres of pixels u0..u1, v0..v1: read-only views into a cached block of whole
+        _RAY_TILE_PX tiles. The robot's window moves by a pixel every few frames: tracing its rays
+        afresh each frame was ~10 % of a render; a tile is traced once per ~30 frames. The
+        directions are elementwise in (u, v), so a view equals a fresh trace exactly."""
+        t = _RAY_TILE_PX
+        tu0, tv0 = (u0 // t) * t, (v0 // t) * t
+        tu1, tv1 = min(self.width - 1, (u1 // t + 1) * t - 1), min(self.height - 1, (v1 // t + 1) * t - 1)
+        key = (tu0, tv0, tu1, tv1, ss)
+        tile = self._ray_tiles.get(key)
+        if tile is None:
+            tile = self._trace_ray_components(tu0, tv0, tu1, tv1, ss)
+            if len(self._ray_tiles) >= 8:
+                self._ray_tiles.pop(next(iter(self._ray_tiles)))
+            self._ray_tiles[key] = tile
+        rows = slice((v0 - tv0) * ss, (v1 - tv0 + 1) * ss)
+        cols = slice((u0 - tu0) * ss, (u1 - tu0 + 1) * ss)
+        return tile[0][rows, cols], tile[1][rows, cols], tile[2][rows, cols]
+
+    def _trace_ray_components(self, u0: int, v0: int, u1: int, v1: int, ss: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`_trace_rays`, as three (rows = v, cols = u) component arrays; the same
+        values (the 3 x 3 products written out term by term, in the order the matrix product
+        sums them)."""
+        off = (np.arange(ss) + 0.5) / ss - 0.5
+        U = (np.arange(u0, u1 + 1)[:, None] + off[None, :]).reshape(1, -1)
+        V = (np.arange(v0, v1 + 1)[:, None] + off[None, :]).reshape(-1, 1)
+        k = self._Kinv.tolist()
+        R = self.projection.R.tolist()
+        cx = k[0][0] * U + k[0][1] * V + k[0][2]
+        cy = k[1][0] * U + k[1][1] * V + k[1][2]
+        cz = k[2][0] * U + k[2][1] * V + k[2][2]
+        d = [R[0][j] * cx + R[1][j] * cy + R[2][j] * cz for j in range(3)]
+        n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        out = []
+        for c in d:
+            c /= n
+            c.setflags(write=False)
+            out.append(c)
+        return out[0], out[1], out[2]
 
     def _trace_rays(self, u0: int, v0: int, u1: int, v1: int, ss: int) -> tuple[np.ndarray, np.ndarray]:
         off = (np.arange(ss) + 0.5) / ss - 0.5
@@ -372,9 +400,14 @@ class CArmRenderer:
         gain = 1.0
         if opt.flicker > 0:
             gain = float(max(0.2, 1.0 + opt.flicker * rng.standard_normal()))
+        # At gain 1 without the slow ramp the frame is converted to 8 bits in the same pass that
+        # adds the static signal, and the capsule windows are converted on their own: one 4 MB
+        # float pass per frame less (bit-identical: tests/sim_carm/test_sim_carm_renderer.py).
+        direct = gain == 1.0 and opt.slow_gradient <= 0
         out = self._buffer()
         noise = None
         k = 0.0
+        image = None
         if self._bank:
             # a random shifted, sign-flipped view of a precomputed PSF-blurred white field
             field_ = self._bank[int(rng.integers(len(self._bank)))]
@@ -382,7 +415,12 @@ class CArmRenderer:
             noise = field_[oy : oy + self.height, ox : ox + self.width]
             k = (1.0 if rng.random() < 0.5 else -1.0) / math.sqrt(gain)
             cv2.multiply(self._sd, noise, dst=out, scale=k)
-            cv2.add(out, self._base, dst=out)
+            if direct:
+                image = cv2.add(out, self._base, dtype=cv2.CV_8U)
+            else:
+                cv2.add(out, self._base, dst=out)
+        elif direct:
+            image = self._base_u8.copy()
         else:
             np.copyto(out, self._base)
 
@@ -413,9 +451,11 @@ class CArmRenderer:
             capsules.append((self.blob_centre_mm, self.blob_axis))
             buv = self.projection.project(self.blob_centre_mm)
             truth["distractors"].append({"kind": "blob", "pixel": [round(float(buv[0]), 3), round(float(buv[1]), 3)]})
-        boxes = self._paste_capsules(out, noise, k, capsules)
+        boxes = self._paste_capsules(out if image is None else None, noise, k, capsules, image)
         if s_mm is not None and truth["visible"]:
             truth["bbox_px"] = boxes[0]
+        if image is not None:
+            return image, truth
 
         if opt.slow_gradient > 0:
             ph = 2 * math.pi * t / opt.slow_gradient_period_s
@@ -430,21 +470,34 @@ class CArmRenderer:
             buf = self._tls.buf = np.empty((self.height, self.width), np.float32)
         return buf
 
-    def _capsule_window(self, A: np.ndarray, B: np.ndarray, radius_mm: float) -> tuple[int, int, int, int] | None:
+    def _capsule_window(self, A: np.ndarray, B: np.ndarray, radius_mm: float
+                        ) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int] | None] | None:
+        """The pixel window a capsule (segment AB, radius) is pasted into (its outline, the PSF's
+        reach and 2 px), and inside it the pixels whose rays can meet the capsule (None: none):
+        its projected outline grown by 5 % (the end nearer the source is magnified ~0.5 % more
+        than the centre) and a pixel. Every other ray's chord is exactly 0, so it is not traced."""
         ends = self.projection.project(np.vstack([A, B]))
         r_px = radius_mm / self.projection.mm_per_px(0.5 * (A + B))
         margin = r_px + 3.0 * max(self.options.psf_sigma_px, 0.3) + 2.0
-        u0 = max(0, int(math.floor(ends[:, 0].min() - margin)))
-        u1 = min(self.width - 1, int(math.ceil(ends[:, 0].max() + margin)))
-        v0 = max(0, int(math.floor(ends[:, 1].min() - margin)))
-        v1 = min(self.height - 1, int(math.ceil(ends[:, 1].max() + margin)))
+        lo_u, hi_u = float(ends[:, 0].min()), float(ends[:, 0].max())
+        lo_v, hi_v = float(ends[:, 1].min()), float(ends[:, 1].max())
+        u0 = max(0, int(math.floor(lo_u - margin)))
+        u1 = min(self.width - 1, int(math.ceil(hi_u + margin)))
+        v0 = max(0, int(math.floor(lo_v - margin)))
+        v1 = min(self.height - 1, int(math.ceil(hi_v + margin)))
         if u1 < u0 or v1 < v0:
             return None
-        return u0, v0, u1, v1
+        reach = 1.05 * r_px + 1.0
+        iu0, iu1 = max(u0, int(math.floor(lo_u - reach))), min(u1, int(math.ceil(hi_u + reach)))
+        iv0, iv1 = max(v0, int(math.floor(lo_v - reach))), min(v1, int(math.ceil(hi_v + reach)))
+        inner = (iu0, iv0, iu1, iv1) if iu0 <= iu1 and iv0 <= iv1 else None
+        return (u0, v0, u1, v1), inner
 
-    def _paste_capsules(self, out: np.ndarray, noise: np.ndarray | None, k: float,
-                        capsules: list[tuple[np.ndarray, np.ndarray]]) -> list[list[float] | None]:
-        """Ray-trace robot-sized capsules (centre, unit axis) into ``out`` inside small windows.
+    def _paste_capsules(self, out: np.ndarray | None, noise: np.ndarray | None, k: float,
+                        capsules: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray | None = None) -> list[list[float] | None]:
+        """Ray-trace robot-sized capsules (centre, unit axis) inside small windows: into the
+        float frame ``out``, or (``out`` None) straight into the 8-bit ``image`` whose static
+        part is already converted.
 
         Overlapping windows are merged so that two objects multiply their transmissions. Returns
         each capsule's half-contrast bbox (px) or None when it is outside the image.
@@ -453,7 +506,8 @@ class CArmRenderer:
         r = 0.5 * opt.robot_diameter_mm
         mu = self.robot_mu_per_mm
         segs = [(c - 0.5 * opt.robot_length_mm * a, c + 0.5 * opt.robot_length_mm * a) for c, a in capsules]
-        wins = [self._capsule_window(A, B, r) for A, B in segs]
+        found = [self._capsule_window(A, B, r) for A, B in segs]
+        wins = [None if f is None else f[0] for f in found]
         groups: list[tuple[list[int], tuple[int, int, int, int]]] = []
         for i, w in enumerate(wins):
             if w is None:
@@ -470,11 +524,16 @@ class CArmRenderer:
         full = 1.0 - math.exp(-mu * 2 * r)
         ss = 2
         for members, (u0, v0, u1, v1) in groups:
-            o, d = self._rays(u0, v0, u1, v1, ss)
-            shape = (v1 - v0 + 1, ss, u1 - u0 + 1, ss)
             tr = np.ones((v1 - v0 + 1, u1 - u0 + 1), np.float32)
             for i in members:
-                ti = np.exp(-mu * _capsule_chord(o, d, *segs[i], r)).reshape(shape).mean(axis=(1, 3)).astype(np.float32)
+                ti = np.ones_like(tr)
+                inner = found[i][1]
+                if inner is not None:
+                    iu0, iv0, iu1, iv1 = inner
+                    dx, dy, dz = self._ray_block(iu0, iv0, iu1, iv1, ss)
+                    chord = _capsule_chord(self._source, dx, dy, dz, *segs[i], r)
+                    shape = (iv1 - iv0 + 1, ss, iu1 - iu0 + 1, ss)
+                    ti[iv0 - v0 : iv1 - v0 + 1, iu0 - u0 : iu1 - u0 + 1] = np.exp(-mu * chord).reshape(shape).mean(axis=(1, 3))
                 if opt.psf_sigma_px > 0:
                     ti = cv2.GaussianBlur(ti, (0, 0), opt.psf_sigma_px, borderType=cv2.BORDER_REPLICATE)
                 ys, xs = np.nonzero(ti < 1.0 - 0.5 * full)
@@ -482,13 +541,17 @@ class CArmRenderer:
                     boxes[i] = [float(u0 + xs.min()), float(v0 + ys.min()), float(u0 + xs.max()), float(v0 + ys.max())]
                 tr *= ti
             win = (slice(v0, v1 + 1), slice(u0, u1 + 1))
-            out[win] = self._base[win] * tr
+            val = self._base[win] * tr
             if noise is not None:
                 # the frame's own noise realisation, rescaled to the darker (fewer quanta) signal
                 e = self.exposure[win] * tr
                 N = self.quanta_per_px
                 sd = opt.white_level * np.sqrt(e * N + opt.electronic_noise_quanta**2) / N
-                out[win] += (k * sd) * noise[win]
+                val += (k * sd) * noise[win]
+            if out is not None:
+                out[win] = val
+            else:
+                image[win] = cv2.add(val, 0.0, dtype=cv2.CV_8U)   # as _to_display at gain 1
         return boxes
 
 
@@ -513,50 +576,58 @@ def _distance_to_polyline_px(pts_px: np.ndarray, w: int, h: int) -> np.ndarray:
     return d.astype(np.float32)
 
 
-def _capsule_chord(o: np.ndarray, d: np.ndarray, A: np.ndarray, B: np.ndarray, r: float) -> np.ndarray:
-    """Chord length (mm) of rays o + lam*d (|d| = 1) through the capsule of segment AB, radius r.
+def _capsule_chord(o: np.ndarray, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, A: np.ndarray, B: np.ndarray,
+                   r: float) -> np.ndarray:
+    """Chord length (mm) of the rays o + lam*d (|d| = 1; components ``dx``, ``dy``, ``dz``, any
+    shape) through the capsule of segment AB, radius r.
 
     The capsule is convex and equals the union of its finite cylinder and two end spheres, so
-    the ray's interval is [min entries, max exits] over the parts it hits.
+    the ray's interval is [min entries, max exits] over the parts it hits. With a the unit axis,
+    w = o - A and p its part across the axis, each ray needs three dot products (d.a, d.p, and
+    d.w = d.p + (w.a)(d.a)); the rest is per-ray arithmetic. Written for few array passes: this
+    runs for every frame's robot (it was ~15 % of a render as 3-vector matrix products).
     """
-    L = float(np.linalg.norm(B - A))
-    a = (B - A) / L
-    w = o - A  # (3,) for a common origin
-    da = d @ a
-    wa = float(w @ a)
-    dperp = d - da[..., None] * a
-    wperp = w - wa * a
-    qa = np.einsum("...k,...k->...", dperp, dperp)
-    qb = 2.0 * (dperp @ wperp)
-    qc = float(wperp @ wperp) - r * r
-    disc = qb * qb - 4.0 * qa * qc
-    enter = np.full(d.shape[:-1], np.inf)
-    exit_ = np.full(d.shape[:-1], -np.inf)
+    e = np.asarray(B, dtype=float) - np.asarray(A, dtype=float)
+    L = math.sqrt(float(e @ e))
+    ax, ay, az = (e / L).tolist()
+    wx, wy, wz = (np.asarray(o, dtype=float) - np.asarray(A, dtype=float)).tolist()
+    wa = wx * ax + wy * ay + wz * az
+    px, py, pz = wx - wa * ax, wy - wa * ay, wz - wa * az
+    rr = r * r
+    qc = px * px + py * py + pz * pz - rr          # > 0: the source is outside the cylinder
+    da = dx * ax + dy * ay + dz * az
+    dp = dx * px + dy * py + dz * pz
+    # the infinite cylinder |p + lam d_perp| = r: qa lam^2 + 2 dp lam + qc = 0, qa = |d_perp|^2
+    qa = 1.0 - da * da
+    disc = dp * dp - qa * qc
     with np.errstate(divide="ignore", invalid="ignore"):
-        ok = (disc > 0) & (qa > 1e-12)
+        ok = (disc > 0.0) & (qa > 1e-12)
         sq = np.sqrt(np.where(ok, disc, 0.0))
-        l1 = (-qb - sq) / (2.0 * qa)
-        l2 = (-qb + sq) / (2.0 * qa)
+        l1 = (-dp - sq) / qa
+        l2 = (-dp + sq) / qa
         # the slab 0 <= (w + lam d).a <= L
-        s1 = (0.0 - wa) / da
+        s1 = -wa / da
         s2 = (L - wa) / da
-        lo = np.where(np.abs(da) > 1e-12, np.minimum(s1, s2), -np.inf)
-        hi = np.where(np.abs(da) > 1e-12, np.maximum(s1, s2), np.inf)
-        c_lo = np.maximum(l1, lo)
-        c_hi = np.minimum(l2, hi)
-        hit = ok & (c_hi > c_lo)
-        enter = np.where(hit, c_lo, enter)
-        exit_ = np.where(hit, c_hi, exit_)
-    for c in (A, B):
-        wc = o - c
-        b = d @ wc
-        cc = float(wc @ wc) - r * r
+        par = np.abs(da) > 1e-12
+        enter = np.maximum(l1, np.where(par, np.minimum(s1, s2), -np.inf))
+        exit_ = np.minimum(l2, np.where(par, np.maximum(s1, s2), np.inf))
+        hit = ok & (exit_ > enter)
+        enter[~hit] = np.inf
+        exit_[~hit] = -np.inf
+    # the end spheres: |w - k a + lam d| = r for k = 0 (A) and L (B)
+    bA = dp + wa * da                              # d.w
+    for b, cc in ((bA, wx * wx + wy * wy + wz * wz - rr),
+                  (bA - L * da, (wx - L * ax) ** 2 + (wy - L * ay) ** 2 + (wz - L * az) ** 2 - rr)):
         disc_s = b * b - cc
-        hit = disc_s > 0
-        sq = np.sqrt(np.where(hit, disc_s, 0.0))
-        enter = np.where(hit, np.minimum(enter, -b - sq), enter)
-        exit_ = np.where(hit, np.maximum(exit_, -b + sq), exit_)
-    return np.maximum(0.0, np.where(np.isfinite(enter), exit_ - enter, 0.0))
+        hit = disc_s > 0.0
+        if hit.any():
+            sq = np.sqrt(disc_s[hit])
+            bh = b[hit]
+            enter[hit] = np.minimum(enter[hit], -bh - sq)
+            exit_[hit] = np.maximum(exit_[hit], -bh + sq)
+    chord = exit_ - enter
+    chord[~np.isfinite(enter)] = 0.0
+    return np.maximum(chord, 0.0, out=chord)
 
 
 __all__ = [

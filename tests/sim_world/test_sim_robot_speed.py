@@ -69,3 +69,23 @@ def test_quality_window_tallies_give_the_recount_verdict(seed):
         assert emu._w_misses == sum(1 for ok, _ in emu._window if not ok)
         assert emu._w_ok == sum(1 for ok, _ in emu._window if ok)
     assert len(seen) >= 3   # the run visited several verdicts
+
+
+def test_joint_integration_in_floats_matches_the_array_arithmetic():
+    """The tick's lag and measurement noise on tuples of floats (noise drawn 64 ticks at a time)
+    give exactly the numbers of the array code they replaced: ``q += alpha * (sp - q)`` and
+    ``q_meas = q + rng.normal(0, s, 7)`` with one generator call per tick."""
+    cfg = EmulatorConfig(seed=7, noise_std_rad=3e-5, lag_tau_s=0.02)
+    emu = RobotEmulator(cfg, _Clock())
+    rng = np.random.default_rng(cfg.seed)
+    q = np.radians(np.asarray(cfg.q0_deg, dtype=float))
+    sp = q.copy()
+    for k in range(300):   # > 64 ticks: across several blocks of draws
+        if k % 40 == 0:
+            sp = sp + np.radians(np.linspace(-0.3, 0.4, 7)) * (1 + k / 100)
+            emu._setpoint = tuple(sp.tolist())
+        emu._integrate(emu.period_s)
+        q += (1.0 - math.exp(-emu.period_s / cfg.lag_tau_s)) * (sp - q)
+        meas = q + rng.normal(0.0, cfg.noise_std_rad, 7)
+        assert emu._q_true == tuple(q.tolist()) and emu._q_meas == tuple(meas.tolist()), k
+    assert isinstance(emu.measured_joints, np.ndarray) and emu.measured_joints.shape == (7,)

@@ -172,15 +172,23 @@ class RobotEmulator:
         self.period_s = config.period_ms / 1000.0
         self.stats = EmulatorStats()
         self._rng = np.random.default_rng(config.seed)
-        q0 = np.radians(np.asarray(config.q0_deg, dtype=float))
-        self._q_true = q0.copy()
-        self._q_meas = q0.copy()
-        self._setpoint = q0.copy()
+        self._normals: list[float] = []   # standard normal draws, in blocks (see _integrate)
+        # Joint vectors (rad) as tuples of floats: the tick and the reply handler do a few
+        # operations on 7 numbers each 10 ms, and numpy's per-call cost on arrays that small was
+        # ~3 % of a bench run. The same values as the array arithmetic (elementwise, same order).
+        q0 = tuple(np.radians(np.asarray(config.q0_deg, dtype=float)).tolist())
+        self._q_true = q0
+        self._q_meas = q0
+        self._setpoint = q0
+        self._alpha_dt: tuple[float, float, float] | None = None   # (dt, tau, 1 - exp(-dt / tau))
+        self._allowed_dt: tuple[float, list[float]] | None = None  # (dt, v_max * dt per joint)
+        _lo, _hi = kinematics.JOINT_LIMITS_RAD[:, 0].tolist(), kinematics.JOINT_LIMITS_RAD[:, 1].tolist()
+        self._limits = tuple(zip(_lo, _hi))
         self.session_state = SessionState.IDLE
         self.quality = ConnectionQuality.POOR
         self.safety_state = SafetyState.NORMAL_OPERATION
         self.last_safety_reason: str | None = None
-        self.max_step_ratio = np.zeros(NUM_JOINTS)
+        self._max_step_ratio = [0.0] * NUM_JOINTS
         self._window: deque[tuple[bool, float]] = deque(maxlen=config.quality_window)
         self._window_filled = False
         # running tallies of the window (see _push_window): misses, on-time count, latency sum
@@ -211,15 +219,19 @@ class RobotEmulator:
     # -- views -------------------------------------------------------------------------------
     @property
     def measured_joints(self) -> np.ndarray:
-        return self._q_meas.copy()
+        return np.array(self._q_meas)
 
     @property
     def true_joints(self) -> np.ndarray:
-        return self._q_true.copy()
+        return np.array(self._q_true)
 
     @property
     def setpoint_joints(self) -> np.ndarray:
-        return self._setpoint.copy()
+        return np.array(self._setpoint)
+
+    @property
+    def max_step_ratio(self) -> np.ndarray:
+        return np.array(self._max_step_ratio)
 
     @property
     def client_address(self) -> tuple[str, int]:
@@ -408,7 +420,7 @@ class RobotEmulator:
                 self._set_state(SessionState.MONITORING_WAIT, "quality insufficient")
             elif self._want_commanding and self.safety_state == SafetyState.NORMAL_OPERATION:
                 self._sync_count = 0
-                self._setpoint = self._q_true.copy()   # position hold where the arm is
+                self._setpoint = self._q_true   # position hold where the arm is
                 self._set_state(SessionState.COMMANDING_WAIT, "overlay started")
         elif st in _COMMANDING:
             if not good:
@@ -425,13 +437,23 @@ class RobotEmulator:
 
     def _integrate(self, dt: float) -> None:
         tau = self.config.lag_tau_s
-        alpha = 1.0 if tau <= 0 else 1.0 - math.exp(-dt / tau)
-        self._q_true += alpha * (self._setpoint - self._q_true)
+        cached = self._alpha_dt
+        if cached is not None and cached[0] == dt and cached[1] == tau:
+            alpha = cached[2]
+        else:
+            alpha = 1.0 if tau <= 0 else 1.0 - math.exp(-dt / tau)
+            self._alpha_dt = (dt, tau, alpha)
+        self._q_true = q = tuple([x + alpha * (sp - x) for x, sp in zip(self._q_true, self._setpoint)])
         noise = self.config.noise_std_rad
         if noise > 0:
-            self._q_meas = self._q_true + self._rng.normal(0.0, noise, NUM_JOINTS)
+            # normal(0, s) is 0 + s * z with z the generator's standard normal draws, one after the
+            # other: drawn 64 ticks at a time, the same numbers (tests/sim_world/test_sim_robot_speed.py)
+            z = self._normals
+            if len(z) < NUM_JOINTS:
+                z.extend(self._rng.standard_normal(NUM_JOINTS * 64).tolist()[::-1])
+            self._q_meas = tuple([x + noise * z.pop() for x in q])
         else:
-            self._q_meas = self._q_true.copy()
+            self._q_meas = q
 
     def _send(self) -> None:
         if self._transport is None:
@@ -454,8 +476,8 @@ class RobotEmulator:
         t = self.clock.now()
         sec = int(t)
         ts = TimeStamp(sec & 0xFFFFFFFF, int((t - sec) * 1e9) & 0xFFFFFFFF)
-        q_meas = tuple(self._q_meas.tolist())
-        setpoint = tuple(self._setpoint.tolist())
+        q_meas = self._q_meas
+        setpoint = self._setpoint
         cart = None
         red = None
         if v2 and self.config.cartesian_pose_in_monitoring:
@@ -555,7 +577,9 @@ class RobotEmulator:
                 ok = cd is not None and cd.cartesian_pose is not None and np.allclose(
                     cd.cartesian_pose.element, _pose_elements(self._setpoint), atol=1e-6)
             else:
-                ok = q is not None and len(q) == NUM_JOINTS and np.allclose(q, self._setpoint, atol=1e-9, rtol=0)
+                # np.allclose(q, setpoint, atol=1e-9, rtol=0) on 7 floats (NaN is never close)
+                ok = q is not None and len(q) == NUM_JOINTS and all(
+                    abs(a - b) <= 1e-9 for a, b in zip(q, self._setpoint))
             self._sync_count = self._sync_count + 1 if ok else 0
             return
         if st != SessionState.COMMANDING_ACTIVE:
@@ -564,25 +588,30 @@ class RobotEmulator:
         if target is None:
             self.stats.commands_missing += 1
             return
-        if not np.all(np.isfinite(target)):
+        if not all(map(math.isfinite, target)):
             self._safety_stop("non-finite command")
             return
-        if not kinematics.within_limits(target):
+        # kinematics.within_limits on plain floats (the same limits)
+        if not all(lo <= x <= hi for x, (lo, hi) in zip(target, self._limits)):
             self._safety_stop("commanded position outside the joint limits")
             return
         dt = self.period_s * max(1, self.config.receive_multiplier)
-        allowed = kinematics.JOINT_VMAX_RAD_S * dt
-        ratio = np.abs(target - self._setpoint) / allowed
-        np.maximum(self.max_step_ratio, ratio, out=self.max_step_ratio)
-        if np.any(ratio > self.config.velocity_tolerance):
-            j = int(np.argmax(ratio))
+        cached = self._allowed_dt
+        if cached is None or cached[0] != dt:
+            cached = self._allowed_dt = (dt, (kinematics.JOINT_VMAX_RAD_S * dt).tolist())
+        allowed = cached[1]
+        ratio = [abs(x - sp) / al for x, sp, al in zip(target, self._setpoint, allowed)]
+        self._max_step_ratio = [max(m, r) for m, r in zip(self._max_step_ratio, ratio)]
+        tol = self.config.velocity_tolerance
+        if any(r > tol for r in ratio):
+            j = ratio.index(max(ratio))
             self._safety_stop(f"A{j + 1} commanded step {math.degrees(abs(target[j] - self._setpoint[j])):.3f} deg "
-                              f"exceeds {math.degrees(allowed[j] * self.config.velocity_tolerance):.3f} deg per cycle")
+                              f"exceeds {math.degrees(allowed[j] * tol):.3f} deg per cycle")
             return
         self._setpoint = target
         self.stats.commands_applied += 1
 
-    def _target_joints(self, cd) -> np.ndarray | None:
+    def _target_joints(self, cd) -> tuple[float, ...] | None:
         if cd is None:
             return None
         if self._cmd_mode == ClientCommandMode.CARTESIAN_POSE:
@@ -590,19 +619,19 @@ class RobotEmulator:
                 return None
             e = np.asarray(cd.cartesian_pose.element, dtype=float)
             if not np.all(np.isfinite(e)):
-                return np.full(NUM_JOINTS, np.nan)
+                return (math.nan,) * NUM_JOINTS
             red = cd.redundancy_information
             a3 = red.value if red is not None and red.strategy == RedundancyStrategy.E1 else None
-            return _ik_joints(e, self._setpoint, a3)
+            return tuple(_ik_joints(e, np.array(self._setpoint), a3).tolist())
         if cd.joint_position is None or len(cd.joint_position) != NUM_JOINTS:
             return None
-        return np.asarray(cd.joint_position, dtype=float)
+        return tuple([float(x) for x in cd.joint_position])
 
     def _safety_stop(self, reason: str) -> None:
         self.stats.safety_stops += 1
         self.safety_state = SafetyState.SAFETY_STOP_LEVEL_0
         self.last_safety_reason = reason
-        self._setpoint = self._q_true.copy()   # the drives brake where the arm is
+        self._setpoint = self._q_true   # the drives brake where the arm is
         good = self.quality >= ConnectionQuality.GOOD
         self._set_state(SessionState.MONITORING_READY if good else SessionState.MONITORING_WAIT, f"safety stop: {reason}")
         log.warning("fri_emulator_safety_stop", reason=reason)

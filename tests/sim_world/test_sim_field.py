@@ -104,3 +104,37 @@ def test_force_scales_with_moments_and_inverse_fourth_power():
     assert f90 / f180 == pytest.approx(16.0, rel=1e-3)
     f_half = sample_field(rel, X, magnet_moment_Am2=71.5, robot_moment_Am2=3e-4).force_N[0]
     assert f90 / f_half == pytest.approx(4.0, rel=1e-9)
+
+
+def _reference_sample(p, spin_axis, M=143.0, m_r=6e-4, phases=12, h=0.05):
+    """The field sample as first written, on arrays: every phase at every stencil point from
+    dipole_field_T, omega_h from sum_k B_k x B_k+1. The reference of the float version."""
+    from vistad.sim.field import _rotation_basis
+
+    e1, e2 = _rotation_basis(spin_axis)
+    stencil = np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])
+    ab = dipole_field_T((np.asarray(p, float)[None, :] + h * stencil)[:, None, :], (M * np.array([e1, e2]))[None, :, :])
+    phi = 2.0 * np.pi / phases * np.arange(phases)
+    B = np.stack([np.cos(phi), np.sin(phi)], axis=1) @ ab   # (7, K, 3)
+    norm = np.linalg.norm(B, axis=-1)
+    w = np.cross(B[0], np.roll(B[0], -1, axis=0)).sum(axis=0)
+    force = m_r * ((norm[1:4] - norm[4:7]) / (2.0 * h * 1e-3)).mean(axis=1)
+    a, b = ab[0, 0], ab[0, 1]
+    ev = np.linalg.eigvalsh(np.array([[a @ a, a @ b], [a @ b, b @ b]]))
+    return w / np.linalg.norm(w), math.sqrt(ev[0]), math.sqrt(ev[1]), force
+
+
+@pytest.mark.parametrize("phases", [8, 12, 16])
+def test_float_field_sample_matches_the_array_reference(phases):
+    rng = np.random.default_rng(phases)
+    for _ in range(200):
+        p = rng.normal(size=3)
+        p *= rng.uniform(30.0, 220.0) / np.linalg.norm(p)
+        omega = rng.normal(size=3)
+        s = sample_field(p, omega, phases=phases)
+        w, bmin, bmax, f = _reference_sample(p, omega, phases=phases)
+        assert np.allclose(s.rotation_axis, w, rtol=0, atol=1e-12)
+        assert s.B_min_T == pytest.approx(bmin, rel=1e-9) and s.B_max_T == pytest.approx(bmax, rel=1e-12)
+        # the force is a difference of nearly equal norms: agreement to ~1e-12 of its size
+        assert np.allclose(s.force_N, f, rtol=0, atol=1e-10 * np.abs(f).max())
+        assert s.distance_mm == pytest.approx(float(np.linalg.norm(p)), rel=1e-15)

@@ -7,10 +7,10 @@ dipole field is linear in the moment, so at a point ``p`` (robot minus magnet ce
 frame, mm) ``B(phi) = cos phi a + sin phi b`` with ``a = B(p; |M| e1)``, ``b = B(p; |M| e2)``:
 a planar ellipse. Per evaluation this module
 
-1. samples ``phases`` magnet phases (8-16) and takes ``B_k`` from
-   :func:`vistad.twin.magnet.dipole_field_T`;
+1. samples ``phases`` magnet phases (8-16), ``B_k = cos phi_k a + sin phi_k b`` with ``a``, ``b``
+   the dipole fields of :func:`vistad.twin.magnet.dipole_field_T` (written out in floats);
 2. gets the field rotation axis (with its sense, for a POSITIVE motor spin about Omega) from
-   ``sum_k B_k x B_{k+1}``;
+   ``sum_k B_k x B_{k+1}`` (= K sin(2 pi / K) a x b: the direction of a x b);
 3. gets the weakest and strongest field of the ellipse (``B_min``/``B_max``, its semi-axes,
    exact from the Gram matrix of ``a`` and ``b`` rather than from the nearest sample, which
    would overestimate ``B_min`` by up to 10 % at 12 phases);
@@ -33,14 +33,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vistad.twin.magnet import dipole_field_T
+from vistad.twin.magnet import MU0
 
 # 50 mm N52 cube, B_r = 1.44 T: M = B_r V / mu0 (PHYSICS 2.1).
 MAGNET_MOMENT_AM2 = 143.0
 # NdFeB-silicone helix, ~7.6 mm^3 at ~80 kA/m (PHYSICS 1.2, an estimate).
 ROBOT_MOMENT_AM2 = 6e-4
 
-_STENCIL = np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])  # centre, +x +y +z, -x -y -z
+# centre, +x +y +z, -x -y -z (times the gradient step)
+_STENCIL_MM = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,43 +88,60 @@ def sample_field(
     """Phase-sampled field of a magnet spinning about ``spin_axis``, at ``robot_rel_mm``.
 
     ``robot_rel_mm`` is the robot minus the magnet centre (mm, twin frame).
+
+    Plain-float arithmetic: the world calls this whenever the robot or the magnet moved by the
+    field tolerance (~50 times a second of arm motion), and the array version (7 stencil points
+    x 2 moments through :func:`vistad.twin.magnet.dipole_field_T`, phase products, norms) cost
+    ~110 us a call on arrays this small, this one ~40 us. The dipole formula is
+    ``dipole_field_T``'s; tests/sim_world/test_sim_field.py checks both against each other.
     """
     if not 3 <= phases <= 64:
         raise ValueError(f"phases must be in 3..64, got {phases}")
-    p = np.asarray(robot_rel_mm, dtype=float).reshape(3)
-    e1, e2 = _rotation_basis(spin_axis)
+    px, py, pz = (float(v) for v in np.asarray(robot_rel_mm, dtype=float).reshape(3))
+    (e1x, e1y, e1z), (e2x, e2y, e2z) = _rotation_basis(spin_axis)
+    M = float(magnet_moment_Am2)
+    ax, ay, az = M * e1x, M * e1y, M * e1z      # the two basis moments (A m^2)
+    bx, by, bz = M * e2x, M * e2y, M * e2z
     h = float(grad_step_mm)
-
-    # Field of the two basis moments at the centre and the six stencil points: (7, 2, 3).
-    pts = p[None, :] + h * _STENCIL
-    basis = magnet_moment_Am2 * np.array([e1, e2])
-    ab = dipole_field_T(pts[:, None, :], basis[None, :, :])
-
-    cs, nxt = _phase_table(phases)
-    B = cs @ ab  # (7, K, 3): every phase at every stencil point (the field is linear in M)
-    norm = np.sqrt(np.einsum("pkc,pkc->pk", B, B))  # (7, K)
-
-    # omega_h from sum_k B_k x B_{k+1}, component by component (np.cross costs 10x more here).
-    x, y, z = B[0, :, 0], B[0, :, 1], B[0, :, 2]
-    x1, y1, z1 = x[nxt], y[nxt], z[nxt]
-    wx = float(y @ z1 - z @ y1)
-    wy = float(z @ x1 - x @ z1)
-    wz = float(x @ y1 - y @ x1)
+    table = _phase_weights(phases)
+    k_mu = MU0 / (4.0 * math.pi)
+    norms: list[list[float]] = []   # |B(phi_k)| at each stencil point (T)
+    gram = (0.0, 0.0, 0.0)
+    cross = (0.0, 0.0, 0.0)
+    for i, (dx, dy, dz) in enumerate(_STENCIL_MM):
+        x, y, z = (px + h * dx) * 1e-3, (py + h * dy) * 1e-3, (pz + h * dz) * 1e-3
+        r = math.sqrt(x * x + y * y + z * z)
+        ux, uy, uz = x / r, y / r, z / r
+        g = k_mu / (r * r * r)
+        ma = 3.0 * (ax * ux + ay * uy + az * uz)
+        mb = 3.0 * (bx * ux + by * uy + bz * uz)
+        # B of each basis moment: mu0 / (4 pi r^3) (3 (m.u) u - m)
+        Ax, Ay, Az = g * (ma * ux - ax), g * (ma * uy - ay), g * (ma * uz - az)
+        Bx, By, Bz = g * (mb * ux - bx), g * (mb * uy - by), g * (mb * uz - bz)
+        aa = Ax * Ax + Ay * Ay + Az * Az
+        bb = Bx * Bx + By * By + Bz * Bz
+        ab2 = 2.0 * (Ax * Bx + Ay * By + Az * Bz)
+        # |cos a + sin b|^2 = aa cos^2 + (2 ab) cos sin + bb sin^2 (>= 0 but for rounding where
+        # the ellipse is a line)
+        norms.append([math.sqrt(max(0.0, aa * c2 + ab2 * cs + bb * s2)) for c2, cs, s2 in table])
+        if i == 0:
+            gram = (aa, bb, 0.5 * ab2)
+            # omega_h: sum_k B_k x B_k+1 = K sin(2 pi / K) (a x b), a positive multiple of a x b
+            cross = (Ay * Bz - Az * By, Az * Bx - Ax * Bz, Ax * By - Ay * Bx)
+    wx, wy, wz = cross
     wn = math.sqrt(wx * wx + wy * wy + wz * wz)
-
-    grad = (norm[1:4] - norm[4:7]) / (2.0 * h * 1e-3)  # (3, K), T/m
-    force = robot_moment_Am2 * grad.mean(axis=1)
-
-    a, b = ab[0, 0], ab[0, 1]
-    aa, bb, ab_ = float(a @ a), float(b @ b), float(a @ b)
+    # revolution-mean force m_r <grad |B|>, central differences (N)
+    scale = float(robot_moment_Am2) / (2.0 * h * 1e-3) / len(table)
+    fx, fy, fz = (scale * sum([p - m for p, m in zip(norms[1 + j], norms[4 + j])]) for j in range(3))
+    aa, bb, ab_ = gram
     mean = 0.5 * (aa + bb)
     spread = math.sqrt(max(0.0, 0.25 * (aa - bb) ** 2 + ab_ * ab_))
     return FieldSample(
         rotation_axis=(wx / wn, wy / wn, wz / wn),
         B_min_T=math.sqrt(max(0.0, mean - spread)),
         B_max_T=math.sqrt(mean + spread),
-        force_N=(float(force[0]), float(force[1]), float(force[2])),
-        distance_mm=math.sqrt(float(p @ p)),
+        force_N=(fx, fy, fz),
+        distance_mm=math.sqrt(px * px + py * py + pz * pz),
     )
 
 
@@ -148,13 +166,13 @@ def _rotation_basis(spin_axis: np.ndarray) -> tuple[tuple[float, float, float], 
 
 
 @functools.lru_cache(maxsize=8)
-def _phase_table(phases: int) -> tuple[np.ndarray, np.ndarray]:
-    phi = (2.0 * math.pi / phases) * np.arange(phases)
-    cs = np.stack([np.cos(phi), np.sin(phi)], axis=1)  # (K, 2)
-    cs.setflags(write=False)
-    nxt = np.roll(np.arange(phases), -1)
-    nxt.setflags(write=False)
-    return cs, nxt
+def _phase_weights(phases: int) -> tuple[tuple[float, float, float], ...]:
+    """(cos^2, cos sin, sin^2) of each magnet phase 2 pi k / phases."""
+    out = []
+    for k in range(phases):
+        c, sn = math.cos(2.0 * math.pi / phases * k), math.sin(2.0 * math.pi / phases * k)
+        out.append((c * c, c * sn, sn * sn))
+    return tuple(out)
 
 
 def relate_to_tangent(sample: FieldSample, tangent: tuple[float, float, float]) -> FieldAtRobot:

@@ -280,20 +280,26 @@ class World:
         if position_mm is None or spin_axis is None:
             pos = axis = None
         else:
-            p = np.asarray(position_mm, dtype=float).reshape(3)
-            a = np.asarray(spin_axis, dtype=float).reshape(3)
-            pos = (float(p[0]), float(p[1]), float(p[2]))
-            a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+            if type(position_mm) is tuple and type(spin_axis) is tuple and len(position_mm) == 3 == len(spin_axis):
+                # what the FRI output publishes every cycle: no array round trip (~1 % of a run)
+                pos = (float(position_mm[0]), float(position_mm[1]), float(position_mm[2]))
+                a0, a1, a2 = float(spin_axis[0]), float(spin_axis[1]), float(spin_axis[2])
+            else:
+                p = np.asarray(position_mm, dtype=float).reshape(3)
+                a = np.asarray(spin_axis, dtype=float).reshape(3)
+                pos = (float(p[0]), float(p[1]), float(p[2]))
+                a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
             # plain-float checks: this runs every FRI cycle (100 Hz); types.is_finite's array
             # conversions cost 50 us a call here (2 % of a bench run)
             if not (t is not None and math.isfinite(t) and all(map(math.isfinite, (*pos, a0, a1, a2)))):
                 log.warning("sim_world_input_rejected", input="arm", reason="not finite")
                 return
-            na = float(np.linalg.norm(a))
+            # = np.linalg.norm of the 3-vector (its dot product sums in this order)
+            na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
             if na < 1e-9:
                 log.warning("sim_world_input_rejected", input="arm", reason="zero spin axis")
                 return
-            axis = (float(a[0] / na), float(a[1] / na), float(a[2] / na))
+            axis = (a0 / na, a1 / na, a2 / na)
         # integrate up to every report, changed or not: spreads the work over the FRI cycles
         self._apply_at(t)
         if pos == self._magnet_mm and axis == self._spin_axis:

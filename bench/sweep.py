@@ -13,9 +13,12 @@ the recording output on) and the sweep's way (1 no-op cycle, no recording), and 
 give the same summary.
 
 Each measurement is a fresh results folder and a fresh local Ray (started before the clock: the
-start-up is reported apart). Overhead = (wall x workers - sum of the runs' own wall times) / sum
-of the runs' own wall times: scheduling, (de)serialisation, process start, config building
-before the run, writing records and the table, idle workers at the tail.
+start-up is reported apart). Overhead = (wall x workers - sum of the tasks' own wall times) / sum
+of the tasks' own wall times: scheduling, (de)serialisation, writing records and the table, idle
+workers at the tail; "+ set-up" measures against the daemon runs alone, so it adds each task's
+imports (the first task of a worker process; Ray keeps the process for the next) and config
+building. Use full helix runs (--max-run-s 400): with runs of a few virtual seconds a worker's
+first imports dominate.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ def measure(spec_path: Path, workers: int) -> dict:
     import ray
 
     from vistad.sweep.engine import run_sweep
+    from vistad.sweep.results import read_records
     from vistad.sweep.spec import load_spec
 
     spec = load_spec(spec_path)
@@ -57,15 +61,23 @@ def measure(spec_path: Path, workers: int) -> dict:
             t1 = time.perf_counter()
             out = run_sweep(spec, Path(tmp) / "results", progress=False, report=True)
             wall = time.perf_counter() - t1
+            records = list(read_records(Path(tmp) / "results").values())
     finally:
         ray.shutdown()
-    task_wall = sum(float(r["wall_s"] or 0.0) for r in out.rows)
+    task_wall = sum(float(r.get("wall_s") or 0.0) for r in records)
+    setup = sum(float(r.get("setup_s") or 0.0) for r in records)
+    run_wall = task_wall - setup          # the daemon's own run (run_bench_virtual)
+    cpu = sum(float(r.get("cpu_s") or 0.0) for r in records)
     ok = sum(1 for r in out.rows if r["status"] == "ok")
     return {
         "workers": workers, "runs": out.total, "ok": ok, "ray_init_s": round(t_init, 2), "wall_s": round(wall, 2),
-        "runs_per_min": round(60.0 * out.total / wall, 2), "sum_run_wall_s": round(task_wall, 2),
-        "mean_run_wall_s": round(task_wall / max(1, out.total), 2),
+        "runs_per_min": round(60.0 * out.total / wall, 2), "sum_task_wall_s": round(task_wall, 2),
+        "mean_task_wall_s": round(task_wall / max(1, out.total), 2), "mean_run_wall_s": round(run_wall / max(1, out.total), 2),
+        "mean_task_cpu_s": round(cpu / max(1, out.total), 2), "sum_setup_s": round(setup, 2),
+        # scheduling, (de)serialisation, records and table, idle workers at the tail
         "overhead_frac": round((wall * workers - task_wall) / task_wall, 4) if task_wall > 0 else None,
+        # the same plus each task's imports (once per worker) and config building
+        "overhead_total_frac": round((wall * workers - run_wall) / run_wall, 4) if run_wall > 0 else None,
     }
 
 
@@ -116,10 +128,15 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         spec = write_spec(Path(tmp), a.runs, a.max_run_s, a.base.resolve())
         results = [measure(spec, int(w)) for w in a.workers.split(",")]
-    print(f"{'workers':>7} {'runs':>5} {'ok':>4} {'ray init s':>10} {'wall s':>8} {'runs/min':>9} {'mean run s':>10} {'overhead':>9}")
+    print(f"{'workers':>7} {'runs':>5} {'ok':>4} {'ray init s':>10} {'wall s':>8} {'runs/min':>9} {'task s':>7} {'run s':>7} {'task cpu s':>10}"
+          f" {'overhead':>9} {'+ set-up':>9}")
     for r in results:
         ov = f"{100 * r['overhead_frac']:.1f} %" if r["overhead_frac"] is not None else "–"
-        print(f"{r['workers']:>7} {r['runs']:>5} {r['ok']:>4} {r['ray_init_s']:>10.2f} {r['wall_s']:>8.2f} {r['runs_per_min']:>9.2f} {r['mean_run_wall_s']:>10.2f} {ov:>9}")
+        ovt = f"{100 * r['overhead_total_frac']:.1f} %" if r["overhead_total_frac"] is not None else "–"
+        print(f"{r['workers']:>7} {r['runs']:>5} {r['ok']:>4} {r['ray_init_s']:>10.2f} {r['wall_s']:>8.2f} {r['runs_per_min']:>9.2f} "
+              f"{r['mean_task_wall_s']:>7.2f} {r['mean_run_wall_s']:>7.2f} {r['mean_task_cpu_s']:>10.2f} {ov:>9} {ovt:>9}")
+    print("task s: a task's wall time (execute); run s: of which the daemon's run; overhead: (wall x workers - sum of task"
+          " times) / sum of task times; + set-up: against the runs alone (imports, once per worker, and config building)")
     if len(results) >= 2:
         print(f"throughput {results[-1]['workers']} vs {results[0]['workers']} workers: {results[-1]['runs_per_min'] / results[0]['runs_per_min']:.2f}x")
     print(f"machine: {os.cpu_count()} cores, load average {' '.join(f'{x:.1f}' for x in os.getloadavg())} (a loaded machine understates both numbers)")

@@ -32,3 +32,21 @@ def test_fewer_noop_cycles_and_no_recording_change_nothing(tmp_path, monkeypatch
     assert comparable(fast["summary"]) == comparable(again["summary"])
     assert comparable(fast["summary"]) == comparable(slow["summary"])
     assert summary_scalars(fast["summary"]) == {k: v for k, v in summary_scalars(slow["summary"]).items()}
+
+
+def test_a_sweep_task_runs_opencv_on_one_thread_with_the_same_results():
+    """A Ray task holds one CPU, so execute_task keeps OpenCV to one thread; the summary is the
+    one of a run with OpenCV's default thread pool."""
+    import cv2
+
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(max(2, before))
+        default = runner.execute(BASE, OVERRIDES, 4, ("sim.seed", "source.sim.seed"))
+        one = runner.execute_task(BASE, OVERRIDES, 4, ("sim.seed", "source.sim.seed"))
+        assert cv2.getNumThreads() == 1
+    finally:
+        cv2.setNumThreads(before)
+    assert default["status"] == one["status"] == "ok", (default.get("traceback"), one.get("traceback"))
+    assert one["setup_s"] < one["wall_s"]
+    assert comparable(default["summary"]) == comparable(one["summary"])

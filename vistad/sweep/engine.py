@@ -148,10 +148,12 @@ def run_sweep(spec: SweepSpec, out: Path, *, address: str | None = None, workers
 
 
 def _run_all(ray, spec, out, todo, records, base_hashes, n_workers, progress, on_record, fn, rec_dir) -> int:
-    from vistad.sweep.runner import execute
+    from vistad.sweep.runner import execute_task
 
-    # max_retries=1: a worker that died is given one more try, then the run is recorded as failed
-    task = ray.remote(num_cpus=1, max_retries=1)(fn or execute)
+    # max_retries=1: a worker that died is given one more try, then the run is recorded as failed.
+    # Ray keeps its worker processes between tasks: imports and per-process caches (the renderer's
+    # static scenes) are paid once per worker, not once per run.
+    task = ray.remote(num_cpus=1, max_retries=1)(fn or execute_task)
     bar = _progress_bar(len(todo), progress)
     # a bounded window of tasks in flight: results stream back and are written as they come
     window = max(2, 2 * n_workers)

@@ -165,6 +165,7 @@ def execute(base: str, overrides: dict[str, Scalar], seed: int, seed_keys: tuple
         raw = bench_raw(Path(base), overrides, seed, seed_keys, seed_keys_explicit=seed_keys_explicit,
                         recording=Path(recording) if recording else None)
         cfg = load_config(Path(base), raw=raw)
+        rec["setup_s"] = round(time.perf_counter() - w0, 3)   # imports (first run of a process) + config
         rec["summary"] = run_bench_virtual(cfg)
         rec["status"] = "ok"
     except BaseException as e:  # noqa: BLE001 - a run's failure is data; KeyboardInterrupt included would be wrong:
@@ -176,3 +177,15 @@ def execute(base: str, overrides: dict[str, Scalar], seed: int, seed_keys: tuple
     rec["wall_s"] = round(time.perf_counter() - w0, 3)
     rec["cpu_s"] = round(time.process_time() - c0, 3)  # this process's CPU time: load-independent
     return rec
+
+
+def execute_task(*args: Any, **kwargs: Any) -> dict[str, Any]:
+    """:func:`execute` as a Ray task. A task holds one CPU (``num_cpus=1``), so OpenCV's thread
+    pool is held to one thread in it: with its default (a thread per core) every run of a
+    2-worker sweep on 2 cores also spread its full-frame image passes over both cores, and the
+    workers fought over them (a bench run uses ~1.3 cores that way). Results do not depend on
+    the thread count (bench/closed_loop.py --check with one thread)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    return execute(*args, **kwargs)

@@ -464,8 +464,10 @@ class FriOutput(FRIApplication):
         assert self._q_plan is not None
         o = self.options
         dt = self.knot_dt_s
-        pose = self._interp.step(dt)
-        M_flange = pose.matrix @ self._M_magnet_flange
+        self._interp.advance(dt)
+        r = self._interp.matrix_rows()   # (the Pose's own matrix, without building the Pose)
+        M_flange = np.array(((r[0], r[1], r[2], r[9]), (r[3], r[4], r[5], r[10]), (r[6], r[7], r[8], r[11]),
+                             (0.0, 0.0, 0.0, 1.0))) @ self._M_magnet_flange
         step = kinematics.ik_step(M_flange, self._q_plan, self._q_rest, dt, o.joint_velocity_margin,
                                   iterations=o.ik_iterations, track_tol_mm=o.track_tol_mm,
                                   track_tol_deg=o.track_tol_deg, nullspace_gain_per_s=o.nullspace_gain_per_s,

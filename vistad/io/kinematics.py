@@ -464,75 +464,236 @@ def ik_step(
     if T is None:
         return IKStep(q0.copy(), math.inf, math.inf, False)
     dt = float(dt_s) if math.isfinite(dt_s) and dt_s > 0.0 else 0.0
-    vstep = JOINT_VMAX_RAD_S * (dt * max(float(vmax_scale), 0.0))
-    lo = np.maximum(_LO, q0 - vstep)
-    hi = np.minimum(_HI, q0 + vstep)
-    # A joint already past a limit (measurement noise): one velocity step back toward it.
-    past_hi, past_lo = q0 > _HI, q0 < _LO
-    lo[past_hi] = hi[past_hi] = np.maximum(q0 - vstep, _HI)[past_hi]
-    lo[past_lo] = hi[past_lo] = np.minimum(q0 + vstep, _LO)[past_lo]
+    # Plain floats from here on but for the damped least squares itself (numpy's SVD): a numpy
+    # call on a 3-vector costs more than its arithmetic (bench/ik.py; issue #18). The values
+    # are those of the numpy formulation to rounding (~1e-13 mm; tests/kinematics/test_kin_ik_floats.py).
+    scale = dt * max(float(vmax_scale), 0.0)
+    q0f = q0.tolist()
+    lo_l, hi_l = [], []
+    for j in range(N_JOINTS):
+        x, vs, lo_j, hi_j = q0f[j], _VMAX_F[j] * scale, _LO_F[j], _HI_F[j]
+        if x > hi_j:       # a joint already past a limit (measurement noise): one step back toward it
+            lo_j = hi_j = max(x - vs, hi_j)
+        elif x < lo_j:
+            lo_j = hi_j = min(x + vs, lo_j)
+        else:
+            lo_j, hi_j = max(lo_j, x - vs), min(hi_j, x + vs)
+        lo_l.append(lo_j)
+        hi_l.append(hi_j)
+    lo, hi = np.array(lo_l), np.array(hi_l)
     tol_rad = math.radians(tol_deg)
-    axis_f = None
+    Tl = T.tolist()
+    TR = (Tl[0][0], Tl[0][1], Tl[0][2], Tl[1][0], Tl[1][1], Tl[1][2], Tl[2][0], Tl[2][1], Tl[2][2])
+    Tp = (Tl[0][3], Tl[1][3], Tl[2][3])
+    axis_f = a_tgt = None
     if free_axis is not None:
-        axis_f = np.asarray(free_axis, dtype=float).reshape(3)
-        axis_f = axis_f / np.linalg.norm(axis_f)
+        ax, ay, az = _three(free_axis)
+        n = math.sqrt(ax * ax + ay * ay + az * az)
+        axis_f = (ax / n, ay / n, az / n)
+        a_tgt = _rot(TR, axis_f)
     tool = None
     if tool_point_mm is not None:
-        tool = np.asarray(tool_point_mm, dtype=float).reshape(3)
-        if not np.all(np.isfinite(tool)):
-            raise ValueError(f"tool_point_mm is not finite: {tool!r}")
-        if not tool.any():
+        tool = _three(tool_point_mm)
+        if not (math.isfinite(tool[0]) and math.isfinite(tool[1]) and math.isfinite(tool[2])):
+            raise ValueError(f"tool_point_mm is not finite: {tool_point_mm!r}")
+        if not (tool[0] or tool[1] or tool[2]):
             tool = None
-    p_target = None if tool is None else T[:3, :3] @ tool + T[:3, 3]
+    if tool is None:
+        p_target = Tp
+    else:
+        r = _rot(TR, tool)
+        p_target = (r[0] + Tp[0], r[1] + Tp[1], r[2] + Tp[2])
 
-    def errors(T_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def errors(F: tuple) -> tuple[tuple, tuple]:
+        """(tool point position error mm, rotation error rad), base frame, for the frame F."""
         if tool is None:
-            ep_, er_ = _pose_error(T, T_cur)
+            ep_ = (p_target[0] - F[9], p_target[1] - F[10], p_target[2] - F[11])
         else:   # the tool point's position error; the rotation error is the same for every point
-            ep_ = p_target - (T_cur[:3, :3] @ tool + T_cur[:3, 3])
-            er_ = _log_so3(T[:3, :3] @ T_cur[:3, :3].T)
-        if axis_f is not None:
-            # the direction error only: (current axis) x (target axis), in base
-            a_cur = T_cur[:3, :3] @ axis_f
-            a_tgt = T[:3, :3] @ axis_f
-            c = np.cross(a_cur, a_tgt)
-            n = float(np.linalg.norm(c))
-            ang = math.atan2(n, float(a_cur @ a_tgt))
-            er_ = c * (ang / n) if n > 1e-12 else (np.zeros(3) if ang < 1.0 else _perp(a_cur) * ang)
-        return ep_, er_
+            r_ = _apply(F, tool)
+            ep_ = (p_target[0] - r_[0], p_target[1] - r_[1], p_target[2] - r_[2])
+        if axis_f is None:
+            return ep_, _log_so3_f(TR, F)
+        # the direction error only: (current axis) x (target axis), in base
+        a_cur = _cols(F, axis_f)
+        cx = a_cur[1] * a_tgt[2] - a_cur[2] * a_tgt[1]
+        cy = a_cur[2] * a_tgt[0] - a_cur[0] * a_tgt[2]
+        cz = a_cur[0] * a_tgt[1] - a_cur[1] * a_tgt[0]
+        n = math.sqrt(cx * cx + cy * cy + cz * cz)
+        ang = math.atan2(n, a_cur[0] * a_tgt[0] + a_cur[1] * a_tgt[1] + a_cur[2] * a_tgt[2])
+        if n > 1e-12:
+            f = ang / n
+            return ep_, (cx * f, cy * f, cz * f)
+        if ang < 1.0:
+            return ep_, (0.0, 0.0, 0.0)
+        return ep_, tuple((_perp(np.array(a_cur)) * ang).tolist())
 
     q = np.clip(q0, lo, hi)
     for k in range(iterations):
-        frames = fk_all(q)
-        ep, er = errors(frames[-1])
-        pe, re = math.sqrt(ep @ ep), math.sqrt(er @ er)
+        frames = _frames_f(q.tolist())
+        F = frames[N_JOINTS]
+        ep, er = errors(F)
+        pe = math.sqrt(ep[0] * ep[0] + ep[1] * ep[1] + ep[2] * ep[2])
+        re = math.sqrt(er[0] * er[0] + er[1] * er[1] + er[2] * er[2])
         if pe <= tol_mm and re <= tol_rad:
             break
         dq0 = None
         if k == 0:
             # The posture terms once per cycle, so their rate does not depend on `iterations`.
-            dq0 = (limit_gain_per_s * dt) * _limit_push(q, LIMIT_MARGIN_RAD)
+            ql = q.tolist()
+            g = limit_gain_per_s * dt
+            d0 = [g * (max(lo_m - x, 0.0) - max(x - hi_m, 0.0)) for x, lo_m, hi_m in zip(ql, _LO_M, _HI_M)]
             if rest is not None:
-                dq0 = dq0 + min(1.0, nullspace_gain_per_s * dt) * (rest - q)
-        J = _jacobian_from_frames(frames)
+                c = min(1.0, nullspace_gain_per_s * dt)
+                d0 = [d + c * (r_ - x) for d, r_, x in zip(d0, rest.tolist(), ql)]
+            dq0 = np.array(d0)
+        Jr = _jacobian_rows(frames)
+        wx, wy, wz = Jr[3], Jr[4], Jr[5]
         if tool is not None:
             # the tool point's linear velocity: v_p = v_flange + w x r, r = flange -> point (base)
-            r = frames[-1][:3, :3] @ tool
-            Jw_ = J[3:]
-            J[0] += Jw_[1] * r[2] - Jw_[2] * r[1]
-            J[1] += Jw_[2] * r[0] - Jw_[0] * r[2]
-            J[2] += Jw_[0] * r[1] - Jw_[1] * r[0]
+            r = _cols(F, tool)
+            Jr[0] = [a + (b * r[2] - c * r[1]) for a, b, c in zip(Jr[0], wy, wz)]
+            Jr[1] = [a + (b * r[0] - c * r[2]) for a, b, c in zip(Jr[1], wz, wx)]
+            Jr[2] = [a + (b * r[1] - c * r[0]) for a, b, c in zip(Jr[2], wx, wy)]
         if axis_f is not None:
-            a_cur = frames[-1][:3, :3] @ axis_f
-            J = J.copy()
-            J[3:] = J[3:] - np.outer(a_cur, a_cur @ J[3:])  # rotation about the free axis costs nothing
-        Jw, e = _weighted(J, ep, er)
+            # rotation about the free axis costs nothing: w -= a (a . w), column by column
+            a0, a1, a2 = _cols(F, axis_f)
+            d = [a0 * x + a1 * y + a2 * z for x, y, z in zip(wx, wy, wz)]
+            wx = [x - a0 * e for x, e in zip(wx, d)]
+            wy = [y - a1 * e for y, e in zip(wy, d)]
+            wz = [z - a2 * e for z, e in zip(wz, d)]
+        # as _weighted: cap the task error fed to the linearisation, weigh the rotation rows
+        n = math.sqrt(ep[0] * ep[0] + ep[1] * ep[1] + ep[2] * ep[2])
+        if n > _MAX_STEP_MM:
+            f = _MAX_STEP_MM / n
+            ep = (ep[0] * f, ep[1] * f, ep[2] * f)
+        n = math.sqrt(er[0] * er[0] + er[1] * er[1] + er[2] * er[2])
+        if n > _MAX_STEP_RAD:
+            f = _MAX_STEP_RAD / n
+            er = (er[0] * f, er[1] * f, er[2] * f)
+        W = ROT_WEIGHT_MM
+        Jw = np.array((Jr[0], Jr[1], Jr[2], [x * W for x in wx], [x * W for x in wy], [x * W for x in wz]))
+        e = np.array((ep[0], ep[1], ep[2], W * er[0], W * er[1], W * er[2]))
         q = q + _box_step(Jw, e, q, dq0, lo, hi, damping)
     else:
-        ep, er = errors(fk(q))
-        pe, re = math.sqrt(ep @ ep), math.sqrt(er @ er)
+        ep, er = errors(_frames_f(q.tolist())[N_JOINTS])
+        pe = math.sqrt(ep[0] * ep[0] + ep[1] * ep[1] + ep[2] * ep[2])
+        re = math.sqrt(er[0] * er[0] + er[1] * er[1] + er[2] * er[2])
     ok = pe <= track_tol_mm and math.degrees(re) <= track_tol_deg
     if not ok and keep_on_fail:
-        ep, er = errors(fk(q0))
-        return IKStep(q0.copy(), math.sqrt(ep @ ep), math.degrees(math.sqrt(er @ er)), False)
+        ep, er = errors(_frames_f(q0f)[N_JOINTS])
+        return IKStep(q0.copy(), math.sqrt(ep[0] * ep[0] + ep[1] * ep[1] + ep[2] * ep[2]),
+                      math.degrees(math.sqrt(er[0] * er[0] + er[1] * er[1] + er[2] * er[2])), False)
     return IKStep(q, pe, math.degrees(re), ok)
+
+
+# -- the plain-float chain of ik_step ---------------------------------------------------------------
+# A frame is 12 floats: the columns x, y, z of its rotation (3 components each, in base), then its
+# origin (mm). The DH twists are 0 or +-pi/2, so a joint's update is a few products.
+_D_F = tuple(DH_D_MM.tolist())
+_SA_F = tuple(_SA.tolist())
+_CA_F = tuple(_CA.tolist())
+_LO_F = tuple(_LO.tolist())
+_HI_F = tuple(_HI.tolist())
+_LO_M = tuple((_LO + LIMIT_MARGIN_RAD).tolist())
+_HI_M = tuple((_HI - LIMIT_MARGIN_RAD).tolist())
+_VMAX_F = tuple(JOINT_VMAX_RAD_S.tolist())
+assert all(c == 0.0 and abs(s) == 1.0 for c, s in zip(_CA_F[:6], _SA_F[:6])) and _CA_F[6] == 1.0 and _SA_F[6] == 0.0
+_BASE_F = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+
+
+def _frames_f(q: list) -> list[tuple]:
+    """:func:`fk_all` in plain floats (the same to ~1e-13 mm): the DH frames 0..7 as 12-tuples."""
+    xx, xy, xz, yx, yy, yz, zx, zy, zz, px, py, pz = _BASE_F
+    out = [_BASE_F]
+    for i in range(N_JOINTS):
+        qi = q[i]
+        c, s, d = math.cos(qi), math.sin(qi), _D_F[i]
+        if d:
+            px, py, pz = px + zx * d, py + zy * d, pz + zz * d
+        nxx, nxy, nxz = c * xx + s * yx, c * xy + s * yy, c * xz + s * yz
+        if i < N_JOINTS - 1:   # twist +-pi/2: y' = sa z, z' = sa (s x - c y)
+            sa = _SA_F[i]
+            yx, yy, yz, zx, zy, zz = (sa * zx, sa * zy, sa * zz,
+                                      sa * (s * xx - c * yx), sa * (s * xy - c * yy), sa * (s * xz - c * yz))
+        else:                  # no twist: z unchanged
+            yx, yy, yz = c * yx - s * xx, c * yy - s * xy, c * yz - s * xz
+        xx, xy, xz = nxx, nxy, nxz
+        out.append((xx, xy, xz, yx, yy, yz, zx, zy, zz, px, py, pz))
+    return out
+
+
+def _three(v: Any) -> tuple[float, float, float]:
+    """Three plain floats from a 3-vector (a tuple or an array; anything else as numpy reads it)."""
+    if type(v) is tuple and len(v) == 3:
+        return (float(v[0]), float(v[1]), float(v[2]))
+    a = np.asarray(v, dtype=float).reshape(3).tolist()
+    return (a[0], a[1], a[2])
+
+
+def fk_f(q: Any) -> tuple:
+    """The flange pose in the base as 12 plain floats (rotation columns x, y, z, then the origin in
+    mm): :func:`fk` without numpy, for callers that only need a point and an axis (telemetry)."""
+    return _frames_f(list(q))[N_JOINTS]
+
+
+def _cols(F: tuple, v: tuple) -> tuple[float, float, float]:
+    """R v for the frame F (its rotation applied to v)."""
+    return (F[0] * v[0] + F[3] * v[1] + F[6] * v[2],
+            F[1] * v[0] + F[4] * v[1] + F[7] * v[2],
+            F[2] * v[0] + F[5] * v[1] + F[8] * v[2])
+
+
+def _apply(F: tuple, v: tuple) -> tuple[float, float, float]:
+    """R v + p for the frame F."""
+    r = _cols(F, v)
+    return (r[0] + F[9], r[1] + F[10], r[2] + F[11])
+
+
+def _rot(R: tuple, v: tuple) -> tuple[float, float, float]:
+    """R v for a row-major 3x3 R (9 floats)."""
+    return (R[0] * v[0] + R[1] * v[1] + R[2] * v[2],
+            R[3] * v[0] + R[4] * v[1] + R[5] * v[2],
+            R[6] * v[0] + R[7] * v[1] + R[8] * v[2])
+
+
+def _jacobian_rows(frames: list[tuple]) -> list[list[float]]:
+    """:func:`_jacobian_from_frames` as six lists of 7 floats (rows v_x, v_y, v_z, w_x, w_y, w_z)."""
+    F = frames[N_JOINTS]
+    fx, fy, fz = F[9], F[10], F[11]
+    r0: list[float] = []
+    r1: list[float] = []
+    r2: list[float] = []
+    r3: list[float] = []
+    r4: list[float] = []
+    r5: list[float] = []
+    for i in range(N_JOINTS):
+        G = frames[i]
+        zx, zy, zz = G[6], G[7], G[8]
+        rx, ry, rz = fx - G[9], fy - G[10], fz - G[11]
+        r0.append(zy * rz - zz * ry)
+        r1.append(zz * rx - zx * rz)
+        r2.append(zx * ry - zy * rx)
+        r3.append(zx)
+        r4.append(zy)
+        r5.append(zz)
+    return [r0, r1, r2, r3, r4, r5]
+
+
+def _log_so3_f(TR: tuple, F: tuple) -> tuple[float, float, float]:
+    """:func:`_log_so3` of ``T_R @ R_F^T`` (the target rotation row-major, the current frame F), rad."""
+    a0, a1, a2, b0, b1, b2, c0, c1, c2 = TR
+    # E[i][j] = row i of T_R . row j of R_F; row j of R_F is (F[j], F[3 + j], F[6 + j])
+    e00, e01, e02 = a0 * F[0] + a1 * F[3] + a2 * F[6], a0 * F[1] + a1 * F[4] + a2 * F[7], a0 * F[2] + a1 * F[5] + a2 * F[8]
+    e10, e11, e12 = b0 * F[0] + b1 * F[3] + b2 * F[6], b0 * F[1] + b1 * F[4] + b2 * F[7], b0 * F[2] + b1 * F[5] + b2 * F[8]
+    e20, e21, e22 = c0 * F[0] + c1 * F[3] + c2 * F[6], c0 * F[1] + c1 * F[4] + c2 * F[7], c0 * F[2] + c1 * F[5] + c2 * F[8]
+    wx, wy, wz = e21 - e12, e02 - e20, e10 - e01
+    s = 0.5 * math.sqrt(wx * wx + wy * wy + wz * wz)
+    c = 0.5 * (e00 + e11 + e22 - 1.0)
+    theta = math.atan2(s, c)
+    if theta < 1e-9:
+        return (0.5 * wx, 0.5 * wy, 0.5 * wz)
+    if theta < math.pi - 1e-3:
+        f = theta / (2.0 * s)
+        return (wx * f, wy * f, wz * f)
+    r = _log_so3(np.array([[e00, e01, e02], [e10, e11, e12], [e20, e21, e22]]))   # near a half turn
+    return (float(r[0]), float(r[1]), float(r[2]))

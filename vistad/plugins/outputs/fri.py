@@ -199,6 +199,9 @@ class FriOutput(FRIApplication):
             self._T_cfg_twin = pose_from_config(o.base_from_twin, f"{where} base_from_twin")
         self._M_base_twin: np.ndarray | None = None
         self._M_twin_base: np.ndarray | None = None
+        self._twin_base_f: tuple[float, ...] | None = None
+        self._fm_t = tuple(self._M_flange_magnet[:3, 3].tolist())    # magnet centre in the flange (mm)
+        self._fm_z = tuple(self._M_flange_magnet[:3, 2].tolist())    # spin axis in the flange
         if o.anchor == "base":
             self._set_base_from_twin(np.array(self._T_cfg_twin.matrix))
         self.client = FRIClient(
@@ -216,13 +219,14 @@ class FriOutput(FRIApplication):
         self._ahead_knots = max(1, math.ceil(o.plan_ahead_ms * 0.001 / self.knot_dt_s - 1e-9))
         vstep = kinematics.JOINT_VMAX_RAD_S * o.joint_velocity_margin
         self._vstep_knot = vstep * self.knot_dt_s
+        self._vstep_knot_f = tuple(float(x) * (1.0 + 1e-9) for x in self._vstep_knot)
         self._vstep_cycle = tuple(float(x) * self.dt_s * (1.0 + 1e-9) for x in vstep)
         self._tel_interval_s = max(o.telemetry_interval_ms * 0.001, 0.0)
         # the spin axis in the flange frame: the one rotation the IK may leave free
-        self._free_axis = self._M_flange_magnet[:3, :3] @ _Z if o.free_twist else None
+        self._free_axis = tuple((self._M_flange_magnet[:3, :3] @ _Z).tolist()) if o.free_twist else None
         # ... turning about the axis through the MAGNET centre: the IK tracks the magnet's position
         # (an off-axis mount would otherwise swing the magnet off its target with the twist)
-        self._tool_point = self._M_flange_magnet[:3, 3].copy() if o.free_twist else None
+        self._tool_point = tuple(self._M_flange_magnet[:3, 3].tolist()) if o.free_twist else None
         self._cartesian = o.command_mode == "cartesian"
         self._session = False          # a planning session is running (COMMANDING_ACTIVE)
         self._q_sent: tuple[float, ...] | None = None     # the last joint command handed to the client
@@ -478,9 +482,16 @@ class FriOutput(FRIApplication):
                                           "residual_deg": round(float(step.residual_deg), 4)})
             return False
         q = np.asarray(step.q_next, dtype=float)
-        if not kinematics.within_limits(q) or np.any(np.abs(q - self._q_plan) > self._vstep_knot * (1.0 + 1e-9)):
+        ql = q.tolist() if q.shape == (kinematics.N_JOINTS,) else []
+        # the joint limits and the per-knot speed, in plain floats (a NaN fails lo <= x)
+        ok = len(ql) == kinematics.N_JOINTS
+        for x, p, lo, hi, vs in zip(ql, self._q_plan.tolist(), _LO, _HI, self._vstep_knot_f):
+            if not (lo <= x <= hi) or abs(x - p) > vs:
+                ok = False
+                break
+        if not ok:
             self.counts["limit_violations"] += 1
-            self._stop_here("joint_limit", {"q_rad": [round(float(x), 5) for x in q]})
+            self._stop_here("joint_limit", {"q_rad": [round(float(x), 5) for x in q.ravel()]})
             return False
         pose_el = None
         if self._cartesian:
@@ -490,7 +501,7 @@ class FriOutput(FRIApplication):
             prev = self._knots[-1].pose if self._knots else (self._last_knot.pose if self._last_knot else None)
             if prev is not None and sum(a * b for a, b in zip(prev[3:], pose_el[3:])) < 0.0:
                 pose_el = pose_el[:3] + tuple(-x for x in pose_el[3:])   # same hemisphere: nlerp stays short
-        knot = _Knot(tuple(float(x) for x in q), q, pose_el, self._interp.snapshot(), self._interp.at_target,
+        knot = _Knot(tuple(ql), q, pose_el, self._interp.snapshot(), self._interp.at_target,
                      self._wire_next)
         self._wire_next = None
         self._q_plan = q
@@ -540,13 +551,22 @@ class FriOutput(FRIApplication):
         if q is None:
             return
         pos = axis = None
-        if self._M_twin_base is not None:
-            M = kinematics.fk(q) @ self._M_flange_magnet
-            R_tb = self._M_twin_base[:3, :3]
-            p = R_tb @ M[:3, 3] + self._M_twin_base[:3, 3]
-            z = R_tb @ M[:3, 2]
-            pos = (float(p[0]), float(p[1]), float(p[2]))
-            axis = (float(z[0]), float(z[1]), float(z[2]))
+        tb = self._twin_base_f
+        if tb is not None:
+            # the magnet centre and spin axis in the twin, in plain floats (no 4x4 products)
+            F = kinematics.fk_f(q)
+            tx, ty, tz = self._fm_t
+            zx, zy, zz = self._fm_z
+            mx = F[0] * tx + F[3] * ty + F[6] * tz + F[9]
+            my = F[1] * tx + F[4] * ty + F[7] * tz + F[10]
+            mz = F[2] * tx + F[5] * ty + F[8] * tz + F[11]
+            ax = F[0] * zx + F[3] * zy + F[6] * zz
+            ay = F[1] * zx + F[4] * zy + F[7] * zz
+            az = F[2] * zx + F[5] * zy + F[8] * zz
+            r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2 = tb
+            pos = (r00 * mx + r01 * my + r02 * mz + t0, r10 * mx + r11 * my + r12 * mz + t1,
+                   r20 * mx + r21 * my + r22 * mz + t2)
+            axis = (r00 * ax + r01 * ay + r02 * az, r10 * ax + r11 * ay + r12 * az, r20 * ax + r21 * ay + r22 * az)
         self.ctx.bus.publish(topics.ARM, ArmTelemetry(
             t=state.t_received, measured_joints_rad=tuple(q), commanded_joints_rad=self.client.last_command_joints,
             session_state=state.session_state.name, quality=state.quality.name,
@@ -580,6 +600,8 @@ class FriOutput(FRIApplication):
     def _set_base_from_twin(self, M: np.ndarray) -> None:
         self._M_base_twin = M
         self._M_twin_base = np.linalg.inv(M)
+        # T_twin_base as 12 floats (rotation row-major, translation) for the telemetry task
+        self._twin_base_f = tuple(self._M_twin_base[:3, :3].ravel().tolist()) + tuple(self._M_twin_base[:3, 3].tolist())
 
     def _start_session(self, state: LBRState) -> None:
         ipo = state.ipo_joint_position

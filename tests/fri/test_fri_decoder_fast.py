@@ -27,6 +27,9 @@ from vistad.io.fri.messages import (
     MonitoringMessage,
     OperationMode,
     OverlayType,
+    QuaternionTransformation,
+    RedundancyInformation,
+    RedundancyStrategy,
     RobotInfo,
     SafetyState,
     SessionState,
@@ -54,6 +57,26 @@ def _steady(version: str, i: int = 0, state: SessionState = SessionState.COMMAND
         ipo_data=IpoData(joint_position=q, client_command_mode=ClientCommandMode.JOINT_POSITION,
                          overlay_type=OverlayType.JOINT, tracking_performance=1.0),
     )
+
+
+def _steady_poses(version: str, i: int = 0, cartesian_mode: bool = False) -> MonitoringMessage:
+    """The 2.7 layout with the Cartesian fields (as the simulated robot and a Sunrise controller send
+    them): externalForce, measuredCartesianPose with its timestamp, the measured redundancy, and in
+    CARTESIAN_POSE mode the IPO pose and redundancy; the fast paths read these too."""
+    m = _steady(version, i)
+    if version != "2.7":
+        return m
+    ts = m.monitor_data.timestamp
+    pose = (500.0 + i, -20.0, 300.0 - 0.1 * i, 0.0, 0.6, 0.8, 0.0)
+    md = dataclasses.replace(m.monitor_data, external_force=tuple(0.1 * j + 0.01 * i for j in range(6)),
+                             measured_cartesian_pose=QuaternionTransformation("", pose, ts if i % 2 else None),
+                             measured_redundancy_information=RedundancyInformation(RedundancyStrategy.E1, 0.3 + 1e-3 * i))
+    ipo = m.ipo_data
+    if cartesian_mode:
+        ipo = dataclasses.replace(ipo, cartesian_pose=QuaternionTransformation("", pose),
+                                  redundancy_information=RedundancyInformation(RedundancyStrategy.E1, 0.3),
+                                  client_command_mode=ClientCommandMode.CARTESIAN_POSE)
+    return dataclasses.replace(m, monitor_data=md, ipo_data=ipo)
 
 
 def _wire(payload: bytes, version: str) -> bytes:
@@ -84,6 +107,24 @@ def test_stream_of_steady_datagrams(version):
     a = dec.decode(codec.encode_monitoring(_steady(version, 1), version))
     b = dec.decode(codec.encode_monitoring(_steady(version, 2), version))
     assert a.robot_info is b.robot_info and a.monitor_data != b.monitor_data
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("cartesian_mode", [False, True])
+def test_stream_with_cartesian_fields_takes_the_fast_path(version, cartesian_mode, monkeypatch):
+    dec = MonitoringDecoder(version)
+    for i in range(50):
+        data = codec.encode_monitoring(_steady_poses(version, i, cartesian_mode), version)
+        assert dec.decode(data) == codec.decode_monitoring(data, version) == _steady_poses(version, i, cartesian_mode)
+    if version == "2.7":   # read inline: the generic submessage decoders are not called
+        def no(*a, **k):
+            raise AssertionError("generic decoder called")
+
+        monkeypatch.setattr(codec, "_dec_monitor_data", no)
+        monkeypatch.setattr(codec, "_dec_ipo_data", no)
+        for i in range(50, 60):
+            assert dec.decode(codec.encode_monitoring(_steady_poses(version, i, cartesian_mode), version)) == \
+                _steady_poses(version, i, cartesian_mode)
 
 
 @pytest.mark.parametrize("version", VERSIONS)
@@ -132,8 +173,9 @@ def test_mutated_datagrams_agree(version):
     dec = MonitoringDecoder(version)
     seeds = [codec.encode_monitoring_payload(_steady(version, i), version) for i in range(4)]
     seeds.append(codec.encode_monitoring_payload(_full_monitoring(version), version))
+    seeds += [codec.encode_monitoring_payload(_steady_poses(version, i, i == 2), version) for i in range(3)]
     counts = {"ok": 0, "error": 0}
-    for n in range(4000):
+    for n in range(6000):
         base = bytearray(rng.choice(seeds))
         for _ in range(rng.choice((1, 1, 1, 2, 3))):
             op = rng.random()

@@ -127,6 +127,9 @@ def get_version(name: str | FriVersion) -> FriVersion:
 
 
 def _put_varint(out: bytearray, n: int) -> None:
+    if 0 <= n < 0x80:   # the common case (keys, enums, small counters): one byte
+        out.append(n)
+        return
     if n < 0:  # int32/enum negatives are sign-extended to 10 bytes, as nanopb does
         n += 1 << 64
     while n > 0x7F:
@@ -136,7 +139,11 @@ def _put_varint(out: bytearray, n: int) -> None:
 
 
 def _put_key(out: bytearray, field_no: int, wire_type: int) -> None:
-    _put_varint(out, (field_no << 3) | wire_type)
+    k = (field_no << 3) | wire_type
+    if k < 0x80:
+        out.append(k)
+    else:
+        _put_varint(out, k)
 
 
 def _put_uint(out: bytearray, field_no: int, value: int, what: str) -> None:
@@ -161,8 +168,13 @@ def _put_double(out: bytearray, field_no: int, value: float) -> None:
 
 
 def _put_bytes(out: bytearray, field_no: int, payload: bytes | bytearray) -> None:
-    _put_key(out, field_no, _LEN)
-    _put_varint(out, len(payload))
+    n = len(payload)
+    if field_no < 16 and n < 0x80:   # one-byte key and length (every FRI submessage but a long IO list)
+        out.append((field_no << 3) | _LEN)
+        out.append(n)
+    else:
+        _put_key(out, field_no, _LEN)
+        _put_varint(out, n)
     out += payload
 
 
@@ -175,15 +187,23 @@ def _put_string(out: bytearray, field_no: int, text: str, what: str) -> None:
     _put_bytes(out, field_no, raw)
 
 
+_PACKED = {n: struct.Struct(f"<{n}d") for n in range(1, MAX_MATRIX_ELEMENTS + 1)}
+
+
 def _packed_doubles(out: bytearray, field_no: int, values, bound: int, what: str) -> None:
     vals = tuple(float(v) for v in values)
     if len(vals) > bound:
         raise EncodeError(f"{what} has {len(vals)} elements (at most {bound})")
     if vals:
-        _put_bytes(out, field_no, struct.pack(f"<{len(vals)}d", *vals))
+        _put_bytes(out, field_no, _PACKED[len(vals)].pack(*vals))
 
 
 def _joint_values(values, what: str) -> bytes:
+    if type(values) is tuple and len(values) == NUM_JOINTS:
+        a, b, c, d, e, f, g = values
+        if (type(a) is float and type(b) is float and type(c) is float and type(d) is float and type(e) is float
+                and type(f) is float and type(g) is float):   # 7 plain floats: one pack, no per-value loop
+            return _UNPACKED7.pack(9, a, 9, b, 9, c, 9, d, 9, e, 9, f, 9, g)
     vals = tuple(values)
     if len(vals) != NUM_JOINTS:
         raise EncodeError(f"{what} has {len(vals)} values (exactly {NUM_JOINTS})")
@@ -406,17 +426,46 @@ def _enc_command_data(cd: CommandData, v: FriVersion) -> bytes:
     return bytes(out)
 
 
+# The encoding of the LAST robotInfo / connectionInfo object seen (by identity: both are frozen
+# and a robot stand-in sends the same object for as long as its states do not change), as one
+# (object, bytes) tuple swapped in whole, so a thread never reads one object's bytes for another.
+# A RobotInfo whose driveState is not a tuple (a mutable list) is never remembered.
+_last_robot_info: tuple = (None, b"")
+_last_connection_info: tuple = (None, b"")
+
+
+def _robot_info_bytes(ri: RobotInfo) -> bytes:
+    global _last_robot_info
+    last = _last_robot_info
+    if ri is last[0]:
+        return last[1]
+    raw = _enc_robot_info(ri)
+    if type(ri.drive_state) is tuple:
+        _last_robot_info = (ri, raw)
+    return raw
+
+
+def _connection_info_bytes(ci: ConnectionInfo) -> bytes:
+    global _last_connection_info
+    last = _last_connection_info
+    if ci is last[0]:
+        return last[1]
+    raw = _enc_connection_info(ci)
+    _last_connection_info = (ci, raw)
+    return raw
+
+
 def encode_monitoring_payload(msg: MonitoringMessage, version: str | FriVersion) -> bytes:
     """The bare protobuf bytes of a monitoring message (no 2.7 frame)."""
     v = get_version(version)
     out = bytearray()
     _put_bytes(out, 1, _enc_header(msg.header))
     if msg.robot_info is not None:
-        _put_bytes(out, 2, _enc_robot_info(msg.robot_info))
+        _put_bytes(out, 2, _robot_info_bytes(msg.robot_info))
     if msg.monitor_data is not None:
         _put_bytes(out, 3, _enc_monitor_data(msg.monitor_data, v))
     if msg.connection_info is not None:
-        _put_bytes(out, 4, _enc_connection_info(msg.connection_info))
+        _put_bytes(out, 4, _connection_info_bytes(msg.connection_info))
     if msg.ipo_data is not None:
         _put_bytes(out, 5, _enc_ipo_data(msg.ipo_data, v))
     _enc_transformation_list(out, 6, msg.requested_transformations, v, "requestedTransformations")
@@ -1036,6 +1085,8 @@ _new_timestamp = fast_constructor(TimeStamp)
 _new_monitor_data = fast_constructor(MonitorData)
 _new_ipo_data = fast_constructor(IpoData)
 _new_monitoring = fast_constructor(MonitoringMessage)
+_new_quaternion = fast_constructor(QuaternionTransformation)
+_new_redundancy = fast_constructor(RedundancyInformation)
 
 
 class MonitoringDecoder:
@@ -1118,7 +1169,7 @@ class MonitoringDecoder:
         """monitorData in the SDK layout (JointValues fields 1-5, timestamp 15), else generic."""
         end = len(buf)
         got: list = [None] * 6   # index = field number 1..5
-        ts = None
+        ts = force = cart = red = None
         pos = 0
         schema1 = self._schema1
         while pos < end:
@@ -1136,14 +1187,30 @@ class MonitoringDecoder:
                     raise DecodeError("truncated length-delimited field")
                 ts = _timestamp_fast(buf, pos + 2, pos + 2 + n)
                 pos += 2 + n
+            elif schema1:
+                return _dec_monitor_data(buf, 0, end, self.version)
+            elif key == 0x32 and pos + 52 <= end and buf[pos + 1:pos + 4] == b"\x32\x0a\x30":
+                # externalForce (2.x): a CartesianVector of 6 packed doubles
+                force = _finite_doubles(_DOUBLES6.unpack_from(buf, pos + 4), "externalForce")
+                pos += 52
+            elif key == 0x4A:   # measuredCartesianPose (2.x)
+                got_pose = _quaternion_sdk(buf, pos, end, "measuredCartesianPose")
+                if got_pose is None:
+                    return _dec_monitor_data(buf, 0, end, self.version)
+                cart, pos = got_pose
+            elif key == 0x52:   # measuredRedundancyInformation (2.x)
+                got_red = _redundancy_sdk(buf, pos, end, "measuredRedundancyInformation")
+                if got_red is None:
+                    return _dec_monitor_data(buf, 0, end, self.version)
+                red, pos = got_red
             else:
                 return _dec_monitor_data(buf, 0, end, self.version)
-        return _new_monitor_data(got[1], got[2], got[3], got[4], got[5], None, (), None, None, ts)
+        return _new_monitor_data(got[1], got[2], got[3], got[4], got[5], force, (), cart, red, ts)
 
     def _ipo_data(self, buf: bytes) -> IpoData:
         """ipoData in the joint layout (jointPosition, one-byte enums, trackingPerformance), else generic."""
         end = len(buf)
-        jp = mode = overlay = perf = None
+        jp = mode = overlay = perf = cart = red = None
         pos = 0
         while pos < end:
             key = buf[pos]
@@ -1164,12 +1231,51 @@ class MonitoringDecoder:
             elif key == 0x61 and pos + 9 <= end:
                 perf = _finite(_DOUBLE.unpack_from(buf, pos + 1)[0], "ipoData.trackingPerformance")
                 pos += 9
+            elif key == 0x12 and not self._schema1:   # cartesianPose (2.x, CARTESIAN_POSE mode)
+                got_pose = _quaternion_sdk(buf, pos, end, "ipoData.cartesianPose")
+                if got_pose is None:
+                    return _dec_ipo_data(buf, 0, end, self.version)
+                cart, pos = got_pose
+            elif key == 0x1A and not self._schema1:   # redundancyInformation (2.x)
+                got_red = _redundancy_sdk(buf, pos, end, "ipoData.redundancyInformation")
+                if got_red is None:
+                    return _dec_ipo_data(buf, 0, end, self.version)
+                red, pos = got_red
             else:
                 return _dec_ipo_data(buf, 0, end, self.version)
-        return _new_ipo_data(jp, None, None, mode, overlay, perf)
+        return _new_ipo_data(jp, cart, red, mode, overlay, perf)
 
 
 _KEY_BYTES7 = bytes(_KEYS7)
+_DOUBLES6 = struct.Struct("<6d")
+_DOUBLES7 = struct.Struct("<7d")
+
+
+def _quaternion_sdk(buf: bytes, pos: int, end: int, what: str) -> tuple[QuaternionTransformation, int] | None:
+    """The QuaternionTransformation field at ``pos`` in the SDK layout (name "", 7 packed doubles,
+    an optional timestamp) and the position after it, else None (the caller decodes generically)."""
+    if pos + 62 > end:
+        return None
+    n = buf[pos + 1]
+    a = pos + 2
+    b = a + n
+    if n >= 0x80 or b > end or buf[a:a + 4] != b"\x0a\x00\x12\x38":
+        return None
+    el = _finite_doubles(_DOUBLES7.unpack_from(buf, a + 4), what)
+    if n == 60:
+        return _new_quaternion("", el, None), b
+    if n > 62 and buf[a + 60] == 0x1A and buf[a + 61] == n - 62:
+        return _new_quaternion("", el, _timestamp_fast(buf, a + 62, b)), b
+    return None
+
+
+def _redundancy_sdk(buf: bytes, pos: int, end: int, what: str) -> tuple[RedundancyInformation, int] | None:
+    """The RedundancyInformation field at ``pos`` in the SDK layout (a one-byte strategy, then the
+    value) and the position after it, else None."""
+    if pos + 13 > end or buf[pos + 1] != 11 or buf[pos + 2] != 0x08 or buf[pos + 3] >= 0x80 or buf[pos + 4] != 0x11:
+        return None
+    strategy = _enum(RedundancyStrategy, buf[pos + 3], f"{what}.strategy")
+    return _new_redundancy(strategy, _finite(_DOUBLE.unpack_from(buf, pos + 5)[0], f"{what}.value")), pos + 13
 _DOUBLES7_STRIDE9 = struct.Struct("<" + "xd" * NUM_JOINTS)   # the 7 doubles of the SDK layout, keys skipped
 
 

@@ -82,3 +82,46 @@ def test_put_bytes_and_varints_match_the_wire_rules():
         ln = bytearray()
         codec._put_varint(ln, len(payload))
         assert out == key + ln + payload
+
+
+@pytest.mark.parametrize("version", ["1.15", "2.7"])
+def test_decode_command_fast_path_agrees_with_the_generic_decoder_on_mutated_replies(version):
+    import random
+
+    from vistad.io.fri.messages import COMMAND_MESSAGE_ID, CommandData, CommandMessage, Header
+
+    v = codec.get_version(version)
+    rng = random.Random(5)
+    q = (0.1, -0.2, 0.3, -1.4, 0.5, 1.1, -0.7)
+    seeds = [codec.encode_command_payload(CommandMessage(Header(COMMAND_MESSAGE_ID, i * 1000, i)), v) for i in (1, 300)]
+    seeds += [codec.encode_command_payload(CommandMessage(Header(COMMAND_MESSAGE_ID, 7 + i, 99999 + i), CommandData(q)), v)
+              for i in range(3)]
+    seeds.append(codec.encode_command_payload(CommandMessage(Header(COMMAND_MESSAGE_ID, 1, 2), CommandData(q, joint_torque=(0.0,) * 7)), v))
+    counts = {"ok": 0, "error": 0, "fast": 0}
+    for n in range(5000):
+        base = bytearray(rng.choice(seeds))
+        for _ in range(rng.choice((0, 1, 1, 2))):
+            k = rng.randrange(len(base))
+            op = rng.random()
+            if op < 0.6:
+                base[k] = rng.randrange(256)
+            elif op < 0.8:
+                base.insert(k, rng.randrange(256))
+            else:
+                del base[k]
+        buf = bytes(base)
+        try:
+            want = codec._decode_command_generic(buf, v)
+        except codec.DecodeError:
+            want = None
+        try:
+            got = codec.decode_command_payload(buf, v)
+        except codec.DecodeError:
+            got = None
+        assert got == want, buf.hex()
+        counts["ok" if want is not None else "error"] += 1
+        try:
+            counts["fast"] += codec._command_sdk(buf) is not None
+        except codec.DecodeError:
+            pass
+    assert counts["ok"] > 1000 and counts["error"] > 500 and counts["fast"] > 1000, counts

@@ -1040,6 +1040,31 @@ def decode_monitoring_payload(buf: bytes, version: str | FriVersion) -> Monitori
 def decode_command_payload(buf: bytes, version: str | FriVersion) -> CommandMessage:
     """A command message from bare protobuf bytes (no 2.7 frame)."""
     v = get_version(version)
+    fast = _command_sdk(buf)
+    if fast is not None:
+        return fast
+    return _decode_command_generic(buf, v)
+
+
+def _command_sdk(buf: bytes) -> CommandMessage | None:
+    """The SDK's joint reply read inline (the header, then nothing or commandData holding only a
+    jointPosition of 7 x tag + double), else None: the generic decoder gives the same message
+    for these bytes (tests/fri/test_fri_codec_fast_encode.py compares them on mutated replies)."""
+    n = len(buf)
+    if n < 2 or buf[0] != 0x0A or buf[1] >= 0x80 or 2 + buf[1] > n:
+        return None
+    b = 2 + buf[1]
+    if b == n:
+        return _new_command_message(_header_fast(buf, 2, b), None, None)
+    if n - b == 67 and buf[b + 1:b + 4] == b"\x41\x0a\x3f" and buf[b] == 0x12:
+        vals = _jv_sdk(buf, b + 4)
+        if vals is not None:
+            jp = _finite_doubles(vals, "commandData.jointPosition")
+            return _new_command_message(_header_fast(buf, 2, b), _new_command_data(jp, None, None, (), (), None, None), None)
+    return None
+
+
+def _decode_command_generic(buf: bytes, v: FriVersion) -> CommandMessage:
     kw: dict = {}
     for fn, wt, val in _fields(buf, 0, len(buf)):
         if fn == 1:
@@ -1087,6 +1112,8 @@ _new_ipo_data = fast_constructor(IpoData)
 _new_monitoring = fast_constructor(MonitoringMessage)
 _new_quaternion = fast_constructor(QuaternionTransformation)
 _new_redundancy = fast_constructor(RedundancyInformation)
+_new_command_data = fast_constructor(CommandData)
+_new_command_message = fast_constructor(CommandMessage)
 
 
 class MonitoringDecoder:

@@ -499,7 +499,12 @@ async def profile_reply(version: str, period_ms: int, cycles: int, use_cprofile:
     c._transport.close()
     sink = c._transport = _SinkTransport()
     if inner:
-        stages = {k: [] for k in ("handler", "decode", "command_data", "app.command", "encode", "sendto", "on_cycle")}
+        stages = {k: [] for k in ("handler", "decode", "command_data", "app.command", "encode", "sendto", "on_cycle",
+                                  "planner knot", "telemetry")}
+        # off the reply path, on the same loop: one knot (interpolator + IK + checks) per plan_step_ms,
+        # and the arm telemetry (forward kinematics of the measured joints) per datagram
+        out._plan_one = _CpuTimed(out._plan_one, stages["planner knot"])
+        out._publish_telemetry = _CpuTimed(out._publish_telemetry, stages["telemetry"])
         handler = _CpuTimed(c.datagram_received, stages["handler"])
         if hasattr(c, "_decoder"):
             c._decoder = _Proxy(c._decoder, "decode", stages["decode"], _CpuTimed)

@@ -171,10 +171,13 @@ def test_float_ik_step_matches_past_limits_far_targets_and_half_turns():
             assert a.residual_mm == pytest.approx(b.residual_mm, rel=1e-9)
 
 
-def test_fk_f_is_fk():
+def test_the_float_chain_is_the_numpy_chain():
+    """fk and fk_f (plain floats) against fk_all (4x4 numpy products of the DH matrices)."""
     rng = np.random.default_rng(0)
     for q in rng.uniform(_LO, _HI, (200, 7)):
+        M = fk_all(q)[-1]
         F = fk_f(q)
-        M = fk(q)
         np.testing.assert_allclose(np.array(F[:9]).reshape(3, 3).T, M[:3, :3], rtol=0, atol=1e-14)
         np.testing.assert_allclose(F[9:], M[:3, 3], rtol=0, atol=1e-11)
+        np.testing.assert_allclose(fk(q), M, rtol=0, atol=1e-11)
+        assert fk(q)[3].tolist() == [0.0, 0.0, 0.0, 1.0]

@@ -116,8 +116,13 @@ def fk_all(q: Any) -> np.ndarray:
 
 
 def fk(q: Any) -> np.ndarray:
-    """Flange (``lbr_link_ee``) pose in the base (``lbr_link_0``), 4x4, translation in mm."""
-    return fk_all(q)[-1]
+    """Flange (``lbr_link_ee``) pose in the base (``lbr_link_0``), 4x4, translation in mm.
+
+    Computed by the plain-float chain (:func:`fk_f`; the same as ``fk_all(q)[-1]`` to ~1e-13 mm,
+    at a third of its cost: the simulated robot calls it once per cycle)."""
+    a = _as_q(q)
+    xx, xy, xz, yx, yy, yz, zx, zy, zz, px, py, pz = _frames_f(a.tolist())[N_JOINTS]
+    return np.array(((xx, yx, zx, px), (xy, yy, zy, py), (xz, yz, zz, pz), (0.0, 0.0, 0.0, 1.0)))
 
 
 def _jacobian_from_frames(frames: np.ndarray) -> np.ndarray:
@@ -320,7 +325,7 @@ def _target_matrix(T_target: Any) -> np.ndarray | None:
 
 def _finite_q(q: Any, what: str) -> np.ndarray:
     a = _as_q(q)
-    if not np.all(np.isfinite(a)):
+    if sum([x - x for x in a.tolist()]) != 0.0:   # x - x is NaN for NaN and +-inf (cheaper than np.isfinite here)
         raise ValueError(f"{what} is not finite: {a!r}")
     return a
 

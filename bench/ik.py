@@ -1,6 +1,6 @@
 """Per-call cost of the arm kinematics on this machine: fk, jacobian, ik_step, full ik, and the
-Cartesian interpolator step. The FRI output calls interpolator.step + ik_step once per 1-10 ms
-cycle, so their sum should stay well under 1 ms.
+Cartesian interpolator step. The FRI output's planner runs interpolator.step + ik_step once per
+knot (plan_step_ms, 10 ms by default), off the reply path; their sum should stay well under 1 ms.
 
     .venv/bin/python bench/ik.py [--n 2000] [--seed 0]
 """

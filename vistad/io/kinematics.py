@@ -13,8 +13,12 @@ The model is the equivalent standard Denavit-Hartenberg chain of the lbr_descrip
 Joint i (1-based) turns about the z axis of DH frame i-1. The URDF chain itself is kept in
 :data:`URDF_JOINTS` and :func:`fk_urdf` so tests can prove the two agree.
 
-Every function here is a few small numpy operations on 4x4 / 6x7 arrays (tens of microseconds),
-so the FRI output can call :func:`ik_step` once per 1-10 ms cycle.
+:func:`fk` and :func:`ik_step` (the FRI output's planner runs one per knot, the simulated robot
+one fk per cycle) compute the chain, the Jacobian and the errors in plain floats, exploiting
+the 0 / +-pi/2 twists, and only the damped least squares in numpy (its SVD): on 3-vectors and
+4x4s a numpy call costs more than its arithmetic (measured 2.5-3x less CPU per ik_step, issue
+#18). :func:`fk_all`, :func:`jacobian` and :func:`ik` keep the numpy formulation, which the
+float one matches to ~1e-13 mm (tests/kinematics/test_kin_ik_floats.py).
 """
 
 from __future__ import annotations

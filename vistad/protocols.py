@@ -205,6 +205,36 @@ class Predictor(Protocol):
     def predict(self, t_future: float) -> tuple[float, float]: ...
 
 
+@dataclass(frozen=True)
+class CommandedPose:
+    """One magnet pose an actuation can command (twin frame, mm; ``spin_axis`` a unit vector),
+    with where the robot is when it is commanded (``robot_mm``, ``s_mm``, ``milestone``), for the
+    cell check. ``leg``: "forward" | "return"; ``kind``: "milestone" | "pose" | "shift" | "via"
+    (a waypoint of a routed move)."""
+
+    label: str
+    milestone: int
+    s_mm: float
+    leg: str
+    kind: str
+    magnet_mm: np.ndarray
+    spin_axis: np.ndarray
+    robot_mm: np.ndarray
+
+
+@runtime_checkable
+class DeclaresPoses(Protocol):
+    """An actuation that declares every magnet pose it can command, in the order a trip visits
+    them (both senses, stall shifts, waypoints), so that the cell check (``vistad cell check``
+    and the start-up check) checks what the arm will really be asked for. Declared with
+    ``declares_poses = True``. A classmethod: the check runs from the validated config, without
+    (and before) the plugin; ``config`` is the :class:`vistad.config.Config`, ``twin`` its twin.
+    Raises InputError/ConfigError for a plan that cannot be made or read."""
+
+    @classmethod
+    def commanded_poses(cls, options: Any, twin: "Twin", config: Any) -> list[CommandedPose]: ...
+
+
 PulseGate = Callable[[float], bool]
 """What a source that accepts pulse requests asks at each pulse opportunity (clock time t):
 fire (True) or skip (False). Sources declare ``accepts_pulse_requests = True`` and take the gate
@@ -264,8 +294,10 @@ OPTIONAL: dict[str, dict[str, Any]] = {
     "detector": {**_COMMON, "stats": _no_stats},
     # True: predict(t) -> (s_mm, std_mm) exists (a Predictor), for imaging policies
     "localizer": {**_COMMON, "predicts": False, "stats": _no_stats},
-    # the current leg's goal milestone index (None: none under way, or not known)
-    "actuation": {**_COMMON, "goal": None},
+    # goal: the current leg's goal milestone index (None: none under way, or not known);
+    # declares_poses, True: the class has commanded_poses (a DeclaresPoses), which the cell check
+    # checks; an actuation that does not declare them fails the cell check (its poses are unknown)
+    "actuation": {**_COMMON, "goal": None, "declares_poses": False},
     # controls_arm, True for an output that moves the arm: navigation needs it ready() to start
     # or resume; simulated, True for an arm output or rotor that moves nothing real (the bench's
     # emulators): a config with any other one is real hardware (vistad.config.real_hardware)

@@ -1,8 +1,12 @@
 """``vistad cell check``: is every magnet pose the plan can ask for reachable, and safe to reach?
 
-The plan (twin frame) is the actuation's: each milestone's actuator pose (the twin's
-``actuator_milestones``, or the actuation's standoff fallback), and, for the ``margin`` strategy,
-each ``shift_mm`` stall shift along the direction of travel. Both travel senses are checked
+The plan (twin frame) is what the actuation DECLARES it can command
+(:class:`vistad.protocols.DeclaresPoses`, ``commanded_poses``): for the milestone strategies each
+milestone's actuator pose (the twin's ``actuator_milestones``, or the actuation's standoff
+fallback) and, for ``margin``, each ``shift_mm`` stall shift along the direction of travel; for
+``planned`` the plan's poses (a PLAN.json or the start-up plan), their stall shifts and the
+waypoints of its routed moves (the approach from the start posture). An actuation that declares
+no poses fails the check. Both travel senses are checked
 always: the forward trip to the last milestone and the return trip to the first (the operator's
 ``reverse`` may ask for it whatever ``return_to_start`` says), each milestone visited in order
 with its shift excursion (to the shifted pose and back).
@@ -54,6 +58,7 @@ from vistad.cell.options import CellOptions
 from vistad.errors import InputError
 from vistad.io import kinematics
 from vistad.io.transforms import Pose, min_rotation_aligning, pose_from_config
+from vistad.protocols import CommandedPose, capability
 
 _Z = np.array([0.0, 0.0, 1.0])
 _JOINTS = tuple(f"A{i}" for i in range(1, 8))
@@ -63,18 +68,9 @@ _SAMPLE_MM = 20.0   # spacing of the clearance points along a link
 _NEAR_RAD = math.radians(30.0)   # a solution this close to the previous configuration ends the search
 
 
-@dataclass(frozen=True)
-class PlanPose:
-    """One magnet pose the plan can ask for (twin frame)."""
-
-    label: str
-    milestone: int
-    s_mm: float
-    leg: str                 # "forward" | "return"
-    kind: str                # "milestone" | "shift"
-    magnet_mm: np.ndarray
-    spin_axis: np.ndarray
-    robot_mm: np.ndarray     # where the robot is when the plan asks for it (the milestone)
+# One magnet pose the plan can ask for (twin frame): what the actuation declares (its
+# ``commanded_poses``, vistad.protocols.DeclaresPoses).
+PlanPose = CommandedPose
 
 
 @dataclass
@@ -182,8 +178,29 @@ class CellReport:
 
 
 # -- the plan -------------------------------------------------------------------------------------
+def commanded_poses(config: Any, twin: Any) -> list[PlanPose]:
+    """The poses the config's actuation declares it can command (vistad.protocols.DeclaresPoses),
+    in the order a trip visits them. InputError for an actuation that declares none (its poses
+    are unknown: nothing could be checked) or whose plan cannot be made or read."""
+    from vistad.errors import ConfigError
+
+    sel = config.slots["actuation"]
+    cls = sel.info.cls
+    if not capability(cls, "actuation", "declares_poses"):
+        raise InputError(f"[actuation] use = {sel.name!r}: the strategy does not declare the magnet poses it can command "
+                         "(vistad.protocols.DeclaresPoses); the cell check cannot check them")
+    try:
+        poses = list(cls.commanded_poses(sel.options, twin, config))
+    except ConfigError as e:
+        raise InputError(str(e)) from None
+    if not poses:
+        raise InputError(f"[actuation] use = {sel.name!r}: declares no magnet pose; nothing to check")
+    return poses
+
+
 def plan_poses(twin: Any, actuation_options: Any, shift_mm: float) -> list[PlanPose]:
-    """Every pose the plan can ask for, in the order the trip visits them (module docstring)."""
+    """Every pose a milestone strategy (``rotation``, ``margin``) can ask for, in the order the
+    trip visits them (module docstring): their ``commanded_poses``."""
     from vistad.plugins.actuation.base import Target, aimed_target
     from vistad.twin.actuator import ActuatorOptions, actuator_milestones
 
@@ -404,7 +421,7 @@ def check_cell(config: Any, *, twin: Any = None) -> CellReport:
 
         twin = Twin.load(config.resolve(config.navigation.twin))
     act = config.slots["actuation"].options
-    shift = float(getattr(act, "shift_mm", 0.0) or 0.0)   # only the margin strategy shifts
+    shift = float(getattr(act, "shift_mm", 0.0) or 0.0)   # for the report's settings only
     where = f"{config.path}: [output.fri]"
     M_fm = np.array(pose_from_config(fri.flange_to_magnet, f"{where} flange_to_magnet").matrix)
     M_bt = _base_from_twin(config, fri, where, M_fm, cell)
@@ -413,7 +430,12 @@ def check_cell(config: Any, *, twin: Any = None) -> CellReport:
     lo_ws = np.asarray(safety.workspace_min_mm, dtype=float)
     hi_ws = np.asarray(safety.workspace_max_mm, dtype=float)
 
-    poses = plan_poses(twin, act, shift)
+    try:
+        poses = commanded_poses(config, twin)
+    except InputError as e:
+        # the daemon refuses to arm on a failed report: a plan that cannot be checked is not armed
+        return CellReport([], [], [CellFailure(f"[actuation] {config.slots['actuation'].name}", -1, (str(e),))],
+                          settings={"shift_mm": shift})
     q = cell.start_q_rad.copy()
     if not kinematics.within_limits(q):
         raise InputError(f"{config.path}: [cell] start_q_deg = {list(cell.start_q_deg)}: outside the joint limits")
@@ -503,8 +525,11 @@ def check_cell(config: Any, *, twin: Any = None) -> CellReport:
                                 "joint_margin_deg": cell.joint_margin_deg})
 
 
+_KIND_NAMES = {"milestone": "actuator pose", "pose": "plan pose", "shift": "margin shift", "via": "waypoint of a routed move"}
+
+
 def _describe(pp: PlanPose) -> str:
-    what = "actuator pose" if pp.kind == "milestone" else "margin shift"
+    what = _KIND_NAMES.get(pp.kind, pp.kind)
     return f"milestone {pp.milestone} (s = {pp.s_mm:.1f} mm, {pp.leg} trip, {what}, '{pp.label}')"
 
 

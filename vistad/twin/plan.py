@@ -210,58 +210,218 @@ class Plan:
         write_json_atomic(path, self.to_json())
 
     @classmethod
-    def load(cls, path: str | Path, twin: Twin | None = None) -> "Plan":
+    def load(cls, path: str | Path, twin: Twin | None = None, expect: "PlanExpect | None" = None) -> "Plan":
+        """Read a PLAN.json strictly (:meth:`from_json`). NaN/Infinity are read so that the
+        error can name their key (they are then refused like any other bad number)."""
         import json
 
         path = Path(path)
+        from vistad import jsonio
+
+        data = jsonio.read_bytes(path, "plan file")
         try:
-            raw = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(f"{path}: plan file not found") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise InputError(f"{path}: cannot read plan file ({e})") from None
-        return cls.from_json(raw, source=str(path), twin=twin)
+            raw = json.loads(data.decode("utf-8-sig"))
+        except UnicodeDecodeError:
+            raise InputError(f"{path}: not a UTF-8 text file; expected a vistad plan (JSON)") from None
+        except (json.JSONDecodeError, RecursionError, ValueError) as e:
+            raise InputError(f"{path}: cannot read plan file (not JSON: {e})") from None
+        return cls.from_json(raw, source=str(path), twin=twin, expect=expect)
 
     @classmethod
-    def from_json(cls, raw: Any, source: str = "<plan>", twin: Twin | None = None) -> "Plan":
-        if not isinstance(raw, dict) or raw.get("format") != PLAN_FORMAT:
+    def from_json(cls, raw: Any, source: str = "<plan>", twin: Twin | None = None,
+                  expect: "PlanExpect | None" = None) -> "Plan":
+        """A plan from its JSON, every key checked: one line ``SOURCE: key 'K' = V, expected E``
+        for a wrong type, a non-finite number (anywhere in the file), a reversed stretch, a
+        switch point outside the stretches or [0, L], a plan for another twin (its ``twin_id``,
+        its ``length_mm``) and, with ``expect``, another cell or band or a pose outside the
+        effective [safety] workspace/band or nearer the vessel than the band's minimum."""
+        from vistad.jsonio import Node, _find_nonfinite
+
+        root = Node(raw, source).expect_object("a vistad plan (a JSON object)")
+        if root.string("format", None) != PLAN_FORMAT:
             raise InputError(f"{source}: not a vistad plan (expected \"format\": \"{PLAN_FORMAT}\")")
-        if twin is not None and raw.get("twin_id") != twin_id(twin):
-            raise InputError(f"{source}: key 'twin_id' = {raw.get('twin_id')!r} does not match the twin "
+        bad = _find_nonfinite(raw)
+        if bad is not None:
+            where, value = bad
+            key = where.lstrip(".")
+            parent = _parent_value(raw, key)
+            raise InputError(f"{source}: key '{_short_key(key)}' = {_fmt_json(parent)}, expected finite numbers (JSON has no NaN or Infinity)")
+        root.integer("format_version", choices=(PLAN_FORMAT_VERSION,))
+        tid = root.string("twin_id")
+        if twin is not None and tid != twin_id(twin):
+            raise InputError(f"{source}: key 'twin_id' = {tid!r} does not match the twin "
                              f"({twin_id(twin)}); expected a plan made for this twin (vistad twin plan)")
-        try:
-            poses = []
-            for i, p in enumerate(raw["poses"]):
-                pos = np.asarray(p["position_mm"], dtype=float)
-                spin = np.asarray(p["spin_axis"], dtype=float)
-                if pos.shape != (3,) or spin.shape != (3,) or not (np.all(np.isfinite(pos)) and np.all(np.isfinite(spin))):
-                    raise ValueError(f"poses[{i}]: position_mm and spin_axis must be 3 finite numbers")
-                n = float(np.linalg.norm(spin))
-                if abs(n - 1.0) > 1e-3:
-                    raise ValueError(f"poses[{i}].spin_axis is not a unit vector (norm {n:.4f})")
-                if p["motor_sign"] not in (1, -1):
-                    raise ValueError(f"poses[{i}].motor_sign = {p['motor_sign']!r}, expected 1 or -1")
-                a, b = (float(x) for x in p["stretch_mm"])
-                fa, fb = (float(x) for x in p["feasible_mm"])
-                d0, d1 = (float(x) for x in p["distance_mm"])
-                poses.append(PlannedPose(pos, spin / n, int(p["motor_sign"]), a, b, fa, fb, float(p["worst_mismatch_deg"]),
-                                         float(p["min_field_mT"]), (d0, d1), float(p["max_pull_mN"]),
-                                         None if p.get("joints_deg") is None else tuple(float(q) for q in p["joints_deg"])))
-            sw = tuple(float(x) for x in raw["switch_s_mm"])
-            if not poses or len(sw) != len(poses) - 1 or any(b <= a for a, b in zip(sw, sw[1:])):
-                raise ValueError("switch_s_mm must hold len(poses) - 1 increasing values")
-            prof = raw["retention_along_s"]
-            ps = np.asarray(prof["s_mm"], dtype=float)
-            pm = np.asarray(prof["mismatch_deg"], dtype=float)
-            if ps.shape != pm.shape or ps.ndim != 1 or not np.all(np.isfinite(pm)):
-                raise ValueError("retention_along_s: s_mm and mismatch_deg must be equal-length lists of numbers")
-            h = float(raw["hysteresis_mm"])
-            if not (math.isfinite(h) and h >= 0):
-                raise ValueError(f"hysteresis_mm = {h!r}, expected >= 0")
-            return cls(tuple(poses), sw, h, float(raw["length_mm"]), str(raw.get("twin_id")), ps, pm,
-                       dict(raw.get("options") or {}), float(raw.get("plan_s", 0.0)))
-        except (KeyError, TypeError, ValueError) as e:
-            raise InputError(f"{source}: malformed plan ({e}); expected the output of vistad twin plan") from None
+        length = root.number("length_mm", positive=True, unit="mm")
+        if twin is not None:
+            L = float(twin_length_mm(twin))
+            if abs(length - L) > 1e-2:
+                raise InputError(f"{source}: key 'length_mm' = {length:g}, expected the twin's length {L:.4f} mm")
+        h = root.number("hysteresis_mm", minimum=0.0, maximum=20.0, unit="mm")
+        nodes = root.items("poses", min_len=1)
+        if not nodes:
+            raise InputError(f"{source}: key 'poses' = [], expected at least one pose")
+        poses = []
+        for n in nodes:
+            pos = n.array("position_mm", (3,))
+            spin = n.array("spin_axis", (3,))
+            norm = float(np.linalg.norm(spin))
+            if abs(norm - 1.0) > 1e-3:
+                raise InputError(f"{source}: key '{n.key_path('spin_axis')}' = {spin.tolist()}, expected a unit vector (norm {norm:.4f})")
+            sign = n.integer("motor_sign", choices=(1, -1))
+            if not isinstance(n.value["motor_sign"], int):   # 1.0 is not a sign
+                raise InputError(f"{source}: key '{n.key_path('motor_sign')}' = {n.value['motor_sign']!r}, expected 1 or -1")
+            a, b = _pair(n, "stretch_mm", 0.0, length)
+            fa, fb = _pair(n, "feasible_mm", 0.0, length)
+            if not (fa <= a + 2e-3 and b <= fb + 2e-3):
+                raise InputError(f"{source}: key '{n.key_path('feasible_mm')}' = {[fa, fb]}, expected a range containing "
+                                 f"'{n.key_path('stretch_mm')}' = {[a, b]}")
+            d0, d1 = _pair(n, "distance_mm", 0.0, None)
+            worst = n.number("worst_mismatch_deg", minimum=0.0, maximum=180.0, unit="deg")
+            field_mT = n.number("min_field_mT", minimum=0.0, unit="mT")
+            pull = n.number("max_pull_mN", minimum=0.0, unit="mN")
+            joints = n.array("joints_deg", (7,), None, allow_null=True)
+            poses.append(PlannedPose(pos, spin / norm, int(sign), a, b, fa, fb, worst, field_mT, (d0, d1), pull,
+                                     None if joints is None else tuple(float(q) for q in joints)))
+        sw_node = root.array("switch_s_mm", (len(poses) - 1,), expected=f"a list of {len(poses) - 1} switch points (one fewer than the poses)") \
+            if len(poses) > 1 else np.asarray(root.sequence("switch_s_mm"), dtype=float)
+        if len(poses) == 1 and len(sw_node):
+            raise InputError(f"{source}: key 'switch_s_mm' = {sw_node.tolist()}, expected [] for a one-pose plan")
+        sw = tuple(float(x) for x in sw_node)
+        if poses[0].s_from_mm > 2e-3 or poses[-1].s_to_mm < length - 2e-3:
+            raise InputError(f"{source}: key 'poses' stretches cover {poses[0].s_from_mm:g}..{poses[-1].s_to_mm:g} mm, "
+                             f"expected the whole path 0..{length:g} mm")
+        for k, x in enumerate(sw):
+            lo_, hi_ = poses[k + 1].s_from_mm, poses[k].s_to_mm
+            if not (-2e-3 <= x - h and x + h <= length + 2e-3 and (k == 0 or x > sw[k - 1])):
+                raise InputError(f"{source}: key 'switch_s_mm[{k}]' = {x:g}, expected increasing points inside "
+                                 f"[hysteresis, length - hysteresis] = [{h:g}, {length - h:g}] mm")
+            if not (lo_ - 2e-3 <= x - h and x + h <= hi_ + 2e-3):
+                raise InputError(f"{source}: key 'switch_s_mm[{k}]' = {x:g}, expected a point whose hysteresis band "
+                                 f"({x - h:g}..{x + h:g} mm) lies inside the overlap of 'poses[{k}].stretch_mm' and "
+                                 f"'poses[{k + 1}].stretch_mm' ({lo_:g}..{hi_:g} mm)")
+        prof = root.child("retention_along_s").expect_object()
+        ps = prof.array("s_mm", (None,), min_rows=2)
+        pm = prof.array("mismatch_deg", (len(ps),), expected=f"a list of {len(ps)} numbers (one per 'retention_along_s.s_mm')")
+        opts = root.mapping("options", {}) or {}
+        plan = cls(tuple(poses), sw, h, length, tid, ps, pm, dict(opts), root.number("plan_s", 0.0, minimum=0.0))
+        if expect is not None:
+            expect.check(plan, source)
+        return plan
+
+
+def _short_key(key: str) -> str:
+    """'poses[1].feasible_mm[0]' -> 'poses[1].feasible_mm' (the key that holds the bad number)."""
+    k = key
+    while k.endswith("]") and "[" in k:
+        k2 = k[: k.rindex("[")]
+        if k2.endswith("]") or not k2:
+            break
+        return k2
+    return k
+
+
+def _parent_value(raw: Any, key: str) -> Any:
+    import re
+
+    short = _short_key(key)
+    v = raw
+    for part in re.findall(r"[^.\[\]]+|\[\d+\]", short):
+        v = v[int(part[1:-1])] if part.startswith("[") else v[part]
+    return v
+
+
+def _fmt_json(v: Any) -> str:
+    def one(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return "nan" if math.isnan(x) else ("inf" if x > 0 else "-inf")
+        if isinstance(x, list):
+            return "[" + ", ".join(one(y) for y in x) + "]"
+        return repr(x)
+    r = one(v)
+    return r if len(r) <= 80 else r[:77] + "..."
+
+
+def _pair(n: Any, key: str, lo: float | None, hi: float | None) -> tuple[float, float]:
+    """[from, to] with from <= to, both finite, inside [lo, hi] (mm)."""
+    v = n.value.get(key) if isinstance(n.value, dict) else None
+    rng = f" inside [{lo:g}, {hi:g}] mm" if lo is not None and hi is not None else (f" >= {lo:g} mm" if lo is not None else "")
+    want = f"two finite numbers [from, to] with from <= to{rng}"
+    if key not in n.value:
+        raise InputError(f"{n.source}: missing key '{n.key_path(key)}'")
+    ok = isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+    if ok:
+        a, b = float(v[0]), float(v[1])
+        tol = 1e-3
+        ok = a <= b and (lo is None or a >= lo - tol) and (hi is None or b <= hi + tol)
+    if not ok:
+        raise InputError(f"{n.source}: key '{n.key_path(key)}' = {_fmt_json(v)}, expected {want}")
+    return float(v[0]), float(v[1])
+
+
+def twin_length_mm(twin: Twin) -> float:
+    c = np.asarray(twin.centerline_mm, dtype=float)
+    return float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum())
+
+
+@dataclass(frozen=True)
+class PlanExpect:
+    """What a loaded plan must agree with: the effective config's cell and [safety] limits (twin
+    frame, mm). ``vessel_clearance_mm``: no pose nearer the vessel centerline."""
+
+    options: PlanOptions
+    workspace_min_mm: np.ndarray
+    workspace_max_mm: np.ndarray
+    centerline_mm: np.ndarray
+    vessel_clearance_mm: float
+
+    def check(self, plan: "Plan", source: str) -> None:
+        o, got = self.options, plan.options
+        for key in ("min_distance_mm", "max_distance_mm"):
+            v = got.get(key)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and abs(float(v) - getattr(o, key)) <= 1e-6):
+                raise InputError(f"{source}: key 'options.{key}' = {v!r}, but the effective config has [safety] {key} = "
+                                 f"{getattr(o, key):g}: the plan was made for another distance band; re-plan with this config "
+                                 "(`vistad twin plan TWIN.json -c CONFIG -o PLAN.json`)")
+        for key in ("base_from_twin", "flange_to_magnet"):
+            v, want = got.get(key), getattr(o, key)
+            same = (v is None and want is None)
+            if v is not None and want is not None:
+                try:
+                    A = np.asarray(v, dtype=float)
+                    same = A.shape == (4, 4) and bool(np.all(np.isfinite(A))) and \
+                        float(np.max(np.abs(A - np.asarray(want, dtype=float)))) <= 1e-3
+                except (TypeError, ValueError):
+                    same = False
+            if not same:
+                w = None if want is None else [[round(float(x), 6) for x in row] for row in want]
+                raise InputError(f"{source}: key 'options.{key}' = {_fmt_json(v)}, but the effective [output.fri] {key} is "
+                                 f"{_fmt_json(w)}: the plan was made for another cell; re-plan with this config")
+        lo, hi = o.min_distance_mm, o.max_distance_mm
+        for j, p in enumerate(plan.poses):
+            d0, d1 = p.distance_mm
+            if not (lo - 1e-6 <= d0 and d1 <= hi + 1e-6):
+                raise InputError(f"{source}: key 'poses[{j}].distance_mm' = {[d0, d1]}, expected inside the effective "
+                                 f"[safety] band {lo:g}..{hi:g} mm")
+            P = p.position_mm
+            if np.any(P < self.workspace_min_mm - 1e-6) or np.any(P > self.workspace_max_mm + 1e-6):
+                raise InputError(f"{source}: key 'poses[{j}].position_mm' = {np.round(P, 3).tolist()}, expected inside the "
+                                 f"effective [safety] workspace {self.workspace_min_mm.tolist()}..{self.workspace_max_mm.tolist()} mm")
+            dv = float(np.sqrt(((self.centerline_mm - P) ** 2).sum(-1).min()))
+            if dv < self.vessel_clearance_mm:
+                raise InputError(f"{source}: key 'poses[{j}].position_mm' = {np.round(P, 3).tolist()} is {dv:.1f} mm from "
+                                 f"the vessel, expected at least {self.vessel_clearance_mm:g} mm (outside the vessel)")
+        # the distances the plan claims are checked against the twin: a pose whose stretch the
+        # robot crosses nearer than the band's minimum is refused whatever 'distance_mm' says
+        s_c = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.centerline_mm, axis=0), axis=1))])
+        for j, p in enumerate(plan.poses):
+            sel = (s_c >= p.feasible_from_mm - 1e-6) & (s_c <= p.feasible_to_mm + 1e-6)
+            if not np.any(sel):
+                continue
+            d = np.linalg.norm(self.centerline_mm[sel] - p.position_mm, axis=1)
+            if float(d.min()) < lo - 0.5 or float(d.max()) > hi + 0.5:
+                raise InputError(f"{source}: key 'poses[{j}]' keeps the magnet {float(d.min()):.1f}..{float(d.max()):.1f} mm from "
+                                 f"the robot over its feasible range {p.feasible_from_mm:g}..{p.feasible_to_mm:g} mm "
+                                 f"(the twin's centerline), expected inside the effective [safety] band {lo:g}..{hi:g} mm")
 
 
 def twin_id(twin: Twin) -> str:
@@ -863,3 +1023,164 @@ def comparison_series(twin: Twin, plan: Plan) -> dict[str, tuple[np.ndarray, np.
         f"adaptive ({len(a.s_mm)} milestones)": (s, ada),
         f"planned ({len(plan.poses)} poses)": (s, np.asarray(plan.profile_mismatch_deg, dtype=float)),
     }
+
+
+# -- routed moves: the approach to a pose and any long move -----------------------------------------
+
+@dataclass(frozen=True)
+class RouteLimits:
+    """What every intermediate magnet position of a move must keep (twin frame, mm).
+
+    ``centerline_mm``: the vessel (its centerline samples); the magnet stays at least
+    ``clearance_mm`` from it on the way (exact segment-to-sample distances) (or, near an end of the move that is itself nearer, no
+    nearer than that end). Waypoints (commanded) lie inside the distance band
+    ``min_distance_mm..max_distance_mm`` of the waiting robot and the workspace box; the way
+    between them no nearer the robot than ``min_distance_mm``; no step longer than
+    ``max_step_mm`` (the command validator's limit)."""
+
+    centerline_mm: np.ndarray
+    min_distance_mm: float
+    max_distance_mm: float
+    workspace_min_mm: np.ndarray
+    workspace_max_mm: np.ndarray
+    max_step_mm: float
+    clearance_mm: float
+    band_margin_mm: float = 5.0
+
+    @classmethod
+    def of(cls, twin: Twin, safety: dict[str, Any], clearance_mm: float | None = None) -> "RouteLimits":
+        """From the effective ``[safety]`` table (every layer, defaults filled in)."""
+        lo = float(safety["min_distance_mm"])
+        return cls(np.asarray(twin.centerline_mm, dtype=float), lo, float(safety["max_distance_mm"]),
+                   np.asarray(safety["workspace_min_mm"], dtype=float), np.asarray(safety["workspace_max_mm"], dtype=float),
+                   float(safety["max_step_mm"]), lo if clearance_mm is None else float(clearance_mm))
+
+    def vessel_distance(self, P: np.ndarray) -> np.ndarray:
+        """Distance (mm) from each row of ``P`` (K, 3) to the nearest centerline sample."""
+        P = np.atleast_2d(P)
+        d2 = ((P[:, None, :] - self.centerline_mm[None, :, :]) ** 2).sum(-1)
+        return np.sqrt(d2.min(axis=1))
+
+    def waypoint_problem(self, P: np.ndarray, robot: np.ndarray) -> str | None:
+        """Why a commanded waypoint is not allowed, or None."""
+        d = float(np.linalg.norm(P - robot))
+        if not self.min_distance_mm <= d <= self.max_distance_mm:
+            return f"{d:.1f} mm from the robot, outside {self.min_distance_mm:g}..{self.max_distance_mm:g} mm"
+        if np.any(P < self.workspace_min_mm) or np.any(P > self.workspace_max_mm):
+            return "outside the workspace box"
+        v = float(self.vessel_distance(P)[0])
+        if v < self.clearance_mm:
+            return f"{v:.1f} mm from the vessel (clearance {self.clearance_mm:g} mm)"
+        return None
+
+    def segment_problem(self, a: np.ndarray, b: np.ndarray, robot: np.ndarray, check_step: bool = True) -> str | None:
+        """Why the straight magnet path a -> b is not allowed, or
+        None. ``check_step`` False: ``a`` is not a commanded target (the arm's measured start),
+        so the validator's step limit does not apply to this move."""
+        L = float(np.linalg.norm(b - a))
+        if check_step and L > self.max_step_mm + 1e-6:
+            return f"{L:.1f} mm in one step (max_step_mm {self.max_step_mm:g})"
+        if np.any(np.minimum(a, b) < self.workspace_min_mm - 1e-6) or np.any(np.maximum(a, b) > self.workspace_max_mm + 1e-6):
+            return "leaves the workspace box"   # a box is convex: the ends decide
+        ends = np.stack([a, b])
+        v_end = self.vessel_distance(ends)
+        dv = _seg_point_distance(a[None], b[None], self.centerline_mm)[0]
+        need_v = min(self.clearance_mm, float(v_end.min())) - _TOL_MM
+        if float(dv.min()) < need_v:
+            i = int(np.argmin(dv))
+            return (f"passes {float(dv[i]):.1f} mm from the vessel (s sample {i}, at {np.round(self.centerline_mm[i], 1).tolist()}; "
+                    f"clearance {self.clearance_mm:g} mm)")
+        r_end = np.linalg.norm(ends - robot, axis=1)
+        dr = float(_seg_point_distance(a[None], b[None], np.asarray(robot, dtype=float)[None])[0, 0])
+        if dr < min(self.min_distance_mm, float(r_end.min())) - _TOL_MM:
+            return f"passes {dr:.1f} mm from the robot (min_distance_mm {self.min_distance_mm:g})"
+        return None
+
+
+_TOL_MM = 0.05
+
+
+def _seg_point_distance(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Distance (E, M) from each of M points C to each of E segments A[e]-B[e] (exact)."""
+    d = B - A                                         # (E, 3)
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+    u = np.einsum("emk,ek->em", C[None, :, :] - A[:, None, :], d) / dd[:, None]
+    u = np.clip(u, 0.0, 1.0)
+    Q = A[:, None, :] + u[..., None] * d[:, None, :]
+    return np.linalg.norm(Q - C[None, :, :], axis=-1)
+
+
+def route(start_mm: np.ndarray, target_mm: np.ndarray, robot_mm: np.ndarray, lim: RouteLimits,
+          start_commanded: bool = True, n_dirs: int = 64) -> list[np.ndarray]:
+    """The waypoints (twin mm) to command before ``target_mm`` so that the magnet gets there from
+    ``start_mm`` safely while the robot waits at ``robot_mm``: [] when the straight move is
+    allowed (:meth:`RouteLimits.segment_problem`). Otherwise the shortest way (each step's length
+    weighted by the field at the robot, (min_distance / distance)^4, so the way keeps to the far
+    side of the band) through candidate waypoints on three shells about the robot inside the
+    distance band (``n_dirs`` directions each), every waypoint inside the band, the workspace and
+    the vessel clearance, every step at most ``max_step_mm`` and clear of the vessel and the
+    robot (exact segment distances). ``start_commanded`` False: the start is the arm's measured
+    pose, not a command (its first leg is not step-limited, as the validator has no previous
+    target then). Raises InputError when no route exists (the move must not be made)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    a = np.asarray(start_mm, dtype=float)
+    b = np.asarray(target_mm, dtype=float)
+    r = np.asarray(robot_mm, dtype=float)
+    first = lim.segment_problem(a, b, r, check_step=start_commanded)
+    if first is None:
+        return []
+    lo, hi = lim.min_distance_mm, lim.max_distance_mm
+    m = min(lim.band_margin_mm, 0.25 * (hi - lo))
+    radii = np.unique(np.array([lo + m, 0.5 * (lo + hi), hi - m]))
+    dirs = _fib_sphere(n_dirs)
+    N = np.concatenate([r + R * dirs for R in radii])
+    ok = np.all(N >= lim.workspace_min_mm, axis=1) & np.all(N <= lim.workspace_max_mm, axis=1)
+    ok &= lim.vessel_distance(N) >= lim.clearance_mm
+    N = N[ok]
+    nodes = np.concatenate([a[None], b[None], N])       # 0: start, 1: target
+    K = len(nodes)
+    vd = lim.vessel_distance(nodes)
+    rd = np.linalg.norm(nodes - r, axis=1)
+    ii, jj = np.triu_indices(K, 1)
+    L = np.linalg.norm(nodes[jj] - nodes[ii], axis=1)
+    free = (ii == 0) & (not start_commanded)
+    keep = (L <= lim.max_step_mm + 1e-6) | free
+    keep &= ~((ii == 0) & (jj == 1))                      # the straight move failed above
+    ii, jj, L = ii[keep], jj[keep], L[keep]
+    C = lim.centerline_mm[:: max(1, len(lim.centerline_mm) // 120)]
+    good = np.ones(len(ii), dtype=bool)
+    for k0 in range(0, len(ii), 4000):
+        sl = slice(k0, k0 + 4000)
+        A, B = nodes[ii[sl]], nodes[jj[sl]]
+        dv = _seg_point_distance(A, B, C).min(axis=1)
+        need_v = np.minimum(lim.clearance_mm, np.minimum(vd[ii[sl]], vd[jj[sl]])) + 0.2 - _TOL_MM
+        dr = _seg_point_distance(A, B, r[None])[:, 0]
+        need_r = np.minimum(lo, np.minimum(rd[ii[sl]], rd[jj[sl]])) - _TOL_MM
+        good[sl] = (dv >= need_v) & (dr >= need_r)
+    ii, jj, L = ii[good], jj[good], L[good]
+    w = L * (1.0 + (lo / np.minimum(rd[ii], rd[jj])) ** 4)
+    G = csr_matrix((np.concatenate([w, w]), (np.concatenate([ii, jj]), np.concatenate([jj, ii]))), shape=(K, K))
+    dist, pred = dijkstra(G, indices=0, return_predecessors=True)
+    if not np.isfinite(dist[1]):
+        raise InputError(f"no safe route for the magnet from {np.round(a, 1).tolist()} to {np.round(b, 1).tolist()} mm "
+                         f"with the robot at {np.round(r, 1).tolist()} mm (the straight move {first}; no way through "
+                         f"waypoints inside the {lo:g}..{hi:g} mm band, the workspace and {lim.clearance_mm:g} mm from the vessel)")
+    path: list[int] = []
+    k = int(pred[1])
+    while k > 0:
+        path.append(k)
+        k = int(pred[k])
+    pts = [nodes[k].copy() for k in reversed(path)]
+    # the exact check of what will be commanded (the graph used a subsampled vessel)
+    chain = [a] + pts + [b]
+    for p in pts:
+        bad = lim.waypoint_problem(p, r)
+        if bad:
+            raise InputError(f"no safe route for the magnet: waypoint {np.round(p, 1).tolist()} {bad}")
+    for n, (p, q) in enumerate(zip(chain[:-1], chain[1:])):
+        bad = lim.segment_problem(p, q, r, check_step=start_commanded or n > 0)
+        if bad:
+            raise InputError(f"no safe route for the magnet: the step {np.round(p, 1).tolist()} -> {np.round(q, 1).tolist()} {bad}")
+    return pts

@@ -132,6 +132,15 @@ class EventActuation:
     name: ClassVar[str] = ""
     kind: ClassVar[str] = "actuation"
     Options: ClassVar[type] = ActuationOptions
+    declares_poses: ClassVar[bool] = True   # vistad.protocols.DeclaresPoses: commanded_poses below
+
+    @classmethod
+    def commanded_poses(cls, options: ActuationOptions, twin: Any, config: Any) -> list:
+        """Every magnet pose this strategy can command (twin frame), for the cell check: each
+        milestone's actuator pose, both senses (a milestone strategy without stall shifts)."""
+        from vistad.cell.check import plan_poses
+
+        return plan_poses(twin, options, 0.0)
 
     def __init__(self, options: ActuationOptions, ctx: "PluginContext") -> None:
         if ctx.twin is None:

@@ -16,6 +16,7 @@ moves about ``fps * spacing_mm / speed_mm_s`` times as often as ``rotation`` (ab
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,32 @@ class ContinuousActuation(EventActuation):
     @dataclass(frozen=True)
     class Options(ActuationOptions):
         """The ``[actuation.continuous]`` table: the shared actuation options."""
+
+    @classmethod
+    def commanded_poses(cls, options: "ContinuousActuation.Options", twin: Any, config: Any) -> list:
+        """The re-aimed poses at each milestone and at the midpoints to its neighbours (the
+        robot anywhere in the cell gets milestone i's offset), both senses."""
+        from vistad.plugins.actuation.base import EventActuation
+        from vistad.protocols import CommandedPose
+
+        base = EventActuation.commanded_poses(options, twin, config)
+        fwd = [p for p in base if p.leg == "forward"]
+        ms = np.asarray(twin.milestones_mm, dtype=float)
+        s = np.asarray(twin.milestone_s_mm, dtype=float)
+        out = []
+        for leg, order in (("forward", range(len(fwd))), ("return", range(len(fwd) - 1, -1, -1))):
+            for i in order:
+                p = fwd[i]
+                off = np.asarray(p.magnet_mm, dtype=float) - ms[i]
+                for j in (i - 1, i, i + 1) if leg == "forward" else (i + 1, i, i - 1):
+                    if not 0 <= j < len(fwd):
+                        continue
+                    robot = ms[i] if j == i else 0.5 * (ms[i] + ms[j])
+                    t = aimed_target(robot, robot + off, np.asarray(twin.tangents[i], dtype=float), like_spin_axis=p.spin_axis)
+                    out.append(CommandedPose(f"m{i} {leg[:3]} @{'mid' if j != i else 'ms'}{'' if j == i else j}", i,
+                                             float(s[i] if j == i else 0.5 * (s[i] + s[j])), leg, "milestone",
+                                             t.position_mm, t.spin_axis, robot))
+        return out
 
     def __init__(self, options: "ContinuousActuation.Options", ctx) -> None:
         super().__init__(options, ctx)

@@ -56,6 +56,14 @@ class MarginActuation(RotationActuation):
         stall_window_s: float = field(default=2.0, metadata={"min": 0.05, "help": "window over which progress is measured (s)"})
         max_attempts: int = field(default=3, metadata={"min": 1, "help": "failed margin attempts in one stall before a HOLD fault"})
 
+    @classmethod
+    def commanded_poses(cls, options: "MarginActuation.Options", twin: Any, config: Any) -> list:
+        """Each milestone's actuator pose and its ``shift_mm`` stall shift (and the release
+        back), both senses (vistad.protocols.DeclaresPoses)."""
+        from vistad.cell.check import plan_poses
+
+        return plan_poses(twin, options, float(options.shift_mm))
+
     def __init__(self, options: "MarginActuation.Options", ctx) -> None:
         super().__init__(options, ctx)
         self.options: MarginActuation.Options = options

@@ -58,12 +58,13 @@ def test_a_guard_wider_than_the_overlap_is_refused(straight, tmp_path):
 
 
 def test_a_plan_whose_next_pose_is_feasible_only_past_the_switch_is_refused(straight, tmp_path):
-    with pytest.raises(ConfigError, match="pose 1 is feasible only from s = 36.20"):
+    # refused at reading: the feasible range must contain the stretch (and so the switch point)
+    with pytest.raises(ConfigError, match=r"key 'poses\[1\].feasible_mm' = \[36.2, 80.0\], expected a range containing"):
         _make(straight, tmp_path, _plan_json(straight, ((0.0, 45.0), (36.2, 80.0), (60.0, 100.0))))
 
 
 def test_a_plan_whose_pose_ends_before_the_switch_back_is_refused(straight, tmp_path):
-    with pytest.raises(ConfigError, match="pose 0 is feasible only up to s = 34.00"):
+    with pytest.raises(ConfigError, match=r"key 'poses\[0\].feasible_mm' = \[0.0, 34.0\], expected a range containing"):
         _make(straight, tmp_path, _plan_json(straight, ((0.0, 34.0), (25.0, 80.0), (60.0, 100.0))))
 
 
@@ -94,7 +95,7 @@ def test_a_loaded_plan_outside_the_effective_band_is_refused_at_start_up():
     """flow.toml ships a PLAN.json made for 60..130 mm; narrowed by --set, it is refused with one
     line (it used to load, and the validator HOLDs the first command that used such a pose)."""
     cfg, ctx = _effective(["etc/examples/flow.toml"], ["safety.max_distance_mm=100.0"])
-    with pytest.raises(ConfigError, match=r"pose \d+ keeps the magnet .* outside \[safety\] .*60..100 mm"):
+    with pytest.raises(ConfigError, match=r"key 'options.max_distance_mm' = 130.0, but the effective config has \[safety\] max_distance_mm = 100"):
         cfg.selection("actuation").create(ctx)
 
 

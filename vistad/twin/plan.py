@@ -295,10 +295,9 @@ class Plan:
             if not (-2e-3 <= x - h and x + h <= length + 2e-3 and (k == 0 or x > sw[k - 1])):
                 raise InputError(f"{source}: key 'switch_s_mm[{k}]' = {x:g}, expected increasing points inside "
                                  f"[hysteresis, length - hysteresis] = [{h:g}, {length - h:g}] mm")
-            if not (lo_ - 2e-3 <= x - h and x + h <= hi_ + 2e-3):
-                raise InputError(f"{source}: key 'switch_s_mm[{k}]' = {x:g}, expected a point whose hysteresis band "
-                                 f"({x - h:g}..{x + h:g} mm) lies inside the overlap of 'poses[{k}].stretch_mm' and "
-                                 f"'poses[{k + 1}].stretch_mm' ({lo_:g}..{hi_:g} mm)")
+            if not (lo_ - 2e-3 <= x <= hi_ + 2e-3):
+                raise InputError(f"{source}: key 'switch_s_mm[{k}]' = {x:g}, expected a point inside the overlap of "
+                                 f"'poses[{k}].stretch_mm' and 'poses[{k + 1}].stretch_mm' ({lo_:g}..{hi_:g} mm)")
         prof = root.child("retention_along_s").expect_object()
         ps = prof.array("s_mm", (None,), min_rows=2)
         pm = prof.array("mismatch_deg", (len(ps),), expected=f"a list of {len(ps)} numbers (one per 'retention_along_s.s_mm')")

@@ -305,7 +305,9 @@ class EventActuation:
         return self._issue(Target.of_command(last), state, now, last.sense, False, reason)
 
     def _issue(self, target: Target, state: NavState | None, now: float, sense: Sense, rotating: bool,
-               reason: str) -> MagnetCommand:
+               reason: str, counted: bool = True) -> MagnetCommand:
+        """``counted`` False: a later step of one routed arm movement (its waypoints), which
+        ``arm_movements`` counts once."""
         moved = self._differs(target)
         if not moved and self._last is not None:
             # hold the arm exactly where it is; the declared field axis is the new target's (a
@@ -331,7 +333,7 @@ class EventActuation:
             arm_move=moved,
             reason=reason,
         )
-        if moved:
+        if moved and counted:
             self.arm_movements += 1
         self._last = cmd
         # Re-aiming every frame (the continuous baseline) is per-frame volume: debug.

@@ -35,9 +35,9 @@ import structlog
 
 from vistad.errors import ConfigError, InputError
 from vistad.hookspecs import hookimpl
-from vistad.plugins.actuation.base import Target
+from vistad.plugins.actuation.base import Phase, Target
 from vistad.plugins.actuation.margin import MarginActuation
-from vistad.types import MagnetCommand, NavState, Sense
+from vistad.types import Fault, FaultLevel, MagnetCommand, NavState, Sense
 
 log = structlog.get_logger(__name__)
 
@@ -60,28 +60,14 @@ class PlannedActuation(MarginActuation):
         transit_deg_s: float = field(default=30.0, metadata={"min": 1.0, "help": "spin-axis turn rate assumed for the transit time (the FRI output's w_max_deg_s)"})
         transit_settle_s: float = field(default=0.5, metadata={"min": 0.0, "help": "added to the transit time (acceleration, settling)"})
         keep_after_transit_s: float = field(default=1.0, metadata={"min": 0.0, "help": "after a pose change the pose is kept, even for a robot set back out of its range, until this long after the arm's arrival"})
+        route_clearance_mm: float = field(default=40.0, metadata={"min": 0.0, "help": "on the way between poses (and from the arm's start) the magnet centre stays this far from the vessel centerline (the magnet's 25 mm half-size and the phantom's wall); moves that would pass nearer go through checked waypoints"})
+        outside_hold_mm: float = field(default=15.0, metadata={"min": 0.0, "help": "run-time check: a robot this far outside its pose's feasible range (mm) is a HOLD at once"})
+        outside_hold_s: float = field(default=2.0, metadata={"min": 0.0, "help": "run-time check: a robot outside its pose's feasible range this long (s, outside transits) is a HOLD; a WARN when it leaves"})
 
     def __init__(self, options: "PlannedActuation.Options", ctx) -> None:
         super().__init__(options, ctx)
         self.options: PlannedActuation.Options = options
-        from vistad.twin.plan import Plan, PlanOptions, options_from_config, options_from_tables, plan_twin
-
-        try:
-            if options.plan is not None:
-                self.plan = Plan.load(ctx.resolve_path(options.plan), twin=self.twin)
-            else:
-                base = PlanOptions(retention=options.retention)
-                if ctx.effective_config is not None:
-                    # every layer and --set, defaults filled in: the same band, workspace and cell
-                    # that the validator and the fri output use (not just the last file)
-                    popts = options_from_tables(ctx.effective_config, base, source="the effective config")
-                elif ctx.config_path is not None:
-                    popts = options_from_config(ctx.config_path, base)
-                else:
-                    popts = base
-                self.plan = plan_twin(self.twin, popts)
-        except InputError as e:
-            raise ConfigError(f"[actuation.planned]: {e}") from None
+        self.plan = self._make_plan(options, self.twin, ctx.effective_config, ctx.resolve_path, ctx.config_path)
         self._check_switching(options.guard_mm)
         self._check_limits(ctx.effective_config, options.plan or "the start-up plan")
         self._pose_index: int | None = None
@@ -90,12 +76,127 @@ class PlannedActuation(MarginActuation):
         self._transit_until: float | None = None   # rotation resumes at this time (s, the states' clock)
         self._window_from: float | None = None     # no stall window before the arm arrives (s, the states' clock)
         self._keep_until: float | None = None      # no switch back to the pose behind before this (s, the states' clock)
+        # routed moves: the waypoints still to command, the command they lead to, when the next is due
+        self._limits, self._start_pose_mm, self._routes = self._routing(options, self.twin, ctx.effective_config, self.plan)
+        self._vias: list[Target] = []
+        self._route_final: tuple[Target, Sense, bool, str] | None = None
+        self._via_until: float | None = None
+        self._routing_now = False
+        self.routed_moves = 0
+        self._outside_since: float | None = None   # the robot left its pose's feasible range at (s, the states' clock)
         log.info("plan_ready", poses=len(self.plan.poses), worst_mismatch_deg=round(self.plan.worst_mismatch_deg, 3),
                  source=options.plan or "start-up", plan_s=round(self.plan.plan_s, 2))
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "poses": len(self.plan.poses), "pose_changes": self.pose_changes,
-                "pose": self._pose_index, "transits": self.transits}
+                "pose": self._pose_index, "transits": self.transits, "routed_moves": self.routed_moves}
+
+    # -- the plan and the moves it needs (shared with the cell check: commanded_poses) -------------
+    @staticmethod
+    def _make_plan(options: "PlannedActuation.Options", twin: Any, effective: dict[str, Any] | None, resolve, config_path=None):
+        """The plan: a PLAN.json read strictly and compared with the effective config (cell,
+        band, workspace, the twin), or made from the twin and the effective config."""
+        from vistad.twin.plan import Plan, PlanExpect, PlanOptions, options_from_config, options_from_tables, plan_twin
+
+        base = PlanOptions(retention=options.retention)
+        try:
+            if effective is not None:
+                # every layer and --set, defaults filled in: the same band, workspace and cell
+                # that the validator and the fri output use (not just the last file)
+                popts = options_from_tables(effective, base, source="the effective config")
+            elif config_path is not None:
+                popts = options_from_config(config_path, base)
+            else:
+                popts = base
+            if options.plan is not None:
+                expect = None
+                safety = (effective or {}).get("safety")
+                if isinstance(safety, dict):
+                    expect = PlanExpect(popts, np.asarray(safety["workspace_min_mm"], float), np.asarray(safety["workspace_max_mm"], float),
+                                        np.asarray(twin.centerline_mm, float), float(safety["min_distance_mm"]))
+                return Plan.load(resolve(options.plan), twin=twin, expect=expect)
+            return plan_twin(twin, popts)
+        except InputError as e:
+            raise ConfigError(f"[actuation.planned]: {e}") from None
+
+    @staticmethod
+    def _routing(options: "PlannedActuation.Options", twin: Any, effective: dict[str, Any] | None, plan) -> tuple:
+        """(RouteLimits, the arm's assumed start magnet position, the precomputed routes): the
+        approach from the start posture to the first pose and every pose change whose straight
+        move is not allowed, both senses (robot at the switch point +- the hysteresis). None,
+        None, {} without a [safety] table (no config: nothing to check against). ConfigError when
+        a needed route does not exist: such a plan must not start."""
+        from vistad.twin.plan import RouteLimits, route
+
+        safety = (effective or {}).get("safety")
+        if not isinstance(safety, dict):
+            return None, None, {}
+        lim = RouteLimits.of(twin, safety, options.route_clearance_mm)
+        start = _start_magnet_mm(effective)
+        routes: dict[tuple, list[np.ndarray]] = {}
+        c = np.asarray(twin.centerline_mm, dtype=float)
+        try:
+            if start is not None:
+                j0 = plan.pose_index(0.0, None)
+                routes[("start", j0)] = route(start, plan.poses[j0].position_mm, c[0], lim, start_commanded=False)
+            for j, sw in enumerate(plan.switch_s_mm):
+                for sense, a, b in ((1, j, j + 1), (-1, j + 1, j)):
+                    robot = np.asarray(twin.point_at(sw + sense * plan.hysteresis_mm), dtype=float)
+                    routes[(a, b)] = route(plan.poses[a].position_mm, plan.poses[b].position_mm, robot, lim)
+        except InputError as e:
+            raise ConfigError(f"[actuation.planned]: {e}; re-plan, or lower route_clearance_mm") from None
+        return lim, start, routes
+
+    @classmethod
+    def commanded_poses(cls, options: "PlannedActuation.Options", twin: Any, config: Any) -> list:
+        """Every magnet pose the strategy can command (vistad.protocols.DeclaresPoses), in trip
+        order: the approach's waypoints from the start posture, then per pose (forward, then the
+        return trip) the pose, its stall shifts (``shift_mm`` along the tangent at the start,
+        middle and end of its stretch, spin re-aimed at the robot, and the release back) and the
+        waypoints of the move to the next pose."""
+        from vistad.plugins.actuation.base import aimed_target
+        from vistad.protocols import CommandedPose
+
+        effective = config.effective()
+        plan = cls._make_plan(options, twin, effective, config.resolve, config.path)
+        _, start, routes = cls._routing(options, twin, effective, plan)
+        c = np.asarray(twin.centerline_mm, dtype=float)
+        ms = np.asarray(twin.milestone_s_mm, dtype=float)
+
+        def milestone(s: float) -> int:
+            return int(np.argmin(np.abs(ms - s)))
+
+        out: list = []
+
+        def add(label, s, leg, kind, P, W, robot):
+            out.append(CommandedPose(label, milestone(s), float(s), leg, kind, np.asarray(P, float), np.asarray(W, float),
+                                     np.asarray(robot, float)))
+
+        n = len(plan.poses)
+        for leg, sense, order in (("forward", 1, list(range(n))), ("return", -1, list(range(n - 1, -1, -1)))):
+            tag = "fwd" if sense > 0 else "ret"
+            for k, j in enumerate(order):
+                p = plan.poses[j]
+                if k == 0:
+                    s_at = 0.0 if sense > 0 else plan.length_mm
+                    if sense > 0:
+                        for w in routes.get(("start", j), []):
+                            add(f"approach p{j} via", s_at, leg, "via", w, p.spin_axis, c[0])
+                else:
+                    prev = order[k - 1]
+                    s_at = plan.switch_s_mm[min(prev, j)] + sense * plan.hysteresis_mm
+                    for w in routes.get((prev, j), []):
+                        add(f"p{prev}->p{j} {tag} via", s_at, leg, "via", w, p.spin_axis, twin.point_at(s_at))
+                add(f"p{j} {tag}", s_at, leg, "pose", p.position_mm, p.spin_axis, twin.point_at(s_at))
+                if options.shift_mm > 0.0:
+                    for s in (p.s_from_mm, 0.5 * (p.s_from_mm + p.s_to_mm), p.s_to_mm):
+                        robot, t = np.asarray(twin.point_at(s), float), twin.tangent_at(s)
+                        magnet = p.position_mm + options.shift_mm * sense * t
+                        tg = aimed_target(robot, magnet, t, like_spin_axis=p.spin_axis, margin_mm=options.shift_mm)
+                        add(f"p{j} {tag} s{s:.0f} {'+' if sense > 0 else '-'}{options.shift_mm:g}mm", s, leg, "shift",
+                            tg.position_mm, tg.spin_axis, robot)
+                        add(f"p{j} {tag}", s, leg, "pose", p.position_mm, p.spin_axis, robot)
+        return out
 
     def _reset_progress(self, state: NavState) -> None:
         super()._reset_progress(state)
@@ -105,7 +206,7 @@ class PlannedActuation(MarginActuation):
 
     def _transit_s(self, cmd: MagnetCommand, last: MagnetCommand | None) -> float:
         """How long the arm takes from ``last``'s pose to ``cmd``'s at the transit speeds (s)."""
-        if last is None or not cmd.arm_move:
+        if cmd is None or last is None or not cmd.arm_move:
             return 0.0
         o = self.options
         d = float(np.linalg.norm(np.asarray(cmd.position_mm) - np.asarray(last.position_mm)))
@@ -195,7 +296,192 @@ class PlannedActuation(MarginActuation):
                                   f"but the switch back to it is at {sw:.2f} - {h:g} mm (hysteresis) and guard_mm = {g:g}: "
                                   f"the pose would flip back and forth; lower guard_mm or re-plan")
 
+    # -- routed moves ----------------------------------------------------------------------
+    def _issue(self, target: Target, state: NavState | None, now: float, sense: Sense, rotating: bool,
+               reason: str, counted: bool = True) -> MagnetCommand | None:
+        """Every command passes here: a move whose straight path is not allowed (too near the
+        vessel or the robot, longer than max_step_mm) becomes a route through checked waypoints,
+        commanded one by one with the rotation off (the robot waits), counted as one arm
+        movement; a move with no allowed route is not made (a HOLD)."""
+        if self._routing_now or self._limits is None:
+            return super()._issue(target, state, now, sense, rotating, reason, counted)
+        self._vias, self._route_final, self._via_until = [], None, None   # a new target replaces a route under way
+        if state is None or not self._differs(target):
+            return super()._issue(target, state, now, sense, rotating, reason, counted)
+        start = self._arm_start()
+        if start is None:        # no arm output and no cell: there is no arm pose to route from
+            return super()._issue(target, state, now, sense, rotating, reason, counted)
+        if start is False:
+            return self._refuse_move(state, now, "the arm's measured magnet pose is not finite")
+        P0, W0, commanded = start
+        robot = np.asarray(state.position_mm, dtype=float)
+        vias = self._find_route(P0, commanded, np.asarray(target.position_mm, dtype=float), robot)
+        if vias is None:
+            return self._refuse_move(state, now, f"no allowed way for the magnet from {np.round(P0, 1).tolist()} to "
+                                                 f"{np.round(np.asarray(target.position_mm), 1).tolist()} mm with the robot at "
+                                                 f"{np.round(robot, 1).tolist()} mm (vessel clearance, band, workspace, max_step_mm)")
+        if not vias:
+            return super()._issue(target, state, now, sense, rotating, reason, counted)
+        W1 = np.asarray(target.spin_axis, dtype=float)
+        if float(np.dot(W0, W1)) < 0.0:
+            W0 = -W0
+        chain = [P0] + vias + [np.asarray(target.position_mm, dtype=float)]
+        seg = np.array([np.linalg.norm(b - a) for a, b in zip(chain[:-1], chain[1:])])
+        frac = np.cumsum(seg)[:-1] / max(float(seg.sum()), 1e-9)
+        self._vias = [Target(v, _slerp_axis(W0, W1, float(f)), np.asarray(target.field_axis, dtype=float), target.motor_sign)
+                      for v, f in zip(vias, frac)]
+        self._route_final = (target, sense, rotating, reason)
+        self.routed_moves += 1
+        log.info("move_routed", waypoints=len(vias), reason=reason, start_mm=np.round(P0, 1).tolist(),
+                 target_mm=np.round(np.asarray(target.position_mm), 1).tolist())
+        return self._route_step(state, now, first_counted=counted)
+
+    def _route_step(self, state: NavState, now: float, first_counted: bool = False) -> MagnetCommand | None:
+        """Command the next waypoint (rotation off) or, after the last, the route's target."""
+        lim = self._limits
+        last = self._last
+        robot = np.asarray(state.position_mm, dtype=float)
+        frm = np.asarray(last.position_mm, dtype=float) if last is not None else None
+        self._routing_now = True
+        try:
+            if self._vias:
+                v = self._vias.pop(0)
+                why = lim.waypoint_problem(np.asarray(v.position_mm), robot) or \
+                    (lim.segment_problem(frm, np.asarray(v.position_mm), robot) if frm is not None else None)
+                if why:
+                    return self._refuse_move(state, now, f"waypoint {np.round(v.position_mm, 1).tolist()} mm: {why}")
+                sense = self._route_final[1] if self._route_final else (self._leg_sense or Sense.FORWARD)
+                cmd = super()._issue(v, state, now, sense, False, "route", first_counted)
+                self._via_until = now + self._move_s(frm, last, cmd)
+                return cmd
+            final = self._route_final
+            assert final is not None
+            target, sense, rotating, reason = final
+            self._route_final, self._via_until = None, None
+            why = lim.segment_problem(frm, np.asarray(target.position_mm, dtype=float), robot) if frm is not None else None
+            if why:
+                return self._refuse_move(state, now, f"the last step to {np.round(target.position_mm, 1).tolist()} mm: {why}")
+            cmd = super()._issue(target, state, now, sense, rotating, reason, False)
+            t = self._move_s(frm, last, cmd)
+            self._window_from = now + t      # the stall window starts once the arm is there
+            self._keep_until = state.t + t + self.options.keep_after_transit_s
+            self._history.clear()
+            self._history.append((state.t, state.s_mm))
+            return cmd
+        finally:
+            self._routing_now = False
+
+    def _move_s(self, frm: np.ndarray | None, last: MagnetCommand | None, cmd: MagnetCommand | None) -> float:
+        if cmd is None:
+            return 0.0
+        if last is None:
+            st = self._arm_start()
+            if not st:
+                return self.options.transit_settle_s
+            d = float(np.linalg.norm(np.asarray(cmd.position_mm) - st[0]))
+            return d / self.options.transit_mm_s + self.options.transit_settle_s
+        return self._transit_s(cmd, last)
+
+    def _arm_start(self):
+        """(magnet position, spin axis, is-a-command) the next move starts from: the last
+        command, else the arm's measured pose (its telemetry), else the start posture the
+        config implies; None when none is known, False when the telemetry is not finite."""
+        from vistad import bus as topics
+
+        last = self._last
+        if last is not None:
+            return np.asarray(last.position_mm, dtype=float), np.asarray(last.spin_axis, dtype=float), True
+        arm = self.ctx.bus.latest(topics.ARM)
+        if arm is not None and arm.magnet_position_mm is not None:
+            P = np.asarray(arm.magnet_position_mm, dtype=float)
+            W = np.asarray(arm.magnet_spin_axis if arm.magnet_spin_axis is not None else (0.0, 0.0, 1.0), dtype=float)
+            if not (np.all(np.isfinite(P)) and np.all(np.isfinite(W)) and np.linalg.norm(W) > 0.5):
+                return False
+            return P, W / np.linalg.norm(W), False
+        if self._start_pose_mm is not None:
+            return np.asarray(self._start_pose_mm, dtype=float), np.array([0.0, 0.0, 1.0]), False
+        return None
+
+    def _find_route(self, P0: np.ndarray, commanded: bool, P1: np.ndarray, robot: np.ndarray) -> list[np.ndarray] | None:
+        """Waypoints for the move P0 -> P1 with the robot at ``robot`` ([] for the straight move),
+        or None when no checked way exists. Cheap (the hot path): the straight move, the
+        straight move split into max_step_mm steps, or a route precomputed at start-up to this
+        target (from P0, or through the pose it started from), each re-checked for this robot."""
+        lim = self._limits
+        if lim.segment_problem(P0, P1, robot, check_step=commanded) is None:
+            return []
+
+        def ok(chain: list[np.ndarray]) -> bool:
+            for w in chain[1:-1]:
+                if lim.waypoint_problem(w, robot):
+                    return False
+            return all(lim.segment_problem(a, b, robot, check_step=commanded or k > 0) is None
+                       for k, (a, b) in enumerate(zip(chain[:-1], chain[1:])))
+
+        from vistad.twin.plan import _split
+
+        split = _split(P0, P1, lim.max_step_mm)
+        if ok([P0] + split):
+            return split[:-1]
+        for (a, b), W in self._routes.items():
+            if np.linalg.norm(self.plan.poses[b].position_mm - P1) > 1e-6:
+                continue
+            Q = self._start_pose_mm if a == "start" else self.plan.poses[a].position_mm
+            for chain in ([P0] + list(W) + [P1], [P0, np.asarray(Q, dtype=float)] + list(W) + [P1]):
+                if chain[1] is not None and np.linalg.norm(chain[1] - P0) > 1e-6 and ok(chain):
+                    return chain[1:-1]
+        return None
+
+    def _refuse_move(self, state: NavState, now: float, why: str) -> MagnetCommand | None:
+        """A move that cannot be made safely: a HOLD fault, rotation off where the arm is, paused
+        (the operator resumes once the cause is cleared); no motion command."""
+        log.error("move_refused", why=why, frame_seq=state.seq)
+        self._vias, self._route_final, self._via_until = [], None, None
+        self.ctx.report_fault(Fault(source="actuation.planned", reason=f"move refused: {why}", level=FaultLevel.HOLD,
+                                    t=float(now), detail={"s_mm": float(state.s_mm)}))
+        self.phase = Phase.PAUSED
+        self._routing_now = True
+        try:
+            return self._halt(state, now, "move_refused")
+        finally:
+            self._routing_now = False
+
+    def _check_inside(self, state: NavState, now: float) -> MagnetCommand | None:
+        """Run-time check (rev15 #12): the robot inside its pose's feasible range. Outside it:
+        a WARN when it leaves; a HOLD when it stays out ``outside_hold_s`` or is more than
+        ``outside_hold_mm`` out. Not while the arm travels (the robot may be set back then)."""
+        j = self._pose_index
+        if j is None or (self._window_from is not None and now < self._window_from) or self._vias or self._route_final:
+            return None
+        p = self.plan.poses[j]
+        out = max(p.feasible_from_mm - state.s_mm, state.s_mm - p.feasible_to_mm)
+        if out <= 0.0:
+            self._outside_since = None
+            return None
+        o = self.options
+        if self._outside_since is None:
+            self._outside_since = state.t
+            log.warning("outside_stretch", pose=j, s_mm=round(state.s_mm, 3), out_mm=round(out, 3), frame_seq=state.seq)
+            self.ctx.report_fault(Fault(source="actuation.planned", level=FaultLevel.WARN, t=float(now),
+                                        reason=f"robot at s = {state.s_mm:.1f} mm is outside pose {j}'s feasible range "
+                                               f"{p.feasible_from_mm:.1f}..{p.feasible_to_mm:.1f} mm",
+                                        detail={"pose": j, "s_mm": float(state.s_mm)}))
+        if out > o.outside_hold_mm or state.t - self._outside_since >= o.outside_hold_s:
+            reason = (f"robot at s = {state.s_mm:.1f} mm outside pose {j}'s feasible range {p.feasible_from_mm:.1f}.."
+                      f"{p.feasible_to_mm:.1f} mm for {state.t - self._outside_since:.1f} s ({out:.1f} mm out)")
+            log.error("outside_stretch_hold", pose=j, s_mm=round(state.s_mm, 3), frame_seq=state.seq)
+            self.ctx.report_fault(Fault(source="actuation.planned", reason=reason, level=FaultLevel.HOLD, t=float(now),
+                                        detail={"pose": j, "s_mm": float(state.s_mm)}))
+            self._outside_since = None
+            self.phase = Phase.PAUSED
+            return self._halt(state, now, "outside_stretch")
+        return None
+
     def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
+        if self._vias or self._route_final is not None:
+            if self._via_until is not None and now < self._via_until:
+                return None            # the arm is on its way to a waypoint; the robot waits
+            return self._route_step(state, now)
         if self._transit_until is not None:
             if now < self._transit_until:
                 return None            # the arm is on its way; nothing else happens meanwhile
@@ -216,7 +502,12 @@ class PlannedActuation(MarginActuation):
             # a stretch change comes first, also when the milestone changed in the same frame:
             # the milestone's event (legs, goal) follows once the arm is there
             j = self._track(state.s_mm, state.t)
+            if j == self._pose_index:
+                held = self._check_inside(state, now)
+                if held is not None or self.phase is not Phase.ACTIVE:
+                    return held
             if j != self._pose_index:
+                self._outside_since = None
                 log.info("stretch_left", frm=self._pose_index, to=j, s_mm=round(state.s_mm, 3), frame_seq=state.seq)
                 self._record(state)
                 if self._episode_at is not None:
@@ -243,6 +534,36 @@ class PlannedActuation(MarginActuation):
                     return cmd
                 return self._issue(target, state, now, self._leg_sense, True, "stretch")
         return super()._on_fresh_state(state, now)
+
+
+def _slerp_axis(a: np.ndarray, b: np.ndarray, f: float) -> np.ndarray:
+    """The unit axis a fraction ``f`` of the way from ``a`` to ``b`` (great circle)."""
+    c = float(np.clip(np.dot(a, b), -1.0, 1.0))
+    ang = float(np.arccos(c))
+    if ang < 1e-9:
+        return np.asarray(b, dtype=float)
+    v = (np.sin((1 - f) * ang) * np.asarray(a) + np.sin(f * ang) * np.asarray(b)) / np.sin(ang)
+    return v / np.linalg.norm(v)
+
+
+def _start_magnet_mm(effective: dict[str, Any] | None) -> np.ndarray | None:
+    """Where the magnet is (twin mm) with the arm at the start posture the config implies: the
+    ``[output.fri]`` transforms (``anchor``) and ``[cell] start_q_deg``; None without an fri
+    output (no arm) or with a CELL.json (the run-time telemetry is used then)."""
+    from vistad.cell.options import DEFAULT_START_Q_DEG
+    from vistad.io import kinematics
+    from vistad.io.transforms import pose_from_config
+
+    out = (effective or {}).get("output") or {}
+    fri = out.get("fri") if "fri" in (out.get("use") or []) else None
+    if not isinstance(fri, dict) or fri.get("cell") or "base_from_twin" not in fri:
+        return None
+    T = np.asarray(pose_from_config(fri["base_from_twin"], "[output.fri] base_from_twin").matrix)
+    if fri.get("anchor", "connection") != "base":
+        return np.linalg.inv(T)[:3, 3]    # the twin frame is anchored at the magnet's start pose
+    F = np.asarray(pose_from_config(fri.get("flange_to_magnet", {"position_mm": [0, 0, 0]}), "[output.fri] flange_to_magnet").matrix)
+    q = np.radians(np.asarray(((effective or {}).get("cell") or {}).get("start_q_deg", DEFAULT_START_Q_DEG), dtype=float))
+    return (np.linalg.inv(T) @ kinematics.fk(q) @ F)[:3, 3]
 
 
 @hookimpl

@@ -372,16 +372,17 @@ class PlanExpect:
     workspace_max_mm: np.ndarray
     centerline_mm: np.ndarray
     vessel_clearance_mm: float
+    compare_config: bool = True   # False: no config to compare the plan's cell and band with (defaults)
 
     def check(self, plan: "Plan", source: str) -> None:
         o, got = self.options, plan.options
-        for key in ("min_distance_mm", "max_distance_mm"):
+        for key in ("min_distance_mm", "max_distance_mm") if self.compare_config else ():
             v = got.get(key)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and abs(float(v) - getattr(o, key)) <= 1e-6):
                 raise InputError(f"{source}: key 'options.{key}' = {v!r}, but the effective config has [safety] {key} = "
                                  f"{getattr(o, key):g}: the plan was made for another distance band; re-plan with this config "
                                  "(`vistad twin plan TWIN.json -c CONFIG -o PLAN.json`)")
-        for key in ("base_from_twin", "flange_to_magnet"):
+        for key in ("base_from_twin", "flange_to_magnet") if self.compare_config else ():
             v, want = got.get(key), getattr(o, key)
             same = (v is None and want is None)
             if v is not None and want is not None:
@@ -1097,6 +1098,12 @@ class RouteLimits:
 
 
 _TOL_MM = 0.05
+
+
+def _split(a: np.ndarray, b: np.ndarray, max_step: float) -> list[np.ndarray]:
+    """Points from a to b (a excluded, b included) at most ``max_step`` apart, evenly."""
+    k = max(1, int(math.ceil(float(np.linalg.norm(b - a)) / max(max_step, 1e-6))))
+    return [a + f * (b - a) for f in np.linspace(0.0, 1.0, k + 1)[1:]]
 
 
 def _seg_point_distance(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:

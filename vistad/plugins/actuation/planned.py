@@ -27,7 +27,8 @@ transform (``anchor = "base"``), which takes seconds (a helix: ~15 s on one core
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,7 +53,7 @@ class PlannedActuation(MarginActuation):
     class Options(MarginActuation.Options):
         """The ``[actuation.planned]`` table: margin's options plus the plan."""
 
-        plan: str | None = field(default=None, metadata={"help": "PLAN.json from `vistad twin plan` (relative to the config); unset: plan at start-up"})
+        plan: str | None = field(default=None, metadata={"path": True, "help": "PLAN.json from `vistad twin plan` (relative to the config); unset: plan at start-up"})
         retention: float = field(default=0.95, metadata={"min": 0.5, "max": 0.999, "help": "field retention the start-up plan keeps"})
         guard_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "going back, the pose changes this far inside its feasible range's end"})
         transit_pause: bool = field(default=False, metadata={"help": "stop the rotation while the arm travels between poses (measured: costs the helix ~12 s at 50 mm/s, 30 deg/s and saves no movement)"})
@@ -100,6 +101,13 @@ class PlannedActuation(MarginActuation):
 
         base = PlanOptions(retention=options.retention)
         try:
+            if effective is None and config_path is not None:
+                from vistad.config import load_config
+
+                try:   # the whole config the file makes (its defaults filled in), not only its tables
+                    effective = load_config(Path(config_path)).effective()
+                except (ConfigError, InputError):
+                    effective = None
             if effective is not None:
                 # every layer and --set, defaults filled in: the same band, workspace and cell
                 # that the validator and the fri output use (not just the last file)
@@ -109,11 +117,18 @@ class PlannedActuation(MarginActuation):
             else:
                 popts = base
             if options.plan is not None:
-                expect = None
                 safety = (effective or {}).get("safety")
-                if isinstance(safety, dict):
-                    expect = PlanExpect(popts, np.asarray(safety["workspace_min_mm"], float), np.asarray(safety["workspace_max_mm"], float),
-                                        np.asarray(twin.centerline_mm, float), float(safety["min_distance_mm"]))
+                compare = isinstance(safety, dict)
+                if not compare:
+                    # no config (replay, tests): the validator's defaults are the limits
+                    from vistad.options import options_to_dict
+                    from vistad.safety import SafetyOptions
+
+                    safety = options_to_dict(SafetyOptions())
+                    popts = replace(popts, min_distance_mm=float(safety["min_distance_mm"]),
+                                    max_distance_mm=float(safety["max_distance_mm"]))
+                expect = PlanExpect(popts, np.asarray(safety["workspace_min_mm"], float), np.asarray(safety["workspace_max_mm"], float),
+                                    np.asarray(twin.centerline_mm, float), float(options.route_clearance_mm), compare_config=compare)
                 return Plan.load(resolve(options.plan), twin=twin, expect=expect)
             return plan_twin(twin, popts)
         except InputError as e:

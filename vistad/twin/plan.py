@@ -457,6 +457,9 @@ class _Tracker:
         self.M_mf = np.linalg.inv(self.M_fm)
         self.free_twist = free_twist
         self.free = self.M_fm[:3, :3] @ np.array([0.0, 0.0, 1.0]) if free_twist else None
+        # with a free twist the IK turns about the magnet's own axis (as the fri output does): a
+        # magnet mounted off the flange axis stays on target while the wrist twists
+        self.tool_point = self.M_fm[:3, 3].copy() if free_twist else None
         self.rest = np.asarray(q_start, dtype=float)
         self.margin = margin_rad
         self.q = self.rest.copy()
@@ -482,7 +485,8 @@ class _Tracker:
             if interp.at_target:
                 break
             pose = interp.step(self.DT_S)
-            step = k.ik_step(pose.matrix @ self.M_mf, q, self.rest, self.DT_S, 0.8, free_axis=self.free)
+            step = k.ik_step(pose.matrix @ self.M_mf, q, self.rest, self.DT_S, 0.8, free_axis=self.free,
+                             tool_point_mm=self.tool_point)
             if not step.ok or not k.within_limits(step.q_next, self.margin):
                 return None
             q = np.asarray(step.q_next, dtype=float)

@@ -159,7 +159,11 @@ def measure(phantom: str, strategy: str, seed: int) -> dict:
             t_end = c.t_issued
         if c.arm_move:
             move_reasons[c.reason] = move_reasons.get(c.reason, 0) + 1
-            if t_turn is None:
+            # a routed move (the planned strategy's waypoints, reason "route", then its target)
+            # is one arm movement, as the strategy counts it
+            if c.reason == "route":
+                pass
+            elif t_turn is None:
                 moves_f += 1
             else:
                 moves_b += 1
@@ -180,6 +184,7 @@ def measure(phantom: str, strategy: str, seed: int) -> dict:
         "moves": summary.get("arm_movements"), "moves_forward": moves_f, "moves_back": moves_b,
         "min_retention": math.cos(math.radians(worst)) if thetas else None, "worst_theta_deg": worst if thetas else None,
         "travel_mm": travel_mm, "travel_deg": travel_deg, "holds": summary.get("holds"),
+        "waypoints": move_reasons.get("route", 0),
         "move_reasons": move_reasons, "wall_s": time.perf_counter() - w0,
     }
 

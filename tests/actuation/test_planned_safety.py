@@ -298,3 +298,48 @@ def test_a_robot_far_outside_its_poses_range_is_held_at_once(straight, tmp_path)
         act.on_state(feed.at(40.0), feed.t)
     act.on_state(feed.at(5.0), feed.t)              # 20 mm outside (> outside_hold_mm 15)
     assert [f.level for f in faults] == [FaultLevel.WARN, FaultLevel.HOLD]
+
+
+def _telemetry(P):
+    from vistad.types import ArmTelemetry
+
+    return ArmTelemetry(0.0, (0.0,) * 7, None, "COMMANDING_ACTIVE", "GOOD", magnet_position_mm=tuple(map(float, P)),
+                        magnet_spin_axis=(0.0, 0.0, 1.0))
+
+
+def test_the_next_waypoint_waits_for_the_arm_and_a_stuck_arm_is_held():
+    from vistad import bus as topics
+
+    cfg, ctx, faults = _effective(["etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/helix/plan.json"',
+                                                        "safety.max_step_mm=150.0"])
+    act = cfg.selection("actuation").create(ctx)
+    start = act._start_pose_mm
+    ctx.bus.publish(topics.ARM, _telemetry(start))
+    feed = Feed(ctx.twin)
+    first = act.request("start", feed.at(0.0), feed.t)
+    assert first is not None and first.reason == "route" and not first.rotating
+    # the arm stays where it was: no further step, however long, then a HOLD (no command)
+    later = [act.on_state(feed.at(0.0), feed.t) for _ in range(30 * 5)]
+    assert all(c is None for c in later) and not faults
+    for _ in range(30 * 6):
+        c = act.on_state(feed.at(0.0), feed.t)
+        assert c is None or (not c.arm_move and not c.rotating)
+    assert [f.level for f in faults] == [FaultLevel.HOLD] and "did not reach the waypoint" in faults[0].reason
+
+
+def test_the_next_waypoint_follows_the_arms_arrival():
+    from vistad import bus as topics
+
+    cfg, ctx, faults = _effective(["etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/helix/plan.json"',
+                                                        "safety.max_step_mm=150.0"])
+    act = cfg.selection("actuation").create(ctx)
+    ctx.bus.publish(topics.ARM, _telemetry(act._start_pose_mm))
+    feed = Feed(ctx.twin)
+    first = act.request("start", feed.at(0.0), feed.t)
+    # the transit time from the START (the 140 mm first step at 50 mm/s: ~3.3 s), not from the waypoint
+    for _ in range(int(30 * 2.5)):
+        assert act.on_state(feed.at(0.0), feed.t) is None
+    ctx.bus.publish(topics.ARM, _telemetry(first.position_mm))
+    cmds = [c for c in (act.on_state(feed.at(0.0), feed.t) for _ in range(60)) if c is not None]
+    assert cmds and cmds[0].rotating and np.allclose(cmds[0].position_mm, act.plan.poses[0].position_mm)
+    assert not faults

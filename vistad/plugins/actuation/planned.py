@@ -62,6 +62,8 @@ class PlannedActuation(MarginActuation):
         transit_settle_s: float = field(default=0.5, metadata={"min": 0.0, "help": "added to the transit time (acceleration, settling)"})
         keep_after_transit_s: float = field(default=1.0, metadata={"min": 0.0, "help": "after a pose change the pose is kept, even for a robot set back out of its range, until this long after the arm's arrival"})
         route_clearance_mm: float = field(default=40.0, metadata={"min": 0.0, "help": "on the way between poses (and from the arm's start) the magnet centre stays this far from the vessel centerline (the magnet's 25 mm half-size and the phantom's wall); moves that would pass nearer go through checked waypoints"})
+        arrival_tol_mm: float = field(default=3.0, metadata={"min": 0.1, "help": "a routed move's next waypoint is commanded once the arm's measured magnet is this near the last one (with telemetry)"})
+        arrival_timeout_s: float = field(default=5.0, metadata={"min": 0.1, "help": "a waypoint not reached this long after its transit time is a HOLD"})
         outside_hold_mm: float = field(default=15.0, metadata={"min": 0.0, "help": "run-time check: a robot this far outside its pose's feasible range (mm) is a HOLD at once"})
         outside_hold_s: float = field(default=2.0, metadata={"min": 0.0, "help": "run-time check: a robot outside its pose's feasible range this long (s, outside transits) is a HOLD; a WARN when it leaves"})
 
@@ -82,6 +84,8 @@ class PlannedActuation(MarginActuation):
         self._vias: list[Target] = []
         self._route_final: tuple[Target, Sense, bool, str] | None = None
         self._via_until: float | None = None
+        self._via_deadline: float | None = None
+        self._route_from: np.ndarray | None = None
         self._routing_now = False
         self.routed_moves = 0
         self._outside_since: float | None = None   # the robot left its pose's feasible range at (s, the states' clock)
@@ -346,6 +350,7 @@ class PlannedActuation(MarginActuation):
         self._vias = [Target(v, _slerp_axis(W0, W1, float(f)), np.asarray(target.field_axis, dtype=float), target.motor_sign)
                       for v, f in zip(vias, frac)]
         self._route_final = (target, sense, rotating, reason)
+        self._route_from = np.asarray(P0, dtype=float)   # where the arm is before the route's first step
         self.routed_moves += 1
         log.info("move_routed", waypoints=len(vias), reason=reason, start_mm=np.round(P0, 1).tolist(),
                  target_mm=np.round(np.asarray(target.position_mm), 1).tolist())
@@ -356,7 +361,8 @@ class PlannedActuation(MarginActuation):
         lim = self._limits
         last = self._last
         robot = np.asarray(state.position_mm, dtype=float)
-        frm = np.asarray(last.position_mm, dtype=float) if last is not None else None
+        # where the arm is: the previous step's target, or for the first step where it started
+        frm = np.asarray(last.position_mm, dtype=float) if last is not None and not first_counted else self._route_from
         self._routing_now = True
         try:
             if self._vias:
@@ -367,7 +373,8 @@ class PlannedActuation(MarginActuation):
                     return self._refuse_move(state, now, f"waypoint {np.round(v.position_mm, 1).tolist()} mm: {why}")
                 sense = self._route_final[1] if self._route_final else (self._leg_sense or Sense.FORWARD)
                 cmd = super()._issue(v, state, now, sense, False, "route", first_counted)
-                self._via_until = now + self._move_s(frm, last, cmd)
+                self._via_until = now + self._step_s(frm, cmd)
+                self._via_deadline = self._via_until + self.options.arrival_timeout_s
                 return cmd
             final = self._route_final
             assert final is not None
@@ -377,7 +384,7 @@ class PlannedActuation(MarginActuation):
             if why:
                 return self._refuse_move(state, now, f"the last step to {np.round(target.position_mm, 1).tolist()} mm: {why}")
             cmd = super()._issue(target, state, now, sense, rotating, reason, False)
-            t = self._move_s(frm, last, cmd)
+            t = self._step_s(frm, cmd)
             self._window_from = now + t      # the stall window starts once the arm is there
             self._keep_until = state.t + t + self.options.keep_after_transit_s
             self._history.clear()
@@ -386,16 +393,25 @@ class PlannedActuation(MarginActuation):
         finally:
             self._routing_now = False
 
-    def _move_s(self, frm: np.ndarray | None, last: MagnetCommand | None, cmd: MagnetCommand | None) -> float:
+    def _step_s(self, frm: np.ndarray | None, cmd: MagnetCommand | None) -> float:
+        """The time (s) the arm takes from ``frm`` to ``cmd``'s pose at the transit speeds."""
         if cmd is None:
             return 0.0
-        if last is None:
-            st = self._arm_start()
-            if not st:
-                return self.options.transit_settle_s
-            d = float(np.linalg.norm(np.asarray(cmd.position_mm) - st[0]))
-            return d / self.options.transit_mm_s + self.options.transit_settle_s
-        return self._transit_s(cmd, last)
+        o = self.options
+        d = 0.0 if frm is None else float(np.linalg.norm(np.asarray(cmd.position_mm) - frm))
+        return d / o.transit_mm_s + o.transit_settle_s
+
+    def _arrived(self) -> bool:
+        """The arm's measured magnet is at the last waypoint (within ``arrival_tol_mm``), or
+        there is no telemetry to tell (then the transit time alone decides)."""
+        from vistad import bus as topics
+
+        arm = self.ctx.bus.latest(topics.ARM)
+        last = self._last
+        if arm is None or arm.magnet_position_mm is None or last is None:
+            return True
+        P = np.asarray(arm.magnet_position_mm, dtype=float)
+        return bool(np.all(np.isfinite(P))) and float(np.linalg.norm(P - np.asarray(last.position_mm))) <= self.options.arrival_tol_mm
 
     def _arm_start(self):
         """(magnet position, spin axis, is-a-command) the next move starts from: the last
@@ -496,6 +512,12 @@ class PlannedActuation(MarginActuation):
         if self._vias or self._route_final is not None:
             if self._via_until is not None and now < self._via_until:
                 return None            # the arm is on its way to a waypoint; the robot waits
+            if not self._arrived():
+                # the next step starts where the arm IS (a step from elsewhere is not the checked one)
+                if self._via_deadline is not None and now > self._via_deadline:
+                    return self._refuse_move(state, now, f"the arm did not reach the waypoint {np.round(self._last.position_mm, 1).tolist()} mm "
+                                                         f"within {self.options.arrival_timeout_s:g} s of its transit time")
+                return None
             return self._route_step(state, now)
         if self._transit_until is not None:
             if now < self._transit_until:

@@ -343,3 +343,28 @@ def test_the_next_waypoint_follows_the_arms_arrival():
     cmds = [c for c in (act.on_state(feed.at(0.0), feed.t) for _ in range(60)) if c is not None]
     assert cmds and cmds[0].rotating and np.allclose(cmds[0].position_mm, act.plan.poses[0].position_mm)
     assert not faults
+
+
+def test_a_first_step_longer_than_max_step_from_the_measured_start_is_allowed_but_checked():
+    """The first step leaves the arm's MEASURED pose (not a command: the validator has no previous
+    target), so it is not step-limited; it is still checked for the vessel and the robot."""
+    from vistad import bus as topics
+
+    cfg, ctx, faults = _effective(["etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/helix/plan.json"',
+                                                        "safety.max_step_mm=100.0"])
+    act = cfg.selection("actuation").create(ctx)
+    ctx.bus.publish(topics.ARM, _telemetry(act._start_pose_mm))
+    feed = Feed(ctx.twin)
+    first = act.request("start", feed.at(0.0), feed.t)
+    assert first is not None and first.reason == "route" and not faults
+    assert np.linalg.norm(np.asarray(first.position_mm) - act._start_pose_mm) > 100.0
+
+
+def test_an_arm_whose_pose_is_unknown_is_not_moved(monkeypatch):
+    cfg, ctx, faults = _effective(["etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/helix/plan.json"',
+                                                        "safety.max_step_mm=150.0"])
+    act = cfg.selection("actuation").create(ctx)
+    act._start_pose_mm = None     # a CELL.json: no start posture from the config, and no telemetry yet
+    feed = Feed(ctx.twin)
+    assert act.request("start", feed.at(0.0), feed.t) is None
+    assert faults and faults[0].level is FaultLevel.HOLD and "not known" in faults[0].reason

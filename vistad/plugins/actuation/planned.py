@@ -86,6 +86,9 @@ class PlannedActuation(MarginActuation):
         self._via_until: float | None = None
         self._via_deadline: float | None = None
         self._route_from: np.ndarray | None = None
+        self._route_from_commanded = True
+        out = (ctx.effective_config or {}).get("output") or {}
+        self._has_arm = "fri" in (out.get("use") or [])   # an arm output: never a move from an unknown pose
         self._routing_now = False
         self.routed_moves = 0
         self._outside_since: float | None = None   # the robot left its pose's feasible range at (s, the states' clock)
@@ -325,10 +328,19 @@ class PlannedActuation(MarginActuation):
         if self._routing_now or self._limits is None:
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         self._vias, self._route_final, self._via_until = [], None, None   # a new target replaces a route under way
-        if state is None or not self._differs(target):
+        if not self._differs(target):
             return super()._issue(target, state, now, sense, rotating, reason, counted)
+        if state is None:        # nothing to check the move against: not made
+            log.error("move_refused", why="no navigation state to check the move against")
+            self.ctx.report_fault(Fault(source="actuation.planned", reason="move refused: no navigation state to check it against",
+                                        level=FaultLevel.HOLD, t=float(now)))
+            self.phase = Phase.PAUSED
+            return None
         start = self._arm_start()
-        if start is None:        # no arm output and no cell: there is no arm pose to route from
+        if start is None:
+            if self._has_arm:
+                return self._refuse_move(state, now, "the arm's magnet pose is not known yet (no telemetry, no start posture)")
+            # no arm output: nothing moves, there is no arm pose to route from
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         if start is False:
             return self._refuse_move(state, now, "the arm's measured magnet pose is not finite")
@@ -351,6 +363,7 @@ class PlannedActuation(MarginActuation):
                       for v, f in zip(vias, frac)]
         self._route_final = (target, sense, rotating, reason)
         self._route_from = np.asarray(P0, dtype=float)   # where the arm is before the route's first step
+        self._route_from_commanded = bool(commanded)
         self.routed_moves += 1
         log.info("move_routed", waypoints=len(vias), reason=reason, start_mm=np.round(P0, 1).tolist(),
                  target_mm=np.round(np.asarray(target.position_mm), 1).tolist())
@@ -367,8 +380,9 @@ class PlannedActuation(MarginActuation):
         try:
             if self._vias:
                 v = self._vias.pop(0)
+                step_limited = not first_counted or self._route_from_commanded   # the validator's step limit
                 why = lim.waypoint_problem(np.asarray(v.position_mm), robot) or \
-                    (lim.segment_problem(frm, np.asarray(v.position_mm), robot) if frm is not None else None)
+                    (lim.segment_problem(frm, np.asarray(v.position_mm), robot, check_step=step_limited) if frm is not None else None)
                 if why:
                     return self._refuse_move(state, now, f"waypoint {np.round(v.position_mm, 1).tolist()} mm: {why}")
                 sense = self._route_final[1] if self._route_final else (self._leg_sense or Sense.FORWARD)

@@ -19,10 +19,23 @@ Everything else is ``margin``'s, reused by inheritance: the 25 mm stall shift al
 direction of travel from the current pose (spin re-aimed at the robot), its release and retry,
 the HOLD after ``max_attempts``, pause/resume/reverse/goal and the return trip.
 
-The plan comes from ``plan`` (a PLAN.json made by ``vistad twin plan`` for this twin; its
-twin fingerprint must match) or, without it, is made at start-up from the twin, the config
-file's ``[safety]`` band, workspace and ``max_step_mm``, and its ``[output.fri]`` cell
-transform (``anchor = "base"``), which takes seconds (a helix: ~15 s on one core).
+The plan comes from ``plan`` (a PLAN.json made by ``vistad twin plan`` for this twin, read
+strictly: every key typed, NaN/Infinity refused by key, its twin, length, cell, band, workspace
+and vessel clearance compared with the effective config) or, without it, is made at start-up
+from the twin, the effective ``[safety]`` band, workspace and ``max_step_mm``, and the
+``[output.fri]`` cell transform (``anchor = "base"``), which takes seconds (a helix: ~15 s on
+one core).
+
+**Moves.** Every command passes :meth:`PlannedActuation._issue`: a move whose straight magnet
+path comes nearer the vessel than ``route_clearance_mm`` or the robot than ``min_distance_mm``,
+leaves the workspace or is longer than ``max_step_mm`` goes through waypoints (split, or a route
+precomputed at start-up with :func:`vistad.twin.plan.route`, re-checked for the robot's
+position), commanded one by one with the rotation off, each once the arm's telemetry shows it
+arrived; a move with no allowed way is a HOLD and no command. The first move starts from the
+arm's measured pose (telemetry), else the start posture the config implies. The cell check
+checks the same poses (:meth:`PlannedActuation.commanded_poses`, a
+:class:`vistad.protocols.DeclaresPoses`). At run time a robot outside its pose's feasible range
+(outside transits) is a WARN, and a HOLD after ``outside_hold_s`` or beyond ``outside_hold_mm``.
 """
 
 from __future__ import annotations

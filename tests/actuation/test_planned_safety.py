@@ -127,9 +127,9 @@ def test_the_cell_check_checks_every_plan_pose_and_its_shifts():
     assert {p.leg for p in poses} == {"forward", "return"}
     shifts = [p for p in poses if p.kind == "shift"]
     assert len(shifts) == 2 * 3 * len(act.plan.poses)
-    for sp in shifts:   # 25 mm from its pose
+    for sp in shifts:   # 25 mm from its pose (moved along its line to the robot where it would leave the band)
         d = np.min(np.linalg.norm(np.array([q.position_mm for q in act.plan.poses]) - sp.magnet_mm, axis=1))
-        assert abs(d - 25.0) < 1e-6
+        assert 5.0 < d < 40.0
     # the moves the strategy routes are declared with their waypoints
     assert any(p.kind == "via" for p in poses)
 
@@ -368,3 +368,19 @@ def test_an_arm_whose_pose_is_unknown_is_not_moved(monkeypatch):
     feed = Feed(ctx.twin)
     assert act.request("start", feed.at(0.0), feed.t) is None
     assert faults and faults[0].level is FaultLevel.HOLD and "not known" in faults[0].reason
+
+
+def test_the_planned_stall_shift_stays_inside_the_band():
+    """The flow plan's pose 1 is 124 mm from a robot at s = 127 mm; margin's 25 mm shift backward
+    put it 141.6 mm away (the cell check found it; the validator would refuse it mid-run)."""
+    from vistad.cell.check import commanded_poses
+
+    cfg, ctx, _ = _effective(["etc/examples/flow.toml"])
+    for p in commanded_poses(cfg, ctx.twin):
+        d = float(np.linalg.norm(p.magnet_mm - p.robot_mm))
+        if p.kind == "shift":
+            assert cfg.safety.min_distance_mm <= d <= cfg.safety.max_distance_mm, p.label
+    act = cfg.selection("actuation").create(ctx)
+    robot = np.asarray(ctx.twin.point_at(127.3))
+    P = act._shifted(act.plan.poses[1].position_mm, robot, ctx.twin.tangent_at(127.3), -1)
+    assert np.linalg.norm(P - robot) <= cfg.safety.max_distance_mm

@@ -149,7 +149,7 @@ class MarginActuation(RotationActuation):
         if self._episode_at is None:
             self._episode_at = i
             self.stalls += 1
-        magnet = base.position_mm + self.options.shift_mm * int(self._leg_sense) * base.field_axis
+        magnet = self._shifted(base.position_mm, np.asarray(state.position_mm, dtype=float), base.field_axis, int(self._leg_sense))
         self._shift = aimed_target(np.asarray(state.position_mm), magnet, base.field_axis,
                                    like_spin_axis=base.spin_axis, margin_mm=self.options.shift_mm)
         self._shift_t = state.t
@@ -158,6 +158,10 @@ class MarginActuation(RotationActuation):
         log.info("stall_detected", milestone=i, attempt=self._attempts + 1, progress_mm=round(progress_mm, 3),
                  window_s=self.options.stall_window_s, shift_mm=self.options.shift_mm, frame_seq=state.seq)
         return self._issue(self._shift, state, now, self._leg_sense, True, "stall_margin")
+
+    def _shifted(self, magnet_mm: np.ndarray, robot_mm: np.ndarray, field_axis: np.ndarray, sense: int) -> np.ndarray:
+        """The stall shift: ``shift_mm`` along the direction of travel (twin mm)."""
+        return np.asarray(magnet_mm, dtype=float) + self.options.shift_mm * sense * np.asarray(field_axis, dtype=float)
 
     def _release(self, state: NavState, now: float, reason: str) -> MagnetCommand:
         self._shift = None

@@ -194,7 +194,7 @@ class PlannedActuation(MarginActuation):
 
         effective = config.effective()
         plan = cls._make_plan(options, twin, effective, config.resolve, config.path)
-        _, start, routes = cls._routing(options, twin, effective, plan)
+        lim, start, routes = cls._routing(options, twin, effective, plan)
         c = np.asarray(twin.centerline_mm, dtype=float)
         ms = np.asarray(twin.milestone_s_mm, dtype=float)
 
@@ -227,6 +227,8 @@ class PlannedActuation(MarginActuation):
                     for s in (p.s_from_mm, 0.5 * (p.s_from_mm + p.s_to_mm), p.s_to_mm):
                         robot, t = np.asarray(twin.point_at(s), float), twin.tangent_at(s)
                         magnet = p.position_mm + options.shift_mm * sense * t
+                        if lim is not None:
+                            magnet = _into_band(magnet, robot, lim)
                         tg = aimed_target(robot, magnet, t, like_spin_axis=p.spin_axis, margin_mm=options.shift_mm)
                         add(f"p{j} {tag} s{s:.0f} {'+' if sense > 0 else '-'}{options.shift_mm:g}mm", s, leg, "shift",
                             tg.position_mm, tg.spin_axis, robot)
@@ -330,6 +332,13 @@ class PlannedActuation(MarginActuation):
                 raise ConfigError(f"[actuation.planned]: pose {j} is feasible only up to s = {cur.feasible_to_mm:.2f} mm, "
                                   f"but the switch back to it is at {sw:.2f} - {h:g} mm (hysteresis) and guard_mm = {g:g}: "
                                   f"the pose would flip back and forth; lower guard_mm or re-plan")
+
+    def _shifted(self, magnet_mm: np.ndarray, robot_mm: np.ndarray, field_axis: np.ndarray, sense: int) -> np.ndarray:
+        """Margin's stall shift, kept inside the distance band: a plan pose far from the robot
+        at its stretch's end, shifted away from it, would leave the band (measured on the flow
+        plan: 130.7 and 141.6 mm for a 130 mm band; the validator refuses such a command)."""
+        P = super()._shifted(magnet_mm, robot_mm, field_axis, sense)
+        return P if self._limits is None else _into_band(P, robot_mm, self._limits)
 
     # -- routed moves ----------------------------------------------------------------------
     def _issue(self, target: Target, state: NavState | None, now: float, sense: Sense, rotating: bool,
@@ -598,6 +607,16 @@ class PlannedActuation(MarginActuation):
                     return cmd
                 return self._issue(target, state, now, self._leg_sense, True, "stretch")
         return super()._on_fresh_state(state, now)
+
+
+def _into_band(P: np.ndarray, robot: np.ndarray, lim) -> np.ndarray:
+    """``P`` moved along its line to the robot into the distance band less 2 mm (twin mm)."""
+    v = np.asarray(P, dtype=float) - robot
+    d = float(np.linalg.norm(v))
+    lo, hi = lim.min_distance_mm + 2.0, lim.max_distance_mm - 2.0
+    if d < 1e-9 or lo <= d <= hi:
+        return np.asarray(P, dtype=float)
+    return robot + v * (min(max(d, lo), hi) / d)
 
 
 def _slerp_axis(a: np.ndarray, b: np.ndarray, f: float) -> np.ndarray:

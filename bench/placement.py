@@ -74,7 +74,10 @@ def _config(phantom: str, strategy: str, seed: int):
     import tempfile
 
     text = path.read_text()
-    if phantom == "sinusoid":
+    if PLANNED_EXTRA.get("_free_twist"):
+        # --free-twist: the free-twist IK about the magnet's own axis (tool_point_mm) on every cell
+        text = text.replace("free_twist = false", "free_twist = true")
+    elif phantom == "sinusoid":
         text = text.replace("free_twist = true", "free_twist = false")
     folder_rel = path.parent
     text = text.replace('"../phantoms/', f'"{REPO}/etc/phantoms/').replace('"../../out/', f'"{REPO}/out/')
@@ -98,7 +101,7 @@ def _config(phantom: str, strategy: str, seed: int):
         fri = (raw.get("output") or {}).get("fri") or {}
         planned = {**margin_table, **dict(act.get("planned") or {}), "plan": str(folder / "plan.json"),
                    "transit_mm_s": float(fri.get("v_max_mm_s", 50.0)), "transit_deg_s": float(fri.get("w_max_deg_s", 30.0)),
-                   **PLANNED_EXTRA}
+                   **{k: v for k, v in PLANNED_EXTRA.items() if not k.startswith("_")}}
         act = {"use": "planned", "planned": planned}
         nav = {"twin": str(folder / "twin.json")}
     else:
@@ -246,12 +249,16 @@ def main() -> int:
     ap.add_argument("--seeds", default="0-9")
     ap.add_argument("--json", type=Path, help="write every run's numbers here")
     ap.add_argument("--transit-pause", action="store_true", help="planned: stop the rotation while the arm travels")
+    ap.add_argument("--free-twist", action="store_true",
+                    help="every cell with [output.fri] free_twist = true (the IK turns about the magnet's own axis)")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (cells in parallel; default 1)")
     ap.add_argument("--table-from", type=Path, nargs="+", metavar="JSON",
                     help="run nothing: print the table from these --json files (runs split over several invocations)")
     args = ap.parse_args()
     if args.transit_pause:
         PLANNED_EXTRA["transit_pause"] = True
+    if args.free_twist:
+        PLANNED_EXTRA["_free_twist"] = True
     if args.table_from:
         rows = [r for f in args.table_from for r in json.loads(f.read_text())]
         _table(rows, args.phantoms.split(","), args.strategies.split(","))

@@ -132,6 +132,15 @@ class EventActuation:
     name: ClassVar[str] = ""
     kind: ClassVar[str] = "actuation"
     Options: ClassVar[type] = ActuationOptions
+    declares_poses: ClassVar[bool] = True   # vistad.protocols.DeclaresPoses: commanded_poses below
+
+    @classmethod
+    def commanded_poses(cls, options: ActuationOptions, twin: Any, config: Any) -> list:
+        """Every magnet pose this strategy can command (twin frame), for the cell check: each
+        milestone's actuator pose, both senses (a milestone strategy without stall shifts)."""
+        from vistad.cell.check import plan_poses
+
+        return plan_poses(twin, options, 0.0)
 
     def __init__(self, options: ActuationOptions, ctx: "PluginContext") -> None:
         if ctx.twin is None:
@@ -296,7 +305,9 @@ class EventActuation:
         return self._issue(Target.of_command(last), state, now, last.sense, False, reason)
 
     def _issue(self, target: Target, state: NavState | None, now: float, sense: Sense, rotating: bool,
-               reason: str) -> MagnetCommand:
+               reason: str, counted: bool = True) -> MagnetCommand:
+        """``counted`` False: a later step of one routed arm movement (its waypoints), which
+        ``arm_movements`` counts once."""
         moved = self._differs(target)
         if not moved and self._last is not None:
             # hold the arm exactly where it is; the declared field axis is the new target's (a
@@ -322,7 +333,7 @@ class EventActuation:
             arm_move=moved,
             reason=reason,
         )
-        if moved:
+        if moved and counted:
             self.arm_movements += 1
         self._last = cmd
         # Re-aiming every frame (the continuous baseline) is per-frame volume: debug.

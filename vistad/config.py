@@ -340,7 +340,7 @@ def _check_start(cfg: Config, file: str) -> None:
 # -- layers ------------------------------------------------------------------------------------------
 # Keys whose string values are paths, resolved against the folder of the file that names them
 # (a plugin marks its own with metadata={"path": True}; these names cover the built-ins).
-PATH_KEYS = frozenset({"twin", "registration", "path", "model", "token_file", "summary", "fiducials_file", "cell"})
+PATH_KEYS = frozenset({"twin", "registration", "path", "model", "token_file", "summary", "fiducials_file", "cell", "plan"})
 SET_LAYER = "--set"
 # Inline tables that are ONE value (a pose: position + quaternion OR rpy): a later layer replaces
 # them whole; merged key by key, an rpy_deg over the base's quaternion_wxyz would give both.

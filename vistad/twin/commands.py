@@ -3,7 +3,7 @@
     vistad twin build MESH -o TWIN.json [--spacing MM|uniform|adaptive] [--retention 0.95|0.90]
                       [--pitch MM] [--inlet X,Y,Z] [--magnet-distance MM] [--approach X,Y,Z] [--lead MM]
     vistad twin show TWIN.json [--registration REG.json] -o twin.png
-    vistad twin route TWIN.json [--from X,Y,Z] (--to X,Y,Z | --to-node ID) -o ROUTE.json
+    vistad twin route TWIN.json [--from X,Y,Z] (--to X,Y,Z | --to-node ID) [--aim MM] -o ROUTE.json
     vistad twin plan TWIN.json [-c CONFIG] -o PLAN.json [--png mismatch.png]
 
 Handlers return the exit code; user mistakes raise InputError (the CLI prints one line, exit 2).
@@ -65,6 +65,8 @@ def register(subparsers) -> None:
                    help="milestone spacing (default: adaptive when the route passes a junction, else uniform)")
     r.add_argument("--branch", type=_positive, default=30.0, metavar="MM",
                    help="how much of each branch not taken the route keeps (default 30)")
+    r.add_argument("--aim", type=_non_negative, default=5.0, metavar="MM",
+                   help="aim the field along the taken branch over this stretch before each junction (default 5; 0: off)")
     r.add_argument("-o", "--output", required=True, metavar="ROUTE.json", help="route twin to write (atomically)")
     r.set_defaults(func=cmd_route)
 
@@ -157,7 +159,7 @@ def cmd_route(args: argparse.Namespace) -> int:
         else place_point(g, args.to, "--to", twin.lumen_radius_mm, str(args.twin))
     mode = None if args.spacing is None else (args.spacing if isinstance(args.spacing, str) else None)
     rt = route_twin(twin, start, goal, spacing_mm=None if isinstance(args.spacing, str) or args.spacing is None else args.spacing,
-                    spacing=mode, branch_mm=args.branch, source=str(args.twin))
+                    spacing=mode, branch_mm=args.branch, aim_mm=getattr(args, "aim", 5.0), source=str(args.twin))
     rt.save(args.output)
     r = rt.route
     print(f"route: {args.output}")
@@ -169,6 +171,9 @@ def cmd_route(args: argparse.Namespace) -> int:
     for k, j in enumerate(r["junctions"]):
         others = ", ".join(f"e{o['edge']}" for o in j["other_edges"]) or "-"
         print(f"  junction {k}: node {j['node']} at s = {j['s_mm']:.2f} mm, take e{j['taken_edge']}, not {others}")
+    aimed = rt.provenance["route"].get("aimed_milestones") or []
+    if aimed:
+        print(f"  aimed      milestones {aimed} steer along the taken branch ({rt.provenance['route']['aim_mm']:g} mm before each junction)")
     for w in rt.provenance.get("warnings", []) or []:
         if "branches at" not in w:
             print(f"  warning: {w}")
@@ -234,6 +239,16 @@ def _spacing(text: str) -> float | str:
         return _positive(text)
     except argparse.ArgumentTypeError:
         raise argparse.ArgumentTypeError(f"{text!r}: expected a positive number of mm, 'uniform' or 'adaptive'") from None
+
+
+def _non_negative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number >= 0")
+    return v
 
 
 def _positive(text: str) -> float:

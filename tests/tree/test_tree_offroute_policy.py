@@ -128,6 +128,8 @@ def test_retries_spent_and_reverse_timeout_are_safe_stops(route):
     _run(p.command(_state(route, 3, s_j - BACK_MM - 1.0), 2.0, act.actuate, act))   # recovered once
     f = p.fault(_state(route, 4, s_j, True, 1, 2.5), 3.0)
     assert f.level is FaultLevel.SAFE_STOP and f.reason.endswith("1 reverse attempts spent")
+    p.fault(_state(route, 5, s_j, True, 1, 3.0), 3.1)
+    assert p.wrong_turns == 2 and [e["event"] for e in p.events] == ["reverse", "retry", "spent"]   # flagged, once
     assert _run(p.command(_state(route, 4, s_j, True, 1, 2.5), 3.0, act.actuate, act)) is None
 
 

@@ -92,6 +92,10 @@ class OffRoutePolicy:
         if self.mode == "hold":
             return Fault("route", reason, FaultLevel.HOLD, now, {"auto_clear": False})
         if rev is None and self.recovered >= self.retries:
+            if not self._spent:   # this wrong turn is flagged too (it ends the run)
+                self.wrong_turns += 1
+                self.events.append({"event": "spent", "t": round(now, 4), "junction": state.off_route_junction,
+                                    "edge": state.off_route_edge, "frame": state.seq})
             self._spent = True
             return Fault("route", f"{reason}: {self.retries} reverse attempts spent", FaultLevel.SAFE_STOP, now, {"auto_clear": False})
         return None

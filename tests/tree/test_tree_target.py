@@ -119,3 +119,30 @@ def test_check_config_builds_the_route_as_the_daemon_does(capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"vistad: error: {cfg}: [navigation] target = 9 is not a node of the tree; expected one of [0, 1, 2, 3, 4, 5] "
                    "(`vistad twin show` draws them)"]
+
+
+def test_the_detectors_search_band_covers_the_branches_not_taken(tree_graph_twin):
+    """A robot that took a wrong turn must still be searched for (or the localizer cannot flag
+    it): the detectors' band (CenterlineBand) on a route twin covers the first centimetres of
+    every branch not taken; a twin without a route keeps the centerline alone."""
+    from vistad.plugins.detectors.roi import CenterlineBand
+    from vistad.twin.projection import load_registration
+
+    proj = load_registration(REPO / "etc/phantoms/tree/registration.json")
+    r = navigation_twin(tree_graph_twin, 3, source="t")    # inlet -> A: B (edge 1) not taken at J1
+    j = r.route["junctions"][0]
+    branch = np.asarray(j["other_edges"][0]["centerline_mm"])
+    s_b = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(branch, axis=0), axis=1))])
+    inside = branch[np.searchsorted(s_b, min(8.0, s_b[-1] - 0.5))]    # 8 mm into the wrong branch
+    u, v = (float(x) for x in np.asarray(proj.project(inside[None, :]))[0])
+    band = CenterlineBand.from_twin(r, proj, half_width_mm=2.0)
+    d_px, s_mm = band.nearest(u, v)
+    assert band.contains(u, v) and d_px < 1.0
+    assert s_mm == pytest.approx(float(j["s_mm"]), abs=1e-6)        # a branch point carries its junction's s
+    w, h = proj.image_size
+    assert band.mask(w, h)[int(round(v)), int(round(u))] == 255
+    # the route alone (no junctions): the wrong branch 8 mm in is outside the band
+    plain = CenterlineBand(band.points_px, band.s_mm, band.mm_per_px, 2.0)
+    assert not plain.contains(u, v)
+    # uv_at still follows the route
+    assert band.uv_at(float(j["s_mm"]) - 5.0) == plain.uv_at(float(j["s_mm"]) - 5.0)

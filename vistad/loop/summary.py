@@ -152,6 +152,8 @@ def run_summary(d: "Daemon") -> dict[str, Any]:
         "safe_stop_reasons": [t.reason for t in history if t.new.value == "SAFE_STOP"],
         "faults": dict(d.faults_seen),
         "stages": p.stats() if p is not None else {},
+        # wrong turns at junctions (route twins): seen, reversed, recovered, with their events
+        "off_route": p.off_route.stats() if p is not None and p.ctx.twin is not None and p.ctx.twin.route is not None else None,
         "faults_injected": d.faults.report() if d.faults is not None else None,
         "final_state": d.supervisor.state.value,
         "final_milestone": d.state.milestone if d.state else None,

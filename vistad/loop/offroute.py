@@ -68,6 +68,25 @@ class OffRoutePolicy:
         self._offset = 0             # actuation seq shift (one per policy command)
         self._last_seq = 0
         self._spent = False
+        self._pending: Fault | None = None   # a HOLD the next state reports (no reverse possible, a failed retry)
+        self._no_reverse: tuple[Any, Any] | None = None  # (junction, edge) of a wrong turn no reverse can be built for
+
+    def abort(self, why: str) -> None:
+        """End an episode without a retry (the operator stopped, or the run was re-armed): the
+        next start is judged like any other, from an on-route state only."""
+        if self._reversing is not None:
+            log.info("off_route_episode_aborted", junction=self._reversing["junction"], edge=self._reversing["edge"], why=why)
+        self._reversing = None
+        self._no_reverse = None
+        self._pending = None
+
+    def refusal(self, what: str) -> str | None:
+        """Why an operator request may not be carried out now, or None: while the robot backs
+        out of a wrong turn only pause, stop and resume (which re-issues the reverse) apply."""
+        rev = self._reversing
+        if rev is None or what in ("pause", "stop", "resume", "acknowledge"):
+            return None
+        return f"the robot is backing out of a wrong turn (junction {rev['junction']}, edge {rev['edge']}); wait for the retry, pause or stop"
 
     @property
     def active(self) -> bool:
@@ -84,6 +103,9 @@ class OffRoutePolicy:
         "reverse" a SAFE_STOP once the retries are spent or a reverse timed out; else None."""
         reason = off_route_reason(state)
         rev = self._reversing
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            return pending
         if self.mode == "reverse" and rev is not None and now - rev["t"] > REVERSE_TIMEOUT_S:
             return Fault("route", f"off route after junction {rev['junction']} (entered edge {rev['edge']}): the reverse did not "
                          f"bring the robot back within {REVERSE_TIMEOUT_S:g} s", FaultLevel.SAFE_STOP, now, {"auto_clear": False})
@@ -91,6 +113,9 @@ class OffRoutePolicy:
             return None
         if self.mode == "hold":
             return Fault("route", reason, FaultLevel.HOLD, now, {"auto_clear": False})
+        if rev is None and self._no_reverse is not None:
+            k, edge = self._no_reverse
+            return Fault("route", f"{reason}: no reverse possible (junction {k} / edge {edge} not in the route twin)", FaultLevel.HOLD, now, {"auto_clear": False})
         if rev is None and self.recovered >= self.retries:
             if not self._spent:   # this wrong turn is flagged too (it ends the run)
                 self.wrong_turns += 1
@@ -110,22 +135,34 @@ class OffRoutePolicy:
         rev = self._reversing
         if state.off_route:
             if rev is None:
+                if self._no_reverse is not None:
+                    return None   # the HOLD of fault() stands
                 return self._reverse(state, now, actuation)
             return None   # backing out: the reverse command stands
+        self._no_reverse = None
         if rev is None:
             return self.numbered(await actuate(state, now))
         s_j = rev["s_j_mm"]
         if state.s_mm > s_j - BACK_MM:
             return None   # on the route again but not yet behind the junction: keep backing
+        # re-aim from this milestone, forward again; the episode ends only when that command exists
+        # (else the reverse would stay on the outputs with no owner)
+        try:
+            cmd = actuation.request("resume", state, now)
+        except Exception as e:
+            cmd, why = None, f"raised {type(e).__name__}: {e}"
+        else:
+            why = "returned no command"
+        if cmd is None:
+            self._pending = Fault("route", f"off route after junction {rev['junction']}: the retry's resume {why}", FaultLevel.HOLD, now, {"auto_clear": False})
+            log.error("off_route_retry_failed", junction=rev["junction"], edge=rev["edge"], why=why)
+            return None
         self._reversing = None
         self.recovered += 1
         self.events.append({"event": "retry", "t": round(now, 4), "junction": rev["junction"], "edge": rev["edge"],
                             "frame": state.seq, "s_mm": round(state.s_mm, 3)})
         log.info("off_route_retry", junction=rev["junction"], edge=rev["edge"], s_mm=round(state.s_mm, 3), frame_seq=state.seq,
                  attempt=self.recovered, of=self.retries)
-        cmd = actuation.request("resume", state, now)   # re-aim from this milestone, forward again
-        if cmd is None:
-            return None
         return self.numbered(dataclasses.replace(cmd, reason="off_route_retry"))
 
     def request(self, actuation: Any, what: str, state: NavState | None, now: float, goal: int | None = None) -> MagnetCommand | None:
@@ -134,8 +171,18 @@ class OffRoutePolicy:
         REVERSE, not the actuation's forward drive: the robot is still in the wrong branch, and
         driving it forward from there is exactly the command an off-route state must not give.
         The actuation still sees the request (its phase follows)."""
-        cmd = actuation.request(what, state, now, goal=goal)
         rev = self._reversing
+        if what == "stop":
+            self.abort("stop requested")
+            return self.numbered(actuation.request(what, state, now, goal=goal))
+        if rev is not None and what not in ("pause", "resume"):
+            log.warning("request_refused_mid_reverse", request=what, junction=rev["junction"], edge=rev["edge"])
+            return None   # the operator's request path refuses these first (refusal); never a forward drive from here
+        if rev is not None and what == "resume" and now - rev["t"] > REVERSE_TIMEOUT_S:
+            # the reverse ran out of time (a long HOLD or pause): no re-issue; the next state SAFE_STOPs
+            log.warning("off_route_reverse_expired", junction=rev["junction"], edge=rev["edge"])
+            return None
+        cmd = actuation.request(what, state, now, goal=goal)
         if rev is not None and what == "resume" and cmd is not None:
             self._offset += 1
             self._last_seq += 1
@@ -159,10 +206,12 @@ class OffRoutePolicy:
         k, edge = state.off_route_junction, state.off_route_edge
         junctions = (self.twin.route or {}).get("junctions", []) if self.twin is not None else []
         if k is None or not 0 <= k < len(junctions):
+            self._no_reverse = (k, edge)
             return None
         j = junctions[k]
         branch = next((o for o in j["other_edges"] if o["edge"] == edge), None)
         if branch is None:
+            self._no_reverse = (k, edge)
             return None
         p_j = np.asarray(j["position_mm"], dtype=float)
         d = _branch_direction(np.asarray(branch["centerline_mm"], dtype=float))

@@ -414,7 +414,7 @@ class Pipeline:
             return f"outputs not ready ({', '.join(self.not_ready())})"
         return None
 
-    def drive_problem(self, now: float, allow_off_route: bool = False) -> str | None:
+    def drive_problem(self, now: float, what: str = "resume") -> str | None:
         """Why the newest navigation state may not drive the robot, or None. The same rule as
         the per-frame path: a MEASURED state (a detection in its frame, not a prediction), not
         uncertain, on the route, younger than ``navigation.max_stale_s`` (written so that a NaN
@@ -429,8 +429,9 @@ class Pipeline:
             return "the newest navigation state is a prediction (no detection in its frame)"
         if st.uncertain:
             return "the navigation state is uncertain"
-        if st.off_route and not (allow_off_route or self.off_route.active):
-            # a reverse manoeuvre under way (loop/offroute.py) drives from off-route states on purpose
+        # an operator reverse is the way back; a resume (or the automatic recovery) mid-reverse
+        # re-issues the policy's reverse (loop/offroute.py); nothing else drives off the route
+        if st.off_route and not (what == "reverse" or (what == "resume" and self.off_route.active)):
             return ("the robot is off the route (a branch the route does not take): reverse it out "
                     "([navigation] off_route = \"reverse\" does it by itself) or stop")
         return None
@@ -739,6 +740,7 @@ class Pipeline:
         try:
             if what == "stop":
                 try:
+                    self.off_route.abort("stop requested")
                     self.actuation.request("stop", self.state, now)
                 finally:
                     self.hold_outputs("stop requested")

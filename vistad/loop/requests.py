@@ -34,11 +34,17 @@ def handle(d: "Daemon", what: str, goal: int | None = None) -> str:
         if sup.state not in (State.NAVIGATING, State.PAUSED, State.ARMED):
             raise TransitionError(f"cannot {what} while {sup.state.value}")
         if sup.state is State.NAVIGATING:  # it commands at once: from a drivable state only
-            why = p.drive_problem(now, allow_off_route=what == "reverse")  # reversing is the way back
+            why = p.off_route.refusal(what) or p.drive_problem(now, what)  # reversing is the way back
             if why:
                 raise TransitionError(f"cannot {what}: {why}")
         p.on_request(what, now, goal=goal)
         return sup.state.value
+    if what in ("arm", "acknowledge"):
+        p.off_route.abort(what)  # a new start is judged from an on-route state only
+    if what == "start":
+        why = p.off_route.refusal(what)
+        if why:
+            raise TransitionError(f"cannot {what}: {why}")
     if what in ("arm", "start", "resume"):
         for check in d.arm_checks:
             why = check(d, what)

@@ -244,11 +244,18 @@ def test_a_long_release_is_split_into_validated_steps():
     _assert_safe_chain(chain, robot, lim, act.options.route_clearance_mm)
 
 
-def test_a_move_with_no_allowed_way_is_a_hold_and_no_command():
+def test_a_move_with_no_allowed_way_is_a_hold_and_no_command(monkeypatch):
+    import vistad.twin.plan as twin_plan
+    from vistad.errors import InputError
+
+    def no_route(*a, **k):
+        raise InputError("no route")
+
     cfg, ctx, faults = _effective(["etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/helix/plan.json"',
                                                         "safety.max_step_mm=150.0"])
     act = cfg.selection("actuation").create(ctx)
     act._routes.clear()          # as if the start-up routes did not exist for this start
+    monkeypatch.setattr(twin_plan, "route", no_route)   # and none could be found now
     feed = Feed(ctx.twin)
     c = act.request("start", feed.at(0.0), feed.t)
     assert c is None and act.arm_movements == 0

@@ -99,7 +99,6 @@ class PlannedActuation(MarginActuation):
         self._via_until: float | None = None
         self._via_deadline: float | None = None
         self._route_from: np.ndarray | None = None
-        self._route_from_commanded = True
         out = (ctx.effective_config or {}).get("output") or {}
         self._has_arm = "fri" in (out.get("use") or [])   # an arm output: never a move from an unknown pose
         self._routing_now = False
@@ -350,15 +349,23 @@ class PlannedActuation(MarginActuation):
         if self._routing_now or self._limits is None:
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         self._vias, self._route_final, self._via_until = [], None, None   # a new target replaces a route under way
-        if not self._differs(target):
-            return super()._issue(target, state, now, sense, rotating, reason, counted)
-        if state is None:        # nothing to check the move against: not made
+        if state is None:
+            if not self._differs(target):
+                return super()._issue(target, state, now, sense, rotating, reason, counted)
+            # nothing to check the move against: not made
             log.error("move_refused", why="no navigation state to check the move against")
             self.ctx.report_fault(Fault(source="actuation.planned", reason="move refused: no navigation state to check it against",
                                         level=FaultLevel.HOLD, t=float(now)))
             self.phase = Phase.PAUSED
             return None
+        robot = np.asarray(state.position_mm, dtype=float)
+        P1 = np.asarray(target.position_mm, dtype=float)
         start = self._arm_start()
+        if not self._differs(target):
+            # the same pose as the last command: a move only if the arm is not there (braked
+            # short by a HOLD, still in flight); then its straight way from where it IS is checked
+            if not (isinstance(start, tuple) and start[2]) or self._limits.segment_problem(start[0], P1, robot, check_step=False) is None:
+                return super()._issue(target, state, now, sense, rotating, reason, counted)
         if start is None:
             if self._has_arm:
                 return self._refuse_move(state, now, "the arm's magnet pose is not known yet (no telemetry, no start posture)")
@@ -366,12 +373,16 @@ class PlannedActuation(MarginActuation):
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         if start is False:
             return self._refuse_move(state, now, "the arm's measured magnet pose is not finite")
-        P0, W0, commanded = start
-        robot = np.asarray(state.position_mm, dtype=float)
-        vias = self._find_route(P0, commanded, np.asarray(target.position_mm, dtype=float), robot)
+        P0, W0, measured = start
+        v_end = float(self._limits.vessel_distance(P1)[0])
+        if v_end < self.options.route_clearance_mm - 1e-6 and self._differs(target):
+            return self._refuse_move(state, now, f"the target {np.round(P1, 1).tolist()} mm is {v_end:.1f} mm from the vessel "
+                                                 f"(route_clearance_mm {self.options.route_clearance_mm:g})")
+        last_P = np.asarray(self._last.position_mm, dtype=float) if self._last is not None else None
+        vias = self._find_route(P0, last_P, P1, robot)
         if vias is None:
             return self._refuse_move(state, now, f"no allowed way for the magnet from {np.round(P0, 1).tolist()} to "
-                                                 f"{np.round(np.asarray(target.position_mm), 1).tolist()} mm with the robot at "
+                                                 f"{np.round(P1, 1).tolist()} mm with the robot at "
                                                  f"{np.round(robot, 1).tolist()} mm (vessel clearance, band, workspace, max_step_mm)")
         if not vias:
             return super()._issue(target, state, now, sense, rotating, reason, counted)
@@ -385,7 +396,6 @@ class PlannedActuation(MarginActuation):
                       for v, f in zip(vias, frac)]
         self._route_final = (target, sense, rotating, reason)
         self._route_from = np.asarray(P0, dtype=float)   # where the arm is before the route's first step
-        self._route_from_commanded = bool(commanded)
         self.routed_moves += 1
         log.info("move_routed", waypoints=len(vias), reason=reason, start_mm=np.round(P0, 1).tolist(),
                  target_mm=np.round(np.asarray(target.position_mm), 1).tolist())
@@ -396,15 +406,25 @@ class PlannedActuation(MarginActuation):
         lim = self._limits
         last = self._last
         robot = np.asarray(state.position_mm, dtype=float)
-        # where the arm is: the previous step's target, or for the first step where it started
-        frm = np.asarray(last.position_mm, dtype=float) if last is not None and not first_counted else self._route_from
+        # where the arm is: measured (telemetry), else the previous step's target, or for the
+        # first step where it started; the validator's step limit applies from the last command
+        m = self._measured()
+        if m is not None:
+            frm = m
+        else:
+            frm = np.asarray(last.position_mm, dtype=float) if last is not None and not first_counted else self._route_from
+        last_P = np.asarray(last.position_mm, dtype=float) if last is not None else None
+
+        def problem(P: np.ndarray) -> str | None:
+            if last_P is not None and float(np.linalg.norm(P - last_P)) > lim.max_step_mm + 1e-6:
+                return f"{float(np.linalg.norm(P - last_P)):.1f} mm from the last command in one step (max_step_mm {lim.max_step_mm:g})"
+            return lim.segment_problem(frm, P, robot, check_step=False) if frm is not None else None
+
         self._routing_now = True
         try:
             if self._vias:
                 v = self._vias.pop(0)
-                step_limited = not first_counted or self._route_from_commanded   # the validator's step limit
-                why = lim.waypoint_problem(np.asarray(v.position_mm), robot) or \
-                    (lim.segment_problem(frm, np.asarray(v.position_mm), robot, check_step=step_limited) if frm is not None else None)
+                why = lim.waypoint_problem(np.asarray(v.position_mm), robot) or problem(np.asarray(v.position_mm, dtype=float))
                 if why:
                     return self._refuse_move(state, now, f"waypoint {np.round(v.position_mm, 1).tolist()} mm: {why}")
                 sense = self._route_final[1] if self._route_final else (self._leg_sense or Sense.FORWARD)
@@ -416,7 +436,7 @@ class PlannedActuation(MarginActuation):
             assert final is not None
             target, sense, rotating, reason = final
             self._route_final, self._via_until = None, None
-            why = lim.segment_problem(frm, np.asarray(target.position_mm, dtype=float), robot) if frm is not None else None
+            why = problem(np.asarray(target.position_mm, dtype=float))
             if why:
                 return self._refuse_move(state, now, f"the last step to {np.round(target.position_mm, 1).tolist()} mm: {why}")
             cmd = super()._issue(target, state, now, sense, rotating, reason, False)
@@ -449,44 +469,61 @@ class PlannedActuation(MarginActuation):
         P = np.asarray(arm.magnet_position_mm, dtype=float)
         return bool(np.all(np.isfinite(P))) and float(np.linalg.norm(P - np.asarray(last.position_mm))) <= self.options.arrival_tol_mm
 
+    def _measured(self) -> np.ndarray | None:
+        """The arm's measured magnet position (twin mm, its telemetry), None without finite telemetry."""
+        from vistad import bus as topics
+
+        arm = self.ctx.bus.latest(topics.ARM)
+        if arm is None or arm.magnet_position_mm is None:
+            return None
+        P = np.asarray(arm.magnet_position_mm, dtype=float)
+        return P if bool(np.all(np.isfinite(P))) else None
+
     def _arm_start(self):
-        """(magnet position, spin axis, is-a-command) the next move starts from: the last
-        command, else the arm's measured pose (its telemetry), else the start posture the
-        config implies; None when none is known, False when the telemetry is not finite."""
+        """(magnet position, spin axis, is-measured) the next move starts from: the arm's
+        MEASURED pose (its telemetry: the arm moves from where it is, which after a HOLD or
+        during a move is not the last command), else the last command, else the start posture
+        the config implies; None when none is known, False when the telemetry is not finite."""
         from vistad import bus as topics
 
         last = self._last
-        if last is not None:
-            return np.asarray(last.position_mm, dtype=float), np.asarray(last.spin_axis, dtype=float), True
         arm = self.ctx.bus.latest(topics.ARM)
         if arm is not None and arm.magnet_position_mm is not None:
             P = np.asarray(arm.magnet_position_mm, dtype=float)
-            W = np.asarray(arm.magnet_spin_axis if arm.magnet_spin_axis is not None else (0.0, 0.0, 1.0), dtype=float)
+            W = np.asarray(arm.magnet_spin_axis if arm.magnet_spin_axis is not None else
+                           (last.spin_axis if last is not None else (0.0, 0.0, 1.0)), dtype=float)
             if not (np.all(np.isfinite(P)) and np.all(np.isfinite(W)) and np.linalg.norm(W) > 0.5):
                 return False
-            return P, W / np.linalg.norm(W), False
+            return P, W / np.linalg.norm(W), True
+        if last is not None:
+            return np.asarray(last.position_mm, dtype=float), np.asarray(last.spin_axis, dtype=float), False
         if self._start_pose_mm is not None:
             return np.asarray(self._start_pose_mm, dtype=float), np.array([0.0, 0.0, 1.0]), False
         return None
 
-    def _find_route(self, P0: np.ndarray, commanded: bool, P1: np.ndarray, robot: np.ndarray) -> list[np.ndarray] | None:
+    def _find_route(self, P0: np.ndarray, last_P: np.ndarray | None, P1: np.ndarray, robot: np.ndarray) -> list[np.ndarray] | None:
         """Waypoints for the move P0 -> P1 with the robot at ``robot`` ([] for the straight move),
-        or None when no checked way exists. Cheap (the hot path): the straight move, the
-        straight move split into max_step_mm steps, or a route precomputed at start-up to this
-        target (from P0, or through the pose it started from), each re-checked for this robot."""
+        or None when no checked way exists. ``P0`` is where the arm is; ``last_P`` the last
+        command (the validator limits the first step from it), None before the first. Tried in
+        order (cheap first: the hot path): the straight move, the straight move split into
+        max_step_mm steps, a route precomputed at start-up to this target (from P0, from any of
+        its waypoints on (the arm stopped part-way), or through the pose it started from), and
+        last a route computed now from P0 (milliseconds), each checked for this robot."""
         lim = self._limits
-        if lim.segment_problem(P0, P1, robot, check_step=commanded) is None:
-            return []
 
         def ok(chain: list[np.ndarray]) -> bool:
+            if last_P is not None and float(np.linalg.norm(chain[1] - last_P)) > lim.max_step_mm + 1e-6:
+                return False
             for w in chain[1:-1]:
                 if lim.waypoint_problem(w, robot):
                     return False
-            return all(lim.segment_problem(a, b, robot, check_step=commanded or k > 0) is None
+            return all(lim.segment_problem(a, b, robot, check_step=k > 0) is None
                        for k, (a, b) in enumerate(zip(chain[:-1], chain[1:])))
 
-        from vistad.twin.plan import _split
+        from vistad.twin.plan import _split, route
 
+        if ok([P0, P1]):
+            return []
         split = _split(P0, P1, lim.max_step_mm)
         if ok([P0] + split):
             return split[:-1]
@@ -494,10 +531,20 @@ class PlannedActuation(MarginActuation):
             if np.linalg.norm(self.plan.poses[b].position_mm - P1) > 1e-6:
                 continue
             Q = self._start_pose_mm if a == "start" else self.plan.poses[a].position_mm
-            for chain in ([P0] + list(W) + [P1], [P0, np.asarray(Q, dtype=float)] + list(W) + [P1]):
-                if chain[1] is not None and np.linalg.norm(chain[1] - P0) > 1e-6 and ok(chain):
+            W = [np.asarray(w, dtype=float) for w in W]
+            chains = [[P0] + W[k:] + [P1] for k in range(len(W) + 1)]
+            if Q is not None:
+                chains.append([P0, np.asarray(Q, dtype=float)] + W + [P1])
+            for chain in chains:
+                chain = [chain[0]] + [w for w in chain[1:] if np.linalg.norm(w - P0) > 1e-6]
+                if len(chain) >= 2 and ok(chain):
                     return chain[1:-1]
-        return None
+        try:
+            W = route(P0, P1, robot, lim, start_commanded=False)
+        except InputError:
+            return None
+        chain = [P0] + [np.asarray(w, dtype=float) for w in W] + [P1]
+        return W if ok(chain) else None
 
     def _refuse_move(self, state: NavState, now: float, why: str) -> MagnetCommand | None:
         """A move that cannot be made safely: a HOLD fault, rotation off where the arm is, paused

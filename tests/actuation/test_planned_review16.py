@@ -92,3 +92,73 @@ def test_resume_after_a_hold_at_the_first_waypoint_continues_the_route():
         holds = [f.reason for f in faults if f.level is FaultLevel.HOLD]
         assert c is not None and not holds, f"resume {attempt + 1}: {holds[-1] if holds else 'no command'}"
         assert act._limits.segment_problem(np.asarray(first.position_mm), np.asarray(c.position_mm), robot, check_step=False) is None
+
+
+# -- F2: every move's END keeps the vessel clearance (stall shifts included) ---------------------
+def test_a_stall_shift_keeps_the_vessel_clearance_over_every_pose_range():
+    ctx, faults, act = _helix("actuation.planned.shift_mm=45.0")
+    lim, tw = act._limits, ctx.twin
+    worst = np.inf
+    for p in act.plan.poses:
+        for s in np.arange(p.feasible_from_mm, p.feasible_to_mm + 1e-9, 2.0):
+            robot, t = np.asarray(tw.point_at(s), float), tw.tangent_at(s)
+            for sense in (1, -1):
+                P = act._shifted(p.position_mm, robot, t, sense)
+                worst = min(worst, float(lim.vessel_distance(P)[0]))
+                assert lim.min_distance_mm <= float(np.linalg.norm(P - robot)) <= lim.max_distance_mm
+    assert worst >= act.options.route_clearance_mm - 1e-6, f"a shift comes {worst:.1f} mm from the vessel"
+
+
+def test_a_target_nearer_the_vessel_than_the_clearance_is_refused_without_a_command():
+    from vistad.plugins.actuation.base import Target
+
+    ctx, faults, act = _helix("safety.max_step_mm=150.0")
+    feed = Feed(ctx.twin)
+    ctx.bus.publish(topics.ARM, _telemetry(act.plan.poses[0].position_mm))
+    act.request("start", feed.at(0.0), feed.t)
+    st = feed.at(60.0)
+    robot = np.asarray(st.position_mm, float)
+    # 25 mm off the centerline a little ahead of the robot: inside the band, not clear of the vessel
+    P = np.asarray(ctx.twin.point_at(40.0), float) + np.array([0.0, 0.0, 25.0])
+    n0 = act._seq
+    c = act._issue(Target(P, np.array([0.0, 0.0, 1.0]), ctx.twin.tangent_at(60.0)), st, feed.t, act.sense, True, "test")
+    assert (c is None or not c.arm_move) and all(not np.allclose(k, P) for k in [c.position_mm] if c is not None)
+    assert any(f.level is FaultLevel.HOLD and "from the vessel" in f.reason for f in faults)
+    del n0, robot
+
+
+def test_the_declared_stall_shifts_keep_the_vessel_clearance():
+    from vistad.config import load_layered
+    from vistad.plugins.actuation.planned import PlannedActuation
+
+    cfg = load_layered([REPO / "etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/helix/plan.json"',
+                                                     "actuation.planned.shift_mm=45.0"])
+    opts = cfg.slots["actuation"].options
+    from vistad.twin.model import Twin
+
+    tw = Twin.load(cfg.resolve(cfg.navigation.twin))
+    poses = PlannedActuation.commanded_poses(opts, tw, cfg)
+    c = np.asarray(tw.centerline_mm, float)
+    dv = [float(np.sqrt(((c - pp.magnet_mm) ** 2).sum(-1).min())) for pp in poses]
+    assert min(dv) >= opts.route_clearance_mm - 0.05, [pp.label for pp, d in zip(poses, dv) if d < opts.route_clearance_mm]
+
+
+def test_the_cell_check_fails_a_declared_pose_too_near_the_vessel(monkeypatch):
+    from vistad.cell.check import check_cell
+    from vistad.plugins.actuation.planned import PlannedActuation
+    from dataclasses import replace as dc_replace
+
+    cfg, _, _ = _effective(["etc/examples/flow.toml"])
+    real = PlannedActuation.commanded_poses.__func__
+
+    def near(cls, options, twin, config):
+        out = real(cls, options, twin, config)
+        pp = out[-1]
+        s = pp.s_mm
+        P = np.asarray(twin.point_at(s), float) + 20.0 * np.cross(twin.tangent_at(s), [0.0, 0.0, 1.0])
+        return out + [dc_replace(pp, label="planted near the vessel", magnet_mm=P)]
+
+    monkeypatch.setattr(PlannedActuation, "commanded_poses", classmethod(near))
+    report = check_cell(cfg)
+    text = " ".join(str(f) for f in report.failures)
+    assert not report.ok and "from the vessel centerline" in text, text

@@ -422,6 +422,10 @@ def check_cell(config: Any, *, twin: Any = None) -> CellReport:
         twin = Twin.load(config.resolve(config.navigation.twin))
     act = config.slots["actuation"].options
     shift = float(getattr(act, "shift_mm", 0.0) or 0.0)   # for the report's settings only
+    # a strategy that keeps the magnet off the vessel (planned: route_clearance_mm) is held to it
+    # at every declared pose (rev16 F2: a stall shift 21 mm from another turn of the helix)
+    clearance = getattr(act, "route_clearance_mm", None)
+    centerline = np.asarray(twin.centerline_mm, dtype=float)
     where = f"{config.path}: [output.fri]"
     M_fm = np.array(pose_from_config(fri.flange_to_magnet, f"{where} flange_to_magnet").matrix)
     M_bt = _base_from_twin(config, fri, where, M_fm, cell)
@@ -493,6 +497,10 @@ def check_cell(config: Any, *, twin: Any = None) -> CellReport:
             res.failures.append(f"magnet {dist:.1f} mm from the robot, outside {safety.min_distance_mm:g}..{safety.max_distance_mm:g} mm")
         if ws < 0.0:
             res.failures.append(f"magnet {[round(float(x), 1) for x in pp.magnet_mm]} outside the [safety] workspace box by {-ws:.1f} mm")
+        if clearance is not None:
+            dv = float(np.sqrt(((centerline - pp.magnet_mm) ** 2).sum(-1).min()))
+            if dv < float(clearance) - 0.05:
+                res.failures.append(f"magnet centre {dv:.1f} mm from the vessel centerline (route_clearance_mm {float(clearance):g})")
         if table is not None and table < 0.0:
             res.failures.append(f"the arm or magnet is {-table:.0f} mm into the table clearance")
         if keep is not None and keep < 0.0:

@@ -227,7 +227,7 @@ class PlannedActuation(MarginActuation):
                         robot, t = np.asarray(twin.point_at(s), float), twin.tangent_at(s)
                         magnet = p.position_mm + options.shift_mm * sense * t
                         if lim is not None:
-                            magnet = _into_band(magnet, robot, lim)
+                            magnet = _clear_shift(p.position_mm, robot, t, sense, options.shift_mm, lim)
                         tg = aimed_target(robot, magnet, t, like_spin_axis=p.spin_axis, margin_mm=options.shift_mm)
                         add(f"p{j} {tag} s{s:.0f} {'+' if sense > 0 else '-'}{options.shift_mm:g}mm", s, leg, "shift",
                             tg.position_mm, tg.spin_axis, robot)
@@ -335,9 +335,12 @@ class PlannedActuation(MarginActuation):
     def _shifted(self, magnet_mm: np.ndarray, robot_mm: np.ndarray, field_axis: np.ndarray, sense: int) -> np.ndarray:
         """Margin's stall shift, kept inside the distance band: a plan pose far from the robot
         at its stretch's end, shifted away from it, would leave the band (measured on the flow
-        plan: 130.7 and 141.6 mm for a 130 mm band; the validator refuses such a command)."""
-        P = super()._shifted(magnet_mm, robot_mm, field_axis, sense)
-        return P if self._limits is None else _into_band(P, robot_mm, self._limits)
+        plan: 130.7 and 141.6 mm for a 130 mm band; the validator refuses such a command), and
+        shortened until the magnet keeps ``route_clearance_mm`` from the vessel (rev16 F2: a 45 mm
+        shift on the helix put the magnet centre 21 mm from another turn)."""
+        if self._limits is None:
+            return super()._shifted(magnet_mm, robot_mm, field_axis, sense)
+        return _clear_shift(magnet_mm, robot_mm, field_axis, sense, self.options.shift_mm, self._limits)
 
     # -- routed moves ----------------------------------------------------------------------
     def _issue(self, target: Target, state: NavState | None, now: float, sense: Sense, rotating: bool,
@@ -664,6 +667,19 @@ def _into_band(P: np.ndarray, robot: np.ndarray, lim) -> np.ndarray:
     if d < 1e-9 or lo <= d <= hi:
         return np.asarray(P, dtype=float)
     return robot + v * (min(max(d, lo), hi) / d)
+
+
+def _clear_shift(P: np.ndarray, robot: np.ndarray, field_axis: np.ndarray, sense: int, shift_mm: float, lim) -> np.ndarray:
+    """The stall shift of pose ``P`` (twin mm): ``shift_mm`` along ``sense * field_axis``, into
+    the band (:func:`_into_band`), shortened (in 5 % steps) until the magnet keeps the vessel
+    clearance ``lim.clearance_mm``; ``P`` itself (no shift) when no length does."""
+    P = np.asarray(P, dtype=float)
+    t = np.asarray(field_axis, dtype=float)
+    for f in np.linspace(1.0, 0.0, 21)[:-1]:
+        Q = _into_band(P + f * shift_mm * sense * t, robot, lim)
+        if float(lim.vessel_distance(Q)[0]) >= lim.clearance_mm:
+            return Q
+    return P
 
 
 def _slerp_axis(a: np.ndarray, b: np.ndarray, f: float) -> np.ndarray:

@@ -162,3 +162,81 @@ def test_the_cell_check_fails_a_declared_pose_too_near_the_vessel(monkeypatch):
     report = check_cell(cfg)
     text = " ".join(str(f) for f in report.failures)
     assert not report.ok and "from the vessel centerline" in text, text
+
+
+# -- F6: no rotating command for a pose whose range the robot has left ---------------------------
+def test_no_rotating_command_for_a_pose_whose_range_the_robot_has_left(tmp_path):
+    import json
+
+    from tests.actuation.helpers import make_ctx, make_twin
+    from tests.actuation.test_planned_safety import _plan_json
+    from vistad.plugins.actuation.planned import PlannedActuation
+
+    tw = make_twin("straight", 5.0)
+    p = tmp_path / "plan.json"
+    p.write_text(json.dumps(_plan_json(tw)))
+    ctx, faults = make_ctx(tw)
+    act = PlannedActuation(PlannedActuation.Options(plan=str(p)), ctx)
+    feed = Feed(tw)
+    act.request("start", feed.at(30.0), feed.t)
+    c = act.on_state(feed.at(40.0), feed.t)          # past the switch: pose 1 (feasible 25..80), the arm travels
+    assert c is not None and c.arm_move and act._pose_index == 1
+    lo, hi = act.plan.poses[1].feasible_from_mm, act.plan.poses[1].feasible_to_mm
+    bad, stopped = [], False
+    for s in (30.0, 24.0, 20.0, 17.0):               # set back during the transit, crossing milestones
+        for _ in range(3):
+            c = act.on_state(feed.at(s), feed.t)
+            if c is not None and act._pose_index == 1 and not lo <= s <= hi:
+                bad += [(s, c.reason)] if c.rotating else []
+                stopped = True
+    assert not bad, f"rotating commands for pose 1 ({lo:g}..{hi:g}) with the robot at {bad}"
+    assert stopped and act.last_command is not None and not act.last_command.rotating
+    # back inside the range: the rotation resumes for the pose (no arm movement)
+    cmds = [act.on_state(feed.at(40.0), feed.t) for _ in range(5)]
+    cmds = [c for c in cmds if c is not None]
+    assert cmds and cmds[-1].rotating and act._pose_index == 1
+
+
+# -- F3: only signed progress counts: a robot pushed back is HELD --------------------------------
+def _drift(act, feed, s0=95.0, speed=-5.0, t_max=19.0):
+    s = s0
+    act.request("start", feed.at(s), feed.t)
+    t0, moves = feed.t, 0
+    while feed.t - t0 < t_max:
+        s = max(0.0, s + speed / feed.fps)
+        c = act.on_state(feed.at(s), feed.t)
+        moves += int(c is not None and c.arm_move)
+        if act.phase.value != "active":
+            break
+    return s, moves
+
+
+def test_margin_holds_a_robot_that_is_pushed_back():
+    from tests.actuation.helpers import make_ctx, make_twin
+    from vistad.plugins.actuation.margin import MarginActuation
+
+    tw = make_twin("straight", 5.0)
+    ctx, faults = make_ctx(tw)
+    act = MarginActuation(MarginActuation.Options(), ctx)
+    s, _ = _drift(act, Feed(tw))
+    holds = [f for f in faults if f.level is FaultLevel.HOLD]
+    assert holds and "stalled" in holds[0].reason and act.failed_attempts == act.options.max_attempts
+    assert s > 60.0, f"held only at s = {s:.0f} mm"
+
+
+def test_planned_holds_a_robot_that_is_pushed_back(tmp_path):
+    import json
+
+    from tests.actuation.helpers import make_ctx, make_twin
+    from tests.actuation.test_planned_safety import _plan_json
+    from vistad.plugins.actuation.planned import PlannedActuation
+
+    tw = make_twin("straight", 5.0)
+    p = tmp_path / "plan.json"
+    p.write_text(json.dumps(_plan_json(tw)))
+    ctx, faults = make_ctx(tw)
+    act = PlannedActuation(PlannedActuation.Options(plan=str(p)), ctx)
+    s, moves = _drift(act, Feed(tw))
+    holds = [f for f in faults if f.level is FaultLevel.HOLD]
+    assert holds, f"pushed back from 95 to {s:.0f} mm: no HOLD, {moves} arm movements, {act.failed_attempts} failed attempts"
+    assert s > 40.0, f"held only at s = {s:.0f} mm"

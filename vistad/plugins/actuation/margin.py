@@ -15,7 +15,8 @@ progress resumes: the milestone index changes, or the robot advanced at least
 progress within its window is a failed attempt: the magnet returns to the milestone pose
 (reason ``margin_retry``) and a new stall may shift it again. After ``max_attempts`` failed
 attempts in one stall episode (an episode ends when the robot gets past the milestone where it
-stalled, or progresses over a full window) the strategy reports a HOLD fault, issues a
+stalled, or progresses over a full window; a milestone lost against the leg's sense during an
+episode is a failed attempt, not progress: a robot pushed back is held) the strategy reports a HOLD fault, issues a
 command that stops rotation (the arm stays where it is, reason ``stalled``) and pauses;
 ``resume`` starts afresh from the milestone pose.
 
@@ -95,6 +96,13 @@ class MarginActuation(RotationActuation):
         sense = int(self._leg_sense)
         if state.milestone != self._milestone:
             shifted = self._shift is not None
+            if (state.milestone - self._milestone) * sense < 0 and self._episode_at is not None:
+                # rev16 F3: a milestone lost against the leg's sense during a stall episode is not
+                # progress: it is a failed attempt (a robot pushed back is HELD after max_attempts,
+                # the arm does not follow it back down the vessel)
+                held = self._count_failed(state, now, "pushed back a milestone")
+                if held is not False:
+                    return held
             self._shift = None   # the new milestone's pose replaces any shift
             if self._episode_at is not None and (state.milestone - self._episode_at) * sense > 0:
                 self._end_episode(state, "milestone advanced")
@@ -118,13 +126,20 @@ class MarginActuation(RotationActuation):
         if progress >= self.options.stall_progress_mm:
             self._end_episode(state, "progress after shift")
             return self._release(state, now, "margin_released")
+        held = self._count_failed(state, now, f"{progress:.3f} mm progress after the shift")
+        if held is not False:
+            return held
+        return self._release(state, now, "margin_retry")
+
+    def _count_failed(self, state: NavState, now: float, why: str) -> MagnetCommand | None | bool:
+        """One failed attempt of the stall episode: the HOLD's command (or None) after
+        ``max_attempts``, else False (go on)."""
         self.failed_attempts += 1
         self._attempts += 1
-        log.warning("margin_attempt_failed", milestone=self._milestone, attempt=self._attempts,
-                    progress_mm=round(progress, 3), frame_seq=state.seq)
+        log.warning("margin_attempt_failed", milestone=self._milestone, attempt=self._attempts, why=why, frame_seq=state.seq)
         if self._attempts >= self.options.max_attempts:
             return self._give_up(state, now)
-        return self._release(state, now, "margin_retry")
+        return False
 
     # -- stall handling ---------------------------------------------------------------------
     def _record(self, state: NavState) -> None:

@@ -103,6 +103,7 @@ class PlannedActuation(MarginActuation):
         self._has_arm = "fri" in (out.get("use") or [])   # an arm output: never a move from an unknown pose
         self._routing_now = False
         self.routed_moves = 0
+        self._stopped_outside = False              # the rotation is off: the robot is outside the pose's feasible range
         self._outside_since: float | None = None   # the robot left its pose's feasible range at (s, the states' clock)
         log.info("plan_ready", poses=len(self.plan.poses), worst_mismatch_deg=round(self.plan.worst_mismatch_deg, 3),
                  source=options.plan or "start-up", plan_s=round(self.plan.plan_s, 2))
@@ -332,6 +333,15 @@ class PlannedActuation(MarginActuation):
                                   f"but the switch back to it is at {sw:.2f} - {h:g} mm (hysteresis) and guard_mm = {g:g}: "
                                   f"the pose would flip back and forth; lower guard_mm or re-plan")
 
+    def _shift_magnet(self, state: NavState, now: float, progress_mm: float) -> MagnetCommand | None:
+        """Margin's stall shift, not while the robot is outside its pose's feasible range (the
+        rotation is off then, rev16 F6: a shift would be an arm movement for nothing)."""
+        if self._pose_index is not None:
+            p = self.plan.poses[self._pose_index]
+            if not p.feasible_from_mm <= state.s_mm <= p.feasible_to_mm:
+                return None
+        return super()._shift_magnet(state, now, progress_mm)
+
     def _shifted(self, magnet_mm: np.ndarray, robot_mm: np.ndarray, field_axis: np.ndarray, sense: int) -> np.ndarray:
         """Margin's stall shift, kept inside the distance band: a plan pose far from the robot
         at its stretch's end, shifted away from it, would leave the band (measured on the flow
@@ -349,6 +359,18 @@ class PlannedActuation(MarginActuation):
         vessel or the robot, longer than max_step_mm) becomes a route through checked waypoints,
         commanded one by one with the rotation off (the robot waits), counted as one arm
         movement; a move with no allowed route is not made (a HOLD)."""
+        if rotating and state is not None and self._pose_index is not None:
+            p = self.plan.poses[self._pose_index]
+            if not p.feasible_from_mm <= state.s_mm <= p.feasible_to_mm:
+                # rev16 F6: the pose's field was checked only over its feasible range; a robot set
+                # back out of it (during a transit or the keep window) gets no rotating command
+                # for it: the rotation stops until it is back (or the pose changes)
+                if not self._stopped_outside:
+                    log.warning("rotation_stopped_outside", pose=self._pose_index, s_mm=round(float(state.s_mm), 3),
+                                feasible_mm=[round(p.feasible_from_mm, 1), round(p.feasible_to_mm, 1)], reason=reason)
+                rotating, self._stopped_outside = False, True
+            else:
+                self._stopped_outside = False
         if self._routing_now or self._limits is None:
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         self._vias, self._route_final, self._via_until = [], None, None   # a new target replaces a route under way
@@ -621,6 +643,11 @@ class PlannedActuation(MarginActuation):
                 self._history.clear()      # the stall window starts once the arm is at the pose
             else:
                 self._window_from = None
+        if self._stopped_outside and self._milestone is not None and self._leg_sense is not None and self._pose_index is not None:
+            p = self.plan.poses[self._pose_index]
+            if p.feasible_from_mm <= state.s_mm <= p.feasible_to_mm and self._track(state.s_mm, state.t) == self._pose_index \
+                    and state.milestone == self._milestone:
+                return self._issue(self._pose(self._milestone, state, self._leg_sense), state, now, self._leg_sense, True, "back_inside")
         if self._milestone is not None:
             # a stretch change comes first, also when the milestone changed in the same frame:
             # the milestone's event (legs, goal) follows once the arm is there
@@ -634,7 +661,13 @@ class PlannedActuation(MarginActuation):
                 log.info("stretch_left", frm=self._pose_index, to=j, s_mm=round(state.s_mm, 3), frame_seq=state.seq)
                 self._record(state)
                 if self._episode_at is not None:
-                    self._end_episode(state, "next stretch")
+                    if (j - self._pose_index) * int(self._leg_sense) < 0:
+                        # rev16 F3: a switch BACK during a stall episode is a failed attempt
+                        held = self._count_failed(state, now, "pushed back a stretch")
+                        if held is not False:
+                            return held
+                    else:
+                        self._end_episode(state, "next stretch")
                 if not self.options.transit_pause:
                     last = self._last
                     cmd = self._release(state, now, "stretch")   # margin's release: the new pose, no shift

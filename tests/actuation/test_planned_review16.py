@@ -240,3 +240,43 @@ def test_planned_holds_a_robot_that_is_pushed_back(tmp_path):
     holds = [f for f in faults if f.level is FaultLevel.HOLD]
     assert holds, f"pushed back from 95 to {s:.0f} mm: no HOLD, {moves} arm movements, {act.failed_attempts} failed attempts"
     assert s > 40.0, f"held only at s = {s:.0f} mm"
+
+
+# -- F5: one pose per call, every move declared, shifts sampled over the feasible range ----------
+def test_a_robot_that_crossed_a_stretch_gets_the_poses_one_at_a_time():
+    cfg, ctx, faults = _effective(["etc/examples/sinusoid.toml"], ['actuation.use="planned"',
+                                                                   f'actuation.planned.plan="{REPO}/etc/phantoms/sinusoid/plan.json"'])
+    act = cfg.selection("actuation").create(ctx)
+    plan = act.plan
+    act._pose_index, act._leg_sense = 4, act._leg_sense or __import__("vistad.types", fromlist=["Sense"]).Sense.FORWARD
+    s = plan.switch_s_mm[5] + plan.hysteresis_mm + 1.0      # past pose 5's stretch: measured 4 -> 6 before
+    assert act._track(s, 0.0) == 5
+
+
+def test_the_cell_check_is_told_every_release_into_the_next_stretch_and_shifts_over_the_range():
+    from vistad.config import load_layered
+    from vistad.plugins.actuation.planned import PlannedActuation
+    from vistad.twin.model import Twin
+
+    cfg = load_layered([REPO / "etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/helix/plan.json"'])
+    opts = cfg.slots["actuation"].options
+    tw = Twin.load(cfg.resolve(cfg.navigation.twin))
+    poses = PlannedActuation.commanded_poses(opts, tw, cfg)
+    act_plan = PlannedActuation._make_plan(opts, tw, cfg.effective(), cfg.resolve, cfg.path)
+    P = np.array([p.position_mm for p in act_plan.poses])
+
+    def pose_of(d):
+        k = int(np.argmin(np.linalg.norm(P - d.magnet_mm, axis=1)))
+        return k if np.linalg.norm(P[k] - d.magnet_mm) < 1e-6 else None
+
+    n = len(act_plan.poses)
+    pairs = {(a.label.split()[0], pose_of(b)) for a, b in zip(poses[:-1], poses[1:]) if a.kind == "shift" and b.kind in ("pose", "via")}
+    for j in range(n - 1):
+        nxt = [b for a, b in zip(poses[:-1], poses[1:]) if a.kind == "shift" and a.label.startswith(f"p{j} fwd")]
+        assert any(pose_of(b) == j + 1 or b.kind == "via" for b in nxt), f"shift of p{j} -> p{j + 1} not declared"
+    del pairs
+    for j, p in enumerate(act_plan.poses):
+        s_decl = np.array(sorted(d.s_mm for d in poses if d.kind == "shift" and d.label.startswith(f"p{j} fwd")))
+        grid = np.arange(p.feasible_from_mm, p.feasible_to_mm, 1.0)
+        gap = float(np.max(np.min(np.abs(grid[:, None] - s_decl[None, :]), axis=1)))
+        assert gap <= 5.0 + 1e-6, f"pose {j}: a run-time shift is {gap:.1f} mm of s from every declared one"

@@ -126,7 +126,7 @@ def test_the_cell_check_checks_every_plan_pose_and_its_shifts():
         assert np.min(np.linalg.norm(checked - p.position_mm, axis=1)) < 1e-9, f"plan pose {j} not checked"
     assert {p.leg for p in poses} == {"forward", "return"}
     shifts = [p for p in poses if p.kind == "shift"]
-    assert len(shifts) == 2 * 3 * len(act.plan.poses)
+    assert len(shifts) >= 2 * 3 * len(act.plan.poses)   # every <= 10 mm of each feasible range, and the releases (rev16 F5)
     for sp in shifts:   # 25 mm from its pose (moved along its line to the robot where it would leave the band)
         d = np.min(np.linalg.norm(np.array([q.position_mm for q in act.plan.poses]) - sp.magnet_mm, axis=1))
         assert 5.0 < d < 40.0

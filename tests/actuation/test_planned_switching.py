@@ -78,7 +78,9 @@ def test_past_a_switch_the_arm_moves_once_at_a_fixed_s(straight, tmp_path, s_mm)
         c = act.on_state(feed.at(s_mm), feed.t)
         if c is not None and c.arm_move:
             moves.append(tuple(np.round(c.position_mm, 1)))
-    assert len(set(moves)) <= 1, f"the arm alternated between poses at s = {s_mm} mm: {moves}"
+    # one pose per call (rev16 F5): s = 72 crosses two switches, so two moves (pose 1, then 2),
+    # never one back
+    assert len(moves) == len(set(moves)) <= (2 if s_mm > 70.0 else 1), f"the arm alternated between poses at s = {s_mm} mm: {moves}"
 
 
 def _effective(files, sets):

@@ -186,9 +186,10 @@ class PlannedActuation(MarginActuation):
     def commanded_poses(cls, options: "PlannedActuation.Options", twin: Any, config: Any) -> list:
         """Every magnet pose the strategy can command (vistad.protocols.DeclaresPoses), in trip
         order: the approach's waypoints from the start posture, then per pose (forward, then the
-        return trip) the pose, its stall shifts (``shift_mm`` along the tangent at the start,
-        middle and end of its stretch, spin re-aimed at the robot, and the release back) and the
-        waypoints of the move to the next pose."""
+        return trip) the pose, its stall shifts (``shift_mm`` along the tangent every <= 10 mm of
+        s over its feasible range, spin re-aimed at the robot, and the release back) and the
+        waypoints of the move to the next pose; then per leg the releases from a shift into the
+        next stretch (shift -> waypoints -> next pose)."""
         from vistad.plugins.actuation.base import aimed_target
         from vistad.protocols import CommandedPose
 
@@ -207,6 +208,16 @@ class PlannedActuation(MarginActuation):
             out.append(CommandedPose(label, milestone(s), float(s), leg, kind, np.asarray(P, float), np.asarray(W, float),
                                      np.asarray(robot, float)))
 
+        def shift(j, s, sense, leg, tag):
+            p = plan.poses[j]
+            robot, t = np.asarray(twin.point_at(s), float), twin.tangent_at(s)
+            magnet = p.position_mm + options.shift_mm * sense * t
+            if lim is not None:
+                magnet = _clear_shift(p.position_mm, robot, t, sense, options.shift_mm, lim)
+            tg = aimed_target(robot, magnet, t, like_spin_axis=p.spin_axis, margin_mm=options.shift_mm)
+            add(f"p{j} {tag} s{s:.0f} {'+' if sense > 0 else '-'}{options.shift_mm:g}mm", s, leg, "shift",
+                tg.position_mm, tg.spin_axis, robot)
+
         n = len(plan.poses)
         for leg, sense, order in (("forward", 1, list(range(n))), ("return", -1, list(range(n - 1, -1, -1)))):
             tag = "fwd" if sense > 0 else "ret"
@@ -224,15 +235,23 @@ class PlannedActuation(MarginActuation):
                         add(f"p{prev}->p{j} {tag} via", s_at, leg, "via", w, p.spin_axis, twin.point_at(s_at))
                 add(f"p{j} {tag}", s_at, leg, "pose", p.position_mm, p.spin_axis, twin.point_at(s_at))
                 if options.shift_mm > 0.0:
-                    for s in (p.s_from_mm, 0.5 * (p.s_from_mm + p.s_to_mm), p.s_to_mm):
-                        robot, t = np.asarray(twin.point_at(s), float), twin.tangent_at(s)
-                        magnet = p.position_mm + options.shift_mm * sense * t
-                        if lim is not None:
-                            magnet = _clear_shift(p.position_mm, robot, t, sense, options.shift_mm, lim)
-                        tg = aimed_target(robot, magnet, t, like_spin_axis=p.spin_axis, margin_mm=options.shift_mm)
-                        add(f"p{j} {tag} s{s:.0f} {'+' if sense > 0 else '-'}{options.shift_mm:g}mm", s, leg, "shift",
-                            tg.position_mm, tg.spin_axis, robot)
-                        add(f"p{j} {tag}", s, leg, "pose", p.position_mm, p.spin_axis, robot)
+                    # a stall shift can happen anywhere in the pose's feasible range (rev16 F5):
+                    # sampled every <= 10 mm of s over all of it
+                    lo, hi = p.feasible_from_mm, p.feasible_to_mm
+                    for s in np.linspace(lo, hi, max(3, int(np.ceil((hi - lo) / 10.0)) + 1)):
+                        shift(j, s, sense, leg, tag)
+                        add(f"p{j} {tag}", s, leg, "pose", p.position_mm, p.spin_axis, twin.point_at(s))
+            if options.shift_mm > 0.0:
+                # the robot crosses into the next stretch while the magnet is shifted: the release
+                # goes from the shift straight (or through the move's waypoints) to the next pose
+                for k in range(1, len(order)):
+                    prev, j = order[k - 1], order[k]
+                    q = plan.poses[prev]
+                    s_at = plan.switch_s_mm[min(prev, j)] + sense * plan.hysteresis_mm
+                    shift(prev, float(np.clip(s_at, q.feasible_from_mm, q.feasible_to_mm)), sense, leg, tag)
+                    for w in routes.get((prev, j), []):
+                        add(f"p{prev}->p{j} {tag} via", s_at, leg, "via", w, plan.poses[j].spin_axis, twin.point_at(s_at))
+                    add(f"p{j} {tag}", s_at, leg, "pose", plan.poses[j].position_mm, plan.poses[j].spin_axis, twin.point_at(s_at))
         return out
 
     def _reset_progress(self, state: NavState) -> None:
@@ -280,20 +299,18 @@ class PlannedActuation(MarginActuation):
         h, g, n = plan.hysteresis_mm, self.options.guard_mm, len(plan.poses)
         # one direction per call, never undoing a move made in the same call; with the switching
         # checked at start-up (_check_switching) a move ahead also never undoes on the next frame
+        # one pose per call (rev16 F5): a robot that crossed a short stretch meanwhile gets the
+        # poses one after the other (each move precomputed and declared), never a skip
         if ahead > 0:
-            j0 = j
-            while j < n - 1 and s_mm > plan.switch_s_mm[j] + h:
-                j += 1
-            if j == j0 and not keep:
-                while j > 0 and s_mm < plan.poses[j].feasible_from_mm + g:
-                    j -= 1
+            if j < n - 1 and s_mm > plan.switch_s_mm[j] + h:
+                return j + 1
+            if not keep and j > 0 and s_mm < plan.poses[j].feasible_from_mm + g:
+                return j - 1
         else:
-            j0 = j
-            while j > 0 and s_mm < plan.switch_s_mm[j - 1] - h:
-                j -= 1
-            if j == j0 and not keep:
-                while j < n - 1 and s_mm > plan.poses[j].feasible_to_mm - g:
-                    j += 1
+            if j > 0 and s_mm < plan.switch_s_mm[j - 1] - h:
+                return j - 1
+            if not keep and j < n - 1 and s_mm > plan.poses[j].feasible_to_mm - g:
+                return j + 1
         return j
 
     def _check_limits(self, effective: dict[str, Any] | None, source: str) -> None:

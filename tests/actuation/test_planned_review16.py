@@ -280,3 +280,51 @@ def test_the_cell_check_is_told_every_release_into_the_next_stretch_and_shifts_o
         grid = np.arange(p.feasible_from_mm, p.feasible_to_mm, 1.0)
         gap = float(np.max(np.min(np.abs(grid[:, None] - s_decl[None, :]), axis=1)))
         assert gap <= 5.0 + 1e-6, f"pose {j}: a run-time shift is {gap:.1f} mm of s from every declared one"
+
+
+# -- F4: the plan's field is re-evaluated at load -------------------------------------------------
+def _edited_plan(tmp_path, how):
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    raw = json.loads((REPO / "etc/phantoms/helix/plan.json").read_text())
+    p = raw["poses"][1]
+    if how == "spin_axis_30deg":
+        w = np.asarray(p["spin_axis"], float)
+        perp = np.cross(w, [1.0, 0.0, 0.0])
+        perp /= np.linalg.norm(perp)
+        p["spin_axis"] = Rotation.from_rotvec(np.radians(30.0) * perp).apply(w).tolist()
+    elif how == "motor_sign":
+        p["motor_sign"] = -int(p["motor_sign"])
+    elif how == "feasible_wider":
+        p["feasible_mm"] = [0.0, raw["length_mm"]]
+    f = tmp_path / "plan.json"
+    f.write_text(json.dumps(raw))
+    return f
+
+
+@pytest.mark.parametrize("how, key", [("spin_axis_30deg", "poses[1].spin_axis"), ("motor_sign", "poses[1].motor_sign"),
+                                      ("feasible_wider", "poses[1]")])
+def test_an_edited_plan_whose_field_is_wrong_is_refused_naming_the_key(tmp_path, how, key):
+    from vistad.errors import ConfigError
+
+    f = _edited_plan(tmp_path, how)
+    cfg, ctx, _ = _effective(["etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{f}"'])
+    with pytest.raises(ConfigError, match="key '" + key.replace("[", r"\[").replace("]", r"\]") + "'"):
+        cfg.selection("actuation").create(ctx)
+
+
+def test_a_plan_made_for_another_retention_is_refused():
+    from vistad.errors import ConfigError
+
+    cfg, ctx, _ = _effective(["etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/helix/plan.json"',
+                                                   "actuation.planned.retention=0.97"])
+    with pytest.raises(ConfigError, match=r"key 'options.retention'"):
+        cfg.selection("actuation").create(ctx)
+
+
+def test_the_shipped_plans_pass_the_field_check():
+    for files, phantom in ((["etc/vistad.toml"], "helix"), (["etc/examples/flow.toml"], "flow"), (["etc/examples/sinusoid.toml"], "sinusoid")):
+        cfg, ctx, _ = _effective(files, ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/{phantom}/plan.json"'])
+        cfg.selection("actuation").create(ctx)

@@ -305,6 +305,8 @@ class Plan:
         plan = cls(tuple(poses), sw, h, length, tid, ps, pm, dict(opts), root.number("plan_s", 0.0, minimum=0.0))
         if expect is not None:
             expect.check(plan, source)
+            if twin is not None:
+                expect.check_field(plan, twin, source)
         return plan
 
 
@@ -422,6 +424,44 @@ class PlanExpect:
                 raise InputError(f"{source}: key 'poses[{j}]' keeps the magnet {float(d.min()):.1f}..{float(d.max()):.1f} mm from "
                                  f"the robot over its feasible range {p.feasible_from_mm:g}..{p.feasible_to_mm:g} mm "
                                  f"(the twin's centerline), expected inside the effective [safety] band {lo:g}..{hi:g} mm")
+
+
+    def check_field(self, plan: "Plan", twin: Twin, source: str) -> None:
+        """Re-evaluate the field each pose makes at the robot over its feasible range, with the
+        planner's own model (:func:`vistad.twin.fieldmodel.evaluate`, sense = ``motor_sign``) on
+        the twin's path (rev16 F4: an edited spin axis or a flipped motor_sign loaded, and the
+        run-time check trusted the claimed ``feasible_mm``). Refused, naming the key, when the
+        field turns further from the tangent than the effective retention allows (or than the
+        pose's stretch claims), or when the plan's retention is not the effective one."""
+        o = self.options
+        got = plan.options.get("retention")
+        if self.compare_config and isinstance(got, (int, float)) and not isinstance(got, bool) and abs(float(got) - o.retention) > 1e-6:
+            raise InputError(f"{source}: key 'options.retention' = {got!r}, but the effective [actuation.planned] retention is "
+                             f"{o.retention:g}: re-plan with this config")
+        step = plan.options.get("step_mm", o.step_mm)
+        step = float(step) if isinstance(step, (int, float)) and not isinstance(step, bool) and step > 0 else o.step_mm
+        path = _path(twin, step)
+        tol = math.degrees(math.acos(o.retention))
+        slack = 0.5   # deg: the planner's feasible range ends are sample points of its own path
+        for j, p in enumerate(plan.poses):
+            sel = (path.s >= p.feasible_from_mm - 1e-6) & (path.s <= p.feasible_to_mm + 1e-6)
+            if not np.any(sel):
+                continue
+            ev = evaluate(p.position_mm[None], p.spin_axis[None], path.c[sel], path.t[sel], magnet_moment_Am2=o.magnet_moment_Am2,
+                          robot_moment_Am2=o.robot_moment_Am2, sense=np.array([float(p.motor_sign)]), with_pull=False)
+            m = ev["mismatch_deg"][0]
+            worst = float(m.max())
+            if worst > tol + slack:
+                k = int(np.argmax(m))
+                key = "motor_sign" if worst > 90.0 else "spin_axis"
+                value = int(p.motor_sign) if key == "motor_sign" else np.round(p.spin_axis, 4).tolist()
+                raise InputError(f"{source}: key 'poses[{j}].{key}' = {value}: the field at the robot turns up to {worst:.1f} deg "
+                                 f"from the tangent over 'poses[{j}].feasible_mm' {p.feasible_from_mm:g}..{p.feasible_to_mm:g} mm "
+                                 f"(at s = {float(path.s[sel][k]):.1f} mm), expected <= {tol:.1f} deg (retention {o.retention:g})")
+            st = (path.s[sel] >= p.s_from_mm - 1e-6) & (path.s[sel] <= p.s_to_mm + 1e-6)
+            if np.any(st) and float(m[st].max()) > p.worst_mismatch_deg + slack:
+                raise InputError(f"{source}: key 'poses[{j}].worst_mismatch_deg' = {p.worst_mismatch_deg:g}, but the pose's field "
+                                 f"turns up to {float(m[st].max()):.1f} deg from the tangent over its stretch")
 
 
 def twin_id(twin: Twin) -> str:

@@ -13,6 +13,12 @@ from vistad.plugins.actuation.planned import PlannedActuation
 from vistad.twin.magnet import spin_axis_for
 from vistad.twin.plan import twin_id
 
+# the crafted straight-twin plans hold the field within ~28 deg of the tangent over their feasible
+# ranges (magnet 90 mm above the line, ranges +-28 mm): consistent with retention 0.85 (31.8 deg),
+# which the load-time field check (rev16 F4) holds them to
+FIXTURE_RETENTION = 0.85
+
+
 
 def _plan_json(twin, *, poses=None, switch=(50.0,), h=1.5, feasible=((0.0, 60.0), (40.0, 100.0)), length=None):
     if poses is None:
@@ -25,7 +31,7 @@ def _plan_json(twin, *, poses=None, switch=(50.0,), h=1.5, feasible=((0.0, 60.0)
         a = 0.0 if k == 0 else switch[k - 1]
         b = twin.length_mm if k == len(poses) - 1 else switch[k]
         out.append({"position_mm": list(map(float, P)), "spin_axis": list(map(float, w)), "motor_sign": 1,
-                    "stretch_mm": [a, b], "feasible_mm": [fa, fb], "worst_mismatch_deg": 10.0, "min_field_mT": 10.0,
+                    "stretch_mm": [a, b], "feasible_mm": [fa, fb], "worst_mismatch_deg": 30.0, "min_field_mT": 10.0,
                     "distance_mm": [90.0, 100.0], "max_pull_mN": 0.1, "joints_deg": None})
     s = list(np.arange(0.0, twin.length_mm + 0.5, 1.0))
     return {"format": "vistad-plan", "format_version": 1, "twin_id": twin_id(twin),
@@ -38,7 +44,7 @@ def _load(twin, tmp_path, raw, text=None, **opts):
     p = tmp_path / "plan.json"
     p.write_text(text if text is not None else json.dumps(raw))
     ctx, faults = make_ctx(twin)
-    return PlannedActuation(PlannedActuation.Options(plan=str(p), **opts), ctx), faults
+    return PlannedActuation(PlannedActuation.Options(plan=str(p), **{"retention": FIXTURE_RETENTION, **opts}), ctx), faults
 
 
 @pytest.fixture
@@ -61,7 +67,7 @@ def test_nan_in_plan_is_refused(straight, tmp_path, what):
     elif what == "length_nan":
         text = json.dumps(raw).replace('"length_mm": 100.0', '"length_mm": NaN')
     else:
-        text = json.dumps(raw).replace('"worst_mismatch_deg": 10.0', '"worst_mismatch_deg": Infinity', 1)
+        text = json.dumps(raw).replace('"worst_mismatch_deg": 30.0', '"worst_mismatch_deg": Infinity', 1)
     with pytest.raises(ConfigError, match="plan"):
         _load(straight, tmp_path, None, text=text)
 

@@ -10,6 +10,12 @@ from tests.actuation.helpers import Feed
 from vistad import bus as topics
 from vistad.types import ArmTelemetry, FaultLevel
 
+# the crafted straight-twin plans hold the field within ~28 deg of the tangent over their feasible
+# ranges (magnet 90 mm above the line, ranges +-28 mm): consistent with retention 0.85 (31.8 deg),
+# which the load-time field check (rev16 F4) holds them to
+FIXTURE_RETENTION = 0.85
+
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -176,7 +182,7 @@ def test_no_rotating_command_for_a_pose_whose_range_the_robot_has_left(tmp_path)
     p = tmp_path / "plan.json"
     p.write_text(json.dumps(_plan_json(tw)))
     ctx, faults = make_ctx(tw)
-    act = PlannedActuation(PlannedActuation.Options(plan=str(p)), ctx)
+    act = PlannedActuation(PlannedActuation.Options(plan=str(p), retention=FIXTURE_RETENTION), ctx)
     feed = Feed(tw)
     act.request("start", feed.at(30.0), feed.t)
     c = act.on_state(feed.at(40.0), feed.t)          # past the switch: pose 1 (feasible 25..80), the arm travels
@@ -235,7 +241,7 @@ def test_planned_holds_a_robot_that_is_pushed_back(tmp_path):
     p = tmp_path / "plan.json"
     p.write_text(json.dumps(_plan_json(tw)))
     ctx, faults = make_ctx(tw)
-    act = PlannedActuation(PlannedActuation.Options(plan=str(p)), ctx)
+    act = PlannedActuation(PlannedActuation.Options(plan=str(p), retention=FIXTURE_RETENTION), ctx)
     s, moves = _drift(act, Feed(tw))
     holds = [f for f in faults if f.level is FaultLevel.HOLD]
     assert holds, f"pushed back from 95 to {s:.0f} mm: no HOLD, {moves} arm movements, {act.failed_attempts} failed attempts"

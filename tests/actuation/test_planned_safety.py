@@ -18,6 +18,12 @@ from vistad.twin.magnet import spin_axis_for
 from vistad.twin.plan import RouteLimits, twin_id
 from vistad.types import FaultLevel
 
+# the crafted straight-twin plans hold the field within ~28 deg of the tangent over their feasible
+# ranges (magnet 90 mm above the line, ranges +-28 mm): consistent with retention 0.85 (31.8 deg),
+# which the load-time field check (rev16 F4) holds them to
+FIXTURE_RETENTION = 0.85
+
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -30,7 +36,7 @@ def _plan_json(twin, poses=((17.0, 0.0, 90.0), (52.0, 0.0, 90.0), (85.0, 0.0, 90
         a = 0.0 if k == 0 else switch[k - 1]
         b = twin.length_mm if k == len(poses) - 1 else switch[k]
         out.append({"position_mm": list(map(float, P)), "spin_axis": list(map(float, w)), "motor_sign": 1,
-                    "stretch_mm": [a, b], "feasible_mm": [fa, fb], "worst_mismatch_deg": 10.0, "min_field_mT": 10.0,
+                    "stretch_mm": [a, b], "feasible_mm": [fa, fb], "worst_mismatch_deg": 30.0, "min_field_mT": 10.0,
                     "distance_mm": [90.0, 100.0], "max_pull_mN": 0.1, "joints_deg": None})
     s = list(np.arange(0.0, twin.length_mm + 0.5, 1.0))
     return {"format": "vistad-plan", "format_version": 1, "twin_id": twin_id(twin), "length_mm": twin.length_mm,
@@ -47,7 +53,7 @@ def _load(twin, tmp_path, raw=None, text=None, **opts):
     p = tmp_path / "plan.json"
     p.write_text(text if text is not None else json.dumps(raw))
     ctx, faults = make_ctx(twin)
-    return PlannedActuation(PlannedActuation.Options(plan=str(p), **opts), ctx), faults
+    return PlannedActuation(PlannedActuation.Options(plan=str(p), **{"retention": FIXTURE_RETENTION, **opts}), ctx), faults
 
 
 # -- rev15 #4: strict PLAN.json ------------------------------------------------------------------

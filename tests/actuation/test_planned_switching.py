@@ -16,6 +16,12 @@ from vistad.plugins.actuation.planned import PlannedActuation
 from vistad.twin.magnet import spin_axis_for
 from vistad.twin.plan import twin_id
 
+# the crafted straight-twin plans hold the field within ~28 deg of the tangent over their feasible
+# ranges (magnet 90 mm above the line, ranges +-28 mm): consistent with retention 0.85 (31.8 deg),
+# which the load-time field check (rev16 F4) holds them to
+FIXTURE_RETENTION = 0.85
+
+
 REPO = Path(__file__).resolve().parents[2]
 POSES = [(17.0, 0.0, 90.0), (52.0, 0.0, 90.0), (85.0, 0.0, 90.0)]
 
@@ -28,7 +34,7 @@ def _plan_json(twin, feasible, switch=(35.0, 70.0), h=1.5):
         a = 0.0 if k == 0 else switch[k - 1]
         b = twin.length_mm if k == len(POSES) - 1 else switch[k]
         out.append({"position_mm": list(map(float, P)), "spin_axis": list(map(float, w)), "motor_sign": 1,
-                    "stretch_mm": [a, b], "feasible_mm": [fa, fb], "worst_mismatch_deg": 10.0, "min_field_mT": 10.0,
+                    "stretch_mm": [a, b], "feasible_mm": [fa, fb], "worst_mismatch_deg": 30.0, "min_field_mT": 10.0,
                     "distance_mm": [90.0, 100.0], "max_pull_mN": 0.1, "joints_deg": None})
     s = list(np.arange(0.0, twin.length_mm + 0.5, 1.0))
     return {"format": "vistad-plan", "format_version": 1, "twin_id": twin_id(twin), "length_mm": twin.length_mm,
@@ -40,7 +46,7 @@ def _make(twin, tmp_path, raw, **opts):
     p = tmp_path / "plan.json"
     p.write_text(json.dumps(raw))
     ctx, _ = make_ctx(twin)
-    return PlannedActuation(PlannedActuation.Options(plan=str(p), **opts), ctx)
+    return PlannedActuation(PlannedActuation.Options(plan=str(p), **{"retention": FIXTURE_RETENTION, **opts}), ctx)
 
 
 @pytest.fixture

@@ -18,6 +18,12 @@ from vistad.twin.magnet import spin_axis_for
 from vistad.twin.plan import RouteLimits, twin_id
 from vistad.types import FaultLevel
 
+# the crafted straight-twin plans hold the field within ~28 deg of the tangent over their feasible
+# ranges (magnet 90 mm above the line, ranges +-28 mm): consistent with retention 0.85 (31.8 deg),
+# which the load-time field check (rev16 F4) holds them to
+FIXTURE_RETENTION = 0.85
+
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -30,7 +36,7 @@ def _plan_json(twin, poses=((17.0, 0.0, 90.0), (52.0, 0.0, 90.0), (85.0, 0.0, 90
         a = 0.0 if k == 0 else switch[k - 1]
         b = twin.length_mm if k == len(poses) - 1 else switch[k]
         out.append({"position_mm": list(map(float, P)), "spin_axis": list(map(float, w)), "motor_sign": 1,
-                    "stretch_mm": [a, b], "feasible_mm": [fa, fb], "worst_mismatch_deg": 10.0, "min_field_mT": 10.0,
+                    "stretch_mm": [a, b], "feasible_mm": [fa, fb], "worst_mismatch_deg": 30.0, "min_field_mT": 10.0,
                     "distance_mm": [90.0, 100.0], "max_pull_mN": 0.1, "joints_deg": None})
     s = list(np.arange(0.0, twin.length_mm + 0.5, 1.0))
     return {"format": "vistad-plan", "format_version": 1, "twin_id": twin_id(twin), "length_mm": twin.length_mm,
@@ -47,7 +53,7 @@ def _load(twin, tmp_path, raw=None, text=None, **opts):
     p = tmp_path / "plan.json"
     p.write_text(text if text is not None else json.dumps(raw))
     ctx, faults = make_ctx(twin)
-    return PlannedActuation(PlannedActuation.Options(plan=str(p), **opts), ctx), faults
+    return PlannedActuation(PlannedActuation.Options(plan=str(p), **{"retention": FIXTURE_RETENTION, **opts}), ctx), faults
 
 
 # -- rev15 #4: strict PLAN.json ------------------------------------------------------------------
@@ -126,7 +132,7 @@ def test_the_cell_check_checks_every_plan_pose_and_its_shifts():
         assert np.min(np.linalg.norm(checked - p.position_mm, axis=1)) < 1e-9, f"plan pose {j} not checked"
     assert {p.leg for p in poses} == {"forward", "return"}
     shifts = [p for p in poses if p.kind == "shift"]
-    assert len(shifts) == 2 * 3 * len(act.plan.poses)
+    assert len(shifts) >= 2 * 3 * len(act.plan.poses)   # every <= 10 mm of each feasible range, and the releases (rev16 F5)
     for sp in shifts:   # 25 mm from its pose (moved along its line to the robot where it would leave the band)
         d = np.min(np.linalg.norm(np.array([q.position_mm for q in act.plan.poses]) - sp.magnet_mm, axis=1))
         assert 5.0 < d < 40.0
@@ -244,11 +250,18 @@ def test_a_long_release_is_split_into_validated_steps():
     _assert_safe_chain(chain, robot, lim, act.options.route_clearance_mm)
 
 
-def test_a_move_with_no_allowed_way_is_a_hold_and_no_command():
+def test_a_move_with_no_allowed_way_is_a_hold_and_no_command(monkeypatch):
+    import vistad.twin.plan as twin_plan
+    from vistad.errors import InputError
+
+    def no_route(*a, **k):
+        raise InputError("no route")
+
     cfg, ctx, faults = _effective(["etc/vistad.toml"], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/helix/plan.json"',
                                                         "safety.max_step_mm=150.0"])
     act = cfg.selection("actuation").create(ctx)
     act._routes.clear()          # as if the start-up routes did not exist for this start
+    monkeypatch.setattr(twin_plan, "route", no_route)   # and none could be found now
     feed = Feed(ctx.twin)
     c = act.request("start", feed.at(0.0), feed.t)
     assert c is None and act.arm_movements == 0

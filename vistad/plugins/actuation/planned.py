@@ -99,11 +99,11 @@ class PlannedActuation(MarginActuation):
         self._via_until: float | None = None
         self._via_deadline: float | None = None
         self._route_from: np.ndarray | None = None
-        self._route_from_commanded = True
         out = (ctx.effective_config or {}).get("output") or {}
         self._has_arm = "fri" in (out.get("use") or [])   # an arm output: never a move from an unknown pose
         self._routing_now = False
         self.routed_moves = 0
+        self._stopped_outside = False              # the rotation is off: the robot is outside the pose's feasible range
         self._outside_since: float | None = None   # the robot left its pose's feasible range at (s, the states' clock)
         log.info("plan_ready", poses=len(self.plan.poses), worst_mismatch_deg=round(self.plan.worst_mismatch_deg, 3),
                  source=options.plan or "start-up", plan_s=round(self.plan.plan_s, 2))
@@ -186,9 +186,10 @@ class PlannedActuation(MarginActuation):
     def commanded_poses(cls, options: "PlannedActuation.Options", twin: Any, config: Any) -> list:
         """Every magnet pose the strategy can command (vistad.protocols.DeclaresPoses), in trip
         order: the approach's waypoints from the start posture, then per pose (forward, then the
-        return trip) the pose, its stall shifts (``shift_mm`` along the tangent at the start,
-        middle and end of its stretch, spin re-aimed at the robot, and the release back) and the
-        waypoints of the move to the next pose."""
+        return trip) the pose, its stall shifts (``shift_mm`` along the tangent every <= 10 mm of
+        s over its feasible range, spin re-aimed at the robot, and the release back) and the
+        waypoints of the move to the next pose; then per leg the releases from a shift into the
+        next stretch (shift -> waypoints -> next pose)."""
         from vistad.plugins.actuation.base import aimed_target
         from vistad.protocols import CommandedPose
 
@@ -207,6 +208,16 @@ class PlannedActuation(MarginActuation):
             out.append(CommandedPose(label, milestone(s), float(s), leg, kind, np.asarray(P, float), np.asarray(W, float),
                                      np.asarray(robot, float)))
 
+        def shift(j, s, sense, leg, tag):
+            p = plan.poses[j]
+            robot, t = np.asarray(twin.point_at(s), float), twin.tangent_at(s)
+            magnet = p.position_mm + options.shift_mm * sense * t
+            if lim is not None:
+                magnet = _clear_shift(p.position_mm, robot, t, sense, options.shift_mm, lim)
+            tg = aimed_target(robot, magnet, t, like_spin_axis=p.spin_axis, margin_mm=options.shift_mm)
+            add(f"p{j} {tag} s{s:.0f} {'+' if sense > 0 else '-'}{options.shift_mm:g}mm", s, leg, "shift",
+                tg.position_mm, tg.spin_axis, robot)
+
         n = len(plan.poses)
         for leg, sense, order in (("forward", 1, list(range(n))), ("return", -1, list(range(n - 1, -1, -1)))):
             tag = "fwd" if sense > 0 else "ret"
@@ -224,15 +235,23 @@ class PlannedActuation(MarginActuation):
                         add(f"p{prev}->p{j} {tag} via", s_at, leg, "via", w, p.spin_axis, twin.point_at(s_at))
                 add(f"p{j} {tag}", s_at, leg, "pose", p.position_mm, p.spin_axis, twin.point_at(s_at))
                 if options.shift_mm > 0.0:
-                    for s in (p.s_from_mm, 0.5 * (p.s_from_mm + p.s_to_mm), p.s_to_mm):
-                        robot, t = np.asarray(twin.point_at(s), float), twin.tangent_at(s)
-                        magnet = p.position_mm + options.shift_mm * sense * t
-                        if lim is not None:
-                            magnet = _into_band(magnet, robot, lim)
-                        tg = aimed_target(robot, magnet, t, like_spin_axis=p.spin_axis, margin_mm=options.shift_mm)
-                        add(f"p{j} {tag} s{s:.0f} {'+' if sense > 0 else '-'}{options.shift_mm:g}mm", s, leg, "shift",
-                            tg.position_mm, tg.spin_axis, robot)
-                        add(f"p{j} {tag}", s, leg, "pose", p.position_mm, p.spin_axis, robot)
+                    # a stall shift can happen anywhere in the pose's feasible range (rev16 F5):
+                    # sampled every <= 10 mm of s over all of it
+                    lo, hi = p.feasible_from_mm, p.feasible_to_mm
+                    for s in np.linspace(lo, hi, max(3, int(np.ceil((hi - lo) / 10.0)) + 1)):
+                        shift(j, s, sense, leg, tag)
+                        add(f"p{j} {tag}", s, leg, "pose", p.position_mm, p.spin_axis, twin.point_at(s))
+            if options.shift_mm > 0.0:
+                # the robot crosses into the next stretch while the magnet is shifted: the release
+                # goes from the shift straight (or through the move's waypoints) to the next pose
+                for k in range(1, len(order)):
+                    prev, j = order[k - 1], order[k]
+                    q = plan.poses[prev]
+                    s_at = plan.switch_s_mm[min(prev, j)] + sense * plan.hysteresis_mm
+                    shift(prev, float(np.clip(s_at, q.feasible_from_mm, q.feasible_to_mm)), sense, leg, tag)
+                    for w in routes.get((prev, j), []):
+                        add(f"p{prev}->p{j} {tag} via", s_at, leg, "via", w, plan.poses[j].spin_axis, twin.point_at(s_at))
+                    add(f"p{j} {tag}", s_at, leg, "pose", plan.poses[j].position_mm, plan.poses[j].spin_axis, twin.point_at(s_at))
         return out
 
     def _reset_progress(self, state: NavState) -> None:
@@ -280,20 +299,18 @@ class PlannedActuation(MarginActuation):
         h, g, n = plan.hysteresis_mm, self.options.guard_mm, len(plan.poses)
         # one direction per call, never undoing a move made in the same call; with the switching
         # checked at start-up (_check_switching) a move ahead also never undoes on the next frame
+        # one pose per call (rev16 F5): a robot that crossed a short stretch meanwhile gets the
+        # poses one after the other (each move precomputed and declared), never a skip
         if ahead > 0:
-            j0 = j
-            while j < n - 1 and s_mm > plan.switch_s_mm[j] + h:
-                j += 1
-            if j == j0 and not keep:
-                while j > 0 and s_mm < plan.poses[j].feasible_from_mm + g:
-                    j -= 1
+            if j < n - 1 and s_mm > plan.switch_s_mm[j] + h:
+                return j + 1
+            if not keep and j > 0 and s_mm < plan.poses[j].feasible_from_mm + g:
+                return j - 1
         else:
-            j0 = j
-            while j > 0 and s_mm < plan.switch_s_mm[j - 1] - h:
-                j -= 1
-            if j == j0 and not keep:
-                while j < n - 1 and s_mm > plan.poses[j].feasible_to_mm - g:
-                    j += 1
+            if j > 0 and s_mm < plan.switch_s_mm[j - 1] - h:
+                return j - 1
+            if not keep and j < n - 1 and s_mm > plan.poses[j].feasible_to_mm - g:
+                return j + 1
         return j
 
     def _check_limits(self, effective: dict[str, Any] | None, source: str) -> None:
@@ -333,12 +350,24 @@ class PlannedActuation(MarginActuation):
                                   f"but the switch back to it is at {sw:.2f} - {h:g} mm (hysteresis) and guard_mm = {g:g}: "
                                   f"the pose would flip back and forth; lower guard_mm or re-plan")
 
+    def _shift_magnet(self, state: NavState, now: float, progress_mm: float) -> MagnetCommand | None:
+        """Margin's stall shift, not while the robot is outside its pose's feasible range (the
+        rotation is off then, rev16 F6: a shift would be an arm movement for nothing)."""
+        if self._pose_index is not None:
+            p = self.plan.poses[self._pose_index]
+            if not p.feasible_from_mm <= state.s_mm <= p.feasible_to_mm:
+                return None
+        return super()._shift_magnet(state, now, progress_mm)
+
     def _shifted(self, magnet_mm: np.ndarray, robot_mm: np.ndarray, field_axis: np.ndarray, sense: int) -> np.ndarray:
         """Margin's stall shift, kept inside the distance band: a plan pose far from the robot
         at its stretch's end, shifted away from it, would leave the band (measured on the flow
-        plan: 130.7 and 141.6 mm for a 130 mm band; the validator refuses such a command)."""
-        P = super()._shifted(magnet_mm, robot_mm, field_axis, sense)
-        return P if self._limits is None else _into_band(P, robot_mm, self._limits)
+        plan: 130.7 and 141.6 mm for a 130 mm band; the validator refuses such a command), and
+        shortened until the magnet keeps ``route_clearance_mm`` from the vessel (rev16 F2: a 45 mm
+        shift on the helix put the magnet centre 21 mm from another turn)."""
+        if self._limits is None:
+            return super()._shifted(magnet_mm, robot_mm, field_axis, sense)
+        return _clear_shift(magnet_mm, robot_mm, field_axis, sense, self.options.shift_mm, self._limits)
 
     # -- routed moves ----------------------------------------------------------------------
     def _issue(self, target: Target, state: NavState | None, now: float, sense: Sense, rotating: bool,
@@ -347,18 +376,38 @@ class PlannedActuation(MarginActuation):
         vessel or the robot, longer than max_step_mm) becomes a route through checked waypoints,
         commanded one by one with the rotation off (the robot waits), counted as one arm
         movement; a move with no allowed route is not made (a HOLD)."""
+        if rotating and state is not None and self._pose_index is not None:
+            p = self.plan.poses[self._pose_index]
+            if not p.feasible_from_mm <= state.s_mm <= p.feasible_to_mm:
+                # rev16 F6: the pose's field was checked only over its feasible range; a robot set
+                # back out of it (during a transit or the keep window) gets no rotating command
+                # for it: the rotation stops until it is back (or the pose changes)
+                if not self._stopped_outside:
+                    log.warning("rotation_stopped_outside", pose=self._pose_index, s_mm=round(float(state.s_mm), 3),
+                                feasible_mm=[round(p.feasible_from_mm, 1), round(p.feasible_to_mm, 1)], reason=reason)
+                rotating, self._stopped_outside = False, True
+            else:
+                self._stopped_outside = False
         if self._routing_now or self._limits is None:
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         self._vias, self._route_final, self._via_until = [], None, None   # a new target replaces a route under way
-        if not self._differs(target):
-            return super()._issue(target, state, now, sense, rotating, reason, counted)
-        if state is None:        # nothing to check the move against: not made
+        if state is None:
+            if not self._differs(target):
+                return super()._issue(target, state, now, sense, rotating, reason, counted)
+            # nothing to check the move against: not made
             log.error("move_refused", why="no navigation state to check the move against")
             self.ctx.report_fault(Fault(source="actuation.planned", reason="move refused: no navigation state to check it against",
                                         level=FaultLevel.HOLD, t=float(now)))
             self.phase = Phase.PAUSED
             return None
+        robot = np.asarray(state.position_mm, dtype=float)
+        P1 = np.asarray(target.position_mm, dtype=float)
         start = self._arm_start()
+        if not self._differs(target):
+            # the same pose as the last command: a move only if the arm is not there (braked
+            # short by a HOLD, still in flight); then its straight way from where it IS is checked
+            if not (isinstance(start, tuple) and start[2]) or self._limits.segment_problem(start[0], P1, robot, check_step=False) is None:
+                return super()._issue(target, state, now, sense, rotating, reason, counted)
         if start is None:
             if self._has_arm:
                 return self._refuse_move(state, now, "the arm's magnet pose is not known yet (no telemetry, no start posture)")
@@ -366,12 +415,16 @@ class PlannedActuation(MarginActuation):
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         if start is False:
             return self._refuse_move(state, now, "the arm's measured magnet pose is not finite")
-        P0, W0, commanded = start
-        robot = np.asarray(state.position_mm, dtype=float)
-        vias = self._find_route(P0, commanded, np.asarray(target.position_mm, dtype=float), robot)
+        P0, W0, measured = start
+        v_end = float(self._limits.vessel_distance(P1)[0])
+        if v_end < self.options.route_clearance_mm - 1e-6 and self._differs(target):
+            return self._refuse_move(state, now, f"the target {np.round(P1, 1).tolist()} mm is {v_end:.1f} mm from the vessel "
+                                                 f"(route_clearance_mm {self.options.route_clearance_mm:g})")
+        last_P = np.asarray(self._last.position_mm, dtype=float) if self._last is not None else None
+        vias = self._find_route(P0, last_P, P1, robot)
         if vias is None:
             return self._refuse_move(state, now, f"no allowed way for the magnet from {np.round(P0, 1).tolist()} to "
-                                                 f"{np.round(np.asarray(target.position_mm), 1).tolist()} mm with the robot at "
+                                                 f"{np.round(P1, 1).tolist()} mm with the robot at "
                                                  f"{np.round(robot, 1).tolist()} mm (vessel clearance, band, workspace, max_step_mm)")
         if not vias:
             return super()._issue(target, state, now, sense, rotating, reason, counted)
@@ -385,7 +438,6 @@ class PlannedActuation(MarginActuation):
                       for v, f in zip(vias, frac)]
         self._route_final = (target, sense, rotating, reason)
         self._route_from = np.asarray(P0, dtype=float)   # where the arm is before the route's first step
-        self._route_from_commanded = bool(commanded)
         self.routed_moves += 1
         log.info("move_routed", waypoints=len(vias), reason=reason, start_mm=np.round(P0, 1).tolist(),
                  target_mm=np.round(np.asarray(target.position_mm), 1).tolist())
@@ -396,15 +448,25 @@ class PlannedActuation(MarginActuation):
         lim = self._limits
         last = self._last
         robot = np.asarray(state.position_mm, dtype=float)
-        # where the arm is: the previous step's target, or for the first step where it started
-        frm = np.asarray(last.position_mm, dtype=float) if last is not None and not first_counted else self._route_from
+        # where the arm is: measured (telemetry), else the previous step's target, or for the
+        # first step where it started; the validator's step limit applies from the last command
+        m = self._measured()
+        if m is not None:
+            frm = m
+        else:
+            frm = np.asarray(last.position_mm, dtype=float) if last is not None and not first_counted else self._route_from
+        last_P = np.asarray(last.position_mm, dtype=float) if last is not None else None
+
+        def problem(P: np.ndarray) -> str | None:
+            if last_P is not None and float(np.linalg.norm(P - last_P)) > lim.max_step_mm + 1e-6:
+                return f"{float(np.linalg.norm(P - last_P)):.1f} mm from the last command in one step (max_step_mm {lim.max_step_mm:g})"
+            return lim.segment_problem(frm, P, robot, check_step=False) if frm is not None else None
+
         self._routing_now = True
         try:
             if self._vias:
                 v = self._vias.pop(0)
-                step_limited = not first_counted or self._route_from_commanded   # the validator's step limit
-                why = lim.waypoint_problem(np.asarray(v.position_mm), robot) or \
-                    (lim.segment_problem(frm, np.asarray(v.position_mm), robot, check_step=step_limited) if frm is not None else None)
+                why = lim.waypoint_problem(np.asarray(v.position_mm), robot) or problem(np.asarray(v.position_mm, dtype=float))
                 if why:
                     return self._refuse_move(state, now, f"waypoint {np.round(v.position_mm, 1).tolist()} mm: {why}")
                 sense = self._route_final[1] if self._route_final else (self._leg_sense or Sense.FORWARD)
@@ -416,7 +478,7 @@ class PlannedActuation(MarginActuation):
             assert final is not None
             target, sense, rotating, reason = final
             self._route_final, self._via_until = None, None
-            why = lim.segment_problem(frm, np.asarray(target.position_mm, dtype=float), robot) if frm is not None else None
+            why = problem(np.asarray(target.position_mm, dtype=float))
             if why:
                 return self._refuse_move(state, now, f"the last step to {np.round(target.position_mm, 1).tolist()} mm: {why}")
             cmd = super()._issue(target, state, now, sense, rotating, reason, False)
@@ -449,44 +511,61 @@ class PlannedActuation(MarginActuation):
         P = np.asarray(arm.magnet_position_mm, dtype=float)
         return bool(np.all(np.isfinite(P))) and float(np.linalg.norm(P - np.asarray(last.position_mm))) <= self.options.arrival_tol_mm
 
+    def _measured(self) -> np.ndarray | None:
+        """The arm's measured magnet position (twin mm, its telemetry), None without finite telemetry."""
+        from vistad import bus as topics
+
+        arm = self.ctx.bus.latest(topics.ARM)
+        if arm is None or arm.magnet_position_mm is None:
+            return None
+        P = np.asarray(arm.magnet_position_mm, dtype=float)
+        return P if bool(np.all(np.isfinite(P))) else None
+
     def _arm_start(self):
-        """(magnet position, spin axis, is-a-command) the next move starts from: the last
-        command, else the arm's measured pose (its telemetry), else the start posture the
-        config implies; None when none is known, False when the telemetry is not finite."""
+        """(magnet position, spin axis, is-measured) the next move starts from: the arm's
+        MEASURED pose (its telemetry: the arm moves from where it is, which after a HOLD or
+        during a move is not the last command), else the last command, else the start posture
+        the config implies; None when none is known, False when the telemetry is not finite."""
         from vistad import bus as topics
 
         last = self._last
-        if last is not None:
-            return np.asarray(last.position_mm, dtype=float), np.asarray(last.spin_axis, dtype=float), True
         arm = self.ctx.bus.latest(topics.ARM)
         if arm is not None and arm.magnet_position_mm is not None:
             P = np.asarray(arm.magnet_position_mm, dtype=float)
-            W = np.asarray(arm.magnet_spin_axis if arm.magnet_spin_axis is not None else (0.0, 0.0, 1.0), dtype=float)
+            W = np.asarray(arm.magnet_spin_axis if arm.magnet_spin_axis is not None else
+                           (last.spin_axis if last is not None else (0.0, 0.0, 1.0)), dtype=float)
             if not (np.all(np.isfinite(P)) and np.all(np.isfinite(W)) and np.linalg.norm(W) > 0.5):
                 return False
-            return P, W / np.linalg.norm(W), False
+            return P, W / np.linalg.norm(W), True
+        if last is not None:
+            return np.asarray(last.position_mm, dtype=float), np.asarray(last.spin_axis, dtype=float), False
         if self._start_pose_mm is not None:
             return np.asarray(self._start_pose_mm, dtype=float), np.array([0.0, 0.0, 1.0]), False
         return None
 
-    def _find_route(self, P0: np.ndarray, commanded: bool, P1: np.ndarray, robot: np.ndarray) -> list[np.ndarray] | None:
+    def _find_route(self, P0: np.ndarray, last_P: np.ndarray | None, P1: np.ndarray, robot: np.ndarray) -> list[np.ndarray] | None:
         """Waypoints for the move P0 -> P1 with the robot at ``robot`` ([] for the straight move),
-        or None when no checked way exists. Cheap (the hot path): the straight move, the
-        straight move split into max_step_mm steps, or a route precomputed at start-up to this
-        target (from P0, or through the pose it started from), each re-checked for this robot."""
+        or None when no checked way exists. ``P0`` is where the arm is; ``last_P`` the last
+        command (the validator limits the first step from it), None before the first. Tried in
+        order (cheap first: the hot path): the straight move, the straight move split into
+        max_step_mm steps, a route precomputed at start-up to this target (from P0, from any of
+        its waypoints on (the arm stopped part-way), or through the pose it started from), and
+        last a route computed now from P0 (milliseconds), each checked for this robot."""
         lim = self._limits
-        if lim.segment_problem(P0, P1, robot, check_step=commanded) is None:
-            return []
 
         def ok(chain: list[np.ndarray]) -> bool:
+            if last_P is not None and float(np.linalg.norm(chain[1] - last_P)) > lim.max_step_mm + 1e-6:
+                return False
             for w in chain[1:-1]:
                 if lim.waypoint_problem(w, robot):
                     return False
-            return all(lim.segment_problem(a, b, robot, check_step=commanded or k > 0) is None
+            return all(lim.segment_problem(a, b, robot, check_step=k > 0) is None
                        for k, (a, b) in enumerate(zip(chain[:-1], chain[1:])))
 
-        from vistad.twin.plan import _split
+        from vistad.twin.plan import _split, route
 
+        if ok([P0, P1]):
+            return []
         split = _split(P0, P1, lim.max_step_mm)
         if ok([P0] + split):
             return split[:-1]
@@ -494,10 +573,20 @@ class PlannedActuation(MarginActuation):
             if np.linalg.norm(self.plan.poses[b].position_mm - P1) > 1e-6:
                 continue
             Q = self._start_pose_mm if a == "start" else self.plan.poses[a].position_mm
-            for chain in ([P0] + list(W) + [P1], [P0, np.asarray(Q, dtype=float)] + list(W) + [P1]):
-                if chain[1] is not None and np.linalg.norm(chain[1] - P0) > 1e-6 and ok(chain):
+            W = [np.asarray(w, dtype=float) for w in W]
+            chains = [[P0] + W[k:] + [P1] for k in range(len(W) + 1)]
+            if Q is not None:
+                chains.append([P0, np.asarray(Q, dtype=float)] + W + [P1])
+            for chain in chains:
+                chain = [chain[0]] + [w for w in chain[1:] if np.linalg.norm(w - P0) > 1e-6]
+                if len(chain) >= 2 and ok(chain):
                     return chain[1:-1]
-        return None
+        try:
+            W = route(P0, P1, robot, lim, start_commanded=False)
+        except InputError:
+            return None
+        chain = [P0] + [np.asarray(w, dtype=float) for w in W] + [P1]
+        return W if ok(chain) else None
 
     def _refuse_move(self, state: NavState, now: float, why: str) -> MagnetCommand | None:
         """A move that cannot be made safely: a HOLD fault, rotation off where the arm is, paused
@@ -571,6 +660,11 @@ class PlannedActuation(MarginActuation):
                 self._history.clear()      # the stall window starts once the arm is at the pose
             else:
                 self._window_from = None
+        if self._stopped_outside and self._milestone is not None and self._leg_sense is not None and self._pose_index is not None:
+            p = self.plan.poses[self._pose_index]
+            if p.feasible_from_mm <= state.s_mm <= p.feasible_to_mm and self._track(state.s_mm, state.t) == self._pose_index \
+                    and state.milestone == self._milestone:
+                return self._issue(self._pose(self._milestone, state, self._leg_sense), state, now, self._leg_sense, True, "back_inside")
         if self._milestone is not None:
             # a stretch change comes first, also when the milestone changed in the same frame:
             # the milestone's event (legs, goal) follows once the arm is there
@@ -584,7 +678,13 @@ class PlannedActuation(MarginActuation):
                 log.info("stretch_left", frm=self._pose_index, to=j, s_mm=round(state.s_mm, 3), frame_seq=state.seq)
                 self._record(state)
                 if self._episode_at is not None:
-                    self._end_episode(state, "next stretch")
+                    if (j - self._pose_index) * int(self._leg_sense) < 0:
+                        # rev16 F3: a switch BACK during a stall episode is a failed attempt
+                        held = self._count_failed(state, now, "pushed back a stretch")
+                        if held is not False:
+                            return held
+                    else:
+                        self._end_episode(state, "next stretch")
                 if not self.options.transit_pause:
                     last = self._last
                     cmd = self._release(state, now, "stretch")   # margin's release: the new pose, no shift
@@ -617,6 +717,19 @@ def _into_band(P: np.ndarray, robot: np.ndarray, lim) -> np.ndarray:
     if d < 1e-9 or lo <= d <= hi:
         return np.asarray(P, dtype=float)
     return robot + v * (min(max(d, lo), hi) / d)
+
+
+def _clear_shift(P: np.ndarray, robot: np.ndarray, field_axis: np.ndarray, sense: int, shift_mm: float, lim) -> np.ndarray:
+    """The stall shift of pose ``P`` (twin mm): ``shift_mm`` along ``sense * field_axis``, into
+    the band (:func:`_into_band`), shortened (in 5 % steps) until the magnet keeps the vessel
+    clearance ``lim.clearance_mm``; ``P`` itself (no shift) when no length does."""
+    P = np.asarray(P, dtype=float)
+    t = np.asarray(field_axis, dtype=float)
+    for f in np.linspace(1.0, 0.0, 21)[:-1]:
+        Q = _into_band(P + f * shift_mm * sense * t, robot, lim)
+        if float(lim.vessel_distance(Q)[0]) >= lim.clearance_mm:
+            return Q
+    return P
 
 
 def _slerp_axis(a: np.ndarray, b: np.ndarray, f: float) -> np.ndarray:

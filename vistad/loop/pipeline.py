@@ -173,12 +173,15 @@ class LoopPolicy(Protocol):
     def recheck(self) -> None: ...
 
 
+def state_age_s(st: NavState, now: float) -> float:
+    """Seconds since ``st``'s last accepted detection, at clock time ``now``; compare with
+    ``not age <= limit`` so that a NaN fails closed."""
+    return now - st.t + st.stale_age_s
+
+
 class _Gate(Protocol):
     @property
     def navigating(self) -> bool: ...
-
-    @property
-    def driving(self) -> bool: ...
 
     @property
     def state_name(self) -> str: ...
@@ -188,7 +191,6 @@ class OpenGate:
     """The gate for ``vistad replay``: never navigating (no command is made)."""
 
     navigating = False
-    driving = False
     state_name = "REPLAY"
 
 
@@ -422,7 +424,7 @@ class Pipeline:
         st, max_stale_s = self.state, self.config.navigation.max_stale_s
         if st is None or not st.initialized:
             return "the robot is not localized yet"
-        age = now - st.t + st.stale_age_s
+        age = state_age_s(st, now)
         if not age <= max_stale_s:
             return f"the last accepted detection is {age:.2f} s old (navigation.max_stale_s = {max_stale_s})"
         if st.detection is None:
@@ -479,7 +481,7 @@ class Pipeline:
             return None
         if self._pending_requests:
             self._apply_pending(self.ctx.clock.now())
-        if self.in_process and self.guards["detector"].abandoned is None and self.ctx.clock.now() < self._respawn_not_before:
+        if self.in_process and self.ctx.clock.now() < self._respawn_not_before:
             self.counters.frames_skipped += 1  # the detector worker keeps dying: respawns back off
             return None
         try:

@@ -16,6 +16,7 @@ import asyncio
 from typing import TYPE_CHECKING
 
 from vistad.errors import TransitionError
+from vistad.loop.pipeline import state_age_s
 from vistad.loop.supervisor import State
 from vistad.protocols import capability
 
@@ -54,8 +55,7 @@ def handle(d: "Daemon", what: str, goal: int | None = None) -> str:
         why = p.drive_refusal(now, fresh=False)
         if why:
             raise TransitionError(f"cannot {what}: {why}")
-        st = p.state
-        stale = not now - st.t + st.stale_age_s <= d.config.navigation.max_stale_s
+        stale = not state_age_s(p.state, now) <= d.config.navigation.max_stale_s
         problem = p.drive_problem(now)
         if problem is not None and (not stale or capability(p.source, "source", "accepts_pulse_requests")):
             # the beam was off (the state is old), or the newest state is a prediction or

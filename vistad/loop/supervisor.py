@@ -120,11 +120,6 @@ class Supervisor:
         return self.state is State.NAVIGATING
 
     @property
-    def driving(self) -> bool:
-        """True when commands may go to the actuator."""
-        return self.state in (State.NAVIGATING, State.PAUSED)
-
-    @property
     def state_name(self) -> str:
         return self.state.value
 

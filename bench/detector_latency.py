@@ -5,14 +5,19 @@ Paths compared (all with 2 threads by default):
 * ``ort crop``  - onnxruntime on a ``crop_px`` crop around a fresh hint (the tracking path);
 * ``ort full``  - onnxruntime on the whole frame letterboxed to ``full_imgsz`` (no twin, no ROI);
 * ``ort full band`` - the full search as the loop runs it without a hint (start-up, after a
-                  loss): the default ROI, the band around the twin's projected centerline, whose
-                  box is letterboxed to ``full_imgsz`` (issue 11: p99 <= 30 ms);
+                  loss): the default ROI, the band around the twin's projected centerline; its box
+                  at ``search_scale`` proposes and native-scale windows confirm (issue 11: p99
+                  <= 30 ms);
+* ``ort full band 1 pass`` - the same search as one pass at native scale (``search_scale = 1``,
+                  the behaviour before issue 11's change), for comparison on the same machine;
 * ``ul full``   - Ultralytics ``model.predict`` on the whole frame (imgsz ``full_imgsz``, torch),
                   the reference the crop path must beat by >= 2x;
 * ``ul crop``   - Ultralytics predict on the same crop (for completeness).
 
 Goals: ort crop p99 <= 25 ms and >= 2x faster than Ultralytics full-frame predict (issue 5);
-ort full band p99 <= 30 ms (issue 11), its accuracy on the held-out sequences printed beside it.
+ort full band p99 <= 30 ms (issue 11), its accuracy on the held-out sequences printed beside it
+(every frame searched whole, no hint; ``bench/detector_full.py`` does more sequences and the
+second image model).
 Each timing is the whole ``detect`` call (preprocess, network, decode, NMS). Frames are the
 held-out simulated sequences (so the robot is really there and NMS does real work).
 
@@ -100,11 +105,14 @@ def main() -> int:
     ap.add_argument("--full-imgsz", type=int, default=640)
     ap.add_argument("--spin", type=int, choices=(0, 1), default=int(YoloDetector.Options.spin),
                     help="onnxruntime threads spin-wait (1) or sleep when idle (0, the plugin default)")
+    ap.add_argument("--search-scale", type=float, default=YoloDetector.Options.search_scale)
+    ap.add_argument("--confirm", type=int, default=YoloDetector.Options.confirm)
     ap.add_argument("--no-ultralytics", action="store_true")
     a = ap.parse_args()
     per = max(1, a.frames // 7)
     frames = [f for tilt in (0, 15, 30, 45, 60, 75, 90) for f in render_sequence(float(tilt), per)]
-    opts = dict(model=str(a.model), threads=a.threads, spin=bool(a.spin), crop_px=a.crop_px, full_imgsz=a.full_imgsz)
+    opts = dict(model=str(a.model), threads=a.threads, spin=bool(a.spin), crop_px=a.crop_px, full_imgsz=a.full_imgsz,
+                search_scale=a.search_scale, confirm=a.confirm)
     rows: list[tuple[str, np.ndarray]] = []
     crop = YoloDetector(YoloDetector.Options(**opts), _ctx())
     rows.append((f"ort crop {a.crop_px}", _time(crop, frames, hinted=True)))
@@ -112,6 +120,8 @@ def main() -> int:
     band = YoloDetector(YoloDetector.Options(**opts), _ctx(band=True))
     box = band._roi_box(1024, 1024)  # noqa: SLF001 - printed for the record
     rows.append(("ort full band", _time(band, frames, hinted=False)))
+    one = YoloDetector(YoloDetector.Options(**{**opts, "search_scale": 1.0}), _ctx(band=True))
+    rows.append(("ort full band 1 pass", _time(one, frames, hinted=False)))
     pt = a.model.with_suffix(".pt")
     if not a.no_ultralytics and pt.is_file():
         try:
@@ -122,7 +132,7 @@ def main() -> int:
         except ImportError as e:
             print(f"(ultralytics not available: {e})")
     print(f"yolo detector latency: {len(frames)} frames 1024x1024, batch 1, {a.threads} threads, spin {a.spin}, "
-          f"crop {a.crop_px}, model {a.model.name}")
+          f"crop {a.crop_px}, search_scale {a.search_scale}, confirm {a.confirm}, model {a.model.name}")
     print(f"{'path':<26}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'mean ms':>9}")
     for name, t in rows:
         print(f"{name:<26}{np.median(t):9.2f}{np.percentile(t, 90):9.2f}{np.percentile(t, 99):9.2f}{t.mean():9.2f}")
@@ -147,9 +157,16 @@ def main() -> int:
     acc = EvalStats()
     for st in evaluate_detector(band.detect, ORIENTATIONS_DEG, 30, seed=HELDOUT_SEED_BASE + 11).values():
         acc.add(st)
-    print(f"goal: full band search (box {box[2] - box[0]}x{box[3] - box[1]} px) p99 {np.percentile(fb, 99):.1f} ms <= 30 ms: "
+    print(f"goal: full band search (box {box[2] - box[0]}x{box[3] - box[1]} px, plan {band._full_plan(box)}) "  # noqa: SLF001
+          f"p99 {np.percentile(fb, 99):.1f} ms <= 30 ms: "
           f"{'yes' if np.percentile(fb, 99) <= 30 else 'NO'}; held-out seed BASE+11 tracked with the band ROI: "
           f"detection {100 * acc.detection_rate:.1f} %, false {100 * acc.false_rate:.2f} %, error {acc.mean_error_px:.2f} px")
+    for name, d in (("full band", band), ("full band 1 pass", one)):
+        acc = EvalStats()
+        for st in evaluate_detector(d.detect, ORIENTATIONS_DEG, 30, seed=HELDOUT_SEED_BASE + 11, track=False).values():
+            acc.add(st)
+        print(f"  {name}, every frame searched whole (seed BASE+11, {acc.frames} frames): detection {100 * acc.detection_rate:.2f} %, "
+              f"false {100 * acc.false_rate:.2f} %, error {acc.mean_error_px:.3f} px (p95 {np.percentile(acc.errors_px, 95):.2f})")
     return 0
 
 

@@ -12,6 +12,8 @@ that rejected the *best* candidate:
   floor of its prior tier; yolo: ``conf`` or ``hint_conf``);
 * ``gate`` -- it lay beyond the fresh hint's gate (yolo);
 * ``roi`` -- outside the operator's box or the band around the twin's projected centerline;
+* ``unconfirmed`` -- the full search's half-scale pass proposed it, but the native-scale window
+  around it found nothing there (yolo), or it ranked beyond ``confirm``;
 * ``ranking`` -- it was returned, but another candidate scored higher;
 * ``detected`` -- nothing was missed (the report says so).
 
@@ -36,7 +38,7 @@ from vistad.types import Detection, SearchHint
 
 #: How close each stage comes to acceptance (higher = later in the pipeline).
 _STAGE_ORDER = {"threshold": 0, "network": 0, "area": 1, "roi": 2, "length": 3, "width": 3, "elongation": 4, "gate": 5,
-                "confidence": 6, "nms": 7, "accepted": 8}
+                "confidence": 6, "nms": 7, "unconfirmed": 7, "proposal": 1, "accepted": 8}
 
 _REASONS = {
     "threshold": "no blob near the robot rose above the detection threshold",
@@ -49,6 +51,8 @@ _REASONS = {
     "gate": "it lay outside the fresh hint's gate",
     "roi": "it lay outside the ROI (operator box or the twin's centerline band)",
     "nms": "a higher-scoring overlapping box suppressed it",
+    "unconfirmed": "the full search's coarse pass proposed it, but the native-scale window did not confirm it (or it ranked beyond `confirm`)",
+    "proposal": "a coarse-pass proposal (its native-scale box is reported separately)",
     "ranking": "it was returned, but another candidate ranked first",
     "detected": "detected",
 }

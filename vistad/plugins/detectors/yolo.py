@@ -93,6 +93,8 @@ class YoloDetector:
         iou: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "NMS IoU threshold"})
         crop_px: int = field(default=160, metadata={"min": 64, "help": "side of the crop searched around a fresh hint (px, multiple of 32; grown to cover the hint radius)"})
         full_imgsz: int = field(default=640, metadata={"min": 64, "help": "network size of a full-ROI search (long side, px, multiple of 32)"})
+        search_scale: float = field(default=0.5, metadata={"min": 0.1, "max": 1.0, "help": "scale of a full-ROI search's first pass (1 = native scale, one pass); below 1 its best proposals are confirmed at native scale"})
+        confirm: int = field(default=2, metadata={"min": 0, "max": 8, "help": "first-pass proposals re-searched at native scale in a crop_px window, best first (0 = return the first pass's boxes)"})
         threads: int = field(default=2, metadata={"min": 1, "help": "onnxruntime intra-op threads (torch threads for ultralytics)"})
         spin: bool = field(default=False, metadata={"help": "onnxruntime worker threads spin-wait for work (off: an idle worker sleeps and leaves its core to the loop and the renderer)"})
         max_candidates: int = field(default=8, metadata={"min": 1, "help": "most candidates returned per frame"})
@@ -111,6 +113,14 @@ class YoloDetector:
                 v = getattr(self, key)
                 if v % _STRIDE:
                     raise ValueError(f"{key} = {v}, expected a multiple of {_STRIDE}")
+            # also checked here (not only by the config loader's min/max): TOML allows nan and
+            # inf, which pass any range comparison, and code may build Options directly
+            s = self.search_scale
+            if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or not 0.1 <= s <= 1.0:
+                raise ValueError(f"search_scale = {s!r}, expected a number from 0.1 to 1 (1 = one native-scale pass)")
+            c = self.confirm
+            if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= 8:
+                raise ValueError(f"confirm = {c!r}, expected a whole number from 0 to 8 (0 = no native-scale confirmation)")
 
     def __init__(self, options: "YoloDetector.Options", ctx: PluginContext) -> None:
         self.options = o = options
@@ -126,7 +136,7 @@ class YoloDetector:
         else:
             self._engine = _UltralyticsEngine(self.model_path, o.threads)
         self.stats = _Stats({"frames": 0, "crop_searches": 0, "line_searches": 0, "full_searches": 0, "fallbacks": 0, "detections": 0,
-                             "flattened_retries": 0}, self._engine.settings())
+                             "flattened_retries": 0, "confirm_searches": 0, "unconfirmed": 0}, self._engine.settings())
         if o.warmup:
             self._warmup()
         log.info("yolo_ready", model=str(self.model_path), **self._engine.settings())
@@ -155,11 +165,14 @@ class YoloDetector:
         self._frame = img
         roi = self._roi_box(w, h)
         self._search_full(img, roi)
+        if self._full_plan(roi)[1]:  # the confirmation window's shape (a blank frame proposes nothing)
+            self._confirm(img, roi, [Detection(u_px=0.5 * (roi[0] + roi[2]), v_px=0.5 * (roi[1] + roi[3]), confidence=1.0)], False, None)
         if o.use_hint:
             self._search_crop(img, roi, SearchHint(0.5 * (roi[0] + roi[2]), 0.5 * (roi[1] + roi[3]), 0.25 * o.crop_px))
         if o.exposure != "raw":
             _flatten(img, self._flatten_px)
-        self.stats.update(frames=0, crop_searches=0, line_searches=0, full_searches=0, fallbacks=0, detections=0, flattened_retries=0)
+        self.stats.update(frames=0, crop_searches=0, line_searches=0, full_searches=0, fallbacks=0, detections=0, flattened_retries=0,
+                          confirm_searches=0, unconfirmed=0)
 
     # -- the hot path (runs on the detector executor) -----------------------------------------
     def detect(self, image: np.ndarray, hint: SearchHint | None) -> list[Detection]:
@@ -213,8 +226,7 @@ class YoloDetector:
                 if found or not o.fallback_full:
                     return found, searched
                 self.stats["fallbacks"] += 1
-        searched.append(("roi", roi))
-        return self._search_full(img, roi, trace), searched
+        return self._search_full(img, roi, trace, searched), searched
 
     def _search_crop(self, img: np.ndarray, roi: tuple[int, int, int, int], hint: SearchHint, trace: list[Candidate] | None = None,
                      searched: list | None = None) -> list[Detection] | None:
@@ -229,12 +241,7 @@ class YoloDetector:
         rw, rh = roi[2] - roi[0], roi[3] - roi[1]
         if side >= max(rw, rh):
             return None  # the window would hold the whole ROI: the full search is the same work
-        x0 = int(round(hint.u_px - side / 2))
-        y0 = int(round(hint.v_px - side / 2))
-        # keep the window inside the ROI (shift, don't shrink: one input shape, one fast path)
-        x0 = min(max(x0, roi[0]), max(roi[0], roi[2] - side))
-        y0 = min(max(y0, roi[1]), max(roi[1], roi[3] - side))
-        x1, y1 = min(x0 + side, roi[2]), min(y0 + side, roi[3])
+        x0, y0, x1, y1 = _window(roi, hint.u_px, hint.v_px, side)
         crop = img[y0:y1, x0:x1]
         if searched is not None:
             searched.append(("hint crop" if hint.fresh else "stale-hint crop", (x0, y0, x1, y1)))
@@ -247,22 +254,99 @@ class YoloDetector:
         return self._run(crop, 1.0, (x0, y0), (side, side), roi, conf=min(o.conf, o.hint_conf), trace=trace,
                          gate=(hint.u_px, hint.v_px, r_gate))
 
-    def _search_full(self, img: np.ndarray, roi: tuple[int, int, int, int], trace: list[Candidate] | None = None) -> list[Detection]:
-        """The whole ROI, letterboxed so its long side is ``full_imgsz`` (never upscaled).
+    def _full_plan(self, roi: tuple[int, int, int, int]) -> tuple[float, bool]:
+        """(scale of the first pass, whether its proposals are confirmed at native scale).
 
-        With the twin's band the ROI is the band's bounding box, usually far smaller than the
-        frame (the helix bench: 1024 x 250 px), so the search runs at or near native scale.
+        One pass at the largest scale ``full_imgsz`` allows (native where it fits) unless the
+        two-stage search is less network input: a first pass at ``search_scale`` plus one
+        ``crop_px`` window (a small ROI is searched natively at once).
         """
         o = self.options
+        w, h = roi[2] - roi[0], roi[3] - roi[1]
+        one = min(1.0, o.full_imgsz / max(w, h))
+        if o.search_scale >= one:
+            return one, False
+        r = o.search_scale
+        if o.confirm == 0:
+            return r, False
+        area = lambda s: _ceil_to(w * s, _STRIDE) * _ceil_to(h * s, _STRIDE)  # noqa: E731
+        if area(r) + o.crop_px * o.crop_px >= area(one):
+            return one, False
+        return r, True
+
+    def _search_full(self, img: np.ndarray, roi: tuple[int, int, int, int], trace: list[Candidate] | None = None,
+                     searched: list | None = None) -> list[Detection]:
+        """The whole ROI, coarse to fine (see :meth:`_full_plan`).
+
+        With the twin's band the ROI is the band's bounding box, usually far smaller than the
+        frame (the helix bench: 1024 x 250 px). Two-stage (the default where it is less work): the
+        ROI at ``search_scale`` proposes, and the ``confirm`` best proposals are each searched
+        again in a native-scale ``crop_px`` window around them, gated to the proposal at
+        ``hint_conf`` (the first pass already scored it at ``conf``): what is returned is the
+        native-scale boxes, as accurate as the tracking crop. A proposal the native window does
+        not confirm is dropped, and so are proposals beyond ``confirm``: nothing is returned that
+        only the coarse pass saw. Why: the native box search of the held-out band (609 x 250 px)
+        cost p50 23.5 / p99 41.5 ms here (quiet, 2 threads); the half-scale pass and one window
+        are ~40 % of its network input.
+        """
+        o = self.options
+        r, two_stage = self._full_plan(roi)
         sub = img[roi[1] : roi[3], roi[0] : roi[2]]
         h, w = sub.shape
-        r = min(1.0, o.full_imgsz / max(h, w))
         if r < 1.0:
-            sub = cv2.resize(sub, (max(1, round(w * r)), max(1, round(h * r))), interpolation=cv2.INTER_LINEAR)
+            # the two-stage pass downsamples as the training crops were (area averaging); the
+            # one-pass letterbox keeps Ultralytics' bilinear
+            interp = cv2.INTER_AREA if two_stage else cv2.INTER_LINEAR
+            sub = cv2.resize(sub, (max(1, round(w * r)), max(1, round(h * r))), interpolation=interp)
         shape = (_ceil_to(sub.shape[1], _STRIDE), _ceil_to(sub.shape[0], _STRIDE))
         self.stats["full_searches"] += 1
+        if searched is not None:
+            searched.append(("roi" if not two_stage else f"roi at scale {r:g}", roi))
         # exact per-axis scale (the rounded resize), so boxes map back without a bias
-        return self._run(sub, (sub.shape[1] / w, sub.shape[0] / h), (roi[0], roi[1]), shape, roi, trace=trace)
+        scale = (sub.shape[1] / w, sub.shape[0] / h)
+        if not two_stage:
+            return self._run(sub, scale, (roi[0], roi[1]), shape, roi, trace=trace)
+        first: list[Candidate] | None = None if trace is None else []
+        n_flat = self.stats["flattened_retries"]
+        props = self._run(sub, scale, (roi[0], roi[1]), shape, roi, trace=first)
+        # a proposal the first pass found only on the exposure-flattened patch is confirmed on a
+        # flattened window too (and a raw one raw): at most one inference per confirmation
+        flattened = o.exposure == "flatten" or self.stats["flattened_retries"] > n_flat
+        found = self._confirm(img, roi, props, flattened, trace, searched)
+        if trace is not None and first is not None:
+            for c in first:
+                if c.stage == "accepted":
+                    # the native window's own boxes are in the trace; the coarse box is a proposal
+                    trace.append(Candidate("unconfirmed" if not _near_any(c.u_px, c.v_px, found) else "proposal", c.u_px, c.v_px,
+                                           {**c.detail, "pass": f"scale {r:g}"}))
+                else:
+                    trace.append(Candidate(c.stage, c.u_px, c.v_px, {**c.detail, "pass": f"scale {r:g}"}))
+        return found
+
+    def _confirm(self, img: np.ndarray, roi: tuple[int, int, int, int], props: list[Detection], flattened: bool,
+                 trace: list[Candidate] | None, searched: list | None = None) -> list[Detection]:
+        """Native-scale windows around the ``confirm`` best proposals; their boxes, best first."""
+        o = self.options
+        side = o.crop_px
+        out: list[Detection] = []
+        for p in props[: o.confirm]:
+            if _near_any(p.u_px, p.v_px, out):
+                continue  # a box already confirmed covers this proposal (the same robot)
+            x0, y0, x1, y1 = _window(roi, p.u_px, p.v_px, side)
+            if searched is not None:
+                searched.append(("confirmation window", (x0, y0, x1, y1)))
+            patch = img[y0:y1, x0:x1]
+            if flattened:
+                patch = _flatten(patch, self._flatten_px)
+            self.stats["confirm_searches"] += 1
+            gate = (p.u_px, p.v_px, o.hint_margin_px + 0.5 * max(p.length_px, p.width_px, 0.0))
+            got = self._decode(patch, 1.0, (x0, y0), (side, side), roi, min(o.conf, o.hint_conf), trace, gate)
+            if not got:
+                self.stats["unconfirmed"] += 1
+            out.extend(d for d in got if not _near_any(d.u_px, d.v_px, out))
+        self.stats["unconfirmed"] += max(0, len(props) - o.confirm)
+        out.sort(key=lambda d: -d.confidence)
+        return out[: o.max_candidates]
 
     def _run(self, patch: np.ndarray, scale: float | tuple[float, float], origin: tuple[int, int], shape: tuple[int, int],
              roi: tuple[int, int, int, int], conf: float | None = None, trace: list[Candidate] | None = None,
@@ -533,6 +617,21 @@ def _flatten(patch: np.ndarray, side_px: float) -> np.ndarray:
     level = float(np.median(env[:: 4, :: 4]))
     out = patch.astype(np.float32) * (np.float32(level) / np.maximum(env, np.float32(1.0)))
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def _window(roi: tuple[int, int, int, int], u: float, v: float, side: int) -> tuple[int, int, int, int]:
+    """A ``side`` square centred on (u, v), shifted (not shrunk: one input shape, one fast path)
+    to lie inside the ROI, clipped where the ROI is smaller; [x0, x1) x [y0, y1) image px."""
+    x0 = int(round(u - side / 2))
+    y0 = int(round(v - side / 2))
+    x0 = min(max(x0, roi[0]), max(roi[0], roi[2] - side))
+    y0 = min(max(y0, roi[1]), max(roi[1], roi[3] - side))
+    return x0, y0, min(x0 + side, roi[2]), min(y0 + side, roi[3])
+
+
+def _near_any(u: float, v: float, dets: list[Detection]) -> bool:
+    """(u, v) lies within half the long side (at least 4 px) of a detection's centre."""
+    return any(math.hypot(u - d.u_px, v - d.v_px) <= max(4.0, 0.5 * d.length_px) for d in dets)
 
 
 def _ceil_to(x: float, k: int) -> int:

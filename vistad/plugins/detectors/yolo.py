@@ -76,6 +76,10 @@ PACKAGED_MODEL = Path(__file__).resolve().parents[2] / "data" / "models" / "robo
 
 _PAD_VALUE = 114  # Ultralytics' letterbox grey
 _STRIDE = 32
+# The fixed cost of one more inference, in input pixels: measured quiet on the 2-core bench
+# machine (2 threads, bench/detector_latency.py), a run costs ~2.8 ms + 0.114 ms per 1000 input
+# px (160 x 160: 5.7 ms, 640 x 256: ~21 ms), i.e. ~24 000 px of input
+_RUN_COST_PX = 24_576
 
 
 class YoloDetector:
@@ -258,8 +262,9 @@ class YoloDetector:
         """(scale of the first pass, whether its proposals are confirmed at native scale).
 
         One pass at the largest scale ``full_imgsz`` allows (native where it fits) unless the
-        two-stage search is less network input: a first pass at ``search_scale`` plus one
-        ``crop_px`` window (a small ROI is searched natively at once).
+        two-stage search costs less: a first pass at ``search_scale`` plus one ``crop_px`` window,
+        each inference counted as its input pixels plus a fixed per-run cost (a small ROI is
+        searched natively at once).
         """
         o = self.options
         w, h = roi[2] - roi[0], roi[3] - roi[1]
@@ -270,7 +275,7 @@ class YoloDetector:
         if o.confirm == 0:
             return r, False
         area = lambda s: _ceil_to(w * s, _STRIDE) * _ceil_to(h * s, _STRIDE)  # noqa: E731
-        if area(r) + o.crop_px * o.crop_px >= area(one):
+        if area(r) + o.crop_px * o.crop_px + _RUN_COST_PX >= area(one):
             return one, False
         return r, True
 

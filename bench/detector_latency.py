@@ -10,6 +10,11 @@ Paths compared (all with 2 threads by default):
                   <= 30 ms);
 * ``ort full band 1 pass`` - the same search as one pass at native scale (``search_scale = 1``,
                   the behaviour before issue 11's change), for comparison on the same machine;
+* ``... no robot`` - both on the same frames with the robot painted out (background from 60 px
+                  beside it): the search finds nothing and retries on the exposure-flattened
+                  patch, the most a full search costs;
+* ``lost, no robot`` - what a frame costs after a loss when the robot is not there: the crop
+                  around the stale hint (and its flattened retry), then the full search;
 * ``ul full``   - Ultralytics ``model.predict`` on the whole frame (imgsz ``full_imgsz``, torch),
                   the reference the crop path must beat by >= 2x;
 * ``ul crop``   - Ultralytics predict on the same crop (for completeness).
@@ -74,8 +79,37 @@ def _time(det: YoloDetector, frames, hinted: bool, warm: int = 10) -> np.ndarray
     return t
 
 
+def _time_stale(det: YoloDetector, frames, empty, warm: int = 10) -> np.ndarray:
+    """Each robot-less frame with a stale hint at where the robot was (the loop after a loss)."""
+    hints = [SearchHint(fr.pixel[0], fr.pixel[1], 30.0, fresh=False) for fr in frames]
+    for e, h in list(zip(empty, hints))[:warm]:
+        det.detect(e.image, h)
+    ts = []
+    for e, h in zip(empty, hints):
+        t0 = time.perf_counter()
+        det.detect(e.image, h)
+        ts.append(1e3 * (time.perf_counter() - t0))
+    return np.asarray(ts)
+
+
 # detector id -> (frames whose crop found nothing and fell back to a full search, crop-only times)
 _FALLBACKS: dict[int, tuple[int, np.ndarray]] = {}
+
+
+def _robot_removed(frames) -> list:
+    """The frames with the robot painted out: its box (+6 px) filled from 60 px to its side."""
+    from types import SimpleNamespace
+
+    out = []
+    for fr in frames:
+        img = fr.image.copy()
+        if fr.bbox_px is not None:
+            u0, v0, u1, v1 = (int(round(x)) for x in fr.bbox_px)
+            u0, v0, u1, v1 = max(0, u0 - 6), max(0, v0 - 6), u1 + 7, v1 + 7
+            du = 60 if u1 + 60 < img.shape[1] else -60 - (u1 - u0)
+            img[v0:v1, u0:u1] = fr.image[v0:v1, u0 + du : u1 + du]
+        out.append(SimpleNamespace(image=img, pixel=None))
+    return out
 
 
 def _ultralytics_predict(model_pt: Path, frames, imgsz: int, threads: int, warm: int = 10) -> np.ndarray:
@@ -122,6 +156,11 @@ def main() -> int:
     rows.append(("ort full band", _time(band, frames, hinted=False)))
     one = YoloDetector(YoloDetector.Options(**{**opts, "search_scale": 1.0}), _ctx(band=True))
     rows.append(("ort full band 1 pass", _time(one, frames, hinted=False)))
+    empty = _robot_removed(frames)
+    rows.append(("ort full band no robot", _time(band, empty, hinted=False)))
+    rows.append(("ort full band 1 pass no robot", _time(one, empty, hinted=False)))
+    rows.append(("ort lost, no robot", _time_stale(band, frames, empty)))
+    rows.append(("ort lost, no robot, 1 pass", _time_stale(one, frames, empty)))
     pt = a.model.with_suffix(".pt")
     if not a.no_ultralytics and pt.is_file():
         try:
@@ -133,9 +172,9 @@ def main() -> int:
             print(f"(ultralytics not available: {e})")
     print(f"yolo detector latency: {len(frames)} frames 1024x1024, batch 1, {a.threads} threads, spin {a.spin}, "
           f"crop {a.crop_px}, search_scale {a.search_scale}, confirm {a.confirm}, model {a.model.name}")
-    print(f"{'path':<26}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'mean ms':>9}")
+    print(f"{'path':<30}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'mean ms':>9}")
     for name, t in rows:
-        print(f"{name:<26}{np.median(t):9.2f}{np.percentile(t, 90):9.2f}{np.percentile(t, 99):9.2f}{t.mean():9.2f}")
+        print(f"{name:<30}{np.median(t):9.2f}{np.percentile(t, 90):9.2f}{np.percentile(t, 99):9.2f}{t.mean():9.2f}")
     if id(crop) in _FALLBACKS:
         n_fb, only = _FALLBACKS[id(crop)]
         if n_fb:

@@ -14,7 +14,8 @@ for choosing the search's settings:
 
 Per configuration: recall (correct top-1 / visible frames), precision (correct top-1 / frames
 with a top-1), false (a wrong top-1 or a candidate with no robot, over all frames), mean / p95
-localisation error of the correct ones (px), and the detect call's CPU time (``process_time``,
+localisation error of the correct ones (px), init (a correct top-1 with confidence >= 0.5, what
+the localizers need to initialise at start-up), and the detect call's CPU time (``process_time``,
 meaningful on a loaded machine). Configurations: ``--config NAME:KEY=VALUE,...`` (repeatable);
 default ``before`` (``search_scale=1``: the one native-scale pass) and ``now`` (plugin defaults).
 
@@ -42,11 +43,12 @@ from vistad.protocols import PluginContext  # noqa: E402
 
 MATCH_PX = 6.0
 MATCH_MM = 2.0
+INIT_CONFIDENCE = 0.5  # the localizers' default init_min_confidence: a start-up search must reach it
 
 
 class Score:
     def __init__(self) -> None:
-        self.frames = self.visible = self.correct = self.with_top = self.false = 0
+        self.frames = self.visible = self.correct = self.with_top = self.false = self.init = 0
         self.err: list[float] = []
         self.cpu: list[float] = []
 
@@ -63,6 +65,7 @@ class Score:
         e = math.hypot(top.u_px - truth[0], top.v_px - truth[1])
         if e <= tol_px:
             self.correct += 1
+            self.init += int(top.confidence >= INIT_CONFIDENCE)
             self.err.append(e)
         else:
             self.false += 1
@@ -71,9 +74,10 @@ class Score:
         rec = 100 * self.correct / self.visible if self.visible else float("nan")
         prec = 100 * self.correct / self.with_top if self.with_top else float("nan")
         fal = 100 * self.false / self.frames if self.frames else float("nan")
+        ini = 100 * self.init / self.visible if self.visible else float("nan")
         err = np.asarray(self.err) if self.err else np.array([float("nan")])
         cpu = np.asarray(self.cpu) if self.cpu else np.array([float("nan")])
-        return (f"{self.visible:6d}{rec:9.2f}{prec:9.2f}{fal:8.2f}{err.mean():8.3f}{np.percentile(err, 95):8.2f}"
+        return (f"{self.visible:6d}{rec:9.2f}{prec:9.2f}{fal:8.2f}{ini:8.1f}{err.mean():8.3f}{np.percentile(err, 95):8.2f}"
                 f"{np.median(cpu):9.1f}{np.percentile(cpu, 99):9.1f}")
 
 
@@ -131,7 +135,7 @@ def variants(configs: dict[str, dict], phantoms: list[str], seed: int, n_frames:
     return out
 
 
-HDR = f"{'set':<22}{'config':<10}{'vis':>6}{'recall%':>9}{'prec%':>9}{'false%':>8}{'err px':>8}{'p95 px':>8}{'cpu p50':>9}{'cpu p99':>9}"
+HDR = f"{'set':<22}{'config':<10}{'vis':>6}{'recall%':>9}{'prec%':>9}{'false%':>8}{'init%':>8}{'err px':>8}{'p95 px':>8}{'cpu p50':>9}{'cpu p99':>9}"
 
 
 def main() -> int:
@@ -162,7 +166,7 @@ def main() -> int:
             for name, sc in per.items():
                 print(f"{variant:<22}{name:<10}{sc.row()}", flush=True)
                 t = tot[name]
-                for k in ("frames", "visible", "correct", "with_top", "false"):
+                for k in ("frames", "visible", "correct", "with_top", "false", "init"):
                     setattr(t, k, getattr(t, k) + getattr(sc, k))
                 t.err += sc.err
                 t.cpu += sc.cpu

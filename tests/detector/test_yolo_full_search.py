@@ -166,6 +166,20 @@ def test_proposals_beyond_confirm_are_dropped_not_returned():
     assert all(abs(d.u_px - 800.0) > 100 for d in out)  # nothing from the third proposal (image u ~800)
 
 
+def test_a_proposal_far_weaker_than_the_best_gets_no_window():
+    # window scores are not comparable across windows (each its own context): a proposal under
+    # confirm_ratio of the best first-pass score is dropped, not confirmed into a rival
+    coarse = [[[100.0, 50.0, 12.0, 5.0, 0.4], [300.0, 150.0, 12.0, 5.0, 0.15]]]
+    window = [[[80.0, 80.0, 24.0, 10.0, 0.45]], [[80.0, 80.0, 8.0, 8.0, 0.55]]]
+    det, eng = _scripted(coarse=[list(coarse[0])], window=[list(w) for w in window])
+    out = det.detect(_scene(), None)
+    assert len(out) == 1 and out[0].confidence == pytest.approx(0.45) and det.stats["unconfirmed"] == 1
+    assert [k for k, _, _ in eng.calls].count("window") == 1
+    det, eng = _scripted(coarse=[list(coarse[0])], window=[list(w) for w in window], confirm_ratio=0.0)
+    out = det.detect(_scene(), None)
+    assert [round(d.confidence, 2) for d in out] == [0.55, 0.45]  # both windows; most confident first
+
+
 def test_two_proposals_of_one_robot_give_one_box():
     # a long robot proposed twice (both ends): the second proposal lies on the first's native box
     coarse = [[[100.0, 50.0, 12.0, 5.0, 0.9], [104.0, 50.0, 12.0, 5.0, 0.8]]]
@@ -222,6 +236,9 @@ def test_a_fresh_hint_still_uses_the_crop_not_the_two_stage_search(heldout_frame
     ({"confirm": -1}, "confirm = -1, expected a whole number from 0 to 8"),
     ({"confirm": 9}, "confirm = 9, expected"),
     ({"confirm": True}, "confirm = True, expected"),
+    ({"confirm_ratio": float("nan")}, "confirm_ratio = nan, expected a number from 0 to 1"),
+    ({"confirm_ratio": -0.1}, "confirm_ratio = -0.1, expected"),
+    ({"confirm_ratio": 1.5}, "confirm_ratio = 1.5, expected"),
 ])
 def test_bad_options_in_code(kw, msg):
     with pytest.raises(ValueError, match=msg.replace("(", r"\(")):

@@ -13,7 +13,8 @@ that rejected the *best* candidate:
 * ``gate`` -- it lay beyond the fresh hint's gate (yolo);
 * ``roi`` -- outside the operator's box or the band around the twin's projected centerline;
 * ``unconfirmed`` -- the full search's half-scale pass proposed it, but the native-scale window
-  around it found nothing there (yolo), or it ranked beyond ``confirm``;
+  around it found nothing there (yolo), or it ranked beyond ``confirm`` or scored under
+  ``confirm_ratio`` of the best proposal;
 * ``ranking`` -- it was returned, but another candidate scored higher;
 * ``detected`` -- nothing was missed (the report says so).
 
@@ -51,7 +52,7 @@ _REASONS = {
     "gate": "it lay outside the fresh hint's gate",
     "roi": "it lay outside the ROI (operator box or the twin's centerline band)",
     "nms": "a higher-scoring overlapping box suppressed it",
-    "unconfirmed": "the full search's coarse pass proposed it, but the native-scale window did not confirm it (or it ranked beyond `confirm`)",
+    "unconfirmed": "the full search's coarse pass proposed it, but the native-scale window did not confirm it (or it ranked beyond `confirm`, or under `confirm_ratio` of the best)",
     "proposal": "a coarse-pass proposal (its native-scale box is reported separately)",
     "ranking": "it was returned, but another candidate ranked first",
     "detected": "detected",

@@ -99,6 +99,7 @@ class YoloDetector:
         full_imgsz: int = field(default=640, metadata={"min": 64, "help": "network size of a full-ROI search (long side, px, multiple of 32)"})
         search_scale: float = field(default=0.5, metadata={"min": 0.1, "max": 1.0, "help": "scale of a full-ROI search's first pass (1 = native scale, one pass); below 1 its best proposals are confirmed at native scale"})
         confirm: int = field(default=2, metadata={"min": 0, "max": 8, "help": "first-pass proposals re-searched at native scale in a crop_px window, best first (0 = return the first pass's boxes)"})
+        confirm_ratio: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "a proposal after the best is confirmed only if its first-pass score is at least this fraction of the best's"})
         threads: int = field(default=2, metadata={"min": 1, "help": "onnxruntime intra-op threads (torch threads for ultralytics)"})
         spin: bool = field(default=False, metadata={"help": "onnxruntime worker threads spin-wait for work (off: an idle worker sleeps and leaves its core to the loop and the renderer)"})
         max_candidates: int = field(default=8, metadata={"min": 1, "help": "most candidates returned per frame"})
@@ -125,6 +126,9 @@ class YoloDetector:
             c = self.confirm
             if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= 8:
                 raise ValueError(f"confirm = {c!r}, expected a whole number from 0 to 8 (0 = no native-scale confirmation)")
+            q = self.confirm_ratio
+            if isinstance(q, bool) or not isinstance(q, (int, float)) or not math.isfinite(q) or not 0.0 <= q <= 1.0:
+                raise ValueError(f"confirm_ratio = {q!r}, expected a number from 0 to 1 (a fraction of the best proposal's score)")
 
     def __init__(self, options: "YoloDetector.Options", ctx: PluginContext) -> None:
         self.options = o = options
@@ -289,8 +293,8 @@ class YoloDetector:
         again in a native-scale ``crop_px`` window around them, gated to the proposal at
         ``hint_conf`` (the first pass already scored it at ``conf``): what is returned is the
         native-scale boxes, as accurate as the tracking crop. A proposal the native window does
-        not confirm is dropped, and so are proposals beyond ``confirm``: nothing is returned that
-        only the coarse pass saw. Why: the native box search of the held-out band (609 x 250 px)
+        not confirm is dropped, and so are proposals beyond ``confirm`` or scored below
+        ``confirm_ratio`` of the best: nothing is returned that only the coarse pass saw. Why: the native box search of the held-out band (609 x 250 px)
         cost p50 23.5 / p99 41.5 ms here (quiet, 2 threads); the half-scale pass and one window
         are ~40 % of its network input.
         """
@@ -334,7 +338,14 @@ class YoloDetector:
         o = self.options
         side = o.crop_px
         out: list[Detection] = []
-        for p in props[: o.confirm]:
+        # the first pass scores the whole ROI on one footing; each window sees only its own
+        # context, so a window's score is not comparable across windows: a proposal far weaker
+        # than the best is not confirmed (measured: the robot was the first pass's best proposal
+        # in all 880 held-out and variant frames with a two-stage plan, and a dot proposed at
+        # 0.14 of its score outscored it in its own window, 0.55 vs 0.46)
+        floor = o.confirm_ratio * props[0].confidence if props else 0.0
+        todo = [p for p in props[: o.confirm] if p.confidence >= floor]
+        for p in todo:
             if _near_any(p.u_px, p.v_px, out):
                 continue  # a box already confirmed covers this proposal (the same robot)
             x0, y0, x1, y1 = _window(roi, p.u_px, p.v_px, side)
@@ -349,7 +360,7 @@ class YoloDetector:
             if not got:
                 self.stats["unconfirmed"] += 1
             out.extend(d for d in got if not _near_any(d.u_px, d.v_px, out))
-        self.stats["unconfirmed"] += max(0, len(props) - o.confirm)
+        self.stats["unconfirmed"] += len(props) - len(todo)
         out.sort(key=lambda d: -d.confidence)
         return out[: o.max_candidates]
 

@@ -88,7 +88,12 @@ def _options(spec: str):
     for item in filter(None, spec.split(",")):
         k, _, v = item.partition("=")
         f = {f.name: f for f in YoloDetector.Options.__dataclass_fields__.values()}[k.strip()]
-        kw[k.strip()] = type(f.default)(float(v)) if isinstance(f.default, (int, float)) and not isinstance(f.default, bool) else v
+        if isinstance(f.default, bool):
+            kw[k.strip()] = v.strip().lower() in ("1", "true", "yes")
+        elif isinstance(f.default, (int, float)):
+            kw[k.strip()] = type(f.default)(float(v))
+        else:
+            kw[k.strip()] = v
     return kw
 
 
@@ -154,7 +159,7 @@ def main() -> int:
     for s in specs:
         name, _, opts = s.partition(":")
         configs[name] = _options(opts)
-    print(f"yolo full-ROI search on every frame (no hint), band ROI; configs: "
+    print("yolo full-ROI search on every frame (no hint), band ROI; configs: "
           + "; ".join(f"{k} {v or '(defaults)'}" for k, v in configs.items()))
     print(HDR)
     seeds = [int(x) for x in a.seeds.split(",")]

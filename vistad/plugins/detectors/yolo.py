@@ -23,8 +23,11 @@ Per frame (a plain blocking method; the daemon runs it on its detector executor)
   When nothing is left, the full ROI is searched (``fallback_full``);
 * with a **stale** hint (the robot was lost): the ``crop_px`` crop around it first, at ``conf``
   and without the gate (the search widens from where the robot was), then the full ROI;
-* otherwise: the ROI is letterboxed to ``full_imgsz`` (long side, padded to a multiple of 32; the
-  model has dynamic input size) and searched at once.
+* otherwise (the full search): coarse to fine where that is less work -- the ROI at
+  ``search_scale`` (0.5) proposes, and native-scale ``crop_px`` windows around the ``confirm``
+  best proposals decide (a proposal no window confirms is dropped, never returned); else the
+  ROI letterboxed to ``full_imgsz`` (long side, padded to a multiple of 32; the model has
+  dynamic input size) searched at once (:meth:`YoloDetector._full_plan`).
 
 The ROI: the operator's box (``roi_px``) intersected with, by default, the band of
 ``lumen_radius + roi_band_mm`` around the twin's projected centerline
@@ -294,9 +297,10 @@ class YoloDetector:
         ``hint_conf`` (the first pass already scored it at ``conf``): what is returned is the
         native-scale boxes, as accurate as the tracking crop. A proposal the native window does
         not confirm is dropped, and so are proposals beyond ``confirm`` or scored below
-        ``confirm_ratio`` of the best: nothing is returned that only the coarse pass saw. Why: the native box search of the held-out band (609 x 250 px)
-        cost p50 23.5 / p99 41.5 ms here (quiet, 2 threads); the half-scale pass and one window
-        are ~40 % of its network input.
+        ``confirm_ratio`` of the best: nothing is returned that only the coarse pass saw.
+        Why: the one native pass over the held-out band's box (609 x 250 px) cost p50 23.5 / p99
+        41.5 ms here (quiet, 2 threads); the half-scale pass and one window are ~40 % of its
+        network input (measured p99 16.5-27 ms, docs/detection.md).
         """
         o = self.options
         r, two_stage = self._full_plan(roi)

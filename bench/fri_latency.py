@@ -150,6 +150,20 @@ def _peer_realtime(fifo: int, cpus: tuple[int, ...]) -> str:
     return f"SCHED_FIFO {fifo}" + where
 
 
+def _standin_monitoring(version: str, seq: int, reflected: int, st: SessionState, q, period_ms: int) -> bytes:
+    """The stand-in's datagram: three JointValues (four in 1.15), connectionInfo, ipoData."""
+    commanding = st in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
+    msg = MonitoringMessage(
+        header=Header(MONITOR_MESSAGE_ID, seq, reflected),
+        monitor_data=MonitorData(measured_joint_position=q, measured_torque=(0.0,) * 7,
+                                 commanded_joint_position=q if version == "1.15" else None,
+                                 external_torque=(0.0,) * 7),
+        connection_info=ConnectionInfo(st, ConnectionQuality.EXCELLENT, period_ms, 1),
+        ipo_data=IpoData(joint_position=q if commanding else None,
+                         client_command_mode=ClientCommandMode.JOINT_POSITION, overlay_type=OverlayType.JOINT))
+    return codec.encode_monitoring(msg, version)
+
+
 def peer_main(version: str, period_ms: int, duration_s: float, fri_addr, echo_addr, conn,
               fifo: int = 0, spin_s: float = 0.0, cpus: tuple[int, ...] = ()) -> None:
     sched = _peer_realtime(fifo, cpus)
@@ -220,16 +234,7 @@ def peer_main(version: str, period_ms: int, duration_s: float, fri_addr, echo_ad
         # the next FRI message is built and encoded BEFORE its send time (a controller's message
         # is ready at its tick), from the last command received so far
         st = _state_for(cycle)
-        commanding = st in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
-        msg = MonitoringMessage(
-            header=Header(MONITOR_MESSAGE_ID, seq + 1, last_client_seq),
-            monitor_data=MonitorData(measured_joint_position=setpoint, measured_torque=(0.0,) * 7,
-                                     commanded_joint_position=setpoint if version == "1.15" else None,
-                                     external_torque=(0.0,) * 7),
-            connection_info=ConnectionInfo(st, ConnectionQuality.EXCELLENT, period_ms, 1),
-            ipo_data=IpoData(joint_position=setpoint if commanding else None,
-                             client_command_mode=ClientCommandMode.JOINT_POSITION, overlay_type=OverlayType.JOINT))
-        data = codec.encode_monitoring(msg, version)
+        data = _standin_monitoring(version, seq + 1, last_client_seq, st, setpoint, period_ms)
         # FRI message at t_next: sleep in select until spin_s before it, then poll (busy-wait)
         # the last spin_s so the datagram leaves on time, as a hard real-time controller sends
         if time.perf_counter() < t_next - spin_s:
@@ -480,7 +485,8 @@ def _full_monitoring(version: str, seq: int, st: SessionState, q, period_ms: int
     return codec.encode_monitoring(msg, version)
 
 
-async def profile_reply(version: str, period_ms: int, cycles: int, use_cprofile: bool, inner: bool = True) -> dict:
+async def profile_reply(version: str, period_ms: int, cycles: int, use_cprofile: bool, inner: bool = True,
+                        shape: str = "controller") -> dict:
     """The reply path in-process on a virtual clock and a sink transport, driven through the
     session by the datagrams a real controller sends (the arm moving back and forth 40 mm):
     the CPU time (time.thread_time, so other processes on a loaded machine do not count) of
@@ -532,7 +538,10 @@ async def profile_reply(version: str, period_ms: int, cycles: int, use_cprofile:
     for i in range(warm + cycles):
         clock.t += period_ms * 1e-3
         st = _state_for(i)
-        data = _full_monitoring(version, i + 1, st, q, period_ms, clock.t)
+        if shape == "stand-in":
+            data = _standin_monitoring(version, i + 1, max(0, i - 1), st, q, period_ms)
+        else:
+            data = _full_monitoring(version, i + 1, st, q, period_ms, clock.t)
         if i == warm:
             for v in stages.values():
                 v.clear()
@@ -601,6 +610,8 @@ def main() -> int:
                     help="instead: the reply path in-process (virtual clock, no sockets, a real controller's datagrams), "
                          "CPU time per step over CYCLES commanding cycles, per version and period")
     ap.add_argument("--cprofile", action="store_true", help="with --profile-reply: also print a cProfile of the handler")
+    ap.add_argument("--profile-shape", choices=("controller", "stand-in"), default="controller",
+                    help="with --profile-reply: a real controller's datagrams (default) or the latency run's stand-in's")
     args = ap.parse_args()
     global EXECUTOR_KIND, PEER_FIFO, PEER_SPIN_S, STAGES_ON, PEER_CPUS
     EXECUTOR_KIND = args.executor
@@ -619,13 +630,16 @@ def main() -> int:
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     if args.profile_reply:
         print(f"FRI reply path, CPU time per call (us, time.thread_time), {args.profile_reply} commanding cycles, "
-              "in-process with a real controller's datagrams (robotInfo, 5 JointValues, timestamp, ipoData)")
+              + ("in-process with the latency run's stand-in datagrams (3 JointValues, 4 in 1.15, connectionInfo, ipoData)"
+                 if args.profile_shape == "stand-in" else
+                 "in-process with a real controller's datagrams (robotInfo, 5 JointValues, timestamp, ipoData)"))
         print(f"{'ver':>4} {'period':>6} {'stage':>13} {'n':>7} {'p50':>8} {'p99':>8} {'max':>9}")
         for version in args.versions.split(","):
             for period in (int(p) for p in args.periods.split(",")):
                 # the handler alone first (a baseline run of an older tree wraps a module function)
-                alone = uvloop.run(profile_reply(version, period, args.profile_reply, False, inner=False))
-                r = uvloop.run(profile_reply(version, period, args.profile_reply, args.cprofile))
+                alone = uvloop.run(profile_reply(version, period, args.profile_reply, False, inner=False,
+                                                 shape=args.profile_shape))
+                r = uvloop.run(profile_reply(version, period, args.profile_reply, args.cprofile, shape=args.profile_shape))
                 for k, v in {**alone["stages_us"], **r["stages_us"]}.items():
                     print(f"{version:>4} {period:>6} {k:>13} {v['n']:>7} {v['p50']:>8.1f} {v['p99']:>8.1f} {v['max']:>9.1f}")
                 print(f"{version:>4} {period:>6} datagram {r['bytes']} B, moves {r['moves']}, plan underruns {r['underruns']}"

@@ -120,7 +120,21 @@ _BACKLOG_FRAC = 0.25
 _U32 = 0xFFFFFFFF
 _ZERO7 = (0.0,) * NUM_JOINTS
 _ZERO6 = (0.0,) * 6
+_NOTHING = object()
 COMMANDING = (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
+# The members the reply path compares with, as module constants: reading ``SessionState.IDLE``
+# through the enum class costs ~0.3 us in Python 3.11 (its member lookup), a constant ~0.04 us,
+# and the reply path compared with about ten of them per datagram.
+_IDLE = SessionState.IDLE
+_MON_WAIT = SessionState.MONITORING_WAIT
+_MON_READY = SessionState.MONITORING_READY
+_CMD_WAIT = SessionState.COMMANDING_WAIT
+_CMD_ACTIVE = SessionState.COMMANDING_ACTIVE
+_GOOD = ConnectionQuality.GOOD
+_POOR = ConnectionQuality.POOR
+_CARTESIAN_POSE = ClientCommandMode.CARTESIAN_POSE
+_TORQUE = ClientCommandMode.TORQUE
+_WRENCH = ClientCommandMode.WRENCH
 
 
 @dataclass(frozen=True)
@@ -183,7 +197,7 @@ class LBRState:
     @property
     def quality(self) -> ConnectionQuality:
         ci = self.msg.connection_info
-        return ConnectionQuality.POOR if ci is None else ci.quality
+        return _POOR if ci is None else ci.quality
 
     @property
     def send_period_ms(self) -> int | None:
@@ -323,6 +337,12 @@ class FRIClient:
         self._rx_count = 0                                   # datagrams accepted (the rate window's count)
         self._cart_mirror: CartesianCommand | None = None    # last good IPO Cartesian mirror
         self._invalid_reported = False                      # fri_command_invalid once per session
+        # the rate check's constants (the config is frozen); _claim_ok: the last connectionInfo
+        # object whose sendPeriod and receiveMultiplier were the configured ones
+        self._period_cfg_s = config.send_period_ms * 0.001 if config.send_period_ms is not None else None
+        self._window_n = (max(1, math.ceil(config.rate_window_s / self._period_cfg_s - 1e-9))
+                          if self._period_cfg_s is not None else 1)
+        self._claim_ok: object = _NOTHING
         self._encoder = ReplyEncoder(self.version)   # the per-cycle reply, into one preallocated buffer
         self._decoder = MonitoringDecoder(self.version)   # decode_monitoring, reusing unchanged submessages
         self._transport: asyncio.DatagramTransport | None = None
@@ -425,7 +445,7 @@ class FRIClient:
         old = self.session_state
         self.quality = state.quality
         if cfg.send_period_ms is not None:
-            if new != SessionState.IDLE:
+            if new != _IDLE:
                 self._check_period(state, new, t_rx, self._rx_count)
             else:   # no session: the next one measures its rate afresh (a pause is not one long interval)
                 self._rate_anchor = None
@@ -436,7 +456,7 @@ class FRIClient:
         self._check_quality(new, state)
 
         reply: CommandMessage | None = None
-        if new != SessionState.IDLE:
+        if new != _IDLE:
             self._send_counter += 1
             if self._send_counter >= state.receive_multiplier:
                 self._send_counter = 0
@@ -488,19 +508,23 @@ class FRIClient:
     def _check_period(self, state: LBRState, st: SessionState, t_rx: float, count: int) -> None:
         """Refuse a session whose claimed or measured period is not the configured one."""
         cfg = self.config
-        reported = state.send_period_ms
-        mult = state.receive_multiplier or 1     # absent or 0: the SDK answers every message
-        if (reported is not None and reported != cfg.send_period_ms) or mult != max(1, cfg.receive_multiplier):
-            self.stats.period_mismatches += 1
-            self._refuse({"configured_ms": cfg.send_period_ms, "reported_ms": reported,
-                          "configured_multiplier": max(1, cfg.receive_multiplier), "reported_multiplier": mult},
-                         f"the controller reports sendPeriod {reported} ms x receiveMultiplier {mult}, "
-                         f"configured {cfg.send_period_ms} ms x {max(1, cfg.receive_multiplier)}", "claim")
-            return
+        ci = state.msg.connection_info
+        if ci is not self._claim_ok:   # the decoder hands out the same object while its bytes repeat
+            reported = state.send_period_ms
+            mult = state.receive_multiplier or 1     # absent or 0: the SDK answers every message
+            if (reported is not None and reported != cfg.send_period_ms) or mult != max(1, cfg.receive_multiplier):
+                self.stats.period_mismatches += 1
+                self._refuse({"configured_ms": cfg.send_period_ms, "reported_ms": reported,
+                              "configured_multiplier": max(1, cfg.receive_multiplier), "reported_multiplier": mult},
+                             f"the controller reports sendPeriod {reported} ms x receiveMultiplier {mult}, "
+                             f"configured {cfg.send_period_ms} ms x {max(1, cfg.receive_multiplier)}", "claim")
+                return
+            if ci is not None:
+                self._claim_ok = ci   # frozen: the same object makes the same claim
         # the arrival rate over ~rate_window_s, counted in datagrams accepted here (lost ones only
         # lengthen the measured interval, extra ones - spoofed, whatever their counter - shorten it)
-        period_s = cfg.send_period_ms * 0.001
-        window_n = max(1, math.ceil(cfg.rate_window_s / period_s - 1e-9))
+        period_s = self._period_cfg_s
+        window_n = self._window_n
         anchor = self._rate_anchor
         prev_t, self._rate_prev_t = self._rate_prev_t, t_rx
         rate_ok: bool | None = None     # None: the window is not complete yet
@@ -553,13 +577,13 @@ class FRIClient:
             self._hold_cartesian = None
             self._cart_mirror = None
             self._invalid_reported = False
-        elif new == SessionState.COMMANDING_ACTIVE:
+        elif new == _CMD_ACTIVE:
             # WAIT -> ACTIVE after leaving ACTIVE: the last command of the previous ACTIVE spell is
             # stale (the WAIT replies mirrored the IPO); holding it would jump back in one cycle.
             # Hold means "mirror the IPO" again, which is also where the application starts.
             self._hold_joints = None
             self._hold_cartesian = None
-        if old == SessionState.COMMANDING_ACTIVE:
+        if old == _CMD_ACTIVE:
             self._fault("fri_left_commanding", {"new_state": new.name, "quality": state.quality.name})
         try:
             self.app.on_state_change(old, new, state)
@@ -567,8 +591,8 @@ class FRIClient:
             log.exception("fri_on_state_change_failed")
 
     def _check_quality(self, new: SessionState, state: LBRState) -> None:
-        low = state.quality < ConnectionQuality.GOOD
-        if new == SessionState.COMMANDING_ACTIVE and low:
+        low = state.quality < _GOOD
+        if new == _CMD_ACTIVE and low:
             if not self._quality_fault:
                 self._quality_fault = True
                 self._fault("fri_quality_low", {"quality": state.quality.name})
@@ -583,26 +607,29 @@ class FRIClient:
             log.exception("fri_on_fault_failed")
 
     def _command_data(self, st: SessionState, state: LBRState) -> CommandData | None:
-        if st in (SessionState.MONITORING_WAIT, SessionState.MONITORING_READY):
+        if st == _MON_WAIT or st == _MON_READY:
             if self.version.schema == 1:
                 cmd = _finite_or_none(state.commanded_joint_position)
                 if cmd is None and state.commanded_joint_position is not None:
                     self._invalid("the controller's commanded position is not finite; not mirrored")
                 return None if cmd is None else CommandData(joint_position=cmd)
             return None
-        mode = state.client_command_mode
-        if mode == ClientCommandMode.CARTESIAN_POSE and self.version.schema == 2:
+        ipo_data = state.msg.ipo_data
+        mode = None if ipo_data is None else ipo_data.client_command_mode
+        if mode == _CARTESIAN_POSE and self.version.schema == 2:
             return self._cartesian_data(st, state)
-        ipo = _finite_or_none(state.ipo_joint_position)
-        if state.ipo_joint_position is not None and ipo is None:
-            self._invalid("the controller's IPO position is not finite; not mirrored")
-        if st == SessionState.COMMANDING_WAIT or self._closing:
+        ipo = None if ipo_data is None else ipo_data.joint_position
+        if ipo is not None and (type(ipo) is not tuple or _plain7(ipo) is None):
+            ipo = _finite_or_none(ipo)
+            if ipo is None:
+                self._invalid("the controller's IPO position is not finite; not mirrored")
+        if st == _CMD_WAIT or self._closing:
             joints = self._hold_joints if (self._closing and self._hold_joints is not None) else ipo
         else:
             joints = self._active_joints(state, ipo)
         if joints is None:
             return None   # no IPO in a commanding state: the SDK would throw; send header only
-        self._hold_joints = joints if st == SessionState.COMMANDING_ACTIVE else self._hold_joints
+        self._hold_joints = joints if st == _CMD_ACTIVE else self._hold_joints
         return _joint_data(joints, mode)
 
     def _active_joints(self, state: LBRState, ipo: tuple[float, ...] | None) -> tuple[float, ...] | None:
@@ -653,7 +680,7 @@ class FRIClient:
         else:
             self._cart_mirror = mirror
         cmd: CartesianCommand | None
-        if st == SessionState.COMMANDING_WAIT:
+        if st == _CMD_WAIT:
             cmd = mirror
         elif self._closing or self._refused is not None:
             cmd = self._hold_cartesian or mirror
@@ -739,9 +766,9 @@ _new_command_message = fast_constructor(CommandMessage)
 def _joint_data(joints: tuple[float, ...], mode: ClientCommandMode | None) -> CommandData:
     """The joint command, with the zero torque (TORQUE) or zero wrench (WRENCH) the controller's
     consistency checks want in every commanding step (the fast constructor: ~1.5 us less a reply)."""
-    if mode == ClientCommandMode.TORQUE:
+    if mode == _TORQUE:
         return _new_command_data(joints, None, _ZERO7, (), (), None, None)
-    if mode == ClientCommandMode.WRENCH:
+    if mode == _WRENCH:
         return _new_command_data(joints, _ZERO6, None, (), (), None, None)
     return _new_command_data(joints, None, None, (), (), None, None)
 

@@ -542,15 +542,17 @@ class ReplyEncoder:
         if joints is not None:
             if len(joints) != NUM_JOINTS:
                 raise EncodeError(f"commandData.jointPosition has {len(joints)} values (exactly {NUM_JOINTS})")
-            for x in joints:
-                if x - x != 0.0:
-                    raise EncodeError(f"commandData.jointPosition: non-finite value {x!r} (a command never carries NaN or inf)")
+            a, b, c, d, e, f, g = joints
+            # x - x is 0.0 for a finite value and NaN for NaN and +-inf: one sum tests all seven
+            if (a - a) + (b - b) + (c - c) + (d - d) + (e - e) + (f - f) + (g - g) != 0.0:
+                bad = next(x for x in joints if x - x != 0.0)
+                raise EncodeError(f"commandData.jointPosition: non-finite value {bad!r} (a command never carries NaN or inf)")
             cd_len = 65 + (65 if extra == "torque" else 52 if extra == "wrench" else 0)
             buf[pos] = 0x12
             pos = _varint_into(buf, pos + 1, cd_len)    # 130 with the torque: a 2-byte varint
             buf[pos] = 0x0A
             buf[pos + 1] = 63
-            _UNPACKED7.pack_into(buf, pos + 2, *_interleave_keys(joints))
+            _UNPACKED7.pack_into(buf, pos + 2, 9, a, 9, b, 9, c, 9, d, 9, e, 9, f, 9, g)   # tag 0x09 + double, x 7
             pos += 2 + 63
             if extra == "torque":
                 buf[pos:pos + 65] = _ZERO_TORQUE
@@ -1130,23 +1132,59 @@ class MonitoringDecoder:
       JointValues; any other layout (packed values, IO, Cartesian poses, an unknown field) goes
       to the generic decoder for that submessage.
 
+    * before all that, a datagram in a LEARNED layout (see "learned layouts" below: the same
+      size and every structure bit equal to a datagram that decoded before; up to
+      ``_MAX_LAYOUTS`` of them) is read with one masked integer compare, the 2.7 CRC, one
+      struct for all its doubles and one finiteness test of their sum: about 6 us instead of
+      20-40 us for a whole controller datagram, and the same cost on both versions.
+
     Every bound and finiteness check of the generic decoder applies to each decoded value. Why
     by hand: the generic decoder builds a list of every field of every submessage (~60 per
     datagram), about 40 us per datagram, the largest part of the reply (measured in
     ``bench/fri_latency.py --stages``).
+
+    ``layout_hits`` counts the datagrams read through a learned layout, ``layouts_learned`` the
+    layouts learned (for the bench and the tests).
     """
 
-    __slots__ = ("version", "_memo", "_schema1")
+    __slots__ = ("version", "_memo", "_schema1", "_framed", "_layouts", "layout_hits", "layouts_learned")
 
     def __init__(self, version: str | FriVersion) -> None:
         self.version = get_version(version)
         self._schema1 = self.version.schema == 1
+        self._framed = self.version.framed
         self._memo: dict[int, tuple[bytes, object]] = {}
+        self._layouts: dict[int, _Layout] = {}   # datagram size -> its learned layout
+        self.layout_hits = 0
+        self.layouts_learned = 0
 
     def decode(self, data: bytes | bytearray | memoryview) -> MonitoringMessage:
-        v = self.version
+        lay = self._layouts.get(len(data))
+        if lay is not None:
+            if _from_bytes(data, "little") & lay.mask == lay.expect:
+                if not self._framed or zlib.crc32(memoryview(data)[4:-4]) == _U32LE.unpack_from(data, len(data) - 4)[0]:
+                    vals = lay.unpack(data)
+                    s = sum(vals)
+                    # every double finite: a NaN or an inf makes the sum NaN or +-inf; finite
+                    # values whose sum overflows only cost the ordinary way (which accepts them)
+                    if s - s == 0.0:
+                        self.layout_hits += 1
+                        return lay.build(data, vals)
+                # a bad CRC or a non-finite value: the ordinary way raises the ordinary error
+                return self._ordinary(data)
+        msg = self._ordinary(data)
+        learned = _learn_layout(data, msg, self.version)
+        if learned is not None:
+            layouts = self._layouts
+            if len(layouts) >= _MAX_LAYOUTS and len(data) not in layouts:
+                del layouts[next(iter(layouts))]   # the oldest
+            layouts[len(data)] = learned
+            self.layouts_learned += 1
+        return msg
+
+    def _ordinary(self, data) -> MonitoringMessage:
         try:
-            return self._decode(_payload_of(data, v))
+            return self._decode(_payload_of(data, self.version))
         except (struct.error, IndexError) as e:
             raise DecodeError(f"malformed monitoring message: {e}") from None
 
@@ -1338,3 +1376,296 @@ def _timestamp_fast(buf: bytes, a: int, b: int) -> TimeStamp:
 
 
 _MD_NAMES = (None, "measuredJointPosition", "measuredTorque", "commandedJointPosition", "commandedTorque", "externalTorque")
+
+
+# --------------------------------------------------------------------------------------------
+# learned layouts: a controller's steady stream read with one mask check and one struct
+#
+# A controller sends the same layout every cycle: the same fields in the same order, the same
+# lengths, enums and states; only the doubles (joint values, torques, poses), the sequence
+# counters and the timestamp change. After a datagram decoded the ordinary way, its layout is
+# learned: which bytes are VALUES (the 8 bytes of each double; the low 7 bits of each byte of a
+# counter or timestamp varint) and which are STRUCTURE (every other bit: keys, lengths, enums,
+# states, robotInfo, connectionInfo, the continuation bits that fix each varint's length, the
+# 2.7 length prefix). A later datagram of the same size whose structure bits are all equal
+# (one masked compare of the whole datagram as an integer) has, byte for byte, the structure
+# the generic decoder walked for the learned one, so it decodes to the learned message with
+# only the values replaced; the values get every check the generic decoder gives them: each
+# double finite, each counter the low 32 bits of its varint, the 2.7 CRC. Anything else
+# (another size, any structure bit changed, a bad CRC, a non-finite double) goes the ordinary
+# way, which raises the ordinary error or returns the message (and learns its layout).
+
+_from_bytes = int.from_bytes
+_MAX_LAYOUTS = 8   # a timestamp's nanosec varint alone takes 3 lengths in a second; states a few more
+
+
+def _walk(buf, a: int, b: int) -> list[tuple[int, int, int, int]] | None:
+    """(field number, wire type, first byte of the value, end of the value) of each field in
+    ``buf[a:b]``; for a varint the value bytes are the varint's own. None when malformed (the
+    layout is then not learned; the generic decoder decided what the datagram is)."""
+    out = []
+    pos = a
+    while pos < b:
+        try:
+            key, pos = _read_varint(buf, pos, b)
+        except DecodeError:
+            return None
+        fn, wt = key >> 3, key & 7
+        if wt == _VARINT:
+            start = pos
+            while pos < b and buf[pos] & 0x80:
+                pos += 1
+            pos += 1
+            if pos > b or pos - start > 10:
+                return None
+            out.append((fn, wt, start, pos))
+        elif wt == _I64 or wt == _I32:
+            n = 8 if wt == _I64 else 4
+            if pos + n > b:
+                return None
+            out.append((fn, wt, pos, pos + n))
+            pos += n
+        elif wt == _LEN:
+            try:
+                n, pos = _read_varint(buf, pos, b)
+            except DecodeError:
+                return None
+            if pos + n > b:
+                return None
+            out.append((fn, wt, pos, pos + n))
+            pos += n
+        else:
+            return None
+    return out
+
+
+class _Layout:
+    """One learned layout (see above): ``mask`` has the structure bits of a datagram of this
+    size set, ``expect`` is the learned datagram's structure, ``unpack`` reads its value doubles
+    in wire order; the rest says where each value goes (indexes into those doubles, (offset,
+    length) of the value varints) and holds the learned message's constant parts."""
+
+    __slots__ = ("mask", "expect", "unpack", "mid", "seq", "refl", "robot", "conn", "trafos", "end", "md", "ipo")
+
+    def build(self, d, v: tuple) -> MonitoringMessage:
+        """The message of datagram ``d`` (structure already compared) from its doubles ``v``
+        (already checked finite)."""
+        md = self.md
+        if md is not None:
+            k1, k2, k3, k4, k5, kf, cart, red, ts = md
+            md = _new_monitor_data(
+                None if k1 < 0 else v[k1:k1 + 7], None if k2 < 0 else v[k2:k2 + 7], None if k3 < 0 else v[k3:k3 + 7],
+                None if k4 < 0 else v[k4:k4 + 7], None if k5 < 0 else v[k5:k5 + 7], None if kf < 0 else v[kf:kf + 6],
+                (), None if cart is None else _layout_pose(d, v, cart),
+                None if red is None else _new_redundancy(red[0], v[red[1]]),
+                None if ts is None else _layout_ts(d, ts))
+        ipo = self.ipo
+        if ipo is not None:
+            kj, cart, red, mode, overlay, kp = ipo
+            ipo = _new_ipo_data(None if kj < 0 else v[kj:kj + 7], None if cart is None else _layout_pose(d, v, cart),
+                                None if red is None else _new_redundancy(red[0], v[red[1]]), mode, overlay,
+                                None if kp < 0 else v[kp])
+        p, n = self.seq
+        q, m = self.refl
+        return _new_monitoring(_new_header(self.mid, _uvarint32(d, p, n), _uvarint32(d, q, m)), self.robot, md,
+                               self.conn, ipo, self.trafos, self.end)
+
+
+def _uvarint32(d, p: int, n: int) -> int:
+    """The low 32 bits of the ``n``-byte varint at ``d[p]`` (its length is structure, already
+    compared, so every byte but the last has its continuation bit set): the 7-bit groups of its
+    first 5 bytes, as nanopb keeps them for a uint32. Counters of a 1 kHz stream have 3 bytes
+    from 16 s to 35 min, 4 bytes to 74 h; nanoseconds 3 to 5."""
+    if n == 3:
+        return (d[p] & 0x7F) | (d[p + 1] & 0x7F) << 7 | d[p + 2] << 14
+    if n == 4:
+        return (d[p] & 0x7F) | (d[p + 1] & 0x7F) << 7 | (d[p + 2] & 0x7F) << 14 | d[p + 3] << 21
+    x = _from_bytes(d[p:p + n if n < 5 else p + 5], "little")
+    return ((x & 0x7F) | (x >> 1 & 0x3F80) | (x >> 2 & 0x1FC000) | (x >> 3 & 0xFE00000) | (x >> 4 & 0x7F0000000)) & _U32MAX
+
+
+_U32MAX = 0xFFFFFFFF
+
+
+def _layout_ts(d, ts: tuple[int, int, int, int]) -> TimeStamp:
+    return _new_timestamp(_uvarint32(d, ts[0], ts[1]), _uvarint32(d, ts[2], ts[3]))
+
+
+def _layout_pose(d, v: tuple, cart: tuple) -> QuaternionTransformation:
+    k, ts = cart
+    return _new_quaternion("", v[k:k + 7], None if ts is None else _layout_ts(d, ts))
+
+
+class _LayoutPlan:
+    """Collects a datagram's value positions while its layout is learned."""
+
+    def __init__(self, size: int) -> None:
+        self.mask = bytearray(b"\xff" * size)
+        self.doubles: list[int] = []   # offsets of the value doubles, in wire order
+
+    def double(self, off: int) -> int:
+        self.mask[off:off + 8] = bytes(8)
+        self.doubles.append(off)
+        return len(self.doubles) - 1
+
+    def varint(self, a: int, b: int) -> tuple[int, int]:
+        for i in range(a, b):
+            self.mask[i] = 0x80   # the continuation bits (the varint's length) stay structure
+        return a, b - a
+
+    def joint_values(self, d, a: int, b: int) -> int:
+        """The first double's index of a JointValues in the SDK layout, else -1."""
+        if b - a != 63 or bytes(d[a:b:9]) != _KEY_BYTES7:
+            return -1
+        first = self.double(a + 1)
+        for j in range(1, NUM_JOINTS):
+            self.double(a + 1 + 9 * j)
+        return first
+
+    def timestamp(self, d, a: int, b: int) -> tuple[int, int, int, int] | None:
+        f = _walk(d, a, b)
+        if f is None or len(f) != 2 or f[0][:2] != (1, _VARINT) or f[1][:2] != (2, _VARINT):
+            return None
+        return self.varint(f[0][2], f[0][3]) + self.varint(f[1][2], f[1][3])
+
+    def pose(self, d, a: int, b: int) -> tuple | None:
+        """A QuaternionTransformation in the SDK layout (name "", 7 packed doubles, optional timestamp)."""
+        if b - a < 60 or bytes(d[a:a + 4]) != b"\x0a\x00\x12\x38":
+            return None
+        first = -1
+        for j in range(MAX_QUATERNION_ELEMENTS):
+            k = self.double(a + 4 + 8 * j)
+            first = k if j == 0 else first
+        if b - a == 60:
+            return first, None
+        rest = _walk(d, a + 60, b)
+        if rest is None or len(rest) != 1 or rest[0][:2] != (3, _LEN):
+            return None
+        ts = self.timestamp(d, rest[0][2], rest[0][3])
+        return None if ts is None else (first, ts)
+
+    def redundancy(self, d, a: int, b: int, value) -> tuple | None:
+        """RedundancyInformation in the SDK layout (a one-byte strategy, the value)."""
+        if b - a != 11 or d[a] != 0x08 or d[a + 1] >= 0x80 or d[a + 2] != 0x11 or value is None:
+            return None
+        return value.strategy, self.double(a + 3)
+
+
+def _learn_layout(d, msg: MonitoringMessage, v: FriVersion) -> _Layout | None:
+    """The layout of datagram ``d`` (which decoded to ``msg`` the ordinary way), or None when
+    it is not one a controller sends steadily (the SDK's layouts of header, monitorData and
+    ipoData; robotInfo, connectionInfo and anything else at the top level are constant parts)."""
+    base = 4 if v.framed else 0
+    end = len(d) - base
+    fields = _walk(d, base, end)
+    if fields is None:
+        return None
+    plan = _LayoutPlan(len(d))
+    lay = _Layout()
+    lay.md = lay.ipo = lay.seq = None
+    seen: set[int] = set()
+    for fn, wt, a, b in fields:
+        if fn not in (1, 3, 5):
+            continue   # robotInfo, connectionInfo, transformations, endOfMessageData: constant parts
+        if wt != _LEN or fn in seen:
+            return None
+        seen.add(fn)
+        if fn == 1:
+            f = _walk(d, a, b)
+            if f is None or [x[:2] for x in f] != [(1, _VARINT), (2, _VARINT), (3, _VARINT)]:
+                return None
+            lay.seq = plan.varint(f[1][2], f[1][3])
+            lay.refl = plan.varint(f[2][2], f[2][3])
+        elif fn == 3:
+            lay.md = _plan_monitor(plan, d, a, b, v, msg.monitor_data)
+            if lay.md is None:
+                return None
+        else:
+            lay.ipo = _plan_ipo(plan, d, a, b, v, msg.ipo_data)
+            if lay.ipo is None:
+                return None
+    if lay.seq is None:
+        return None
+    if v.framed:   # the CRC is a value (checked on its own); the length prefix is structure
+        plan.mask[-4:] = bytes(4)
+    lay.mask = _from_bytes(plan.mask, "little")
+    lay.expect = _from_bytes(d, "little") & lay.mask
+    fmt, at = ["<"], 0
+    for off in plan.doubles:
+        fmt.append(f"{off - at}xd" if off > at else "d")
+        at = off + 8
+    lay.unpack = struct.Struct("".join(fmt)).unpack_from
+    lay.mid = msg.header.message_identifier
+    lay.robot, lay.conn = msg.robot_info, msg.connection_info
+    lay.trafos, lay.end = msg.requested_transformations, msg.end_of_message_data
+    # the learned datagram must come out of its own layout as it came out of the decoder
+    return lay if lay.build(d, lay.unpack(d)) == msg else None
+
+
+def _plan_monitor(plan: _LayoutPlan, d, a: int, b: int, v: FriVersion, md: MonitorData) -> tuple | None:
+    f = _walk(d, a, b)
+    if f is None or md is None or md.read_io_request:
+        return None
+    jv = [-1] * 6
+    kf = -1
+    cart = red = ts = None
+    seen: set[int] = set()
+    for fn, wt, x, y in f:
+        if fn in seen:
+            return None
+        seen.add(fn)
+        if 1 <= fn <= 5 and wt == _LEN and (fn != 3 or v.schema == 1):
+            jv[fn] = plan.joint_values(d, x, y)
+            if jv[fn] < 0:
+                return None
+        elif fn == 15 and wt == _LEN:
+            ts = plan.timestamp(d, x, y)
+            if ts is None:
+                return None
+        elif v.schema == 2 and fn == 6 and wt == _LEN and y - x == 50 and d[x] == 0x0A and d[x + 1] == 0x30:
+            kf = plan.double(x + 2)
+            for j in range(1, MAX_CARTESIAN_ELEMENTS):
+                plan.double(x + 2 + 8 * j)
+        elif v.schema == 2 and fn == 9 and wt == _LEN:
+            cart = plan.pose(d, x, y)
+            if cart is None:
+                return None
+        elif v.schema == 2 and fn == 10 and wt == _LEN:
+            red = plan.redundancy(d, x, y, md.measured_redundancy_information)
+            if red is None:
+                return None
+        else:
+            return None
+    return (jv[1], jv[2], jv[3], jv[4], jv[5], kf, cart, red, ts)
+
+
+def _plan_ipo(plan: _LayoutPlan, d, a: int, b: int, v: FriVersion, ipo: IpoData) -> tuple | None:
+    f = _walk(d, a, b)
+    if f is None or ipo is None:
+        return None
+    kj = kp = -1
+    cart = red = None
+    seen: set[int] = set()
+    for fn, wt, x, y in f:
+        if fn in seen:
+            return None
+        seen.add(fn)
+        if fn == 1 and wt == _LEN:
+            kj = plan.joint_values(d, x, y)
+            if kj < 0:
+                return None
+        elif (fn == 10 or fn == 11) and wt == _VARINT:
+            pass   # clientCommandMode, overlayType: structure (the learned message's members)
+        elif fn == 12 and wt == _I64:
+            kp = plan.double(x)
+        elif v.schema == 2 and fn == 2 and wt == _LEN:
+            cart = plan.pose(d, x, y)
+            if cart is None:
+                return None
+        elif v.schema == 2 and fn == 3 and wt == _LEN:
+            red = plan.redundancy(d, x, y, ipo.redundancy_information)
+            if red is None:
+                return None
+        else:
+            return None
+    return (kj, cart, red, ipo.client_command_mode, ipo.overlay_type, kp)

@@ -333,18 +333,26 @@ class BlobDetector:
         # the noise from the half of the pixels where the background is flattest: near a sharp
         # exposure edge (a collimator blade) the box background lags the image and |d| there is
         # structure, not noise (it inflated sigma 5x and hid the robot at the edge)
+        # The medians are of small integers (8-bit differences, and twice the gradient
+        # |gx| + |gy| of np.gradient, whose values are half-integers): counted, not sorted. The
+        # same values as np.median (tests/sweep/test_sweep_exact.py); np.median's partitions were
+        # ~4 % of a bench run (issue #18).
         if bg_s.shape[0] > 2 and bg_s.shape[1] > 2:
-            gy, gx = np.gradient(bg_s.astype(np.float32))
-            g = (np.abs(gx) + np.abs(gy)).ravel()
-            d = d[g <= np.median(g)]
-        med = float(np.median(d)) if d.size else 0.0
-        sigma = max(0.5, 1.4826 * float(np.median(np.abs(d - med)))) if d.size else 0.5
+            g2 = _gradient_l1_x2(bg_s).ravel()
+            d = d[g2 <= _median_small_int(g2, 0, 1020)]
+        med = _median_small_int(d, -255, 255) if d.size else 0.0
+        if d.size:
+            # |d - med| is a multiple of 0.5: its median is half that of the integers |2 d - 2 med|
+            dev2 = np.abs(2 * d.astype(np.int32) - int(2 * med))
+            sigma = max(0.5, 1.4826 * (0.5 * _median_small_int(dev2, 0, 1020)))
+        else:
+            sigma = 0.5
         bias = int(round(-med))
         if bias > 0:
             # the closing's envelope bias: the noise floor of ``flat`` back to zero (in place on
             # the crop's own buffer)
             cv2.subtract(flat_full, bias, dst=flat_full)
-        bg_level = float(np.median(bg_in[::step, ::step]))
+        bg_level = _median_small_int(bg_in[::step, ::step], 0, 255)
         thr = max(o.k_sigma * sigma, o.min_contrast * bg_level, 1.0)
         if o.method == "otsu":
             t_otsu, _ = cv2.threshold(flat, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
@@ -554,6 +562,37 @@ def _check_image(image: Any) -> np.ndarray:
     if image.strides[1] != 1:
         image = np.ascontiguousarray(image)
     return image
+
+
+def _median_small_int(a: np.ndarray, lo: int, hi: int) -> float:
+    """``float(np.median(a))`` of a non-empty integer array with values in [lo, hi], from a
+    histogram (np.bincount) instead of a partition: the middle value, or the mean of the two
+    middle values (exact: integers and halves)."""
+    flat = a.ravel()
+    counts = np.bincount(flat - lo if lo else flat, minlength=hi - lo + 1)
+    cum = np.cumsum(counts)
+    n = int(cum[-1])
+    k1, k2 = np.searchsorted(cum, ((n - 1) // 2 + 1, n // 2 + 1)).tolist()
+    return 0.5 * (k1 + k2) + lo if k1 != k2 else float(k1 + lo)
+
+
+def _gradient_l1_x2(a: np.ndarray) -> np.ndarray:
+    """``2 * (|gx| + |gy|)`` of ``np.gradient(a.astype(np.float32))`` (a 2-D uint8 array with at
+    least 2 rows and columns) as exact integers: np.gradient's central differences are
+    (f[i+1] - f[i-1]) / 2 and its one-sided edges f[1] - f[0], f[-1] - f[-2]."""
+    f = a.astype(np.int16)
+    gx = np.empty_like(f)
+    gy = np.empty_like(f)
+    gx[:, 1:-1] = f[:, 2:] - f[:, :-2]
+    gx[:, 0] = 2 * (f[:, 1] - f[:, 0])
+    gx[:, -1] = 2 * (f[:, -1] - f[:, -2])
+    gy[1:-1] = f[2:] - f[:-2]
+    gy[0] = 2 * (f[1] - f[0])
+    gy[-1] = 2 * (f[-1] - f[-2])
+    np.abs(gx, out=gx)
+    np.abs(gy, out=gy)
+    gx += gy
+    return gx
 
 
 def _bands(rows: np.ndarray) -> list[tuple[int, int]]:

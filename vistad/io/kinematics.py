@@ -255,7 +255,7 @@ def _dls(J: np.ndarray, e: np.ndarray, lam_max: float, dq0: np.ndarray | None) -
     and a straight arm never divides by ~0: along a direction of singular value s the step is
     at most e/(2 lam), i.e. about 1 mm / (2 lam_max) = 0.025 rad at the defaults.
     """
-    U, S, Vt = np.linalg.svd(J)
+    U, S, Vt = _svd(J)
     V6 = Vt[:6]
     smin = S[-1]
     lam2 = 0.0
@@ -272,6 +272,26 @@ def _dls(J: np.ndarray, e: np.ndarray, lam_max: float, dq0: np.ndarray | None) -
     return dq
 
 
+try:   # numpy's LAPACK gufunc behind np.linalg.svd (full_matrices=True)
+    from numpy.linalg import _umath_linalg as _UMATH_LINALG
+
+    _SVD_GUFUNC = _UMATH_LINALG.svd_f
+except (ImportError, AttributeError):   # another numpy layout: the public call
+    _SVD_GUFUNC = None
+
+
+def _svd(J: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.linalg.svd(J)`` of a finite float64 matrix, the same arrays, through the gufunc that
+    np.linalg.svd calls: its wrapper (type checks, errstate) was ~23 of its ~40 us on a 6 x 7 J,
+    and the planner runs ~2 per FRI cycle (issue #18, tests/sweep/test_sweep_exact.py). LAPACK's
+    rare non-convergence gives NaN here: then the public call raises its LinAlgError as before."""
+    if _SVD_GUFUNC is not None:
+        U, S, Vt = _SVD_GUFUNC(J, signature="d->ddd")
+        if S[0] == S[0]:
+            return U, S, Vt
+    return np.linalg.svd(J)
+
+
 def _limit_push(q: np.ndarray, margin: float) -> np.ndarray:
     """How far each joint has gone into the margin zone next to its limit, signed away from it."""
     return np.maximum(_LO + margin - q, 0.0) - np.maximum(q - (_HI - margin), 0.0)
@@ -282,9 +302,18 @@ def _box_step(
 ) -> np.ndarray:
     """One DLS step that keeps ``q + dq`` inside [lo, hi]: joints that would leave are pinned at
     the bound and the task is re-solved with the others (a small active-set loop)."""
+    # the common case, no joint leaves its box: the loop's first pass without its bookkeeping
+    # (np.clip of values inside the box returns them unchanged)
+    dq = _dls(J, e, lam, dq0)
+    qn = q + dq
+    over = (qn < lo) | (qn > hi)
+    if not over.any():
+        return qn - q
     active = np.zeros(N_JOINTS, dtype=bool)
     fixed = np.zeros(N_JOINTS)
-    for _ in range(4):
+    fixed[over] = np.clip(qn[over], lo[over], hi[over]) - q[over]
+    active |= over
+    for _ in range(3):
         if active.any():
             free = ~active
             Ja = J * free

@@ -76,3 +76,14 @@ def test_ik_step_box_fast_path_equals_the_loop():
         lo, hi = q - box, q + box
         dq0 = None if i % 2 else rng.standard_normal(7) * 1e-3
         assert np.array_equal(k._box_step(J, e, q, dq0, lo, hi, k.DAMPING_MAX), loop_version(J, e, q, dq0, lo, hi, k.DAMPING_MAX))
+
+
+def test_emulator_pose_elements_from_fk_f_equal_fk():
+    from vistad.io import kinematics
+    from vistad.sim import robot
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        q = tuple(rng.uniform(-2.5, 2.5, 7).tolist())
+        (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = kinematics.fk(q).tolist()
+        assert robot._pose_elements(q) == (tx, ty, tz, *robot._quat_wxyz(r00, r01, r02, r10, r11, r12, r20, r21, r22))

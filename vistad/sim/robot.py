@@ -638,10 +638,13 @@ class RobotEmulator:
 
 
 def _pose_elements(q: np.ndarray) -> tuple[float, ...]:
-    """(tx, ty, tz mm, qw, qx, qy, qz) of the flange in the base."""
-    T = kinematics.fk(q)
-    (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = T.tolist()
-    return (tx, ty, tz, *_quat_wxyz(r00, r01, r02, r10, r11, r12, r20, r21, r22))
+    """(tx, ty, tz mm, qw, qx, qy, qz) of the flange in the base.
+
+    kinematics.fk_f: the floats kinematics.fk puts in its 4x4 (fk is built from them), without
+    the array round trips; this runs every send period (#18)."""
+    xx, xy, xz, yx, yy, yz, zx, zy, zz, tx, ty, tz = kinematics.fk_f(q)
+    # fk_f gives the rotation's columns x, y, z: r_ij is component i of column j
+    return (tx, ty, tz, *_quat_wxyz(xx, yx, zx, xy, yy, zy, xz, yz, zz))
 
 
 def _quat_wxyz(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,

@@ -73,10 +73,16 @@ def main() -> int:
     ap.add_argument("--no-recording", action="store_true", help="leave out the recording output (as vistad sweep does)")
     ap.add_argument("--loop-lag-ms", type=float, default=5.0,
                     help="the loop-lag monitor's sampling interval (5: the config's default; in virtual time every lag is 0)")
+    ap.add_argument("--cv-threads", type=int, default=None,
+                    help="OpenCV's thread count (default: its own, a thread per core; 1: as a vistad sweep task runs)")
     ap.add_argument("--record", type=Path, default=None, help="write every run's summary here (JSON)")
     ap.add_argument("--check", type=Path, default=None, help="compare every run's summary with this --record file; exit 1 on a difference")
     args = ap.parse_args()
     vlog.configure("error", "console")
+    if args.cv_threads is not None:
+        import cv2
+
+        cv2.setNumThreads(args.cv_threads)
     before = json.loads(args.check.read_text()) if args.check else None
     recorded: dict[str, dict] = {}
     differ = 0
@@ -116,7 +122,7 @@ def main() -> int:
                 print(f"{cfgname:<28} {strategy:<11} {seed:>4} {s['result']:<8} {s['navigation_time_s'] or 0:>7.1f} {s['arm_movements']:>6} "
                       f"{s['xray_on_time_s'] or 0:>7.1f} {s['dose_mgy'] or 0:>6.3f} {s['holds']:>5} {wall:>6.1f} {cpu:>6.1f}{same}", flush=True)
     print(f"mean wall {sum(walls) / len(walls):.2f} s, mean cpu {sum(cpus) / len(cpus):.2f} s per run; "
-          f"noop_cycles {args.noop_cycles}, loop lag every {args.loop_lag_ms:g} ms, recording {'off' if args.no_recording else 'on'}; "
+          f"noop_cycles {args.noop_cycles}, opencv threads {_cv_threads()}, loop lag every {args.loop_lag_ms:g} ms, recording {'off' if args.no_recording else 'on'}; "
           f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     if args.record:
         args.record.write_text(json.dumps(recorded, indent=1, sort_keys=True))
@@ -124,6 +130,12 @@ def main() -> int:
         print(f"summaries identical to {args.check}: {'yes' if not differ else f'NO ({differ} runs differ)'}")
         return 1 if differ else 0
     return 0
+
+
+def _cv_threads() -> int:
+    import cv2
+
+    return cv2.getNumThreads()
 
 
 def _without_recording(cfgname: str, strategy: str, seed: int, max_run_s: float, loop_lag_ms: float):

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -193,6 +194,8 @@ class CArmRenderer:
         self.quanta_per_px = opt.q0_per_mm2_ugy * k_det * self.pixel_pitch_mm**2 * opt.dqe
         self.robot_mu_per_mm = -math.log(max(1e-6, 1.0 - opt.robot_contrast)) / opt.robot_diameter_mm
         self._ray_tiles: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._ahead: tuple[dict, Any] | None = None        # (generator state, future) of prefetch()
+        self._ahead_pool: ThreadPoolExecutor | None = None
         # The static scene depends only on these: a process that renders run after run (a sweep
         # worker, the closed-loop bench) builds it once (~2 % of a bench run each time).
         key = (projection.K.tobytes(), projection.R.tobytes(), np.asarray(projection.t, dtype=float).tobytes(),
@@ -408,7 +411,9 @@ class CArmRenderer:
         noise = None
         k = 0.0
         image = None
-        if self._bank:
+        if self._bank and direct and opt.flicker <= 0:
+            image, noise, k = self._robot_free_frame(rng)
+        elif self._bank:
             # a random shifted, sign-flipped view of a precomputed PSF-blurred white field
             field_ = self._bank[int(rng.integers(len(self._bank)))]
             oy, ox = (int(x) for x in rng.integers(0, opt.noise_pad_px + 1, size=2))
@@ -462,6 +467,59 @@ class CArmRenderer:
             g = cv2.addWeighted(self._ramp_u, opt.slow_gradient * math.sin(ph), self._ramp_v, opt.slow_gradient * math.cos(0.7 * ph), 1.0)
             cv2.multiply(out, g, dst=out)
         return _to_display(out, gain), truth
+
+    # -- the robot-free part of a frame, optionally one frame ahead ---------------------------
+    def prefetch(self, rng: np.random.Generator) -> None:
+        """Start the robot-free part of the next frame on a helper thread: the noise field times
+        its s.d. plus the static signal, in 8 bits (two full-frame passes, ~1 ms). ``rng`` is a
+        twin of the generator :meth:`render` will be given for that frame (built from the same
+        seed sequence; this consumes it). render() takes the result when its generator is in the
+        state ``rng`` had here, and otherwise renders as ever: the frames are the same either
+        way (tests/sim_carm/test_sim_carm_ahead.py). OpenCV releases the GIL, so these passes run
+        beside the loop's Python work (the detector, the FRI cycles) on a second core (#18).
+        Only frames converted in one pass (noise on, no flicker, no slow ramp) are prepared."""
+        opt = self.options
+        if not (self._bank and opt.flicker <= 0 and opt.slow_gradient <= 0):
+            return
+        if self._ahead is not None:
+            self._ahead[1].cancel()
+        if self._ahead_pool is None:
+            self._ahead_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="carm-ahead")
+        self._ahead = (rng.bit_generator.state, self._ahead_pool.submit(self._static_frame, rng))
+
+    def close(self) -> None:
+        """Stop the helper thread of :meth:`prefetch` (the renderer still renders, inline)."""
+        self._ahead = None
+        pool, self._ahead_pool = self._ahead_pool, None
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+    def _robot_free_frame(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+        """(8-bit frame without the robot, the noise view, its sign) of the one-pass path: the
+        prefetched one when it was made for ``rng``'s state (then ``rng`` makes the same draws,
+        to end where the inline path leaves it), else computed here."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            state, fut = ahead
+            if state == rng.bit_generator.state:
+                result = fut.result()
+                rng.integers(len(self._bank))
+                rng.integers(0, self.options.noise_pad_px + 1, size=2)
+                rng.random()
+                return result
+            fut.cancel()
+        return self._static_frame(rng)
+
+    def _static_frame(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+        # a random shifted, sign-flipped view of a precomputed PSF-blurred white field (gain 1)
+        opt = self.options
+        field_ = self._bank[int(rng.integers(len(self._bank)))]
+        oy, ox = (int(x) for x in rng.integers(0, opt.noise_pad_px + 1, size=2))
+        noise = field_[oy : oy + self.height, ox : ox + self.width]
+        k = (1.0 if rng.random() < 0.5 else -1.0) / math.sqrt(1.0)
+        out = self._buffer()   # this thread's own
+        cv2.multiply(self._sd, noise, dst=out, scale=k)
+        return cv2.add(out, self._base, dtype=cv2.CV_8U), noise, k
 
     def _buffer(self) -> np.ndarray:
         # one float32 frame buffer per thread: no 4 MB allocation (and page faults) per frame

@@ -107,6 +107,7 @@ class SimCArmSource:
         flicker: float = field(default=0.0, metadata={"min": 0.0, "max": 0.5, "help": "relative s.d. of the exposure per frame"})
         max_frames: int = field(default=0, metadata={"min": 0, "help": "stop after this many pulses (0: at the trajectory's end)"})
         render_thread: bool = field(default=True, metadata={"help": "render on the source's own thread (false: on the loop, only for deterministic virtual-time tests)"})
+        render_ahead: bool = field(default=True, metadata={"help": "prepare the robot-free part of the next frame (noise + static signal) on a helper thread while the loop works; the same frames"})
 
     def __init__(self, options: "SimCArmSource.Options", ctx: PluginContext) -> None:
         self.options = opt = options
@@ -230,6 +231,9 @@ class SimCArmSource:
                 continue
             rng = np.random.default_rng(np.random.SeedSequence([int(opt.seed), this_seq]))
             image, truth = await loop.run_in_executor(self._executor, renderer.render, s_mm, t_acq - t0, rng)
+            if opt.render_ahead:
+                # the next fired pulse is frame `seq` (a lost one: render() sees another generator)
+                renderer.prefetch(np.random.default_rng(np.random.SeedSequence([int(opt.seed), seq])))
             truth["frame"] = this_seq
             truth["t"] = round(t_acq, 6)
             truth["dose_mgy"] = round(self.dose_mgy, 6)  # cumulative, this pulse included (the report's dose chart)
@@ -239,6 +243,8 @@ class SimCArmSource:
     async def close(self) -> None:
         self._closed = True
         self._executor.shutdown(wait=False, cancel_futures=True)
+        if self.renderer is not None:
+            self.renderer.close()
 
 
 @hookimpl

@@ -1105,11 +1105,14 @@ class RouteLimits:
         d2 = ((P[:, None, :] - self.centerline_mm[None, :, :]) ** 2).sum(-1)
         return np.sqrt(d2.min(axis=1))
 
-    def waypoint_problem(self, P: np.ndarray, robot: np.ndarray) -> str | None:
-        """Why a commanded waypoint is not allowed, or None."""
+    def waypoint_problem(self, P: np.ndarray, robot: np.ndarray, band_margin_mm: float = 0.0) -> str | None:
+        """Why a commanded waypoint is not allowed, or None. ``band_margin_mm``: the waypoint
+        must lie this far inside the distance band (a route chosen for a robot that may move a
+        little before the waypoint is commanded)."""
         d = float(np.linalg.norm(P - robot))
-        if not self.min_distance_mm <= d <= self.max_distance_mm:
-            return f"{d:.1f} mm from the robot, outside {self.min_distance_mm:g}..{self.max_distance_mm:g} mm"
+        lo, hi = self.min_distance_mm + band_margin_mm, self.max_distance_mm - band_margin_mm
+        if not lo <= d <= hi:
+            return f"{d:.1f} mm from the robot, outside {lo:g}..{hi:g} mm"
         if np.any(P < self.workspace_min_mm) or np.any(P > self.workspace_max_mm):
             return "outside the workspace box"
         v = float(self.vessel_distance(P)[0])

@@ -76,6 +76,7 @@ class PlannedActuation(MarginActuation):
         keep_after_transit_s: float = field(default=1.0, metadata={"min": 0.0, "help": "after a pose change the pose is kept, even for a robot set back out of its range, until this long after the arm's arrival"})
         route_clearance_mm: float = field(default=40.0, metadata={"min": 0.0, "help": "on the way between poses (and from the arm's start) the magnet centre stays this far from the vessel centerline (the magnet's 25 mm half-size and the phantom's wall); moves that would pass nearer go through checked waypoints"})
         arrival_tol_mm: float = field(default=3.0, metadata={"min": 0.1, "help": "a routed move's next waypoint is commanded once the arm's measured magnet is this near the last one (with telemetry)"})
+        max_reroutes: int = field(default=5, metadata={"min": 0, "help": "a routed move whose next step the robot's own motion made unsafe is routed again from where the arm and the robot are, at most this often per move; then a HOLD"})
         arrival_timeout_s: float = field(default=5.0, metadata={"min": 0.1, "help": "a waypoint not reached this long after its transit time is a HOLD"})
         outside_hold_mm: float = field(default=15.0, metadata={"min": 0.0, "help": "run-time check: a robot this far outside its pose's feasible range (mm) is a HOLD at once"})
         outside_hold_s: float = field(default=2.0, metadata={"min": 0.0, "help": "run-time check: a robot outside its pose's feasible range this long (s, outside transits) is a HOLD; a WARN when it leaves"})
@@ -102,7 +103,10 @@ class PlannedActuation(MarginActuation):
         out = (ctx.effective_config or {}).get("output") or {}
         self._has_arm = "fri" in (out.get("use") or [])   # an arm output: never a move from an unknown pose
         self._routing_now = False
+        self._rerouting = False                    # _issue called by _reroute (keeps the move's re-route count)
+        self._reroutes = 0                         # re-routes of the routed move under way
         self.routed_moves = 0
+        self.reroutes = 0
         self._stopped_outside = False              # the rotation is off: the robot is outside the pose's feasible range
         self._outside_since: float | None = None   # the robot left its pose's feasible range at (s, the states' clock)
         log.info("plan_ready", poses=len(self.plan.poses), worst_mismatch_deg=round(self.plan.worst_mismatch_deg, 3),
@@ -110,7 +114,8 @@ class PlannedActuation(MarginActuation):
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "poses": len(self.plan.poses), "pose_changes": self.pose_changes,
-                "pose": self._pose_index, "transits": self.transits, "routed_moves": self.routed_moves}
+                "pose": self._pose_index, "transits": self.transits, "routed_moves": self.routed_moves,
+                "reroutes": self.reroutes}
 
     # -- the plan and the moves it needs (shared with the cell check: commanded_poses) -------------
     @staticmethod
@@ -391,6 +396,8 @@ class PlannedActuation(MarginActuation):
         if self._routing_now or self._limits is None:
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         self._vias, self._route_final, self._via_until = [], None, None   # a new target replaces a route under way
+        if not self._rerouting:
+            self._reroutes = 0
         if state is None:
             if not self._differs(target):
                 return super()._issue(target, state, now, sense, rotating, reason, counted)
@@ -468,7 +475,10 @@ class PlannedActuation(MarginActuation):
                 v = self._vias.pop(0)
                 why = lim.waypoint_problem(np.asarray(v.position_mm), robot) or problem(np.asarray(v.position_mm, dtype=float))
                 if why:
-                    return self._refuse_move(state, now, f"waypoint {np.round(v.position_mm, 1).tolist()} mm: {why}")
+                    # the robot moved while the arm was on its way (measured on the sinusoid: the
+                    # static field pulls it 25 mm down the vessel during one routed move): the
+                    # rest of the route was checked for where it WAS; route again from here
+                    return self._reroute(state, now, f"waypoint {np.round(v.position_mm, 1).tolist()} mm: {why}")
                 sense = self._route_final[1] if self._route_final else (self._leg_sense or Sense.FORWARD)
                 cmd = super()._issue(v, state, now, sense, False, "route", first_counted)
                 self._via_until = now + self._step_s(frm, cmd)
@@ -478,9 +488,10 @@ class PlannedActuation(MarginActuation):
             assert final is not None
             target, sense, rotating, reason = final
             self._route_final, self._via_until = None, None
-            why = problem(np.asarray(target.position_mm, dtype=float))
+            why = problem(np.asarray(target.position_mm, dtype=float)) or self._target_problem(target, robot)
             if why:
-                return self._refuse_move(state, now, f"the last step to {np.round(target.position_mm, 1).tolist()} mm: {why}")
+                self._route_final = final
+                return self._reroute(state, now, f"the last step to {np.round(target.position_mm, 1).tolist()} mm: {why}")
             cmd = super()._issue(target, state, now, sense, rotating, reason, False)
             t = self._step_s(frm, cmd)
             self._window_from = now + t      # the stall window starts once the arm is there
@@ -490,6 +501,53 @@ class PlannedActuation(MarginActuation):
             return cmd
         finally:
             self._routing_now = False
+
+    def _target_problem(self, target: Target, robot: np.ndarray) -> str | None:
+        """Why a route's target is not allowed for the robot where it is NOW (the band, as the
+        validator checks it), or None; only for a target that moves the arm."""
+        if not self._differs(target):
+            return None
+        d = float(np.linalg.norm(np.asarray(target.position_mm, dtype=float) - robot))
+        lim = self._limits
+        if not lim.min_distance_mm <= d <= lim.max_distance_mm:
+            return f"{d:.1f} mm from the robot, outside {lim.min_distance_mm:g}..{lim.max_distance_mm:g} mm"
+        return None
+
+    def _reroute(self, state: NavState, now: float, why: str) -> MagnetCommand | None:
+        """The next step of a routed move is not allowed for where the robot is now: route again
+        from the arm's MEASURED pose with the robot where it is, to the same target if it is
+        still allowed there, else to the pose for the robot's s now (one pose on, as
+        :meth:`_track` goes); at most ``max_reroutes`` times per move, then (or with no allowed
+        way) a HOLD and no command. Never a command checked only for where the robot was."""
+        final = self._route_final
+        self._vias, self._route_final, self._via_until = [], None, None
+        if final is None:
+            return self._refuse_move(state, now, why)
+        if self._reroutes >= self.options.max_reroutes:
+            return self._refuse_move(state, now, f"{why} (after {self._reroutes} re-routes of this move, max_reroutes)")
+        self._reroutes += 1
+        self.reroutes += 1
+        target, sense, rotating, reason = final
+        robot = np.asarray(state.position_mm, dtype=float)
+        if self._target_problem(target, robot) is not None and self._milestone is not None:
+            target = self._pose(self._milestone, state, sense)
+        log.warning("move_rerouted", why=why, attempt=self._reroutes, s_mm=round(float(state.s_mm), 3),
+                    target_mm=np.round(np.asarray(target.position_mm), 1).tolist(), frame_seq=state.seq)
+        self._rerouting = True
+        self._routing_now = False
+        try:
+            cmd = self._issue(target, state, now, sense, rotating, reason, counted=False)
+        finally:
+            self._rerouting = False
+            self._routing_now = True
+        if cmd is not None and not self._vias and self._route_final is None and self.phase is Phase.ACTIVE:
+            # the target straight from here: the route's end, as _route_step's last step
+            t = self._step_s(self._measured(), cmd)
+            self._window_from = now + t
+            self._keep_until = state.t + t + self.options.keep_after_transit_s
+            self._history.clear()
+            self._history.append((state.t, state.s_mm))
+        return cmd
 
     def _step_s(self, frm: np.ndarray | None, cmd: MagnetCommand | None) -> float:
         """The time (s) the arm takes from ``frm`` to ``cmd``'s pose at the transit speeds."""
@@ -549,44 +607,51 @@ class PlannedActuation(MarginActuation):
         command (the validator limits the first step from it), None before the first. Tried in
         order (cheap first: the hot path): the straight move, the straight move split into
         max_step_mm steps, a route precomputed at start-up to this target (from P0, from any of
-        its waypoints on (the arm stopped part-way), or through the pose it started from), and
-        last a route computed now from P0 (milliseconds), each checked for this robot."""
+        its waypoints on (the arm stopped part-way), or through the pose it started from), each
+        with its waypoints ``band_margin_mm`` inside the distance band (the robot may move before
+        a waypoint is commanded: each is re-checked then, :meth:`_route_step`); then a route
+        computed now from P0 (its waypoints lie that far inside the band by construction); last
+        the cheap ways again with the waypoints anywhere in the band."""
         lim = self._limits
 
-        def ok(chain: list[np.ndarray]) -> bool:
+        def ok(chain: list[np.ndarray], margin: float) -> bool:
             if last_P is not None and float(np.linalg.norm(chain[1] - last_P)) > lim.max_step_mm + 1e-6:
                 return False
             for w in chain[1:-1]:
-                if lim.waypoint_problem(w, robot):
+                if lim.waypoint_problem(w, robot, margin):
                     return False
             return all(lim.segment_problem(a, b, robot, check_step=k > 0) is None
                        for k, (a, b) in enumerate(zip(chain[:-1], chain[1:])))
 
         from vistad.twin.plan import _split, route
 
-        if ok([P0, P1]):
+        if ok([P0, P1], 0.0):
             return []
-        split = _split(P0, P1, lim.max_step_mm)
-        if ok([P0] + split):
-            return split[:-1]
+        chains = [[P0] + _split(P0, P1, lim.max_step_mm)]
         for (a, b), W in self._routes.items():
             if np.linalg.norm(self.plan.poses[b].position_mm - P1) > 1e-6:
                 continue
             Q = self._start_pose_mm if a == "start" else self.plan.poses[a].position_mm
             W = [np.asarray(w, dtype=float) for w in W]
-            chains = [[P0] + W[k:] + [P1] for k in range(len(W) + 1)]
+            chains += [[P0] + W[k:] + [P1] for k in range(len(W) + 1)]
             if Q is not None:
                 chains.append([P0, np.asarray(Q, dtype=float)] + W + [P1])
-            for chain in chains:
-                chain = [chain[0]] + [w for w in chain[1:] if np.linalg.norm(w - P0) > 1e-6]
-                if len(chain) >= 2 and ok(chain):
-                    return chain[1:-1]
+        chains = [[c[0]] + [w for w in c[1:] if np.linalg.norm(w - P0) > 1e-6] for c in chains]
+        chains = [c for c in chains if len(c) >= 2]
+        margin = min(lim.band_margin_mm, 0.25 * (lim.max_distance_mm - lim.min_distance_mm))
+        for chain in chains:
+            if ok(chain, margin):
+                return chain[1:-1]
         try:
-            W = route(P0, P1, robot, lim, start_commanded=False)
+            W = [np.asarray(w, dtype=float) for w in route(P0, P1, robot, lim, start_commanded=False)]
+            if ok([P0] + W + [P1], 0.0):
+                return W
         except InputError:
-            return None
-        chain = [P0] + [np.asarray(w, dtype=float) for w in W] + [P1]
-        return W if ok(chain) else None
+            pass
+        for chain in chains:
+            if ok(chain, 0.0):
+                return chain[1:-1]
+        return None
 
     def _refuse_move(self, state: NavState, now: float, why: str) -> MagnetCommand | None:
         """A move that cannot be made safely: a HOLD fault, rotation off where the arm is, paused

@@ -136,7 +136,9 @@ async def _run(cfg) -> tuple[dict, list, list]:
     finally:
         stop.set()
         await task
-    return s, list(_commands), samples
+    act = getattr(d, "actuation", None)
+    stats = act.stats() if act is not None else {}
+    return {**s, "_actuation": stats}, list(_commands), samples
 
 
 def measure(phantom: str, strategy: str, seed: int) -> dict:
@@ -188,6 +190,9 @@ def measure(phantom: str, strategy: str, seed: int) -> dict:
         "min_retention": math.cos(math.radians(worst)) if thetas else None, "worst_theta_deg": worst if thetas else None,
         "travel_mm": travel_mm, "travel_deg": travel_deg, "holds": summary.get("holds"),
         "waypoints": move_reasons.get("route", 0),
+        # the largest loss of s against a leg's sense (margin/planned: max_setback_mm is held to it)
+        # and the routed moves routed again because the robot moved meanwhile (planned)
+        "max_setback_mm": summary["_actuation"].get("max_setback_mm"), "reroutes": summary["_actuation"].get("reroutes"),
         "move_reasons": move_reasons, "wall_s": time.perf_counter() - w0,
     }
 

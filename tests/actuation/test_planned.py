@@ -182,7 +182,8 @@ def test_a_robot_set_back_during_the_transit_does_not_send_the_arm_back(arc, tmp
     twin, plan = arc
     if len(plan.poses) < 2:
         pytest.skip("one pose covers the arc")
-    act, _ = planned(twin, plan, tmp_path, transit_mm_s=20.0, transit_settle_s=0.0, keep_after_transit_s=1.0)
+    # max_setback_mm out of reach: this is about the keep rule, not the setback HOLD
+    act, _ = planned(twin, plan, tmp_path, transit_mm_s=20.0, transit_settle_s=0.0, keep_after_transit_s=1.0, max_setback_mm=1000.0)
     feed = Feed(twin)
     sw, h = plan.switch_s_mm[0], plan.hysteresis_mm
     act.request("start", feed.at(sw - 2 * h), feed.t)

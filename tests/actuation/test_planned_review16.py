@@ -102,14 +102,18 @@ def test_resume_after_a_hold_at_the_first_waypoint_continues_the_route():
 
 # -- F2: every move's END keeps the vessel clearance (stall shifts included) ---------------------
 def test_a_stall_shift_keeps_the_vessel_clearance_over_every_pose_range():
-    ctx, faults, act = _helix("actuation.planned.shift_mm=45.0")
+    # a 45 mm shift is refused at start-up now (test_planned_session5.py); the run-time shortening
+    # (_clear_shift) stays, checked here for the 45 mm case directly
+    from vistad.plugins.actuation.planned import _clear_shift
+
+    ctx, faults, act = _helix()
     lim, tw = act._limits, ctx.twin
     worst = np.inf
     for p in act.plan.poses:
         for s in np.arange(p.feasible_from_mm, p.feasible_to_mm + 1e-9, 2.0):
             robot, t = np.asarray(tw.point_at(s), float), tw.tangent_at(s)
             for sense in (1, -1):
-                P = act._shifted(p.position_mm, robot, t, sense)
+                P = _clear_shift(p.position_mm, robot, t, sense, 45.0, lim)
                 worst = min(worst, float(lim.vessel_distance(P)[0]))
                 assert lim.min_distance_mm <= float(np.linalg.norm(P - robot)) <= lim.max_distance_mm
     assert worst >= act.options.route_clearance_mm - 1e-6, f"a shift comes {worst:.1f} mm from the vessel"

@@ -303,7 +303,8 @@ def test_a_robot_outside_its_poses_range_is_warned_then_held(straight, tmp_path)
 
 
 def test_a_robot_far_outside_its_poses_range_is_held_at_once(straight, tmp_path):
-    act, faults = _load(straight, tmp_path, _plan_json(straight), keep_after_transit_s=30.0)
+    # set back 35 mm: max_setback_mm out of reach, this is about the feasible-range check
+    act, faults = _load(straight, tmp_path, _plan_json(straight), keep_after_transit_s=30.0, max_setback_mm=1000.0)
     feed = Feed(straight)
     act.request("start", feed.at(30.0), feed.t)
     act.on_state(feed.at(40.0), feed.t)

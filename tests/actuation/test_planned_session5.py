@@ -98,3 +98,105 @@ def test_a_routed_move_that_cannot_be_routed_again_is_a_clear_hold_without_a_com
         if c.arm_move:
             d = float(np.linalg.norm(np.asarray(c.position_mm) - np.asarray(st.position_mm, float)))
             assert lim.min_distance_mm <= d <= lim.max_distance_mm
+
+
+# -- rev16 F3 leftover: a robot that loses ground in a leg is HELD, not chased down the vessel ---
+def _straight_planned(tmp_path, **opts):
+    import json
+
+    from tests.actuation.helpers import make_ctx, make_twin
+    from tests.actuation.test_planned_safety import FIXTURE_RETENTION, _plan_json
+    from vistad.plugins.actuation.planned import PlannedActuation
+
+    tw = make_twin("straight", 5.0)
+    p = tmp_path / "plan.json"
+    p.write_text(json.dumps(_plan_json(tw)))
+    ctx, faults = make_ctx(tw)
+    return PlannedActuation(PlannedActuation.Options(plan=str(p), retention=FIXTURE_RETENTION, **opts), ctx), faults, tw
+
+
+def _push_back(act, feed, s0=95.0, speed=-5.0, t_max=19.0):
+    """Start at s0 (forward leg), then the robot is pushed back at ``speed``: (s at the end, the
+    commands after the start)."""
+    s = s0
+    act.request("start", feed.at(s), feed.t)
+    t0, cmds = feed.t, []
+    while feed.t - t0 < t_max and act.phase.value == "active":
+        s = max(0.0, s + speed / feed.fps)
+        c = act.on_state(feed.at(s), feed.t)
+        if c is not None:
+            cmds.append(c)
+    return s, cmds
+
+
+@pytest.mark.parametrize("limit", [30.0, 10.0])
+def test_planned_holds_a_robot_that_lost_more_than_max_setback_mm_in_its_leg(tmp_path, limit):
+    # max_attempts out of reach: only the setback rule can hold this robot
+    act, faults, tw = _straight_planned(tmp_path, max_attempts=1000, max_setback_mm=limit)
+    s, cmds = _push_back(act, Feed(tw))
+    holds = [f for f in faults if f.level is FaultLevel.HOLD]
+    assert holds and "pushed back" in holds[0].reason and f"max_setback_mm {limit:g}" in holds[0].reason, [f.reason for f in faults]
+    assert 95.0 - limit - 1.0 <= s <= 95.0 - limit + 0.5, f"held at s = {s:.1f} mm"
+    assert cmds and not cmds[-1].rotating and cmds[-1].reason == "pushed_back" and not cmds[-1].arm_move
+    assert act.phase.value == "paused"
+
+
+def test_a_robot_that_wobbles_within_max_setback_mm_is_not_held(tmp_path):
+    act, faults, tw = _straight_planned(tmp_path, max_attempts=1000, max_setback_mm=10.0)
+    feed = Feed(tw)
+    act.request("start", feed.at(50.0), feed.t)
+    for k in range(300):                                # +-4 mm about 50 for 10 s
+        act.on_state(feed.at(50.0 + 4.0 * np.sin(k / 10.0)), feed.t)
+    assert not [f for f in faults if f.level is FaultLevel.HOLD and "pushed back" in f.reason]
+
+
+def test_after_a_setback_hold_resume_counts_afresh(tmp_path):
+    act, faults, tw = _straight_planned(tmp_path, max_attempts=1000, max_setback_mm=10.0)
+    feed = Feed(tw)
+    s, _ = _push_back(act, feed)
+    n = len(faults)
+    c = act.request("resume", feed.at(s), feed.t)
+    assert act.phase.value == "active" and c is not None
+    for _ in range(30):
+        act.on_state(feed.at(s), feed.t)
+    assert len([f for f in faults[n:] if f.level is FaultLevel.HOLD]) == 0
+
+
+def test_margin_holds_a_robot_that_lost_more_than_max_setback_mm():
+    from tests.actuation.helpers import make_ctx, make_twin
+    from vistad.plugins.actuation.margin import MarginActuation
+
+    tw = make_twin("straight", 5.0)
+    ctx, faults = make_ctx(tw)
+    act = MarginActuation(MarginActuation.Options(max_attempts=1000, max_setback_mm=15.0), ctx)
+    s, cmds = _push_back(act, Feed(tw))
+    holds = [f for f in faults if f.level is FaultLevel.HOLD]
+    assert holds and "pushed back" in holds[0].reason and 79.0 <= s <= 80.5, (s, [f.reason for f in faults])
+
+
+# -- shift_mm is bounded at start-up: the stall shift keeps the vessel clearance and the band ----
+@pytest.mark.parametrize("files, plan, shift, where, most", [
+    ("etc/vistad.toml", "helix", 45.0, "pose 2 at s = 179.6 mm (return leg) would put the magnet 21.3 mm from the vessel", "26"),
+    ("etc/examples/flow.toml", "flow", 25.0, "pose 1 at s = 126.5 mm (return leg) would put the magnet 38.2 mm from the vessel", "18.5"),
+])
+def test_a_shift_mm_that_would_leave_the_vessel_clearance_is_refused_naming_the_key(files, plan, shift, where, most):
+    from vistad.errors import ConfigError
+
+    cfg, ctx, faults = _effective([files], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/{plan}/plan.json"',
+                                            f"actuation.planned.shift_mm={shift}"])
+    with pytest.raises(ConfigError) as e:
+        cfg.selection("actuation").create(ctx)
+    msg = str(e.value)
+    assert "\n" not in msg and f"key 'shift_mm' = {shift:g}" in msg and where in msg, msg
+    assert f"expected at most {most} mm" in msg and "route_clearance_mm 40" in msg, msg
+
+
+def test_the_shipped_configs_shift_mm_holds_and_the_named_bound_does():
+    from vistad.plugins.actuation.planned import PlannedActuation
+
+    for files, plan in (("etc/examples/flow.toml", "flow"), ("etc/examples/sinusoid.toml", "sinusoid")):
+        cfg, ctx, faults = _effective([files], ['actuation.use="planned"', f'actuation.planned.plan="{REPO}/etc/phantoms/{plan}/plan.json"'])
+        act = cfg.selection("actuation").create(ctx)
+        assert isinstance(act, PlannedActuation) and act._shift_worst(act.options.shift_mm)[0] is None
+        if plan == "flow":   # the bound the flow refusal names holds, 1 mm more does not
+            assert act._shift_worst(18.5)[0] is None and act._shift_worst(19.5)[0] is not None

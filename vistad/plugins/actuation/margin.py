@@ -56,6 +56,7 @@ class MarginActuation(RotationActuation):
         stall_progress_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "progress toward the goal below this over the window is a stall (mm)"})
         stall_window_s: float = field(default=2.0, metadata={"min": 0.05, "help": "window over which progress is measured (s)"})
         max_attempts: int = field(default=3, metadata={"min": 1, "help": "failed margin attempts in one stall before a HOLD fault"})
+        max_setback_mm: float = field(default=30.0, metadata={"min": 1.0, "help": "a robot that has lost more than this (mm of s) from the farthest point it reached in the current leg is a HOLD (pushed back down the vessel: never chased pose by pose); the largest setback measured on the helix, sinusoid and flow benches is in docs/placement.md"})
 
     @classmethod
     def commanded_poses(cls, options: "MarginActuation.Options", twin: Any, config: Any) -> list:
@@ -77,10 +78,12 @@ class MarginActuation(RotationActuation):
         self._shift_s_mm = 0.0
         self._attempts = 0          # failed attempts in the current episode
         self._episode_at: int | None = None   # milestone where the current stall episode began
+        self._best_progress_mm: float | None = None   # the farthest s * sense reached in this leg (mm)
+        self.max_setback_mm = 0.0   # the largest setback seen (mm of s, against a leg's sense)
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "margin_shifts": self.margin_shifts, "stalls": self.stalls,
-                "failed_attempts": self.failed_attempts}
+                "failed_attempts": self.failed_attempts, "max_setback_mm": round(self.max_setback_mm, 3)}
 
     # -- hooks ------------------------------------------------------------------------------
     def _reset_progress(self, state: NavState) -> None:
@@ -89,10 +92,43 @@ class MarginActuation(RotationActuation):
         self._episode_at = None
         self._history.clear()
         self._history.append((state.t, state.s_mm))
+        self._best_progress_mm = None   # a new leg, a resume: the setback counts from here
+
+    def _setback(self, state: NavState, now: float) -> MagnetCommand | None | bool:
+        """rev16 F3: the robot's loss (mm of s, against the leg's sense) from the farthest point
+        it reached in this leg; beyond ``max_setback_mm`` a HOLD (its command, or None), else
+        False. A robot pushed back down the vessel is held, not followed down it; ``resume``
+        (the operator's) counts afresh from where the robot is then."""
+        if self._leg_sense is None:
+            return False
+        p = float(state.s_mm) * int(self._leg_sense)
+        if self._best_progress_mm is None or p > self._best_progress_mm:
+            self._best_progress_mm = p
+            return False
+        lost = self._best_progress_mm - p
+        self.max_setback_mm = max(self.max_setback_mm, lost)
+        if lost <= self.options.max_setback_mm:
+            return False
+        best_s = self._best_progress_mm * int(self._leg_sense)
+        reason = (f"robot pushed back: s = {state.s_mm:.1f} mm is {lost:.1f} mm behind the farthest point of this leg "
+                  f"(s = {best_s:.1f} mm; max_setback_mm {self.options.max_setback_mm:g})")
+        log.error("setback_hold", s_mm=round(float(state.s_mm), 3), best_s_mm=round(best_s, 3), lost_mm=round(lost, 3),
+                  frame_seq=state.seq)
+        self.ctx.report_fault(Fault(source=f"actuation.{self.name}", reason=reason, level=FaultLevel.HOLD, t=float(now),
+                                    detail={"s_mm": float(state.s_mm), "best_s_mm": best_s, "lost_mm": lost}))
+        self.phase = Phase.PAUSED
+        return self._held_for_setback(state, now)
+
+    def _held_for_setback(self, state: NavState, now: float) -> MagnetCommand | None:
+        """The HOLD's command: rotation off where the arm is (planned also drops a route under way)."""
+        return self._halt(state, now, "pushed_back")
 
     def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
         if self._milestone is None:
             return self._begin(state, now, "start")
+        held = self._setback(state, now)
+        if held is not False:
+            return held
         sense = int(self._leg_sense)
         if state.milestone != self._milestone:
             shifted = self._shift is not None

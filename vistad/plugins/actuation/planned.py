@@ -95,6 +95,7 @@ class PlannedActuation(MarginActuation):
         self._keep_until: float | None = None      # no switch back to the pose behind before this (s, the states' clock)
         # routed moves: the waypoints still to command, the command they lead to, when the next is due
         self._limits, self._start_pose_mm, self._routes = self._routing(options, self.twin, ctx.effective_config, self.plan)
+        self._check_shift(options, options.plan or "the start-up plan")
         self._vias: list[Target] = []
         self._route_final: tuple[Target, Sense, bool, str] | None = None
         self._via_until: float | None = None
@@ -337,6 +338,61 @@ class PlannedActuation(MarginActuation):
             if not (np.all(np.isfinite(P)) and np.all(P >= wmin - 1e-6) and np.all(P <= wmax + 1e-6)):
                 raise ConfigError(f"[actuation.planned] {source}: pose {j} at {np.round(P, 1).tolist()} mm is outside the "
                                   f"[safety] workspace {wmin.tolist()}..{wmax.tolist()} mm; re-plan with this config")
+
+    def _shift_worst(self, shift_mm: float) -> tuple[str | None, tuple]:
+        """The stall shift ``shift_mm`` (along the tangent, both senses, into the band) checked at
+        every 1 mm of s over every pose's feasible range, vectorised: (why the worst one is not
+        allowed, (pose, s, sense)) or (None, ()). Allowed: ``route_clearance_mm`` from the vessel,
+        inside the band, one step of at most ``max_step_mm`` from the pose."""
+        lim, tw = self._limits, self.twin
+        rows, where = [], []
+        for j, p in enumerate(self.plan.poses):
+            ss = np.arange(p.feasible_from_mm, p.feasible_to_mm + 1e-9, 1.0)
+            for s_mm in ss:
+                robot, t = np.asarray(tw.point_at(s_mm), float), np.asarray(tw.tangent_at(s_mm), float)
+                for sense in (1, -1):
+                    rows.append((p.position_mm, robot, t, sense))
+                    where.append((j, float(s_mm), sense))
+        P = np.array([r[0] for r in rows], float)
+        R = np.array([r[1] for r in rows], float)
+        T = np.array([r[2] for r in rows], float)
+        sg = np.array([r[3] for r in rows], float)[:, None]
+        Q = P + shift_mm * sg * T
+        v = Q - R
+        d = np.linalg.norm(v, axis=1)
+        lo, hi = lim.min_distance_mm + 2.0, lim.max_distance_mm - 2.0     # as _into_band
+        f = np.where(d > 1e-9, np.clip(d, lo, hi) / np.maximum(d, 1e-9), 1.0)
+        Q = R + v * f[:, None]
+        vd = np.concatenate([lim.vessel_distance(Q[k:k + 512]) for k in range(0, len(Q), 512)])
+        step = np.linalg.norm(Q - P, axis=1)
+        k = int(np.argmin(vd))
+        if vd[k] < self.options.route_clearance_mm - 0.05:
+            return (f"{vd[k]:.1f} mm from the vessel (route_clearance_mm {self.options.route_clearance_mm:g})", where[k])
+        k = int(np.argmax(step))
+        if step[k] > lim.max_step_mm + 1e-6:
+            return (f"{step[k]:.1f} mm from the pose in one step ([safety] max_step_mm {lim.max_step_mm:g})", where[k])
+        return None, ()
+
+    def _check_shift(self, options: "PlannedActuation.Options", source: str) -> None:
+        """Refuse, at start-up, a ``shift_mm`` whose stall shift would leave the vessel clearance,
+        the band or one validated step somewhere in a pose's feasible range (run time also
+        shortens a shift that would, :func:`_clear_shift`; a configured shift it cannot honour is
+        a configuration error, not a silent change). Names the largest shift that holds."""
+        if self._limits is None or options.shift_mm <= 0.0:
+            return
+        why, where = self._shift_worst(options.shift_mm)
+        if why is None:
+            return
+        j, s_mm, sense = where
+        ok = 0.0
+        for b in np.arange(np.floor(options.shift_mm * 2.0) / 2.0 - 0.5, 0.0, -0.5):
+            if self._shift_worst(float(b))[0] is None:
+                ok = float(b)
+                break
+        leg = "forward" if sense > 0 else "return"
+        raise ConfigError(f"[actuation.planned] key 'shift_mm' = {options.shift_mm:g}: with {source}, the stall shift of pose {j} "
+                          f"at s = {s_mm:.1f} mm ({leg} leg) would put the magnet {why}; expected at most {ok:g} mm "
+                          f"(the largest shift that keeps the clearance, the band and max_step_mm over every pose's feasible range)")
 
     def _check_switching(self, guard_mm: float) -> None:
         """Refuse a plan (or a guard_mm) under which the pose would flip back and forth: past a
@@ -698,7 +754,21 @@ class PlannedActuation(MarginActuation):
             return self._halt(state, now, "outside_stretch")
         return None
 
+    def _held_for_setback(self, state: NavState, now: float) -> MagnetCommand | None:
+        self._vias, self._route_final, self._via_until = [], None, None
+        self._transit_until = None
+        self._routing_now = True
+        try:
+            return self._halt(state, now, "pushed_back")
+        finally:
+            self._routing_now = False
+
     def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
+        if self._milestone is not None:
+            # rev16 F3: also while the arm travels or routes (a robot the flow pushes back then)
+            held = self._setback(state, now)
+            if held is not False:
+                return held
         if self._vias or self._route_final is not None:
             if self._via_until is not None and now < self._via_until:
                 return None            # the arm is on its way to a waypoint; the robot waits

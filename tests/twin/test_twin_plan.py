@@ -138,7 +138,7 @@ def test_options_from_config_read_band_workspace_cell_and_move_limit():
     o = options_from_config(REPO / "etc/examples/flow.toml")
     assert (o.min_distance_mm, o.max_distance_mm) == (60.0, 130.0)
     assert o.workspace_min_mm == (-150.0, -165.0, -150.0)
-    assert o.max_move_mm == pytest.approx(125.0)   # max_step_mm 150 less the 25 mm stall shift
+    assert o.max_move_mm == pytest.approx(132.0)   # max_step_mm 150 less the 18 mm stall shift (flow.toml [actuation.planned])
     assert o.base_from_twin is not None and o.flange_to_magnet is not None
 
 

@@ -1203,19 +1203,39 @@ def route(start_mm: np.ndarray, target_mm: np.ndarray, robot_mm: np.ndarray, lim
     keep &= ~((ii == 0) & (jj == 1))                      # the straight move failed above
     ii, jj, L = ii[keep], jj[keep], L[keep]
     C = lim.centerline_mm[:: max(1, len(lim.centerline_mm) // 120)]
-    good = np.ones(len(ii), dtype=bool)
-    for k0 in range(0, len(ii), 4000):
-        sl = slice(k0, k0 + 4000)
-        A, B = nodes[ii[sl]], nodes[jj[sl]]
-        dv = _seg_point_distance(A, B, C).min(axis=1)
-        need_v = np.minimum(lim.clearance_mm, np.minimum(vd[ii[sl]], vd[jj[sl]])) + 0.2 - _TOL_MM
-        dr = _seg_point_distance(A, B, r[None])[:, 0]
-        need_r = np.minimum(lo, np.minimum(rd[ii[sl]], rd[jj[sl]])) - _TOL_MM
-        good[sl] = (dv >= need_v) & (dr >= need_r)
-    ii, jj, L = ii[good], jj[good], L[good]
+    # the robot check (one point per edge) for every edge; the vessel check (every edge against
+    # the centerline: ~90 % of the time of an eager search, 20-900 ms measured) lazily: an edge
+    # whose ends are far enough from the vessel (triangle inequality: no point of the segment is
+    # nearer than (vd_a + vd_b - L) / 2) is clear; the others are checked only once a shortest
+    # path uses them, and the search repeats without the ones that fail. The result is the
+    # eager search's (the shortest path over the edges that pass), found in a few milliseconds.
+    dr = _seg_point_distance(nodes[ii], nodes[jj], r[None])[:, 0]
+    need_r = np.minimum(lo, np.minimum(rd[ii], rd[jj])) - _TOL_MM
+    okr = dr >= need_r
+    ii, jj, L = ii[okr], jj[okr], L[okr]
+    need_v = np.minimum(lim.clearance_mm, np.minimum(vd[ii], vd[jj])) + 0.2 - _TOL_MM
+    status = np.where(0.5 * (vd[ii] + vd[jj] - L) >= need_v, 1, 0)    # 1 clear, 0 not checked yet, -1 blocked
     w = L * (1.0 + (lo / np.minimum(rd[ii], rd[jj])) ** 4)
-    G = csr_matrix((np.concatenate([w, w]), (np.concatenate([ii, jj]), np.concatenate([jj, ii]))), shape=(K, K))
-    dist, pred = dijkstra(G, indices=0, return_predecessors=True)
+    index = np.full((K, K), -1, dtype=np.int64)
+    index[ii, jj] = np.arange(len(ii))
+    index[jj, ii] = np.arange(len(ii))
+    while True:
+        use = status >= 0
+        G = csr_matrix((np.concatenate([w[use], w[use]]), (np.concatenate([ii[use], jj[use]]), np.concatenate([jj[use], ii[use]]))),
+                       shape=(K, K))
+        dist, pred = dijkstra(G, indices=0, return_predecessors=True)
+        if not np.isfinite(dist[1]):
+            break
+        walk, k = [1], 1
+        while k != 0:
+            k = int(pred[k])
+            walk.append(k)
+        e = index[np.array(walk[1:]), np.array(walk[:-1])]
+        todo = e[status[e] == 0]
+        if len(todo) == 0:
+            break
+        dv = _seg_point_distance(nodes[ii[todo]], nodes[jj[todo]], C).min(axis=1)
+        status[todo] = np.where(dv >= need_v[todo], 1, -1)
     if not np.isfinite(dist[1]):
         raise InputError(f"no safe route for the magnet from {np.round(a, 1).tolist()} to {np.round(b, 1).tolist()} mm "
                          f"with the robot at {np.round(r, 1).tolist()} mm (the straight move {first}; no way through "

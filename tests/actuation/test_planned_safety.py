@@ -264,6 +264,9 @@ def test_a_move_with_no_allowed_way_is_a_hold_and_no_command(monkeypatch):
     monkeypatch.setattr(twin_plan, "route", no_route)   # and none could be found now
     feed = Feed(ctx.twin)
     c = act.request("start", feed.at(0.0), feed.t)
+    # request() runs on the event loop: no search there, the move waits for the next state
+    assert c is None and act.arm_movements == 0 and not faults
+    c = act.on_state(feed.at(0.0), feed.t)
     assert c is None and act.arm_movements == 0
     assert [f.level for f in faults] == [FaultLevel.HOLD] and "move refused" in faults[0].reason
 

@@ -54,7 +54,9 @@ def _the_59_mm_case(*sets):
     act.request("goal", None, 0.0, goal=0)              # one leg, back to the start
     s = 56.5
     st = feed.at(s)
-    cmds = [act.request("start", st, st.t)]
+    c = act.request("start", st, st.t)
+    assert c is None, "no precomputed way from there: request() (the event loop) defers the search"
+    cmds = [act.on_state(feed.at(s), feed.t)]      # the next state: searched on the stage thread
     assert cmds[0] is not None and cmds[0].reason == "route", "the crafted move must be a routed one"
     assert np.allclose(act._route_final[0].position_mm, act.plan.poses[1].position_mm)
     checked = []

@@ -105,6 +105,8 @@ class PlannedActuation(MarginActuation):
         self._has_arm = "fri" in (out.get("use") or [])   # an arm output: never a move from an unknown pose
         self._routing_now = False
         self._rerouting = False                    # _issue called by _reroute (keeps the move's re-route count)
+        self._in_request = False                   # inside request(): on the event loop, no route search
+        self._deferred: str | None = None          # a request whose move needs a route search: on the next fresh state
         self._reroutes = 0                         # re-routes of the routed move under way
         self.routed_moves = 0
         self.reroutes = 0
@@ -484,7 +486,15 @@ class PlannedActuation(MarginActuation):
             return self._refuse_move(state, now, f"the target {np.round(P1, 1).tolist()} mm is {v_end:.1f} mm from the vessel "
                                                  f"(route_clearance_mm {self.options.route_clearance_mm:g})")
         last_P = np.asarray(self._last.position_mm, dtype=float) if self._last is not None else None
-        vias = self._find_route(P0, last_P, P1, robot)
+        vias = self._find_route(P0, last_P, P1, robot, search=not self._in_request)
+        if vias is None and self._in_request:
+            # request() runs on the event loop: no route search there (20-300 ms measured, the FRI
+            # link needs a reply every few ms). No command now; the next fresh state (on the stage
+            # thread) drives again from where the robot and the arm are then, searching if needed
+            self._deferred = reason if reason in ("start", "resume", "reverse", "goal") else "resume"
+            log.info("move_deferred", reason=reason, why="no precomputed way from where the arm is; searched on the next state",
+                     start_mm=np.round(P0, 1).tolist(), target_mm=np.round(P1, 1).tolist())
+            return None
         if vias is None:
             return self._refuse_move(state, now, f"no allowed way for the magnet from {np.round(P0, 1).tolist()} to "
                                                  f"{np.round(P1, 1).tolist()} mm with the robot at "
@@ -657,7 +667,18 @@ class PlannedActuation(MarginActuation):
             return np.asarray(self._start_pose_mm, dtype=float), np.array([0.0, 0.0, 1.0]), False
         return None
 
-    def _find_route(self, P0: np.ndarray, last_P: np.ndarray | None, P1: np.ndarray, robot: np.ndarray) -> list[np.ndarray] | None:
+    def request(self, what: str, state: NavState | None, now: float, goal: int | None = None) -> MagnetCommand | None:
+        """The base class's requests; on the event loop, so no route search (see _issue): a move
+        that needs one is deferred to the next fresh state. A new request replaces a deferred one."""
+        self._deferred = None
+        self._in_request = True
+        try:
+            return super().request(what, state, now, goal)
+        finally:
+            self._in_request = False
+
+    def _find_route(self, P0: np.ndarray, last_P: np.ndarray | None, P1: np.ndarray, robot: np.ndarray,
+                    search: bool = True) -> list[np.ndarray] | None:
         """Waypoints for the move P0 -> P1 with the robot at ``robot`` ([] for the straight move),
         or None when no checked way exists. ``P0`` is where the arm is; ``last_P`` the last
         command (the validator limits the first step from it), None before the first. Tried in
@@ -698,12 +719,13 @@ class PlannedActuation(MarginActuation):
         for chain in chains:
             if ok(chain, margin):
                 return chain[1:-1]
-        try:
-            W = [np.asarray(w, dtype=float) for w in route(P0, P1, robot, lim, start_commanded=False)]
-            if ok([P0] + W + [P1], 0.0):
-                return W
-        except InputError:
-            pass
+        if search:   # never on the event loop (request()): milliseconds to a few hundred
+            try:
+                W = [np.asarray(w, dtype=float) for w in route(P0, P1, robot, lim, start_commanded=False)]
+                if ok([P0] + W + [P1], 0.0):
+                    return W
+            except InputError:
+                pass
         for chain in chains:
             if ok(chain, 0.0):
                 return chain[1:-1]
@@ -769,6 +791,10 @@ class PlannedActuation(MarginActuation):
             held = self._setback(state, now)
             if held is not False:
                 return held
+        if self._deferred is not None:
+            # a request's move that needed a route search: driven again here, off the event loop
+            why, self._deferred = self._deferred, None
+            return self._begin(state, now, why)
         if self._vias or self._route_final is not None:
             if self._via_until is not None and now < self._via_until:
                 return None            # the arm is on its way to a waypoint; the robot waits

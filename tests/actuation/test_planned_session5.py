@@ -202,3 +202,24 @@ def test_the_shipped_configs_shift_mm_holds_and_the_named_bound_does():
         assert isinstance(act, PlannedActuation) and act._shift_worst(act.options.shift_mm)[0] is None
         if plan == "flow":   # the bound the flow refusal names holds, 1 mm more does not
             assert act._shift_worst(18.5)[0] is None and act._shift_worst(19.5)[0] is not None
+
+
+# -- no route search on the event loop (request()) ---------------------------------------------
+def test_a_request_never_searches_a_route_the_next_state_does(monkeypatch):
+    import vistad.twin.plan as twin_plan
+
+    calls = []
+    real = twin_plan.route
+
+    def counted(*a, **k):
+        calls.append(k.get("start_commanded"))
+        return real(*a, **k)
+
+    cfg, ctx, faults, act = _sinusoid()
+    monkeypatch.setattr(twin_plan, "route", counted)
+    feed = Feed(ctx.twin)
+    ctx.bus.publish(topics.ARM, _telemetry([36.1, 55.7, 17.8]))   # no precomputed way from here to pose 1
+    act.request("goal", None, 0.0, goal=0)
+    assert act.request("start", feed.at(56.5), feed.t) is None and not calls and not faults
+    c = act.on_state(feed.at(56.5), feed.t)
+    assert calls and c is not None and c.reason == "route" and not c.rotating and not faults

@@ -1090,6 +1090,9 @@ class RouteLimits:
     max_step_mm: float
     clearance_mm: float
     band_margin_mm: float = 5.0
+    # segment -> (nearest vessel distance along it, its centerline sample, nearer end's distance):
+    # the same fixed segments (precomputed waypoints, poses) are checked again on every miss
+    _vessel_cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def of(cls, twin: Twin, safety: dict[str, Any], clearance_mm: float | None = None) -> "RouteLimits":
@@ -1115,7 +1118,13 @@ class RouteLimits:
             return f"{d:.1f} mm from the robot, outside {lo:g}..{hi:g} mm"
         if np.any(P < self.workspace_min_mm) or np.any(P > self.workspace_max_mm):
             return "outside the workspace box"
-        v = float(self.vessel_distance(P)[0])
+        key = np.asarray(P, dtype=float).tobytes()
+        v = self._vessel_cache.get(key)
+        if v is None:
+            v = float(self.vessel_distance(P)[0])
+            if len(self._vessel_cache) > 4096:
+                self._vessel_cache.clear()
+            self._vessel_cache[key] = v
         if v < self.clearance_mm:
             return f"{v:.1f} mm from the vessel (clearance {self.clearance_mm:g} mm)"
         return None
@@ -1130,12 +1139,19 @@ class RouteLimits:
         if np.any(np.minimum(a, b) < self.workspace_min_mm - 1e-6) or np.any(np.maximum(a, b) > self.workspace_max_mm + 1e-6):
             return "leaves the workspace box"   # a box is convex: the ends decide
         ends = np.stack([a, b])
-        v_end = self.vessel_distance(ends)
-        dv = _seg_point_distance(a[None], b[None], self.centerline_mm)[0]
-        need_v = min(self.clearance_mm, float(v_end.min())) - _TOL_MM
-        if float(dv.min()) < need_v:
+        key = (ends.tobytes())
+        hit = self._vessel_cache.get(key)
+        if hit is None:
+            dv = _seg_point_distance(a[None], b[None], self.centerline_mm)[0]
             i = int(np.argmin(dv))
-            return (f"passes {float(dv[i]):.1f} mm from the vessel (s sample {i}, at {np.round(self.centerline_mm[i], 1).tolist()}; "
+            hit = (float(dv[i]), i, float(self.vessel_distance(ends).min()))
+            if len(self._vessel_cache) > 4096:
+                self._vessel_cache.clear()
+            self._vessel_cache[key] = hit
+        dv_min, i, v_end = hit
+        need_v = min(self.clearance_mm, v_end) - _TOL_MM
+        if dv_min < need_v:
+            return (f"passes {dv_min:.1f} mm from the vessel (s sample {i}, at {np.round(self.centerline_mm[i], 1).tolist()}; "
                     f"clearance {self.clearance_mm:g} mm)")
         r_end = np.linalg.norm(ends - robot, axis=1)
         dr = float(_seg_point_distance(a[None], b[None], np.asarray(robot, dtype=float)[None])[0, 0])

@@ -231,8 +231,10 @@ class EventActuation:
             return self._milestone_event(state, now, "milestone")
         return None
 
-    def _reset_progress(self, state: NavState) -> None:
-        """Driving (re)started or changed sense at ``state``; subclasses reset progress tracking."""
+    def _reset_progress(self, state: NavState, resumed: bool = False) -> None:
+        """Driving (re)started or changed sense at ``state``; subclasses reset progress tracking.
+        ``resumed``: a ``resume`` within the same leg (the operator's, or the daemon's own when
+        an auto-clearing HOLD went away: the two are the same request), not a new leg."""
 
     # -- event helpers ----------------------------------------------------------------------
     def _fresh(self, state: NavState | None) -> bool:
@@ -267,7 +269,7 @@ class EventActuation:
         if turned and reason not in _REQUEST_REASONS:
             reason = "turnaround"   # reached a leg's goal while driving: the next leg begins here
         if reset or turned:
-            self._reset_progress(state)
+            self._reset_progress(state, resumed=reason == "resume" and not turned)
         sense = self._leg_sense
         assert sense is not None
         return self._issue(self._pose(i, state, sense), state, now, sense, True, reason)

@@ -80,19 +80,43 @@ class MarginActuation(RotationActuation):
         self._episode_at: int | None = None   # milestone where the current stall episode began
         self._best_progress_mm: float | None = None   # the farthest s * sense reached in this leg (mm)
         self.max_setback_mm = 0.0   # the largest setback seen (mm of s, against a leg's sense)
+        # rev16c F1: set by the strategy's own HOLD (setback, stall); only the resume after it
+        # (the operator's: the daemon never resumes past a sticky actuation HOLD) counts afresh
+        self._strategy_held = False
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "margin_shifts": self.margin_shifts, "stalls": self.stalls,
                 "failed_attempts": self.failed_attempts, "max_setback_mm": round(self.max_setback_mm, 3)}
 
     # -- hooks ------------------------------------------------------------------------------
-    def _reset_progress(self, state: NavState) -> None:
-        self._shift = None
+    def _reset_progress(self, state: NavState, resumed: bool = False) -> None:
+        # rev16c F1: a resume is also the daemon's AUTOMATIC one (an auto-clearing HOLD, e.g. a
+        # stale detection, went away): it must not wipe the leg's farthest point or the stall
+        # episode, or a robot pushed back while detections drop out is chased down the vessel.
+        # Only a new leg, or the (operator's) resume after this strategy's own HOLD, counts afresh.
+        keep = resumed and not self._strategy_held
+        self._strategy_held = False
+        self._shift_was, self._shift = self._shift, None   # the resume drives the milestone pose, not a shift
+        self._history.clear()             # the window restarts: no progress while held is no stall
+        self._history.append((state.t, state.s_mm))
+        if keep and self._shift_was is not None and self._leg_sense is not None:
+            # a stall shift the HOLD interrupted: judged as at its window's end (else frequent
+            # automatic resumes would restart the episode's attempts for ever)
+            progress = (state.s_mm - self._shift_s_mm) * int(self._leg_sense)
+            if progress >= self.options.stall_progress_mm:
+                self._end_episode(state, "progress after shift")
+            else:
+                self.failed_attempts += 1
+                self._attempts += 1
+                log.warning("margin_attempt_failed", milestone=self._milestone, attempt=self._attempts,
+                            why=f"interrupted by a HOLD after {progress:.3f} mm progress", frame_seq=state.seq)
+        if keep:
+            log.info("progress_kept", why="resume within the leg", best_progress_mm=self._best_progress_mm,
+                     attempts=self._attempts, frame_seq=state.seq)
+            return
         self._attempts = 0
         self._episode_at = None
-        self._history.clear()
-        self._history.append((state.t, state.s_mm))
-        self._best_progress_mm = None   # a new leg, a resume: the setback counts from here
+        self._best_progress_mm = None   # a new leg, the resume after a setback/stall HOLD: counts from here
 
     def _setback(self, state: NavState, now: float) -> MagnetCommand | None | bool:
         """rev16 F3: the robot's loss (mm of s, against the leg's sense) from the farthest point
@@ -117,6 +141,7 @@ class MarginActuation(RotationActuation):
         self.ctx.report_fault(Fault(source=f"actuation.{self.name}", reason=reason, level=FaultLevel.HOLD, t=float(now),
                                     detail={"s_mm": float(state.s_mm), "best_s_mm": best_s, "lost_mm": lost}))
         self.phase = Phase.PAUSED
+        self._strategy_held = True
         return self._held_for_setback(state, now)
 
     def _held_for_setback(self, state: NavState, now: float) -> MagnetCommand | None:
@@ -129,6 +154,8 @@ class MarginActuation(RotationActuation):
         held = self._setback(state, now)
         if held is not False:
             return held
+        if self._episode_at is not None and self._attempts >= self.options.max_attempts:
+            return self._give_up(state, now)   # the last attempt was one a HOLD interrupted (F1)
         sense = int(self._leg_sense)
         if state.milestone != self._milestone:
             shifted = self._shift is not None
@@ -235,6 +262,7 @@ class MarginActuation(RotationActuation):
                                     detail={"milestone": i, "attempts": self._attempts, "s_mm": state.s_mm}))
         # Held, not finished: the operator may resume once the cause is cleared.
         self.phase = Phase.PAUSED
+        self._strategy_held = True
         return self._halt(state, now, "stalled")
 
 

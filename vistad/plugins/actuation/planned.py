@@ -108,6 +108,7 @@ class PlannedActuation(MarginActuation):
         self._in_request = False                   # inside request(): on the event loop, no route search
         self._deferred: str | None = None          # a request whose move needs a route search: on the next fresh state
         self._reroutes = 0                         # re-routes of the routed move under way
+        self._keep_reroutes = False                # the next _issue is a resume's: keep _reroutes
         self.routed_moves = 0
         self.reroutes = 0
         self._stopped_outside = False              # the rotation is off: the robot is outside the pose's feasible range
@@ -262,8 +263,13 @@ class PlannedActuation(MarginActuation):
                     add(f"p{j} {tag}", s_at, leg, "pose", plan.poses[j].position_mm, plan.poses[j].spin_axis, twin.point_at(s_at))
         return out
 
-    def _reset_progress(self, state: NavState) -> None:
-        super()._reset_progress(state)
+    def _reset_progress(self, state: NavState, resumed: bool = False) -> None:
+        # rev16c F1: the re-route count of the move survives a resume within the leg (the
+        # daemon's automatic one too), as margin's record does; cleared with it otherwise
+        self._keep_reroutes = resumed and not self._strategy_held
+        if not self._keep_reroutes:
+            self._reroutes = 0
+        super()._reset_progress(state, resumed)
         self._transit_until = None
         self._window_from = None
         self._keep_until = None
@@ -454,8 +460,9 @@ class PlannedActuation(MarginActuation):
         if self._routing_now or self._limits is None:
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         self._vias, self._route_final, self._via_until = [], None, None   # a new target replaces a route under way
-        if not self._rerouting:
+        if not self._rerouting and not self._keep_reroutes:
             self._reroutes = 0
+        self._keep_reroutes = False
         if state is None:
             if not self._differs(target):
                 return super()._issue(target, state, now, sense, rotating, reason, counted)
@@ -464,6 +471,7 @@ class PlannedActuation(MarginActuation):
             self.ctx.report_fault(Fault(source="actuation.planned", reason="move refused: no navigation state to check it against",
                                         level=FaultLevel.HOLD, t=float(now)))
             self.phase = Phase.PAUSED
+            self._strategy_held = True
             return None
         robot = np.asarray(state.position_mm, dtype=float)
         P1 = np.asarray(target.position_mm, dtype=float)
@@ -739,6 +747,7 @@ class PlannedActuation(MarginActuation):
         self.ctx.report_fault(Fault(source="actuation.planned", reason=f"move refused: {why}", level=FaultLevel.HOLD,
                                     t=float(now), detail={"s_mm": float(state.s_mm)}))
         self.phase = Phase.PAUSED
+        self._strategy_held = True   # the operator's resume after it counts afresh (F1)
         self._routing_now = True
         try:
             return self._halt(state, now, "move_refused")
@@ -773,6 +782,7 @@ class PlannedActuation(MarginActuation):
                                         detail={"pose": j, "s_mm": float(state.s_mm)}))
             self._outside_since = None
             self.phase = Phase.PAUSED
+            self._strategy_held = True
             return self._halt(state, now, "outside_stretch")
         return None
 

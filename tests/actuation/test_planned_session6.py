@@ -1,0 +1,79 @@
+"""rev16c review findings (F1, F3-F6): each test fails on the branch before its fix."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.actuation.helpers import Feed, make_ctx, make_twin
+from tests.actuation.test_planned_session5 import _push_back, _straight_planned
+from vistad.types import FaultLevel
+
+
+# -- F1: the daemon's AUTOMATIC resume (Daemon.clear -> request("resume")) keeps the leg's record --
+def _pushed_back_with_blips(act, feed, s0=95.0, speed=-5.0, every_s=3.0, t_max=19.0):
+    """Pushed back at ``speed`` from s0; every ``every_s`` an auto-clearing HOLD (a stale
+    detection) went away and the daemon resumed: (s at the end, arm moves)."""
+    s = s0
+    act.request("start", feed.at(s), feed.t)
+    t0, moves, next_blip = feed.t, 0, feed.t + every_s
+    while feed.t - t0 < t_max and act.phase.value == "active":
+        s = max(0.0, s + speed / feed.fps)
+        st = feed.at(s)
+        if feed.t >= next_blip:
+            next_blip = feed.t + every_s
+            c = act.request("resume", st, st.t)
+        else:
+            c = act.on_state(st, st.t)
+        if c is not None and c.arm_move:
+            moves += 1
+    return s, moves
+
+
+@pytest.mark.parametrize("max_attempts", [3, 1000])
+def test_planned_holds_a_pushed_back_robot_despite_automatic_resumes(tmp_path, max_attempts):
+    act, faults, tw = _straight_planned(tmp_path, max_attempts=max_attempts, max_setback_mm=30.0)
+    s, moves = _pushed_back_with_blips(act, Feed(tw))
+    holds = [f.reason for f in faults if f.level is FaultLevel.HOLD]
+    assert holds, f"lost {95.0 - s:.0f} mm with {moves} arm moves chasing it and no HOLD"
+    assert s >= 95.0 - 31.0, f"held only at s = {s:.1f}"
+    if max_attempts == 1000:      # only the setback rule can hold it
+        assert any("pushed back" in h for h in holds) and act.max_setback_mm > 29.0, holds
+
+
+def test_margin_holds_a_pushed_back_robot_despite_automatic_resumes():
+    from vistad.plugins.actuation.margin import MarginActuation
+
+    tw = make_twin("straight", 5.0)
+    ctx, faults = make_ctx(tw)
+    act = MarginActuation(MarginActuation.Options(max_attempts=1000, max_setback_mm=15.0), ctx)
+    s, _ = _pushed_back_with_blips(act, Feed(tw))
+    holds = [f.reason for f in faults if f.level is FaultLevel.HOLD and "pushed back" in f.reason]
+    assert holds and s >= 95.0 - 16.0, (s, holds)
+
+
+def test_margin_stall_attempts_survive_automatic_resumes():
+    """A robot that never moves, with an automatic resume every 3 s (window 2 s): the stall
+    episode's attempts are not wiped by each resume, so max_attempts still HOLDs it."""
+    from vistad.plugins.actuation.margin import MarginActuation
+
+    tw = make_twin("straight", 5.0)
+    ctx, faults = make_ctx(tw)
+    act = MarginActuation(MarginActuation.Options(max_attempts=3, max_setback_mm=1000.0, stall_window_s=2.0), ctx)
+    s, _ = _pushed_back_with_blips(act, Feed(tw), s0=50.0, speed=0.0, every_s=3.0, t_max=40.0)
+    holds = [f.reason for f in faults if f.level is FaultLevel.HOLD]
+    assert holds and "stalled" in holds[0], holds
+
+
+def test_the_operators_resume_after_a_setback_hold_still_counts_afresh_after_automatic_ones(tmp_path):
+    act, faults, tw = _straight_planned(tmp_path, max_attempts=1000, max_setback_mm=10.0)
+    feed = Feed(tw)
+    s, _ = _push_back(act, feed)
+    assert act.phase.value == "paused"
+    n = len(faults)
+    act.request("resume", feed.at(s), feed.t)       # the operator's: the strategy's own HOLD
+    for k in range(60):
+        c = act.on_state(feed.at(s), feed.t)
+        if k == 30:
+            act.request("resume", feed.at(s), feed.t)   # then an automatic one: no setback either
+    assert act.phase.value == "active"
+    assert not [f for f in faults[n:] if f.level is FaultLevel.HOLD]

@@ -1093,6 +1093,10 @@ class RouteLimits:
     # segment -> (nearest vessel distance along it, its centerline sample, nearer end's distance):
     # the same fixed segments (precomputed waypoints, poses) are checked again on every miss
     _vessel_cache: dict = field(default_factory=dict, compare=False, repr=False)
+    # the centerline's k-d tree (built on first use): the nearest-sample distance of many points
+    # (a route search's candidate nodes) without the dense K x M distance matrix (rev16c F2:
+    # ~45 % of a search's time; the same exact distances)
+    _tree: list = field(default_factory=list, compare=False, repr=False)
 
     @classmethod
     def of(cls, twin: Twin, safety: dict[str, Any], clearance_mm: float | None = None) -> "RouteLimits":
@@ -1104,9 +1108,13 @@ class RouteLimits:
 
     def vessel_distance(self, P: np.ndarray) -> np.ndarray:
         """Distance (mm) from each row of ``P`` (K, 3) to the nearest centerline sample."""
-        P = np.atleast_2d(P)
-        d2 = ((P[:, None, :] - self.centerline_mm[None, :, :]) ** 2).sum(-1)
-        return np.sqrt(d2.min(axis=1))
+        P = np.atleast_2d(np.asarray(P, dtype=float))
+        if not self._tree:
+            from scipy.spatial import cKDTree
+
+            self._tree.append(cKDTree(np.asarray(self.centerline_mm, dtype=float)))
+        d, _ = self._tree[0].query(P, k=1)
+        return np.asarray(d, dtype=float).reshape(len(P))
 
     def waypoint_problem(self, P: np.ndarray, robot: np.ndarray, band_margin_mm: float = 0.0) -> str | None:
         """Why a commanded waypoint is not allowed, or None. ``band_margin_mm``: the waypoint
@@ -1224,7 +1232,10 @@ def route(start_mm: np.ndarray, target_mm: np.ndarray, robot_mm: np.ndarray, lim
     # whose ends are far enough from the vessel (triangle inequality: no point of the segment is
     # nearer than (vd_a + vd_b - L) / 2) is clear; the others are checked only once a shortest
     # path uses them, and the search repeats without the ones that fail. The result is the
-    # eager search's (the shortest path over the edges that pass), found in a few milliseconds.
+    # eager search's (the shortest path over the edges that pass). Measured (rev16c F2, quiet
+    # machine, 2 cores; 25 random moves plus every precomputed pair of each shipped plan): worst
+    # helix 6-10 ms, flow 11-12 ms, sinusoid 6-7 ms (the eager search: up to 730 ms; the lazy one
+    # with a dense distance matrix and a csr rebuild per pass: 30, 90 and 15 ms).
     dr = _seg_point_distance(nodes[ii], nodes[jj], r[None])[:, 0]
     need_r = np.minimum(lo, np.minimum(rd[ii], rd[jj])) - _TOL_MM
     okr = dr >= need_r
@@ -1232,13 +1243,22 @@ def route(start_mm: np.ndarray, target_mm: np.ndarray, robot_mm: np.ndarray, lim
     need_v = np.minimum(lim.clearance_mm, np.minimum(vd[ii], vd[jj])) + 0.2 - _TOL_MM
     status = np.where(0.5 * (vd[ii] + vd[jj] - L) >= need_v, 1, 0)    # 1 clear, 0 not checked yet, -1 blocked
     w = L * (1.0 + (lo / np.minimum(rd[ii], rd[jj])) ** 4)
+    E = len(ii)
     index = np.full((K, K), -1, dtype=np.int64)
-    index[ii, jj] = np.arange(len(ii))
-    index[jj, ii] = np.arange(len(ii))
+    index[ii, jj] = np.arange(E)
+    index[jj, ii] = np.arange(E)
+    # the graph is built once (both directions, rows sorted by hand: no duplicates to sum); an
+    # edge the exact check blocks gets an infinite weight in place (rebuilding the csr matrix on
+    # every lazy pass was ~25 % of a search, rev16c F2). Dijkstra never relaxes through inf.
+    rows, cols = np.concatenate([ii, jj]), np.concatenate([jj, ii])
+    order = np.lexsort((cols, rows))
+    slot = np.empty(2 * E, dtype=np.int64)
+    slot[order] = np.arange(2 * E)                        # entry e (and e + E) -> its place in data
+    data = np.concatenate([w, w])[order]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=K))]).astype(np.int32)
+    G = csr_matrix((data, cols[order].astype(np.int32), indptr), shape=(K, K))
+    data = G.data                                         # the matrix's own array (edited in place)
     while True:
-        use = status >= 0
-        G = csr_matrix((np.concatenate([w[use], w[use]]), (np.concatenate([ii[use], jj[use]]), np.concatenate([jj[use], ii[use]]))),
-                       shape=(K, K))
         dist, pred = dijkstra(G, indices=0, return_predecessors=True)
         if not np.isfinite(dist[1]):
             break
@@ -1250,8 +1270,16 @@ def route(start_mm: np.ndarray, target_mm: np.ndarray, robot_mm: np.ndarray, lim
         todo = e[status[e] == 0]
         if len(todo) == 0:
             break
+        # also the unchecked edges at the path's nodes: the next passes' paths mostly differ
+        # from this one near a blocked edge (fewer passes; any edge checked exactly is sound)
+        near = index[np.array(walk)].ravel()
+        near = near[near >= 0]
+        todo = np.unique(np.concatenate([todo, near[status[near] == 0]]))
         dv = _seg_point_distance(nodes[ii[todo]], nodes[jj[todo]], C).min(axis=1)
         status[todo] = np.where(dv >= need_v[todo], 1, -1)
+        blocked = todo[status[todo] < 0]
+        data[slot[blocked]] = np.inf
+        data[slot[blocked + E]] = np.inf
     if not np.isfinite(dist[1]):
         raise InputError(f"no safe route for the magnet from {np.round(a, 1).tolist()} to {np.round(b, 1).tolist()} mm "
                          f"with the robot at {np.round(r, 1).tolist()} mm (the straight move {first}; no way through "

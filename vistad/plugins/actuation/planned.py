@@ -496,8 +496,9 @@ class PlannedActuation(MarginActuation):
         last_P = np.asarray(self._last.position_mm, dtype=float) if self._last is not None else None
         vias = self._find_route(P0, last_P, P1, robot, search=not self._in_request)
         if vias is None and self._in_request:
-            # request() runs on the event loop: no route search there (20-300 ms measured, the FRI
-            # link needs a reply every few ms). No command now; the next fresh state (on the stage
+            # request() runs on the event loop: no route search there (6-12 ms worst on a
+            # quiet machine since rev16c F2, far more loaded; the FRI link needs a reply every
+            # few ms). No command now; the next fresh state (on the stage
             # thread) drives again from where the robot and the arm are then, searching if needed
             self._deferred = reason if reason in ("start", "resume", "reverse", "goal") else "resume"
             log.info("move_deferred", reason=reason, why="no precomputed way from where the arm is; searched on the next state",
@@ -727,7 +728,7 @@ class PlannedActuation(MarginActuation):
         for chain in chains:
             if ok(chain, margin):
                 return chain[1:-1]
-        if search:   # never on the event loop (request()): milliseconds to a few hundred
+        if search:   # never on the event loop (request()): worst ~12 ms quiet (twin.plan.route), more loaded
             try:
                 W = [np.asarray(w, dtype=float) for w in route(P0, P1, robot, lim, start_commanded=False)]
                 if ok([P0] + W + [P1], 0.0):

@@ -138,7 +138,8 @@ def test_planned_holds_a_robot_that_lost_more_than_max_setback_mm_in_its_leg(tmp
     s, cmds = _push_back(act, Feed(tw))
     holds = [f for f in faults if f.level is FaultLevel.HOLD]
     assert holds and "pushed back" in holds[0].reason and f"max_setback_mm {limit:g}" in holds[0].reason, [f.reason for f in faults]
-    assert 95.0 - limit - 1.0 <= s <= 95.0 - limit + 0.5, f"held at s = {s:.1f} mm"
+    # the rule judges the median s of 0.3 s (rev16c F3): up to 0.3 s x 5 mm/s later
+    assert 95.0 - limit - 2.5 <= s <= 95.0 - limit + 0.5, f"held at s = {s:.1f} mm"
     assert cmds and not cmds[-1].rotating and cmds[-1].reason == "pushed_back" and not cmds[-1].arm_move
     assert act.phase.value == "paused"
 
@@ -173,7 +174,7 @@ def test_margin_holds_a_robot_that_lost_more_than_max_setback_mm():
     act = MarginActuation(MarginActuation.Options(max_attempts=1000, max_setback_mm=15.0), ctx)
     s, cmds = _push_back(act, Feed(tw))
     holds = [f for f in faults if f.level is FaultLevel.HOLD]
-    assert holds and "pushed back" in holds[0].reason and 79.0 <= s <= 80.5, (s, [f.reason for f in faults])
+    assert holds and "pushed back" in holds[0].reason and 78.0 <= s <= 80.5, (s, [f.reason for f in faults])
 
 
 # -- shift_mm is bounded at start-up: the stall shift keeps the vessel clearance and the band ----

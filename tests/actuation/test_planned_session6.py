@@ -77,3 +77,31 @@ def test_the_operators_resume_after_a_setback_hold_still_counts_afresh_after_aut
             act.request("resume", feed.at(s), feed.t)   # then an automatic one: no setback either
     assert act.phase.value == "active"
     assert not [f for f in faults[n:] if f.level is FaultLevel.HOLD]
+
+
+# -- F3: the setback counts from a filtered s: one outlier frame is neither a farthest point nor a setback --
+@pytest.mark.parametrize("outlier", [85.0, 15.0])
+def test_one_outlier_frame_is_not_a_setback(tmp_path, outlier):
+    act, faults, tw = _straight_planned(tmp_path, max_attempts=1000, max_setback_mm=30.0)
+    feed = Feed(tw)
+    act.request("start", feed.at(50.0), feed.t)
+    for _ in range(30):
+        act.on_state(feed.at(50.0), feed.t)
+    act.on_state(feed.at(outlier), feed.t)        # one bad frame, 35 mm ahead or behind
+    for k in range(30):
+        act.on_state(feed.at(50.0 + 0.05 * k), feed.t)
+    assert not [f.reason for f in faults if f.level is FaultLevel.HOLD and "pushed back" in f.reason]
+    assert act.max_setback_mm < 5.0
+
+
+def test_uncertain_states_ahead_do_not_set_the_farthest_point(tmp_path):
+    act, faults, tw = _straight_planned(tmp_path, max_attempts=1000, max_setback_mm=30.0)
+    feed = Feed(tw)
+    act.request("start", feed.at(50.0), feed.t)
+    for _ in range(30):
+        act.on_state(feed.at(50.0), feed.t)
+    for _ in range(15):                            # half a second of unsure states far ahead
+        act.on_state(feed.at(90.0, uncertain=True), feed.t)
+    for _ in range(30):
+        act.on_state(feed.at(50.0), feed.t)
+    assert not [f.reason for f in faults if f.level is FaultLevel.HOLD and "pushed back" in f.reason]

@@ -41,6 +41,10 @@ from vistad.types import Fault, FaultLevel, MagnetCommand, NavState
 
 log = structlog.get_logger(__name__)
 
+# the setback rule's median window (s): ~9 states at 30 fps, so one outlier frame is outvoted;
+# short against the push-backs it catches (5-12 mm/s: 0.3 s is 1.5-3.6 mm of s)
+SETBACK_MEDIAN_S = 0.3
+
 
 class MarginActuation(RotationActuation):
     """Event-driven rotation with the 25 mm translational margin on stalls."""
@@ -83,6 +87,7 @@ class MarginActuation(RotationActuation):
         # rev16c F1: set by the strategy's own HOLD (setback, stall); only the resume after it
         # (the operator's: the daemon never resumes past a sticky actuation HOLD) counts afresh
         self._strategy_held = False
+        self._s_recent: deque[tuple[float, float, bool]] = deque()   # (t, s_mm, sure) for the setback (F3)
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "margin_shifts": self.margin_shifts, "stalls": self.stalls,
@@ -99,6 +104,7 @@ class MarginActuation(RotationActuation):
         self._shift_was, self._shift = self._shift, None   # the resume drives the milestone pose, not a shift
         self._history.clear()             # the window restarts: no progress while held is no stall
         self._history.append((state.t, state.s_mm))
+        self._s_recent.clear()            # the leg's (or the resume's) first states start the median
         if keep and self._shift_was is not None and self._leg_sense is not None:
             # a stall shift the HOLD interrupted: judged as at its window's end (else frequent
             # automatic resumes would restart the episode's attempts for ever)
@@ -125,16 +131,29 @@ class MarginActuation(RotationActuation):
         (the operator's) counts afresh from where the robot is then."""
         if self._leg_sense is None:
             return False
-        p = float(state.s_mm) * int(self._leg_sense)
-        if self._best_progress_mm is None or p > self._best_progress_mm:
-            self._best_progress_mm = p
+        # rev16c F3: from the median s of the last SETBACK_MEDIAN_S of states, so that one
+        # mis-localised frame (ahead or behind) neither sets the farthest point nor is a setback;
+        # the farthest point only from states the localizer is sure of (not uncertain/ambiguous)
+        sure = not (state.uncertain or state.ambiguous)
+        rec = self._s_recent
+        rec.append((float(state.t), float(state.s_mm), sure))
+        while rec and rec[0][0] < float(state.t) - SETBACK_MEDIAN_S:
+            rec.popleft()
+        sense = int(self._leg_sense)
+        p = float(np.median([x[1] for x in rec])) * sense
+        ps = [x[1] for x in rec if x[2]]
+        if ps:
+            p_sure = float(np.median(ps)) * sense
+            if self._best_progress_mm is None or p_sure > self._best_progress_mm:
+                self._best_progress_mm = p_sure
+        if self._best_progress_mm is None or p >= self._best_progress_mm:
             return False
         lost = self._best_progress_mm - p
         self.max_setback_mm = max(self.max_setback_mm, lost)
         if lost <= self.options.max_setback_mm:
             return False
         best_s = self._best_progress_mm * int(self._leg_sense)
-        reason = (f"robot pushed back: s = {state.s_mm:.1f} mm is {lost:.1f} mm behind the farthest point of this leg "
+        reason = (f"robot pushed back: s = {p * sense:.1f} mm (median of {SETBACK_MEDIAN_S:g} s) is {lost:.1f} mm behind the farthest point of this leg "
                   f"(s = {best_s:.1f} mm; max_setback_mm {self.options.max_setback_mm:g})")
         log.error("setback_hold", s_mm=round(float(state.s_mm), 3), best_s_mm=round(best_s, 3), lost_mm=round(lost, 3),
                   frame_seq=state.seq)

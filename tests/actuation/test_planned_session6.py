@@ -105,3 +105,60 @@ def test_uncertain_states_ahead_do_not_set_the_farthest_point(tmp_path):
     for _ in range(30):
         act.on_state(feed.at(50.0), feed.t)
     assert not [f.reason for f in faults if f.level is FaultLevel.HOLD and "pushed back" in f.reason]
+
+
+# -- F5 / F6: _reroute re-checks the re-picked target; its stall window without telemetry ------
+def _mid_route(tmp_path, *sets):
+    """The shipped sinusoid planned actuation (its route limits), driving with the robot near
+    the start and no arm telemetry: (act, faults, feed, state)."""
+    from tests.actuation.test_planned_session5 import _sinusoid
+
+    cfg, ctx, faults, act = _sinusoid(*sets)
+    feed = Feed(ctx.twin)
+    act.request("start", feed.at(5.0), feed.t)
+    for _ in range(5):
+        act.on_state(feed.at(5.0), feed.t)
+    assert act.last_command is not None and act.phase.value == "active", [f.reason for f in faults]
+    return act, faults, feed, feed.at(5.0)
+
+
+def test_a_reroute_whose_repicked_pose_is_still_outside_the_band_is_a_clear_planned_hold(tmp_path, monkeypatch):
+    from vistad.plugins.actuation.base import Target
+    from vistad.types import Sense
+
+    act, faults, feed, st = _mid_route(tmp_path)
+    lim = act._limits
+    robot = np.asarray(st.position_mm, dtype=float)
+    last = act.last_command
+    # the same pose again (the keep window / hysteresis re-picks it), now too far from the robot
+    P = robot + (np.asarray(last.position_mm) - robot) / np.linalg.norm(np.asarray(last.position_mm) - robot) * (lim.max_distance_mm + 20.0)
+    bad = Target(P, np.asarray(last.spin_axis), np.asarray(last.field_axis), last.motor_sign)
+    monkeypatch.setattr(act, "_pose", lambda *a, **k: bad)
+    act._route_final = (bad, Sense.FORWARD, True, "milestone")
+    n = len(faults)
+    c = act._reroute(st, st.t, "test: the robot moved")
+    assert c is None or not c.arm_move, c
+    holds = [f for f in faults[n:] if f.level is FaultLevel.HOLD]
+    assert holds and holds[0].source == "actuation.planned" and "outside" in holds[0].reason, [f.reason for f in faults[n:]]
+    assert act.phase.value == "paused"
+
+
+def test_a_rerouted_straight_move_without_telemetry_starts_the_stall_window_after_the_transit(tmp_path, monkeypatch):
+    from vistad.plugins.actuation.base import Target
+    from vistad.types import Sense
+
+    act, faults, feed, st = _mid_route(tmp_path, "actuation.planned.transit_mm_s=10.0", "actuation.planned.transit_settle_s=0.5")
+    assert act._measured() is None
+    last = act.last_command
+    robot = np.asarray(st.position_mm, dtype=float)
+    d0 = np.asarray(last.position_mm) - robot
+    # 20 mm along the band's circle about the robot: a straight move, inside the band
+    side = np.cross(d0, [0.0, 0.0, 1.0]) if abs(d0[2]) < 0.9 * np.linalg.norm(d0) else np.cross(d0, [1.0, 0.0, 0.0])
+    side = side / np.linalg.norm(side)
+    P = robot + np.linalg.norm(d0) * (np.cos(0.2) * d0 / np.linalg.norm(d0) + np.sin(0.2) * side)
+    move_mm = float(np.linalg.norm(P - np.asarray(last.position_mm)))
+    tgt = Target(P, np.asarray(last.spin_axis), np.asarray(last.field_axis), last.motor_sign)
+    act._route_final = (tgt, Sense.FORWARD, True, "milestone")
+    c = act._reroute(st, st.t, "test: the robot moved")
+    assert c is not None and c.arm_move and np.allclose(c.position_mm, P), c
+    assert act._window_from >= st.t + move_mm / 10.0 + 0.5 - 1e-6, (act._window_from - st.t, move_mm)

@@ -606,8 +606,19 @@ class PlannedActuation(MarginActuation):
         robot = np.asarray(state.position_mm, dtype=float)
         if self._target_problem(target, robot) is not None and self._milestone is not None:
             target = self._pose(self._milestone, state, sense)
+        bad = self._target_problem(target, robot)
+        if bad:
+            # rev16c F5: the re-pick can be the same pose (the keep window, the hysteresis): a
+            # clear planned HOLD, never a command only the validator would stop
+            return self._refuse_move(state, now, f"{why}; the pose for the robot's s now "
+                                                 f"({np.round(np.asarray(target.position_mm), 1).tolist()} mm) is {bad}")
         log.warning("move_rerouted", why=why, attempt=self._reroutes, s_mm=round(float(state.s_mm), 3),
                     target_mm=np.round(np.asarray(target.position_mm), 1).tolist(), frame_seq=state.seq)
+        # rev16c F6: where the arm starts this move, as _route_step has it: measured, else the
+        # last command (no telemetry), so the stall window starts once the arm can be there
+        frm = self._measured()
+        if frm is None and self._last is not None:
+            frm = np.asarray(self._last.position_mm, dtype=float)
         self._rerouting = True
         self._routing_now = False
         try:
@@ -617,7 +628,7 @@ class PlannedActuation(MarginActuation):
             self._routing_now = True
         if cmd is not None and not self._vias and self._route_final is None and self.phase is Phase.ACTIVE:
             # the target straight from here: the route's end, as _route_step's last step
-            t = self._step_s(self._measured(), cmd)
+            t = self._step_s(frm, cmd)
             self._window_from = now + t
             self._keep_until = state.t + t + self.options.keep_after_transit_s
             self._history.clear()

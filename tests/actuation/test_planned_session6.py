@@ -162,3 +162,18 @@ def test_a_rerouted_straight_move_without_telemetry_starts_the_stall_window_afte
     c = act._reroute(st, st.t, "test: the robot moved")
     assert c is not None and c.arm_move and np.allclose(c.position_mm, P), c
     assert act._window_from >= st.t + move_mm / 10.0 + 0.5 - 1e-6, (act._window_from - st.t, move_mm)
+
+
+# -- F4: max_setback_mm has a maximum (a huge value would switch the rule off without a word) --
+@pytest.mark.parametrize("value", [61.0, 1e300])
+def test_a_max_setback_mm_above_its_maximum_is_refused_naming_the_key(value):
+    from tests.actuation.test_planned_session5 import REPO, _effective
+    from vistad.errors import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        cfg, ctx, faults = _effective(["etc/examples/flow.toml"], ['actuation.use="planned"',
+                                      f'actuation.planned.plan="{REPO}/etc/phantoms/flow/plan.json"',
+                                      f"actuation.planned.max_setback_mm={value!r}"])
+        cfg.selection("actuation").create(ctx)
+    msg = str(e.value)
+    assert "\n" not in msg and "max_setback_mm" in msg and "60" in msg, msg

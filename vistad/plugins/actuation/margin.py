@@ -60,7 +60,7 @@ class MarginActuation(RotationActuation):
         stall_progress_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "progress toward the goal below this over the window is a stall (mm)"})
         stall_window_s: float = field(default=2.0, metadata={"min": 0.05, "help": "window over which progress is measured (s)"})
         max_attempts: int = field(default=3, metadata={"min": 1, "help": "failed margin attempts in one stall before a HOLD fault"})
-        max_setback_mm: float = field(default=30.0, metadata={"min": 1.0, "help": "a robot that has lost more than this (mm of s) from the farthest point it reached in the current leg is a HOLD (pushed back down the vessel: never chased pose by pose); the largest setback measured on the helix, sinusoid and flow benches is in docs/placement.md"})
+        max_setback_mm: float = field(default=30.0, metadata={"min": 1.0, "max": 60.0, "help": "a robot that has lost more than this (mm of s, median of 0.3 s) from the farthest point it reached in the current leg is a HOLD (pushed back down the vessel: never chased pose by pose); the largest setback over 90 helix, sinusoid and flow bench runs: 4.8 mm (docs/placement.md); at most 60 (12x that: larger would switch the rule off)"})
 
     @classmethod
     def commanded_poses(cls, options: "MarginActuation.Options", twin: Any, config: Any) -> list:

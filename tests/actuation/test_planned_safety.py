@@ -264,6 +264,9 @@ def test_a_move_with_no_allowed_way_is_a_hold_and_no_command(monkeypatch):
     monkeypatch.setattr(twin_plan, "route", no_route)   # and none could be found now
     feed = Feed(ctx.twin)
     c = act.request("start", feed.at(0.0), feed.t)
+    # request() runs on the event loop: no search there, the move waits for the next state
+    assert c is None and act.arm_movements == 0 and not faults
+    c = act.on_state(feed.at(0.0), feed.t)
     assert c is None and act.arm_movements == 0
     assert [f.level for f in faults] == [FaultLevel.HOLD] and "move refused" in faults[0].reason
 
@@ -303,7 +306,8 @@ def test_a_robot_outside_its_poses_range_is_warned_then_held(straight, tmp_path)
 
 
 def test_a_robot_far_outside_its_poses_range_is_held_at_once(straight, tmp_path):
-    act, faults = _load(straight, tmp_path, _plan_json(straight), keep_after_transit_s=30.0)
+    # set back 35 mm: max_setback_mm out of reach, this is about the feasible-range check
+    act, faults = _load(straight, tmp_path, _plan_json(straight), keep_after_transit_s=30.0, max_setback_mm=1000.0)
     feed = Feed(straight)
     act.request("start", feed.at(30.0), feed.t)
     act.on_state(feed.at(40.0), feed.t)

@@ -1090,6 +1090,13 @@ class RouteLimits:
     max_step_mm: float
     clearance_mm: float
     band_margin_mm: float = 5.0
+    # segment -> (nearest vessel distance along it, its centerline sample, nearer end's distance):
+    # the same fixed segments (precomputed waypoints, poses) are checked again on every miss
+    _vessel_cache: dict = field(default_factory=dict, compare=False, repr=False)
+    # the centerline's k-d tree (built on first use): the nearest-sample distance of many points
+    # (a route search's candidate nodes) without the dense K x M distance matrix (rev16c F2:
+    # ~45 % of a search's time; the same exact distances)
+    _tree: list = field(default_factory=list, compare=False, repr=False)
 
     @classmethod
     def of(cls, twin: Twin, safety: dict[str, Any], clearance_mm: float | None = None) -> "RouteLimits":
@@ -1101,18 +1108,31 @@ class RouteLimits:
 
     def vessel_distance(self, P: np.ndarray) -> np.ndarray:
         """Distance (mm) from each row of ``P`` (K, 3) to the nearest centerline sample."""
-        P = np.atleast_2d(P)
-        d2 = ((P[:, None, :] - self.centerline_mm[None, :, :]) ** 2).sum(-1)
-        return np.sqrt(d2.min(axis=1))
+        P = np.atleast_2d(np.asarray(P, dtype=float))
+        if not self._tree:
+            from scipy.spatial import cKDTree
 
-    def waypoint_problem(self, P: np.ndarray, robot: np.ndarray) -> str | None:
-        """Why a commanded waypoint is not allowed, or None."""
+            self._tree.append(cKDTree(np.asarray(self.centerline_mm, dtype=float)))
+        d, _ = self._tree[0].query(P, k=1)
+        return np.asarray(d, dtype=float).reshape(len(P))
+
+    def waypoint_problem(self, P: np.ndarray, robot: np.ndarray, band_margin_mm: float = 0.0) -> str | None:
+        """Why a commanded waypoint is not allowed, or None. ``band_margin_mm``: the waypoint
+        must lie this far inside the distance band (a route chosen for a robot that may move a
+        little before the waypoint is commanded)."""
         d = float(np.linalg.norm(P - robot))
-        if not self.min_distance_mm <= d <= self.max_distance_mm:
-            return f"{d:.1f} mm from the robot, outside {self.min_distance_mm:g}..{self.max_distance_mm:g} mm"
+        lo, hi = self.min_distance_mm + band_margin_mm, self.max_distance_mm - band_margin_mm
+        if not lo <= d <= hi:
+            return f"{d:.1f} mm from the robot, outside {lo:g}..{hi:g} mm"
         if np.any(P < self.workspace_min_mm) or np.any(P > self.workspace_max_mm):
             return "outside the workspace box"
-        v = float(self.vessel_distance(P)[0])
+        key = np.asarray(P, dtype=float).tobytes()
+        v = self._vessel_cache.get(key)
+        if v is None:
+            v = float(self.vessel_distance(P)[0])
+            if len(self._vessel_cache) > 4096:
+                self._vessel_cache.clear()
+            self._vessel_cache[key] = v
         if v < self.clearance_mm:
             return f"{v:.1f} mm from the vessel (clearance {self.clearance_mm:g} mm)"
         return None
@@ -1127,12 +1147,19 @@ class RouteLimits:
         if np.any(np.minimum(a, b) < self.workspace_min_mm - 1e-6) or np.any(np.maximum(a, b) > self.workspace_max_mm + 1e-6):
             return "leaves the workspace box"   # a box is convex: the ends decide
         ends = np.stack([a, b])
-        v_end = self.vessel_distance(ends)
-        dv = _seg_point_distance(a[None], b[None], self.centerline_mm)[0]
-        need_v = min(self.clearance_mm, float(v_end.min())) - _TOL_MM
-        if float(dv.min()) < need_v:
+        key = (ends.tobytes())
+        hit = self._vessel_cache.get(key)
+        if hit is None:
+            dv = _seg_point_distance(a[None], b[None], self.centerline_mm)[0]
             i = int(np.argmin(dv))
-            return (f"passes {float(dv[i]):.1f} mm from the vessel (s sample {i}, at {np.round(self.centerline_mm[i], 1).tolist()}; "
+            hit = (float(dv[i]), i, float(self.vessel_distance(ends).min()))
+            if len(self._vessel_cache) > 4096:
+                self._vessel_cache.clear()
+            self._vessel_cache[key] = hit
+        dv_min, i, v_end = hit
+        need_v = min(self.clearance_mm, v_end) - _TOL_MM
+        if dv_min < need_v:
+            return (f"passes {dv_min:.1f} mm from the vessel (s sample {i}, at {np.round(self.centerline_mm[i], 1).tolist()}; "
                     f"clearance {self.clearance_mm:g} mm)")
         r_end = np.linalg.norm(ends - robot, axis=1)
         dr = float(_seg_point_distance(a[None], b[None], np.asarray(robot, dtype=float)[None])[0, 0])
@@ -1200,19 +1227,59 @@ def route(start_mm: np.ndarray, target_mm: np.ndarray, robot_mm: np.ndarray, lim
     keep &= ~((ii == 0) & (jj == 1))                      # the straight move failed above
     ii, jj, L = ii[keep], jj[keep], L[keep]
     C = lim.centerline_mm[:: max(1, len(lim.centerline_mm) // 120)]
-    good = np.ones(len(ii), dtype=bool)
-    for k0 in range(0, len(ii), 4000):
-        sl = slice(k0, k0 + 4000)
-        A, B = nodes[ii[sl]], nodes[jj[sl]]
-        dv = _seg_point_distance(A, B, C).min(axis=1)
-        need_v = np.minimum(lim.clearance_mm, np.minimum(vd[ii[sl]], vd[jj[sl]])) + 0.2 - _TOL_MM
-        dr = _seg_point_distance(A, B, r[None])[:, 0]
-        need_r = np.minimum(lo, np.minimum(rd[ii[sl]], rd[jj[sl]])) - _TOL_MM
-        good[sl] = (dv >= need_v) & (dr >= need_r)
-    ii, jj, L = ii[good], jj[good], L[good]
+    # the robot check (one point per edge) for every edge; the vessel check (every edge against
+    # the centerline: ~90 % of the time of an eager search, 20-900 ms measured) lazily: an edge
+    # whose ends are far enough from the vessel (triangle inequality: no point of the segment is
+    # nearer than (vd_a + vd_b - L) / 2) is clear; the others are checked only once a shortest
+    # path uses them, and the search repeats without the ones that fail. The result is the
+    # eager search's (the shortest path over the edges that pass). Measured (rev16c F2, quiet
+    # machine, 2 cores; 25 random moves plus every precomputed pair of each shipped plan): worst
+    # helix 6-10 ms, flow 11-12 ms, sinusoid 6-7 ms (the eager search: up to 730 ms; the lazy one
+    # with a dense distance matrix and a csr rebuild per pass: 30, 90 and 15 ms).
+    dr = _seg_point_distance(nodes[ii], nodes[jj], r[None])[:, 0]
+    need_r = np.minimum(lo, np.minimum(rd[ii], rd[jj])) - _TOL_MM
+    okr = dr >= need_r
+    ii, jj, L = ii[okr], jj[okr], L[okr]
+    need_v = np.minimum(lim.clearance_mm, np.minimum(vd[ii], vd[jj])) + 0.2 - _TOL_MM
+    status = np.where(0.5 * (vd[ii] + vd[jj] - L) >= need_v, 1, 0)    # 1 clear, 0 not checked yet, -1 blocked
     w = L * (1.0 + (lo / np.minimum(rd[ii], rd[jj])) ** 4)
-    G = csr_matrix((np.concatenate([w, w]), (np.concatenate([ii, jj]), np.concatenate([jj, ii]))), shape=(K, K))
-    dist, pred = dijkstra(G, indices=0, return_predecessors=True)
+    E = len(ii)
+    index = np.full((K, K), -1, dtype=np.int64)
+    index[ii, jj] = np.arange(E)
+    index[jj, ii] = np.arange(E)
+    # the graph is built once (both directions, rows sorted by hand: no duplicates to sum); an
+    # edge the exact check blocks gets an infinite weight in place (rebuilding the csr matrix on
+    # every lazy pass was ~25 % of a search, rev16c F2). Dijkstra never relaxes through inf.
+    rows, cols = np.concatenate([ii, jj]), np.concatenate([jj, ii])
+    order = np.lexsort((cols, rows))
+    slot = np.empty(2 * E, dtype=np.int64)
+    slot[order] = np.arange(2 * E)                        # entry e (and e + E) -> its place in data
+    data = np.concatenate([w, w])[order]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=K))]).astype(np.int32)
+    G = csr_matrix((data, cols[order].astype(np.int32), indptr), shape=(K, K))
+    data = G.data                                         # the matrix's own array (edited in place)
+    while True:
+        dist, pred = dijkstra(G, indices=0, return_predecessors=True)
+        if not np.isfinite(dist[1]):
+            break
+        walk, k = [1], 1
+        while k != 0:
+            k = int(pred[k])
+            walk.append(k)
+        e = index[np.array(walk[1:]), np.array(walk[:-1])]
+        todo = e[status[e] == 0]
+        if len(todo) == 0:
+            break
+        # also the unchecked edges at the path's nodes: the next passes' paths mostly differ
+        # from this one near a blocked edge (fewer passes; any edge checked exactly is sound)
+        near = index[np.array(walk)].ravel()
+        near = near[near >= 0]
+        todo = np.unique(np.concatenate([todo, near[status[near] == 0]]))
+        dv = _seg_point_distance(nodes[ii[todo]], nodes[jj[todo]], C).min(axis=1)
+        status[todo] = np.where(dv >= need_v[todo], 1, -1)
+        blocked = todo[status[todo] < 0]
+        data[slot[blocked]] = np.inf
+        data[slot[blocked + E]] = np.inf
     if not np.isfinite(dist[1]):
         raise InputError(f"no safe route for the magnet from {np.round(a, 1).tolist()} to {np.round(b, 1).tolist()} mm "
                          f"with the robot at {np.round(r, 1).tolist()} mm (the straight move {first}; no way through "

@@ -41,6 +41,10 @@ from vistad.types import Fault, FaultLevel, MagnetCommand, NavState
 
 log = structlog.get_logger(__name__)
 
+# the setback rule's median window (s): ~9 states at 30 fps, so one outlier frame is outvoted;
+# short against the push-backs it catches (5-12 mm/s: 0.3 s is 1.5-3.6 mm of s)
+SETBACK_MEDIAN_S = 0.3
+
 
 class MarginActuation(RotationActuation):
     """Event-driven rotation with the 25 mm translational margin on stalls."""
@@ -56,6 +60,7 @@ class MarginActuation(RotationActuation):
         stall_progress_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "progress toward the goal below this over the window is a stall (mm)"})
         stall_window_s: float = field(default=2.0, metadata={"min": 0.05, "help": "window over which progress is measured (s)"})
         max_attempts: int = field(default=3, metadata={"min": 1, "help": "failed margin attempts in one stall before a HOLD fault"})
+        max_setback_mm: float = field(default=30.0, metadata={"min": 1.0, "max": 60.0, "help": "a robot that has lost more than this (mm of s, median of 0.3 s) from the farthest point it reached in the current leg is a HOLD (pushed back down the vessel: never chased pose by pose); the largest setback over 90 helix, sinusoid and flow bench runs: 4.8 mm (docs/placement.md); at most 60 (12x that: larger would switch the rule off)"})
 
     @classmethod
     def commanded_poses(cls, options: "MarginActuation.Options", twin: Any, config: Any) -> list:
@@ -77,22 +82,99 @@ class MarginActuation(RotationActuation):
         self._shift_s_mm = 0.0
         self._attempts = 0          # failed attempts in the current episode
         self._episode_at: int | None = None   # milestone where the current stall episode began
+        self._best_progress_mm: float | None = None   # the farthest s * sense reached in this leg (mm)
+        self.max_setback_mm = 0.0   # the largest setback seen (mm of s, against a leg's sense)
+        # rev16c F1: set by the strategy's own HOLD (setback, stall); only the resume after it
+        # (the operator's: the daemon never resumes past a sticky actuation HOLD) counts afresh
+        self._strategy_held = False
+        self._s_recent: deque[tuple[float, float, bool]] = deque()   # (t, s_mm, sure) for the setback (F3)
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "margin_shifts": self.margin_shifts, "stalls": self.stalls,
-                "failed_attempts": self.failed_attempts}
+                "failed_attempts": self.failed_attempts, "max_setback_mm": round(self.max_setback_mm, 3)}
 
     # -- hooks ------------------------------------------------------------------------------
-    def _reset_progress(self, state: NavState) -> None:
-        self._shift = None
+    def _reset_progress(self, state: NavState, resumed: bool = False) -> None:
+        # rev16c F1: a resume is also the daemon's AUTOMATIC one (an auto-clearing HOLD, e.g. a
+        # stale detection, went away): it must not wipe the leg's farthest point or the stall
+        # episode, or a robot pushed back while detections drop out is chased down the vessel.
+        # Only a new leg, or the (operator's) resume after this strategy's own HOLD, counts afresh.
+        keep = resumed and not self._strategy_held
+        self._strategy_held = False
+        self._shift_was, self._shift = self._shift, None   # the resume drives the milestone pose, not a shift
+        self._history.clear()             # the window restarts: no progress while held is no stall
+        self._history.append((state.t, state.s_mm))
+        self._s_recent.clear()            # the leg's (or the resume's) first states start the median
+        if keep and self._shift_was is not None and self._leg_sense is not None:
+            # a stall shift the HOLD interrupted: judged as at its window's end (else frequent
+            # automatic resumes would restart the episode's attempts for ever)
+            progress = (state.s_mm - self._shift_s_mm) * int(self._leg_sense)
+            if progress >= self.options.stall_progress_mm:
+                self._end_episode(state, "progress after shift")
+            else:
+                self.failed_attempts += 1
+                self._attempts += 1
+                log.warning("margin_attempt_failed", milestone=self._milestone, attempt=self._attempts,
+                            why=f"interrupted by a HOLD after {progress:.3f} mm progress", frame_seq=state.seq)
+        if keep:
+            log.info("progress_kept", why="resume within the leg", best_progress_mm=self._best_progress_mm,
+                     attempts=self._attempts, frame_seq=state.seq)
+            return
         self._attempts = 0
         self._episode_at = None
-        self._history.clear()
-        self._history.append((state.t, state.s_mm))
+        self._best_progress_mm = None   # a new leg, the resume after a setback/stall HOLD: counts from here
+
+    def _setback(self, state: NavState, now: float) -> MagnetCommand | None | bool:
+        """rev16 F3: the robot's loss (mm of s, against the leg's sense) from the farthest point
+        it reached in this leg; beyond ``max_setback_mm`` a HOLD (its command, or None), else
+        False. A robot pushed back down the vessel is held, not followed down it; ``resume``
+        (the operator's) counts afresh from where the robot is then."""
+        if self._leg_sense is None:
+            return False
+        # rev16c F3: from the median s of the last SETBACK_MEDIAN_S of states, so that one
+        # mis-localised frame (ahead or behind) neither sets the farthest point nor is a setback;
+        # the farthest point only from states the localizer is sure of (not uncertain/ambiguous)
+        sure = not (state.uncertain or state.ambiguous)
+        rec = self._s_recent
+        rec.append((float(state.t), float(state.s_mm), sure))
+        while rec and rec[0][0] < float(state.t) - SETBACK_MEDIAN_S:
+            rec.popleft()
+        sense = int(self._leg_sense)
+        p = float(np.median([x[1] for x in rec])) * sense
+        ps = [x[1] for x in rec if x[2]]
+        if ps:
+            p_sure = float(np.median(ps)) * sense
+            if self._best_progress_mm is None or p_sure > self._best_progress_mm:
+                self._best_progress_mm = p_sure
+        if self._best_progress_mm is None or p >= self._best_progress_mm:
+            return False
+        lost = self._best_progress_mm - p
+        self.max_setback_mm = max(self.max_setback_mm, lost)
+        if lost <= self.options.max_setback_mm:
+            return False
+        best_s = self._best_progress_mm * int(self._leg_sense)
+        reason = (f"robot pushed back: s = {p * sense:.1f} mm (median of {SETBACK_MEDIAN_S:g} s) is {lost:.1f} mm behind the farthest point of this leg "
+                  f"(s = {best_s:.1f} mm; max_setback_mm {self.options.max_setback_mm:g})")
+        log.error("setback_hold", s_mm=round(float(state.s_mm), 3), best_s_mm=round(best_s, 3), lost_mm=round(lost, 3),
+                  frame_seq=state.seq)
+        self.ctx.report_fault(Fault(source=f"actuation.{self.name}", reason=reason, level=FaultLevel.HOLD, t=float(now),
+                                    detail={"s_mm": float(state.s_mm), "best_s_mm": best_s, "lost_mm": lost}))
+        self.phase = Phase.PAUSED
+        self._strategy_held = True
+        return self._held_for_setback(state, now)
+
+    def _held_for_setback(self, state: NavState, now: float) -> MagnetCommand | None:
+        """The HOLD's command: rotation off where the arm is (planned also drops a route under way)."""
+        return self._halt(state, now, "pushed_back")
 
     def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
         if self._milestone is None:
             return self._begin(state, now, "start")
+        held = self._setback(state, now)
+        if held is not False:
+            return held
+        if self._episode_at is not None and self._attempts >= self.options.max_attempts:
+            return self._give_up(state, now)   # the last attempt was one a HOLD interrupted (F1)
         sense = int(self._leg_sense)
         if state.milestone != self._milestone:
             shifted = self._shift is not None
@@ -199,6 +281,7 @@ class MarginActuation(RotationActuation):
                                     detail={"milestone": i, "attempts": self._attempts, "s_mm": state.s_mm}))
         # Held, not finished: the operator may resume once the cause is cleared.
         self.phase = Phase.PAUSED
+        self._strategy_held = True
         return self._halt(state, now, "stalled")
 
 

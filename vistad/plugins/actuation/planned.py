@@ -76,6 +76,7 @@ class PlannedActuation(MarginActuation):
         keep_after_transit_s: float = field(default=1.0, metadata={"min": 0.0, "help": "after a pose change the pose is kept, even for a robot set back out of its range, until this long after the arm's arrival"})
         route_clearance_mm: float = field(default=40.0, metadata={"min": 0.0, "help": "on the way between poses (and from the arm's start) the magnet centre stays this far from the vessel centerline (the magnet's 25 mm half-size and the phantom's wall); moves that would pass nearer go through checked waypoints"})
         arrival_tol_mm: float = field(default=3.0, metadata={"min": 0.1, "help": "a routed move's next waypoint is commanded once the arm's measured magnet is this near the last one (with telemetry)"})
+        max_reroutes: int = field(default=5, metadata={"min": 0, "help": "a routed move whose next step the robot's own motion made unsafe is routed again from where the arm and the robot are, at most this often per move; then a HOLD"})
         arrival_timeout_s: float = field(default=5.0, metadata={"min": 0.1, "help": "a waypoint not reached this long after its transit time is a HOLD"})
         outside_hold_mm: float = field(default=15.0, metadata={"min": 0.0, "help": "run-time check: a robot this far outside its pose's feasible range (mm) is a HOLD at once"})
         outside_hold_s: float = field(default=2.0, metadata={"min": 0.0, "help": "run-time check: a robot outside its pose's feasible range this long (s, outside transits) is a HOLD; a WARN when it leaves"})
@@ -94,6 +95,7 @@ class PlannedActuation(MarginActuation):
         self._keep_until: float | None = None      # no switch back to the pose behind before this (s, the states' clock)
         # routed moves: the waypoints still to command, the command they lead to, when the next is due
         self._limits, self._start_pose_mm, self._routes = self._routing(options, self.twin, ctx.effective_config, self.plan)
+        self._check_shift(options, options.plan or "the start-up plan")
         self._vias: list[Target] = []
         self._route_final: tuple[Target, Sense, bool, str] | None = None
         self._via_until: float | None = None
@@ -102,7 +104,13 @@ class PlannedActuation(MarginActuation):
         out = (ctx.effective_config or {}).get("output") or {}
         self._has_arm = "fri" in (out.get("use") or [])   # an arm output: never a move from an unknown pose
         self._routing_now = False
+        self._rerouting = False                    # _issue called by _reroute (keeps the move's re-route count)
+        self._in_request = False                   # inside request(): on the event loop, no route search
+        self._deferred: str | None = None          # a request whose move needs a route search: on the next fresh state
+        self._reroutes = 0                         # re-routes of the routed move under way
+        self._keep_reroutes = False                # the next _issue is a resume's: keep _reroutes
         self.routed_moves = 0
+        self.reroutes = 0
         self._stopped_outside = False              # the rotation is off: the robot is outside the pose's feasible range
         self._outside_since: float | None = None   # the robot left its pose's feasible range at (s, the states' clock)
         log.info("plan_ready", poses=len(self.plan.poses), worst_mismatch_deg=round(self.plan.worst_mismatch_deg, 3),
@@ -110,7 +118,8 @@ class PlannedActuation(MarginActuation):
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "poses": len(self.plan.poses), "pose_changes": self.pose_changes,
-                "pose": self._pose_index, "transits": self.transits, "routed_moves": self.routed_moves}
+                "pose": self._pose_index, "transits": self.transits, "routed_moves": self.routed_moves,
+                "reroutes": self.reroutes}
 
     # -- the plan and the moves it needs (shared with the cell check: commanded_poses) -------------
     @staticmethod
@@ -254,8 +263,13 @@ class PlannedActuation(MarginActuation):
                     add(f"p{j} {tag}", s_at, leg, "pose", plan.poses[j].position_mm, plan.poses[j].spin_axis, twin.point_at(s_at))
         return out
 
-    def _reset_progress(self, state: NavState) -> None:
-        super()._reset_progress(state)
+    def _reset_progress(self, state: NavState, resumed: bool = False) -> None:
+        # rev16c F1: the re-route count of the move survives a resume within the leg (the
+        # daemon's automatic one too), as margin's record does; cleared with it otherwise
+        self._keep_reroutes = resumed and not self._strategy_held
+        if not self._keep_reroutes:
+            self._reroutes = 0
+        super()._reset_progress(state, resumed)
         self._transit_until = None
         self._window_from = None
         self._keep_until = None
@@ -333,6 +347,61 @@ class PlannedActuation(MarginActuation):
                 raise ConfigError(f"[actuation.planned] {source}: pose {j} at {np.round(P, 1).tolist()} mm is outside the "
                                   f"[safety] workspace {wmin.tolist()}..{wmax.tolist()} mm; re-plan with this config")
 
+    def _shift_worst(self, shift_mm: float) -> tuple[str | None, tuple]:
+        """The stall shift ``shift_mm`` (along the tangent, both senses, into the band) checked at
+        every 1 mm of s over every pose's feasible range, vectorised: (why the worst one is not
+        allowed, (pose, s, sense)) or (None, ()). Allowed: ``route_clearance_mm`` from the vessel,
+        inside the band, one step of at most ``max_step_mm`` from the pose."""
+        lim, tw = self._limits, self.twin
+        rows, where = [], []
+        for j, p in enumerate(self.plan.poses):
+            ss = np.arange(p.feasible_from_mm, p.feasible_to_mm + 1e-9, 1.0)
+            for s_mm in ss:
+                robot, t = np.asarray(tw.point_at(s_mm), float), np.asarray(tw.tangent_at(s_mm), float)
+                for sense in (1, -1):
+                    rows.append((p.position_mm, robot, t, sense))
+                    where.append((j, float(s_mm), sense))
+        P = np.array([r[0] for r in rows], float)
+        R = np.array([r[1] for r in rows], float)
+        T = np.array([r[2] for r in rows], float)
+        sg = np.array([r[3] for r in rows], float)[:, None]
+        Q = P + shift_mm * sg * T
+        v = Q - R
+        d = np.linalg.norm(v, axis=1)
+        lo, hi = lim.min_distance_mm + 2.0, lim.max_distance_mm - 2.0     # as _into_band
+        f = np.where(d > 1e-9, np.clip(d, lo, hi) / np.maximum(d, 1e-9), 1.0)
+        Q = R + v * f[:, None]
+        vd = np.concatenate([lim.vessel_distance(Q[k:k + 512]) for k in range(0, len(Q), 512)])
+        step = np.linalg.norm(Q - P, axis=1)
+        k = int(np.argmin(vd))
+        if vd[k] < self.options.route_clearance_mm - 0.05:
+            return (f"{vd[k]:.1f} mm from the vessel (route_clearance_mm {self.options.route_clearance_mm:g})", where[k])
+        k = int(np.argmax(step))
+        if step[k] > lim.max_step_mm + 1e-6:
+            return (f"{step[k]:.1f} mm from the pose in one step ([safety] max_step_mm {lim.max_step_mm:g})", where[k])
+        return None, ()
+
+    def _check_shift(self, options: "PlannedActuation.Options", source: str) -> None:
+        """Refuse, at start-up, a ``shift_mm`` whose stall shift would leave the vessel clearance,
+        the band or one validated step somewhere in a pose's feasible range (run time also
+        shortens a shift that would, :func:`_clear_shift`; a configured shift it cannot honour is
+        a configuration error, not a silent change). Names the largest shift that holds."""
+        if self._limits is None or options.shift_mm <= 0.0:
+            return
+        why, where = self._shift_worst(options.shift_mm)
+        if why is None:
+            return
+        j, s_mm, sense = where
+        ok = 0.0
+        for b in np.arange(np.floor(options.shift_mm * 2.0) / 2.0 - 0.5, 0.0, -0.5):
+            if self._shift_worst(float(b))[0] is None:
+                ok = float(b)
+                break
+        leg = "forward" if sense > 0 else "return"
+        raise ConfigError(f"[actuation.planned] key 'shift_mm' = {options.shift_mm:g}: with {source}, the stall shift of pose {j} "
+                          f"at s = {s_mm:.1f} mm ({leg} leg) would put the magnet {why}; expected at most {ok:g} mm "
+                          f"(the largest shift that keeps the clearance, the band and max_step_mm over every pose's feasible range)")
+
     def _check_switching(self, guard_mm: float) -> None:
         """Refuse a plan (or a guard_mm) under which the pose would flip back and forth: past a
         switch point by the hysteresis, s must already be inside the next pose's range by more
@@ -391,6 +460,9 @@ class PlannedActuation(MarginActuation):
         if self._routing_now or self._limits is None:
             return super()._issue(target, state, now, sense, rotating, reason, counted)
         self._vias, self._route_final, self._via_until = [], None, None   # a new target replaces a route under way
+        if not self._rerouting and not self._keep_reroutes:
+            self._reroutes = 0
+        self._keep_reroutes = False
         if state is None:
             if not self._differs(target):
                 return super()._issue(target, state, now, sense, rotating, reason, counted)
@@ -399,6 +471,7 @@ class PlannedActuation(MarginActuation):
             self.ctx.report_fault(Fault(source="actuation.planned", reason="move refused: no navigation state to check it against",
                                         level=FaultLevel.HOLD, t=float(now)))
             self.phase = Phase.PAUSED
+            self._strategy_held = True
             return None
         robot = np.asarray(state.position_mm, dtype=float)
         P1 = np.asarray(target.position_mm, dtype=float)
@@ -421,7 +494,16 @@ class PlannedActuation(MarginActuation):
             return self._refuse_move(state, now, f"the target {np.round(P1, 1).tolist()} mm is {v_end:.1f} mm from the vessel "
                                                  f"(route_clearance_mm {self.options.route_clearance_mm:g})")
         last_P = np.asarray(self._last.position_mm, dtype=float) if self._last is not None else None
-        vias = self._find_route(P0, last_P, P1, robot)
+        vias = self._find_route(P0, last_P, P1, robot, search=not self._in_request)
+        if vias is None and self._in_request:
+            # request() runs on the event loop: no route search there (6-12 ms worst on a
+            # quiet machine since rev16c F2, far more loaded; the FRI link needs a reply every
+            # few ms). No command now; the next fresh state (on the stage
+            # thread) drives again from where the robot and the arm are then, searching if needed
+            self._deferred = reason if reason in ("start", "resume", "reverse", "goal") else "resume"
+            log.info("move_deferred", reason=reason, why="no precomputed way from where the arm is; searched on the next state",
+                     start_mm=np.round(P0, 1).tolist(), target_mm=np.round(P1, 1).tolist())
+            return None
         if vias is None:
             return self._refuse_move(state, now, f"no allowed way for the magnet from {np.round(P0, 1).tolist()} to "
                                                  f"{np.round(P1, 1).tolist()} mm with the robot at "
@@ -468,7 +550,10 @@ class PlannedActuation(MarginActuation):
                 v = self._vias.pop(0)
                 why = lim.waypoint_problem(np.asarray(v.position_mm), robot) or problem(np.asarray(v.position_mm, dtype=float))
                 if why:
-                    return self._refuse_move(state, now, f"waypoint {np.round(v.position_mm, 1).tolist()} mm: {why}")
+                    # the robot moved while the arm was on its way (measured on the sinusoid: the
+                    # static field pulls it 25 mm down the vessel during one routed move): the
+                    # rest of the route was checked for where it WAS; route again from here
+                    return self._reroute(state, now, f"waypoint {np.round(v.position_mm, 1).tolist()} mm: {why}")
                 sense = self._route_final[1] if self._route_final else (self._leg_sense or Sense.FORWARD)
                 cmd = super()._issue(v, state, now, sense, False, "route", first_counted)
                 self._via_until = now + self._step_s(frm, cmd)
@@ -478,9 +563,10 @@ class PlannedActuation(MarginActuation):
             assert final is not None
             target, sense, rotating, reason = final
             self._route_final, self._via_until = None, None
-            why = problem(np.asarray(target.position_mm, dtype=float))
+            why = problem(np.asarray(target.position_mm, dtype=float)) or self._target_problem(target, robot)
             if why:
-                return self._refuse_move(state, now, f"the last step to {np.round(target.position_mm, 1).tolist()} mm: {why}")
+                self._route_final = final
+                return self._reroute(state, now, f"the last step to {np.round(target.position_mm, 1).tolist()} mm: {why}")
             cmd = super()._issue(target, state, now, sense, rotating, reason, False)
             t = self._step_s(frm, cmd)
             self._window_from = now + t      # the stall window starts once the arm is there
@@ -490,6 +576,64 @@ class PlannedActuation(MarginActuation):
             return cmd
         finally:
             self._routing_now = False
+
+    def _target_problem(self, target: Target, robot: np.ndarray) -> str | None:
+        """Why a route's target is not allowed for the robot where it is NOW (the band, as the
+        validator checks it), or None; only for a target that moves the arm."""
+        if not self._differs(target):
+            return None
+        d = float(np.linalg.norm(np.asarray(target.position_mm, dtype=float) - robot))
+        lim = self._limits
+        if not lim.min_distance_mm <= d <= lim.max_distance_mm:
+            return f"{d:.1f} mm from the robot, outside {lim.min_distance_mm:g}..{lim.max_distance_mm:g} mm"
+        return None
+
+    def _reroute(self, state: NavState, now: float, why: str) -> MagnetCommand | None:
+        """The next step of a routed move is not allowed for where the robot is now: route again
+        from the arm's MEASURED pose with the robot where it is, to the same target if it is
+        still allowed there, else to the pose for the robot's s now (one pose on, as
+        :meth:`_track` goes); at most ``max_reroutes`` times per move, then (or with no allowed
+        way) a HOLD and no command. Never a command checked only for where the robot was."""
+        final = self._route_final
+        self._vias, self._route_final, self._via_until = [], None, None
+        if final is None:
+            return self._refuse_move(state, now, why)
+        if self._reroutes >= self.options.max_reroutes:
+            return self._refuse_move(state, now, f"{why} (after {self._reroutes} re-routes of this move, max_reroutes)")
+        self._reroutes += 1
+        self.reroutes += 1
+        target, sense, rotating, reason = final
+        robot = np.asarray(state.position_mm, dtype=float)
+        if self._target_problem(target, robot) is not None and self._milestone is not None:
+            target = self._pose(self._milestone, state, sense)
+        bad = self._target_problem(target, robot)
+        if bad:
+            # rev16c F5: the re-pick can be the same pose (the keep window, the hysteresis): a
+            # clear planned HOLD, never a command only the validator would stop
+            return self._refuse_move(state, now, f"{why}; the pose for the robot's s now "
+                                                 f"({np.round(np.asarray(target.position_mm), 1).tolist()} mm) is {bad}")
+        log.warning("move_rerouted", why=why, attempt=self._reroutes, s_mm=round(float(state.s_mm), 3),
+                    target_mm=np.round(np.asarray(target.position_mm), 1).tolist(), frame_seq=state.seq)
+        # rev16c F6: where the arm starts this move, as _route_step has it: measured, else the
+        # last command (no telemetry), so the stall window starts once the arm can be there
+        frm = self._measured()
+        if frm is None and self._last is not None:
+            frm = np.asarray(self._last.position_mm, dtype=float)
+        self._rerouting = True
+        self._routing_now = False
+        try:
+            cmd = self._issue(target, state, now, sense, rotating, reason, counted=False)
+        finally:
+            self._rerouting = False
+            self._routing_now = True
+        if cmd is not None and not self._vias and self._route_final is None and self.phase is Phase.ACTIVE:
+            # the target straight from here: the route's end, as _route_step's last step
+            t = self._step_s(frm, cmd)
+            self._window_from = now + t
+            self._keep_until = state.t + t + self.options.keep_after_transit_s
+            self._history.clear()
+            self._history.append((state.t, state.s_mm))
+        return cmd
 
     def _step_s(self, frm: np.ndarray | None, cmd: MagnetCommand | None) -> float:
         """The time (s) the arm takes from ``frm`` to ``cmd``'s pose at the transit speeds."""
@@ -543,50 +687,69 @@ class PlannedActuation(MarginActuation):
             return np.asarray(self._start_pose_mm, dtype=float), np.array([0.0, 0.0, 1.0]), False
         return None
 
-    def _find_route(self, P0: np.ndarray, last_P: np.ndarray | None, P1: np.ndarray, robot: np.ndarray) -> list[np.ndarray] | None:
+    def request(self, what: str, state: NavState | None, now: float, goal: int | None = None) -> MagnetCommand | None:
+        """The base class's requests; on the event loop, so no route search (see _issue): a move
+        that needs one is deferred to the next fresh state. A new request replaces a deferred one."""
+        self._deferred = None
+        self._in_request = True
+        try:
+            return super().request(what, state, now, goal)
+        finally:
+            self._in_request = False
+
+    def _find_route(self, P0: np.ndarray, last_P: np.ndarray | None, P1: np.ndarray, robot: np.ndarray,
+                    search: bool = True) -> list[np.ndarray] | None:
         """Waypoints for the move P0 -> P1 with the robot at ``robot`` ([] for the straight move),
         or None when no checked way exists. ``P0`` is where the arm is; ``last_P`` the last
         command (the validator limits the first step from it), None before the first. Tried in
         order (cheap first: the hot path): the straight move, the straight move split into
         max_step_mm steps, a route precomputed at start-up to this target (from P0, from any of
-        its waypoints on (the arm stopped part-way), or through the pose it started from), and
-        last a route computed now from P0 (milliseconds), each checked for this robot."""
+        its waypoints on (the arm stopped part-way), or through the pose it started from), each
+        with its waypoints ``band_margin_mm`` inside the distance band (the robot may move before
+        a waypoint is commanded: each is re-checked then, :meth:`_route_step`); then a route
+        computed now from P0 (its waypoints lie that far inside the band by construction); last
+        the cheap ways again with the waypoints anywhere in the band."""
         lim = self._limits
 
-        def ok(chain: list[np.ndarray]) -> bool:
+        def ok(chain: list[np.ndarray], margin: float) -> bool:
             if last_P is not None and float(np.linalg.norm(chain[1] - last_P)) > lim.max_step_mm + 1e-6:
                 return False
             for w in chain[1:-1]:
-                if lim.waypoint_problem(w, robot):
+                if lim.waypoint_problem(w, robot, margin):
                     return False
             return all(lim.segment_problem(a, b, robot, check_step=k > 0) is None
                        for k, (a, b) in enumerate(zip(chain[:-1], chain[1:])))
 
         from vistad.twin.plan import _split, route
 
-        if ok([P0, P1]):
+        if ok([P0, P1], 0.0):
             return []
-        split = _split(P0, P1, lim.max_step_mm)
-        if ok([P0] + split):
-            return split[:-1]
+        chains = [[P0] + _split(P0, P1, lim.max_step_mm)]
         for (a, b), W in self._routes.items():
             if np.linalg.norm(self.plan.poses[b].position_mm - P1) > 1e-6:
                 continue
             Q = self._start_pose_mm if a == "start" else self.plan.poses[a].position_mm
             W = [np.asarray(w, dtype=float) for w in W]
-            chains = [[P0] + W[k:] + [P1] for k in range(len(W) + 1)]
+            chains += [[P0] + W[k:] + [P1] for k in range(len(W) + 1)]
             if Q is not None:
                 chains.append([P0, np.asarray(Q, dtype=float)] + W + [P1])
-            for chain in chains:
-                chain = [chain[0]] + [w for w in chain[1:] if np.linalg.norm(w - P0) > 1e-6]
-                if len(chain) >= 2 and ok(chain):
-                    return chain[1:-1]
-        try:
-            W = route(P0, P1, robot, lim, start_commanded=False)
-        except InputError:
-            return None
-        chain = [P0] + [np.asarray(w, dtype=float) for w in W] + [P1]
-        return W if ok(chain) else None
+        chains = [[c[0]] + [w for w in c[1:] if np.linalg.norm(w - P0) > 1e-6] for c in chains]
+        chains = [c for c in chains if len(c) >= 2]
+        margin = min(lim.band_margin_mm, 0.25 * (lim.max_distance_mm - lim.min_distance_mm))
+        for chain in chains:
+            if ok(chain, margin):
+                return chain[1:-1]
+        if search:   # never on the event loop (request()): worst ~12 ms quiet (twin.plan.route), more loaded
+            try:
+                W = [np.asarray(w, dtype=float) for w in route(P0, P1, robot, lim, start_commanded=False)]
+                if ok([P0] + W + [P1], 0.0):
+                    return W
+            except InputError:
+                pass
+        for chain in chains:
+            if ok(chain, 0.0):
+                return chain[1:-1]
+        return None
 
     def _refuse_move(self, state: NavState, now: float, why: str) -> MagnetCommand | None:
         """A move that cannot be made safely: a HOLD fault, rotation off where the arm is, paused
@@ -596,6 +759,7 @@ class PlannedActuation(MarginActuation):
         self.ctx.report_fault(Fault(source="actuation.planned", reason=f"move refused: {why}", level=FaultLevel.HOLD,
                                     t=float(now), detail={"s_mm": float(state.s_mm)}))
         self.phase = Phase.PAUSED
+        self._strategy_held = True   # the operator's resume after it counts afresh (F1)
         self._routing_now = True
         try:
             return self._halt(state, now, "move_refused")
@@ -630,10 +794,29 @@ class PlannedActuation(MarginActuation):
                                         detail={"pose": j, "s_mm": float(state.s_mm)}))
             self._outside_since = None
             self.phase = Phase.PAUSED
+            self._strategy_held = True
             return self._halt(state, now, "outside_stretch")
         return None
 
+    def _held_for_setback(self, state: NavState, now: float) -> MagnetCommand | None:
+        self._vias, self._route_final, self._via_until = [], None, None
+        self._transit_until = None
+        self._routing_now = True
+        try:
+            return self._halt(state, now, "pushed_back")
+        finally:
+            self._routing_now = False
+
     def _on_fresh_state(self, state: NavState, now: float) -> MagnetCommand | None:
+        if self._milestone is not None:
+            # rev16 F3: also while the arm travels or routes (a robot the flow pushes back then)
+            held = self._setback(state, now)
+            if held is not False:
+                return held
+        if self._deferred is not None:
+            # a request's move that needed a route search: driven again here, off the event loop
+            why, self._deferred = self._deferred, None
+            return self._begin(state, now, why)
         if self._vias or self._route_final is not None:
             if self._via_until is not None and now < self._via_until:
                 return None            # the arm is on its way to a waypoint; the robot waits

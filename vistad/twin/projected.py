@@ -112,6 +112,18 @@ class BranchMatch(NamedTuple):
     dist_px: float
 
 
+def back_out_reachable(off: BranchMatch, s_junction_mm: float, s_mm: float, dt_s: float, max_speed_mm_s: float, margin_mm: float) -> bool:
+    """Whether a robot last seen ``off.b_mm`` into a branch not taken (``dt_s`` ago) can be at
+    route arc length ``s_mm`` now: the way back runs through the junction (s_junction_mm), so
+    the path is b + |s - s_k| and must not exceed max_speed * dt + margin.
+
+    Why: a latched wrong turn is cleared only by on-route evidence the robot can have produced.
+    A brighter blob on the route (a distractor, a second robot, an instrument) near the
+    junction while the robot is still deep in the wrong branch would otherwise end the
+    off-route state, and the reverse policy's retry would then drive forward from the branch."""
+    return off.b_mm + abs(s_mm - s_junction_mm) <= max_speed_mm_s * max(0.0, dt_s) + margin_mm
+
+
 class ProjectedBranches:
     """The branches a route twin does NOT take, projected once like the route (pixels).
 

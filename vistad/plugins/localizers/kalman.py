@@ -79,7 +79,11 @@ detection after the burst still passes the gate (and the maneuver retry covers t
 first tested against the branches not taken at the junctions inside the gate's window; one
 that lies ``off_route_min_mm`` into a branch and nearer to it than to the route sets
 ``off_route``, and the filter restarts at that junction's s with v = 0 (the robot has to come
-back there) until a detection fits the route again.
+back there) until a detection fits the route again. While latched, only route candidates the
+robot can have reached from where it was last seen in the branch count (b + |s - s_k| <=
+``off_route_max_speed_mm_s`` * dt + ``off_route_clear_margin_mm``); the others neither clear
+the flag nor move or reinitialize the filter (a bright blob on the route near the junction is
+not the robot coming back).
 
 **Output**: the milestone localizer's NavState: ``milestone`` by the midpoint rule with hysteresis
 on the filtered s, ``tangent`` = ``twin.tangents[milestone]``, ``position_mm`` = c(s), plus
@@ -103,7 +107,7 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, milestone_with_hysteresis
+from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, back_out_reachable, milestone_with_hysteresis
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
 from vistad.types import Detection, NavState, SearchHint
@@ -178,6 +182,8 @@ class KalmanLocalizer:
         noise_window: int = field(default=30, metadata={"min": 2, "help": "detections averaged by the noise estimate (exponential window)"})
         off_route_min_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "route twin: how far into a branch not taken a detection must be to be off route"})
         off_route_margin_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "route twin: how much nearer to that branch than to the route it must be"})
+        off_route_max_speed_mm_s: float = field(default=20.0, metadata={"min": 0.0, "help": "route twin: largest believable speed back out of a wrong branch (a latched wrong turn clears only on route evidence reachable from where the robot was last seen in the branch)"})
+        off_route_clear_margin_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "route twin: added to off_route_max_speed * dt for that reach"})
 
     def __init__(self, options: KalmanLocalizer.Options, ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -226,7 +232,7 @@ class KalmanLocalizer:
         self._speed = SpeedTracker()
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
-        self.stats.update({"off_route_frames": 0, "off_route_entries": 0})
+        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0})
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -250,6 +256,7 @@ class KalmanLocalizer:
         self._noise_n = 0
         self._nearest: tuple[Detection, float] | None = None
         self._off: BranchMatch | None = None
+        self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
         self._speed.reset()
 
     @property
@@ -293,6 +300,10 @@ class KalmanLocalizer:
             wrong = self._wrong_turn(post, t, cands)
             if wrong is not None:
                 return self._off_route(frame_seq, t, *wrong)
+            if self._off is not None:
+                # latched: only route evidence the robot can have produced from the branch it
+                # was last seen in may clear it (nor move the filter, nor reinitialize it)
+                cands = self._back_out_candidates(post, t, cands)
         if cands:
             res = self._gated(post, t, cands, frame_seq)
             if o.adaptive_noise and self._nearest is not None:
@@ -523,6 +534,24 @@ class KalmanLocalizer:
                 return c, m
         return None
 
+    def _back_out_candidates(self, post: Estimate, t: float, cands: list[Detection]) -> list[Detection]:
+        """The candidates whose nearest route point (over the gate's window) the robot, last
+        seen ``_off.b_mm`` into the latched branch at ``_t_off``, can have reached through the
+        junction at ``off_route_max_speed_mm_s`` (twin/projected.py back_out_reachable)."""
+        assert self._off is not None
+        o = self.options
+        prior = self._predict(post, t)
+        half = max(o.window_min_mm, o.window_sigma * prior.s_std_mm)
+        s_k = self.branches.junction_s_mm(self._off.junction)
+        keep = []
+        for c in cands:
+            s_c, _ = self.projected.nearest_px(c.u_px, c.v_px, prior.s_mm - half, prior.s_mm + half)
+            if back_out_reachable(self._off, s_k, s_c, t - self._t_off, o.off_route_max_speed_mm_s, o.off_route_clear_margin_mm):
+                keep.append(c)
+            else:
+                self.stats["off_route_unconfirmed"] += 1
+        return keep
+
     def _off_route(self, seq: int, t: float, det: Detection, wrong: BranchMatch) -> NavState:
         """The robot is in a branch not taken: the filter restarts at that junction's s with
         v = 0 (where the robot must come back to), and the state is flagged."""
@@ -531,6 +560,7 @@ class KalmanLocalizer:
             log.warning("off_route", seq=seq, t=round(t, 4), junction=wrong.junction, edge=wrong.edge, into_mm=round(wrong.b_mm, 2))
         self.stats["off_route_frames"] += 1
         self._off = wrong
+        self._t_off = t
         self._start(seq, t, det, _clip(self.branches.junction_s_mm(wrong.junction), 0.0, self._L))
         return self._state(seq, t, det)
 

@@ -42,7 +42,12 @@ branches (at junctions within the reachable part of s). One that lies at least
 ``off_route_min_mm`` into a branch and nearer to it than to the route by
 ``off_route_margin_mm`` sets ``off_route`` (with the junction index, the edge and how far in);
 the state then holds s at that junction (the robot's way back to the route) until a detection
-fits the route again. The daemon holds on an off-route state and never commands from one.
+fits the route again. Every candidate of a frame is tested against the branches before one is
+chosen on the route (a brighter blob on the route must not hide the robot in a branch), and a
+latched wrong turn clears only on a route detection the robot can have reached from where it was
+last seen in the branch: b + |s - s_k| <= max_speed_mm_s * dt + reach_margin_mm (the way back
+runs through the junction); other route candidates are counted ``off_route_unconfirmed``.
+The daemon holds on an off-route state and never commands from one.
 
 **No detection** keeps the state; ``stale_age_s`` tells its age, ``confidence`` is 0 and
 ``uncertain`` is set once the age exceeds ``fresh_age_s``. Speeds come from
@@ -65,7 +70,7 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
-from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, milestone_with_hysteresis  # noqa: F401  (re-exported)
+from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, back_out_reachable, milestone_with_hysteresis  # noqa: F401  (re-exported)
 from vistad.types import Detection, NavState, SearchHint, as_vec3
 
 log = structlog.get_logger(__name__)
@@ -126,7 +131,7 @@ class MilestoneLocalizer:
         self._speed = SpeedTracker(instant_window_s=o.speed_window_s)
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
-        self.stats.update({"off_route_frames": 0, "off_route_entries": 0})
+        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0})
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -141,6 +146,7 @@ class MilestoneLocalizer:
         self._t_last = 0.0
         self._ambiguous = False
         self._off: BranchMatch | None = None
+        self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
         self._speed.reset()
 
     @property
@@ -164,20 +170,27 @@ class MilestoneLocalizer:
         reach = travel + o.reach_margin_mm
         lo, hi = self._s_mm - reach, self._s_mm + reach
         gate_px = o.max_offset_mm / self._mmpp[self._milestone]
+        if self.branches and cands:
+            # every candidate is tested against the branches BEFORE one is chosen on the route:
+            # a brighter on-route blob (a distractor) must not hide the robot in a wrong branch
+            wrong = self._wrong_turn(cands, lo, hi, gate_px)
+            if wrong is not None:
+                return self._off_route(frame_seq, t, *wrong)
         chosen: Detection | None = None
         match: _Match | None = None
         for c in cands:
             m = self._nearest(c.u_px, c.v_px, lo, hi)
-            if self.branches:
-                wrong = self._wrong_turn(c, lo, hi, gate_px)
-                if wrong is not None:
-                    return self._off_route(frame_seq, t, c, wrong)
             if m.dist_px <= gate_px:
+                if self._off is not None and not self._back_out_reachable(m.s_mm, t):
+                    # on the route, but not where the robot can be from the branch it was last
+                    # seen in: no evidence that it came back (the state stays off route)
+                    self.stats["off_route_unconfirmed"] += 1
+                    continue
                 chosen, match = c, m
                 break
             self.stats["rejected"] += 1
         jumped = False
-        if self._ambiguous and cands:
+        if self._ambiguous and cands and self._off is None:
             # the start was a guess between passes; the first detection that fits one pass only
             # settles it: keep the track if that pass is the tracked one, move there otherwise
             c0 = chosen if chosen is not None else cands[0]
@@ -230,10 +243,12 @@ class MilestoneLocalizer:
         return SearchHint(u_px=u, v_px=v, radius_px=radius_mm / self._mmpp[self._milestone], fresh=age <= o.fresh_age_s)
 
     # -- internals -------------------------------------------------------------------------------
-    def _wrong_turn(self, c: Detection, lo: float, hi: float, gate_px: float) -> BranchMatch | None:
-        """Does candidate c lie in a branch the route does not take (see ProjectedBranches.test)?
-        The route distance is taken over the reachable part widened by 5 mm, so a robot on the
-        route just outside the window never looks nearer to a branch than to the route."""
+    def _wrong_turn(self, cands: list[Detection], lo: float, hi: float, gate_px: float) -> tuple[Detection, BranchMatch] | None:
+        """The most confident candidate (``cands`` is sorted) that lies in a branch the route
+        does not take (see ProjectedBranches.test), with its match, or None. ALL candidates are
+        tested, whatever fits the route. The route distance is taken over the reachable part
+        widened by 5 mm, so a robot on the route just outside the window never looks nearer to
+        a branch than to the route."""
         o = self.options
         assert self._milestone is not None
         latched = None if self._off is None else (self._off.junction, self._off.edge)
@@ -241,9 +256,21 @@ class MilestoneLocalizer:
             return None  # no junction within reach: nothing to test (most frames)
         mmpp = self._mmpp[self._milestone]
         wide = max(5.0, 2.0 * o.off_route_min_mm)
-        _, d_route = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
-        return self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm, gate_px=gate_px,
-                                  min_into_mm=o.off_route_min_mm, margin_px=o.off_route_margin_mm / mmpp, latched=latched)
+        for c in cands:
+            _, d_route = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
+            m = self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm, gate_px=gate_px,
+                                   min_into_mm=o.off_route_min_mm, margin_px=o.off_route_margin_mm / mmpp, latched=latched)
+            if m is not None:
+                return c, m
+        return None
+
+    def _back_out_reachable(self, s_mm: float, t: float) -> bool:
+        """While latched off route: can the robot, last seen ``_off.b_mm`` into the branch at
+        ``_t_off``, be on the route at s now (max_speed_mm_s, through the junction)?"""
+        assert self._off is not None
+        o = self.options
+        return back_out_reachable(self._off, self.branches.junction_s_mm(self._off.junction), s_mm, t - self._t_off,
+                                  o.max_speed_mm_s, o.reach_margin_mm)
 
     def _off_route(self, seq: int, t: float, det: Detection, wrong: BranchMatch) -> NavState:
         """The robot is in a branch not taken: the state holds at that junction's s, flagged."""
@@ -252,6 +279,7 @@ class MilestoneLocalizer:
             log.warning("off_route", seq=seq, t=round(t, 4), junction=wrong.junction, edge=wrong.edge, into_mm=round(wrong.b_mm, 2))
         self.stats["off_route_frames"] += 1
         self._off = wrong
+        self._t_off = t
         s_k = self.branches.junction_s_mm(wrong.junction)
         prev = self._milestone
         self._milestone = milestone_with_hysteresis(self._ms, prev, s_k, self.options.hysteresis_mm)

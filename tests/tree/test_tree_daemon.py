@@ -18,6 +18,7 @@ from vistad.loop.daemon import Daemon, InlineExecutor
 async def test_off_route_holds_and_never_commands(tmp_path):
     path = fakes.write_bench(tmp_path, localizer={"use": "wrong_turn"}, daemon={"max_run_s": 12.0},
                              output={"use": ["null", "recording"], "recording": {"path": "rec.jsonl"}})
+    fakes_route.route_twin().save(tmp_path / "twin.json")   # a route with junction 0 / branch edge 2
     cfg = load_config(path, extra_plugins=(fakes, fakes_route))
     d = Daemon(cfg, executor=InlineExecutor())
     with structlog.testing.capture_logs() as logs:

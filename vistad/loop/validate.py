@@ -126,7 +126,7 @@ def state_problem(state: Any, twin: Any, frame: Frame | None = None, hysteresis_
     from), else what is wrong with it: finite numbers (its time too: every freshness test
     subtracts it), a stale age >= 0, a confidence in [0, 1], the frame's number and time, an s on
     the twin, a milestone that agrees with s (within the localizer's hysteresis and 1 mm), a
-    position near the centerline."""
+    position near the centerline; and its off-route fields (:func:`off_route_problem`)."""
     if not isinstance(state, NavState):
         return f"returned {type(state).__name__}, expected a NavState"
     if not is_finite(state.s_mm, state.position_mm, state.tangent, state.stale_age_s, state.t, state.confidence):
@@ -153,4 +153,41 @@ def state_problem(state: Any, twin: Any, frame: Frame | None = None, hysteresis_
                 return f"returned milestone {m} (s = {ms[m]:.1f} mm) for a robot at s = {state.s_mm:.1f} mm"
         if float(np.linalg.norm(np.subtract(state.position_mm, twin.point_at(state.s_mm)))) > 50.0:
             return f"returned a position {list(state.position_mm)} mm far off the twin centerline"
+    return off_route_problem(state, twin)
+
+
+def _index(x: Any) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def off_route_problem(state: NavState, twin: Any) -> str | None:
+    """What is wrong with a state's off-route fields (#17), or None: ``off_route`` a bool; when
+    true, the twin has a route, ``off_route_junction`` indexes its ``route.junctions``,
+    ``off_route_edge`` is one of that junction's branches not taken and ``off_route_mm`` is None
+    or a finite distance >= 0; when false, no junction/edge/distance. Why: the off-route policy
+    builds its reverse command from the junction and the edge (loop/offroute.py), and a state
+    that says neither clearly "on" nor "off" must not reach the gate that forbids commands from
+    off-route states."""
+    off = state.off_route
+    if not isinstance(off, (bool, np.bool_)):
+        return f"returned off_route = {off!r}, expected true or false"
+    k, edge, into = state.off_route_junction, state.off_route_edge, state.off_route_mm
+    if not off:
+        if k is not None or edge is not None or into is not None:
+            return f"returned off_route = false with an off-route junction/edge/distance ({k!r}, {edge!r}, {into!r})"
+        return None
+    junctions = ((getattr(twin, "route", None) or {}).get("junctions") or []) if twin is not None else []
+    if twin is not None and not junctions:
+        return "returned off_route = true on a twin without route junctions"
+    if not _index(k) or (twin is not None and not 0 <= int(k) < len(junctions)):
+        span = f"0..{len(junctions) - 1}" if junctions else "an index into route.junctions"
+        return f"returned off_route_junction = {k!r}, expected {span}"
+    if not _index(edge):
+        return f"returned off_route_edge = {edge!r}, expected a graph edge id (integer)"
+    if twin is not None:
+        others = [o.get("edge") for o in junctions[int(k)].get("other_edges") or []]
+        if int(edge) not in others:
+            return f"returned off_route_edge = {edge} at junction {k}, expected one of its branches not taken {others}"
+    if into is not None and (isinstance(into, bool) or not isinstance(into, (int, float, np.floating)) or not math.isfinite(into) or into < 0.0):
+        return f"returned off_route_mm = {into!r}, expected a finite distance >= 0"
     return None

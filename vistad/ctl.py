@@ -3,6 +3,7 @@
     vistad ctl status                 the state, its reason in plain words and the action
     vistad ctl resume                 (arm, start, pause, resume, reverse, stop, acknowledge)
     vistad ctl goal 7                 head for milestone 7
+    vistad ctl goal --node 5          head for node 5 of the vessel tree (a route twin; `vistad twin show` numbers them)
     vistad ctl reload                 re-read the config (between navigations only)
 
 The address and the token come from the same config the daemon runs (``-c``/``--set`` as for
@@ -30,9 +31,11 @@ TIMEOUT_S = 5.0
 def register(subparsers) -> None:
     from vistad.cli import _add_config_arg
 
-    p = subparsers.add_parser("ctl", help="send a request to a running daemon (status, arm, start, pause, resume, reverse, stop, acknowledge, goal N, reload)")
+    p = subparsers.add_parser("ctl", help="send a request to a running daemon (status, arm, start, pause, resume, reverse, stop, acknowledge, goal N | goal --node ID, reload)")
     p.add_argument("request", choices=("status", *REQUESTS, "goal", "reload"), help="what to ask")
     p.add_argument("milestone", nargs="?", type=int, help="goal: the milestone index (0..N-1, as the panel shows it)")
+    p.add_argument("--node", type=int, default=None, metavar="ID",
+                   help="goal: a node id of the vessel tree on the route (a route twin; `vistad twin show` draws the ids) instead of a milestone")
     _add_config_arg(p, layered=True)
     p.add_argument("--url", default=None, help="the API's base URL (default: from [api] host and port)")
     p.add_argument("--token-file", type=Path, default=None, help="the bearer token file (default: [api] token_file)")
@@ -101,10 +104,13 @@ def _json(raw: bytes) -> dict[str, Any]:
 def cmd_ctl(args: argparse.Namespace) -> int:
     url, token_file = endpoint(args)
     what = args.request
-    if what == "goal" and args.milestone is None:
-        raise InputError("vistad ctl goal: expected a milestone index (e.g. `vistad ctl goal 7`)")
-    if what != "goal" and args.milestone is not None:
-        raise InputError(f"vistad ctl {what}: takes no milestone (only `goal N` does)")
+    node = getattr(args, "node", None)
+    if what == "goal" and args.milestone is None and node is None:
+        raise InputError("vistad ctl goal: expected a milestone index or --node ID (e.g. `vistad ctl goal 7`, `vistad ctl goal --node 5`)")
+    if what == "goal" and args.milestone is not None and node is not None:
+        raise InputError(f"vistad ctl goal: expected a milestone index OR --node ID, not both (got {args.milestone} and --node {node})")
+    if what != "goal" and (args.milestone is not None or node is not None):
+        raise InputError(f"vistad ctl {what}: takes no milestone or node (only `goal N` / `goal --node ID` do)")
     if what == "status":
         status, body = call(url, "GET", "/api/state")
         if status != 200:
@@ -113,7 +119,8 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         return 0
     token = read_token(token_file)
     path = "/api/reload" if what == "reload" else f"/api/{what}"
-    status, body = call(url, "POST", path, token, {"milestone": args.milestone} if what == "goal" else None)
+    goal_body = ({"node": node} if node is not None else {"milestone": args.milestone}) if what == "goal" else None
+    status, body = call(url, "POST", path, token, goal_body)
     if args.json:
         print(json.dumps(body, indent=1))
     if status == 401:
@@ -127,7 +134,8 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         print(f"vistad ctl: {what} refused: {body.get('error') or body.get('result')} (state {body.get('state', '?')})", file=sys.stderr)
         return 1
     if not args.json:
-        print(f"vistad ctl: {what}{'' if args.milestone is None else ' ' + str(args.milestone)}: {body.get('result', 'ok')}; state {body.get('state', '?')}")
+        target = "" if what != "goal" else (f" node {node}" if node is not None else f" {args.milestone}")
+        print(f"vistad ctl: {what}{target}: {body.get('result', 'ok')}; state {body.get('state', '?')}")
     return 0
 
 

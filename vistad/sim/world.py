@@ -49,6 +49,7 @@ from vistad.sim.field import (
     relate_to_tangent,
     sample_field,
 )
+from vistad.sim import branching
 from vistad.sim.branching import BranchedPath
 from vistad.sim.phantoms import PHANTOMS, TREE_PHANTOMS, get_phantom
 from vistad.types import ArmTelemetry, RotorTelemetry, is_finite
@@ -116,6 +117,13 @@ class WorldOptions:
     field_tolerance_mm: float = field(
         default=0.25, metadata={"min": 0.0, "help": "re-sample the field after this much robot or magnet motion"}
     )
+    # tree phantoms only: the branch choice at a junction (sim/branching.py, docs/trees.md)
+    branch_alignment_weight: float = field(
+        default=branching.ALIGNMENT_WEIGHT, metadata={"min": 0.0, "max": 1.0, "help": "tree: weight w of the field's push vs the heading at a junction [E]"}
+    )
+    branch_temperature: float = field(
+        default=branching.TEMPERATURE, metadata={"min": 0.001, "max": 10.0, "help": "tree: tau of P(branch) ~ exp(cos / tau); larger = more random [E]"}
+    )
 
     def __post_init__(self) -> None:
         # What config validation (vistad.options, from the metadata) already covers, checked
@@ -128,6 +136,8 @@ class WorldOptions:
             raise ValueError(f"chirality = {self.chirality}: expected 1 or -1")
         if not 0.0 <= self.stall_efficiency <= 1.0 or self.start_s_mm < 0.0:
             raise ValueError("stall_efficiency must be in [0, 1] and start_s_mm >= 0")
+        if not (0.0 <= self.branch_alignment_weight <= 1.0 and 0.001 <= self.branch_temperature <= 10.0):
+            raise ValueError("branch_alignment_weight must be in [0, 1] and branch_temperature in [0.001, 10]")
 
     @classmethod
     def from_settings(cls, settings: Any, source: str | Path | None = None) -> WorldOptions:
@@ -193,7 +203,8 @@ class World:
         o = options or WorldOptions()
         self.options = o
         # a tree phantom (#17): the current inlet-to-leaf path, switched at junctions (sim/branching.py)
-        self.branching = BranchedPath(TREE_PHANTOMS[o.phantom], o.seed) if o.phantom in TREE_PHANTOMS else None
+        self.branching = (BranchedPath(TREE_PHANTOMS[o.phantom], o.seed, alignment_weight=o.branch_alignment_weight, temperature=o.branch_temperature)
+                          if o.phantom in TREE_PHANTOMS else None)
         self.phantom = self.branching.phantom if self.branching is not None else get_phantom(o.phantom)
         self.length_mm = self.phantom.length_mm
         if o.start_s_mm > self.length_mm:

@@ -8,6 +8,8 @@ from an off-route state other than the deliberate reverse.
     .venv/bin/python bench/tree.py                          # every leaf x seeds 0..9, 2 workers
     .venv/bin/python bench/tree.py --leaves 4 --seeds 0 --jobs 1
     .venv/bin/python bench/tree.py --aim-mm 0               # no aiming before junctions: wrong turns are common
+    .venv/bin/python bench/tree.py --alignment-weight 0.3 --temperature 0.2 --seeds 100-109   # other branch physics
+    .venv/bin/python bench/tree.py --config etc/examples/tree_v.toml --leaves 2,4,5 --seeds 200-209   # held-out tree
 
 Each run is etc/examples/tree.toml as the bench tests run configs (free UDP ports, inline
 rendering, recording to a temp folder: the recording is what "no command from an off-route
@@ -26,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.tree.closed_loop import run_one  # noqa: E402
+from tests.tree.closed_loop import CONFIG, run_one  # noqa: E402
 
 
 def main() -> int:
@@ -37,6 +39,9 @@ def main() -> int:
     ap.add_argument("--retries", type=int, default=3, help="[navigation] off_route_retries")
     ap.add_argument("--max-run-s", type=float, default=400.0, help="virtual seconds before a run ends as a failure")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--config", default=CONFIG, help="the bench config (etc/examples/tree_v.toml: the held-out tree)")
+    ap.add_argument("--alignment-weight", type=float, default=None, help="[sim] branch_alignment_weight (default: the config's)")
+    ap.add_argument("--temperature", type=float, default=None, help="[sim] branch_temperature (default: the config's)")
     ap.add_argument("--json", type=Path, default=None, help="write every run's row here")
     args = ap.parse_args()
     if "-" in args.seeds:
@@ -46,11 +51,13 @@ def main() -> int:
         seeds = [int(x) for x in args.seeds.split(",")]
     leaves = [int(x) for x in args.leaves.split(",")]
     jobs = [(leaf, seed) for leaf in leaves for seed in seeds]
+    sim = {k: v for k, v in (("branch_alignment_weight", args.alignment_weight), ("branch_temperature", args.temperature)) if v is not None}
+    print(f"config {args.config}, [sim] {sim or 'as configured'}, aim {args.aim_mm:g} mm, retries {args.retries}, seeds {args.seeds}, leaves {args.leaves}")
     w0 = time.perf_counter()
     rows = []
     print(f"{'leaf':>4} {'seed':>4} {'result':<9} {'reached':<7} {'nav s':>6} {'wrong':>5} {'flag':>4} {'rev':>3} {'retry':>5} {'off fr':>6} {'bad cmd':>7} {'wall s':>6}  choices")
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        futs = [pool.submit(run_one, leaf, seed, args.aim_mm, args.retries, args.max_run_s) for leaf, seed in jobs]
+        futs = [pool.submit(run_one, leaf, seed, args.aim_mm, args.retries, args.max_run_s, args.config, sim) for leaf, seed in jobs]
         for f in futs:
             r = f.result()
             rows.append(r)

@@ -11,8 +11,10 @@ from pathlib import Path
 CONFIG = "etc/examples/tree.toml"
 
 
-def run_one(leaf: int, seed: int, aim_mm: float = 5.0, retries: int = 3, max_run_s: float = 400.0, config: str = CONFIG) -> dict:
-    """One closed-loop run to node ``leaf`` (see :func:`judge` for the row it returns)."""
+def run_one(leaf: int, seed: int, aim_mm: float = 5.0, retries: int = 3, max_run_s: float = 400.0, config: str = CONFIG,
+            sim: dict | None = None) -> dict:
+    """One closed-loop run to node ``leaf`` (see :func:`judge` for the row it returns); ``sim``:
+    extra ``[sim]`` keys (the branch-choice physics of a variant, e.g. branch_temperature)."""
     import looptime
 
     from tests.bench.test_closed_loop import REPO, bench_config
@@ -20,7 +22,7 @@ def run_one(leaf: int, seed: int, aim_mm: float = 5.0, retries: int = 3, max_run
     from vistad.loop.daemon import Daemon, InlineExecutor
 
     vlog.configure("error", "console")
-    cfg = bench_config(REPO / config, daemon={"max_run_s": max_run_s}, sim={"seed": seed},
+    cfg = bench_config(REPO / config, daemon={"max_run_s": max_run_s}, sim={**(sim or {}), "seed": seed},
                        navigation={"target": leaf, "junction_aim_mm": aim_mm, "off_route": "reverse", "off_route_retries": retries})
     loop = looptime.new_event_loop(start=0.0, noop_cycles=1)
     w0 = time.perf_counter()

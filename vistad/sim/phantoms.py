@@ -413,7 +413,22 @@ def _tree_y2() -> TreePhantom:
     return TreePhantom("tree", (trunk, a, b, c, d), description="trunk, two bifurcations, four ends (~110 x 35 x 6 mm)")
 
 
-TREE_PHANTOMS: dict[str, TreePhantom] = {t.name: t for t in (_tree_y2(),)}
+def _tree_v() -> TreePhantom:
+    # HELD OUT (docs/trees.md "Variants"): not used to develop anything, only to check it. Other
+    # lengths, radii and split angles than "tree", asymmetric splits (22/42 and 24/40 deg),
+    # the second bifurcation on the branch that turns the other way (toward -y), a trunk that
+    # curves down and a leaf (B) that bends back hard
+    trunk = TreeBranch("T", "inlet", "J1", (0.0, 0.0, 0.0), 5.0, 38.0, -1.0 / 120.0, radius_mm=1.35)
+    j1, h1 = trunk.end_point(), trunk.end_heading_deg()
+    a = TreeBranch("A", "J1", "J2", j1, h1 - 22.0, 42.0, 1.0 / 90.0, z_slope=-0.04, radius_mm=1.1)
+    b = TreeBranch("B", "J1", "E_B", j1, h1 + 42.0, 32.0, -1.0 / 45.0, z_slope=0.05, radius_mm=1.0)
+    j2, h2 = a.end_point(), a.end_heading_deg()
+    c = TreeBranch("C", "J2", "E_C", j2, h2 + 24.0, 30.0, 0.0, z_slope=0.06, radius_mm=0.95)
+    d = TreeBranch("D", "J2", "E_D", j2, h2 - 40.0, 28.0, 1.0 / 60.0, z_slope=-0.06, radius_mm=0.95)
+    return TreePhantom("tree_v", (trunk, a, b, c, d), description="held-out variant: asymmetric splits, second bifurcation on the -y branch")
+
+
+TREE_PHANTOMS: dict[str, TreePhantom] = {t.name: t for t in (_tree_y2(), _tree_v())}
 
 
 def get_tree_phantom(name: str) -> TreePhantom:

@@ -541,7 +541,9 @@ class KalmanLocalizer:
         assert self._off is not None
         o = self.options
         prior = self._predict(post, t)
-        half = max(o.window_min_mm, o.window_sigma * prior.s_std_mm)
+        # widened like the wrong-turn test's route distance: a candidate beyond the gate's window
+        # must not be clamped to its edge (and so look nearer to the junction than it is)
+        half = max(o.window_min_mm, o.window_sigma * prior.s_std_mm) + max(5.0, 2.0 * o.off_route_min_mm)
         s_k = self.branches.junction_s_mm(self._off.junction)
         keep = []
         for c in cands:

@@ -85,3 +85,32 @@ def test_only_a_distractor_on_route_does_not_clear_off_route(kind):
         st = loc.update(k, k / 15.0, [det((x, 0, 0), 0.9)]); k += 1
         flags.append(st.off_route)
     assert not any(flags[3:]) and st.s_mm < 43.0, (flags, st.s_mm)
+
+
+@pytest.mark.parametrize("kind", ["milestone", "kalman"])
+def test_a_blob_parked_in_the_branch_is_not_a_wrong_turn(kind):
+    """Seen on the bench (tree_v, variant physics): every candidate is tested against the
+    branches, so a blob parked 5 mm into the branch not taken flagged a wrong turn as soon as
+    the robot neared the junction on the route, and the reverse policy spent its retries on it.
+    The robot cannot be there (it is millimetres away on the route), so it stays on route; the
+    robot really entering the branch is still flagged, with the blob still there."""
+    loc, proj = make(kind, route_twin())
+    rng = np.random.default_rng(6)
+    k = 0
+
+    def det(p, conf):
+        u, v = proj.project(np.asarray(p, dtype=float))
+        return Detection(float(u + rng.normal(0, 0.3)), float(v + rng.normal(0, 0.3)), conf)
+
+    parked = (50 + 5.0 * math.cos(ANGLE), 5.0 * math.sin(ANGLE), 0)
+    flags = []
+    for x in along(30.0, 49.0):   # up to 1 mm before the junction, the parked blob brighter
+        st = loc.update(k, k / 15.0, [det(parked, 0.97), det((x, 0, 0), 0.9)]); k += 1
+        flags.append(st.off_route)
+    assert not any(flags), f"a parked blob flagged as a wrong turn: {flags}"
+    assert loc.stats["off_route_unreachable"] > 0
+    flags = []
+    for b in along(0.0, 8.0):
+        st = loc.update(k, k / 15.0, [det(parked, 0.97), det((50 + b * math.cos(ANGLE), b * math.sin(ANGLE) + 0.0, 0), 0.9)]); k += 1
+        flags.append((round(b, 2), st.off_route))
+    assert all(f for b, f in flags if b >= 4.0), f"the robot's own wrong turn missed: {flags}"

@@ -11,7 +11,7 @@ the tests on the true s.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from typing import Any, TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -124,6 +124,19 @@ def back_out_reachable(off: BranchMatch, s_junction_mm: float, s_mm: float, dt_s
     return off.b_mm + abs(s_mm - s_junction_mm) <= max_speed_mm_s * max(0.0, dt_s) + margin_mm
 
 
+def branch_reachable(branches: "ProjectedBranches", m: BranchMatch, from_mm: Any, dt_s: float, max_speed_mm_s: float, margin_mm: float) -> bool:
+    """Whether a robot last at ``from_mm`` (twin mm: the state's position on the route) ``dt_s``
+    ago can be where branch match ``m`` puts it now: the straight distance (never more than the
+    way there, so the robot's own entry always passes) within max_speed * dt + margin.
+
+    Why: every candidate is tested against the branches (a brighter blob on the route must not
+    hide a wrong turn), so a blob parked in a branch not taken (a distractor, an instrument) would
+    otherwise be a wrong turn whenever the robot nears that junction, and with the reverse policy
+    spend its retries."""
+    q = branches.point_mm(m.junction, m.edge, m.b_mm)
+    return float(np.linalg.norm(q - np.asarray(from_mm, dtype=float))) <= max_speed_mm_s * max(0.0, dt_s) + margin_mm
+
+
 class ProjectedBranches:
     """The branches a route twin does NOT take, projected once like the route (pixels).
 
@@ -135,6 +148,7 @@ class ProjectedBranches:
 
     def __init__(self, twin: "Twin", projection: "Projection", step_mm: float) -> None:
         self._items: list[tuple[int, int, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._xyz: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}   # (junction, edge) -> (b mm, twin mm points)
         route = getattr(twin, "route", None) or {}
         for k, j in enumerate(route.get("junctions") or []):
             for o in j.get("other_edges") or []:
@@ -150,6 +164,7 @@ class ProjectedBranches:
                     raise InputError("registration projects part of a branch of the route twin to non-finite pixels; check the registration file")
                 d = np.diff(uv, axis=0)
                 self._items.append((k, int(o["edge"]), float(j["s_mm"]), b, uv, uv[:-1], d, np.maximum((d**2).sum(axis=1), 1e-12)))
+                self._xyz[(k, int(o["edge"]))] = (b, xyz)
 
     def __bool__(self) -> bool:
         return bool(self._items)
@@ -178,6 +193,11 @@ class ProjectedBranches:
         if latched is not None:
             return True
         return any(s_lo <= item[2] <= s_hi for item in self._items)
+
+    def point_mm(self, junction: int, edge: int, b_mm: float) -> np.ndarray:
+        """The twin-frame point ``b_mm`` along branch ``edge`` of route junction ``junction``."""
+        b, xyz = self._xyz[(junction, edge)]
+        return np.array([np.interp(b_mm, b, xyz[:, q]) for q in range(3)])
 
     def junction_s_mm(self, k: int) -> float:
         for kk, _e, s_k, *_ in self._items:

@@ -83,7 +83,10 @@ back there) until a detection fits the route again. While latched, only route ca
 robot can have reached from where it was last seen in the branch count (b + |s - s_k| <=
 ``off_route_max_speed_mm_s`` * dt + ``off_route_clear_margin_mm``); the others neither clear
 the flag nor move or reinitialize the filter (a bright blob on the route near the junction is
-not the robot coming back).
+not the robot coming back). Conversely a candidate in a branch (other than the latched one) sets
+``off_route`` only if the robot can have got there from the posterior's position (straight
+distance <= ``off_route_max_speed_mm_s`` * dt + ``off_route_clear_margin_mm`` +
+``off_route_min_mm``): a blob parked in a branch is not a wrong turn.
 
 **Output**: the milestone localizer's NavState: ``milestone`` by the midpoint rule with hysteresis
 on the filtered s, ``tangent`` = ``twin.tangents[milestone]``, ``position_mm`` = c(s), plus
@@ -107,7 +110,7 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, back_out_reachable, milestone_with_hysteresis
+from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, back_out_reachable, branch_reachable, milestone_with_hysteresis
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
 from vistad.types import Detection, NavState, SearchHint
@@ -182,7 +185,7 @@ class KalmanLocalizer:
         noise_window: int = field(default=30, metadata={"min": 2, "help": "detections averaged by the noise estimate (exponential window)"})
         off_route_min_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "route twin: how far into a branch not taken a detection must be to be off route"})
         off_route_margin_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "route twin: how much nearer to that branch than to the route it must be"})
-        off_route_max_speed_mm_s: float = field(default=20.0, metadata={"min": 0.0, "help": "route twin: largest believable speed back out of a wrong branch (a latched wrong turn clears only on route evidence reachable from where the robot was last seen in the branch)"})
+        off_route_max_speed_mm_s: float = field(default=20.0, metadata={"min": 0.0, "help": "route twin: largest believable robot speed for the wrong-turn tests (into a branch from the state; back out of it to clear a latched wrong turn)"})
         off_route_clear_margin_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "route twin: added to off_route_max_speed * dt for that reach"})
 
     def __init__(self, options: KalmanLocalizer.Options, ctx: PluginContext) -> None:
@@ -232,7 +235,7 @@ class KalmanLocalizer:
         self._speed = SpeedTracker()
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
-        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0})
+        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0})
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -530,8 +533,13 @@ class KalmanLocalizer:
             m = self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm,
                                    gate_px=o.max_offset_mm / mmpp, min_into_mm=o.off_route_min_mm,
                                    margin_px=o.off_route_margin_mm / mmpp, latched=latched)
-            if m is not None:
-                return c, m
+            if m is None:
+                continue
+            if (m.junction, m.edge) != latched and not branch_reachable(self.branches, m, self._point(post.s_mm), t - post.t,
+                                                                        o.off_route_max_speed_mm_s, o.off_route_clear_margin_mm + o.off_route_min_mm):
+                self.stats["off_route_unreachable"] += 1   # a blob parked in a branch, not the robot entering it
+                continue
+            return c, m
         return None
 
     def _back_out_candidates(self, post: Estimate, t: float, cands: list[Detection]) -> list[Detection]:

@@ -47,6 +47,9 @@ chosen on the route (a brighter blob on the route must not hide the robot in a b
 latched wrong turn clears only on a route detection the robot can have reached from where it was
 last seen in the branch: b + |s - s_k| <= max_speed_mm_s * dt + reach_margin_mm (the way back
 runs through the junction); other route candidates are counted ``off_route_unconfirmed``.
+Conversely a branch candidate sets ``off_route`` only if the robot can have got there from the
+state's position (straight distance <= max_speed_mm_s * dt + reach_margin_mm + off_route_min_mm;
+else counted ``off_route_unreachable``): a blob parked in a branch is not a wrong turn.
 The daemon holds on an off-route state and never commands from one.
 
 **No detection** keeps the state; ``stale_age_s`` tells its age, ``confidence`` is 0 and
@@ -70,7 +73,7 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
-from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, back_out_reachable, milestone_with_hysteresis  # noqa: F401  (re-exported)
+from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, back_out_reachable, branch_reachable, milestone_with_hysteresis  # noqa: F401  (re-exported)
 from vistad.types import Detection, NavState, SearchHint, as_vec3
 
 log = structlog.get_logger(__name__)
@@ -131,7 +134,7 @@ class MilestoneLocalizer:
         self._speed = SpeedTracker(instant_window_s=o.speed_window_s)
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
-        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0})
+        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0})
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -173,7 +176,7 @@ class MilestoneLocalizer:
         if self.branches and cands:
             # every candidate is tested against the branches BEFORE one is chosen on the route:
             # a brighter on-route blob (a distractor) must not hide the robot in a wrong branch
-            wrong = self._wrong_turn(cands, lo, hi, gate_px)
+            wrong = self._wrong_turn(cands, lo, hi, gate_px, t)
             if wrong is not None:
                 return self._off_route(frame_seq, t, *wrong)
         chosen: Detection | None = None
@@ -243,12 +246,15 @@ class MilestoneLocalizer:
         return SearchHint(u_px=u, v_px=v, radius_px=radius_mm / self._mmpp[self._milestone], fresh=age <= o.fresh_age_s)
 
     # -- internals -------------------------------------------------------------------------------
-    def _wrong_turn(self, cands: list[Detection], lo: float, hi: float, gate_px: float) -> tuple[Detection, BranchMatch] | None:
+    def _wrong_turn(self, cands: list[Detection], lo: float, hi: float, gate_px: float, t: float) -> tuple[Detection, BranchMatch] | None:
         """The most confident candidate (``cands`` is sorted) that lies in a branch the route
         does not take (see ProjectedBranches.test), with its match, or None. ALL candidates are
-        tested, whatever fits the route. The route distance is taken over the reachable part
-        widened by 5 mm, so a robot on the route just outside the window never looks nearer to
-        a branch than to the route."""
+        tested, whatever fits the route; one that is not in the latched branch must also be
+        reachable from the state's position (twin/projected.py branch_reachable: within
+        max_speed_mm_s * dt + reach_margin_mm + off_route_min_mm, straight): a blob parked in a
+        branch is no wrong turn while the robot is still millimetres away on the route. The
+        route distance is taken over the reachable part widened by 5 mm, so a robot on the
+        route just outside the window never looks nearer to a branch than to the route."""
         o = self.options
         assert self._milestone is not None
         latched = None if self._off is None else (self._off.junction, self._off.edge)
@@ -260,8 +266,13 @@ class MilestoneLocalizer:
             _, d_route = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
             m = self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm, gate_px=gate_px,
                                    min_into_mm=o.off_route_min_mm, margin_px=o.off_route_margin_mm / mmpp, latched=latched)
-            if m is not None:
-                return c, m
+            if m is None:
+                continue
+            if (m.junction, m.edge) != latched and not branch_reachable(self.branches, m, self.twin.point_at(self._s_mm), t - self._t_last,
+                                                                        o.max_speed_mm_s, o.reach_margin_mm + o.off_route_min_mm):
+                self.stats["off_route_unreachable"] += 1
+                continue
+            return c, m
         return None
 
     def _back_out_reachable(self, s_mm: float, t: float) -> bool:

@@ -34,10 +34,13 @@ def test_distractor_on_route_does_not_clear_off_route(kind):
 
 
 @pytest.mark.parametrize("kind", ["milestone", "kalman"])
-def test_distractor_on_route_does_not_hide_the_wrong_turn(kind):
+@pytest.mark.parametrize("before_mm", [2.0, 3.5])
+def test_distractor_on_route_does_not_hide_the_wrong_turn(kind, before_mm):
     """The same from the entry: with a brighter on-route blob near the junction in every frame,
     a robot driven 8 mm into the wrong branch is never flagged (milestone tests candidates in
-    confidence order and stops at the first that fits the route)."""
+    confidence order and stops at the first that fits the route). At 3.5 mm before the junction
+    the blob captures the milestone state, and every branch detection looks 'unreachable' from
+    it (rev17c item 1: fc1f870 skipped them all as parked); every frame from 4 mm in is flagged."""
     loc, proj = make(kind, route_twin())
     rng = np.random.default_rng(4)
     k = 0
@@ -48,9 +51,9 @@ def test_distractor_on_route_does_not_hide_the_wrong_turn(kind):
         loc.update(k, k / 15.0, [det((x, 0, 0), 0.9)]); k += 1
     flags = []
     for b in along(0.0, 8.0):
-        st = loc.update(k, k / 15.0, [det((48.0, 0, 0), 0.95), det((50 + b * math.cos(ANGLE), b * math.sin(ANGLE), 0), 0.9)]); k += 1
-        flags.append(st.off_route)
-    assert any(flags[-5:]), "a robot 6-8 mm into the wrong branch never flagged"
+        st = loc.update(k, k / 15.0, [det((50.0 - before_mm, 0, 0), 0.95), det((50 + b * math.cos(ANGLE), b * math.sin(ANGLE), 0), 0.9)]); k += 1
+        flags.append((round(float(b), 2), st.off_route))
+    assert all(f for b, f in flags if b >= 4.0), f"a robot 4-8 mm into the wrong branch not flagged: {flags}"
 
 
 @pytest.mark.parametrize("kind", ["milestone", "kalman"])

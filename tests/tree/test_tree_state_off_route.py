@@ -57,7 +57,7 @@ def test_off_route_on_a_twin_without_a_route_is_refused():
 
 @pytest.mark.looptime
 @pytest.mark.parametrize("lie, words", [("junction", "off_route_junction = 5"), ("edge", "off_route_edge = 9"), ("bool", "off_route = 'yes'"),
-                                        ("silent", "off_route = false with")])
+                                        ("mm", "off_route_mm = nan"), ("silent", "off_route = false with")])
 async def test_daemon_holds_on_a_lying_localizer_and_never_commands_from_it(tmp_path, lie, words):
     path = fakes.write_bench(tmp_path, localizer={"use": "lying_off_route", "lying_off_route": {"lie": lie}}, daemon={"max_run_s": 12.0},
                              navigation={"off_route": "reverse"},

@@ -188,6 +188,6 @@ def off_route_problem(state: NavState, twin: Any) -> str | None:
         others = [o.get("edge") for o in junctions[int(k)].get("other_edges") or []]
         if int(edge) not in others:
             return f"returned off_route_edge = {edge} at junction {k}, expected one of its branches not taken {others}"
-    if into is not None and (isinstance(into, bool) or not isinstance(into, (int, float, np.floating)) or not math.isfinite(into) or into < 0.0):
+    if into is not None and (isinstance(into, (bool, np.bool_)) or not isinstance(into, (int, float, np.integer, np.floating)) or not math.isfinite(into) or into < 0.0):
         return f"returned off_route_mm = {into!r}, expected a finite distance >= 0"
     return None

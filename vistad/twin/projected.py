@@ -112,16 +112,101 @@ class BranchMatch(NamedTuple):
     dist_px: float
 
 
-def back_out_reachable(off: BranchMatch, s_junction_mm: float, s_mm: float, dt_s: float, max_speed_mm_s: float, margin_mm: float) -> bool:
+def back_out_reachable(off: BranchMatch, s_junction_mm: float, s_mm: float, dt_s: float, max_speed_mm_s: float, margin_mm: float,
+                       max_dt_s: float = math.inf) -> bool:
     """Whether a robot last seen ``off.b_mm`` into a branch not taken (``dt_s`` ago) can be at
     route arc length ``s_mm`` now: the way back runs through the junction (s_junction_mm), so
-    the path is b + |s - s_k| and must not exceed max_speed * dt + margin.
+    the path is b + |s - s_k| and must not exceed max_speed * min(dt, max_dt) + margin.
 
     Why: a latched wrong turn is cleared only by on-route evidence the robot can have produced.
     A brighter blob on the route (a distractor, a second robot, an instrument) near the
     junction while the robot is still deep in the wrong branch would otherwise end the
-    off-route state, and the reverse policy's retry would then drive forward from the branch."""
-    return off.b_mm + abs(s_mm - s_junction_mm) <= max_speed_mm_s * max(0.0, dt_s) + margin_mm
+    off-route state, and the reverse policy's retry would then drive forward from the branch.
+    Why the cap ``max_dt_s``: a robot deeper in a branch than the detector's band is not seen
+    at all, so "unseen for a long time" is the usual state of a wrong turn; without the cap any
+    blob on the route would become "reachable" after (b + |s - s_k|) / max_speed seconds."""
+    return off.b_mm + abs(s_mm - s_junction_mm) <= max_speed_mm_s * min(max(0.0, dt_s), max_dt_s) + margin_mm
+
+
+class _Track:
+    """One static-blob track: first position ``pos_mm``, frames seen ``n``, last frame time
+    ``t_last``, whether it was first seen where the robot could not have been
+    (``born_unreachable``), and whether it ever served as the robot's own evidence (``robot``:
+    such a track is never a parked blob, even if the robot then stops)."""
+
+    __slots__ = ("pos_mm", "n", "t_last", "born_unreachable", "robot")
+
+    def __init__(self, pos_mm: float, t: float, born_unreachable: bool) -> None:
+        self.pos_mm = pos_mm
+        self.n = 1
+        self.t_last = t
+        self.born_unreachable = born_unreachable
+        self.robot = False
+
+
+class StaticBlobs:
+    """Blobs that stay put: the persistence rule that tells a parked distractor from the robot.
+
+    Keys are a branch not taken ``(junction, edge)`` (position b, mm from the junction) or
+    ``"route"`` (position s, route arc length). A detection joins the track of its key whose
+    first position is within ``tol_mm`` (the detection noise); otherwise it starts a new one. A
+    track is *parked* once it has been seen in >= ``min_frames`` frames, all within ``tol_mm``
+    of its first position, that first sighting being where the robot could not have been
+    (``reachable`` False when it was observed) and the track never having been taken as the
+    robot's own evidence (:meth:`mark_robot`).
+
+    Why persistence and not the distance from the state alone: the state can itself sit on a
+    distractor (a brighter blob on the route captures it as the robot passes), and every real
+    branch detection then looks "far" from it. A robot moving at v covers tol in tol / v, so it
+    never stays ``min_frames`` frames within tol unless it (nearly) stops; and a robot that
+    stops right after being flagged is on a track already marked as the robot's. Residual (see
+    docs/trees.md): a robot that stops exactly (within tol) on a parked blob's position is
+    taken for the blob while it stays there.
+    """
+
+    def __init__(self, tol_mm: float, min_frames: int, max_tracks: int = 64) -> None:
+        self.tol_mm = float(tol_mm)
+        self.min_frames = int(min_frames)
+        self.max_tracks = int(max_tracks)
+        self._tracks: dict[Any, list[_Track]] = {}
+
+    def reset(self, key: Any = None) -> None:
+        """Forget every track (``key`` None) or those of one key."""
+        if key is None:
+            self._tracks.clear()
+        else:
+            self._tracks.pop(key, None)
+
+    def _find(self, key: Any, pos_mm: float) -> _Track | None:
+        best = None
+        for tr in self._tracks.get(key, ()):
+            d = abs(pos_mm - tr.pos_mm)
+            if d <= self.tol_mm and (best is None or d < abs(pos_mm - best.pos_mm)):
+                best = tr
+        return best
+
+    def observe(self, key: Any, pos_mm: float, t: float, reachable: bool) -> _Track:
+        """Record one detection of this frame (time t) at ``pos_mm`` on ``key``; its track."""
+        tr = self._find(key, pos_mm)
+        if tr is None:
+            tr = _Track(float(pos_mm), t, not reachable)
+            lst = self._tracks.setdefault(key, [])
+            lst.append(tr)
+            if sum(len(v) for v in self._tracks.values()) > self.max_tracks:
+                # the least recently seen track goes (a robot moving in a branch leaves one per frame)
+                k_old, i_old = min(((k, i) for k, v in self._tracks.items() for i in range(len(v))),
+                                   key=lambda ki: self._tracks[ki[0]][ki[1]].t_last)
+                del self._tracks[k_old][i_old]
+        elif t > tr.t_last:
+            tr.n += 1
+            tr.t_last = t
+        return tr
+
+    def parked(self, tr: _Track) -> bool:
+        return tr.born_unreachable and not tr.robot and tr.n >= self.min_frames
+
+    def mark_robot(self, tr: _Track) -> None:
+        tr.robot = True
 
 
 def branch_reachable(branches: "ProjectedBranches", m: BranchMatch, from_mm: Any, dt_s: float, max_speed_mm_s: float, margin_mm: float) -> bool:
@@ -222,3 +307,79 @@ class ProjectedBranches:
         if m.dist_px + (0.0 if held else margin_px) >= route_dist_px:
             return None
         return m
+
+
+# How far around the searched window (route s, mm) branch blobs are tracked for the persistence
+# rule: a blob parked in a branch must be known as parked before the robot nears its junction,
+# and at 20 mm/s, 3 frames/s the robot covers 30 mm in 4.5 frames (>= StaticBlobs.min_frames).
+TRACK_AHEAD_MM = 30.0
+
+
+# How far around the searched window (route s, mm) a junction's branches are tested for a wrong
+# turn. Not the searched window alone: the state may sit on a distractor on the route (a clip
+# 3.5 mm before the junction captures it as the robot passes), and from there the junction the
+# robot really turned at lies outside the window (rev17c). Blobs parked there are excused by
+# persistence, not by distance.
+DECIDE_AHEAD_MM = 10.0
+
+
+class Verdict(NamedTuple):
+    """What a frame's branch evidence says: ``kind`` "wrong" (a wrong turn, or the latched one
+    held: candidate ``det`` with ``match``, its static-blob ``track``) or "hold" (latched, and the
+    only branch evidence in the latched branch is not continuous with the latched track: the
+    state stays off route, the latch is neither moved nor refreshed)."""
+
+    kind: str
+    det: Any
+    match: BranchMatch
+    track: _Track
+
+
+def branch_verdict(branches: ProjectedBranches, projected: ProjectedCenterline, blobs: StaticBlobs, cands: list, t: float, *,
+                   s_lo: float, s_hi: float, route_lo: float, route_hi: float, gate_px: float, min_into_mm: float, margin_px: float,
+                   off: BranchMatch | None, t_off: float, reachable: Any, latched_reach_mm: float, stats: Any) -> Verdict | None:
+    """The wrong-turn decision over a frame's candidates (sorted most confident first), shared by
+    the milestone and kalman localizers.
+
+    A candidate that lies in a branch not taken (ProjectedBranches.test over the junctions in
+    [s_lo, s_hi], route distance over [route_lo, route_hi]) is a wrong turn unless it is a parked
+    blob (StaticBlobs: unmoved over several frames since a sighting where the robot could not
+    have been; ``reachable(match)`` says whether the robot can have got there from the state).
+    In the latched branch only evidence continuous with the latched track (|b - b_off| <=
+    ``latched_reach_mm``) holds and moves the latch; other non-parked blobs there give "hold".
+    Candidates that fit no branch near the window are still tracked over every branch, so that a
+    blob parked in a branch is known before the robot nears its junction.
+
+    Why not "unreachable from the state" alone (the rule before rev17c): the state may sit on a
+    distractor on the route, from which the robot's real wrong turn looks unreachable; a missed
+    wrong turn lets forward commands drive the robot down the wrong vessel, while a false flag
+    only holds or reverses."""
+    latched = None if off is None else (off.junction, off.edge)
+    hold: Verdict | None = None
+    for c in cands:
+        u, v = float(c.u_px), float(c.v_px)
+        _, d_route = projected.nearest_px(u, v, route_lo, route_hi)
+        m = branches.test(u, v, d_route, s_lo, s_hi, gate_px=gate_px, min_into_mm=min_into_mm, margin_px=margin_px, latched=latched)
+        if m is None:
+            _, d_full = projected.nearest_px(u, v, 0.0, projected.length_mm)
+            mw = branches.test(u, v, d_full, -math.inf, math.inf, gate_px=gate_px, min_into_mm=min_into_mm, margin_px=margin_px, latched=latched)
+            if mw is not None:
+                ok = (abs(mw.b_mm - off.b_mm) <= latched_reach_mm) if latched == (mw.junction, mw.edge) and off is not None else bool(reachable(mw))
+                blobs.observe((mw.junction, mw.edge), mw.b_mm, t, ok)
+            continue
+        key = (m.junction, m.edge)
+        held = key == latched and off is not None
+        ok = abs(m.b_mm - off.b_mm) <= latched_reach_mm if held else bool(reachable(m))
+        if not ok:
+            stats["off_route_unreachable"] += 1
+        tr = blobs.observe(key, m.b_mm, t, ok)
+        if blobs.parked(tr):
+            stats["off_route_parked"] += 1   # a blob parked in a branch (a clip, a calcification), not the robot
+            continue
+        if held and not ok:
+            stats["off_route_discontinuous"] += 1
+            if hold is None:
+                hold = Verdict("hold", c, m, tr)
+            continue
+        return Verdict("wrong", c, m, tr)
+    return hold

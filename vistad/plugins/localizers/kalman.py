@@ -110,7 +110,8 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, back_out_reachable, branch_reachable, milestone_with_hysteresis
+from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable,
+                                   branch_reachable, branch_verdict, milestone_with_hysteresis)
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
 from vistad.types import Detection, NavState, SearchHint
@@ -187,6 +188,9 @@ class KalmanLocalizer:
         off_route_margin_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "route twin: how much nearer to that branch than to the route it must be"})
         off_route_max_speed_mm_s: float = field(default=20.0, metadata={"min": 0.0, "help": "route twin: largest believable robot speed for the wrong-turn tests (into a branch from the state; back out of it to clear a latched wrong turn)"})
         off_route_clear_margin_mm: float = field(default=1.0, metadata={"min": 0.0, "help": "route twin: added to off_route_max_speed * dt for that reach"})
+        off_route_unseen_cap_s: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: the time since the robot was last seen in the branch counts at most this for the back-out reach"})
+        parked_tol_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: a blob within this of where it was first seen has not moved (the detection noise)"})
+        parked_min_frames: int = field(default=4, metadata={"min": 2, "help": "route twin: frames a branch blob must stay put, first seen where the robot could not be, to count as parked"})
 
     def __init__(self, options: KalmanLocalizer.Options, ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -235,7 +239,9 @@ class KalmanLocalizer:
         self._speed = SpeedTracker()
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
-        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0})
+        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0,
+                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0})
+        self._blobs = StaticBlobs(o.parked_tol_mm, o.parked_min_frames)
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -260,6 +266,7 @@ class KalmanLocalizer:
         self._nearest: tuple[Detection, float] | None = None
         self._off: BranchMatch | None = None
         self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
+        self._blobs.reset()
         self._speed.reset()
 
     @property
@@ -300,13 +307,20 @@ class KalmanLocalizer:
         self._t_head = max(self._t_head, t)
         accepted: Detection | None = None
         if cands and self.branches:
-            wrong = self._wrong_turn(post, t, cands)
-            if wrong is not None:
-                return self._off_route(frame_seq, t, *wrong)
+            # while latched, every frame's route candidates go into the static-blob tracks first
+            # (also the frames the latch is held by branch evidence): a blob sitting on the route
+            # since the latch is then known as static when the robot is no longer seen
+            route_ok = self._observe_route(post, t, cands) if self._off is not None else {}
+            verdict = self._wrong_turn(post, t, cands)
+            if verdict is not None:
+                if verdict.kind == "hold":
+                    self.stats["off_route_frames"] += 1
+                    return self._state(frame_seq, self._t_head, None)
+                return self._off_route(frame_seq, t, verdict)
             if self._off is not None:
                 # latched: only route evidence the robot can have produced from the branch it
                 # was last seen in may clear it (nor move the filter, nor reinitialize it)
-                cands = self._back_out_candidates(post, t, cands)
+                cands = self._back_out_candidates(cands, route_ok)
         if cands:
             res = self._gated(post, t, cands, frame_seq)
             if o.adaptive_noise and self._nearest is not None:
@@ -325,6 +339,7 @@ class KalmanLocalizer:
                 if self._off is not None:
                     log.info("back_on_route", seq=frame_seq, t=round(t, 4), junction=self._off.junction, edge=self._off.edge, s_mm=round(new.s_mm, 3))
                     self._off = None
+                    self._blobs.reset("route")
             else:
                 self.stats["rejected_frames"] += 1
                 self._reject_run += 1
@@ -515,37 +530,47 @@ class KalmanLocalizer:
         return (None if best is None else (best[1], best[2], best[3])), failed
 
     # -- wrong turns (route twins) ----------------------------------------------------------------
-    def _wrong_turn(self, post: Estimate, t: float, cands: list[Detection]) -> tuple[Detection, BranchMatch] | None:
-        """The most confident candidate that lies in a branch the route does not take, with its
-        match (ProjectedBranches.test), searched at the junctions within the gate's window
-        around the prediction (widened by ``off_route_min_mm``), or None."""
+    def _wrong_turn(self, post: Estimate, t: float, cands: list[Detection]):
+        """The frame's branch verdict (twin/projected.py branch_verdict) over the junctions within
+        the gate's window around the prediction (widened by ``off_route_min_mm``), or None. A
+        candidate in a branch is a wrong turn unless it is a parked blob: unmoved for
+        ``parked_min_frames`` frames since a sighting the robot could not have made (farther from
+        the posterior than reach * dt + ``off_route_clear_margin_mm`` + ``off_route_min_mm``,
+        reach = max(``off_route_max_speed_mm_s``, |v| + 3 sigma_v): the filter tracks any speed,
+        so the wrong-turn reach must cover the speeds it tracks)."""
         o = self.options
         prior = self._predict(post, t)
         half = max(o.window_min_mm, o.window_sigma * prior.s_std_mm)
         lo, hi = prior.s_mm - half, prior.s_mm + half
         latched = None if self._off is None else (self._off.junction, self._off.edge)
-        if not self.branches.near(lo - o.off_route_min_mm, hi + o.off_route_min_mm, latched):
-            return None  # no junction within reach: nothing to test (most frames)
+        if not self.branches.near(lo - TRACK_AHEAD_MM, hi + TRACK_AHEAD_MM, latched):
+            return None  # no junction within reach or tracking distance: nothing to test (most frames)
         mmpp = self._geom(prior.s_mm)[4]
         wide = max(5.0, 2.0 * o.off_route_min_mm)
-        for c in sorted(cands, key=lambda c: -c.confidence):
-            _, d_route = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
-            m = self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm,
-                                   gate_px=o.max_offset_mm / mmpp, min_into_mm=o.off_route_min_mm,
-                                   margin_px=o.off_route_margin_mm / mmpp, latched=latched)
-            if m is None:
-                continue
-            if (m.junction, m.edge) != latched and not branch_reachable(self.branches, m, self._point(post.s_mm), t - post.t,
-                                                                        o.off_route_max_speed_mm_s, o.off_route_clear_margin_mm + o.off_route_min_mm):
-                self.stats["off_route_unreachable"] += 1   # a blob parked in a branch, not the robot entering it
-                continue
-            return c, m
-        return None
+        # the junctions tested: the reachable window (+ off_route_min_mm), and never less than
+        # DECIDE_AHEAD_MM around the state (which may sit on a distractor before the junction)
+        s_lo, s_hi = min(lo - o.off_route_min_mm, prior.s_mm - DECIDE_AHEAD_MM), max(hi + o.off_route_min_mm, prior.s_mm + DECIDE_AHEAD_MM)
+        here = self._point(post.s_mm)
+        dt = t - post.t
+        speed = max(o.off_route_max_speed_mm_s, abs(prior.v_mm_s) + 3.0 * math.sqrt(max(0.0, prior.p_vv)))
 
-    def _back_out_candidates(self, post: Estimate, t: float, cands: list[Detection]) -> list[Detection]:
-        """The candidates whose nearest route point (over the gate's window) the robot, last
-        seen ``_off.b_mm`` into the latched branch at ``_t_off``, can have reached through the
-        junction at ``off_route_max_speed_mm_s`` (twin/projected.py back_out_reachable)."""
+        def reachable(m: BranchMatch) -> bool:
+            return branch_reachable(self.branches, m, here, dt, speed, o.off_route_clear_margin_mm + o.off_route_min_mm)
+
+        return branch_verdict(self.branches, self.projected, self._blobs, sorted(cands, key=lambda c: -c.confidence), t,
+                              s_lo=s_lo, s_hi=s_hi, route_lo=s_lo - wide, route_hi=s_hi + wide,
+                              gate_px=o.max_offset_mm / mmpp, min_into_mm=o.off_route_min_mm, margin_px=o.off_route_margin_mm / mmpp,
+                              off=self._off, t_off=self._t_off, reachable=reachable,
+                              latched_reach_mm=o.off_route_max_speed_mm_s * max(0.0, t - self._t_off) + o.off_route_clear_margin_mm,
+                              stats=self.stats)
+
+    def _observe_route(self, post: Estimate, t: float, cands: list[Detection]) -> dict[int, bool]:
+        """While latched: id(candidate) -> whether it may clear the latch. Its nearest route point
+        (over the gate's window) must be reachable for the robot, last seen ``_off.b_mm`` into
+        the latched branch at ``_t_off``, through the junction at ``off_route_max_speed_mm_s``
+        (twin/projected.py back_out_reachable; the time unseen capped at
+        ``off_route_unseen_cap_s``), and it must not be a blob sitting still on the route since
+        the latch (the route's StaticBlobs tracks, first seen unreachable)."""
         assert self._off is not None
         o = self.options
         prior = self._predict(post, t)
@@ -553,19 +578,35 @@ class KalmanLocalizer:
         # must not be clamped to its edge (and so look nearer to the junction than it is)
         half = max(o.window_min_mm, o.window_sigma * prior.s_std_mm) + max(5.0, 2.0 * o.off_route_min_mm)
         s_k = self.branches.junction_s_mm(self._off.junction)
+        gate_px = o.max_offset_mm / self._geom(prior.s_mm)[4]
+        out: dict[int, bool] = {}
+        for c in cands:
+            s_c, d = self.projected.nearest_px(c.u_px, c.v_px, prior.s_mm - half, prior.s_mm + half)
+            ok = back_out_reachable(self._off, s_k, s_c, t - self._t_off, o.off_route_max_speed_mm_s, o.off_route_clear_margin_mm,
+                                    max_dt_s=o.off_route_unseen_cap_s)
+            if d <= gate_px and self._blobs.parked(self._blobs.observe("route", s_c, t, ok)):
+                self.stats["off_route_static_route"] += 1
+                ok = False
+            out[id(c)] = ok
+        return out
+
+    def _back_out_candidates(self, cands: list[Detection], route_ok: dict[int, bool]) -> list[Detection]:
+        """While latched: the candidates that may clear the latch (:meth:`_observe_route`)."""
         keep = []
         for c in cands:
-            s_c, _ = self.projected.nearest_px(c.u_px, c.v_px, prior.s_mm - half, prior.s_mm + half)
-            if back_out_reachable(self._off, s_k, s_c, t - self._t_off, o.off_route_max_speed_mm_s, o.off_route_clear_margin_mm):
+            if route_ok.get(id(c), False):
                 keep.append(c)
             else:
                 self.stats["off_route_unconfirmed"] += 1
         return keep
 
-    def _off_route(self, seq: int, t: float, det: Detection, wrong: BranchMatch) -> NavState:
+    def _off_route(self, seq: int, t: float, verdict) -> NavState:
         """The robot is in a branch not taken: the filter restarts at that junction's s with
         v = 0 (where the robot must come back to), and the state is flagged."""
+        det, wrong = verdict.det, verdict.match
+        self._blobs.mark_robot(verdict.track)   # the robot's own track: never a parked blob, even if it stops
         if self._off is None or (self._off.junction, self._off.edge) != (wrong.junction, wrong.edge):
+            self._blobs.reset("route")   # a new latch: route blobs are judged from its first frame
             self.stats["off_route_entries"] += 1
             log.warning("off_route", seq=seq, t=round(t, 4), junction=wrong.junction, edge=wrong.edge, into_mm=round(wrong.b_mm, 2))
         self.stats["off_route_frames"] += 1

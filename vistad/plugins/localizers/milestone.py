@@ -73,7 +73,8 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
-from vistad.twin.projected import BranchMatch, ProjectedBranches, ProjectedCenterline, back_out_reachable, branch_reachable, milestone_with_hysteresis  # noqa: F401  (re-exported)
+from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable,  # noqa: F401  (re-exported)
+                                   branch_reachable, branch_verdict, milestone_with_hysteresis)
 from vistad.types import Detection, NavState, SearchHint, as_vec3
 
 log = structlog.get_logger(__name__)
@@ -109,6 +110,8 @@ class MilestoneLocalizer:
         speed_window_s: float = field(default=0.25, metadata={"min": 0.01, "help": "fit window of the instantaneous speed"})
         off_route_min_mm: float = field(default=2.0, metadata={"min": 0.0, "help": "route twin: how far into a branch not taken a detection must be to be off route"})
         off_route_margin_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "route twin: how much nearer to that branch than to the route it must be"})
+        parked_tol_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: a blob within this of where it was first seen has not moved (the detection noise)"})
+        parked_min_frames: int = field(default=4, metadata={"min": 2, "help": "route twin: frames a branch blob must stay put, first seen where the robot could not be, to count as parked"})
 
     def __init__(self, options: "MilestoneLocalizer.Options", ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -134,7 +137,9 @@ class MilestoneLocalizer:
         self._speed = SpeedTracker(instant_window_s=o.speed_window_s)
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
-        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0})
+        self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0,
+                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0})
+        self._blobs = StaticBlobs(o.parked_tol_mm, o.parked_min_frames)
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -150,6 +155,7 @@ class MilestoneLocalizer:
         self._ambiguous = False
         self._off: BranchMatch | None = None
         self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
+        self._blobs.reset()
         self._speed.reset()
 
     @property
@@ -173,22 +179,36 @@ class MilestoneLocalizer:
         reach = travel + o.reach_margin_mm
         lo, hi = self._s_mm - reach, self._s_mm + reach
         gate_px = o.max_offset_mm / self._mmpp[self._milestone]
+        route_tracks: dict[int, object] = {}
+        if self._off is not None and cands:
+            route_tracks = self._observe_route(cands, lo, hi, gate_px, t)
         if self.branches and cands:
             # every candidate is tested against the branches BEFORE one is chosen on the route:
             # a brighter on-route blob (a distractor) must not hide the robot in a wrong branch
-            wrong = self._wrong_turn(cands, lo, hi, gate_px, t)
-            if wrong is not None:
-                return self._off_route(frame_seq, t, *wrong)
+            verdict = self._wrong_turn(cands, lo, hi, gate_px, t)
+            if verdict is not None:
+                if verdict.kind == "hold":
+                    self.stats["off_route_frames"] += 1
+                    return self._state(frame_seq, t, None)
+                return self._off_route(frame_seq, t, verdict)
         chosen: Detection | None = None
         match: _Match | None = None
         for c in cands:
             m = self._nearest(c.u_px, c.v_px, lo, hi)
             if m.dist_px <= gate_px:
-                if self._off is not None and not self._back_out_reachable(m.s_mm, t):
-                    # on the route, but not where the robot can be from the branch it was last
-                    # seen in: no evidence that it came back (the state stays off route)
-                    self.stats["off_route_unconfirmed"] += 1
-                    continue
+                if self._off is not None:
+                    tr = route_tracks.get(id(c))
+                    if tr is not None and self._blobs.parked(tr):
+                        # a blob that sat still on the route since the robot was last seen in
+                        # the branch (a clip, a calcification): not the robot coming back
+                        self.stats["off_route_static_route"] += 1
+                        self.stats["off_route_unconfirmed"] += 1
+                        continue
+                    if not self._back_out_reachable(m.s_mm, t):
+                        # on the route, but not where the robot can be from the branch it was last
+                        # seen in: no evidence that it came back (the state stays off route)
+                        self.stats["off_route_unconfirmed"] += 1
+                        continue
                 chosen, match = c, m
                 break
             self.stats["rejected"] += 1
@@ -208,6 +228,7 @@ class MilestoneLocalizer:
         if self._off is not None:
             log.info("back_on_route", seq=frame_seq, t=round(t, 4), junction=self._off.junction, edge=self._off.edge, s_mm=round(match.s_mm, 3))
             self._off = None
+            self._blobs.reset("route")
 
         prev = self._milestone
         s_new = match.s_mm
@@ -246,46 +267,65 @@ class MilestoneLocalizer:
         return SearchHint(u_px=u, v_px=v, radius_px=radius_mm / self._mmpp[self._milestone], fresh=age <= o.fresh_age_s)
 
     # -- internals -------------------------------------------------------------------------------
-    def _wrong_turn(self, cands: list[Detection], lo: float, hi: float, gate_px: float, t: float) -> tuple[Detection, BranchMatch] | None:
-        """The most confident candidate (``cands`` is sorted) that lies in a branch the route
-        does not take (see ProjectedBranches.test), with its match, or None. ALL candidates are
-        tested, whatever fits the route; one that is not in the latched branch must also be
-        reachable from the state's position (twin/projected.py branch_reachable: within
-        max_speed_mm_s * dt + reach_margin_mm + off_route_min_mm, straight): a blob parked in a
-        branch is no wrong turn while the robot is still millimetres away on the route. The
-        route distance is taken over the reachable part widened by 5 mm, so a robot on the
-        route just outside the window never looks nearer to a branch than to the route."""
+    def _wrong_turn(self, cands: list[Detection], lo: float, hi: float, gate_px: float, t: float):
+        """The frame's branch verdict (twin/projected.py branch_verdict), or None. ALL candidates
+        (``cands`` is sorted, most confident first) are tested, whatever fits the route; one in a
+        branch is a wrong turn unless it is a parked blob (unmoved for ``parked_min_frames``
+        frames since a sighting the robot could not have made: farther from the state than
+        max_speed_mm_s * dt + reach_margin_mm + off_route_min_mm). The route distance is taken
+        over the reachable part widened by 5 mm, so a robot on the route just outside the window
+        never looks nearer to a branch than to the route."""
         o = self.options
         assert self._milestone is not None
         latched = None if self._off is None else (self._off.junction, self._off.edge)
-        if not self.branches.near(lo - o.off_route_min_mm, hi + o.off_route_min_mm, latched):
-            return None  # no junction within reach: nothing to test (most frames)
+        if not self.branches.near(lo - TRACK_AHEAD_MM, hi + TRACK_AHEAD_MM, latched):
+            return None  # no junction within reach or tracking distance: nothing to test (most frames)
         mmpp = self._mmpp[self._milestone]
         wide = max(5.0, 2.0 * o.off_route_min_mm)
+        # the junctions tested: the reachable window (+ off_route_min_mm), and never less than
+        # DECIDE_AHEAD_MM around the state (which may sit on a distractor before the junction)
+        s_lo, s_hi = min(lo - o.off_route_min_mm, self._s_mm - DECIDE_AHEAD_MM), max(hi + o.off_route_min_mm, self._s_mm + DECIDE_AHEAD_MM)
+        here = self.twin.point_at(self._s_mm)
+        dt = t - self._t_last
+
+        def reachable(m: BranchMatch) -> bool:
+            return branch_reachable(self.branches, m, here, dt, o.max_speed_mm_s, o.reach_margin_mm + o.off_route_min_mm)
+
+        return branch_verdict(self.branches, self.projected, self._blobs, cands, t,
+                              s_lo=s_lo, s_hi=s_hi, route_lo=s_lo - wide, route_hi=s_hi + wide,
+                              gate_px=gate_px, min_into_mm=o.off_route_min_mm, margin_px=o.off_route_margin_mm / mmpp,
+                              off=self._off, t_off=self._t_off, reachable=reachable,
+                              latched_reach_mm=o.max_speed_mm_s * max(0.0, t - self._t_off) + o.reach_margin_mm, stats=self.stats)
+
+    def _observe_route(self, cands: list[Detection], lo: float, hi: float, gate_px: float, t: float) -> dict[int, object]:
+        """While latched: every candidate near the route goes into the route's static-blob tracks
+        (first seen where the robot, last seen in the branch, could not be = unreachable), so a
+        blob sitting still on the route never clears the latch however long the robot is unseen.
+        Returns id(candidate) -> track."""
+        o = self.options
+        wide = max(5.0, 2.0 * o.off_route_min_mm)
+        out: dict[int, object] = {}
         for c in cands:
-            _, d_route = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
-            m = self.branches.test(c.u_px, c.v_px, d_route, lo - o.off_route_min_mm, hi + o.off_route_min_mm, gate_px=gate_px,
-                                   min_into_mm=o.off_route_min_mm, margin_px=o.off_route_margin_mm / mmpp, latched=latched)
-            if m is None:
-                continue
-            if (m.junction, m.edge) != latched and not branch_reachable(self.branches, m, self.twin.point_at(self._s_mm), t - self._t_last,
-                                                                        o.max_speed_mm_s, o.reach_margin_mm + o.off_route_min_mm):
-                self.stats["off_route_unreachable"] += 1
-                continue
-            return c, m
-        return None
+            s_c, d = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
+            if d <= gate_px:
+                out[id(c)] = self._blobs.observe("route", s_c, t, self._back_out_reachable(s_c, t))
+        return out
 
     def _back_out_reachable(self, s_mm: float, t: float) -> bool:
         """While latched off route: can the robot, last seen ``_off.b_mm`` into the branch at
-        ``_t_off``, be on the route at s now (max_speed_mm_s, through the junction)?"""
+        ``_t_off``, be on the route at s now (max_speed_mm_s, through the junction)? The time
+        since it was last seen is capped at ``fresh_age_s`` (twin/projected.py back_out_reachable)."""
         assert self._off is not None
         o = self.options
         return back_out_reachable(self._off, self.branches.junction_s_mm(self._off.junction), s_mm, t - self._t_off,
-                                  o.max_speed_mm_s, o.reach_margin_mm)
+                                  o.max_speed_mm_s, o.reach_margin_mm, max_dt_s=o.fresh_age_s)
 
-    def _off_route(self, seq: int, t: float, det: Detection, wrong: BranchMatch) -> NavState:
+    def _off_route(self, seq: int, t: float, verdict) -> NavState:
         """The robot is in a branch not taken: the state holds at that junction's s, flagged."""
+        det, wrong = verdict.det, verdict.match
+        self._blobs.mark_robot(verdict.track)   # the robot's own track: never a parked blob, even if it stops
         if self._off is None or (self._off.junction, self._off.edge) != (wrong.junction, wrong.edge):
+            self._blobs.reset("route")   # a new latch: route blobs are judged from its first frame
             self.stats["off_route_entries"] += 1
             log.warning("off_route", seq=seq, t=round(t, 4), junction=wrong.junction, edge=wrong.edge, into_mm=round(wrong.b_mm, 2))
         self.stats["off_route_frames"] += 1

@@ -81,12 +81,15 @@ that lies ``off_route_min_mm`` into a branch and nearer to it than to the route 
 ``off_route``, and the filter restarts at that junction's s with v = 0 (the robot has to come
 back there) until a detection fits the route again. While latched, only route candidates the
 robot can have reached from where it was last seen in the branch count (b + |s - s_k| <=
-``off_route_max_speed_mm_s`` * dt + ``off_route_clear_margin_mm``); the others neither clear
+``off_route_max_speed_mm_s`` * min(dt, ``off_route_unseen_cap_s``) + ``off_route_clear_margin_mm``)
+and that are not a blob sitting still on the route since the latch; the others neither clear
 the flag nor move or reinitialize the filter (a bright blob on the route near the junction is
-not the robot coming back). Conversely a candidate in a branch (other than the latched one) sets
-``off_route`` only if the robot can have got there from the posterior's position (straight
-distance <= ``off_route_max_speed_mm_s`` * dt + ``off_route_clear_margin_mm`` +
-``off_route_min_mm``): a blob parked in a branch is not a wrong turn.
+not the robot coming back). A branch candidate is a wrong turn unless it is a *parked* blob,
+judged by persistence (twin/projected.py StaticBlobs: unmoved within ``parked_tol_mm`` for
+``parked_min_frames`` frames since a sighting the robot could not have made, reach
+max(``off_route_max_speed_mm_s``, |v| + 3 sigma_v) * dt + margins), never by its distance from
+the state alone; once latched only branch evidence continuous with the latched track holds and
+moves the latch (twin/projected.py branch_verdict; docs/trees.md "Distractors").
 
 **Output**: the milestone localizer's NavState: ``milestone`` by the midpoint rule with hysteresis
 on the filtered s, ``tangent`` = ``twin.tangents[milestone]``, ``position_mm`` = c(s), plus

@@ -45,11 +45,14 @@ the state then holds s at that junction (the robot's way back to the route) unti
 fits the route again. Every candidate of a frame is tested against the branches before one is
 chosen on the route (a brighter blob on the route must not hide the robot in a branch), and a
 latched wrong turn clears only on a route detection the robot can have reached from where it was
-last seen in the branch: b + |s - s_k| <= max_speed_mm_s * dt + reach_margin_mm (the way back
-runs through the junction); other route candidates are counted ``off_route_unconfirmed``.
-Conversely a branch candidate sets ``off_route`` only if the robot can have got there from the
-state's position (straight distance <= max_speed_mm_s * dt + reach_margin_mm + off_route_min_mm;
-else counted ``off_route_unreachable``): a blob parked in a branch is not a wrong turn.
+last seen in the branch: b + |s - s_k| <= max_speed_mm_s * min(dt, fresh_age_s) + reach_margin_mm
+(the way back runs through the junction) and that is not a blob sitting still on the route since
+the latch; other route candidates are counted ``off_route_unconfirmed``. A branch candidate is a
+wrong turn unless it is a *parked* blob, judged by persistence (twin/projected.py StaticBlobs:
+unmoved within ``parked_tol_mm`` for ``parked_min_frames`` frames since a sighting the robot could
+not have made), never by its distance from the state alone (the state may sit on a distractor).
+Once latched, only branch evidence continuous with the latched track holds and moves the latch
+(twin/projected.py branch_verdict; docs/trees.md "Distractors").
 The daemon holds on an off-route state and never commands from one.
 
 **No detection** keeps the state; ``stale_age_s`` tells its age, ``confidence`` is 0 and

@@ -254,3 +254,26 @@ def test_static_blobs_persistence_rule():
     for i in range(100):
         b2.observe((0, 7), float(i), i / 15.0, reachable=False)
     assert sum(len(v) for v in b2._tracks.values()) == 8
+
+
+@pytest.mark.parametrize("kind", ["milestone", "kalman"])
+def test_a_latch_set_by_a_blob_that_turns_out_parked_is_withdrawn(kind):
+    """Seen on the tree_v bench (seed 204): a parked blob first detected (ROI) when the robot is
+    a few mm before the junction is new, so it is a wrong turn; it then stays put and counts as
+    parked, and being continuous with itself it held the latch for the rest of the run (2035
+    off-route frames, the robot on the route). Once the latch's own evidence is a parked blob
+    the latch is withdrawn and the robot's route detections are used again."""
+    loc, proj = make(kind, route_twin())
+    det = _det(proj, np.random.default_rng(25))
+    k = 0
+    for x in along(30.0, 45.0):
+        loc.update(k, k / 15.0, [det((x, 0, 0), 0.9)]); k += 1
+    st = loc.update(k, k / 15.0, [det(branch_pt(5.0), 0.8), det((45.5, 0, 0), 0.9)]); k += 1
+    assert st.off_route, "a new branch blob is a wrong turn (the safe side)"
+    flags = []
+    for x in along(45.5, 30.0)[1:]:   # the reverse: the robot backs down the route, the blob stays
+        st = loc.update(k, k / 15.0, [det(branch_pt(5.0), 0.8), det((x, 0, 0), 0.9)]); k += 1
+        flags.append((round(float(x), 2), st.off_route, round(st.s_mm, 2)))
+    assert not any(f for x, f, _ in flags if x < 40.0), flags
+    assert abs(flags[-1][2] - 30.0) < 1.5, flags[-1]
+    assert loc.stats["off_route_retracted"] == 1

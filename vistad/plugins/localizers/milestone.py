@@ -141,7 +141,7 @@ class MilestoneLocalizer:
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
         self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0,
-                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0})
+                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0, "off_route_retracted": 0})
         self._blobs = StaticBlobs(o.parked_tol_mm, o.parked_min_frames)
         self.reset()
 
@@ -158,6 +158,7 @@ class MilestoneLocalizer:
         self._ambiguous = False
         self._off: BranchMatch | None = None
         self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
+        self._off_track = None   # the static-blob track of that evidence
         self._blobs.reset()
         self._speed.reset()
 
@@ -194,6 +195,7 @@ class MilestoneLocalizer:
                     self.stats["off_route_frames"] += 1
                     return self._state(frame_seq, t, None)
                 return self._off_route(frame_seq, t, verdict)
+            self._retract_if_parked(frame_seq, t)
         chosen: Detection | None = None
         match: _Match | None = None
         for c in cands:
@@ -323,10 +325,24 @@ class MilestoneLocalizer:
         return back_out_reachable(self._off, self.branches.junction_s_mm(self._off.junction), s_mm, t - self._t_off,
                                   o.max_speed_mm_s, o.reach_margin_mm, max_dt_s=o.fresh_age_s)
 
+    def _retract_if_parked(self, seq: int, t: float) -> None:
+        """A latch set by a blob first seen where the robot could not be, which has since stayed
+        put long enough to count as parked (StaticBlobs), was a parked blob, not the robot: the
+        latch is withdrawn (else the blob, continuous with itself, would hold it forever while
+        the robot is seen on the route: tree_v bench seed 204, rev17c follow-up)."""
+        if self._off is not None and self._off_track is not None and self._blobs.parked(self._off_track):
+            self.stats["off_route_retracted"] += 1
+            log.warning("off_route_retracted", seq=seq, t=round(t, 4), junction=self._off.junction, edge=self._off.edge, into_mm=round(self._off.b_mm, 2))
+            self._off = None
+            self._off_track = None
+            self._blobs.reset("route")
+
     def _off_route(self, seq: int, t: float, verdict) -> NavState:
         """The robot is in a branch not taken: the state holds at that junction's s, flagged."""
         det, wrong = verdict.det, verdict.match
-        self._blobs.mark_robot(verdict.track)   # the robot's own track: never a parked blob, even if it stops
+        if not verdict.track.born_unreachable:
+            self._blobs.mark_robot(verdict.track)   # the robot's own track: never a parked blob, even if it stops
+        self._off_track = verdict.track
         if self._off is None or (self._off.junction, self._off.edge) != (wrong.junction, wrong.edge):
             self._blobs.reset("route")   # a new latch: route blobs are judged from its first frame
             self.stats["off_route_entries"] += 1

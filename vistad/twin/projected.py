@@ -14,8 +14,11 @@ import math
 from typing import Any, TYPE_CHECKING, NamedTuple
 
 import numpy as np
+import structlog
 
 from vistad.errors import InputError
+
+_log = structlog.get_logger(__name__)
 
 if TYPE_CHECKING:
     from vistad.twin.model import Twin
@@ -142,6 +145,20 @@ class _Track:
         self.t_last = t
         self.born_unreachable = born_unreachable
         self.robot = False
+
+
+def retract_if_parked(off: BranchMatch | None, off_track, blobs: "StaticBlobs", stats: dict, seq: int, t: float) -> bool:
+    """True when a latch set by a blob first seen where the robot could not be has since stayed
+    put long enough to count as parked (:class:`StaticBlobs`): it was a parked blob, not the
+    robot, and the caller withdraws the latch (else the blob, continuous with itself, would hold
+    it forever while the robot is seen on the route: tree_v bench seed 204, rev17c follow-up).
+    Counts ``off_route_retracted`` and forgets the route blobs; shared by both localizers."""
+    if off is None or off_track is None or not blobs.parked(off_track):
+        return False
+    stats["off_route_retracted"] += 1
+    _log.warning("off_route_retracted", seq=seq, t=round(t, 4), junction=off.junction, edge=off.edge, into_mm=round(off.b_mm, 2))
+    blobs.reset("route")
+    return True
 
 
 class StaticBlobs:

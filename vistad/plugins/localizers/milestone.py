@@ -76,7 +76,7 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
-from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable,  # noqa: F401  (re-exported)
+from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable, retract_if_parked,  # noqa: F401  (re-exported)
                                    branch_reachable, branch_verdict, milestone_with_hysteresis)
 from vistad.types import Detection, NavState, SearchHint, as_vec3
 
@@ -195,7 +195,8 @@ class MilestoneLocalizer:
                     self.stats["off_route_frames"] += 1
                     return self._state(frame_seq, t, None)
                 return self._off_route(frame_seq, t, verdict)
-            self._retract_if_parked(frame_seq, t)
+            if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t):
+                self._off = self._off_track = None
         chosen: Detection | None = None
         match: _Match | None = None
         for c in cands:
@@ -324,18 +325,6 @@ class MilestoneLocalizer:
         o = self.options
         return back_out_reachable(self._off, self.branches.junction_s_mm(self._off.junction), s_mm, t - self._t_off,
                                   o.max_speed_mm_s, o.reach_margin_mm, max_dt_s=o.fresh_age_s)
-
-    def _retract_if_parked(self, seq: int, t: float) -> None:
-        """A latch set by a blob first seen where the robot could not be, which has since stayed
-        put long enough to count as parked (StaticBlobs), was a parked blob, not the robot: the
-        latch is withdrawn (else the blob, continuous with itself, would hold it forever while
-        the robot is seen on the route: tree_v bench seed 204, rev17c follow-up)."""
-        if self._off is not None and self._off_track is not None and self._blobs.parked(self._off_track):
-            self.stats["off_route_retracted"] += 1
-            log.warning("off_route_retracted", seq=seq, t=round(t, 4), junction=self._off.junction, edge=self._off.edge, into_mm=round(self._off.b_mm, 2))
-            self._off = None
-            self._off_track = None
-            self._blobs.reset("route")
 
     def _off_route(self, seq: int, t: float, verdict) -> NavState:
         """The robot is in a branch not taken: the state holds at that junction's s, flagged."""

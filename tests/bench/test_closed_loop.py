@@ -42,9 +42,17 @@ def bench_config(path: Path, inline: bool = True, **overrides):
     raw["daemon"]["loop"] = "asyncio"
     if inline:
         raw["source"]["sim"]["render_thread"] = False
-    for table, values in overrides.items():
-        raw.setdefault(table, {}).update(values)
+    _merge(raw, overrides)
     return load_config(path, raw=raw)
+
+
+def _merge(dst: dict, src: dict) -> None:
+    """Nested tables merge key by key (``output={"sim_robot": {...}}`` keeps the ports set above)."""
+    for key, value in src.items():
+        if isinstance(value, dict) and isinstance(dst.get(key), dict):
+            _merge(dst[key], value)
+        else:
+            dst[key] = value
 
 
 @pytest.mark.looptime

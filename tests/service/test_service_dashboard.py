@@ -49,19 +49,45 @@ def _browser(profile: str):
     return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
 
 
+class _Wait:
+    """WebDriverWait whose timeout says what the page showed (state, reason, numbers), so that a
+    failure on a loaded machine can be told apart from a page defect."""
+
+    SHOWN = ("conn", "state", "reason", "msg", "s_mm", "milestone", "elapsed", "frames", "frame-seq", "arm-moves")
+
+    def __init__(self, drv, text, timeout_s: float) -> None:
+        from selenium.webdriver.support.ui import WebDriverWait
+
+        self._wait = WebDriverWait(drv, timeout_s, poll_frequency=0.1)
+        self._text = text
+
+    def until(self, pred):
+        from selenium.common.exceptions import TimeoutException
+
+        try:
+            return self._wait.until(pred)
+        except TimeoutException:
+            shown = {}
+            for i in self.SHOWN:
+                try:
+                    shown[i] = self._text(i)
+                except Exception as exc:  # noqa: BLE001 - a diagnostic must not hide the timeout
+                    shown[i] = f"<{type(exc).__name__}>"
+            raise AssertionError(f"page condition not met in time; the page showed {shown}") from None
+
+
 def _drive_page(url: str, token: str, artifacts, result: dict, *, width: int = 256, advance_mm: float = 3.0,
                 name: str = "dashboard", settle_s: float = 0.5, beam_gated: bool = False) -> None:
     """Blocking Selenium session (runs in a thread while the daemon serves on the loop).
     ``beam_gated``: the source is a C-arm whose beam is off while paused (no frames, no dose)."""
     from selenium.webdriver.common.by import By
-    from selenium.webdriver.support.ui import WebDriverWait
 
     with tempfile.TemporaryDirectory(prefix="vistad-chromium-") as profile:
         drv = _browser(profile)
         try:
             drv.get(url)
-            wait = WebDriverWait(drv, 40, poll_frequency=0.1)
             text = lambda i: drv.find_element(By.ID, i).text
+            wait = _Wait(drv, text, 40.0)
             wait.until(lambda _: text("conn") == "live")
             wait.until(lambda _: text("state") in ("IDLE", "ARMED", "NAVIGATING"))
             drv.find_element(By.ID, "token").send_keys(token)
@@ -172,7 +198,13 @@ async def test_dashboard_on_the_simulated_bench(tmp_path, artifacts_dir):
 
     from tests.bench.test_closed_loop import bench_config
 
-    cfg = bench_config(BENCH, inline=False)  # free FRI ports, recording in a temp folder
+    # Free FRI ports, recording in a temp folder. This test is about the page on the real bench in
+    # wall-clock time. On a loaded 2-core CI machine (Chromium decoding 1024 px frames beside the
+    # renderer) the emulated controller saw more than 20 % late replies and left COMMANDING, and
+    # the daemon held: the right reactions (tests/fri and tests/faults inject them), but not this
+    # test's subject. So here the emulator tolerates late replies and the deadline budget is wide.
+    cfg = bench_config(BENCH, inline=False, deadline={"budget_ms": 500.0},
+                       output={"sim_robot": {"good_miss_frac": 0.6, "fair_miss_frac": 0.8, "good_latency_frac": 1.0}})
     notify = SdNotifyService()
     svc = ApiService(ApiOptions(enabled=True, port=0, token_file=str(tmp_path / "api.token")), config_path=BENCH, reload=notify.request_reload)
     d = Daemon(cfg, services=[notify, svc])

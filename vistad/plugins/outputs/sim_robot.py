@@ -53,6 +53,7 @@ class SimRobotOutput:
         quality_window: int = field(default=200, metadata={"min": 10, "help": "replies in the emulator's quality window"})
         good_miss_frac: float = field(default=0.05, metadata={"min": 0.0, "max": 1.0, "help": "late/missing replies tolerated for GOOD (KUKA's own thresholds are not public)"})
         fair_miss_frac: float = field(default=0.15, metadata={"min": 0.0, "max": 1.0})
+        good_latency_frac: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0, "help": "mean reply latency tolerated for GOOD, as a fraction of the period"})
 
     def __init__(self, options: "SimRobotOutput.Options", ctx) -> None:
         o = options
@@ -64,6 +65,7 @@ class SimRobotOutput:
                 client_host=o.client_host, client_port=o.client_port, q0_deg=tuple(o.q0_deg),
                 command_mode=o.command_mode, seed=o.seed, quality_window=o.quality_window,
                 good_miss_frac=o.good_miss_frac, fair_miss_frac=max(o.fair_miss_frac, o.good_miss_frac),
+                good_latency_frac=o.good_latency_frac,
             )
         )
         self.emulator: RobotEmulator | EmulatorProcess = RobotEmulator(self.config, ctx.clock)

@@ -81,10 +81,12 @@ async def test_bench_navigates_forward_and_back_to_done(config):
 @pytest.mark.looptime
 async def test_event_driven_moves_the_arm_10x_less_than_continuous_reaiming():
     """The paper's point (VISTA step 7) on the helical phantom: at equal success, re-aiming the
-    magnet every frame moves the arm at least ten times as often as event-driven commands."""
+    magnet every frame moves the arm at least ten times as often as event-driven commands.
+    The forward leg only (the way back is the same comparison again; it halves the test)."""
     results = {}
     for strategy in ("margin", "continuous"):
-        cfg = bench_config(REPO / "etc/vistad.toml", daemon={"max_run_s": 400.0}, actuation={"use": strategy})
+        cfg = bench_config(REPO / "etc/vistad.toml", daemon={"max_run_s": 400.0},
+                           actuation={"use": strategy, strategy: {"return_to_start": False}})
         s = await Daemon(cfg, executor=InlineExecutor()).serve()
         assert s["result"] == "done", (strategy, s["transitions"])
         results[strategy] = s["arm_movements"]

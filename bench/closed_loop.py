@@ -13,10 +13,10 @@ Each run is the bench config of tests/bench (free UDP ports, inline rendering) o
 loop. ``--noop-cycles`` is looptime's count of empty loop iterations before each jump of
 virtual time (looptime's default is 42; 1 is what `vistad sweep` uses, and gives the same
 summaries: tests/sweep/test_sweep_identity.py); ``--loop-lag-ms`` the loop-lag monitor's
-interval (5, the config's default, as `vistad sweep` keeps it; in virtual time every lag is 0
-and the sample count is left out of the comparison, but another interval changes how asyncio
-breaks ties between timers due at the same virtual instant: a run ending at max_run_s may then
-count one FRI cycle more or less). ``--no-recording`` leaves out the per-frame
+interval (the config's key; since session 6 the monitor is not started on a virtual-time loop,
+where every lag is 0 by construction, so the key no longer changes a run here and the summary's
+``loop_lag_ms`` / ``timer_lag_ms`` are null; an older --record file's all-zero lags compare
+equal to null). ``--no-recording`` leaves out the per-frame
 recording output (as `vistad sweep` does). ``--record`` / ``--check`` write / compare every
 run's summary (everything but the session id, the plugin list and the recording's own stats),
 so that a speed change can be shown to change no result; ``--check`` exits 1 on a difference.
@@ -45,9 +45,13 @@ def comparable(s: dict) -> dict:
     versions, the recording's own file stats, the loop-lag sample counts); idempotent."""
     out = {k: v for k, v in s.items() if k not in ("session", "outputs", "plugins")}
     out["outputs"] = {k: v for k, v in s.get("outputs", {}).items() if k != "recording"}
-    for k in ("loop_lag_ms", "timer_lag_ms"):   # virtual time: every lag is 0; the count follows --loop-lag-ms
-        if isinstance(out.get(k), dict):
-            out[k] = {q: v for q, v in out[k].items() if q != "n"}
+    for k in ("loop_lag_ms", "timer_lag_ms"):
+        # virtual time: the monitor is not started (null: not measured); a --record file from
+        # before that change has all-zero lags there (0 by construction): the same "not measured"
+        v = out.get(k)
+        if isinstance(v, dict):
+            v = {q: x for q, x in v.items() if q != "n"}
+            out[k] = None if not any(v.values()) else v
     return json.loads(json.dumps(out, sort_keys=True, default=str))
 
 

@@ -157,6 +157,22 @@ class LoopLagMonitor:
         self.timer_stats = LatencyStats(window)
         self._task: asyncio.Task | None = None
 
+    @classmethod
+    def start_if_real_time(cls, clock: Clock, interval_s: float = 0.005, window: int = 2000) -> "LoopLagMonitor | None":
+        """A started monitor on a real-time loop; None on a virtual-time loop (looptime).
+
+        Virtual time does not lag: every sample there would be 0 by construction, so a
+        run summary's ``loop_lag_ms`` / ``timer_lag_ms`` would be zeros that look like a
+        measurement. The sampling was also not free: at 5 ms it was about a third of a
+        virtual-time bench run's event-loop iterations. So on a virtual-time loop nothing is
+        sampled and the summary says null (not measured)."""
+        if _virtual_time_loop():
+            log.debug("loop_lag_not_measured", reason="virtual-time loop")
+            return None
+        mon = cls(clock, interval_s, window)
+        mon.start()
+        return mon
+
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run(), name="loop-lag")
 
@@ -180,3 +196,8 @@ class LoopLagMonitor:
                 await self._task
             except asyncio.CancelledError:
                 pass
+
+
+def _virtual_time_loop() -> bool:
+    """True on a looptime loop with time compaction on (its clock is virtual)."""
+    return bool(getattr(asyncio.get_running_loop(), "looptime_on", False))

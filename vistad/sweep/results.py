@@ -27,7 +27,9 @@ from typing import Any
 from vistad.sweep.spec import Run, SweepSpec
 
 # run-summary keys that are not per-run scalars or are metadata under another name
-_SKIP = {"session", "vistad_version"}
+# (loop_lag_ms / timer_lag_ms: tables when measured, null on a virtual-time run, never a
+# per-run scalar: an all-null column would only look like a measurement that is missing)
+_SKIP = {"session", "vistad_version", "loop_lag_ms", "timer_lag_ms"}
 
 
 def record_path(out: Path, key: str) -> Path:

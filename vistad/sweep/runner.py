@@ -35,13 +35,13 @@ from vistad.sweep.spec import Scalar
 # third of a run's wall time. Results with the smaller count are identical (tests/sweep).
 NOOP_CYCLES = 1
 
-# The daemon's event-loop lag monitor wakes every 5 ms by default; on a virtual-time loop every
-# lag it measures is 0 by construction. Sampling it less often (e.g. 1000 ms) saves ~2/3 of a
-# synthetic-source run but only a few % of a bench run, and it is not free of effects there:
-# its timers change how asyncio's timer heap breaks ties between callbacks due at the same
-# virtual instant, and a run that ends at daemon.max_run_s then counts one FRI cycle more or
-# less in its shutdown tail. A sweep keeps the config's interval (None), so that its summaries
-# are exactly the bench's.
+# The daemon's event-loop lag monitor is not started on a virtual-time loop (session 6: every
+# lag there is 0 by construction, and at its 5 ms default it was a third of a bench run's loop
+# iterations); the summary's loop_lag_ms / timer_lag_ms are then null (not measured). Before,
+# its timers also changed how asyncio's timer heap broke ties between callbacks due at the same
+# virtual instant (a run ending at daemon.max_run_s could count one FRI cycle more or less in
+# its shutdown tail); without them a run's timeline no longer depends on the interval. A value
+# here still sets the config key (for a real-time use of bench_raw); None keeps the config's.
 LOOP_LAG_INTERVAL_MS: float | None = None
 
 

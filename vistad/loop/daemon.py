@@ -211,8 +211,8 @@ class Daemon:
             self._build()
             await self.pipeline.start()
             await self.cell.run(cfg)
-            self.lag = LoopLagMonitor(self.clock, cfg.deadline.loop_lag_interval_ms / 1000.0)
-            self.lag.start()
+            # None on a virtual-time loop: nothing to measure there (the summary then says null)
+            self.lag = LoopLagMonitor.start_if_real_time(self.clock, cfg.deadline.loop_lag_interval_ms / 1000.0)
             self._start_tasks()
             for svc in self.services:
                 await svc.start(self)

@@ -134,6 +134,9 @@ def test_bench_raw_sets_seed_ports_and_leaves_recording_out(tmp_path):
     fri, emu = raw["output"]["fri"], raw["output"]["sim_robot"]
     assert fri["local_port"] == emu["client_port"] and fri["controller_port"] == emu["bind_port"] != 30201
     assert read_toml(base)["output"]["use"] == ["fri", "recording", "sim_robot"]  # the base file is untouched
+    # no render thread, no look-ahead helper thread (a sweep has no free core) unless the spec says so
+    assert raw["source"]["sim"]["render_thread"] is False and raw["source"]["sim"]["render_ahead"] is False
+    assert bench_raw(base, {"source.sim.render_ahead": True}, 0, ())["source"]["sim"]["render_ahead"] is True
     kept = bench_raw(base, {}, 0, ("sim.seed",), recording=tmp_path / "r.jsonl")
     assert "recording" in kept["output"]["use"] and kept["output"]["recording"]["path"] == str(tmp_path / "r.jsonl")
     # an explicit seed key whose table is missing is still set (and then validated by the config)

@@ -7,7 +7,9 @@ dict), so that a redesign of ``vistad.loop`` only needs this function re-pointed
 What differs from ``vistad run`` and why (everything else is the config as written):
 * the event loop is a virtual-time loop (looptime): a minute of navigation takes seconds and the
   timeline depends on the seed, not on this machine's load;
-* the detector runs inline on the loop (an inline executor, no render thread) for the same reason;
+* the detector runs inline on the loop (an inline executor, no render thread) for the same reason,
+  and the C-arm's look-ahead helper thread is off (``source.sim.render_ahead``, unless the spec
+  sets it): it only helps a run that has a free core, and a sweep has none;
 * the FRI link and the controller emulator use free UDP ports on loopback, so that runs in
   parallel never share a port;
 * the recording output (a per-frame JSONL sink; it changes no decision and no summary scalar) is
@@ -125,7 +127,14 @@ def bench_raw(base: Path, overrides: dict[str, Scalar], seed: int, seed_keys: tu
                 out.setdefault("recording", {}).update(path=str(recording), overwrite=True)
     src = raw.get("source", {})
     if isinstance(src, dict) and src.get("use") == "sim" and isinstance(src.get("sim"), dict | None):
-        src.setdefault("sim", {})["render_thread"] = False
+        sim = src.setdefault("sim", {})
+        sim["render_thread"] = False
+        if "source.sim.render_ahead" not in overrides:
+            # a sweep keeps every core busy with a run of its own: the look-ahead's helper thread
+            # then has no free core and only fights its own run for the GIL (two runs at once on
+            # 2 cores: ~10 % more wall each, ~4,000 voluntary context switches against ~20;
+            # docs/sweep.md). The frames are the same either way (tests/sim_carm).
+            sim["render_ahead"] = False
     return raw
 
 

@@ -4,7 +4,7 @@ time of a whole sweep.
 
     python bench/sweep.py                                  # short: 4 runs of 20 virtual s, 1 and 2 workers
     python bench/sweep.py --runs 8 --max-run-s 400         # full helix runs (forward and back)
-    python bench/sweep.py --runs 100 --max-run-s 400 --workers 2   # the 100-run sweep's wall time
+    python bench/sweep.py --runs 100 --max-run-s 400 --workers 2 --keep DIR   # the 100-run sweep's wall time (results kept)
     python bench/sweep.py --ab 3                           # one helix run: the tests/bench way vs the sweep way
 
 ``--ab N`` runs one full helix bench run (margin, seed 0) N times each way, alternating, in this
@@ -44,7 +44,7 @@ def write_spec(folder: Path, runs: int, max_run_s: float, base: Path) -> Path:
     return p
 
 
-def measure(spec_path: Path, workers: int) -> dict:
+def measure(spec_path: Path, workers: int, keep: Path | None = None) -> dict:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     import ray
 
@@ -58,10 +58,13 @@ def measure(spec_path: Path, workers: int) -> dict:
     t_init = time.perf_counter() - t0
     try:
         with tempfile.TemporaryDirectory(prefix="vistad-bench-sweep-") as tmp:
+            folder = Path(tmp) / "results" if keep is None else keep / f"workers-{workers}"
+            if keep is not None and folder.exists():
+                raise SystemExit(f"bench/sweep.py: error: --keep: {folder} exists (a measurement starts from an empty folder)")
             t1 = time.perf_counter()
-            out = run_sweep(spec, Path(tmp) / "results", progress=False, report=True)
+            out = run_sweep(spec, folder, progress=False, report=True)
             wall = time.perf_counter() - t1
-            records = list(read_records(Path(tmp) / "results").values())
+            records = list(read_records(folder).values())
     finally:
         ray.shutdown()
     task_wall = sum(float(r.get("wall_s") or 0.0) for r in records)
@@ -122,12 +125,14 @@ def main() -> int:
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
     ap.add_argument("--base", type=Path, default=REPO / "etc/vistad.toml")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="keep each measurement's results folder (runs.parquet, runs.csv, report.html) as KEEP/workers-N")
     a = ap.parse_args()
     if a.ab:
         return ab(a.ab, a.base.resolve())
     with tempfile.TemporaryDirectory() as tmp:
         spec = write_spec(Path(tmp), a.runs, a.max_run_s, a.base.resolve())
-        results = [measure(spec, int(w)) for w in a.workers.split(",")]
+        results = [measure(spec, int(w), a.keep) for w in a.workers.split(",")]
     print(f"{'workers':>7} {'runs':>5} {'ok':>4} {'ray init s':>10} {'wall s':>8} {'runs/min':>9} {'task s':>7} {'run s':>7} {'task cpu s':>10}"
           f" {'overhead':>9} {'+ set-up':>9}")
     for r in results:

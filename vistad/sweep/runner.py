@@ -7,7 +7,9 @@ dict), so that a redesign of ``vistad.loop`` only needs this function re-pointed
 What differs from ``vistad run`` and why (everything else is the config as written):
 * the event loop is a virtual-time loop (looptime): a minute of navigation takes seconds and the
   timeline depends on the seed, not on this machine's load;
-* the detector runs inline on the loop (an inline executor, no render thread) for the same reason;
+* the detector runs inline on the loop (an inline executor, no render thread) for the same reason,
+  and the C-arm's look-ahead helper thread is off (``source.sim.render_ahead``, unless the spec
+  sets it): it only helps a run that has a free core, and a sweep has none;
 * the FRI link and the controller emulator use free UDP ports on loopback, so that runs in
   parallel never share a port;
 * the recording output (a per-frame JSONL sink; it changes no decision and no summary scalar) is
@@ -35,13 +37,13 @@ from vistad.sweep.spec import Scalar
 # third of a run's wall time. Results with the smaller count are identical (tests/sweep).
 NOOP_CYCLES = 1
 
-# The daemon's event-loop lag monitor wakes every 5 ms by default; on a virtual-time loop every
-# lag it measures is 0 by construction. Sampling it less often (e.g. 1000 ms) saves ~2/3 of a
-# synthetic-source run but only a few % of a bench run, and it is not free of effects there:
-# its timers change how asyncio's timer heap breaks ties between callbacks due at the same
-# virtual instant, and a run that ends at daemon.max_run_s then counts one FRI cycle more or
-# less in its shutdown tail. A sweep keeps the config's interval (None), so that its summaries
-# are exactly the bench's.
+# The daemon's event-loop lag monitor is not started on a virtual-time loop (session 6: every
+# lag there is 0 by construction, and at its 5 ms default it was a third of a bench run's loop
+# iterations); the summary's loop_lag_ms / timer_lag_ms are then null (not measured). Before,
+# its timers also changed how asyncio's timer heap broke ties between callbacks due at the same
+# virtual instant (a run ending at daemon.max_run_s could count one FRI cycle more or less in
+# its shutdown tail); without them a run's timeline no longer depends on the interval. A value
+# here still sets the config key (for a real-time use of bench_raw); None keeps the config's.
 LOOP_LAG_INTERVAL_MS: float | None = None
 
 
@@ -125,7 +127,14 @@ def bench_raw(base: Path, overrides: dict[str, Scalar], seed: int, seed_keys: tu
                 out.setdefault("recording", {}).update(path=str(recording), overwrite=True)
     src = raw.get("source", {})
     if isinstance(src, dict) and src.get("use") == "sim" and isinstance(src.get("sim"), dict | None):
-        src.setdefault("sim", {})["render_thread"] = False
+        sim = src.setdefault("sim", {})
+        sim["render_thread"] = False
+        if "source.sim.render_ahead" not in overrides:
+            # a sweep keeps every core busy with a run of its own: the look-ahead's helper thread
+            # then has no free core and only fights its own run for the GIL (two runs at once on
+            # 2 cores: ~10 % more wall each, ~4,000 voluntary context switches against ~20;
+            # docs/sweep.md). The frames are the same either way (tests/sim_carm).
+            sim["render_ahead"] = False
     return raw
 
 

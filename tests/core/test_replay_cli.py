@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -77,24 +78,28 @@ def test_replay_refuses_a_bad_fps(rendered, tmp_path, fps):
 
 def test_replay_input_classes_are_one_line_errors(rendered, tmp_path):
     out = tmp_path / "s.jsonl"
+    video = rendered / "video.avi"
+    cases = []  # (arguments, needles): independent processes, run two at a time (each pays the imports)
     # an ROI that does not overlap the image
-    _one_line_error(vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", REG, "--roi", "5000,5000,6000,6000", "-o", out),
-                    "--roi", "does not overlap")
+    cases.append((("--twin", TWIN, "--registration", REG, "--roi", "5000,5000,6000,6000", "-o", out), ("--roi", "does not overlap")))
     # frames of another size than the registration's image_size: both sizes, both files
     reg = json.loads(REG.read_text())
     w, h = reg["image_size"]
     small = tmp_path / "reg-small.json"
     small.write_text(json.dumps({**reg, "image_size": [w // 2, h // 2]}))
-    _one_line_error(vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", small, "-o", out),
-                    f"{w}x{h}", f"{w // 2}x{h // 2}", str(small), "video.avi")
+    cases.append((("--twin", TWIN, "--registration", small, "-o", out), (f"{w}x{h}", f"{w // 2}x{h // 2}", str(small), "video.avi")))
     # truth lines that are not objects, or fields of the wrong type
-    for text, needle in (("[1, 2]\n", "expected a JSON object"), ('{"t": "soon"}\n', "field 't'"), ('{"t": 0.0, "pixel": [1]}\n', "field 'pixel'")):
-        bad = tmp_path / "truth.jsonl"
+    for i, (text, needle) in enumerate((("[1, 2]\n", "expected a JSON object"), ('{"t": "soon"}\n', "field 't'"),
+                                        ('{"t": 0.0, "pixel": [1]}\n', "field 'pixel'"))):
+        bad = tmp_path / f"truth{i}.jsonl"
         bad.write_text(text)
-        _one_line_error(vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", REG, "--truth", bad, "-o", out),
-                        str(bad), "line 1", needle)
+        cases.append((("--twin", TWIN, "--registration", REG, "--truth", bad, "-o", out), (str(bad), "line 1", needle)))
     # -o an existing directory
-    _one_line_error(vistad("replay", rendered / "video.avi", "--twin", TWIN, "--registration", REG, "-o", tmp_path), "-o", "is a directory")
+    cases.append((("--twin", TWIN, "--registration", REG, "-o", tmp_path), ("-o", "is a directory")))
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        results = list(pool.map(lambda c: vistad("replay", video, *c[0]), cases))
+    for (_, needles), r in zip(cases, results):
+        _one_line_error(r, *needles)
     assert not out.exists()
 
 

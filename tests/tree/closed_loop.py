@@ -49,7 +49,11 @@ def judge(d, s: dict, leaf: int, seed: int, wall_s: float, t_end: float) -> dict
     # the target node -> the tree phantom's leaf: the phantom end nearest the twin's node
     import numpy as np
 
-    target_mm = twin.graph.node(leaf).position_mm
+    node = twin.graph.node(leaf)
+    if node.kind != "end":
+        # judged by the nearest phantom end below: a junction target would be misjudged
+        raise ValueError(f"target node {leaf} is a {node.kind}, expected an end (a leaf) of the tree")
+    target_mm = node.position_mm
     ends = {n: p for n, p in tree.nodes_mm.items() if n in tree.ends and n != tree.inlet}
     target_leaf = min(ends, key=lambda n: float(np.linalg.norm(ends[n] - target_mm)))
     on_target_path = {b.name for b in tree.path_to(target_leaf)}

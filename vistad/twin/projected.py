@@ -161,6 +161,95 @@ def retract_if_parked(off: BranchMatch | None, off_track, blobs: "StaticBlobs", 
     return True
 
 
+class LatchWitness:
+    """Positive evidence that an unconfirmed latch was not the robot: the robot seen on the route,
+    continuous with where it was before the latch, and moving.
+
+    Why (tree_v bench seed 204, rev17c follow-up): a transient blob (one frame, confidence 0.29)
+    3.7 mm into a branch whose junction was 8 mm ahead of the robot was new, so a wrong turn; the
+    robot, seen on the route all along, was then never back-out reachable from the blob (3.7 + 8
+    mm > the capped reach), and the blob, never seen again, never became parked: a stale
+    off-route HOLD until the run's time limit. A latch qualifies for withdrawal only when its
+    first evidence was unreachable from the pre-latch state (:meth:`start` is called only then)
+    and it is never confirmed (:meth:`confirm`: any later non-parked evidence in the latched
+    branch, continuous or not). It is withdrawn once, in >= ``min_frames`` frames after the
+    latch, a route candidate continuous with the pre-latch state (a chain: each within
+    max_speed * min(dt, cap) + margin of the previous sighting) was seen AND those sightings
+    span more than ``tol_mm`` (the robot moves; a blob parked on the route does not).
+
+    What it must not do, and does not: withdraw a REAL wrong turn. The robot unseen in the
+    branch (the detector's band stops ~3 mm in) gives no route sighting; a distractor parked on
+    the route (it may even have captured the pre-latch state) never moves, so its sightings span
+    less than ``tol_mm``. Residual (docs/trees.md): a robot that stops dead on the route right
+    after such a latch stays latched (HOLD side), and another object MOVING on the route near
+    the pre-latch state while the robot is unseen in the branch would withdraw a real wrong turn
+    first seen unreachable (a state captured by a distractor)."""
+
+    def __init__(self, max_speed_mm_s: float, margin_mm: float, cap_s: float, min_frames: int, tol_mm: float) -> None:
+        self.max_speed_mm_s = float(max_speed_mm_s)
+        self.margin_mm = float(margin_mm)
+        self.cap_s = float(cap_s)
+        self.min_frames = int(min_frames)
+        self.tol_mm = float(tol_mm)
+        self.clear()
+
+    def clear(self) -> None:
+        self.active = False
+        self.s_mm = 0.0          # the chain's last route sighting (route s, mm) ...
+        self.t = 0.0             # ... and its time
+        self.det: Any = None     # ... and its detection
+        self.frames = 0          # frames after the latch with a continuous route sighting
+        self.lo_mm = math.inf    # the span of those sightings
+        self.hi_mm = -math.inf
+        self.t_latch = 0.0
+
+    def start(self, s_pre_mm: float, t_pre: float, t_latch: float) -> None:
+        """A new latch whose first evidence the robot could not have produced; the pre-latch
+        state (route s at time t_pre) anchors the chain."""
+        self.clear()
+        self.active = True
+        self.s_mm, self.t, self.t_latch = float(s_pre_mm), float(t_pre), float(t_latch)
+
+    def confirm(self) -> None:
+        """Later branch evidence: the latch may be the robot's, it is never withdrawn."""
+        self.clear()
+
+    def observe(self, projected: ProjectedCenterline, cands: list, t: float, gate_px: float) -> bool:
+        """One frame after the latch with no non-parked branch evidence: extend the chain with the
+        route candidate nearest to its last sighting, if it is within reach. True when the latch
+        is to be withdrawn (:attr:`s_mm`, :attr:`t`, :attr:`det` then say where the robot is)."""
+        if not self.active or t <= self.t_latch:
+            return False
+        reach = self.max_speed_mm_s * min(max(0.0, t - self.t), self.cap_s) + self.margin_mm
+        best = None
+        for c in cands:
+            s_c, d = projected.nearest_px(float(c.u_px), float(c.v_px), self.s_mm - reach - 5.0, self.s_mm + reach + 5.0)
+            if d <= gate_px and abs(s_c - self.s_mm) <= reach and (best is None or abs(s_c - self.s_mm) < abs(best[0] - self.s_mm)):
+                best = (s_c, c)
+        if best is None:
+            return False
+        self.s_mm, self.det = best
+        self.t = t
+        self.frames += 1
+        self.lo_mm, self.hi_mm = min(self.lo_mm, self.s_mm), max(self.hi_mm, self.s_mm)
+        return self.frames >= self.min_frames and self.hi_mm - self.lo_mm > self.tol_mm
+
+
+def withdraw_unconfirmed(off: BranchMatch | None, witness: LatchWitness, projected: ProjectedCenterline, cands: list, t: float,
+                         gate_px: float, blobs: "StaticBlobs", stats: dict, seq: int) -> bool:
+    """True when an unconfirmed latch (first evidence unreachable) is withdrawn this frame: the
+    robot is seen on the route, continuous with its pre-latch track, and moving
+    (:class:`LatchWitness`). Counts ``off_route_withdrawn``, logs it and forgets the route
+    blobs; the caller re-anchors its state at ``witness.s_mm``. Shared by both localizers."""
+    if off is None or not witness.active or not witness.observe(projected, cands, t, gate_px):
+        return False
+    stats["off_route_withdrawn"] += 1
+    _log.warning("off_route_withdrawn", seq=seq, t=round(t, 4), junction=off.junction, edge=off.edge, into_mm=round(off.b_mm, 2),
+                 s_mm=round(witness.s_mm, 3), frames=witness.frames)
+    blobs.reset("route")
+    return True
+
+
 class StaticBlobs:
     """Blobs that stay put: the persistence rule that tells a parked distractor from the robot.
 

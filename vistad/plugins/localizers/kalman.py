@@ -90,6 +90,9 @@ judged by persistence (twin/projected.py StaticBlobs: unmoved within ``parked_to
 max(``off_route_max_speed_mm_s``, |v| + 3 sigma_v) * dt + margins), never by its distance from
 the state alone; once latched only branch evidence continuous with the latched track holds and
 moves the latch (twin/projected.py branch_verdict; docs/trees.md "Distractors").
+A latch whose first evidence was unreachable and that is never confirmed in the branch is
+withdrawn (``off_route_withdrawn``) once the robot is seen on the route, continuous with the
+pre-latch state and moving, for ``parked_min_frames`` frames (twin/projected.py LatchWitness).
 
 **Output**: the milestone localizer's NavState: ``milestone`` by the midpoint rule with hysteresis
 on the filtered s, ``tangent`` = ``twin.tangents[milestone]``, ``position_mm`` = c(s), plus
@@ -113,8 +116,8 @@ import structlog
 
 from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
-from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable, retract_if_parked,
-                                   branch_reachable, branch_verdict, milestone_with_hysteresis)
+from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, LatchWitness, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable,
+                                   branch_reachable, branch_verdict, milestone_with_hysteresis, retract_if_parked, withdraw_unconfirmed)
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
 from vistad.types import Detection, NavState, SearchHint
@@ -243,8 +246,11 @@ class KalmanLocalizer:
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
         self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0,
-                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0, "off_route_retracted": 0})
+                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0, "off_route_retracted": 0,
+                           "off_route_withdrawn": 0})
         self._blobs = StaticBlobs(o.parked_tol_mm, o.parked_min_frames)
+        self._witness = LatchWitness(o.off_route_max_speed_mm_s, o.off_route_clear_margin_mm, o.off_route_unseen_cap_s,
+                                     o.parked_min_frames, o.parked_tol_mm)
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -271,6 +277,7 @@ class KalmanLocalizer:
         self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
         self._off_track = None   # the static-blob track of that evidence
         self._blobs.reset()
+        self._witness.clear()
         self._speed.reset()
 
     @property
@@ -318,11 +325,23 @@ class KalmanLocalizer:
             verdict = self._wrong_turn(post, t, cands)
             if verdict is not None:
                 if verdict.kind == "hold":
+                    self._witness.confirm()   # other branch evidence: the latch is never withdrawn
                     self.stats["off_route_frames"] += 1
                     return self._state(frame_seq, self._t_head, None)
                 return self._off_route(frame_seq, t, verdict)
             if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t):
                 self._off = self._off_track = None
+                self._witness.clear()
+            elif self._off is not None and withdraw_unconfirmed(self._off, self._witness, self.projected, cands, t,
+                                                                self.options.max_offset_mm / self._geom(post.s_mm)[4], self._blobs, self.stats, frame_seq):
+                # an unconfirmed latch withdrawn (twin/projected.py LatchWitness): the filter
+                # restarts where the robot is seen on the route
+                w = self._witness
+                self._off = self._off_track = None
+                self._start(frame_seq, t, w.det, _clip(w.s_mm, 0.0, self._L))
+                det = w.det
+                w.clear()
+                return self._state(frame_seq, self._t_head, det)
             if self._off is not None:
                 # latched: only route evidence the robot can have produced from the branch it
                 # was last seen in may clear it (nor move the filter, nor reinitialize it)
@@ -345,6 +364,7 @@ class KalmanLocalizer:
                 if self._off is not None:
                     log.info("back_on_route", seq=frame_seq, t=round(t, 4), junction=self._off.junction, edge=self._off.edge, s_mm=round(new.s_mm, 3))
                     self._off = None
+                    self._witness.clear()
                     self._blobs.reset("route")
             else:
                 self.stats["rejected_frames"] += 1
@@ -613,6 +633,12 @@ class KalmanLocalizer:
         if not verdict.track.born_unreachable:
             self._blobs.mark_robot(verdict.track)   # the robot's own track: never a parked blob, even if it stops
         self._off_track = verdict.track
+        if self._off is None and verdict.track.born_unreachable and self._post is not None:
+            # first evidence the robot could not have produced: withdrawn later if never confirmed
+            # while the robot is seen on the route, continuous with this pre-latch posterior, moving
+            self._witness.start(self._post.s_mm, self._post.t, t)
+        else:
+            self._witness.confirm()   # later evidence in a branch (or a reachable first one): never withdrawn
         if self._off is None or (self._off.junction, self._off.edge) != (wrong.junction, wrong.edge):
             self._blobs.reset("route")   # a new latch: route blobs are judged from its first frame
             self.stats["off_route_entries"] += 1

@@ -53,6 +53,9 @@ unmoved within ``parked_tol_mm`` for ``parked_min_frames`` frames since a sighti
 not have made), never by its distance from the state alone (the state may sit on a distractor).
 Once latched, only branch evidence continuous with the latched track holds and moves the latch
 (twin/projected.py branch_verdict; docs/trees.md "Distractors").
+A latch whose first evidence was unreachable and that is never confirmed in the branch is
+withdrawn (``off_route_withdrawn``) once the robot is seen on the route, continuous with the
+pre-latch state and moving, for ``parked_min_frames`` frames (twin/projected.py LatchWitness).
 The daemon holds on an off-route state and never commands from one.
 
 **No detection** keeps the state; ``stale_age_s`` tells its age, ``confidence`` is 0 and
@@ -76,8 +79,8 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
-from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable, retract_if_parked,  # noqa: F401  (re-exported)
-                                   branch_reachable, branch_verdict, milestone_with_hysteresis)
+from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, LatchWitness, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable,  # noqa: F401  (re-exported)
+                                   branch_reachable, branch_verdict, milestone_with_hysteresis, retract_if_parked, withdraw_unconfirmed)
 from vistad.types import Detection, NavState, SearchHint, as_vec3
 
 log = structlog.get_logger(__name__)
@@ -141,8 +144,10 @@ class MilestoneLocalizer:
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
         self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0,
-                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0, "off_route_retracted": 0})
+                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0, "off_route_retracted": 0,
+                           "off_route_withdrawn": 0})
         self._blobs = StaticBlobs(o.parked_tol_mm, o.parked_min_frames)
+        self._witness = LatchWitness(o.max_speed_mm_s, o.reach_margin_mm, o.fresh_age_s, o.parked_min_frames, o.parked_tol_mm)
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -160,6 +165,7 @@ class MilestoneLocalizer:
         self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
         self._off_track = None   # the static-blob track of that evidence
         self._blobs.reset()
+        self._witness.clear()
         self._speed.reset()
 
     @property
@@ -192,11 +198,15 @@ class MilestoneLocalizer:
             verdict = self._wrong_turn(cands, lo, hi, gate_px, t)
             if verdict is not None:
                 if verdict.kind == "hold":
+                    self._witness.confirm()   # other branch evidence: the latch is never withdrawn
                     self.stats["off_route_frames"] += 1
                     return self._state(frame_seq, t, None)
                 return self._off_route(frame_seq, t, verdict)
             if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t):
                 self._off = self._off_track = None
+                self._witness.clear()
+            elif withdraw_unconfirmed(self._off, self._witness, self.projected, cands, t, gate_px, self._blobs, self.stats, frame_seq):
+                return self._withdrawn(frame_seq, t)
         chosen: Detection | None = None
         match: _Match | None = None
         for c in cands:
@@ -234,6 +244,7 @@ class MilestoneLocalizer:
         if self._off is not None:
             log.info("back_on_route", seq=frame_seq, t=round(t, 4), junction=self._off.junction, edge=self._off.edge, s_mm=round(match.s_mm, 3))
             self._off = None
+            self._witness.clear()
             self._blobs.reset("route")
 
         prev = self._milestone
@@ -326,12 +337,37 @@ class MilestoneLocalizer:
         return back_out_reachable(self._off, self.branches.junction_s_mm(self._off.junction), s_mm, t - self._t_off,
                                   o.max_speed_mm_s, o.reach_margin_mm, max_dt_s=o.fresh_age_s)
 
+    def _withdrawn(self, seq: int, t: float) -> NavState:
+        """An unconfirmed latch was withdrawn (twin/projected.py LatchWitness): the state restarts
+        where the robot is seen on the route."""
+        w = self._witness
+        det, s_w = w.det, w.s_mm
+        self._off = self._off_track = None
+        w.clear()
+        prev = self._milestone
+        self._milestone = milestone_with_hysteresis(self._ms, None, s_w, self.options.hysteresis_mm)
+        if self._milestone != prev:
+            self.stats["milestone_changes"] += 1
+            log.info("milestone_changed", seq=seq, t=round(t, 4), milestone=self._milestone, previous=prev, s_mm=round(s_w, 3))
+        self._s_mm = s_w
+        self._t_last = t
+        self._speed.reset()
+        self._speed.add(t, s_w)
+        self.stats["accepted"] += 1
+        return self._state(seq, t, det)
+
     def _off_route(self, seq: int, t: float, verdict) -> NavState:
         """The robot is in a branch not taken: the state holds at that junction's s, flagged."""
         det, wrong = verdict.det, verdict.match
         if not verdict.track.born_unreachable:
             self._blobs.mark_robot(verdict.track)   # the robot's own track: never a parked blob, even if it stops
         self._off_track = verdict.track
+        if self._off is None and verdict.track.born_unreachable:
+            # first evidence the robot could not have produced: withdrawn later if never confirmed
+            # while the robot is seen on the route, continuous with this pre-latch state, moving
+            self._witness.start(self._s_mm, self._t_last, t)
+        else:
+            self._witness.confirm()   # later evidence in a branch (or a reachable first one): never withdrawn
         if self._off is None or (self._off.junction, self._off.edge) != (wrong.junction, wrong.edge):
             self._blobs.reset("route")   # a new latch: route blobs are judged from its first frame
             self.stats["off_route_entries"] += 1

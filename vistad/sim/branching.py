@@ -65,6 +65,7 @@ class BranchedPath:
         self.temperature = float(temperature)
         self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xB7A]))
         self._paths: dict[str, Phantom] = {}
+        self._ahead: dict[str, list[tuple[float, str]]] = {}   # leaf -> junctions_ahead (computed once per leaf)
         self.leaf = self._deepest_leaf(tree.inlet)
         self.choices: list[dict] = []   # one per junction passed forward: s, junction, branch, probabilities
 
@@ -73,12 +74,19 @@ class BranchedPath:
         return self._path(self.leaf)
 
     def junctions_ahead(self) -> list[tuple[float, str]]:
-        """(s_mm, junction name) of the junctions on the current path, in order."""
-        out, s = [], 0.0
-        for b in self.tree.path_to(self.leaf)[:-1]:
-            s += b.phantom().length_mm
-            out.append((s, b.end))
-        return out
+        """(s_mm, junction name) of the junctions on the current path, in order.
+
+        Cached per leaf: the world asks at every physics step, and each ``b.phantom()`` is a new
+        Phantom whose arc-length table (20001 points) is rebuilt on first use; uncached this
+        was ~64 % of a tree bench run's CPU (cProfile, bench/tree.py leaf 3 seed 0)."""
+        out = self._ahead.get(self.leaf)
+        if out is None:
+            out, s = [], 0.0
+            for b in self.tree.path_to(self.leaf)[:-1]:
+                s += b.phantom().length_mm
+                out.append((s, b.end))
+            self._ahead[self.leaf] = out
+        return list(out)
 
     def cross(self, s_prev: float, s: float, field_direction: Sequence[float] | None, heading: Sequence[float]) -> bool:
         """The robot moved from ``s_prev`` to ``s`` along the current path: at a junction passed

@@ -192,3 +192,29 @@ def test_after_a_withdrawal_a_real_wrong_turn_is_flagged(kind):
         into.append((round(float(b), 2), st.off_route))
     assert all(f for b, f in into if b >= 3.0), into
     assert loc.stats["off_route_withdrawn"] == 1 and loc.stats["off_route_entries"] == 2
+
+
+@pytest.mark.parametrize("kind", ["milestone", "kalman"])
+def test_a_withdrawn_blob_that_comes_back_is_a_parked_distractor(kind):
+    """Seen on the bench after the fix (tree_v seed 204): the same faint blob came back each time
+    the retry brought the robot near the junction, latched again and spent a retry each time.
+    The withdrawal proved it is not the robot (the robot was seen on the route meanwhile), so it
+    is parked from then on; the robot's own wrong turn into that branch is still flagged."""
+    loc, proj = make(kind, route_twin())
+    det = _det(proj, np.random.default_rng(38))
+    k = _transient(loc, det, _approach(loc, det))
+    for x in along(42.5, 38.0)[1:]:   # the reverse, the latch withdrawn
+        st = loc.update(k, k / FPS, [det((x, 0, 0), 0.9)]); k += 1
+    assert not st.off_route and loc.stats["off_route_withdrawn"] == 1
+    flags = []
+    for i, x in enumerate(along(38.0, 50.0)[1:]):   # the retry: forward again; the blob is back twice, in place
+        cands = [det((x, 0, 0), 0.9)] + ([det(branch_pt(3.7), 0.29)] if i in (3, 9) else [])
+        st = loc.update(k, k / FPS, cands); k += 1
+        flags.append((round(float(x), 2), st.off_route))
+    assert not any(f for _, f in flags), flags
+    assert loc.stats["off_route_entries"] == 1 and loc.stats["off_route_parked"] >= 1
+    into = []
+    for b in along(0.0, 8.0)[1:]:
+        st = loc.update(k, k / FPS, [det(branch_pt(b), 0.9)]); k += 1
+        into.append((round(float(b), 2), st.off_route))
+    assert all(f for b, f in into if b >= 2.5), into

@@ -137,7 +137,7 @@ class _Track:
     (``born_unreachable``), and whether it ever served as the robot's own evidence (``robot``:
     such a track is never a parked blob, even if the robot then stops)."""
 
-    __slots__ = ("pos_mm", "n", "t_last", "born_unreachable", "robot")
+    __slots__ = ("pos_mm", "n", "t_last", "born_unreachable", "robot", "not_robot")
 
     def __init__(self, pos_mm: float, t: float, born_unreachable: bool) -> None:
         self.pos_mm = pos_mm
@@ -145,6 +145,7 @@ class _Track:
         self.t_last = t
         self.born_unreachable = born_unreachable
         self.robot = False
+        self.not_robot = False   # proven: the robot was seen on the route while this blob latched (LatchWitness)
 
 
 def retract_if_parked(off: BranchMatch | None, off_track, blobs: "StaticBlobs", stats: dict, seq: int, t: float) -> bool:
@@ -235,14 +236,18 @@ class LatchWitness:
         return self.frames >= self.min_frames and self.hi_mm - self.lo_mm > self.tol_mm
 
 
-def withdraw_unconfirmed(off: BranchMatch | None, witness: LatchWitness, projected: ProjectedCenterline, cands: list, t: float,
-                         gate_px: float, blobs: "StaticBlobs", stats: dict, seq: int) -> bool:
+def withdraw_unconfirmed(off: BranchMatch | None, off_track: Any, witness: LatchWitness, projected: ProjectedCenterline, cands: list,
+                         t: float, gate_px: float, blobs: "StaticBlobs", stats: dict, seq: int) -> bool:
     """True when an unconfirmed latch (first evidence unreachable) is withdrawn this frame: the
     robot is seen on the route, continuous with its pre-latch track, and moving
-    (:class:`LatchWitness`). Counts ``off_route_withdrawn``, logs it and forgets the route
-    blobs; the caller re-anchors its state at ``witness.s_mm``. Shared by both localizers."""
+    (:class:`LatchWitness`). Counts ``off_route_withdrawn``, logs it, marks the latch's blob
+    track as not the robot (a parked distractor from now on: :meth:`StaticBlobs.mark_not_robot`)
+    and forgets the route blobs; the caller re-anchors its state at ``witness.s_mm``. Shared by
+    both localizers."""
     if off is None or not witness.active or not witness.observe(projected, cands, t, gate_px):
         return False
+    if off_track is not None:
+        blobs.mark_not_robot(off_track)
     stats["off_route_withdrawn"] += 1
     _log.warning("off_route_withdrawn", seq=seq, t=round(t, 4), junction=off.junction, edge=off.edge, into_mm=round(off.b_mm, 2),
                  s_mm=round(witness.s_mm, 3), frames=witness.frames)
@@ -309,7 +314,14 @@ class StaticBlobs:
         return tr
 
     def parked(self, tr: _Track) -> bool:
-        return tr.born_unreachable and not tr.robot and tr.n >= self.min_frames
+        return tr.born_unreachable and not tr.robot and (tr.n >= self.min_frames or tr.not_robot)
+
+    def mark_not_robot(self, tr: _Track) -> None:
+        """The track set a latch that was withdrawn because the robot was seen elsewhere, on the
+        route (:func:`withdraw_unconfirmed`): it is a distractor, parked from now on (tree_v
+        seed 204: the same faint blob came back each time the retry brought the robot 8 mm
+        before the junction, and each time it latched and spent a retry)."""
+        tr.not_robot = True
 
     def mark_robot(self, tr: _Track) -> None:
         tr.robot = True

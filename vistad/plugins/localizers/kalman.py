@@ -332,7 +332,7 @@ class KalmanLocalizer:
             if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t):
                 self._off = self._off_track = None
                 self._witness.clear()
-            elif self._off is not None and withdraw_unconfirmed(self._off, self._witness, self.projected, cands, t,
+            elif self._off is not None and withdraw_unconfirmed(self._off, self._off_track, self._witness, self.projected, cands, t,
                                                                 self.options.max_offset_mm / self._geom(post.s_mm)[4], self._blobs, self.stats, frame_seq):
                 # an unconfirmed latch withdrawn (twin/projected.py LatchWitness): the filter
                 # restarts where the robot is seen on the route

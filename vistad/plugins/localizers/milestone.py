@@ -205,7 +205,7 @@ class MilestoneLocalizer:
             if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t):
                 self._off = self._off_track = None
                 self._witness.clear()
-            elif withdraw_unconfirmed(self._off, self._witness, self.projected, cands, t, gate_px, self._blobs, self.stats, frame_seq):
+            elif withdraw_unconfirmed(self._off, self._off_track, self._witness, self.projected, cands, t, gate_px, self._blobs, self.stats, frame_seq):
                 return self._withdrawn(frame_seq, t)
         chosen: Detection | None = None
         match: _Match | None = None

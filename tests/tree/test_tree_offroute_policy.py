@@ -152,3 +152,22 @@ def test_a_resume_during_the_reverse_reissues_the_reverse_not_the_forward_drive(
     _run(p.command(_state(route, 4, s_j - BACK_MM - 1.0), 1.0, act.actuate, act))
     pause = p.request(act, "pause", _state(route, 5, s_j - 4.0), 1.1)
     assert pause.reason == "pause" and pause.seq > again.seq
+
+
+def test_the_retry_moves_the_arm_back_from_the_reverse_pose(route):
+    """The actuation's resume at the milestone it last commanded says arm_move False (the same
+    pose as ITS last command), but the arm is at the reverse's pose: the FRI output keeps its
+    target for a non-move, so the retry would drive forward with the field still rotating about
+    the wrong branch (seen on tree_v seeds 204-206). The retry always moves the arm."""
+    class SamePose(FakeActuation):
+        def request(self, what, state, now, goal=None):
+            import dataclasses
+            return dataclasses.replace(super().request(what, state, now, goal), arm_move=False)
+
+    p, act = OffRoutePolicy("reverse", 3, route), SamePose(route)
+    s_j = route.route["junctions"][0]["s_mm"]
+    _run(p.command(_state(route, 1, s_j - 5.0), 0.1, act.actuate, act))
+    rev = _run(p.command(_state(route, 2, s_j, off=True, edge=1, into=2.2), 0.2, act.actuate, act))
+    assert rev.reason == "off_route_reverse" and rev.arm_move
+    retry = _run(p.command(_state(route, 3, s_j - BACK_MM - 0.5), 0.8, act.actuate, act))
+    assert retry.reason == "off_route_retry" and retry.arm_move, retry

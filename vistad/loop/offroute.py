@@ -163,7 +163,11 @@ class OffRoutePolicy:
                             "frame": state.seq, "s_mm": round(state.s_mm, 3)})
         log.info("off_route_retry", junction=rev["junction"], edge=rev["edge"], s_mm=round(state.s_mm, 3), frame_seq=state.seq,
                  attempt=self.recovered, of=self.retries)
-        return self.numbered(dataclasses.replace(cmd, reason="off_route_retry"))
+        # arm_move True whatever the actuation says: it compares with ITS last command (often the
+        # same aimed pose as before the reverse, so "no move"), but the arm is at the REVERSE's
+        # pose, and the FRI output keeps its target for a non-move: the retry then drove forward
+        # with the field still about the wrong branch (tree_v seeds 204-206: P(wrong) 0.96)
+        return self.numbered(dataclasses.replace(cmd, reason="off_route_retry", arm_move=True))
 
     def request(self, actuation: Any, what: str, state: NavState | None, now: float, goal: int | None = None) -> MagnetCommand | None:
         """An operator or supervisor request through the actuation, numbered. While a reverse

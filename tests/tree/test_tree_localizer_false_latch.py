@@ -218,3 +218,35 @@ def test_a_withdrawn_blob_that_comes_back_is_a_parked_distractor(kind):
         st = loc.update(k, k / FPS, [det(branch_pt(b), 0.9)]); k += 1
         into.append((round(float(b), 2), st.off_route))
     assert all(f for b, f in into if b >= 2.5), into
+
+
+@pytest.mark.parametrize("kind", ["milestone", "kalman"])
+def test_a_one_frame_blob_on_the_robots_old_track_is_withdrawn(kind):
+    """Seen on the bench (tree_v seed 208, w 0.3, tau 0.2): a real wrong turn ~4 mm in, backed
+    out, retried; then the faint blob parked in that branch shows for one frame while the robot
+    is 8 mm before the junction. It joins the track the robot's own wrong turn left there (so
+    its track is the robot's, not "born unreachable"), but THIS sighting is unreachable: the
+    latch is withdrawn once the robot is seen on the route, moving, and the blob is a proven
+    distractor from then on (before: a stale latch, 2040 off-route frames)."""
+    loc, proj = make(kind, route_twin())
+    det = _det(proj, np.random.default_rng(208))
+    k = 0
+    for x in along(30.0, 50.0):
+        loc.update(k, k / FPS, [det((x, 0, 0), 0.9)]); k += 1
+    for b in list(along(0.0, 4.0)[1:]) + list(along(4.0, 0.0)[1:]):   # the real wrong turn, backed out
+        st = loc.update(k, k / FPS, [det(branch_pt(b), 0.9)]); k += 1
+    for x in along(50.0, 40.0)[1:]:
+        st = loc.update(k, k / FPS, [det((x, 0, 0), 0.9)]); k += 1
+    assert not st.off_route and loc.stats["off_route_entries"] == 1
+    for x in along(40.0, 42.0)[1:]:   # the retry, forward
+        loc.update(k, k / FPS, [det((x, 0, 0), 0.9)]); k += 1
+    st = loc.update(k, k / FPS, [det(branch_pt(3.9), 0.29), det((42.3, 0, 0), 0.9)]); k += 1
+    assert st.off_route
+    flags = []
+    for i, x in enumerate(along(42.3, 36.0)[1:]):   # the reverse; the blob comes back once more
+        cands = [det((x, 0, 0), 0.9)] + ([det(branch_pt(3.9), 0.29)] if i == 8 else [])
+        st = loc.update(k, k / FPS, cands); k += 1
+        flags.append((round(float(x), 2), st.off_route))
+    n_min = loc.options.parked_min_frames
+    assert not any(f for _, f in flags[n_min:]), flags
+    assert loc.stats["off_route_withdrawn"] == 1 and loc.stats["off_route_entries"] == 2

@@ -314,13 +314,16 @@ class StaticBlobs:
         return tr
 
     def parked(self, tr: _Track) -> bool:
-        return tr.born_unreachable and not tr.robot and (tr.n >= self.min_frames or tr.not_robot)
+        return tr.not_robot or (tr.born_unreachable and not tr.robot and tr.n >= self.min_frames)
 
     def mark_not_robot(self, tr: _Track) -> None:
         """The track set a latch that was withdrawn because the robot was seen elsewhere, on the
         route (:func:`withdraw_unconfirmed`): it is a distractor, parked from now on (tree_v
         seed 204: the same faint blob came back each time the retry brought the robot 8 mm
-        before the junction, and each time it latched and spent a retry)."""
+        before the junction, and each time it latched and spent a retry). Also a track once
+        taken for the robot (seed 208: the robot's own wrong turn passed the spot of a blob
+        parked in the branch, whose later sightings joined the robot's track): the withdrawal
+        proved them a distractor."""
         tr.not_robot = True
 
     def mark_robot(self, tr: _Track) -> None:
@@ -451,6 +454,7 @@ class Verdict(NamedTuple):
     det: Any
     match: BranchMatch
     track: _Track
+    reachable: bool = True   # whether THIS sighting is one the robot can have made (from the state, or continuous with the latch)
 
 
 def branch_verdict(branches: ProjectedBranches, projected: ProjectedCenterline, blobs: StaticBlobs, cands: list, t: float, *,
@@ -497,7 +501,7 @@ def branch_verdict(branches: ProjectedBranches, projected: ProjectedCenterline, 
         if held and not ok:
             stats["off_route_discontinuous"] += 1
             if hold is None:
-                hold = Verdict("hold", c, m, tr)
+                hold = Verdict("hold", c, m, tr, ok)
             continue
-        return Verdict("wrong", c, m, tr)
+        return Verdict("wrong", c, m, tr, ok)
     return hold

@@ -633,7 +633,7 @@ class KalmanLocalizer:
         if not verdict.track.born_unreachable:
             self._blobs.mark_robot(verdict.track)   # the robot's own track: never a parked blob, even if it stops
         self._off_track = verdict.track
-        if self._off is None and verdict.track.born_unreachable and self._post is not None:
+        if self._off is None and not verdict.reachable and self._post is not None:
             # first evidence the robot could not have produced: withdrawn later if never confirmed
             # while the robot is seen on the route, continuous with this pre-latch posterior, moving
             self._witness.start(self._post.s_mm, self._post.t, t)

@@ -362,7 +362,7 @@ class MilestoneLocalizer:
         if not verdict.track.born_unreachable:
             self._blobs.mark_robot(verdict.track)   # the robot's own track: never a parked blob, even if it stops
         self._off_track = verdict.track
-        if self._off is None and verdict.track.born_unreachable:
+        if self._off is None and not verdict.reachable:
             # first evidence the robot could not have produced: withdrawn later if never confirmed
             # while the robot is seen on the route, continuous with this pre-latch state, moving
             self._witness.start(self._s_mm, self._t_last, t)

@@ -54,11 +54,15 @@ def test_one_frame_branch_blob_far_ahead_is_withdrawn_while_robot_seen_on_route(
     for x in path[1:]:
         st = loc.update(k, k / FPS, [det((x, 0, 0), 0.9)]); k += 1
         flags.append((round(float(x), 2), st.off_route, round(st.s_mm, 2)))
-    assert all(f for _, f, _ in flags[:n_min - 1]), f"withdrawn before parked_min_frames: {flags[:n_min]}"
-    assert not any(f for _, f, _ in flags[n_min:]), f"the stale latch held with the robot on the route: {flags}"
+    # withdrawn once the robot has moved off_route_travel_mm (net, rev17e item 1) from its
+    # pre-latch spot, within ~1 s at 4-8 mm/s (before: after exactly parked_min_frames frames)
+    i_free = next((i for i, (_, f, _) in enumerate(flags) if not f), None)
+    assert i_free is not None and n_min - 1 <= i_free <= 15, f"withdrawn at frame {i_free}: {flags}"
+    assert abs(flags[i_free][0] - 42.5) >= loc.options.off_route_travel_mm - 0.3, flags
+    assert not any(f for _, f, _ in flags[i_free:]), f"the stale latch held with the robot on the route: {flags}"
     assert loc.stats["off_route_withdrawn"] == 1 and loc.stats["off_route_entries"] == 1
     # the state follows the robot again (re-anchored where it is seen, not held at the junction)
-    assert all(abs(s - x) < 1.5 for x, f, s in flags[n_min:]), flags
+    assert all(abs(s - x) < 1.5 for x, f, s in flags[i_free:]), flags
     assert st.detection is not None
 
 
@@ -213,6 +217,7 @@ def test_a_withdrawn_blob_that_comes_back_is_a_parked_distractor(kind):
         flags.append((round(float(x), 2), st.off_route))
     assert not any(f for _, f in flags), flags
     assert loc.stats["off_route_entries"] == 1 and loc.stats["off_route_parked"] >= 1
+    assert loc.stats["off_route_not_robot"] >= 1 and loc.stats["off_route_not_robot_marks"] == 1   # visible as such (rev17e item 6)
     into = []
     for b in along(0.0, 8.0)[1:]:
         st = loc.update(k, k / FPS, [det(branch_pt(b), 0.9)]); k += 1

@@ -11,6 +11,7 @@ the tests on the true s.
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any, TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -137,7 +138,7 @@ class _Track:
     (``born_unreachable``), and whether it ever served as the robot's own evidence (``robot``:
     such a track is never a parked blob, even if the robot then stops)."""
 
-    __slots__ = ("pos_mm", "n", "t_last", "born_unreachable", "robot", "not_robot")
+    __slots__ = ("pos_mm", "n", "t_last", "born_unreachable", "robot", "not_robot", "t_mark_s", "n_mark")
 
     def __init__(self, pos_mm: float, t: float, born_unreachable: bool) -> None:
         self.pos_mm = pos_mm
@@ -145,16 +146,23 @@ class _Track:
         self.t_last = t
         self.born_unreachable = born_unreachable
         self.robot = False
-        self.not_robot = False   # proven: the robot was seen on the route while this blob latched (LatchWitness)
+        self.not_robot = False   # its latch was withdrawn (LatchWitness): parked for a bounded time (StaticBlobs.mark_not_robot)
+        self.t_mark_s = 0.0      # when it was so marked ...
+        self.n_mark = 0          # ... and its frame count then
 
 
-def retract_if_parked(off: BranchMatch | None, off_track, blobs: "StaticBlobs", stats: dict, seq: int, t: float) -> bool:
+def retract_if_parked(off: BranchMatch | None, off_track, blobs: "StaticBlobs", stats: dict, seq: int, t: float,
+                      witness: "LatchWitness | None" = None) -> bool:
     """True when a latch set by a blob first seen where the robot could not be has since stayed
     put long enough to count as parked (:class:`StaticBlobs`): it was a parked blob, not the
     robot, and the caller withdraws the latch (else the blob, continuous with itself, would hold
     it forever while the robot is seen on the route: tree_v bench seed 204, rev17c follow-up).
-    Counts ``off_route_retracted`` and forgets the route blobs; shared by both localizers."""
+    Counts ``off_route_retracted`` and forgets the route blobs; shared by both localizers. Never
+    for a (junction, edge) whose latch was already withdrawn once this run (``witness``,
+    :attr:`LatchWitness.spent`): a second latch there is taken as real (rev17e item 3)."""
     if off is None or off_track is None or not blobs.parked(off_track):
+        return False
+    if witness is not None and (off.junction, off.edge) in witness.spent:
         return False
     stats["off_route_retracted"] += 1
     _log.warning("off_route_retracted", seq=seq, t=round(t, 4), junction=off.junction, edge=off.edge, into_mm=round(off.b_mm, 2))
@@ -162,66 +170,89 @@ def retract_if_parked(off: BranchMatch | None, off_track, blobs: "StaticBlobs", 
     return True
 
 
+#: the witness's "the robot moves" window (s): the net displacement is measured over the chain's
+#: sightings of the last WITNESS_WINDOW_S seconds only, so detector noise cannot accumulate into
+#: it however long the latch holds (rev17e item 1: a cumulative min/max of 0.1 mm noise passed
+#: 0.5 mm within 1-12 s). 1 s: a robot at >= 2 mm/s shows the 2 mm default within it; a route
+#: object breathing +-1 mm at 0.25 Hz moves at most 2 sin(pi/4) = 1.41 mm within it.
+WITNESS_WINDOW_S = 1.0
+#: how long a withdrawn latch's branch track stays excused (s) while seen only sporadically
+#: (StaticBlobs.mark_not_robot): one reverse-and-retry cycle of the off-route policy near the
+#: junction (tree_v seed 204 came back within ~3 s); after that it is judged afresh.
+NOT_ROBOT_S = 10.0
+
+
 class LatchWitness:
-    """Positive evidence that an unconfirmed latch was not the robot: the robot seen on the route,
-    continuous with where it was before the latch, and moving.
+    """Evidence that an unconfirmed latch was not the robot: the robot seen on the route,
+    continuous with where it was before the latch, and moving away from that spot. A heuristic
+    with stated limits (docs/trees.md), not a proof.
 
     Why (tree_v bench seed 204, rev17c follow-up): a transient blob (one frame, confidence 0.29)
     3.7 mm into a branch whose junction was 8 mm ahead of the robot was new, so a wrong turn; the
     robot, seen on the route all along, was then never back-out reachable from the blob (3.7 + 8
     mm > the capped reach), and the blob, never seen again, never became parked: a stale
     off-route HOLD until the run's time limit. A latch qualifies for withdrawal only when its
-    first evidence was unreachable from the pre-latch state (:meth:`start` is called only then)
-    and it is never confirmed (:meth:`confirm`: any later non-parked evidence in the latched
-    branch, continuous or not). It is withdrawn once, in >= ``min_frames`` frames after the
-    latch, a route candidate continuous with the pre-latch state (a chain: each within
-    max_speed * min(dt, cap) + margin of the previous sighting) was seen AND those sightings
-    span more than ``tol_mm`` (the robot moves; a blob parked on the route does not).
+    first evidence was unreachable from the pre-latch state (:meth:`start` is called only then),
+    it is never confirmed (:meth:`confirm`: any later non-parked evidence in the latched branch)
+    and no latch of the same (junction, edge) was withdrawn before in this run (:attr:`spent`:
+    a second latch there is taken as real, rev17e item 3). It is withdrawn once, after >=
+    ``min_frames`` frames with a route candidate continuous with the pre-latch state (a chain:
+    each within max_speed * min(dt, cap) + margin of the previous sighting; candidates on or
+    near a route blob known to be static are not taken), when the chain's NET displacement over
+    its sightings of the last :data:`WITNESS_WINDOW_S` s AND the last sighting's distance from
+    the pre-latch spot are both >= ``travel_mm`` (a robot moving along the route; a parked or
+    jittering route object that captured the pre-latch state stays within its noise of it).
 
-    What it must not do, and does not: withdraw a REAL wrong turn. The robot unseen in the
-    branch (the detector's band stops ~3 mm in) gives no route sighting; a distractor parked on
-    the route (it may even have captured the pre-latch state) never moves, so its sightings span
-    less than ``tol_mm``. Residual (docs/trees.md): a robot that stops dead on the route right
-    after such a latch stays latched (HOLD side), and another object MOVING on the route near
-    the pre-latch state while the robot is unseen in the branch would withdraw a real wrong turn
-    first seen unreachable (a state captured by a distractor)."""
+    Limits (docs/trees.md): a robot slower than travel_mm / WITNESS_WINDOW_S (2 mm/s by
+    default) on the route keeps a false latch (HOLD side); a route object that moves more than
+    travel_mm within the window (a large respiratory excursion, another instrument) while the
+    robot is unseen in the branch can still withdraw a real wrong turn first seen unreachable,
+    once per (junction, edge) per run."""
 
-    def __init__(self, max_speed_mm_s: float, margin_mm: float, cap_s: float, min_frames: int, tol_mm: float) -> None:
+    def __init__(self, max_speed_mm_s: float, margin_mm: float, cap_s: float, min_frames: int, travel_mm: float) -> None:
         self.max_speed_mm_s = float(max_speed_mm_s)
         self.margin_mm = float(margin_mm)
         self.cap_s = float(cap_s)
         self.min_frames = int(min_frames)
-        self.tol_mm = float(tol_mm)
+        self.travel_mm = float(travel_mm)
+        self.spent: set[tuple[int, int]] = set()   # (junction, edge) already withdrawn once this run
+        self.clear()
+
+    def forget(self) -> None:
+        """A full reset (a new run): no branch has been withdrawn yet."""
+        self.spent.clear()
         self.clear()
 
     def clear(self) -> None:
         self.active = False
         self.s_mm = 0.0          # the chain's last route sighting (route s, mm) ...
-        self.t = 0.0             # ... and its time
+        self.t_s = 0.0           # ... and its time
         self.det: Any = None     # ... and its detection
         self.frames = 0          # frames after the latch with a continuous route sighting
-        self.lo_mm = math.inf    # the span of those sightings
-        self.hi_mm = -math.inf
-        self.t_latch = 0.0
+        self.s_pre_mm = 0.0      # the pre-latch spot (it may be a route object that captured the state)
+        self.t_latch_s = 0.0
+        self._hist: deque[tuple[float, float]] = deque()   # (t_s, s_mm) of the chain's sightings
 
-    def start(self, s_pre_mm: float, t_pre: float, t_latch: float) -> None:
+    def start(self, s_pre_mm: float, t_pre_s: float, t_latch_s: float) -> None:
         """A new latch whose first evidence the robot could not have produced; the pre-latch
-        state (route s at time t_pre) anchors the chain."""
+        state (route s at time t_pre_s) anchors the chain."""
         self.clear()
         self.active = True
-        self.s_mm, self.t, self.t_latch = float(s_pre_mm), float(t_pre), float(t_latch)
+        self.s_mm, self.t_s, self.t_latch_s = float(s_pre_mm), float(t_pre_s), float(t_latch_s)
+        self.s_pre_mm = float(s_pre_mm)
 
     def confirm(self) -> None:
         """Later branch evidence: the latch may be the robot's, it is never withdrawn."""
         self.clear()
 
-    def observe(self, projected: ProjectedCenterline, cands: list, t: float, gate_px: float) -> bool:
+    def observe(self, projected: ProjectedCenterline, cands: list, t_s: float, gate_px: float) -> bool:
         """One frame after the latch with no non-parked branch evidence: extend the chain with the
-        route candidate nearest to its last sighting, if it is within reach. True when the latch
-        is to be withdrawn (:attr:`s_mm`, :attr:`t`, :attr:`det` then say where the robot is)."""
-        if not self.active or t <= self.t_latch:
+        route candidate nearest to its last sighting, if it is within reach (``cands``: the
+        frame's candidates, less those on or near a static route blob). True when the latch is
+        to be withdrawn (:attr:`s_mm`, :attr:`t_s`, :attr:`det` then say where the robot is)."""
+        if not self.active or t_s <= self.t_latch_s:
             return False
-        reach = self.max_speed_mm_s * min(max(0.0, t - self.t), self.cap_s) + self.margin_mm
+        reach = self.max_speed_mm_s * min(max(0.0, t_s - self.t_s), self.cap_s) + self.margin_mm
         best = None
         for c in cands:
             s_c, d = projected.nearest_px(float(c.u_px), float(c.v_px), self.s_mm - reach - 5.0, self.s_mm + reach + 5.0)
@@ -230,27 +261,37 @@ class LatchWitness:
         if best is None:
             return False
         self.s_mm, self.det = best
-        self.t = t
+        self.t_s = t_s
         self.frames += 1
-        self.lo_mm, self.hi_mm = min(self.lo_mm, self.s_mm), max(self.hi_mm, self.s_mm)
-        return self.frames >= self.min_frames and self.hi_mm - self.lo_mm > self.tol_mm
+        h = self._hist
+        h.append((t_s, self.s_mm))
+        while h and h[0][0] < t_s - WITNESS_WINDOW_S:
+            h.popleft()
+        if self.frames < self.min_frames or len(h) < self.min_frames:
+            return False
+        return abs(h[-1][1] - h[0][1]) >= self.travel_mm and abs(self.s_mm - self.s_pre_mm) >= self.travel_mm
 
 
 def withdraw_unconfirmed(off: BranchMatch | None, off_track: Any, witness: LatchWitness, projected: ProjectedCenterline, cands: list,
                          t: float, gate_px: float, blobs: "StaticBlobs", stats: dict, seq: int) -> bool:
     """True when an unconfirmed latch (first evidence unreachable) is withdrawn this frame: the
     robot is seen on the route, continuous with its pre-latch track, and moving
-    (:class:`LatchWitness`). Counts ``off_route_withdrawn``, logs it, marks the latch's blob
-    track as not the robot (a parked distractor from now on: :meth:`StaticBlobs.mark_not_robot`)
-    and forgets the route blobs; the caller re-anchors its state at ``witness.s_mm``. Shared by
-    both localizers."""
-    if off is None or not witness.active or not witness.observe(projected, cands, t, gate_px):
+    (:class:`LatchWitness`; ``cands`` already less the candidates on or near static route
+    blobs). Once per (junction, edge) per run (:attr:`LatchWitness.spent`). Counts
+    ``off_route_withdrawn``, logs it (junction, edge), marks the latch's blob track as excused
+    for a bounded time (:meth:`StaticBlobs.mark_not_robot`) and forgets the route blobs; the
+    caller re-anchors its state at ``witness.s_mm``. Shared by both localizers."""
+    if off is None or not witness.active or (off.junction, off.edge) in witness.spent:
         return False
+    if not witness.observe(projected, cands, t, gate_px):
+        return False
+    witness.spent.add((off.junction, off.edge))
     if off_track is not None:
-        blobs.mark_not_robot(off_track)
+        blobs.mark_not_robot(off_track, t)
+        stats["off_route_not_robot_marks"] += 1
     stats["off_route_withdrawn"] += 1
     _log.warning("off_route_withdrawn", seq=seq, t=round(t, 4), junction=off.junction, edge=off.edge, into_mm=round(off.b_mm, 2),
-                 s_mm=round(witness.s_mm, 3), frames=witness.frames)
+                 s_mm=round(witness.s_mm, 3), s_pre_mm=round(witness.s_pre_mm, 3), frames=witness.frames)
     blobs.reset("route")
     return True
 
@@ -299,6 +340,12 @@ class StaticBlobs:
     def observe(self, key: Any, pos_mm: float, t: float, reachable: bool) -> _Track:
         """Record one detection of this frame (time t) at ``pos_mm`` on ``key``; its track."""
         tr = self._find(key, pos_mm)
+        if tr is not None and tr.not_robot and (t - tr.t_mark_s > NOT_ROBOT_S or tr.n - tr.n_mark >= self.min_frames):
+            # an excused track (a withdrawn latch's) seen again for min_frames frames, or after
+            # NOT_ROBOT_S: no longer excused; it is forgotten, and this sighting judged afresh
+            # (rev17e item 2: a robot stuck at that spot must not be ignored for good)
+            self._tracks[key].remove(tr)
+            tr = None
         if tr is None:
             tr = _Track(float(pos_mm), t, not reachable)
             lst = self._tracks.setdefault(key, [])
@@ -314,17 +361,31 @@ class StaticBlobs:
         return tr
 
     def parked(self, tr: _Track) -> bool:
-        return tr.not_robot or (tr.born_unreachable and not tr.robot and tr.n >= self.min_frames)
+        return tr.not_robot or (tr.born_unreachable and not tr.robot and tr.n >= self.min_frames)   # not_robot: expired in observe()
 
-    def mark_not_robot(self, tr: _Track) -> None:
+    def mark_not_robot(self, tr: _Track, t_s: float) -> None:
         """The track set a latch that was withdrawn because the robot was seen elsewhere, on the
-        route (:func:`withdraw_unconfirmed`): it is a distractor, parked from now on (tree_v
-        seed 204: the same faint blob came back each time the retry brought the robot 8 mm
-        before the junction, and each time it latched and spent a retry). Also a track once
-        taken for the robot (seed 208: the robot's own wrong turn passed the spot of a blob
-        parked in the branch, whose later sightings joined the robot's track): the withdrawal
-        proved them a distractor."""
+        route, moving (:func:`withdraw_unconfirmed`): excused (parked) while it comes back only
+        sporadically, for at most :data:`NOT_ROBOT_S` s and fewer than ``min_frames`` more
+        frames; then forgotten (:meth:`observe`), so that a blob that keeps being seen there
+        (a robot stuck in that branch) is judged afresh and latches again, and that second
+        latch is not withdrawn (LatchWitness.spent). Why excused at all: tree_v seed 204, the
+        same faint blob came back each time the retry brought the robot 8 mm before the
+        junction and each time it latched and spent a retry. Also a track once taken for the
+        robot (seed 208: the robot's own earlier wrong turn passed that spot)."""
         tr.not_robot = True
+        tr.t_mark_s = float(t_s)
+        tr.n_mark = tr.n
+
+    def near_parked(self, key: Any, pos_mm: float, dist_mm: float) -> bool:
+        """Whether a parked track of ``key`` lies within ``dist_mm`` of ``pos_mm``."""
+        return any(abs(pos_mm - tr.pos_mm) <= dist_mm and self.parked(tr) for tr in self._tracks.get(key, ()))
+
+    def near_unreachable(self, key: Any, pos_mm: float, dist_mm: float) -> bool:
+        """Whether a track of ``key`` first seen where the robot could not be lies within
+        ``dist_mm`` of ``pos_mm``: a candidate there may be that object, jittering or breathing,
+        not the robot (rev17e item 4), until it is ``dist_mm`` away from every such spot."""
+        return any(tr.born_unreachable and abs(pos_mm - tr.pos_mm) <= dist_mm for tr in self._tracks.get(key, ()))
 
     def mark_robot(self, tr: _Track) -> None:
         tr.robot = True
@@ -497,6 +558,8 @@ def branch_verdict(branches: ProjectedBranches, projected: ProjectedCenterline, 
         tr = blobs.observe(key, m.b_mm, t, ok)
         if blobs.parked(tr):
             stats["off_route_parked"] += 1   # a blob parked in a branch (a clip, a calcification), not the robot
+            if tr.not_robot:
+                stats["off_route_not_robot"] += 1   # of those: excused as a withdrawn latch's blob
             continue
         if held and not ok:
             stats["off_route_discontinuous"] += 1

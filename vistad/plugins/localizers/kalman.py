@@ -197,6 +197,7 @@ class KalmanLocalizer:
         off_route_unseen_cap_s: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: the time since the robot was last seen in the branch counts at most this for the back-out reach"})
         parked_tol_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: a blob within this of where it was first seen has not moved (the detection noise)"})
         parked_min_frames: int = field(default=4, metadata={"min": 2, "help": "route twin: frames a branch blob must stay put, first seen where the robot could not be, to count as parked"})
+        off_route_travel_mm: float = field(default=2.0, metadata={"min": 1.0, "help": "route twin: net route travel within 1 s (and from the pre-latch spot, and from any route blob first seen where the robot could not be) that counts as the robot moving on the route: withdraws an unconfirmed latch, or clears a latch back on route; several times the detection noise"})
 
     def __init__(self, options: KalmanLocalizer.Options, ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -247,10 +248,11 @@ class KalmanLocalizer:
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
         self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0,
                            "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0, "off_route_retracted": 0,
-                           "off_route_withdrawn": 0})
+                           "off_route_withdrawn": 0, "off_route_not_robot_marks": 0, "off_route_not_robot": 0,
+                           "off_route_static_near": 0})
         self._blobs = StaticBlobs(o.parked_tol_mm, o.parked_min_frames)
         self._witness = LatchWitness(o.off_route_max_speed_mm_s, o.off_route_clear_margin_mm, o.off_route_unseen_cap_s,
-                                     o.parked_min_frames, o.parked_tol_mm)
+                                     o.parked_min_frames, o.off_route_travel_mm)
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -277,7 +279,9 @@ class KalmanLocalizer:
         self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
         self._off_track = None   # the static-blob track of that evidence
         self._blobs.reset()
-        self._witness.clear()
+        self._witness.forget()
+        self._route_static: set[int] = set()   # this frame's id(candidate) on or near a static route blob (_observe_route) ...
+        self._route_parked: set[int] = set()   # ... of those, on or near a parked one (not the latch witness's robot)
         self._speed.reset()
 
     @property
@@ -321,6 +325,8 @@ class KalmanLocalizer:
             # while latched, every frame's route candidates go into the static-blob tracks first
             # (also the frames the latch is held by branch evidence): a blob sitting on the route
             # since the latch is then known as static when the robot is no longer seen
+            self._route_static.clear()
+            self._route_parked.clear()
             route_ok = self._observe_route(post, t, cands) if self._off is not None else {}
             verdict = self._wrong_turn(post, t, cands)
             if verdict is not None:
@@ -329,10 +335,11 @@ class KalmanLocalizer:
                     self.stats["off_route_frames"] += 1
                     return self._state(frame_seq, self._t_head, None)
                 return self._off_route(frame_seq, t, verdict)
-            if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t):
+            if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t, self._witness):
                 self._off = self._off_track = None
                 self._witness.clear()
-            elif self._off is not None and withdraw_unconfirmed(self._off, self._off_track, self._witness, self.projected, cands, t,
+            elif self._off is not None and withdraw_unconfirmed(self._off, self._off_track, self._witness, self.projected,
+                                                                [c for c in cands if id(c) not in self._route_parked], t,
                                                                 self.options.max_offset_mm / self._geom(post.s_mm)[4], self._blobs, self.stats, frame_seq):
                 # an unconfirmed latch withdrawn (twin/projected.py LatchWitness): the filter
                 # restarts where the robot is seen on the route
@@ -610,9 +617,20 @@ class KalmanLocalizer:
             s_c, d = self.projected.nearest_px(c.u_px, c.v_px, prior.s_mm - half, prior.s_mm + half)
             ok = back_out_reachable(self._off, s_k, s_c, t - self._t_off, o.off_route_max_speed_mm_s, o.off_route_clear_margin_mm,
                                     max_dt_s=o.off_route_unseen_cap_s)
-            if d <= gate_px and self._blobs.parked(self._blobs.observe("route", s_c, t, ok)):
-                self.stats["off_route_static_route"] += 1
-                ok = False
+            if d <= gate_px:
+                tr = self._blobs.observe("route", s_c, t, ok)
+                static = self._blobs.parked(tr) or self._blobs.near_parked("route", s_c, o.off_route_travel_mm)
+                if static:
+                    self._route_parked.add(id(c))   # never the latch witness's robot either
+                elif self._blobs.near_unreachable("route", s_c, o.off_route_travel_mm):
+                    # near a route object first seen where the robot could not be: its noise,
+                    # jitter or breathing makes new tracks near its first spot (rev17e item 4)
+                    static = True
+                    self.stats["off_route_static_near"] += 1
+                if static:
+                    self.stats["off_route_static_route"] += 1
+                    self._route_static.add(id(c))
+                    ok = False
             out[id(c)] = ok
         return out
 

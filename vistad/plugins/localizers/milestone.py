@@ -118,6 +118,7 @@ class MilestoneLocalizer:
         off_route_margin_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "route twin: how much nearer to that branch than to the route it must be"})
         parked_tol_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: a blob within this of where it was first seen has not moved (the detection noise)"})
         parked_min_frames: int = field(default=4, metadata={"min": 2, "help": "route twin: frames a branch blob must stay put, first seen where the robot could not be, to count as parked"})
+        off_route_travel_mm: float = field(default=2.0, metadata={"min": 1.0, "help": "route twin: net route travel within 1 s (and from the pre-latch spot, and from any route blob first seen where the robot could not be) that counts as the robot moving on the route: withdraws an unconfirmed latch, or clears a latch back on route; several times the detection noise"})
 
     def __init__(self, options: "MilestoneLocalizer.Options", ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -145,9 +146,10 @@ class MilestoneLocalizer:
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
         self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0,
                            "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0, "off_route_retracted": 0,
-                           "off_route_withdrawn": 0})
+                           "off_route_withdrawn": 0, "off_route_not_robot_marks": 0, "off_route_not_robot": 0,
+                           "off_route_static_near": 0})
         self._blobs = StaticBlobs(o.parked_tol_mm, o.parked_min_frames)
-        self._witness = LatchWitness(o.max_speed_mm_s, o.reach_margin_mm, o.fresh_age_s, o.parked_min_frames, o.parked_tol_mm)
+        self._witness = LatchWitness(o.max_speed_mm_s, o.reach_margin_mm, o.fresh_age_s, o.parked_min_frames, o.off_route_travel_mm)
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -165,7 +167,8 @@ class MilestoneLocalizer:
         self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
         self._off_track = None   # the static-blob track of that evidence
         self._blobs.reset()
-        self._witness.clear()
+        self._witness.forget()
+        self._route_parked: set[int] = set()   # this frame's id(candidate) on or near a parked route blob (_observe_route)
         self._speed.reset()
 
     @property
@@ -189,7 +192,8 @@ class MilestoneLocalizer:
         reach = travel + o.reach_margin_mm
         lo, hi = self._s_mm - reach, self._s_mm + reach
         gate_px = o.max_offset_mm / self._mmpp[self._milestone]
-        route_tracks: dict[int, object] = {}
+        route_tracks: dict[int, bool] = {}
+        self._route_parked.clear()
         if self._off is not None and cands:
             route_tracks = self._observe_route(cands, lo, hi, gate_px, t)
         if self.branches and cands:
@@ -202,10 +206,11 @@ class MilestoneLocalizer:
                     self.stats["off_route_frames"] += 1
                     return self._state(frame_seq, t, None)
                 return self._off_route(frame_seq, t, verdict)
-            if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t):
+            if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t, self._witness):
                 self._off = self._off_track = None
                 self._witness.clear()
-            elif withdraw_unconfirmed(self._off, self._off_track, self._witness, self.projected, cands, t, gate_px, self._blobs, self.stats, frame_seq):
+            elif withdraw_unconfirmed(self._off, self._off_track, self._witness, self.projected,
+                                      [c for c in cands if id(c) not in self._route_parked], t, gate_px, self._blobs, self.stats, frame_seq):
                 return self._withdrawn(frame_seq, t)
         chosen: Detection | None = None
         match: _Match | None = None
@@ -213,10 +218,10 @@ class MilestoneLocalizer:
             m = self._nearest(c.u_px, c.v_px, lo, hi)
             if m.dist_px <= gate_px:
                 if self._off is not None:
-                    tr = route_tracks.get(id(c))
-                    if tr is not None and self._blobs.parked(tr):
-                        # a blob that sat still on the route since the robot was last seen in
-                        # the branch (a clip, a calcification): not the robot coming back
+                    if route_tracks.get(id(c), False):
+                        # on or near a blob that sat on the route where the robot, last seen in
+                        # the branch, could not be (a clip, a calcification, jittering or
+                        # breathing): not the robot coming back
                         self.stats["off_route_static_route"] += 1
                         self.stats["off_route_unconfirmed"] += 1
                         continue
@@ -314,18 +319,28 @@ class MilestoneLocalizer:
                               off=self._off, t_off=self._t_off, reachable=reachable,
                               latched_reach_mm=o.max_speed_mm_s * max(0.0, t - self._t_off) + o.reach_margin_mm, stats=self.stats)
 
-    def _observe_route(self, cands: list[Detection], lo: float, hi: float, gate_px: float, t: float) -> dict[int, object]:
+    def _observe_route(self, cands: list[Detection], lo: float, hi: float, gate_px: float, t: float) -> dict[int, bool]:
         """While latched: every candidate near the route goes into the route's static-blob tracks
         (first seen where the robot, last seen in the branch, could not be = unreachable), so a
-        blob sitting still on the route never clears the latch however long the robot is unseen.
-        Returns id(candidate) -> track."""
+        blob on the route never clears the latch however long the robot is unseen. Returns
+        id(candidate) -> whether it is static: on a parked track, or within
+        ``off_route_travel_mm`` of a track first seen unreachable (a route object's detection
+        noise, jitter or breathing makes new tracks near its first spot; rev17e item 4: the old
+        "> parked_tol_mm from the first position" cleared real wrong turns)."""
         o = self.options
         wide = max(5.0, 2.0 * o.off_route_min_mm)
-        out: dict[int, object] = {}
+        out: dict[int, bool] = {}
         for c in cands:
             s_c, d = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
             if d <= gate_px:
-                out[id(c)] = self._blobs.observe("route", s_c, t, self._back_out_reachable(s_c, t))
+                tr = self._blobs.observe("route", s_c, t, self._back_out_reachable(s_c, t))
+                parked = self._blobs.parked(tr) or self._blobs.near_parked("route", s_c, o.off_route_travel_mm)
+                static = parked or self._blobs.near_unreachable("route", s_c, o.off_route_travel_mm)
+                if static and not parked:
+                    self.stats["off_route_static_near"] += 1
+                if parked:
+                    self._route_parked.add(id(c))   # never the latch witness's robot either
+                out[id(c)] = static
         return out
 
     def _back_out_reachable(self, s_mm: float, t: float) -> bool:

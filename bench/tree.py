@@ -55,7 +55,7 @@ def main() -> int:
     print(f"config {args.config}, [sim] {sim or 'as configured'}, aim {args.aim_mm:g} mm, retries {args.retries}, seeds {args.seeds}, leaves {args.leaves}")
     w0 = time.perf_counter()
     rows = []
-    print(f"{'leaf':>4} {'seed':>4} {'result':<9} {'reached':<7} {'nav s':>6} {'wrong':>5} {'flag':>4} {'rev':>3} {'retry':>5} {'off fr':>6} {'bad cmd':>7} {'wall s':>6}  choices")
+    print(f"{'leaf':>4} {'seed':>4} {'result':<9} {'reached':<7} {'nav s':>6} {'wrong':>5} {'flag':>4} {'rev':>3} {'retry':>5} {'off fr':>6} {'bad cmd':>7} {'wdr':>3} {'wall s':>6}  choices")
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         futs = [pool.submit(run_one, leaf, seed, args.aim_mm, args.retries, args.max_run_s, args.config, sim) for leaf, seed in jobs]
         for f in futs:
@@ -63,7 +63,7 @@ def main() -> int:
             rows.append(r)
             print(f"{r['leaf']:>4} {r['seed']:>4} {r['result']:<9} {str(r['reached']):<7} {r['nav_s'] or 0:>6.1f} {r['wrong_turns']:>5} "
                   f"{r['flagged']:>4} {r['reverses']:>3} {r['recovered']:>5} {r['off_route_frames']:>6} {r['commands_from_off_route']:>7} "
-                  f"{r['wall_s']:>6.1f}  {'>'.join(r['choices'])}", flush=True)
+                  f"{r.get('withdrawn', 0):>3} {r['wall_s']:>6.1f}  {'>'.join(r['choices'])}", flush=True)
     print()
     print(f"{'leaf':>4} {'runs':>4} {'reached':>8} {'wrong turns':>11} {'flagged':>7} {'recovered':>9} {'cmds from off-route':>19}")
     for leaf in leaves:
@@ -80,6 +80,8 @@ def main() -> int:
     print(f"all  {n:>4} {reached:>4} ({100.0 * reached / n:3.0f}%) wrong turns {wrong}, flagged {flagged}, commands from an off-route state {bad}; "
           f"aim {args.aim_mm:g} mm, retries {args.retries}; wall {time.perf_counter() - w0:.0f} s, {args.jobs} workers, "
           f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print(f"latches withdrawn by the localizer (not a back-out): {sum(r.get('withdrawn', 0) for r in rows)}, "
+          f"retracted as parked: {sum(r.get('retracted', 0) for r in rows)}")
     print(f"acceptance (>= 95 % reached, every wrong turn flagged, no command from an off-route state): {'PASS' if ok else 'FAIL'}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

@@ -81,7 +81,13 @@ def judge(d, s: dict, leaf: int, seed: int, wall_s: float, t_end: float) -> dict
                 reverse_seqs.add(int(cmd["seq"]))   # in its frame record and its command event line
     reverse_cmds = len(reverse_seqs)
     flagged = policy.wrong_turns
-    return {"leaf": leaf, "seed": seed, "result": s["result"], "reached": bool(reached), "nav_s": s.get("navigation_time_s"),
+    # the localizer's own latch withdrawals (twin/projected.py LatchWitness) and parked-blob
+    # retractions: distinct from a real back-out in the policy's "recovered" (rev17e item 6)
+    from vistad.protocols import plugin_stats
+
+    lst = plugin_stats(d.pipeline.localizer, "localizer")
+    return {"withdrawn": int(lst.get("off_route_withdrawn", 0)), "retracted": int(lst.get("off_route_retracted", 0)),
+            "leaf": leaf, "seed": seed, "result": s["result"], "reached": bool(reached), "nav_s": s.get("navigation_time_s"),
             "wrong_turns": len(wrong), "flagged": flagged, "reverses": policy.reverses, "recovered": policy.recovered,
             "off_route_frames": off_frames, "commands_from_off_route": bad_cmds, "reverse_commands": reverse_cmds,
             "safe_stops": s.get("safe_stops"), "holds": s.get("holds"), "choices": [c["branch"] for c in choices],

@@ -198,10 +198,11 @@ class LatchWitness:
     a second latch there is taken as real, rev17e item 3). It is withdrawn once, after >=
     ``min_frames`` frames with a route candidate continuous with the pre-latch state (a chain:
     each within max_speed * min(dt, cap) + margin of the previous sighting; candidates on or
-    near a route blob known to be static are not taken), when the chain's NET displacement over
-    its sightings of the last :data:`WITNESS_WINDOW_S` s AND the last sighting's distance from
-    the pre-latch spot are both >= ``travel_mm`` (a robot moving along the route; a parked or
-    jittering route object that captured the pre-latch state stays within its noise of it).
+    near a route blob known to be static are not taken: a clip that captured the pre-latch
+    state is one after ``min_frames`` frames), when the chain has moved ``travel_mm`` NET and
+    one way (:func:`_one_way_travel_mm`) within its sightings of the last
+    :data:`WITNESS_WINDOW_S` s (a robot moving along the route; a parked or jittering route
+    object stays within its noise, however long the latch holds).
 
     Limits (docs/trees.md): a robot slower than travel_mm / WITNESS_WINDOW_S (2 mm/s by
     default) on the route keeps a false latch (HOLD side); a route object that moves more than
@@ -229,7 +230,7 @@ class LatchWitness:
         self.t_s = 0.0           # ... and its time
         self.det: Any = None     # ... and its detection
         self.frames = 0          # frames after the latch with a continuous route sighting
-        self.s_pre_mm = 0.0      # the pre-latch spot (it may be a route object that captured the state)
+        self.s_pre_mm = 0.0      # the pre-latch spot (logged)
         self.t_latch_s = 0.0
         self._hist: deque[tuple[float, float]] = deque()   # (t_s, s_mm) of the chain's sightings
 
@@ -267,9 +268,30 @@ class LatchWitness:
         h.append((t_s, self.s_mm))
         while h and h[0][0] < t_s - WITNESS_WINDOW_S:
             h.popleft()
-        if self.frames < self.min_frames or len(h) < self.min_frames:
+        if self.frames < self.min_frames:
             return False
-        return abs(h[-1][1] - h[0][1]) >= self.travel_mm and abs(self.s_mm - self.s_pre_mm) >= self.travel_mm
+        return _one_way_travel_mm([q for _, q in h], 0.25 * self.travel_mm) >= self.travel_mm
+
+
+def _one_way_travel_mm(s_mm: list[float], back_tol_mm: float) -> float:
+    """The largest net displacement, ending at the last sample, over a run of samples that goes
+    one way (no step back by more than ``back_tol_mm``, the noise): so a chain that hops between
+    two static blobs, or noise, is not travel; a robot reversing through its earlier spot is."""
+    best = 0.0
+    if len(s_mm) < 2:
+        return best
+    last = s_mm[-1]
+    up = down = True   # the run from sample i to the last goes up (down) only, within back_tol
+    for i in range(len(s_mm) - 2, -1, -1):
+        step = s_mm[i + 1] - s_mm[i]
+        up = up and step >= -back_tol_mm
+        down = down and step <= back_tol_mm
+        if not (up or down):
+            break
+        d = last - s_mm[i]
+        if (up and d > 0) or (down and d < 0):
+            best = max(best, abs(d))
+    return best
 
 
 def withdraw_unconfirmed(off: BranchMatch | None, off_track: Any, witness: LatchWitness, projected: ProjectedCenterline, cands: list,

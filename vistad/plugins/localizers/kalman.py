@@ -92,7 +92,9 @@ the state alone; once latched only branch evidence continuous with the latched t
 moves the latch (twin/projected.py branch_verdict; docs/trees.md "Distractors").
 A latch whose first evidence was unreachable and that is never confirmed in the branch is
 withdrawn (``off_route_withdrawn``) once the robot is seen on the route, continuous with the
-pre-latch state and moving, for ``parked_min_frames`` frames (twin/projected.py LatchWitness).
+pre-latch state, for ``parked_min_frames`` frames, having moved ``off_route_travel_mm`` net within
+1 s and from the pre-latch spot; at most once per (junction, edge) per run (twin/projected.py
+LatchWitness; docs/trees.md, with its limits).
 
 **Output**: the milestone localizer's NavState: ``milestone`` by the midpoint rule with hysteresis
 on the filtered s, ``tangent`` = ``twin.tangents[milestone]``, ``position_mm`` = c(s), plus

@@ -55,7 +55,9 @@ Once latched, only branch evidence continuous with the latched track holds and m
 (twin/projected.py branch_verdict; docs/trees.md "Distractors").
 A latch whose first evidence was unreachable and that is never confirmed in the branch is
 withdrawn (``off_route_withdrawn``) once the robot is seen on the route, continuous with the
-pre-latch state and moving, for ``parked_min_frames`` frames (twin/projected.py LatchWitness).
+pre-latch state, for ``parked_min_frames`` frames, having moved ``off_route_travel_mm`` net within
+1 s and from the pre-latch spot; at most once per (junction, edge) per run (twin/projected.py
+LatchWitness; docs/trees.md, with its limits).
 The daemon holds on an off-route state and never commands from one.
 
 **No detection** keeps the state; ``stale_age_s`` tells its age, ``confidence`` is 0 and

@@ -202,3 +202,34 @@ def test_a_real_back_out_past_a_route_clip_still_clears(kind, seed):
 def test_off_route_travel_below_its_bound_is_a_config_error(cls):
     with pytest.raises(ConfigError, match=r"off_route_travel_mm = 0.2: must be >= 1.0"):
         build_options(cls.Options, {"off_route_travel_mm": 0.2}, where=f"localizer.{cls.name}", file="x.toml")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("seed", range(2))
+def test_a_chain_hopping_between_two_static_route_blobs_is_not_travel(kind, seed):
+    """The clip that captured the state (42) and a second static route object 2.5 mm ahead,
+    seen alternately: the witness chain may hop between them (each within reach), 2.5 mm each
+    hop, but never one way: not the robot moving."""
+    loc, proj = make(kind, route_twin())
+    det = _mkdet(proj, np.random.default_rng(80 + seed), 0.5)
+    k = _captured_wrong_turn(loc, det, 42.0)
+    for i in range(150):
+        p = (42.0, 0, 0) if i % 2 == 0 else (44.5, 0, 0)
+        st = loc.update(k, k / FPS, [det(p, 0.95)]); k += 1
+        assert st.off_route, f"real wrong turn un-flagged at frame {i}: {dict(loc.stats)}"
+    assert loc.stats["off_route_withdrawn"] == 0
+
+
+def test_one_way_travel():
+    from vistad.twin.projected import _one_way_travel_mm
+
+    def h(*s_mm, dt=1 / FPS):
+        return [(i * dt, x) for i, x in enumerate(s_mm)]
+
+    # a hop of 2.5 mm in one frame counts 20 mm/s * 1/15 s = 1.33 mm (the reach's margin is not travel)
+    assert _one_way_travel_mm(h(42.0, 44.5, 42.0, 44.5, 42.0), 0.5, 20.0, 0.5) == pytest.approx(1.3333, abs=1e-3)
+    # the bench's reverse (tree_v seed 204): 2 mm forward, then back through the pre-latch spot
+    bench = [(11.333, 31.16), (11.4, 31.57), (11.467, 31.89), (11.533, 32.05), (11.6, 32.06), (12.0, 29.72), (12.067, 29.52), (12.133, 29.49)]
+    assert _one_way_travel_mm(bench, 0.5, 20.0, 0.5) == pytest.approx(2.57)
+    assert _one_way_travel_mm(h(30.0, 30.1, 29.95, 30.05, 29.9), 0.5, 20.0, 0.5) < 0.3   # noise
+    assert _one_way_travel_mm(h(30.0), 0.5, 20.0, 0.5) == 0.0

@@ -270,27 +270,32 @@ class LatchWitness:
             h.popleft()
         if self.frames < self.min_frames:
             return False
-        return _one_way_travel_mm([q for _, q in h], 0.25 * self.travel_mm) >= self.travel_mm
+        return _one_way_travel_mm(list(h), 0.25 * self.travel_mm, self.max_speed_mm_s, self.cap_s) >= self.travel_mm
 
 
-def _one_way_travel_mm(s_mm: list[float], back_tol_mm: float) -> float:
-    """The largest net displacement, ending at the last sample, over a run of samples that goes
-    one way (no step back by more than ``back_tol_mm``, the noise): so a chain that hops between
-    two static blobs, or noise, is not travel; a robot reversing through its earlier spot is."""
+def _one_way_travel_mm(hist: list[tuple[float, float]], back_tol_mm: float, max_speed_mm_s: float, cap_s: float) -> float:
+    """The largest net displacement, ending at the last sample, of a run of (t_s, s_mm) samples
+    that goes one way (no step back by more than ``back_tol_mm``, the noise), each step counted
+    at most max_speed * min(dt, cap) (the reach without its margin): so noise, or a chain that
+    hops between two static blobs (each hop within the reach's margin), is not travel, while a
+    robot reversing through its earlier spot is."""
     best = 0.0
-    if len(s_mm) < 2:
-        return best
-    last = s_mm[-1]
-    up = down = True   # the run from sample i to the last goes up (down) only, within back_tol
-    for i in range(len(s_mm) - 2, -1, -1):
-        step = s_mm[i + 1] - s_mm[i]
-        up = up and step >= -back_tol_mm
-        down = down and step <= back_tol_mm
-        if not (up or down):
+    up = down = 0.0              # the run's displacement up (down) from sample i to the last ...
+    go_up = go_down = True       # ... while it is still one way
+    for i in range(len(hist) - 2, -1, -1):
+        (t0, s0), (t1, s1) = hist[i], hist[i + 1]
+        step = s1 - s0
+        lim = max_speed_mm_s * min(max(0.0, t1 - t0), cap_s)
+        go_up = go_up and step >= -back_tol_mm
+        go_down = go_down and step <= back_tol_mm
+        if not (go_up or go_down):
             break
-        d = last - s_mm[i]
-        if (up and d > 0) or (down and d < 0):
-            best = max(best, abs(d))
+        up += min(step, lim)
+        down += max(step, -lim)
+        if go_up:
+            best = max(best, up)
+        if go_down:
+            best = max(best, -down)
     return best
 
 

@@ -53,6 +53,11 @@ unmoved within ``parked_tol_mm`` for ``parked_min_frames`` frames since a sighti
 not have made), never by its distance from the state alone (the state may sit on a distractor).
 Once latched, only branch evidence continuous with the latched track holds and moves the latch
 (twin/projected.py branch_verdict; docs/trees.md "Distractors").
+A latch whose first evidence was unreachable and that is never confirmed in the branch is
+withdrawn (``off_route_withdrawn``) once the robot is seen on the route, continuous with the
+pre-latch state, for ``parked_min_frames`` frames, having moved ``off_route_travel_mm`` net within
+1 s and from the pre-latch spot; at most once per (junction, edge) per run (twin/projected.py
+LatchWitness; docs/trees.md, with its limits).
 The daemon holds on an off-route state and never commands from one.
 
 **No detection** keeps the state; ``stale_age_s`` tells its age, ``confidence`` is 0 and
@@ -76,8 +81,8 @@ from vistad.errors import InputError
 from vistad.hookspecs import hookimpl
 from vistad.plugins.localizers.speed import SpeedTracker
 from vistad.protocols import Counters, PluginContext
-from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable, retract_if_parked,  # noqa: F401  (re-exported)
-                                   branch_reachable, branch_verdict, milestone_with_hysteresis)
+from vistad.twin.projected import (DECIDE_AHEAD_MM, TRACK_AHEAD_MM, BranchMatch, LatchWitness, ProjectedBranches, ProjectedCenterline, StaticBlobs, back_out_reachable,  # noqa: F401  (re-exported)
+                                   branch_reachable, branch_verdict, milestone_with_hysteresis, retract_if_parked, withdraw_unconfirmed)
 from vistad.types import Detection, NavState, SearchHint, as_vec3
 
 log = structlog.get_logger(__name__)
@@ -115,6 +120,7 @@ class MilestoneLocalizer:
         off_route_margin_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "route twin: how much nearer to that branch than to the route it must be"})
         parked_tol_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: a blob within this of where it was first seen has not moved (the detection noise)"})
         parked_min_frames: int = field(default=4, metadata={"min": 2, "help": "route twin: frames a branch blob must stay put, first seen where the robot could not be, to count as parked"})
+        off_route_travel_mm: float = field(default=2.0, metadata={"min": 1.0, "help": "route twin: net route travel within 1 s (and from the pre-latch spot, and from any route blob first seen where the robot could not be) that counts as the robot moving on the route: withdraws an unconfirmed latch, or clears a latch back on route; several times the detection noise"})
 
     def __init__(self, options: "MilestoneLocalizer.Options", ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -141,8 +147,11 @@ class MilestoneLocalizer:
         # a route twin's branches not taken (empty otherwise): the wrong-turn test
         self.branches = ProjectedBranches(twin, proj, o.dense_step_mm)
         self.stats.update({"off_route_frames": 0, "off_route_entries": 0, "off_route_unconfirmed": 0, "off_route_unreachable": 0,
-                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0, "off_route_retracted": 0})
+                           "off_route_parked": 0, "off_route_discontinuous": 0, "off_route_static_route": 0, "off_route_retracted": 0,
+                           "off_route_withdrawn": 0, "off_route_not_robot_marks": 0, "off_route_not_robot": 0,
+                           "off_route_static_near": 0})
         self._blobs = StaticBlobs(o.parked_tol_mm, o.parked_min_frames)
+        self._witness = LatchWitness(o.max_speed_mm_s, o.reach_margin_mm, o.fresh_age_s, o.parked_min_frames, o.off_route_travel_mm)
         self.reset()
 
     # -- Localizer protocol --------------------------------------------------------------------
@@ -160,6 +169,8 @@ class MilestoneLocalizer:
         self._t_off = 0.0   # time of the last off-route evidence (the latched branch)
         self._off_track = None   # the static-blob track of that evidence
         self._blobs.reset()
+        self._witness.forget()
+        self._route_parked: set[int] = set()   # this frame's id(candidate) on or near a parked route blob (_observe_route)
         self._speed.reset()
 
     @property
@@ -183,7 +194,8 @@ class MilestoneLocalizer:
         reach = travel + o.reach_margin_mm
         lo, hi = self._s_mm - reach, self._s_mm + reach
         gate_px = o.max_offset_mm / self._mmpp[self._milestone]
-        route_tracks: dict[int, object] = {}
+        route_tracks: dict[int, bool] = {}
+        self._route_parked.clear()
         if self._off is not None and cands:
             route_tracks = self._observe_route(cands, lo, hi, gate_px, t)
         if self.branches and cands:
@@ -192,21 +204,26 @@ class MilestoneLocalizer:
             verdict = self._wrong_turn(cands, lo, hi, gate_px, t)
             if verdict is not None:
                 if verdict.kind == "hold":
+                    self._witness.confirm()   # other branch evidence: the latch is never withdrawn
                     self.stats["off_route_frames"] += 1
                     return self._state(frame_seq, t, None)
                 return self._off_route(frame_seq, t, verdict)
-            if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t):
+            if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t, self._witness):
                 self._off = self._off_track = None
+                self._witness.clear()
+            elif withdraw_unconfirmed(self._off, self._off_track, self._witness, self.projected,
+                                      [c for c in cands if id(c) not in self._route_parked], t, gate_px, self._blobs, self.stats, frame_seq):
+                return self._withdrawn(frame_seq, t)
         chosen: Detection | None = None
         match: _Match | None = None
         for c in cands:
             m = self._nearest(c.u_px, c.v_px, lo, hi)
             if m.dist_px <= gate_px:
                 if self._off is not None:
-                    tr = route_tracks.get(id(c))
-                    if tr is not None and self._blobs.parked(tr):
-                        # a blob that sat still on the route since the robot was last seen in
-                        # the branch (a clip, a calcification): not the robot coming back
+                    if route_tracks.get(id(c), False):
+                        # on or near a blob that sat on the route where the robot, last seen in
+                        # the branch, could not be (a clip, a calcification, jittering or
+                        # breathing): not the robot coming back
                         self.stats["off_route_static_route"] += 1
                         self.stats["off_route_unconfirmed"] += 1
                         continue
@@ -234,6 +251,7 @@ class MilestoneLocalizer:
         if self._off is not None:
             log.info("back_on_route", seq=frame_seq, t=round(t, 4), junction=self._off.junction, edge=self._off.edge, s_mm=round(match.s_mm, 3))
             self._off = None
+            self._witness.clear()
             self._blobs.reset("route")
 
         prev = self._milestone
@@ -303,18 +321,28 @@ class MilestoneLocalizer:
                               off=self._off, t_off=self._t_off, reachable=reachable,
                               latched_reach_mm=o.max_speed_mm_s * max(0.0, t - self._t_off) + o.reach_margin_mm, stats=self.stats)
 
-    def _observe_route(self, cands: list[Detection], lo: float, hi: float, gate_px: float, t: float) -> dict[int, object]:
+    def _observe_route(self, cands: list[Detection], lo: float, hi: float, gate_px: float, t: float) -> dict[int, bool]:
         """While latched: every candidate near the route goes into the route's static-blob tracks
         (first seen where the robot, last seen in the branch, could not be = unreachable), so a
-        blob sitting still on the route never clears the latch however long the robot is unseen.
-        Returns id(candidate) -> track."""
+        blob on the route never clears the latch however long the robot is unseen. Returns
+        id(candidate) -> whether it is static: on a parked track, or within
+        ``off_route_travel_mm`` of a track first seen unreachable (a route object's detection
+        noise, jitter or breathing makes new tracks near its first spot; rev17e item 4: the old
+        "> parked_tol_mm from the first position" cleared real wrong turns)."""
         o = self.options
         wide = max(5.0, 2.0 * o.off_route_min_mm)
-        out: dict[int, object] = {}
+        out: dict[int, bool] = {}
         for c in cands:
             s_c, d = self.projected.nearest_px(c.u_px, c.v_px, lo - wide, hi + wide)
             if d <= gate_px:
-                out[id(c)] = self._blobs.observe("route", s_c, t, self._back_out_reachable(s_c, t))
+                tr = self._blobs.observe("route", s_c, t, self._back_out_reachable(s_c, t))
+                parked = self._blobs.parked(tr) or self._blobs.near_parked("route", s_c, o.off_route_travel_mm)
+                static = parked or self._blobs.near_unreachable("route", s_c, o.off_route_travel_mm)
+                if static and not parked:
+                    self.stats["off_route_static_near"] += 1
+                if parked:
+                    self._route_parked.add(id(c))   # never the latch witness's robot either
+                out[id(c)] = static
         return out
 
     def _back_out_reachable(self, s_mm: float, t: float) -> bool:
@@ -326,12 +354,37 @@ class MilestoneLocalizer:
         return back_out_reachable(self._off, self.branches.junction_s_mm(self._off.junction), s_mm, t - self._t_off,
                                   o.max_speed_mm_s, o.reach_margin_mm, max_dt_s=o.fresh_age_s)
 
+    def _withdrawn(self, seq: int, t: float) -> NavState:
+        """An unconfirmed latch was withdrawn (twin/projected.py LatchWitness): the state restarts
+        where the robot is seen on the route."""
+        w = self._witness
+        det, s_w = w.det, w.s_mm
+        self._off = self._off_track = None
+        w.clear()
+        prev = self._milestone
+        self._milestone = milestone_with_hysteresis(self._ms, None, s_w, self.options.hysteresis_mm)
+        if self._milestone != prev:
+            self.stats["milestone_changes"] += 1
+            log.info("milestone_changed", seq=seq, t=round(t, 4), milestone=self._milestone, previous=prev, s_mm=round(s_w, 3))
+        self._s_mm = s_w
+        self._t_last = t
+        self._speed.reset()
+        self._speed.add(t, s_w)
+        self.stats["accepted"] += 1
+        return self._state(seq, t, det)
+
     def _off_route(self, seq: int, t: float, verdict) -> NavState:
         """The robot is in a branch not taken: the state holds at that junction's s, flagged."""
         det, wrong = verdict.det, verdict.match
         if not verdict.track.born_unreachable:
             self._blobs.mark_robot(verdict.track)   # the robot's own track: never a parked blob, even if it stops
         self._off_track = verdict.track
+        if self._off is None and not verdict.reachable:
+            # first evidence the robot could not have produced: withdrawn later if never confirmed
+            # while the robot is seen on the route, continuous with this pre-latch state, moving
+            self._witness.start(self._s_mm, self._t_last, t)
+        else:
+            self._witness.confirm()   # later evidence in a branch (or a reachable first one): never withdrawn
         if self._off is None or (self._off.junction, self._off.edge) != (wrong.junction, wrong.edge):
             self._blobs.reset("route")   # a new latch: route blobs are judged from its first frame
             self.stats["off_route_entries"] += 1

@@ -113,5 +113,7 @@ def test_the_start_up_plan_uses_the_effective_config_not_only_the_last_file():
     The helix cannot be covered within 60..120 mm from this cell, so start-up refuses with one
     line (it used to plan with the file's 130 mm and let the validator HOLD mid-run)."""
     cfg, ctx = _effective(["etc/vistad.toml"], ["actuation.use=planned", "safety.max_distance_mm=120.0"])
-    with pytest.raises(ConfigError, match=r"\[actuation.planned\]: plan: no reachable magnet pose"):
+    # the line names the move limit between poses too (a user's likeliest fix after the band)
+    with pytest.raises(ConfigError, match=r"\[actuation.planned\]: plan: no reachable magnet pose .*at most 35 mm from "
+                       r"the previous pose .*or a larger \[safety\] max_step_mm"):
         cfg.selection("actuation").create(ctx)

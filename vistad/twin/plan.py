@@ -844,9 +844,14 @@ class _Planner:
             q = self._ik(Pk, Wk)
             if q is not None:
                 return Pk, Wk, end, sense, q
+        # the move limit is named: with the default [safety] max_step_mm (60 mm, 35 mm between
+        # poses) the shipped helix cell fails here, and "the cell" alone sent users the wrong way
+        step = "" if prev_P is None else (f", at most {self.o.max_move_mm:.0f} mm from the previous pose "
+                                          "([safety] max_step_mm less the stall shift)")
         raise InputError(f"plan: no reachable magnet pose (IK with {self.o.joint_margin_deg} deg joint margins, along the "
-                         f"arm's path from the previous pose) covers s = {self.path.s[i0]:.1f} mm; expected a cell "
-                         "transform that puts the vessel in reach")
+                         f"arm's path from the previous pose{step}) covers s = {self.path.s[i0]:.1f} mm; expected a cell "
+                         "transform that puts the vessel in reach" + ("" if prev_P is None else
+                         " or a larger [safety] max_step_mm (the shipped plans use 150)"))
 
     def _ik_once(self, P: np.ndarray, W: np.ndarray) -> bool:
         """A one-shot IK (magnet twist free, both spin signs) with the joint margins: the cheap

@@ -233,3 +233,25 @@ def test_one_way_travel():
     assert _one_way_travel_mm(bench, 0.5, 20.0, 0.5) == pytest.approx(2.57)
     assert _one_way_travel_mm(h(30.0, 30.1, 29.95, 30.05, 29.9), 0.5, 20.0, 0.5) < 0.3   # noise
     assert _one_way_travel_mm(h(30.0), 0.5, 20.0, 0.5) == 0.0
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("seed", range(3))
+def test_a_reversing_robot_s_turnaround_does_not_hide_its_back_up_from_the_witness(kind, seed):
+    """tree_v bench seed 200 (w 0.3, tau 0.2): a false latch (one faint blob 3.7 mm into the
+    branch while the robot is on the route), then the reverse: the robot coasts on ~0.6 mm,
+    lingers at its turnaround (a route track that parks), backs up 2.2 mm and stops (the HOLD
+    that follows). The witness must see that back-up and withdraw the latch. Before, every candidate
+    within off_route_travel_mm (2 mm) of the parked turnaround was kept from the witness: the
+    back-up was invisible, the robot stopped under the HOLD that followed, and the false latch
+    held for the rest of the run (136 s)."""
+    loc, proj = make(kind, route_twin())
+    det = _mkdet(proj, np.random.default_rng(200 + seed), 0.5)
+    k = _seed204(loc, det)                       # latched at 42.5
+    # the bench's route s after the latch (+9.3 mm): coasting on, the turnaround, 2.2 mm back, still
+    path = [43.05, 43.37, 43.56, 43.72, 43.66] + [43.66] * 4 + [43.66 - 0.44 * (i + 1) for i in range(5)] + [41.46] * 45
+    st = None
+    for x in path:
+        st = loc.update(k, k / FPS, [det((x, 0, 0), 0.9)]); k += 1
+    assert not st.off_route, f"the false latch held through the robot's back-up: {dict(loc.stats)}"
+    assert loc.stats["off_route_withdrawn"] == 1

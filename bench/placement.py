@@ -221,8 +221,11 @@ def _measure_cell(cell: tuple[str, str, int]) -> dict:
 
 def _print_row(r: dict) -> None:
     ret = "-" if r["min_retention"] is None else f"{r['min_retention']:.3f}"
-    print(f"{r['phantom']:<9} {r['strategy']:<9} {r['seed']:>4} {r['result']:<7} {r['nav_s'] or 0:>6.1f} {r['forward_s'] or 0:>6.1f} "
-          f"{r['back_s'] or 0:>6.1f} {r['moves']:>5} {r['moves_forward']:>3}/{r['moves_back']:<3} {ret:>7} "
+    def t(v):   # a leg time the commands did not show (no "done" command seen): "-", not 0.0
+        return f"{'-':>6}" if v is None else f"{v:>6.1f}"
+
+    print(f"{r['phantom']:<9} {r['strategy']:<9} {r['seed']:>4} {r['result']:<7} {t(r['nav_s'])} {t(r['forward_s'])} "
+          f"{t(r['back_s'])} {r['moves']:>5} {r['moves_forward']:>3}/{r['moves_back']:<3} {ret:>7} "
           f"{r['travel_mm']:>7.0f} {r['travel_deg']:>7.0f} {r['wall_s']:>6.1f}", flush=True)
 
 

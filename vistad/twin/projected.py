@@ -232,7 +232,8 @@ class LatchWitness:
         self.frames = 0          # frames after the latch with a continuous route sighting
         self.s_pre_mm = 0.0      # the pre-latch spot (logged)
         self.t_latch_s = 0.0
-        self._hist: deque[tuple[float, float]] = deque()   # (t_s, s_mm) of the chain's sightings
+        self._hist: deque[tuple[float, float, float]] = deque()   # (t_s, s_mm, frame_dt_s) of the chain's sightings
+        self._t_frame_s: float | None = None   # the last frame observed (taken or not)
 
     def start(self, s_pre_mm: float, t_pre_s: float, t_latch_s: float) -> None:
         """A new latch whose first evidence the robot could not have produced; the pre-latch
@@ -253,6 +254,13 @@ class LatchWitness:
         to be withdrawn (:attr:`s_mm`, :attr:`t_s`, :attr:`det` then say where the robot is)."""
         if not self.active or t_s <= self.t_latch_s:
             return False
+        # the time since the previous FRAME (a sighting or not): a step is counted at most what
+        # the robot can move in it, so a hop across frames whose candidates were skipped (near a
+        # parked track) counts one frame's worth, not the gap's (rev17g: a clip's outlier, its
+        # neighbour 1-2 mm away or a breathing clip's next cell, reached after 3 skipped frames,
+        # counted 2-2.4 mm in one step and withdrew real wrong turns)
+        frame_dt_s = t_s - (self._t_frame_s if self._t_frame_s is not None else self.t_latch_s)
+        self._t_frame_s = t_s
         reach = self.max_speed_mm_s * min(max(0.0, t_s - self.t_s), self.cap_s) + self.margin_mm
         best = None
         for c in cands:
@@ -265,7 +273,7 @@ class LatchWitness:
         self.t_s = t_s
         self.frames += 1
         h = self._hist
-        h.append((t_s, self.s_mm))
+        h.append((t_s, self.s_mm, frame_dt_s))
         while h and h[0][0] < t_s - WITNESS_WINDOW_S:
             h.popleft()
         if self.frames < self.min_frames:
@@ -273,19 +281,23 @@ class LatchWitness:
         return _one_way_travel_mm(list(h), 0.25 * self.travel_mm, self.max_speed_mm_s, self.cap_s) >= self.travel_mm
 
 
-def _one_way_travel_mm(hist: list[tuple[float, float]], back_tol_mm: float, max_speed_mm_s: float, cap_s: float) -> float:
-    """The largest net displacement, ending at the last sample, of a run of (t_s, s_mm) samples
-    that goes one way (no step back by more than ``back_tol_mm``, the noise), each step counted
-    at most max_speed * min(dt, cap) (the reach without its margin): so noise, or a chain that
-    hops between two static blobs (each hop within the reach's margin), is not travel, while a
-    robot reversing through its earlier spot is."""
+def _one_way_travel_mm(hist: list[tuple[float, ...]], back_tol_mm: float, max_speed_mm_s: float, cap_s: float) -> float:
+    """The largest net displacement, ending at the last sample, of a run of (t_s, s_mm[,
+    frame_dt_s]) samples that goes one way (no step back by more than ``back_tol_mm``, the
+    noise), each step counted at most max_speed * min(dt, frame_dt, cap) (dt: since the previous
+    sample; frame_dt: since the frame before this sample, when given): so noise, or a chain that
+    hops between two static blobs (each hop within the reach's margin), or across frames whose
+    candidates were skipped, is not travel, while a robot reversing through its earlier spot,
+    seen frame after frame, is."""
     best = 0.0
     up = down = 0.0              # the run's displacement up (down) from sample i to the last ...
     go_up = go_down = True       # ... while it is still one way
     for i in range(len(hist) - 2, -1, -1):
-        (t0, s0), (t1, s1) = hist[i], hist[i + 1]
+        t0, s0 = hist[i][0], hist[i][1]
+        t1, s1 = hist[i + 1][0], hist[i + 1][1]
+        dt = t1 - t0 if len(hist[i + 1]) < 3 else min(t1 - t0, hist[i + 1][2])
         step = s1 - s0
-        lim = max_speed_mm_s * min(max(0.0, t1 - t0), cap_s)
+        lim = max_speed_mm_s * min(max(0.0, dt), cap_s)
         go_up = go_up and step >= -back_tol_mm
         go_down = go_down and step <= back_tol_mm
         if not (go_up or go_down):

@@ -283,7 +283,7 @@ class KalmanLocalizer:
         self._blobs.reset()
         self._witness.forget()
         self._route_static: set[int] = set()   # this frame's id(candidate) on or near a static route blob (_observe_route) ...
-        self._route_parked: set[int] = set()   # ... of those, on a parked one (not the latch witness's robot)
+        self._route_parked: set[int] = set()   # ... of those, on or near a parked one (not the latch witness's robot)
         self._speed.reset()
 
     @property
@@ -622,11 +622,8 @@ class KalmanLocalizer:
             if d <= gate_px:
                 tr = self._blobs.observe("route", s_c, t, ok)
                 static = self._blobs.parked(tr) or self._blobs.near_parked("route", s_c, o.off_route_travel_mm)
-                if self._blobs.parked(tr):
-                    # never the latch witness's robot either: only the parked track itself (a
-                    # reversing robot's turnaround parks; its ~2 mm back must reach the witness;
-                    # milestone.py _observe_route says why)
-                    self._route_parked.add(id(c))
+                if static:
+                    self._route_parked.add(id(c))   # never the latch witness's robot either
                 elif self._blobs.near_unreachable("route", s_c, o.off_route_travel_mm):
                     # near a route object first seen where the robot could not be: its noise,
                     # jitter or breathing makes new tracks near its first spot (rev17e item 4)

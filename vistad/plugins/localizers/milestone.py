@@ -170,7 +170,7 @@ class MilestoneLocalizer:
         self._off_track = None   # the static-blob track of that evidence
         self._blobs.reset()
         self._witness.forget()
-        self._route_parked: set[int] = set()   # this frame's id(candidate) on a parked route blob (_observe_route)
+        self._route_parked: set[int] = set()   # this frame's id(candidate) on or near a parked route blob (_observe_route)
         self._speed.reset()
 
     @property
@@ -340,13 +340,8 @@ class MilestoneLocalizer:
                 static = parked or self._blobs.near_unreachable("route", s_c, o.off_route_travel_mm)
                 if static and not parked:
                     self.stats["off_route_static_near"] += 1
-                if self._blobs.parked(tr):
-                    # never the latch witness's robot either; only the parked track itself, not
-                    # "near" one: a reversing robot lingers 4 frames at its turnaround (a parked
-                    # track) and then backs ~2 mm: excluding 2 mm around it hid that motion from
-                    # the witness (tree_v seed 200, w 0.3 tau 0.2: a false latch held 136 s); the
-                    # witness's one-way, speed-capped travel is what a clip's jitter cannot pass
-                    self._route_parked.add(id(c))
+                if parked:
+                    self._route_parked.add(id(c))   # never the latch witness's robot either
                 out[id(c)] = static
         return out
 

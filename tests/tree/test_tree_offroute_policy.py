@@ -5,6 +5,7 @@ the junction, SAFE_STOP when the retries are spent or the reverse does not bring
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 
 import numpy as np
 import pytest
@@ -171,3 +172,20 @@ def test_the_retry_moves_the_arm_back_from_the_reverse_pose(route):
     assert rev.reason == "off_route_reverse" and rev.arm_move
     retry = _run(p.command(_state(route, 3, s_j - BACK_MM - 0.5), 0.8, act.actuate, act))
     assert retry.reason == "off_route_retry" and retry.arm_move, retry
+
+
+def test_the_policy_s_own_arm_moves_are_counted(route):
+    """rev17e item 9: the run's arm_movements is the actuation's count, which never saw the
+    reverse (the arm over the junction) nor a retry forced to move; the policy counts both."""
+    p, act = OffRoutePolicy("reverse", 3, route), FakeActuation(route)
+    s_j = route.route["junctions"][0]["s_mm"]
+    act.request = lambda what, state, now, goal=None: dataclasses.replace(act._cmd(state, now, what), arm_move=False)
+    assert _run(p.command(_state(route, 1, s_j, True, 1, 2.5), 1.0, act.actuate, act)).reason == "off_route_reverse"
+    assert p.arm_moves == 1
+    retry = _run(p.command(_state(route, 2, s_j - BACK_MM - 1.0), 2.0, act.actuate, act))
+    assert retry.reason == "off_route_retry" and retry.arm_move
+    assert p.arm_moves == 2 and p.stats()["arm_moves"] == 2
+    act.request = lambda what, state, now, goal=None: act._cmd(state, now, what)   # a retry the actuation counted itself
+    _run(p.command(_state(route, 3, s_j, True, 1, 2.5), 3.0, act.actuate, act))
+    _run(p.command(_state(route, 4, s_j - BACK_MM - 1.0), 4.0, act.actuate, act))
+    assert p.arm_moves == 3   # the second reverse only

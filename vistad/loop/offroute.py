@@ -63,6 +63,7 @@ class OffRoutePolicy:
         self.wrong_turns = 0         # off-route episodes seen while navigating
         self.reverses = 0            # reverse commands issued
         self.recovered = 0           # retries after a reverse
+        self.arm_moves = 0           # arm movements the policy itself caused (reverses, forced retries): the run's count adds them
         self.events: list[dict[str, Any]] = []
         self._reversing: dict[str, Any] | None = None   # the episode under way
         self._offset = 0             # actuation seq shift (one per policy command)
@@ -95,7 +96,7 @@ class OffRoutePolicy:
 
     def stats(self) -> dict[str, Any]:
         return {"mode": self.mode, "wrong_turns": self.wrong_turns, "reverses": self.reverses,
-                "recovered": self.recovered, "events": list(self.events)}
+                "recovered": self.recovered, "arm_moves": self.arm_moves, "events": list(self.events)}
 
     # -- faults ------------------------------------------------------------------------------
     def fault(self, state: NavState, now: float) -> Fault | None:
@@ -167,6 +168,8 @@ class OffRoutePolicy:
         # same aimed pose as before the reverse, so "no move"), but the arm is at the REVERSE's
         # pose, and the FRI output keeps its target for a non-move: the retry then drove forward
         # with the field still about the wrong branch (tree_v seeds 204-206: P(wrong) 0.96)
+        if not cmd.arm_move:
+            self.arm_moves += 1   # the actuation did not count this move (rev17e item 9)
         return self.numbered(dataclasses.replace(cmd, reason="off_route_retry", arm_move=True))
 
     def request(self, actuation: Any, what: str, state: NavState | None, now: float, goal: int | None = None) -> MagnetCommand | None:
@@ -238,6 +241,7 @@ class OffRoutePolicy:
                             reason="off_route_reverse")
         self._reversing = {"t": float(now), "junction": int(k), "edge": int(edge), "s_j_mm": float(j["s_mm"]), "command": cmd}
         self.reverses += 1
+        self.arm_moves += 1   # the arm goes over the junction: a movement the actuation never sees
         self.events.append({"event": "reverse", "t": round(now, 4), "junction": int(k), "edge": int(edge), "frame": state.seq,
                             "into_mm": None if state.off_route_mm is None else round(float(state.off_route_mm), 3)})
         log.warning("off_route_reverse", junction=k, edge=edge, into_mm=state.off_route_mm, frame_seq=state.seq,

@@ -17,6 +17,14 @@ if TYPE_CHECKING:
 log = structlog.get_logger("vistad.daemon")  # the status line is the daemon's
 
 
+
+def _arm_movements(p: Any) -> int:
+    """The run's arm movements: the actuation's, plus those the off-route policy commanded itself
+    (its reverses over the junction, and retries the actuation did not count as a move)."""
+    if p is None or p.actuation is None:
+        return 0
+    return int(p.actuation.arm_movements) + int(p.off_route.arm_moves)
+
 def _round(x: Any, nd: int = 3) -> Any:
     return round(float(x), nd) if isinstance(x, (int, float)) and math.isfinite(x) else None
 
@@ -65,7 +73,7 @@ def status_snapshot(d: "Daemon") -> dict[str, Any]:
         "hold_causes": dict(d.supervisor.hold_causes),
         "navigation": None if st is None else {**st.to_json(), "seq": st.seq, "t": st.t},
         "elapsed_s": None if nav_t is None else round(nav_t, 3),
-        "arm_movements": int(p.actuation.arm_movements) if p is not None and p.actuation is not None else 0,
+        "arm_movements": _arm_movements(p),
         "xray_on_time_s": _round(_source_value(d, "xray_on_time_s")),
         "dose_mgy": _round(_source_value(d, "dose_mgy"), 5),
         "frames": d.counters.frames,
@@ -113,7 +121,7 @@ def status_line_fields(d: "Daemon", fps: float) -> dict[str, Any]:
         "state": d.supervisor.state.value, "fps": round(fps, 1), "frames": d.counters.frames,
         "dropped": p.mailbox.dropped, "milestone": st.milestone if st else None,
         "s_mm": round(st.s_mm, 1) if st else None, "e2e_p50_ms": e2e["p50"], "e2e_p99_ms": e2e["p99"],
-        "misses": d.deadline.misses, "arm_movements": p.actuation.arm_movements,
+        "misses": d.deadline.misses, "arm_movements": _arm_movements(p),
     }
 
 
@@ -128,7 +136,7 @@ def run_summary(d: "Daemon") -> dict[str, Any]:
     return {
         "result": d.result,
         "navigation_time_s": nav_time,
-        "arm_movements": int(p.actuation.arm_movements) if p is not None and p.actuation is not None else 0,
+        "arm_movements": _arm_movements(p),
         "xray_on_time_s": _round(_source_value(d, "xray_on_time_s")),
         "dose_mgy": _round(_source_value(d, "dose_mgy"), 5),
         "frames": c.frames,

@@ -17,13 +17,13 @@ if TYPE_CHECKING:
 log = structlog.get_logger("vistad.daemon")  # the status line is the daemon's
 
 
-
 def _arm_movements(p: Any) -> int:
     """The run's arm movements: the actuation's, plus those the off-route policy commanded itself
     (its reverses over the junction, and retries the actuation did not count as a move)."""
     if p is None or p.actuation is None:
         return 0
     return int(p.actuation.arm_movements) + int(p.off_route.arm_moves)
+
 
 def _round(x: Any, nd: int = 3) -> Any:
     return round(float(x), nd) if isinstance(x, (int, float)) and math.isfinite(x) else None

@@ -223,13 +223,14 @@ def test_a_chain_hopping_between_two_static_route_blobs_is_not_travel(kind, seed
 def test_one_way_travel():
     from vistad.twin.projected import _one_way_travel_mm
 
-    def h(*s_mm, dt=1 / FPS):
-        return [(i * dt, x) for i, x in enumerate(s_mm)]
+    def h(*s_mm, dt=1 / FPS):   # (t_s, s_mm, frame_dt_s): a sighting in every frame
+        return [(i * dt, x, dt) for i, x in enumerate(s_mm)]
 
     # a hop of 2.5 mm in one frame counts 20 mm/s * 1/15 s = 1.33 mm (the reach's margin is not travel)
     assert _one_way_travel_mm(h(42.0, 44.5, 42.0, 44.5, 42.0), 0.5, 20.0, 0.5) == pytest.approx(1.3333, abs=1e-3)
     # the bench's reverse (tree_v seed 204): 2 mm forward, then back through the pre-latch spot
     bench = [(11.333, 31.16), (11.4, 31.57), (11.467, 31.89), (11.533, 32.05), (11.6, 32.06), (12.0, 29.72), (12.067, 29.52), (12.133, 29.49)]
+    bench = [(t, x, t - bench[i - 1][0] if i else 1 / FPS) for i, (t, x) in enumerate(bench)]   # no frame skipped between sightings
     assert _one_way_travel_mm(bench, 0.5, 20.0, 0.5) == pytest.approx(2.57)
     assert _one_way_travel_mm(h(30.0, 30.1, 29.95, 30.05, 29.9), 0.5, 20.0, 0.5) < 0.3   # noise
     assert _one_way_travel_mm(h(30.0), 0.5, 20.0, 0.5) == 0.0

@@ -184,7 +184,7 @@ NOT_ROBOT_S = 10.0
 
 class LatchWitness:
     """Evidence that an unconfirmed latch was not the robot: the robot seen on the route,
-    continuous with where it was before the latch, and moving away from that spot. A heuristic
+    continuous with where it was before the latch, and moving along it. A heuristic
     with stated limits (docs/trees.md), not a proof.
 
     Why (tree_v bench seed 204, rev17c follow-up): a transient blob (one frame, confidence 0.29)
@@ -281,11 +281,11 @@ class LatchWitness:
         return _one_way_travel_mm(list(h), 0.25 * self.travel_mm, self.max_speed_mm_s, self.cap_s) >= self.travel_mm
 
 
-def _one_way_travel_mm(hist: list[tuple[float, ...]], back_tol_mm: float, max_speed_mm_s: float, cap_s: float) -> float:
-    """The largest net displacement, ending at the last sample, of a run of (t_s, s_mm[,
-    frame_dt_s]) samples that goes one way (no step back by more than ``back_tol_mm``, the
+def _one_way_travel_mm(hist: list[tuple[float, float, float]], back_tol_mm: float, max_speed_mm_s: float, cap_s: float) -> float:
+    """The largest net displacement, ending at the last sample, of a run of (t_s, s_mm,
+    frame_dt_s) samples that goes one way (no step back by more than ``back_tol_mm``, the
     noise), each step counted at most max_speed * min(dt, frame_dt, cap) (dt: since the previous
-    sample; frame_dt: since the frame before this sample, when given): so noise, or a chain that
+    sample; frame_dt: since the frame before this sample): so noise, or a chain that
     hops between two static blobs (each hop within the reach's margin), or across frames whose
     candidates were skipped, is not travel, while a robot reversing through its earlier spot,
     seen frame after frame, is."""
@@ -293,11 +293,10 @@ def _one_way_travel_mm(hist: list[tuple[float, ...]], back_tol_mm: float, max_sp
     up = down = 0.0              # the run's displacement up (down) from sample i to the last ...
     go_up = go_down = True       # ... while it is still one way
     for i in range(len(hist) - 2, -1, -1):
-        t0, s0 = hist[i][0], hist[i][1]
-        t1, s1 = hist[i + 1][0], hist[i + 1][1]
-        dt = t1 - t0 if len(hist[i + 1]) < 3 else min(t1 - t0, hist[i + 1][2])
+        t0, s0, _ = hist[i]
+        t1, s1, frame_dt_s = hist[i + 1]
         step = s1 - s0
-        lim = max_speed_mm_s * min(max(0.0, dt), cap_s)
+        lim = max_speed_mm_s * min(max(0.0, min(t1 - t0, frame_dt_s)), cap_s)
         go_up = go_up and step >= -back_tol_mm
         go_down = go_down and step <= back_tol_mm
         if not (go_up or go_down):

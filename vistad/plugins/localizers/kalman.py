@@ -92,8 +92,8 @@ the state alone; once latched only branch evidence continuous with the latched t
 moves the latch (twin/projected.py branch_verdict; docs/trees.md "Distractors").
 A latch whose first evidence was unreachable and that is never confirmed in the branch is
 withdrawn (``off_route_withdrawn``) once the robot is seen on the route, continuous with the
-pre-latch state, for ``parked_min_frames`` frames, having moved ``off_route_travel_mm`` net within
-1 s and from the pre-latch spot; at most once per (junction, edge) per run (twin/projected.py
+pre-latch state, for ``parked_min_frames`` frames, having moved ``off_route_travel_mm`` net and one
+way within 1 s; at most once per (junction, edge) per run (twin/projected.py
 LatchWitness; docs/trees.md, with its limits).
 
 **Output**: the milestone localizer's NavState: ``milestone`` by the midpoint rule with hysteresis
@@ -199,7 +199,7 @@ class KalmanLocalizer:
         off_route_unseen_cap_s: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: the time since the robot was last seen in the branch counts at most this for the back-out reach"})
         parked_tol_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: a blob within this of where it was first seen has not moved (the detection noise)"})
         parked_min_frames: int = field(default=4, metadata={"min": 2, "help": "route twin: frames a branch blob must stay put, first seen where the robot could not be, to count as parked"})
-        off_route_travel_mm: float = field(default=2.0, metadata={"min": 1.0, "help": "route twin: net route travel within 1 s (and from the pre-latch spot, and from any route blob first seen where the robot could not be) that counts as the robot moving on the route: withdraws an unconfirmed latch, or clears a latch back on route; several times the detection noise"})
+        off_route_travel_mm: float = field(default=2.0, metadata={"min": 1.0, "help": "route twin: the net one-way route travel within 1 s that counts as the robot moving (withdraws an unconfirmed latch), and the distance from a parked route blob, or one first seen where the robot could not be, within which a route candidate is not taken for the robot; several times the detection noise"})
 
     def __init__(self, options: KalmanLocalizer.Options, ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -282,8 +282,7 @@ class KalmanLocalizer:
         self._off_track = None   # the static-blob track of that evidence
         self._blobs.reset()
         self._witness.forget()
-        self._route_static: set[int] = set()   # this frame's id(candidate) on or near a static route blob (_observe_route) ...
-        self._route_parked: set[int] = set()   # ... of those, on or near a parked one (not the latch witness's robot)
+        self._route_parked: set[int] = set()   # this frame's id(candidate) on or near a parked route blob (_observe_route): not the latch witness's robot
         self._speed.reset()
 
     @property
@@ -327,7 +326,6 @@ class KalmanLocalizer:
             # while latched, every frame's route candidates go into the static-blob tracks first
             # (also the frames the latch is held by branch evidence): a blob sitting on the route
             # since the latch is then known as static when the robot is no longer seen
-            self._route_static.clear()
             self._route_parked.clear()
             route_ok = self._observe_route(post, t, cands) if self._off is not None else {}
             verdict = self._wrong_turn(post, t, cands)
@@ -631,7 +629,6 @@ class KalmanLocalizer:
                     self.stats["off_route_static_near"] += 1
                 if static:
                     self.stats["off_route_static_route"] += 1
-                    self._route_static.add(id(c))
                     ok = False
             out[id(c)] = ok
         return out

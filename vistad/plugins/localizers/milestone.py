@@ -55,8 +55,8 @@ Once latched, only branch evidence continuous with the latched track holds and m
 (twin/projected.py branch_verdict; docs/trees.md "Distractors").
 A latch whose first evidence was unreachable and that is never confirmed in the branch is
 withdrawn (``off_route_withdrawn``) once the robot is seen on the route, continuous with the
-pre-latch state, for ``parked_min_frames`` frames, having moved ``off_route_travel_mm`` net within
-1 s and from the pre-latch spot; at most once per (junction, edge) per run (twin/projected.py
+pre-latch state, for ``parked_min_frames`` frames, having moved ``off_route_travel_mm`` net and one
+way within 1 s; at most once per (junction, edge) per run (twin/projected.py
 LatchWitness; docs/trees.md, with its limits).
 The daemon holds on an off-route state and never commands from one.
 
@@ -120,7 +120,7 @@ class MilestoneLocalizer:
         off_route_margin_mm: float = field(default=0.3, metadata={"min": 0.0, "help": "route twin: how much nearer to that branch than to the route it must be"})
         parked_tol_mm: float = field(default=0.5, metadata={"min": 0.0, "help": "route twin: a blob within this of where it was first seen has not moved (the detection noise)"})
         parked_min_frames: int = field(default=4, metadata={"min": 2, "help": "route twin: frames a branch blob must stay put, first seen where the robot could not be, to count as parked"})
-        off_route_travel_mm: float = field(default=2.0, metadata={"min": 1.0, "help": "route twin: net route travel within 1 s (and from the pre-latch spot, and from any route blob first seen where the robot could not be) that counts as the robot moving on the route: withdraws an unconfirmed latch, or clears a latch back on route; several times the detection noise"})
+        off_route_travel_mm: float = field(default=2.0, metadata={"min": 1.0, "help": "route twin: the net one-way route travel within 1 s that counts as the robot moving (withdraws an unconfirmed latch), and the distance from a parked route blob, or one first seen where the robot could not be, within which a route candidate is not taken for the robot; several times the detection noise"})
 
     def __init__(self, options: "MilestoneLocalizer.Options", ctx: PluginContext) -> None:
         if ctx.twin is None or ctx.projection is None:
@@ -211,8 +211,9 @@ class MilestoneLocalizer:
             if retract_if_parked(self._off, self._off_track, self._blobs, self.stats, frame_seq, t, self._witness):
                 self._off = self._off_track = None
                 self._witness.clear()
-            elif withdraw_unconfirmed(self._off, self._off_track, self._witness, self.projected,
-                                      [c for c in cands if id(c) not in self._route_parked], t, gate_px, self._blobs, self.stats, frame_seq):
+            elif self._off is not None and withdraw_unconfirmed(self._off, self._off_track, self._witness, self.projected,
+                                                                [c for c in cands if id(c) not in self._route_parked], t, gate_px,
+                                                                self._blobs, self.stats, frame_seq):
                 return self._withdrawn(frame_seq, t)
         chosen: Detection | None = None
         match: _Match | None = None
@@ -270,12 +271,7 @@ class MilestoneLocalizer:
                 else:
                     new = prev - k
                     s_new = max(s_new, 0.5 * (self._ms[new - 1] + self._ms[new]) - o.hysteresis_mm)
-        if new != prev:
-            self.stats["milestone_changes"] += 1
-            log.info("milestone_changed", seq=frame_seq, t=round(t, 4), milestone=new, previous=prev, s_mm=round(s_new, 3))
-        self._milestone = new
-        self._s_mm = s_new
-        self._t_last = t
+        self._place(frame_seq, t, new, s_new)
         self._speed.add(t, s_new)
         self.stats["accepted"] += 1
         return self._state(frame_seq, t, chosen)
@@ -361,13 +357,7 @@ class MilestoneLocalizer:
         det, s_w = w.det, w.s_mm
         self._off = self._off_track = None
         w.clear()
-        prev = self._milestone
-        self._milestone = milestone_with_hysteresis(self._ms, None, s_w, self.options.hysteresis_mm)
-        if self._milestone != prev:
-            self.stats["milestone_changes"] += 1
-            log.info("milestone_changed", seq=seq, t=round(t, 4), milestone=self._milestone, previous=prev, s_mm=round(s_w, 3))
-        self._s_mm = s_w
-        self._t_last = t
+        self._place(seq, t, milestone_with_hysteresis(self._ms, None, s_w, self.options.hysteresis_mm), s_w)
         self._speed.reset()
         self._speed.add(t, s_w)
         self.stats["accepted"] += 1
@@ -393,14 +383,18 @@ class MilestoneLocalizer:
         self._off = wrong
         self._t_off = t
         s_k = self.branches.junction_s_mm(wrong.junction)
-        prev = self._milestone
-        self._milestone = milestone_with_hysteresis(self._ms, prev, s_k, self.options.hysteresis_mm)
-        if self._milestone != prev:
-            self.stats["milestone_changes"] += 1
-            log.info("milestone_changed", seq=seq, t=round(t, 4), milestone=self._milestone, previous=prev, s_mm=round(s_k, 3))
-        self._s_mm = s_k
-        self._t_last = t
+        self._place(seq, t, milestone_with_hysteresis(self._ms, self._milestone, s_k, self.options.hysteresis_mm), s_k)
         return self._state(seq, t, det)
+
+    def _place(self, seq: int, t: float, milestone: int, s_mm: float) -> None:
+        """The state moves to (milestone, s) at time t; a milestone change is counted and logged."""
+        prev = self._milestone
+        if milestone != prev:
+            self.stats["milestone_changes"] += 1
+            log.info("milestone_changed", seq=seq, t=round(t, 4), milestone=milestone, previous=prev, s_mm=round(s_mm, 3))
+        self._milestone = milestone
+        self._s_mm = s_mm
+        self._t_last = t
 
     def _state(self, seq: int, t: float, det: Detection | None) -> NavState:
         i = self._milestone

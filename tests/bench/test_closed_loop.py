@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from vistad.config import load_config, read_toml
+from vistad.config import load_config, merge_into, read_toml
 from vistad.loop.daemon import Daemon, InlineExecutor
 
 REPO = Path(__file__).resolve().parents[2]
@@ -42,17 +42,9 @@ def bench_config(path: Path, inline: bool = True, **overrides):
     raw["daemon"]["loop"] = "asyncio"
     if inline:
         raw["source"]["sim"]["render_thread"] = False
-    _merge(raw, overrides)
+    # nested tables merge key by key, as config layers do (output={"sim_robot": {...}} keeps the ports set above)
+    merge_into(raw, overrides, "test", {})
     return load_config(path, raw=raw)
-
-
-def _merge(dst: dict, src: dict) -> None:
-    """Nested tables merge key by key (``output={"sim_robot": {...}}`` keeps the ports set above)."""
-    for key, value in src.items():
-        if isinstance(value, dict) and isinstance(dst.get(key), dict):
-            _merge(dst[key], value)
-        else:
-            dst[key] = value
 
 
 @pytest.mark.looptime
